@@ -1,0 +1,1 @@
+"""The EKF agent of one robot: pure models, filter steps and agent logic."""

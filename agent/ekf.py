@@ -1,0 +1,155 @@
+"""EKF predict and range-bearing update for one 3-state robot, unrolled.
+
+The partner of an update (another robot, or a landmark) is uncertain in its
+position only: its yaw does not enter h. Under the paper's assumption that
+the two beliefs are independent, the partner's uncertainty is measurement
+noise for the observer, R = Hj Sigma_j Hj^T + Q.
+
+Plain floats are used on purpose: for 3x3 maths they are several times
+faster than numpy (see scripts/bench_core.py). ``agent.joint`` holds the
+same steps in numpy matrix form; the tests prove the two agree.
+"""
+
+from __future__ import annotations
+
+from enum import Enum
+from typing import NamedTuple
+
+from agent.models import (
+    Cov2,
+    Cov3,
+    Pose,
+    motion_step,
+    propagate_cov,
+    range_bearing,
+    wrap_angle_rad,
+)
+
+# chi-square(2) 99 % quantile: the default innovation gate.
+CHI2_2DOF_99 = 9.210340371976184
+
+
+class Outcome(str, Enum):
+    FUSED = "fused"
+    GATED = "gated"
+
+
+class Correction(NamedTuple):
+    """Result of one measurement update. On GATED, pose and cov are the prior."""
+
+    pose: Pose
+    cov: Cov3
+    outcome: Outcome
+    nis: float
+
+
+def predict(
+    pose: Pose, cov: Cov3, v_mps: float, omega_radps: float, dt_s: float, m_v: float, m_w: float
+) -> tuple[Pose, Cov3]:
+    """One velocity-model prediction with control noise M = diag(m_v, m_w)."""
+    step = motion_step(pose, v_mps, omega_radps, dt_s)
+    return step.pose, propagate_cov(cov, step, m_v, m_w)
+
+
+def position_block(cov: Cov3) -> Cov2:
+    """The (x, y) block of a pose covariance."""
+    return cov[0], cov[1], cov[3]
+
+
+def update_range_bearing(
+    pose: Pose,
+    cov: Cov3,
+    target_x_m: float,
+    target_y_m: float,
+    target_cov_xy: Cov2,
+    range_m: float,
+    bearing_rad: float,
+    var_range_m2: float,
+    var_bearing_rad2: float,
+    gate_nis: float = CHI2_2DOF_99,
+) -> Correction:
+    """Correct ``pose`` with a range-bearing measurement of an uncertain point.
+
+    The bearing innovation is wrapped to (-pi, pi]. A measurement whose
+    normalized innovation squared exceeds ``gate_nis`` leaves the belief as
+    it is and returns GATED. The covariance is updated in Joseph form: the
+    short form (I - K H) Sigma loses symmetry and definiteness to rounding
+    after many updates, the Joseph form keeps both.
+    """
+    rb = range_bearing(pose, target_x_m, target_y_m)
+    prx, pry, pbx, pby = rb.p_rx, rb.p_ry, rb.p_bx, rb.p_by
+    a, b, c, d, e, f = cov
+    # Columns of Sigma H^T. H's rows are -(prx, pry, 0) and -(pbx, pby, 1).
+    h0x = -(a * prx + b * pry)
+    h0y = -(b * prx + d * pry)
+    h0t = -(c * prx + e * pry)
+    h1x = -(a * pbx + b * pby + c)
+    h1y = -(b * pbx + d * pby + e)
+    h1t = -(c * pbx + e * pby + f)
+    # R = Hj Sigma_j Hj^T + Q.
+    ja, jb, jd = target_cov_xy
+    r00 = prx * prx * ja + 2.0 * prx * pry * jb + pry * pry * jd + var_range_m2
+    r01 = prx * pbx * ja + (prx * pby + pry * pbx) * jb + pry * pby * jd
+    r11 = pbx * pbx * ja + 2.0 * pbx * pby * jb + pby * pby * jd + var_bearing_rad2
+    s00 = -(prx * h0x + pry * h0y) + r00
+    s01 = -(prx * h1x + pry * h1y) + r01
+    s11 = -(pbx * h1x + pby * h1y + h1t) + r11
+    det = s00 * s11 - s01 * s01
+    if not det > 0.0:
+        raise ValueError(f"innovation covariance is not positive definite (det={det})")
+    i00 = s11 / det
+    i01 = -s01 / det
+    i11 = s00 / det
+    nu_r = range_m - rb.range_m
+    nu_b = wrap_angle_rad(bearing_rad - rb.bearing_rad)
+    nis = nu_r * (i00 * nu_r + i01 * nu_b) + nu_b * (i01 * nu_r + i11 * nu_b)
+    if nis > gate_nis:
+        return Correction(pose, cov, Outcome.GATED, nis)
+    # K = Sigma H^T S^-1, rows for x, y, yaw.
+    kx0 = h0x * i00 + h1x * i01
+    kx1 = h0x * i01 + h1x * i11
+    ky0 = h0y * i00 + h1y * i01
+    ky1 = h0y * i01 + h1y * i11
+    kt0 = h0t * i00 + h1t * i01
+    kt1 = h0t * i01 + h1t * i11
+    new_pose = Pose(
+        pose.x_m + kx0 * nu_r + kx1 * nu_b,
+        pose.y_m + ky0 * nu_r + ky1 * nu_b,
+        wrap_angle_rad(pose.yaw_rad + kt0 * nu_r + kt1 * nu_b),
+    )
+    # A = I - K H, with H's rows -(prx, pry, 0) and -(pbx, pby, 1).
+    a00 = 1.0 + kx0 * prx + kx1 * pbx
+    a01 = kx0 * pry + kx1 * pby
+    a02 = kx1
+    a10 = ky0 * prx + ky1 * pbx
+    a11 = 1.0 + ky0 * pry + ky1 * pby
+    a12 = ky1
+    a20 = kt0 * prx + kt1 * pbx
+    a21 = kt0 * pry + kt1 * pby
+    a22 = 1.0 + kt1
+    # B = A Sigma, then A Sigma A^T + K R K^T.
+    b00 = a00 * a + a01 * b + a02 * c
+    b01 = a00 * b + a01 * d + a02 * e
+    b02 = a00 * c + a01 * e + a02 * f
+    b10 = a10 * a + a11 * b + a12 * c
+    b11 = a10 * b + a11 * d + a12 * e
+    b12 = a10 * c + a11 * e + a12 * f
+    b20 = a20 * a + a21 * b + a22 * c
+    b21 = a20 * b + a21 * d + a22 * e
+    b22 = a20 * c + a21 * e + a22 * f
+    # K R rows.
+    qx0 = kx0 * r00 + kx1 * r01
+    qx1 = kx0 * r01 + kx1 * r11
+    qy0 = ky0 * r00 + ky1 * r01
+    qy1 = ky0 * r01 + ky1 * r11
+    qt0 = kt0 * r00 + kt1 * r01
+    qt1 = kt0 * r01 + kt1 * r11
+    new_cov = (
+        b00 * a00 + b01 * a01 + b02 * a02 + qx0 * kx0 + qx1 * kx1,
+        b00 * a10 + b01 * a11 + b02 * a12 + qx0 * ky0 + qx1 * ky1,
+        b00 * a20 + b01 * a21 + b02 * a22 + qx0 * kt0 + qx1 * kt1,
+        b10 * a10 + b11 * a11 + b12 * a12 + qy0 * ky0 + qy1 * ky1,
+        b10 * a20 + b11 * a21 + b12 * a22 + qy0 * kt0 + qy1 * kt1,
+        b20 * a20 + b21 * a21 + b22 * a22 + qt0 * kt0 + qt1 * kt1,
+    )
+    return Correction(new_pose, new_cov, Outcome.FUSED, nis)

@@ -1,0 +1,97 @@
+"""The same EKF steps in numpy matrix form, for a joint state of many robots.
+
+The centralized reference (C-EKF) stacks all N robot poses into one state
+of size 3N with a full covariance, so it keeps the cross-correlations that
+the decentralized filter drops. The single-robot case of these functions is
+the matrix form of ``agent.ekf``; the tests check that the two agree.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agent.ekf import Outcome
+from agent.models import Cov3, MotionStep, Pose, RangeBearing, wrap_angle_rad
+
+Vec = NDArray[np.float64]
+Mat = NDArray[np.float64]
+
+# Index of each pose component inside one robot's 3-block.
+IX, IY, IYAW = 0, 1, 2
+
+
+def cov3_to_matrix(cov: Cov3) -> Mat:
+    a, b, c, d, e, f = cov
+    return np.array([[a, b, c], [b, d, e], [c, e, f]], dtype=float)
+
+
+def matrix_to_cov3(m: Mat) -> Cov3:
+    """Upper triangle of a 3x3 block, symmetrized."""
+    s = 0.5 * (m + m.T)
+    return (s[0, 0], s[0, 1], s[0, 2], s[1, 1], s[1, 2], s[2, 2])
+
+
+def motion_jacobians(step: MotionStep) -> tuple[Mat, Mat]:
+    """G (3x3) and V (3x2) of a motion step as matrices."""
+    g = np.array([[1.0, 0.0, step.g_xt], [0.0, 1.0, step.g_yt], [0.0, 0.0, 1.0]])
+    v = np.array([[step.v_xv, step.v_xw], [step.v_yv, step.v_yw], [0.0, step.v_tw]])
+    return g, v
+
+
+def observer_jacobian(rb: RangeBearing) -> Mat:
+    """dh/dX_observer, 2x3."""
+    return np.array([[-rb.p_rx, -rb.p_ry, 0.0], [-rb.p_bx, -rb.p_by, -1.0]])
+
+
+def target_jacobian(rb: RangeBearing) -> Mat:
+    """dh/dX_target, 2x3 (its yaw column is zero)."""
+    return np.array([[rb.p_rx, rb.p_ry, 0.0], [rb.p_bx, rb.p_by, 0.0]])
+
+
+def pose_of(x: Vec, robot_index: int) -> Pose:
+    k = 3 * robot_index
+    return Pose(float(x[k + IX]), float(x[k + IY]), float(x[k + IYAW]))
+
+
+def predict_blocks(
+    x: Vec, p: Mat, robot_index: int, step: MotionStep, m_v: float, m_w: float
+) -> None:
+    """Apply one robot's motion step to the joint state, in place.
+
+    F is the identity except for that robot's block G, so F P F^T touches
+    only its rows and columns: the cross-covariances move with it.
+    """
+    k = 3 * robot_index
+    blk = slice(k, k + 3)
+    g, v = motion_jacobians(step)
+    x[blk] = step.pose
+    p[blk, :] = g @ p[blk, :]
+    p[:, blk] = p[:, blk] @ g.T
+    p[blk, blk] += v @ np.diag([m_v, m_w]) @ v.T
+
+
+def joseph_update(
+    x: Vec,
+    p: Mat,
+    h: Mat,
+    innovation: Vec,
+    r: Mat,
+    gate_nis: float,
+    yaw_indices: list[int],
+) -> tuple[Outcome, float]:
+    """Generic EKF update in Joseph form, in place; returns outcome and NIS."""
+    ph_t = p @ h.T
+    s = h @ ph_t + r
+    s_inv = np.linalg.inv(s)
+    nis = float(innovation @ s_inv @ innovation)
+    if nis > gate_nis:
+        return Outcome.GATED, nis
+    k = ph_t @ s_inv
+    x += k @ innovation
+    for i in yaw_indices:
+        x[i] = wrap_angle_rad(float(x[i]))
+    a = np.eye(len(x)) - k @ h
+    p[:, :] = a @ p @ a.T + k @ r @ k.T
+    p[:, :] = 0.5 * (p + p.T)
+    return Outcome.FUSED, nis

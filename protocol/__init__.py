@@ -1,0 +1,1 @@
+"""The contract between swarmloc processes: ids, messages and the schedule."""

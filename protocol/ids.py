@@ -1,0 +1,26 @@
+"""Robot and landmark ids: short names that are safe inside a key expression."""
+
+from __future__ import annotations
+
+import re
+
+_ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
+
+
+class IdError(ValueError):
+    """An id that could break a key expression or a file name."""
+
+
+def validate_robot_id(robot_id: object) -> str:
+    """Return ``robot_id`` if valid: 1-64 of [A-Za-z0-9_-], starting alphanumeric.
+
+    This keeps '/', '*', '$', '?', '#' and whitespace out of key expressions.
+    """
+    if not isinstance(robot_id, str):
+        raise IdError(f"robot id must be a string, got {type(robot_id).__name__}")
+    if not _ID_RE.fullmatch(robot_id):
+        raise IdError(
+            f"invalid robot id {robot_id!r}: use 1-64 letters, digits, '_' or '-', "
+            "starting with a letter or digit"
+        )
+    return robot_id

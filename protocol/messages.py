@@ -1,0 +1,263 @@
+"""Wire messages: one frozen dataclass each, encoded as a msgpack map.
+
+Every message carries a header: ``kind``, schema version ``v = [major,
+minor]``, ``sender`` (a robot id, or ``simhub``) and ``stamp_s``. A message
+is validated when it is built, so an invalid one cannot exist in memory;
+``decode`` either returns a valid message or raises ``ProtocolError`` with a
+text that says what is wrong.
+
+Compatibility: a different major version is rejected. Unknown fields are
+ignored when they come from a newer minor version, and rejected otherwise
+(they are then a typo or a bug, not an extension).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any, ClassVar, Mapping
+
+import msgpack
+
+from protocol.ids import IdError, validate_robot_id
+
+SCHEMA_MAJOR = 1
+SCHEMA_MINOR = 0
+
+# Tolerances for covariance checks on decode: values come from filters that
+# keep symmetry by construction, so only rounding is forgiven.
+_SYMMETRY_TOL = 1e-9
+_PSD_TOL = 1e-12
+
+
+class ProtocolError(ValueError):
+    """A message that cannot be decoded or is not valid."""
+
+
+def _finite(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ProtocolError(f"{name} must be a number, got {type(value).__name__}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ProtocolError(f"{name} must be finite, got {value}")
+    return value
+
+
+def _non_negative(name: str, value: float) -> None:
+    if value < 0.0:
+        raise ProtocolError(f"{name} must be >= 0, got {value}")
+
+
+def _int(name: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ProtocolError(f"{name} must be an integer, got {type(value).__name__}")
+    return value
+
+
+def _robot_id(name: str, value: Any) -> str:
+    try:
+        return validate_robot_id(value)
+    except IdError as exc:
+        raise ProtocolError(f"{name}: {exc}") from None
+
+
+def check_cov3_rowmajor(name: str, cov: Any) -> tuple[float, ...]:
+    """Validate a 3x3 covariance given as 9 numbers, row-major."""
+    if not isinstance(cov, (list, tuple)) or len(cov) != 9:
+        raise ProtocolError(f"{name} must be 9 numbers (3x3 row-major)")
+    c = tuple(_finite(f"{name}[{k}]", v) for k, v in enumerate(cov))
+    for i, j in ((0, 1), (0, 2), (1, 2)):
+        a, b = c[3 * i + j], c[3 * j + i]
+        if abs(a - b) > _SYMMETRY_TOL * max(1.0, abs(a), abs(b)):
+            raise ProtocolError(f"{name} is not symmetric ([{i}][{j}]={a} vs [{j}][{i}]={b})")
+    # Positive semi-definite iff all principal minors are >= 0 (up to rounding).
+    a00, a01, a02, a11, a12, a22 = c[0], c[1], c[2], c[4], c[5], c[8]
+    scale = max(abs(a00), abs(a11), abs(a22), 1e-300)
+    tol = _PSD_TOL * scale
+    minors1 = (a00, a11, a22)
+    minors2 = (a00 * a11 - a01 * a01, a00 * a22 - a02 * a02, a11 * a22 - a12 * a12)
+    det = (
+        a00 * (a11 * a22 - a12 * a12)
+        - a01 * (a01 * a22 - a12 * a02)
+        + a02 * (a01 * a12 - a11 * a02)
+    )
+    if min(minors1) < -tol or min(minors2) < -tol * scale or det < -tol * scale * scale:
+        raise ProtocolError(f"{name} is not positive semi-definite")
+    return c
+
+
+@dataclass(frozen=True, slots=True)
+class Message:
+    """Header shared by every message."""
+
+    KIND: ClassVar[str] = ""
+    sender: str
+    stamp_s: float
+
+    def __post_init__(self) -> None:
+        if self.sender != "simhub":
+            _robot_id("sender", self.sender)
+        _finite("stamp_s", self.stamp_s)
+        self._validate()
+
+    def _validate(self) -> None:
+        """Checks of the payload, per message kind."""
+
+    def to_map(self) -> dict[str, Any]:
+        body = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        for key, value in body.items():
+            if isinstance(value, tuple):
+                body[key] = list(value)
+        return {"kind": self.KIND, "v": [SCHEMA_MAJOR, SCHEMA_MINOR], **body}
+
+    def encode(self) -> bytes:
+        return msgpack.packb(self.to_map(), use_bin_type=True)
+
+
+@dataclass(frozen=True, slots=True)
+class Tick(Message):
+    """The simulation clock: step ``step`` ends at ``stamp_s``; who stands still."""
+
+    KIND: ClassVar[str] = "tick"
+    step: int
+    dt_s: float
+    stationary: str
+
+    def _validate(self) -> None:
+        _non_negative("step", _int("step", self.step))
+        if _finite("dt_s", self.dt_s) <= 0.0:
+            raise ProtocolError(f"dt_s must be > 0, got {self.dt_s}")
+        _robot_id("stationary", self.stationary)
+
+
+@dataclass(frozen=True, slots=True)
+class Odometry(Message):
+    """Measured control over the interval (stamp_s - dt_s, stamp_s]."""
+
+    KIND: ClassVar[str] = "odom"
+    step: int
+    v_mps: float
+    omega_radps: float
+    dt_s: float
+
+    def _validate(self) -> None:
+        _non_negative("step", _int("step", self.step))
+        _finite("v_mps", self.v_mps)
+        _finite("omega_radps", self.omega_radps)
+        _non_negative("dt_s", _finite("dt_s", self.dt_s))
+
+
+@dataclass(frozen=True, slots=True)
+class Detection(Message):
+    """Range and bearing of ``target`` (a robot or landmark) seen by ``sender``."""
+
+    KIND: ClassVar[str] = "detection"
+    step: int
+    target: str
+    range_m: float
+    bearing_rad: float
+
+    def _validate(self) -> None:
+        _non_negative("step", _int("step", self.step))
+        _robot_id("target", self.target)
+        if self.target == self.sender:
+            raise ProtocolError(f"robot {self.sender!r} cannot detect itself")
+        _non_negative("range_m", _finite("range_m", self.range_m))
+        b = _finite("bearing_rad", self.bearing_rad)
+        if abs(b) > math.pi + 1e-9:
+            raise ProtocolError(f"bearing_rad must be in [-pi, pi], got {b}")
+
+
+@dataclass(frozen=True, slots=True)
+class Truth(Message):
+    """Ground-truth pose. Only the viewer and the evaluator read it."""
+
+    KIND: ClassVar[str] = "truth"
+    step: int
+    x_m: float
+    y_m: float
+    yaw_rad: float
+
+    def _validate(self) -> None:
+        _non_negative("step", _int("step", self.step))
+        for name in ("x_m", "y_m", "yaw_rad"):
+            _finite(name, getattr(self, name))
+
+
+@dataclass(frozen=True, slots=True)
+class Estimate(Message):
+    """A robot's belief: pose and its 3x3 covariance (row-major, x y yaw)."""
+
+    KIND: ClassVar[str] = "estimate"
+    step: int
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    cov: tuple[float, ...]
+
+    def _validate(self) -> None:
+        _non_negative("step", _int("step", self.step))
+        for name in ("x_m", "y_m", "yaw_rad"):
+            _finite(name, getattr(self, name))
+        check_cov3_rowmajor("cov", self.cov)
+
+
+@dataclass(frozen=True, slots=True)
+class Prior(Estimate):
+    """The initial belief of robot ``sender``, handed out before step 0."""
+
+    KIND: ClassVar[str] = "prior"
+
+
+MESSAGE_TYPES: dict[str, type[Message]] = {
+    cls.KIND: cls for cls in (Tick, Odometry, Detection, Truth, Estimate, Prior)
+}
+
+
+def from_map(data: Mapping[str, Any]) -> Message:
+    """Build a message from a decoded map; raise ProtocolError if invalid."""
+    if not isinstance(data, Mapping):
+        raise ProtocolError(f"a message must be a map, got {type(data).__name__}")
+    kind = data.get("kind")
+    cls = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else None
+    if cls is None:
+        raise ProtocolError(f"unknown message kind {kind!r}")
+    version = data.get("v")
+    if (
+        not isinstance(version, (list, tuple))
+        or len(version) != 2
+        or not all(isinstance(x, int) and not isinstance(x, bool) for x in version)
+    ):
+        raise ProtocolError(f"{kind}: schema version must be [major, minor], got {version!r}")
+    major, minor = version
+    if major != SCHEMA_MAJOR:
+        raise ProtocolError(
+            f"{kind}: schema major version {major} is not supported (this build speaks {SCHEMA_MAJOR})"
+        )
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names - {"kind", "v"}
+    if unknown and minor <= SCHEMA_MINOR:
+        raise ProtocolError(f"{kind}: unknown fields {sorted(unknown)}")
+    missing = names - set(data)
+    if missing:
+        raise ProtocolError(f"{kind}: missing fields {sorted(missing)}")
+    kwargs = {name: data[name] for name in names}
+    for f in dataclasses.fields(cls):
+        if isinstance(kwargs[f.name], list):
+            kwargs[f.name] = tuple(kwargs[f.name])
+    try:
+        return cls(**kwargs)
+    except ProtocolError as exc:
+        raise ProtocolError(f"{kind}: {exc}") from None
+    except (TypeError, ValueError) as exc:
+        raise ProtocolError(f"{kind}: {exc}") from None
+
+
+def decode(raw: bytes) -> Message:
+    """Decode one msgpack-encoded message, or raise ProtocolError."""
+    try:
+        data = msgpack.unpackb(raw, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several unrelated types
+        raise ProtocolError(f"not a msgpack message: {exc}") from None
+    return from_map(data)

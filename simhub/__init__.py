@@ -1,0 +1,1 @@
+"""The world: simulated motion, odometry and detections, or real logs."""

@@ -1,0 +1,127 @@
+"""Scenario configuration: dataclass defaults, then a JSON file, then flags.
+
+Each field carries its help text and unit in its metadata, so the command
+line, the run folder and the docs are built from this one place.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+OMEGA_LAWS = ("per-robot", "per-step")
+BORDER_POLICIES = ("steer", "none")
+LANDMARK_LAYOUTS = ("corners", "none")
+
+
+class ConfigError(ValueError):
+    """A configuration value that is missing, malformed or out of range."""
+
+
+def _f(default: Any, help_text: str, unit: str = "", choices: tuple[str, ...] | None = None) -> Any:
+    return field(default=default, metadata={"help": help_text, "unit": unit, "choices": choices})
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """The paper's simulation (Han et al., section V) with every knob exposed."""
+
+    robots: int = _f(5, "number of robots N")
+    steps: int = _f(1000, "number of time steps")
+    dt_s: float = _f(0.05, "duration of one step", "s")
+    v_mps: float = _f(0.2, "commanded forward speed of every robot", "m/s")
+    omega_law: str = _f("per-robot", "how the turn rate is drawn: once per robot, or every step", choices=OMEGA_LAWS)
+    omega_std_radps: float = _f(0.5, "std of the commanded turn rate, omega = std * randn", "rad/s")
+    area_width_m: float = _f(10.0, "width of the area, centred on the origin", "m")
+    area_height_m: float = _f(10.0, "height of the area, centred on the origin", "m")
+    border: str = _f("steer", "border policy: steer back near the wall (shows in the odometry), or none", choices=BORDER_POLICIES)
+    border_margin_m: float = _f(1.0, "distance from the wall at which steering starts", "m")
+    max_turn_radps: float = _f(1.0, "largest turn rate used to steer back", "rad/s")
+    p: float = _f(0.2, "probability that an ordered pair of robots yields a detection per step")
+    sigma_v_mps: float = _f(0.01, "std of the white odometry noise on v, per step", "m/s")
+    sigma_omega_radps: float = _f(0.05, "std of the white odometry noise on omega, per step", "rad/s")
+    period_steps: int = _f(100, "stationary period K: one robot stands still for K steps", "steps")
+    init_pos_std_m: float = _f(5.0, "std of the true initial x and y (5*randn)", "m")
+    init_yaw_std_rad: float = _f(2.0, "std of the true initial yaw (2*randn)", "rad")
+    init_err_pos_std_m: float = _f(0.01, "std of the initial estimate's error in x and y", "m")
+    init_err_yaw_std_rad: float = _f(0.01, "std of the initial estimate's error in yaw", "rad")
+    range_std_m: float = _f(0.01, "std of the range noise", "m")
+    bearing_std_rad: float = _f(0.01, "std of the bearing noise", "rad")
+    landmarks: str = _f("corners", "known landmarks for L-EKF: the area's 4 corners, or none", choices=LANDMARK_LAYOUTS)
+    landmark_p: float = _f(-1.0, "probability that a robot detects a landmark per step; < 0 means the same as p")
+    max_range_m: float = _f(0.0, "sensor range limit; 0 means unlimited", "m")
+    fov_deg: float = _f(360.0, "sensor field of view, centred on the heading", "deg")
+    gate_nis: float = _f(9.210340371976184, "chi-square(2) gate on the innovation; 9.21 is 99 %")
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.robots >= 1, "robots must be >= 1"),
+            (self.steps >= 1, "steps must be >= 1"),
+            (self.dt_s > 0, "dt_s must be > 0"),
+            (self.omega_law in OMEGA_LAWS, f"omega_law must be one of {OMEGA_LAWS}"),
+            (self.area_width_m > 0 and self.area_height_m > 0, "the area must have a positive size"),
+            (self.border in BORDER_POLICIES, f"border must be one of {BORDER_POLICIES}"),
+            (self.border_margin_m >= 0, "border_margin_m must be >= 0"),
+            (2 * self.border_margin_m < min(self.area_width_m, self.area_height_m), "border_margin_m must be under half the area"),
+            (self.max_turn_radps > 0, "max_turn_radps must be > 0"),
+            (0.0 <= self.p <= 1.0, "p must be in [0, 1]"),
+            (self.landmark_p <= 1.0, "landmark_p must be <= 1"),
+            (self.period_steps >= 1, "period_steps must be >= 1"),
+            (self.landmarks in LANDMARK_LAYOUTS, f"landmarks must be one of {LANDMARK_LAYOUTS}"),
+            (self.max_range_m >= 0, "max_range_m must be >= 0"),
+            (0 < self.fov_deg <= 360, "fov_deg must be in (0, 360]"),
+            (self.gate_nis > 0, "gate_nis must be > 0"),
+            (self.range_std_m > 0 and self.bearing_std_rad > 0, "measurement noise stds must be > 0"),
+        ]
+        for name in ("dt_s", "v_mps", "omega_std_radps", "sigma_v_mps", "sigma_omega_radps",
+                     "init_pos_std_m", "init_yaw_std_rad", "init_err_pos_std_m", "init_err_yaw_std_rad"):
+            value = getattr(self, name)
+            checks.append((math.isfinite(value) and value >= 0, f"{name} must be finite and >= 0"))
+        for ok, message in checks:
+            if not ok:
+                raise ConfigError(message)
+
+    @property
+    def effective_landmark_p(self) -> float:
+        return self.p if self.landmark_p < 0 else self.landmark_p
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+SCENARIOS: dict[str, ScenarioConfig] = {"paper": ScenarioConfig()}
+
+
+def config_from_mapping(base: ScenarioConfig, values: dict[str, Any], source: str) -> ScenarioConfig:
+    """Overlay ``values`` on ``base``; unknown keys and wrong types are errors."""
+    fields = {f.name: f for f in dataclasses.fields(ScenarioConfig)}
+    clean: dict[str, Any] = {}
+    for key, value in values.items():
+        if key not in fields:
+            raise ConfigError(f"{source}: unknown setting {key!r}")
+        kind = type(getattr(base, key))
+        if kind is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise ConfigError(f"{source}: {key} must be {kind.__name__}, got {value!r}")
+        clean[key] = value
+    try:
+        return dataclasses.replace(base, **clean)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+
+
+def load_config_file(base: ScenarioConfig, path: Path) -> ScenarioConfig:
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {path}") from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"cannot read config file {path}: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: a config file must hold a JSON object")
+    return config_from_mapping(base, data.get("scenario", data), str(path))

@@ -1,0 +1,223 @@
+"""The four localization methods, run in one process over one event stream.
+
+- ``dr``: dead reckoning, odometry only.
+- ``l-ekf``: each robot alone, with the known landmarks.
+- ``de-ekf``: the paper's scheme. The stationary robot is the anchor, robots
+  are corrected nearest first, and an observer fuses a detection only of a
+  robot already corrected in this step (or of the anchor). This is the
+  in-process reference of the distributed runtime: the same rule, the same
+  kernels.
+- ``c-ekf``: one joint 3N-state EKF over all robot-robot detections, with
+  the cross-correlations kept: the accuracy reference.
+
+Every robot that stands still skips its prediction in every method: its
+wheels read zero, and the schedule is known to all.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, NamedTuple
+
+import numpy as np
+
+from agent.ekf import Outcome
+from agent.filter import ControlNoise, MeasurementNoise, RobotFilter
+from agent.joint import joseph_update, observer_jacobian, pose_of, predict_blocks, target_jacobian
+from agent.models import Cov3, Pose, motion_step, range_bearing, wrap_angle_rad
+from agent.ordering import RankKey, correction_order, may_fuse, rank_key
+from protocol.messages import Detection
+from simhub.config import ScenarioConfig
+from simhub.scenario import Scenario
+
+METHODS = ("dr", "l-ekf", "de-ekf", "c-ekf")
+
+# Per robot and step: x, y, yaw, then the upper triangle of the covariance.
+STATE_COLUMNS = ("x_m", "y_m", "yaw_rad", "cov_xx", "cov_xy", "cov_xt", "cov_yy", "cov_yt", "cov_tt")
+# A landmark's position is known exactly.
+_LANDMARK_COV_XY = (0.0, 0.0, 0.0)
+
+
+class FusionEvent(NamedTuple):
+    """One decision of DE-EKF on one detection, for tests of its invariants."""
+
+    step: int
+    observer: str
+    target: str
+    observer_key: RankKey
+    target_key: RankKey
+    outcome: str  # "fused", "gated" or "skipped"
+
+
+@dataclass
+class MethodResult:
+    method: str
+    # (steps, robots, 9): the estimate after each step, columns STATE_COLUMNS.
+    states: np.ndarray
+    fused: dict[str, int] = field(default_factory=dict)
+    gated: dict[str, int] = field(default_factory=dict)
+    skipped: dict[str, int] = field(default_factory=dict)
+
+
+def noise_models(config: ScenarioConfig) -> tuple[ControlNoise, MeasurementNoise]:
+    return (
+        ControlNoise("fixed", config.sigma_v_mps, config.sigma_omega_radps),
+        MeasurementNoise(config.range_std_m, config.bearing_std_rad),
+    )
+
+
+def _filters(scenario: Scenario) -> dict[str, RobotFilter]:
+    control, measurement = noise_models(scenario.config)
+    out = {}
+    for prior in scenario.priors:
+        c = prior.cov
+        out[prior.sender] = RobotFilter(
+            prior.sender,
+            Pose(prior.x_m, prior.y_m, prior.yaw_rad),
+            (c[0], c[1], c[2], c[4], c[5], c[8]),
+            control,
+            measurement,
+            scenario.config.gate_nis,
+        )
+    return out
+
+
+def _record(states: np.ndarray, k: int, team: tuple[str, ...], filters: dict[str, RobotFilter]) -> None:
+    for i, rid in enumerate(team):
+        f = filters[rid]
+        states[k, i, :3] = f.pose
+        states[k, i, 3:] = f.cov
+
+
+def _result(method: str, states: np.ndarray, filters: dict[str, RobotFilter]) -> MethodResult:
+    return MethodResult(
+        method,
+        states,
+        fused={r: f.counters.fused for r, f in filters.items()},
+        gated={r: f.counters.gated for r, f in filters.items()},
+        skipped={r: f.counters.skipped for r, f in filters.items()},
+    )
+
+
+def _predict_moving(filters: dict[str, RobotFilter], scenario_step, stationary: str) -> None:
+    for odo in scenario_step.odometry:
+        if odo.sender != stationary:
+            filters[odo.sender].predict(odo.v_mps, odo.omega_radps, odo.dt_s)
+
+
+def run_dr(scenario: Scenario) -> MethodResult:
+    filters = _filters(scenario)
+    states = np.empty((len(scenario.steps), len(scenario.team), len(STATE_COLUMNS)))
+    for k, step in enumerate(scenario.steps):
+        _predict_moving(filters, step, step.tick.stationary)
+        _record(states, k, scenario.team, filters)
+    return _result("dr", states, filters)
+
+
+def run_l_ekf(scenario: Scenario) -> MethodResult:
+    filters = _filters(scenario)
+    states = np.empty((len(scenario.steps), len(scenario.team), len(STATE_COLUMNS)))
+    for k, step in enumerate(scenario.steps):
+        still = step.tick.stationary
+        _predict_moving(filters, step, still)
+        for det in step.detections:
+            xy = scenario.landmarks.get(det.target)
+            if xy is None or det.sender == still:
+                continue
+            filters[det.sender].fuse_landmark(xy[0], xy[1], _LANDMARK_COV_XY, det.range_m, det.bearing_rad)
+        _record(states, k, scenario.team, filters)
+    return _result("l-ekf", states, filters)
+
+
+def robot_detections_by_observer(
+    detections: tuple[Detection, ...], team: tuple[str, ...]
+) -> dict[str, list[Detection]]:
+    members = set(team)
+    out: dict[str, list[Detection]] = {r: [] for r in team}
+    for det in detections:
+        if det.target in members:
+            out[det.sender].append(det)
+    return out
+
+
+def run_de_ekf(scenario: Scenario, trace: Callable[[FusionEvent], None] | None = None) -> MethodResult:
+    filters = _filters(scenario)
+    states = np.empty((len(scenario.steps), len(scenario.team), len(STATE_COLUMNS)))
+    for k, step in enumerate(scenario.steps):
+        still = step.tick.stationary
+        _predict_moving(filters, step, still)
+        anchor = filters[still].pose
+        keys = {r: rank_key(r, f.pose.x_m, f.pose.y_m, anchor.x_m, anchor.y_m) for r, f in filters.items()}
+        by_observer = robot_detections_by_observer(step.detections, scenario.team)
+        for rid in correction_order(keys, still):
+            f = filters[rid]
+            for det in sorted(by_observer[rid], key=lambda d: keys[d.target]):
+                if rid != still and may_fuse(keys[rid], keys[det.target], det.target == still):
+                    partner = filters[det.target]
+                    outcome = f.fuse_robot(partner.pose, partner.cov, det.range_m, det.bearing_rad).value
+                else:
+                    f.skip()
+                    outcome = "skipped"
+                if trace is not None:
+                    trace(FusionEvent(k, rid, det.target, keys[rid], keys[det.target], outcome))
+        _record(states, k, scenario.team, filters)
+    return _result("de-ekf", states, filters)
+
+
+def run_c_ekf(scenario: Scenario) -> MethodResult:
+    config = scenario.config
+    control, measurement = noise_models(config)
+    team = scenario.team
+    index = {r: i for i, r in enumerate(team)}
+    n = len(team)
+    x = np.zeros(3 * n)
+    p = np.zeros((3 * n, 3 * n))
+    for prior in scenario.priors:
+        i = index[prior.sender]
+        x[3 * i : 3 * i + 3] = (prior.x_m, prior.y_m, prior.yaw_rad)
+        p[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] = np.array(prior.cov).reshape(3, 3)
+    yaw_indices = [3 * i + 2 for i in range(n)]
+    counts = {name: dict.fromkeys(team, 0) for name in ("fused", "gated", "skipped")}
+    states = np.empty((len(scenario.steps), n, len(STATE_COLUMNS)))
+    for k, step in enumerate(scenario.steps):
+        still = step.tick.stationary
+        for odo in step.odometry:
+            if odo.sender == still:
+                continue
+            i = index[odo.sender]
+            m_v, m_w = control.covariance(odo.v_mps, odo.omega_radps, odo.dt_s)
+            predict_blocks(x, p, i, motion_step(pose_of(x, i), odo.v_mps, odo.omega_radps, odo.dt_s), m_v, m_w)
+        for det in step.detections:
+            if det.target not in index:
+                continue
+            i, j = index[det.sender], index[det.target]
+            rb = range_bearing(pose_of(x, i), float(x[3 * j]), float(x[3 * j + 1]))
+            h = np.zeros((2, 3 * n))
+            h[:, 3 * i : 3 * i + 3] = observer_jacobian(rb)
+            h[:, 3 * j : 3 * j + 3] = target_jacobian(rb)
+            var_r, var_b = measurement.variances(det.range_m)
+            innovation = np.array([det.range_m - rb.range_m, wrap_angle_rad(det.bearing_rad - rb.bearing_rad)])
+            outcome, _ = joseph_update(x, p, h, innovation, np.diag([var_r, var_b]), config.gate_nis, yaw_indices)
+            counts["fused" if outcome is Outcome.FUSED else "gated"][det.sender] += 1
+        for i in range(n):
+            b = p[3 * i : 3 * i + 3, 3 * i : 3 * i + 3]
+            states[k, i, :3] = x[3 * i : 3 * i + 3]
+            states[k, i, 3:] = (b[0, 0], b[0, 1], b[0, 2], b[1, 1], b[1, 2], b[2, 2])
+    return MethodResult("c-ekf", states, counts["fused"], counts["gated"], counts["skipped"])
+
+
+RUNNERS: dict[str, Callable[[Scenario], MethodResult]] = {
+    "dr": run_dr,
+    "l-ekf": run_l_ekf,
+    "de-ekf": run_de_ekf,
+    "c-ekf": run_c_ekf,
+}
+
+
+def truth_array(scenario: Scenario) -> np.ndarray:
+    """(steps, robots, 3): true x, y, yaw after each step."""
+    return np.array([[(t.x_m, t.y_m, t.yaw_rad) for t in step.truth] for step in scenario.steps])
+
+
+def cov3_of(row: np.ndarray) -> Cov3:
+    return tuple(float(v) for v in row[3:9])  # type: ignore[return-value]

@@ -1,0 +1,116 @@
+"""Accuracy and consistency metrics, pure numpy.
+
+Names say what they are: the paper's "RMSE" is the mean Euclidean position
+error (``pos_mean_err_m``); ``pos_rmse_m`` is the true root mean square.
+NEES is e^T Sigma^-1 e of the full pose error (3 degrees of freedom), so a
+consistent filter has ANEES near 3.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+
+class Errors(NamedTuple):
+    """Per step and robot, shape (steps, robots)."""
+
+    pos_err_m: np.ndarray
+    yaw_err_rad: np.ndarray
+    nees: np.ndarray
+
+
+def wrap_angles_rad(a: np.ndarray) -> np.ndarray:
+    """Wrap angles to (-pi, pi]."""
+    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+
+
+def errors(states: np.ndarray, truth: np.ndarray) -> Errors:
+    """Errors of estimates (steps, robots, 9) against truth (steps, robots, 3)."""
+    e = np.empty(truth.shape)
+    e[..., :2] = truth[..., :2] - states[..., :2]
+    e[..., 2] = wrap_angles_rad(truth[..., 2] - states[..., 2])
+    xx, xy, xt, yy, yt, tt = (states[..., 3 + k] for k in range(6))
+    cov = np.stack(
+        [np.stack([xx, xy, xt], -1), np.stack([xy, yy, yt], -1), np.stack([xt, yt, tt], -1)], -2
+    )
+    nees = np.einsum("...i,...i->...", e, np.linalg.solve(cov, e[..., None])[..., 0])
+    return Errors(np.hypot(e[..., 0], e[..., 1]), e[..., 2], nees)
+
+
+def summarize(err: Errors) -> dict[str, float]:
+    """Scalar metrics over every step and robot of one run."""
+    return {
+        "pos_mean_err_m": float(np.mean(err.pos_err_m)),
+        "pos_rmse_m": float(np.sqrt(np.mean(err.pos_err_m**2))),
+        "yaw_rmse_rad": float(np.sqrt(np.mean(err.yaw_err_rad**2))),
+        "anees": float(np.mean(err.nees)),
+    }
+
+
+# --- chi-square quantiles, without scipy -----------------------------------
+
+
+def _regularized_lower_gamma(a: float, x: float) -> float:
+    """P(a, x) by its series (x < a + 1) or continued fraction (otherwise)."""
+    if x <= 0.0:
+        return 0.0
+    log_prefix = -x + a * math.log(x) - math.lgamma(a)
+    if x < a + 1.0:
+        term = total = 1.0 / a
+        n = a
+        while abs(term) > abs(total) * 1e-15:
+            n += 1.0
+            term *= x / n
+            total += term
+        return total * math.exp(log_prefix)
+    # Lentz's method for the upper tail Q(a, x).
+    tiny = 1e-300
+    b = x + 1.0 - a
+    c = 1.0 / tiny
+    d = 1.0 / b
+    h = d
+    for i in range(1, 10_000):
+        an = -i * (i - a)
+        b += 2.0
+        d = an * d + b
+        d = tiny if abs(d) < tiny else d
+        c = b + an / c
+        c = tiny if abs(c) < tiny else c
+        d = 1.0 / d
+        delta = d * c
+        h *= delta
+        if abs(delta - 1.0) < 1e-15:
+            break
+    return 1.0 - math.exp(log_prefix) * h
+
+
+def chi2_cdf(x: float, dof: float) -> float:
+    return _regularized_lower_gamma(0.5 * dof, 0.5 * x)
+
+
+def chi2_ppf(q: float, dof: float) -> float:
+    """The q-quantile of chi-square(dof), by bisection on the CDF."""
+    if not 0.0 < q < 1.0:
+        raise ValueError(f"q must be in (0, 1), got {q}")
+    lo, hi = 0.0, max(1.0, dof)
+    while chi2_cdf(hi, dof) < q:
+        hi *= 2.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if chi2_cdf(mid, dof) < q:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo <= 1e-12 * hi:
+            break
+    return 0.5 * (lo + hi)
+
+
+def anees_bounds(n_samples: int, dof: int = 3, confidence: float = 0.95) -> tuple[float, float]:
+    """Two-sided bounds of the mean of n independent NEES values of a consistent filter."""
+    tail = 0.5 * (1.0 - confidence)
+    total_dof = dof * n_samples
+    return chi2_ppf(tail, total_dof) / n_samples, chi2_ppf(1.0 - tail, total_dof) / n_samples
