@@ -1,0 +1,139 @@
+"""The paper's figures, with matplotlib (an optional dependency)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from swarmloc.evaluate import SeedResult
+from swarmloc.report import METHOD_LABELS, mean_over_seeds
+
+COLORS = {"truth": "black", "dr": "tab:red", "l-ekf": "tab:green", "de-ekf": "tab:blue", "c-ekf": "tab:purple"}
+
+
+def matplotlib_available() -> bool:
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def widest_robot(result: SeedResult) -> int:
+    """The robot whose true path spans the largest box: the most telling one to plot."""
+    assert result.truth is not None
+    span = np.ptp(result.truth[:, :, 0], axis=0) + np.ptp(result.truth[:, :, 1], axis=0)
+    return int(np.argmax(span))
+
+
+def plot_trajectory(path: Path, result: SeedResult, robot_index: int | None = None) -> None:
+    """One robot's path (truth, DR, DE-EKF, ...) and its position error over time."""
+    plt = _pyplot()
+    if robot_index is None:
+        robot_index = widest_robot(result)
+    fig, (ax, ax_e) = plt.subplots(1, 2, figsize=(12, 5.2), gridspec_kw={"width_ratios": [1, 1.2]})
+    assert result.truth is not None
+    t = result.truth[:, robot_index]
+    ax.plot(t[:, 0], t[:, 1], color=COLORS["truth"], lw=3, label="truth")
+    for m in ("dr", "l-ekf", "c-ekf", "de-ekf"):
+        if m in result.methods and result.methods[m].states is not None:
+            s = result.methods[m].states[:, robot_index]
+            ax.plot(s[:, 0], s[:, 1], color=COLORS[m], lw=1.2, ls="--" if m == "dr" else "-", label=METHOD_LABELS[m])
+            ax_e.plot(result.stamps_s, result.methods[m].errors.pos_err_m[:, robot_index], color=COLORS[m], label=METHOD_LABELS[m])
+    ax.plot(t[0, 0], t[0, 1], "ko", ms=6, label="start")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(f"Trajectory of robot {result.team[robot_index]}, seed {result.seed}")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best")
+    ax_e.set_xlabel("time [s]")
+    ax_e.set_ylabel("position error [m]")
+    ax_e.set_title("Its position error")
+    ax_e.grid(alpha=0.3)
+    ax_e.legend(loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_errors_over_time(path: Path, results: Sequence[SeedResult], methods: Sequence[str]) -> None:
+    """Position and orientation error over time, averaged over seeds and robots."""
+    plt = _pyplot()
+    fig, (ax_p, ax_y) = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True)
+    stamps = results[0].stamps_s
+    for m in methods:
+        ax_p.plot(stamps, mean_over_seeds(results, m, "pos_err_m"), color=COLORS[m], label=METHOD_LABELS[m])
+        ax_y.plot(stamps, mean_over_seeds(results, m, "yaw_err_rad"), color=COLORS[m], label=METHOD_LABELS[m])
+    ax_p.set_ylabel("mean position error [m]")
+    ax_y.set_ylabel("yaw RMS error [rad]")
+    ax_y.set_xlabel("time [s]")
+    ax_p.set_title(f"Errors over time ({len(results)} seeds x {len(results[0].team)} robots)")
+    for ax in (ax_p, ax_y):
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_nees_over_time(
+    path: Path, results: Sequence[SeedResult], methods: Sequence[str], bounds: tuple[float, float]
+) -> None:
+    """Per-step ANEES against the chi-square 95 % band of a consistent filter."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 4))
+    stamps = results[0].stamps_s
+    for m in methods:
+        ax.plot(stamps, mean_over_seeds(results, m, "nees"), color=COLORS[m], label=METHOD_LABELS[m])
+    ax.axhspan(bounds[0], bounds[1], color="0.8", alpha=0.6, label="95 % band, consistent")
+    ax.axhline(3.0, color="0.4", lw=0.8)
+    ax.set_yscale("log")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("ANEES (3 = consistent)")
+    ax.set_title("Consistency: average NEES over seeds and robots")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_error_vs_p(path: Path, rows: list[dict], n_seeds: int) -> None:
+    """Mean position error against detection probability p (paper, Fig. 6)."""
+    plt = _pyplot()
+    fig, (ax_e, ax_n) = plt.subplots(1, 2, figsize=(11, 4.2))
+    ps = [row["p"] for row in rows]
+    for m in rows[0]["methods"]:
+        mean = [row["methods"][m]["pos_mean_err_m"] for row in rows]
+        sem = [
+            np.std([s["pos_mean_err_m"] for s in row["methods"][m]["per_seed"].values()]) / np.sqrt(n_seeds)
+            for row in rows
+        ]
+        ax_e.errorbar(ps, mean, yerr=sem, color=COLORS[m], marker="o", capsize=3, label=METHOD_LABELS[m])
+        ax_n.plot(ps, [row["methods"][m]["anees"] for row in rows], color=COLORS[m], marker="o", label=METHOD_LABELS[m])
+    ax_e.set_xlabel("detection probability p")
+    ax_e.set_ylabel("mean position error [m]")
+    ax_e.set_title(f"Error against p ({n_seeds} seeds, bars: std. error)")
+    ax_n.axhline(3.0, color="0.4", lw=0.8)
+    ax_n.set_yscale("log")
+    ax_n.set_xlabel("detection probability p")
+    ax_n.set_ylabel("ANEES (3 = consistent)")
+    ax_n.set_title("Consistency against p")
+    for ax in (ax_e, ax_n):
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(loc="best")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
