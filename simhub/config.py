@@ -68,6 +68,10 @@ class ScenarioConfig:
             (self.border_margin_m >= 0, "border_margin_m must be >= 0"),
             (2 * self.border_margin_m < min(self.area_width_m, self.area_height_m), "border_margin_m must be under half the area"),
             (self.max_turn_radps > 0, "max_turn_radps must be > 0"),
+            (
+                self.border != "steer" or self.v_mps < self.max_turn_radps * self.border_margin_m,
+                "with border steer, the turn radius v_mps / max_turn_radps must be under border_margin_m",
+            ),
             (0.0 <= self.p <= 1.0, "p must be in [0, 1]"),
             (self.landmark_p <= 1.0, "landmark_p must be <= 1"),
             (self.period_steps >= 1, "period_steps must be >= 1"),

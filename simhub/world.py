@@ -19,20 +19,24 @@ def steer_turn_rate_radps(
 ) -> float:
     """The commanded turn rate after the border policy.
 
-    Inside the margin and heading away from the centre, the robot turns
-    toward the centre at up to ``max_turn_radps``; elsewhere it keeps its
-    nominal turn rate. The command, not the pose, changes: the steering shows
-    in the odometry.
+    Inside the margin of a wall and moving toward that wall, the robot turns
+    toward the centre of the area at up to ``max_turn_radps``; elsewhere it
+    keeps its nominal turn rate. The command changes, not the pose: the
+    steering shows in the odometry. With a turn radius v / max_turn under the
+    margin, a robot never reaches the wall.
     """
-    near_wall = (
-        abs(pose.x_m) > half_width_m - margin_m or abs(pose.y_m) > half_height_m - margin_m
+    cos_yaw = math.cos(pose.yaw_rad)
+    sin_yaw = math.sin(pose.yaw_rad)
+    toward_wall = (
+        (pose.x_m > half_width_m - margin_m and cos_yaw > 0.0)
+        or (pose.x_m < margin_m - half_width_m and cos_yaw < 0.0)
+        or (pose.y_m > half_height_m - margin_m and sin_yaw > 0.0)
+        or (pose.y_m < margin_m - half_height_m and sin_yaw < 0.0)
     )
-    if not near_wall:
+    if not toward_wall:
         return nominal_omega_radps
     to_centre_rad = math.atan2(-pose.y_m, -pose.x_m)
     heading_error_rad = wrap_angle_rad(to_centre_rad - pose.yaw_rad)
-    if abs(heading_error_rad) < 0.5 * math.pi:
-        return nominal_omega_radps
     turn = STEER_GAIN_PER_S * heading_error_rad
     return max(-max_turn_radps, min(max_turn_radps, turn))
 

@@ -1,0 +1,95 @@
+#!/usr/bin/env python3
+"""Benchmark of the estimation core: one EKF predict and one update.
+
+Prints the median time per call over many repeats, for the unrolled
+plain-float kernels and, side by side in the same run, for the same maths in
+numpy, with their ratio. The last line is JSON for scripts.
+
+Targets (issue 2): predict <= 3 us, update <= 8 us.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import timeit
+
+import numpy as np
+
+from agent.ekf import predict, update_range_bearing
+from agent.joint import cov3_to_matrix, joseph_update, motion_jacobians, observer_jacobian, target_jacobian
+from agent.models import Pose, motion_step, range_bearing, wrap_angle_rad
+
+TARGET_PREDICT_US = 3.0
+TARGET_UPDATE_US = 8.0
+
+POSE = Pose(1.0, -2.0, 0.7)
+COV = (0.01, 0.001, 0.0005, 0.012, -0.0003, 0.004)
+PARTNER = Pose(3.0, 1.0, 0.0)
+PARTNER_XY = (0.02, 0.001, 0.015)
+Z = (3.62, 0.28)
+
+
+def plain_predict() -> None:
+    predict(POSE, COV, 0.2, 0.4, 0.05, 1e-4, 2.5e-3)
+
+
+def plain_update() -> None:
+    update_range_bearing(POSE, COV, PARTNER.x_m, PARTNER.y_m, PARTNER_XY, Z[0], Z[1], 1e-4, 1e-4, 1e9)
+
+
+P_NP = cov3_to_matrix(COV)
+PJ_NP = np.array([[PARTNER_XY[0], PARTNER_XY[1], 0.0], [PARTNER_XY[1], PARTNER_XY[2], 0.0], [0.0, 0.0, 0.0]])
+M_NP = np.diag([1e-4, 2.5e-3])
+Q_NP = np.diag([1e-4, 1e-4])
+
+
+def numpy_predict() -> None:
+    step = motion_step(POSE, 0.2, 0.4, 0.05)
+    g, v = motion_jacobians(step)
+    _ = g @ P_NP @ g.T + v @ M_NP @ v.T
+
+
+def numpy_update() -> None:
+    rb = range_bearing(POSE, PARTNER.x_m, PARTNER.y_m)
+    hj = target_jacobian(rb)
+    x = np.array(POSE)
+    p = P_NP.copy()
+    nu = np.array([Z[0] - rb.range_m, wrap_angle_rad(Z[1] - rb.bearing_rad)])
+    joseph_update(x, p, observer_jacobian(rb), nu, hj @ PJ_NP @ hj.T + Q_NP, 1e9, [2])
+
+
+def median_us(fn, number: int, repeat: int) -> float:
+    fn()
+    times = timeit.repeat(fn, number=number, repeat=repeat)
+    return statistics.median(times) / number * 1e6
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--number", type=int, default=20000, help="calls per repeat (default: 20000)")
+    parser.add_argument("--repeat", type=int, default=15, help="repeats; the median is reported (default: 15)")
+    args = parser.parse_args()
+    rows = []
+    for name, plain, ref, target in (
+        ("predict", plain_predict, numpy_predict, TARGET_PREDICT_US),
+        ("update", plain_update, numpy_update, TARGET_UPDATE_US),
+    ):
+        plain_us = median_us(plain, args.number, args.repeat)
+        numpy_us = median_us(ref, max(1, args.number // 5), args.repeat)
+        rows.append({"kernel": name, "plain_us": plain_us, "numpy_us": numpy_us,
+                     "numpy_over_plain": numpy_us / plain_us, "target_us": target, "meets_target": plain_us <= target})
+    print(f"python {platform.python_version()} on {platform.machine()}, median of {args.repeat} repeats")
+    print(f"{'kernel':<8} {'plain [us]':>11} {'numpy [us]':>11} {'numpy/plain':>12} {'target [us]':>12}  ok")
+    for r in rows:
+        print(f"{r['kernel']:<8} {r['plain_us']:>11.2f} {r['numpy_us']:>11.2f} {r['numpy_over_plain']:>12.1f} "
+              f"{r['target_us']:>12.1f}  {'yes' if r['meets_target'] else 'NO'}")
+    print(json.dumps({"bench": "core", "results": rows}))
+    return 0 if all(r["meets_target"] for r in rows) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,146 @@
+"""The real command line, run as a user runs it."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from simhub.config import ScenarioConfig
+from swarmloc.evaluate import run_seed
+from swarmloc.methods import METHODS, STATE_COLUMNS
+
+SUMMARY_KEYS = ("pos_mean_err_m", "pos_rmse_m", "yaw_rmse_rad", "anees", "n_fused", "n_gated")
+
+
+def swarmloc(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    exe = Path(sys.executable).with_name("swarmloc")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "swarmloc.cli"]
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    return subprocess.run(cmd + list(args), capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def test_help_lists_subcommands_and_units():
+    top = swarmloc("--help")
+    assert top.returncode == 0 and "sim" in top.stdout
+    sim = swarmloc("sim", "--help")
+    assert sim.returncode == 0
+    for text in ("--seeds", "--sweep-p", "--dt-s", "[s]", "[m/s]", "[rad/s]", "--period-steps", "--fov-deg"):
+        assert text in sim.stdout
+
+
+def test_no_subcommand_prints_help_and_fails():
+    r = swarmloc()
+    assert r.returncode == 1 and "sim" in r.stdout
+
+
+def test_acceptance_invocation_all_methods(tmp_path):
+    out = tmp_path / "run"
+    r = swarmloc("sim", "--scenario", "paper", "--seeds", "0:10", "--p", "0.2", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["methods"]) == set(METHODS)
+    for m in METHODS:
+        s = summary["methods"][m]
+        assert all(np.isfinite(s[k]) for k in SUMMARY_KEYS)
+        assert set(s["per_seed"]) == {str(i) for i in range(10)}
+        assert s["pos_mean_err_m"] == pytest.approx(np.mean([v["pos_mean_err_m"] for v in s["per_seed"].values()]))
+    errs = {m: summary["methods"][m]["pos_mean_err_m"] for m in METHODS}
+    assert errs["dr"] == max(errs.values())
+    for name in ("config.json", "summary.md", "truth.csv", "plots/trajectory.png", "plots/errors_over_time.png", "plots/nees_over_time.png"):
+        assert (out / name).stat().st_size > 0, name
+    for m in METHODS:
+        with (out / "estimates" / f"{m}.csv").open() as f:
+            header = next(csv.reader(f))
+        assert header[:4] == ["seed", "step", "stamp_s", "robot"]
+        assert tuple(header[4:]) == STATE_COLUMNS
+    config = json.loads((out / "config.json").read_text())
+    assert config["config"]["p"] == 0.2 and config["seeds"] == list(range(10))
+    assert "DE-EKF" in r.stdout and "run folder" in r.stdout
+
+
+def test_acceptance_invocation_one_method_and_csv_matches_the_library(tmp_path):
+    out = tmp_path / "run"
+    r = swarmloc("sim", "--scenario", "paper", "--seeds", "3", "--p", "0.5", "--methods", "de-ekf", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert list(summary["methods"]) == ["de-ekf"]
+    rows = list(csv.DictReader((out / "estimates" / "de-ekf.csv").open()))
+    assert len(rows) == 1000 * 5
+    ref = run_seed(ScenarioConfig(p=0.5), 3, ["de-ekf"]).methods["de-ekf"].states
+    got = np.array([[float(row[c]) for c in STATE_COLUMNS] for row in rows]).reshape(1000, 5, 9)
+    assert np.array_equal(got, ref)  # written with full precision
+    assert not (out / "estimates" / "dr.csv").exists()
+
+
+def test_sweep_writes_error_against_p(tmp_path):
+    out = tmp_path / "sweep"
+    r = swarmloc("sim", "--seeds", "0:2", "--steps", "100", "--sweep-p", "0.2:0.6:0.2", "--out", str(out), "--jobs", "2")
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert [row["p"] for row in summary["sweep"]] == [0.2, 0.4, 0.6]
+    assert set(summary["sweep"][0]["methods"]) == set(METHODS)
+    assert (out / "plots" / "error_vs_p.png").stat().st_size > 0
+
+
+def test_config_file_then_flags(tmp_path):
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps({"robots": 3, "steps": 50, "p": 0.9}))
+    out = tmp_path / "run"
+    r = swarmloc("sim", "--config", str(cfg), "--p", "0.4", "--seeds", "1", "--out", str(out), "--no-plots", "--quiet")
+    assert r.returncode == 0, r.stderr
+    used = json.loads((out / "config.json").read_text())["config"]
+    assert (used["robots"], used["steps"], used["p"]) == (3, 50, 0.4)
+    assert not (out / "plots").exists()
+    assert r.stdout == ""
+
+
+def test_refuses_to_overwrite_a_run(tmp_path):
+    out = tmp_path / "run"
+    args = ("sim", "--seeds", "1", "--steps", "20", "--out", str(out), "--no-plots", "--quiet")
+    assert swarmloc(*args).returncode == 0
+    again = swarmloc(*args)
+    assert again.returncode == 1 and "already holds a run" in again.stderr
+    assert swarmloc(*args, "--force").returncode == 0
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["sim", "--seeds", "x"],
+        ["sim", "--seeds", "5:2"],
+        ["sim", "--seeds", "-1"],
+        ["sim", "--methods", "foo"],
+        ["sim", "--p", "2"],
+        ["sim", "--p", "abc"],
+        ["sim", "--dt-s", "nan"],
+        ["sim", "--robots", "0"],
+        ["sim", "--scenario", "nope"],
+        ["sim", "--config", "/no/such/file.json"],
+        ["sim", "--sweep-p", "1:0:0.1"],
+        ["sim", "--jobs", "-3"],
+        ["sim", "--no-such-flag"],
+        ["nope"],
+    ],
+)
+def test_bad_arguments_print_one_line_and_exit_1(args, tmp_path):
+    r = swarmloc(*args, "--out", str(tmp_path / "x")) if args[0] == "sim" else swarmloc(*args)
+    assert r.returncode == 1
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert "error" in lines[0] and "Traceback" not in r.stderr
+
+
+def test_bad_config_file_content(tmp_path):
+    for text in ("{not json", "[1, 2]", json.dumps({"robotz": 3}), json.dumps({"robots": "five"})):
+        cfg = tmp_path / "c.json"
+        cfg.write_text(text)
+        r = swarmloc("sim", "--config", str(cfg), "--out", str(tmp_path / "x"))
+        assert r.returncode == 1
+        assert len(r.stderr.strip().splitlines()) == 1, r.stderr

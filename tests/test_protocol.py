@@ -1,0 +1,160 @@
+"""Messages: round trips, and one clear ProtocolError for every bad input."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import pytest
+
+from protocol.ids import IdError, validate_robot_id
+from protocol.messages import (
+    MESSAGE_TYPES,
+    SCHEMA_MAJOR,
+    SCHEMA_MINOR,
+    Detection,
+    Estimate,
+    Odometry,
+    Prior,
+    ProtocolError,
+    Tick,
+    Truth,
+    decode,
+)
+
+COV = (0.01, 0.001, 0.0, 0.001, 0.02, 0.0, 0.0, 0.0, 0.005)
+EXAMPLES = [
+    Tick("simhub", 0.05, 0, 0.05, "r1"),
+    Odometry("r2", 0.05, 0, 0.2, -0.4, 0.05),
+    Detection("r1", 0.05, 0, "r3", 2.5, -3.1),
+    Detection("r1", 0.05, 0, "L2", 7.0, math.pi),
+    Truth("r4", 1.0, 19, 1.5, -2.0, 0.3),
+    Estimate("r5", 1.0, 19, 1.5, -2.0, 0.3, COV),
+    Prior("r5", 0.0, 0, 1.5, -2.0, 0.3, COV),
+]
+
+
+def test_every_kind_has_an_example():
+    assert {type(m) for m in EXAMPLES} == set(MESSAGE_TYPES.values())
+
+
+@pytest.mark.parametrize("msg", EXAMPLES, ids=lambda m: m.KIND)
+def test_round_trip(msg):
+    raw = msg.encode()
+    back = decode(raw)
+    assert back == msg
+    assert type(back) is type(msg)
+    assert back.encode() == raw
+
+
+def _map(msg) -> dict:
+    return msgpack.unpackb(msg.encode())
+
+
+def _bad(data: dict) -> bytes:
+    return msgpack.packb(data)
+
+
+@pytest.mark.parametrize("msg", EXAMPLES, ids=lambda m: m.KIND)
+def test_nan_and_inf_are_rejected_in_every_float_field(msg):
+    data = _map(msg)
+    floats = [k for k, v in data.items() if isinstance(v, float)]
+    assert floats
+    for key in floats:
+        for bad in (math.nan, math.inf, -math.inf):
+            with pytest.raises(ProtocolError, match=key):
+                decode(_bad({**data, key: bad}))
+
+
+@pytest.mark.parametrize("msg", EXAMPLES, ids=lambda m: m.KIND)
+def test_missing_fields_are_rejected(msg):
+    data = _map(msg)
+    for key in data:
+        if key in ("kind",):
+            continue
+        broken = {k: v for k, v in data.items() if k != key}
+        with pytest.raises(ProtocolError):
+            decode(_bad(broken))
+
+
+@pytest.mark.parametrize("msg", EXAMPLES, ids=lambda m: m.KIND)
+def test_wrong_types_are_rejected(msg):
+    data = _map(msg)
+    for key, value in data.items():
+        if key in ("kind", "v"):
+            continue
+        wrong = "text" if not isinstance(value, str) else 12
+        with pytest.raises(ProtocolError):
+            decode(_bad({**data, key: wrong}))
+    with pytest.raises(ProtocolError, match="integer"):
+        decode(_bad({**data, "stamp_s": 1.0, **({"step": 1.5} if "step" in data else {"stamp_s": "x"})}))
+
+
+def test_versions():
+    data = _map(EXAMPLES[1])
+    with pytest.raises(ProtocolError, match="major version 2"):
+        decode(_bad({**data, "v": [SCHEMA_MAJOR + 1, 0]}))
+    with pytest.raises(ProtocolError, match="unknown fields"):
+        decode(_bad({**data, "extra": 1}))
+    # A newer minor version may add fields: they are ignored.
+    newer = decode(_bad({**data, "v": [SCHEMA_MAJOR, SCHEMA_MINOR + 1], "extra": 1}))
+    assert newer == EXAMPLES[1]
+    for bad_v in (None, [1], "1.0", [1, "0"], [True, 0]):
+        with pytest.raises(ProtocolError, match="schema version"):
+            decode(_bad({**data, "v": bad_v}))
+
+
+@pytest.mark.parametrize(
+    "raw",
+    [b"", b"\xc1", b"\x93\x01\x02\x03", msgpack.packb(5), msgpack.packb({"kind": "nope", "v": [1, 0]}),
+     msgpack.packb({1: 2}), b"\xff" * 10],
+)
+def test_garbage_is_a_protocol_error(raw):
+    with pytest.raises(ProtocolError):
+        decode(raw)
+
+
+def test_covariance_checks():
+    base = _map(EXAMPLES[5])
+    asym = list(COV)
+    asym[1] = 0.002
+    with pytest.raises(ProtocolError, match="not symmetric"):
+        decode(_bad({**base, "cov": asym}))
+    not_psd = [1.0, 2.0, 0.0, 2.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+    with pytest.raises(ProtocolError, match="positive semi-definite"):
+        decode(_bad({**base, "cov": not_psd}))
+    negative = [-1e-3, 0, 0, 0, 1, 0, 0, 0, 1]
+    with pytest.raises(ProtocolError, match="positive semi-definite"):
+        decode(_bad({**base, "cov": negative}))
+    with pytest.raises(ProtocolError, match="9 numbers"):
+        decode(_bad({**base, "cov": [1.0, 0.0, 1.0]}))
+    # A rank-deficient covariance (a landmark, a perfectly known yaw) is PSD.
+    singular = [1e-4, 0, 0, 0, 1e-4, 0, 0, 0, 0.0]
+    assert decode(_bad({**base, "cov": singular})).cov[8] == 0.0
+
+
+def test_payload_rules():
+    with pytest.raises(ProtocolError, match="cannot detect itself"):
+        Detection("r1", 0.0, 0, "r1", 1.0, 0.0)
+    with pytest.raises(ProtocolError, match="range_m"):
+        Detection("r1", 0.0, 0, "r2", -1.0, 0.0)
+    with pytest.raises(ProtocolError, match="bearing_rad"):
+        Detection("r1", 0.0, 0, "r2", 1.0, 4.0)
+    with pytest.raises(ProtocolError, match="dt_s"):
+        Tick("simhub", 0.0, 0, 0.0, "r1")
+    with pytest.raises(ProtocolError, match="step"):
+        Odometry("r1", 0.0, -1, 0.0, 0.0, 0.05)
+
+
+@pytest.mark.parametrize("bad", ["", "a/b", "*", "r$", "r 1", "-r", "x" * 65, "r#", "r?", 5, None, "ü"])
+def test_invalid_robot_ids(bad):
+    with pytest.raises(IdError):
+        validate_robot_id(bad)
+    data = _map(EXAMPLES[1])
+    with pytest.raises(ProtocolError, match="sender"):
+        decode(_bad({**data, "sender": bad}))
+
+
+@pytest.mark.parametrize("good", ["r1", "1", "robot_7", "A-b-9", "x" * 64])
+def test_valid_robot_ids(good):
+    assert validate_robot_id(good) == good
