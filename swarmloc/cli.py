@@ -117,6 +117,7 @@ def _build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--jobs", type=int, default=0, help="worker processes, one seed each (default: 0 = one per core)")
     sim.add_argument("--sweep-p", metavar="START:STOP:STEP", help="run every p in this range (stop included) and plot error against p")
     sim.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    sim.add_argument("--no-csv", action="store_true", help="skip truth.csv, estimates/ and errors/ (for runs over many seeds)")
     sim.add_argument("--quiet", action="store_true", help="no progress bar and no table on stdout")
     _add_scenario_flags(sim)
     return parser
@@ -158,6 +159,7 @@ def _cmd_sim(args: argparse.Namespace, argv: Sequence[str]) -> int:
         jobs=args.jobs,
         sweep_p=parse_sweep(args.sweep_p) if args.sweep_p else (),
         plots=not args.no_plots,
+        csv=not args.no_csv,
         progress=not args.quiet,
         command=("swarmloc", *argv),
     )

@@ -39,6 +39,7 @@ class SimRequest:
     jobs: int = 0
     sweep_p: tuple[float, ...] = ()
     plots: bool = True
+    csv: bool = True
     progress: bool = True
     command: tuple[str, ...] = ()
 
@@ -81,12 +82,13 @@ def run_sim(req: SimRequest) -> dict:
     }
     write_json(out / "summary.json", summary)
     (out / "summary.md").write_text(markdown_table(methods, len(req.seeds)))
-    (out / "estimates").mkdir(exist_ok=True)
-    (out / "errors").mkdir(exist_ok=True)
-    write_truth(out / "truth.csv", results)
-    for m in req.methods:
-        write_estimates(out / "estimates" / f"{m}.csv", results, m)
-        write_errors(out / "errors" / f"{m}.csv", results, m)
+    if req.csv:
+        (out / "estimates").mkdir(exist_ok=True)
+        (out / "errors").mkdir(exist_ok=True)
+        write_truth(out / "truth.csv", results)
+        for m in req.methods:
+            write_estimates(out / "estimates" / f"{m}.csv", results, m)
+            write_errors(out / "errors" / f"{m}.csv", results, m)
     if want_plots:
         plots = out / "plots"
         plots.mkdir(exist_ok=True)

@@ -93,11 +93,13 @@ def test_config_file_then_flags(tmp_path):
     cfg = tmp_path / "c.json"
     cfg.write_text(json.dumps({"robots": 3, "steps": 50, "p": 0.9}))
     out = tmp_path / "run"
-    r = swarmloc("sim", "--config", str(cfg), "--p", "0.4", "--seeds", "1", "--out", str(out), "--no-plots", "--quiet")
+    r = swarmloc("sim", "--config", str(cfg), "--p", "0.4", "--seeds", "1", "--out", str(out), "--no-plots", "--no-csv", "--quiet")
     assert r.returncode == 0, r.stderr
     used = json.loads((out / "config.json").read_text())["config"]
     assert (used["robots"], used["steps"], used["p"]) == (3, 50, 0.4)
     assert not (out / "plots").exists()
+    assert not (out / "estimates").exists() and not (out / "truth.csv").exists()
+    assert (out / "summary.json").exists()
     assert r.stdout == ""
 
 
