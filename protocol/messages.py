@@ -87,22 +87,44 @@ def check_cov3_rowmajor(name: str, cov: Any) -> tuple[float, ...]:
     return c
 
 
+# Field checks by declared type, computed once per message class.
+_FIELD_CHECKS: dict[type, tuple[tuple[str, str], ...]] = {}
+
+
+def _field_checks(cls: type) -> tuple[tuple[str, str], ...]:
+    checks = _FIELD_CHECKS.get(cls)
+    if checks is None:
+        checks = tuple((f.name, str(f.type)) for f in dataclasses.fields(cls))
+        _FIELD_CHECKS[cls] = checks
+    return checks
+
+
 @dataclass(frozen=True, slots=True)
 class Message:
-    """Header shared by every message."""
+    """Header shared by every message.
+
+    Every ``float`` field must be finite, every ``int`` field (a step) an
+    integer >= 0, and every ``str`` field a valid robot id; ``sender`` may
+    also be ``simhub``. ``_validate`` adds the rules of one kind.
+    """
 
     KIND: ClassVar[str] = ""
     sender: str
     stamp_s: float
 
     def __post_init__(self) -> None:
-        if self.sender != "simhub":
-            _robot_id("sender", self.sender)
-        _finite("stamp_s", self.stamp_s)
+        for name, kind in _field_checks(type(self)):
+            value = getattr(self, name)
+            if kind == "float":
+                _finite(name, value)
+            elif kind == "int":
+                _non_negative(name, _int(name, value))
+            elif kind == "str" and not (name == "sender" and value == "simhub"):
+                _robot_id(name, value)
         self._validate()
 
     def _validate(self) -> None:
-        """Checks of the payload, per message kind."""
+        """Checks of the payload beyond the field types, per message kind."""
 
     def to_map(self) -> dict[str, Any]:
         body = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -125,10 +147,8 @@ class Tick(Message):
     stationary: str
 
     def _validate(self) -> None:
-        _non_negative("step", _int("step", self.step))
-        if _finite("dt_s", self.dt_s) <= 0.0:
+        if self.dt_s <= 0.0:
             raise ProtocolError(f"dt_s must be > 0, got {self.dt_s}")
-        _robot_id("stationary", self.stationary)
 
 
 @dataclass(frozen=True, slots=True)
@@ -142,10 +162,7 @@ class Odometry(Message):
     dt_s: float
 
     def _validate(self) -> None:
-        _non_negative("step", _int("step", self.step))
-        _finite("v_mps", self.v_mps)
-        _finite("omega_radps", self.omega_radps)
-        _non_negative("dt_s", _finite("dt_s", self.dt_s))
+        _non_negative("dt_s", self.dt_s)
 
 
 @dataclass(frozen=True, slots=True)
@@ -159,14 +176,11 @@ class Detection(Message):
     bearing_rad: float
 
     def _validate(self) -> None:
-        _non_negative("step", _int("step", self.step))
-        _robot_id("target", self.target)
         if self.target == self.sender:
             raise ProtocolError(f"robot {self.sender!r} cannot detect itself")
-        _non_negative("range_m", _finite("range_m", self.range_m))
-        b = _finite("bearing_rad", self.bearing_rad)
-        if abs(b) > math.pi + 1e-9:
-            raise ProtocolError(f"bearing_rad must be in [-pi, pi], got {b}")
+        _non_negative("range_m", self.range_m)
+        if abs(self.bearing_rad) > math.pi + 1e-9:
+            raise ProtocolError(f"bearing_rad must be in [-pi, pi], got {self.bearing_rad}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -178,11 +192,6 @@ class Truth(Message):
     x_m: float
     y_m: float
     yaw_rad: float
-
-    def _validate(self) -> None:
-        _non_negative("step", _int("step", self.step))
-        for name in ("x_m", "y_m", "yaw_rad"):
-            _finite(name, getattr(self, name))
 
 
 @dataclass(frozen=True, slots=True)
@@ -197,9 +206,6 @@ class Estimate(Message):
     cov: tuple[float, ...]
 
     def _validate(self) -> None:
-        _non_negative("step", _int("step", self.step))
-        for name in ("x_m", "y_m", "yaw_rad"):
-            _finite(name, getattr(self, name))
         check_cov3_rowmajor("cov", self.cov)
 
 
