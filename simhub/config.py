@@ -18,6 +18,10 @@ BORDER_POLICIES = ("steer", "none")
 LANDMARK_LAYOUTS = ("corners", "none")
 
 
+# Bound on every float setting: far beyond any real team, far below overflow.
+MAX_ABS_VALUE = 1e6
+
+
 class ConfigError(ValueError):
     """A configuration value that is missing, malformed or out of range."""
 
@@ -81,10 +85,15 @@ class ScenarioConfig:
             (self.gate_nis > 0, "gate_nis must be > 0"),
             (self.range_std_m > 0 and self.bearing_std_rad > 0, "measurement noise stds must be > 0"),
         ]
-        for name in ("dt_s", "v_mps", "omega_std_radps", "sigma_v_mps", "sigma_omega_radps",
-                     "init_pos_std_m", "init_yaw_std_rad", "init_err_pos_std_m", "init_err_yaw_std_rad"):
-            value = getattr(self, name)
-            checks.append((math.isfinite(value) and value >= 0, f"{name} must be finite and >= 0"))
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, float) and not (math.isfinite(value) and abs(value) <= MAX_ABS_VALUE):
+                raise ConfigError(f"{f.name} must be finite and at most {MAX_ABS_VALUE:g} in size, got {value}")
+        for name in ("v_mps", "omega_std_radps", "sigma_v_mps", "sigma_omega_radps", "init_pos_std_m", "init_yaw_std_rad"):
+            checks.append((getattr(self, name) >= 0, f"{name} must be >= 0"))
+        # A zero initial covariance makes the standing robot's belief singular.
+        for name in ("init_err_pos_std_m", "init_err_yaw_std_rad"):
+            checks.append((getattr(self, name) > 0, f"{name} must be > 0"))
         for ok, message in checks:
             if not ok:
                 raise ConfigError(message)
@@ -100,32 +109,42 @@ class ScenarioConfig:
 SCENARIOS: dict[str, ScenarioConfig] = {"paper": ScenarioConfig()}
 
 
-def config_from_mapping(base: ScenarioConfig, values: dict[str, Any], source: str) -> ScenarioConfig:
-    """Overlay ``values`` on ``base``; unknown keys and wrong types are errors."""
-    fields = {f.name: f for f in dataclasses.fields(ScenarioConfig)}
+def check_settings(values: dict[str, Any], source: str) -> dict[str, Any]:
+    """Check names and types of scenario settings; ints are accepted for floats."""
+    defaults = ScenarioConfig()
+    names = {f.name for f in dataclasses.fields(ScenarioConfig)}
     clean: dict[str, Any] = {}
     for key, value in values.items():
-        if key not in fields:
+        if key not in names:
             raise ConfigError(f"{source}: unknown setting {key!r}")
-        kind = type(getattr(base, key))
+        kind = type(getattr(defaults, key))
         if kind is float and isinstance(value, int) and not isinstance(value, bool):
             value = float(value)
         if not isinstance(value, kind) or isinstance(value, bool):
             raise ConfigError(f"{source}: {key} must be {kind.__name__}, got {value!r}")
         clean[key] = value
+    return clean
+
+
+def config_from_mapping(base: ScenarioConfig, values: dict[str, Any], source: str) -> ScenarioConfig:
+    """Overlay ``values`` on ``base``; unknown keys, wrong types and bad values are errors."""
+    clean = check_settings(values, source)
     try:
         return dataclasses.replace(base, **clean)
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
 
 
-def load_config_file(base: ScenarioConfig, path: Path) -> ScenarioConfig:
+def read_config_file(path: Path) -> dict[str, Any]:
+    """Settings from a JSON file: a plain object of settings, or a run's config.json."""
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"config file not found: {path}") from None
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ConfigError(f"cannot read config file {path}: {exc}") from None
+    if isinstance(data, dict) and isinstance(data.get("config"), dict):
+        data = data["config"]  # the config.json of an earlier run
     if not isinstance(data, dict):
-        raise ConfigError(f"{path}: a config file must hold a JSON object")
-    return config_from_mapping(base, data.get("scenario", data), str(path))
+        raise ConfigError(f"{path}: a config file must hold a JSON object of settings")
+    return check_settings(data, str(path))

@@ -105,7 +105,7 @@ def simulate(config: ScenarioConfig, seed: int) -> Scenario:
 
     xy0 = _initial_positions(config, rngs["init_truth"])
     yaw0 = rngs["init_truth"].standard_normal(n) * config.init_yaw_std_rad
-    truth = [Pose(float(xy0[i, 0]), float(xy0[i, 1]), float(yaw0[i])) for i in range(n)]
+    truth = [Pose(float(xy0[i, 0]), float(xy0[i, 1]), wrap_angle_rad(float(yaw0[i]))) for i in range(n)]
     err = rngs["init_error"].standard_normal((n, 3)) * np.array(
         [config.init_err_pos_std_m, config.init_err_pos_std_m, config.init_err_yaw_std_rad]
     )
@@ -114,7 +114,7 @@ def simulate(config: ScenarioConfig, seed: int) -> Scenario:
     prior_cov = (var_p, 0.0, 0.0, 0.0, var_p, 0.0, 0.0, 0.0, var_t)
     priors = tuple(
         Prior(team[i], 0.0, 0, truth[i].x_m + float(err[i, 0]), truth[i].y_m + float(err[i, 1]),
-              truth[i].yaw_rad + float(err[i, 2]), prior_cov)
+              wrap_angle_rad(truth[i].yaw_rad + float(err[i, 2])), prior_cov)
         for i in range(n)
     )
     initial_truth = tuple(Truth(team[i], 0.0, 0, *truth[i]) for i in range(n))

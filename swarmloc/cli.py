@@ -13,11 +13,12 @@ import time
 from pathlib import Path
 from typing import NoReturn, Sequence
 
-from simhub.config import SCENARIOS, ConfigError, ScenarioConfig, config_from_mapping, load_config_file
+from simhub.config import SCENARIOS, ConfigError, ScenarioConfig, config_from_mapping, read_config_file
 from swarmloc import __version__
 from swarmloc.methods import METHODS
 
 EXIT_USAGE = 1
+MAX_SWEEP_VALUES = 1000
 
 
 class CliError(Exception):
@@ -65,8 +66,10 @@ def parse_sweep(text: str) -> tuple[float, ...]:
         start, stop, step = (float(v) for v in text.split(":"))
     except ValueError:
         raise CliError(f"--sweep-p {text!r}: use START:STOP:STEP, e.g. 0.1:1.0:0.1") from None
-    if not (0.0 <= start <= stop <= 1.0) or step <= 0:
-        raise CliError(f"--sweep-p {text!r}: need 0 <= START <= STOP <= 1 and STEP > 0")
+    if not (0.0 <= start <= stop <= 1.0) or not (step > 0 and math.isfinite(step)):
+        raise CliError(f"--sweep-p {text!r}: need 0 <= START <= STOP <= 1 and a finite STEP > 0")
+    if (stop - start) / step > MAX_SWEEP_VALUES:
+        raise CliError(f"--sweep-p {text!r}: more than {MAX_SWEEP_VALUES} values of p")
     n = int(math.floor((stop - start) / step + 1e-9)) + 1
     return tuple(round(start + k * step, 10) for k in range(n))
 
@@ -124,15 +127,14 @@ def _build_parser() -> argparse.ArgumentParser:
 
 
 def _scenario_config(args: argparse.Namespace) -> ScenarioConfig:
-    config = SCENARIOS[args.scenario]
-    if args.config is not None:
-        config = load_config_file(config, args.config)
+    from_file = read_config_file(args.config) if args.config is not None else {}
     flags = {
         f.name: getattr(args, "cfg_" + f.name)
         for f in dataclasses.fields(ScenarioConfig)
         if getattr(args, "cfg_" + f.name) is not None
     }
-    return config_from_mapping(config, flags, "command line")
+    source = "the command line" + (f" and {args.config}" if from_file else "")
+    return config_from_mapping(SCENARIOS[args.scenario], {**from_file, **flags}, source)
 
 
 def _cmd_sim(args: argparse.Namespace, argv: Sequence[str]) -> int:
@@ -181,6 +183,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _cmd_sim(args, argv)
     except (CliError, ConfigError) as exc:
         print(f"swarmloc {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as exc:
+        where = f" {exc.filename}" if exc.filename else ""
+        print(f"swarmloc {args.command}: error:{where}: {exc.strerror or exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print(f"swarmloc {args.command}: interrupted", file=sys.stderr)

@@ -111,7 +111,9 @@ def _mean_dicts(dicts: list[dict[str, float]]) -> dict[str, float]:
 def aggregate(results: list[SeedResult], methods: Sequence[str]) -> dict[str, dict]:
     """Per method: metrics averaged over seeds, per robot, and per seed."""
     team = results[0].team
-    lo, hi = anees_bounds(len(results) * len(team))
+    # Robots of one seed share the team's common-mode error, so only seeds
+    # are independent: the band for n = seeds is the safe (wider) one.
+    lo, hi = anees_bounds(len(results))
     out: dict[str, dict] = {}
     for m in methods:
         per_seed = {str(r.seed): r.methods[m].metrics for r in results}

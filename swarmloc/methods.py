@@ -11,7 +11,8 @@
   the cross-correlations kept: the accuracy reference.
 
 Every robot that stands still skips its prediction in every method: its
-wheels read zero, and the schedule is known to all.
+wheels read zero, and the schedule is known to all. Only in DE-EKF does it
+also fuse nothing, as the paper's anchor.
 """
 
 from __future__ import annotations
@@ -122,7 +123,7 @@ def run_l_ekf(scenario: Scenario) -> MethodResult:
         _predict_moving(filters, step, still)
         for det in step.detections:
             xy = scenario.landmarks.get(det.target)
-            if xy is None or det.sender == still:
+            if xy is None:
                 continue
             filters[det.sender].fuse_landmark(xy[0], xy[1], _LANDMARK_COV_XY, det.range_m, det.bearing_rad)
         _record(states, k, scenario.team, filters)

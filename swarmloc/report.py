@@ -75,7 +75,7 @@ def markdown_table(methods: dict[str, dict], n_seeds: int) -> str:
             f"{s['n_skipped']:.0f} |"
         )
     lo, hi = next(iter(methods.values()))["anees_bounds_95"]
-    lines += ["", f"95 % bounds of a consistent filter's per-step ANEES over these runs: [{lo:.2f}, {hi:.2f}]."]
+    lines += ["", f"95 % band of a consistent filter's per-step ANEES over {n_seeds} independent seed(s): [{lo:.2f}, {hi:.2f}]."]
     return "\n".join(lines) + "\n"
 
 

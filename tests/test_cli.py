@@ -126,6 +126,8 @@ def test_refuses_to_overwrite_a_run(tmp_path):
         ["sim", "--scenario", "nope"],
         ["sim", "--config", "/no/such/file.json"],
         ["sim", "--sweep-p", "1:0:0.1"],
+        ["sim", "--sweep-p", "0.1:0.5:nan"],
+        ["sim", "--sweep-p", "0:1:1e-9"],
         ["sim", "--jobs", "-3"],
         ["sim", "--no-such-flag"],
         ["nope"],
@@ -139,10 +141,63 @@ def test_bad_arguments_print_one_line_and_exit_1(args, tmp_path):
     assert "error" in lines[0] and "Traceback" not in r.stderr
 
 
-def test_bad_config_file_content(tmp_path):
-    for text in ("{not json", "[1, 2]", json.dumps({"robotz": 3}), json.dumps({"robots": "five"})):
-        cfg = tmp_path / "c.json"
-        cfg.write_text(text)
-        r = swarmloc("sim", "--config", str(cfg), "--out", str(tmp_path / "x"))
-        assert r.returncode == 1
-        assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+@pytest.mark.parametrize(
+    "text",
+    [
+        "{not json",
+        "[1, 2]",
+        json.dumps({"robotz": 3}),
+        json.dumps({"robots": "five"}),
+        json.dumps({"scenario": 3}),
+        '{"range_std_m": Infinity}',
+        json.dumps({"area_width_m": 1e308}),
+        json.dumps({"init_err_pos_std_m": 0.0}),
+    ],
+)
+def test_bad_config_file_content(tmp_path, text):
+    cfg = tmp_path / "c.json"
+    cfg.write_text(text)
+    r = swarmloc("sim", "--config", str(cfg), "--out", str(tmp_path / "x"), "--steps", "20", "--seeds", "0")
+    assert r.returncode == 1, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_non_utf8_config_and_unwritable_out(tmp_path):
+    cfg = tmp_path / "c.json"
+    cfg.write_bytes(b"\xff\xfe{}")
+    r = swarmloc("sim", "--config", str(cfg), "--out", str(tmp_path / "x"))
+    assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    r = swarmloc("sim", "--seeds", "0", "--steps", "10", "--out", str(blocker / "run"))
+    assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_a_runs_config_json_can_be_passed_back(tmp_path):
+    first = tmp_path / "a"
+    assert swarmloc("sim", "--seeds", "2", "--steps", "30", "--robots", "3", "--out", str(first), "--quiet", "--no-plots").returncode == 0
+    second = tmp_path / "b"
+    r = swarmloc("sim", "--config", str(first / "config.json"), "--seeds", "2", "--out", str(second), "--quiet", "--no-plots")
+    assert r.returncode == 0, r.stderr
+    a = json.loads((first / "summary.json").read_text())["methods"]
+    b = json.loads((second / "summary.json").read_text())["methods"]
+    assert a == b
+
+
+def test_file_and_flags_are_checked_together(tmp_path):
+    """A file setting that is only valid with a flag's value is accepted."""
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps({"v_mps": 1.5}))  # too fast to steer inside the default margin
+    args = ("sim", "--config", str(cfg), "--seeds", "0", "--steps", "20", "--no-plots", "--quiet")
+    assert swarmloc(*args, "--out", str(tmp_path / "a")).returncode == 1
+    assert swarmloc(*args, "--border", "none", "--out", str(tmp_path / "b")).returncode == 0
+
+
+def test_force_leaves_only_the_new_run(tmp_path):
+    out = tmp_path / "run"
+    assert swarmloc("sim", "--seeds", "0", "--steps", "20", "--out", str(out), "--quiet").returncode == 0
+    assert (out / "estimates" / "c-ekf.csv").exists()
+    r = swarmloc("sim", "--seeds", "1", "--steps", "20", "--methods", "dr", "--no-csv", "--no-plots", "--out", str(out), "--force", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["config.json", "summary.json", "summary.md"]

@@ -11,6 +11,7 @@ import pytest
 
 from simhub.config import ScenarioConfig
 from simhub.scenario import simulate
+from agent.ordering import may_fuse
 from swarmloc.methods import FusionEvent, robot_detections_by_observer, run_de_ekf
 
 
@@ -32,6 +33,14 @@ def test_each_measurement_is_decided_once_and_fused_at_most_once(traced):
     assert fused == sum(result.fused.values()) > 0
     assert sum(e.outcome == "gated" for e in events) == sum(result.gated.values())
     assert sum(e.outcome == "skipped" for e in events) == sum(result.skipped.values()) > 0
+
+
+def test_only_detections_that_break_the_order_are_skipped(traced):
+    sc, _, events = traced
+    stationary = {s.tick.step: s.tick.stationary for s in sc.steps}
+    for e in events:
+        allowed = e.observer != stationary[e.step] and may_fuse(e.observer_key, e.target_key, e.target == stationary[e.step])
+        assert (e.outcome != "skipped") == allowed
 
 
 def test_information_flows_near_to_far(traced):

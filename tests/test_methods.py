@@ -43,10 +43,21 @@ def test_dead_reckoning_is_consistent_and_never_fuses():
 
 
 def test_every_method_starts_from_the_prior(short_scenario):
+    """The robot that stands at step 0 still holds its prior after it (DR and
+    DE-EKF); every other method has moved away from its prior."""
+    sc = short_scenario
+    still = sc.steps[0].tick.stationary
+    i = sc.team.index(still)
+    prior = sc.priors[i]
+    prior_state = (prior.x_m, prior.y_m, prior.yaw_rad, *(prior.cov[k] for k in (0, 1, 2, 4, 5, 8)))
     for m, run in RUNNERS.items():
-        states = run(short_scenario).states
+        states = run(sc).states
         assert states.shape == (300, 5, 9)
         assert np.all(np.isfinite(states))
+        if m in ("dr", "de-ekf"):
+            assert tuple(states[0, i]) == prior_state
+        moving = (i + 1) % len(sc.team)
+        assert tuple(states[0, moving, :2]) != (sc.priors[moving].x_m, sc.priors[moving].y_m)
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,108 @@
+"""Every Zenoh key expression of swarmloc, built from one prefix per team.
+
+    swarmloc/<team>/clock                         Tick          simhub -> viewer, launcher
+    swarmloc/<team>/anchor                        Anchor        stationary agent -> agents (once per period)
+    swarmloc/<team>/robot/<id>/prior              Prior         simhub -> agent <id>
+    swarmloc/<team>/robot/<id>/odom               Odometry      simhub -> agent <id>
+    swarmloc/<team>/robot/<id>/detection          Detection     simhub -> agent <id> (its own detections)
+    swarmloc/<team>/robot/<id>/truth              Truth         simhub -> viewer, evaluator (never agents)
+    swarmloc/<team>/robot/<id>/estimate           Estimate      agent <id> -> simhub barrier, viewer, launcher
+    swarmloc/<team>/robot/<id>/belief/request     BeliefRequest agent -> agent <id>
+    swarmloc/<team>/robot/<id>/belief/reply       Belief, Refusal  agent -> agent <id>
+    swarmloc/<team>/robot/<id>/report             AgentReport   agent <id> -> launcher, at exit
+    swarmloc/<team>/alive/agent/<id>              liveliness token of agent <id>
+    swarmloc/<team>/alive/simhub                  liveliness token of the simhub
+
+Agents subscribe only to their own robot's keys, the anchor, and liveliness.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from protocol.ids import validate_robot_id
+
+ROOT = "swarmloc"
+DEFAULT_TEAM = "team"
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Key expressions of one team."""
+
+    team: str = DEFAULT_TEAM
+
+    def __post_init__(self) -> None:
+        validate_robot_id(self.team)  # the same safe alphabet
+
+    @property
+    def prefix(self) -> str:
+        return f"{ROOT}/{self.team}"
+
+    def robot(self, robot_id: str, leaf: str) -> str:
+        return f"{self.prefix}/robot/{validate_robot_id(robot_id)}/{leaf}"
+
+    @property
+    def clock(self) -> str:
+        return f"{self.prefix}/clock"
+
+    @property
+    def anchor(self) -> str:
+        return f"{self.prefix}/anchor"
+
+    def prior(self, robot_id: str) -> str:
+        return self.robot(robot_id, "prior")
+
+    def odom(self, robot_id: str) -> str:
+        return self.robot(robot_id, "odom")
+
+    def detection(self, robot_id: str) -> str:
+        return self.robot(robot_id, "detection")
+
+    def truth(self, robot_id: str) -> str:
+        return self.robot(robot_id, "truth")
+
+    def estimate(self, robot_id: str) -> str:
+        return self.robot(robot_id, "estimate")
+
+    def belief_request(self, robot_id: str) -> str:
+        return self.robot(robot_id, "belief/request")
+
+    def belief_reply(self, robot_id: str) -> str:
+        return self.robot(robot_id, "belief/reply")
+
+    def report(self, robot_id: str) -> str:
+        return self.robot(robot_id, "report")
+
+    def alive_agent(self, robot_id: str) -> str:
+        return f"{self.prefix}/alive/agent/{validate_robot_id(robot_id)}"
+
+    @property
+    def alive_simhub(self) -> str:
+        return f"{self.prefix}/alive/simhub"
+
+    # Wildcards for subscribers.
+    def all_robots(self, leaf: str) -> str:
+        return f"{self.prefix}/robot/*/{leaf}"
+
+    @property
+    def all_alive_agents(self) -> str:
+        return f"{self.prefix}/alive/agent/*"
+
+    @property
+    def all_belief_traffic(self) -> str:
+        return f"{self.prefix}/robot/*/belief/*"
+
+    @property
+    def everything(self) -> str:
+        return f"{self.prefix}/**"
+
+    def robot_of(self, key: str) -> str:
+        """The robot id inside a ``<prefix>/robot/<id>/...`` or ``<prefix>/alive/agent/<id>`` key."""
+        head = self.prefix + "/"
+        rest = key[len(head):].split("/") if key.startswith(head) else []
+        if len(rest) >= 2 and rest[0] == "robot":
+            return validate_robot_id(rest[1])
+        if len(rest) >= 3 and rest[:2] == ["alive", "agent"]:
+            return validate_robot_id(rest[2])
+        raise ValueError(f"no robot id of team {self.team!r} in key {key!r}")
