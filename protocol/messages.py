@@ -87,6 +87,9 @@ def check_cov3_rowmajor(name: str, cov: Any) -> tuple[float, ...]:
     return c
 
 
+# String fields that hold a robot (or landmark) id.
+_ID_FIELDS = frozenset({"sender", "target", "stationary"})
+
 # Field checks by declared type, computed once per message class.
 _FIELD_CHECKS: dict[type, tuple[tuple[str, str], ...]] = {}
 
@@ -103,9 +106,9 @@ def _field_checks(cls: type) -> tuple[tuple[str, str], ...]:
 class Message:
     """Header shared by every message.
 
-    Every ``float`` field must be finite, every ``int`` field (a step) an
-    integer >= 0, and every ``str`` field a valid robot id; ``sender`` may
-    also be ``simhub``. ``_validate`` adds the rules of one kind.
+    Every ``float`` field must be finite, every ``int`` field (a step, a
+    count) an integer >= 0, and every id field a valid robot id; ``sender``
+    may also be ``simhub``. ``_validate`` adds the rules of one kind.
     """
 
     KIND: ClassVar[str] = ""
@@ -119,8 +122,11 @@ class Message:
                 _finite(name, value)
             elif kind == "int":
                 _non_negative(name, _int(name, value))
-            elif kind == "str" and not (name == "sender" and value == "simhub"):
-                _robot_id(name, value)
+            elif kind == "str":
+                if name in _ID_FIELDS and not (name == "sender" and value == "simhub"):
+                    _robot_id(name, value)
+                elif not isinstance(value, str):
+                    raise ProtocolError(f"{name} must be a string, got {type(value).__name__}")
         self._validate()
 
     def _validate(self) -> None:
@@ -153,13 +159,19 @@ class Tick(Message):
 
 @dataclass(frozen=True, slots=True)
 class Odometry(Message):
-    """Measured control over the interval (stamp_s - dt_s, stamp_s]."""
+    """Measured control over the interval (stamp_s - dt_s, stamp_s].
+
+    ``n_detections`` says how many Detection messages of this robot belong
+    to the same step, so the agent knows when its inputs are complete
+    whatever order they arrive in.
+    """
 
     KIND: ClassVar[str] = "odom"
     step: int
     v_mps: float
     omega_radps: float
     dt_s: float
+    n_detections: int
 
     def _validate(self) -> None:
         _non_negative("dt_s", self.dt_s)
@@ -216,8 +228,83 @@ class Prior(Estimate):
     KIND: ClassVar[str] = "prior"
 
 
+@dataclass(frozen=True, slots=True)
+class Ready(Message):
+    """An agent has its prior and sees every teammate: it can take step 0."""
+
+    KIND: ClassVar[str] = "ready"
+
+
+@dataclass(frozen=True, slots=True)
+class Anchor(Message):
+    """The stationary robot's position for period ``period``, sent once when it begins."""
+
+    KIND: ClassVar[str] = "anchor"
+    step: int
+    period: int
+    x_m: float
+    y_m: float
+
+
+@dataclass(frozen=True, slots=True)
+class BeliefRequest(Message):
+    """``sender`` detected ``target`` at ``step`` and asks for its belief.
+
+    ``distance_m`` is the sender's rank key: the distance of its predicted
+    position to the anchor. Ties are broken by robot id.
+    """
+
+    KIND: ClassVar[str] = "belief_request"
+    step: int
+    target: str
+    distance_m: float
+
+    def _validate(self) -> None:
+        _non_negative("distance_m", self.distance_m)
+
+
+@dataclass(frozen=True, slots=True)
+class Belief(Message):
+    """``sender``'s final belief at ``step``, for ``target`` that asked for it."""
+
+    KIND: ClassVar[str] = "belief"
+    step: int
+    target: str
+    distance_m: float
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    cov: tuple[float, ...]
+
+    def _validate(self) -> None:
+        _non_negative("distance_m", self.distance_m)
+        check_cov3_rowmajor("cov", self.cov)
+
+
+REFUSAL_REASONS = ("order", "stale", "stationary")
+
+
+@dataclass(frozen=True, slots=True)
+class Refusal(Message):
+    """``sender`` will not give ``target`` its belief at ``step``.
+
+    ``order``: the sender ranks after the target ("not before you").
+    ``stale``: the step is no longer held (real time, after a deadline).
+    """
+
+    KIND: ClassVar[str] = "refusal"
+    step: int
+    target: str
+    reason: str
+
+    def _validate(self) -> None:
+        if self.reason not in REFUSAL_REASONS:
+            raise ProtocolError(f"reason must be one of {REFUSAL_REASONS}, got {self.reason!r}")
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    cls.KIND: cls for cls in (Tick, Odometry, Detection, Truth, Estimate, Prior)
+    cls.KIND: cls
+    for cls in (Tick, Odometry, Detection, Truth, Estimate, Prior, Ready, Anchor, BeliefRequest, Belief, Refusal)
 }
 
 

@@ -4,7 +4,7 @@ Step k covers the interval (k dt, (k+1) dt]. Its messages, in publish order:
 
 1. ``Tick``: the step, its end stamp and the stationary robot.
 2. ``Odometry`` of every robot over the interval (the stationary robot's
-   wheels stand still and read exactly zero).
+   wheels stand still and read exactly zero), with its count of detections.
 3. ``Detection`` of robots and landmarks, made at the end of the interval.
 4. ``Truth`` of every robot at the end of the interval.
 
@@ -130,23 +130,19 @@ def simulate(config: ScenarioConfig, seed: int) -> Scenario:
         if config.omega_law == "per-step":
             omega_nominal = rngs["omega"].standard_normal(n) * config.omega_std_radps
         odo_noise = rngs["odometry"].standard_normal((n, 2))
-        odometry = []
+        controls: list[tuple[float, float]] = []  # measured (v, omega) per robot
         for i, rid in enumerate(team):
             if rid == still:
-                odometry.append(Odometry(rid, stamp, k, 0.0, 0.0, dt))
+                controls.append((0.0, 0.0))
                 continue
             omega = float(omega_nominal[i])
             if config.border == "steer":
                 omega = steer_turn_rate_radps(truth[i], omega, hw, hh, config.border_margin_m, config.max_turn_radps)
             truth[i] = motion_step(truth[i], config.v_mps, omega, dt).pose
-            odometry.append(
-                Odometry(
-                    rid,
-                    stamp,
-                    k,
+            controls.append(
+                (
                     config.v_mps + config.sigma_v_mps * float(odo_noise[i, 0]),
                     omega + config.sigma_omega_radps * float(odo_noise[i, 1]),
-                    dt,
                 )
             )
         detections: list[Detection] = []
@@ -170,10 +166,16 @@ def simulate(config: ScenarioConfig, seed: int) -> Scenario:
                     d = _detect(config, truth[i], lx, ly, obs, lid, stamp, k, n_lm[i, m])
                     if d is not None:
                         detections.append(d)
+        per_observer = {rid: 0 for rid in team}
+        for d in detections:
+            per_observer[d.sender] += 1
+        odometry = tuple(
+            Odometry(rid, stamp, k, v, w, dt, per_observer[rid]) for rid, (v, w) in zip(team, controls)
+        )
         steps.append(
             StepEvents(
                 tick=Tick("simhub", stamp, k, dt, still),
-                odometry=tuple(odometry),
+                odometry=odometry,
                 detections=tuple(detections),
                 truth=tuple(Truth(team[i], stamp, k, *truth[i]) for i in range(n)),
             )

@@ -15,8 +15,13 @@ from protocol.messages import (
     Detection,
     Estimate,
     Odometry,
+    Anchor,
+    Belief,
+    BeliefRequest,
     Prior,
     ProtocolError,
+    Ready,
+    Refusal,
     Tick,
     Truth,
     decode,
@@ -25,12 +30,17 @@ from protocol.messages import (
 COV = (0.01, 0.001, 0.0, 0.001, 0.02, 0.0, 0.0, 0.0, 0.005)
 EXAMPLES = [
     Tick("simhub", 0.05, 0, 0.05, "r1"),
-    Odometry("r2", 0.05, 0, 0.2, -0.4, 0.05),
+    Odometry("r2", 0.05, 0, 0.2, -0.4, 0.05, 2),
     Detection("r1", 0.05, 0, "r3", 2.5, -3.1),
     Detection("r1", 0.05, 0, "L2", 7.0, math.pi),
     Truth("r4", 1.0, 19, 1.5, -2.0, 0.3),
     Estimate("r5", 1.0, 19, 1.5, -2.0, 0.3, COV),
     Prior("r5", 0.0, 0, 1.5, -2.0, 0.3, COV),
+    Ready("r3", 0.0),
+    Anchor("r2", 5.05, 100, 1, 0.5, -0.25),
+    BeliefRequest("r1", 0.05, 0, "r2", 1.25),
+    Belief("r2", 0.05, 0, "r1", 0.5, 1.5, -2.0, 0.3, COV),
+    Refusal("r2", 0.05, 0, "r1", "order"),
 ]
 
 
@@ -86,8 +96,9 @@ def test_wrong_types_are_rejected(msg):
         wrong = "text" if not isinstance(value, str) else 12
         with pytest.raises(ProtocolError):
             decode(_bad({**data, key: wrong}))
-    with pytest.raises(ProtocolError, match="integer"):
-        decode(_bad({**data, "stamp_s": 1.0, **({"step": 1.5} if "step" in data else {"stamp_s": "x"})}))
+    if "step" in data:
+        with pytest.raises(ProtocolError, match="step must be an integer"):
+            decode(_bad({**data, "step": 1.5}))
 
 
 def test_versions():
@@ -143,7 +154,13 @@ def test_payload_rules():
     with pytest.raises(ProtocolError, match="dt_s"):
         Tick("simhub", 0.0, 0, 0.0, "r1")
     with pytest.raises(ProtocolError, match="step"):
-        Odometry("r1", 0.0, -1, 0.0, 0.0, 0.05)
+        Odometry("r1", 0.0, -1, 0.0, 0.0, 0.05, 0)
+    with pytest.raises(ProtocolError, match="n_detections"):
+        Odometry("r1", 0.0, 1, 0.0, 0.0, 0.05, -1)
+    with pytest.raises(ProtocolError, match="reason"):
+        Refusal("r1", 0.0, 1, "r2", "because")
+    with pytest.raises(ProtocolError, match="distance_m"):
+        BeliefRequest("r1", 0.0, 1, "r2", -0.5)
 
 
 @pytest.mark.parametrize("bad", ["", "a/b", "*", "r$", "r 1", "-r", "x" * 65, "r#", "r?", 5, None, "ü"])
