@@ -24,3 +24,10 @@ def validate_robot_id(robot_id: object) -> str:
             "starting with a letter or digit"
         )
     return robot_id
+
+
+def team_ids(n_robots: int) -> tuple[str, ...]:
+    """The ids of a simulated team of n robots: r1 .. rN."""
+    if n_robots < 1:
+        raise ValueError(f"a team needs at least one robot, got {n_robots}")
+    return tuple(f"r{i + 1}" for i in range(n_robots))

@@ -23,6 +23,7 @@ from typing import Iterator
 import numpy as np
 
 from agent.models import Pose, motion_step, range_bearing, wrap_angle_rad
+from protocol.ids import team_ids
 from protocol.messages import Detection, Message, Odometry, Prior, Tick, Truth
 from protocol.schedule import stationary_robot
 from simhub.config import ScenarioConfig
@@ -31,10 +32,6 @@ from simhub.world import sensor_sees, steer_turn_rate_radps
 # Child generators, by purpose. Appending a purpose keeps old streams intact.
 _STREAMS = ("init_truth", "init_error", "omega", "odometry", "robot_detections", "landmark_detections")
 _MAX_INIT_DRAWS = 10_000
-
-
-def team_ids(n_robots: int) -> tuple[str, ...]:
-    return tuple(f"r{i + 1}" for i in range(n_robots))
 
 
 def landmark_positions(config: ScenarioConfig) -> dict[str, tuple[float, float]]:

@@ -1,0 +1,430 @@
+"""The agent of one robot as a state machine over protocol messages.
+
+No transport, no clock of its own: ``handle(msg, now_s)`` takes one input and
+returns what to send (``Send``: a channel, a destination robot, a message).
+The transport (``agent.transport``) maps channels to Zenoh keys; the unit
+tests drive several nodes through an in-memory bus instead.
+
+One step k of robot i (SPEC.md, "one protocol that keeps the order"):
+
+1. Inputs: Odometry(k) and the Detection(k) messages it announces.
+2. If i stands still at k (``protocol.schedule``): no prediction, no fusion.
+   At the first step of its period it announces its position (Anchor).
+   It is final at once.
+3. Otherwise i predicts, ranks itself by d_i = |p_i - p_anchor| (ties by id)
+   and sends one BeliefRequest(k, d_i) to each robot it detected.
+4. A robot j asked by i answers with its final belief at k if j is the
+   anchor or (d_j, j) < (d_i, i), once j is final; otherwise at once with
+   Refusal("order"). Waits point only toward smaller keys and end at the
+   anchor, so nothing deadlocks.
+5. When every request is answered, i fuses the beliefs in order of the
+   partners' keys, publishes Estimate(k), and answers the requests that
+   were waiting for it.
+
+In real time a step that waits longer than ``reply_timeout_s`` for replies
+(or for the anchor) skips what is missing and counts it. Memory is O(1) in
+the run's length: one pose and covariance, inputs only as far as the agent
+lags behind, and the anchor of the current period.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+from agent.ekf import Outcome
+from agent.filter import ControlNoise, MeasurementNoise, RobotFilter
+from agent.models import Cov3, Pose
+from agent.ordering import RankKey, may_fuse, rank_key
+from protocol.messages import (
+    Anchor,
+    Belief,
+    BeliefRequest,
+    Detection,
+    Estimate,
+    Message,
+    Odometry,
+    Prior,
+    Ready,
+    Refusal,
+)
+from protocol.schedule import stationary_robot
+
+# Channels of outgoing messages; the transport maps each to a key.
+ANCHOR, ESTIMATE, REQUEST, REPLY, READY = "anchor", "estimate", "request", "reply", "ready"
+
+
+class Send(NamedTuple):
+    channel: str
+    to: str | None
+    msg: Message
+
+
+@dataclass(frozen=True)
+class AgentSettings:
+    robot_id: str
+    team: tuple[str, ...]
+    seed: int
+    period_steps: int
+    control_noise: ControlNoise = field(default_factory=ControlNoise)
+    measurement_noise: MeasurementNoise = field(default_factory=MeasurementNoise)
+    gate_nis: float = 9.210340371976184
+    # None: wait for every reply (lockstep, deterministic). Else skip after this.
+    reply_timeout_s: float | None = None
+    # Inputs held for future steps at most; more means the agent is hopelessly behind.
+    max_buffered_steps: int = 1000
+
+    def __post_init__(self) -> None:
+        if self.robot_id not in self.team:
+            raise ValueError(f"robot {self.robot_id!r} is not in the team {list(self.team)}")
+        if len(set(self.team)) != len(self.team):
+            raise ValueError(f"the team lists a robot twice: {list(self.team)}")
+
+
+@dataclass
+class AgentCounters:
+    steps: int = 0
+    fused: int = 0
+    gated: int = 0
+    skipped_order: int = 0  # the target ranked after us (or we stood still)
+    skipped_timeout: int = 0  # no reply before the deadline
+    skipped_lost: int = 0  # the target's agent is gone
+    skipped_no_anchor: int = 0  # the anchor's position never came
+    late_steps: int = 0  # the next step's inputs were already waiting
+    rejected: int = 0  # invalid or misaddressed input
+    stale: int = 0  # replies or requests for a step no longer current
+    dropped_inputs: int = 0  # inputs beyond max_buffered_steps
+
+    @property
+    def skipped(self) -> int:
+        return self.skipped_order + self.skipped_timeout + self.skipped_lost + self.skipped_no_anchor
+
+
+@dataclass
+class _StepInputs:
+    odom: Odometry | None = None
+    detections: list[Detection] = field(default_factory=list)
+
+    def complete(self) -> bool:
+        return self.odom is not None and len(self.detections) >= self.odom.n_detections
+
+
+@dataclass
+class _StepWork:
+    step: int
+    stamp_s: float
+    key: RankKey
+    is_anchor: bool
+    deadline_s: float | None
+    # Per target: my detections of it, and its answer (Belief, Refusal or "lost").
+    detections: dict[str, list[Detection]] = field(default_factory=dict)
+    answers: dict[str, Belief | Refusal | str] = field(default_factory=dict)
+    waiting_for_me: list[BeliefRequest] = field(default_factory=list)
+
+    def answered(self) -> bool:
+        return len(self.answers) == len(self.detections)
+
+
+def cov9(cov: Cov3) -> tuple[float, ...]:
+    a, b, c, d, e, f = cov
+    return (a, b, c, b, d, e, c, e, f)
+
+
+def cov3_of(cov: tuple[float, ...]) -> Cov3:
+    return (cov[0], cov[1], cov[2], cov[4], cov[5], cov[8])
+
+
+class AgentNode:
+    def __init__(self, settings: AgentSettings) -> None:
+        self.settings = settings
+        self.me = settings.robot_id
+        self.team_set = frozenset(settings.team)
+        self.filter: RobotFilter | None = None
+        self.counters = AgentCounters()
+        self.done_step = -1
+        self._final_key: RankKey | None = None
+        self._final_is_anchor = False
+        self._inputs: dict[int, _StepInputs] = {}
+        self._anchors: dict[int, tuple[float, float]] = {}
+        self._announced_period = -1
+        self._anchor_wait_since_s: float | None = None
+        self._work: _StepWork | None = None
+        self._early_requests: list[BeliefRequest] = []
+        self._seen: set[str] = set()
+        self._lost: set[str] = set()
+        self.log: list[str] = []  # one line per rejected input; the transport prints and clears it
+
+    # --- helpers -----------------------------------------------------------
+
+    def stationary_at(self, step: int) -> str:
+        return stationary_robot(self.settings.seed, step, self.settings.team, self.settings.period_steps)
+
+    def _reject(self, why: str) -> list[Send]:
+        self.counters.rejected += 1
+        self.log.append(why)
+        return []
+
+    def _estimate(self, step: int, stamp_s: float) -> Estimate:
+        f = self.filter
+        assert f is not None
+        return Estimate(self.me, stamp_s, step, f.pose.x_m, f.pose.y_m, f.pose.yaw_rad, cov9(f.cov))
+
+    def _belief_for(self, req: BeliefRequest, key: RankKey) -> Belief:
+        f = self.filter
+        assert f is not None
+        return Belief(self.me, req.stamp_s, req.step, req.sender, key.distance_m,
+                      f.pose.x_m, f.pose.y_m, f.pose.yaw_rad, cov9(f.cov))
+
+    def _refusal(self, req: BeliefRequest, reason: str) -> Send:
+        return Send(REPLY, req.sender, Refusal(self.me, req.stamp_s, req.step, req.sender, reason))
+
+    @property
+    def ready(self) -> bool:
+        return self.filter is not None and self._seen >= self.team_set - {self.me}
+
+    def next_deadline_s(self) -> float | None:
+        """When ``tick`` next has something to do, or None."""
+        if self._work is not None:
+            return self._work.deadline_s
+        if self._anchor_wait_since_s is not None and self.settings.reply_timeout_s is not None:
+            return self._anchor_wait_since_s + self.settings.reply_timeout_s
+        return None
+
+    # --- inputs ------------------------------------------------------------
+
+    def handle(self, msg: Message, now_s: float) -> list[Send]:
+        if isinstance(msg, Odometry | Detection):
+            return self._on_sensor(msg, now_s)
+        if isinstance(msg, BeliefRequest):
+            return self._on_request(msg, now_s)
+        if isinstance(msg, Belief | Refusal):
+            return self._on_reply(msg, now_s)
+        if isinstance(msg, Anchor):
+            return self._on_anchor(msg, now_s)
+        if isinstance(msg, Prior):
+            return self._on_prior(msg, now_s)
+        return self._reject(f"unexpected {msg.KIND} message from {msg.sender!r}")
+
+    def peer_alive(self, robot_id: str, now_s: float) -> list[Send]:
+        if robot_id not in self.team_set or robot_id == self.me:
+            return []
+        self._lost.discard(robot_id)
+        was_ready = self.ready
+        self._seen.add(robot_id)
+        return self._ready_message(now_s) if self.ready and not was_ready else []
+
+    def peer_lost(self, robot_id: str, now_s: float) -> list[Send]:
+        """A teammate's agent is gone: skip what we wait for from it."""
+        if robot_id not in self.team_set or robot_id == self.me:
+            return []
+        self._lost.add(robot_id)
+        self._early_requests = [r for r in self._early_requests if r.sender != robot_id]
+        w = self._work
+        if w is None:
+            return []
+        w.waiting_for_me = [r for r in w.waiting_for_me if r.sender != robot_id]
+        if robot_id in w.detections and robot_id not in w.answers:
+            w.answers[robot_id] = "lost"
+            if w.answered():
+                return self._finalize(now_s)
+        return []
+
+    def tick(self, now_s: float) -> list[Send]:
+        """Real-time deadlines: finish a step whose replies or anchor are late."""
+        w = self._work
+        if w is not None and w.deadline_s is not None and now_s >= w.deadline_s:
+            for target in w.detections:
+                w.answers.setdefault(target, "timeout")
+            return self._finalize(now_s)
+        if self._anchor_wait_since_s is not None and self.settings.reply_timeout_s is not None:
+            if now_s >= self._anchor_wait_since_s + self.settings.reply_timeout_s:
+                return self._advance(now_s, anchor_timed_out=True)
+        return []
+
+    def _ready_message(self, now_s: float) -> list[Send]:
+        return [Send(READY, None, Ready(self.me, now_s))]
+
+    def _on_prior(self, msg: Prior, now_s: float) -> list[Send]:
+        if msg.sender != self.me:
+            return self._reject(f"prior of {msg.sender!r} sent to {self.me!r}")
+        if self.filter is None:
+            s = self.settings
+            self.filter = RobotFilter(self.me, Pose(msg.x_m, msg.y_m, msg.yaw_rad), cov3_of(msg.cov),
+                                      s.control_noise, s.measurement_noise, s.gate_nis)
+        # A repeated prior means our Ready was lost: say it again.
+        out = self._ready_message(now_s) if self.ready else []
+        return out + self._advance(now_s)
+
+    def _on_sensor(self, msg: Odometry | Detection, now_s: float) -> list[Send]:
+        if msg.sender != self.me:
+            return self._reject(f"{msg.KIND} of {msg.sender!r} sent to {self.me!r}")
+        k = msg.step
+        if k <= self.done_step or (self._work is not None and k == self._work.step):
+            self.counters.stale += 1
+            return []
+        inputs = self._inputs.get(k)
+        if inputs is None:
+            if len(self._inputs) >= self.settings.max_buffered_steps:
+                self.counters.dropped_inputs += 1
+                return []
+            inputs = self._inputs[k] = _StepInputs()
+        if isinstance(msg, Odometry):
+            if inputs.odom is not None:
+                return self._reject(f"second odometry for step {k}")
+            inputs.odom = msg
+        else:
+            inputs.detections.append(msg)
+        return self._advance(now_s)
+
+    def _on_anchor(self, msg: Anchor, now_s: float) -> list[Send]:
+        if msg.sender != self.stationary_at(msg.step) or msg.period != msg.step // self.settings.period_steps:
+            return self._reject(f"anchor from {msg.sender!r} for step {msg.step} does not match the schedule")
+        self._anchors[msg.period] = (msg.x_m, msg.y_m)
+        current = (self.done_step + 1) // self.settings.period_steps
+        for period in [p for p in self._anchors if p < current]:
+            del self._anchors[period]
+        return self._advance(now_s)
+
+    # --- one step ----------------------------------------------------------
+
+    def _advance(self, now_s: float, anchor_timed_out: bool = False) -> list[Send]:
+        """Start every step whose inputs are complete, one after the other."""
+        out: list[Send] = []
+        while self._work is None and self.filter is not None:
+            k = self.done_step + 1
+            inputs = self._inputs.get(k)
+            if inputs is None or not inputs.complete():
+                break
+            still = self.stationary_at(k)
+            period = k // self.settings.period_steps
+            if still != self.me and period not in self._anchors and not anchor_timed_out:
+                if self._anchor_wait_since_s is None:
+                    self._anchor_wait_since_s = now_s
+                break
+            self._anchor_wait_since_s = None
+            del self._inputs[k]
+            out += self._start_step(k, inputs, still, period, now_s)
+            anchor_timed_out = False
+        return out
+
+    def _start_step(self, k: int, inputs: _StepInputs, still: str, period: int, now_s: float) -> list[Send]:
+        f = self.filter
+        assert f is not None and inputs.odom is not None
+        out: list[Send] = []
+        robot_detections = [d for d in inputs.detections if d.target in self.team_set]
+        stamp = inputs.odom.stamp_s
+        if still == self.me:
+            if self._announced_period != period:
+                self._announced_period = period
+                out.append(Send(ANCHOR, None, Anchor(self.me, stamp, k, period, f.pose.x_m, f.pose.y_m)))
+            self.counters.skipped_order += len(robot_detections)
+            self._work = _StepWork(k, stamp, RankKey(0.0, self.me), True, None)
+        else:
+            odo = inputs.odom
+            f.predict(odo.v_mps, odo.omega_radps, odo.dt_s)
+            anchor = self._anchors.get(period)
+            timeout = self.settings.reply_timeout_s
+            if anchor is None:
+                # Real time only: the anchor never came, so we cannot rank ourselves.
+                self.counters.skipped_no_anchor += len(robot_detections)
+                robot_detections = []
+                key = RankKey(float("inf"), self.me)
+            else:
+                key = rank_key(self.me, f.pose.x_m, f.pose.y_m, anchor[0], anchor[1])
+            self._work = _StepWork(k, stamp, key, False, None if timeout is None else now_s + timeout)
+            for det in robot_detections:
+                if det.target in self._lost:
+                    self.counters.skipped_lost += 1
+                    continue
+                self._work.detections.setdefault(det.target, []).append(det)
+            for target in self._work.detections:
+                out.append(Send(REQUEST, target, BeliefRequest(self.me, stamp, k, target, key.distance_m)))
+        # Requests that came before we knew our key for this step.
+        early = [r for r in self._early_requests if r.step == k]
+        self._early_requests = [r for r in self._early_requests if r.step > k]
+        for req in early:
+            out += self._decide(req)
+        if self._work.answered():
+            out += self._finalize(now_s)
+        return out
+
+    def _finalize(self, now_s: float) -> list[Send]:
+        w = self._work
+        f = self.filter
+        assert w is not None and f is not None
+        c = self.counters
+        if not w.is_anchor:
+            granted: list[tuple[RankKey, int, Detection, Belief]] = []
+            order = 0
+            for target, dets in w.detections.items():
+                answer = w.answers.get(target)
+                for det in dets:
+                    if isinstance(answer, Belief):
+                        granted.append((RankKey(answer.distance_m, target), order, det, answer))
+                    elif isinstance(answer, Refusal):
+                        c.skipped_order += 1
+                    elif answer == "lost":
+                        c.skipped_lost += 1
+                    else:
+                        c.skipped_timeout += 1
+                    order += 1
+            for _, _, det, b in sorted(granted, key=lambda g: (g[0], g[1])):
+                outcome = f.fuse_robot(Pose(b.x_m, b.y_m, b.yaw_rad), cov3_of(b.cov), det.range_m, det.bearing_rad)
+                if outcome is Outcome.FUSED:
+                    c.fused += 1
+                else:
+                    c.gated += 1
+        c.steps += 1
+        self.done_step = w.step
+        self._final_key = w.key
+        self._final_is_anchor = w.is_anchor
+        self._work = None
+        if self.done_step + 1 in self._inputs and self._inputs[self.done_step + 1].complete():
+            c.late_steps += 1
+        out = [Send(ESTIMATE, None, self._estimate(w.step, w.stamp_s))]
+        for req in w.waiting_for_me:
+            out.append(Send(REPLY, req.sender, self._belief_for(req, w.key)))
+        return out + self._advance(now_s)
+
+    # --- partners ------------------------------------------------------------
+
+    def _decide(self, req: BeliefRequest) -> list[Send]:
+        """Answer now, or wait until final, for the step we are working on."""
+        w = self._work
+        assert w is not None and w.step == req.step
+        if may_fuse(RankKey(req.distance_m, req.sender), w.key, w.is_anchor):
+            w.waiting_for_me.append(req)
+            return []
+        return [self._refusal(req, "order")]
+
+    def _on_request(self, req: BeliefRequest, now_s: float) -> list[Send]:
+        if req.target != self.me:
+            return self._reject(f"request for {req.target!r} sent to {self.me!r}")
+        if req.sender not in self.team_set or req.sender == self.me:
+            return self._reject(f"request from unknown robot {req.sender!r}")
+        k = req.step
+        if k < self.done_step or (k == self.done_step and self._final_key is None):
+            self.counters.stale += 1
+            return [self._refusal(req, "stale")]
+        if k == self.done_step:
+            assert self._final_key is not None
+            if may_fuse(RankKey(req.distance_m, req.sender), self._final_key, self._final_is_anchor):
+                return [Send(REPLY, req.sender, self._belief_for(req, self._final_key))]
+            return [self._refusal(req, "order")]
+        if self._work is not None and self._work.step == k:
+            return self._decide(req)
+        if len(self._early_requests) >= len(self.settings.team) * self.settings.max_buffered_steps:
+            self.counters.dropped_inputs += 1
+            return [self._refusal(req, "stale")]
+        self._early_requests.append(req)
+        return []
+
+    def _on_reply(self, msg: Belief | Refusal, now_s: float) -> list[Send]:
+        if msg.target != self.me:
+            return self._reject(f"reply for {msg.target!r} sent to {self.me!r}")
+        w = self._work
+        if w is None or msg.step != w.step or msg.sender not in w.detections or msg.sender in w.answers:
+            self.counters.stale += 1
+            return []
+        w.answers[msg.sender] = msg
+        return self._finalize(now_s) if w.answered() else []

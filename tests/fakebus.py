@@ -1,0 +1,116 @@
+"""An in-memory transport for unit tests of the agent logic.
+
+It delivers every ``Send`` of a set of ``AgentNode``s, in FIFO order or in
+a seeded random order, and drives them step by step in lockstep, like the
+simhub and Zenoh do for real. It records every inter-agent message.
+"""
+
+from __future__ import annotations
+
+import random
+from collections import defaultdict
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agent.filter import ControlNoise, MeasurementNoise
+from agent.node import ANCHOR, ESTIMATE, READY, REPLY, REQUEST, AgentNode, AgentSettings, Send
+from protocol.messages import Estimate, Message
+from simhub.scenario import Scenario
+
+INTER_AGENT = (ANCHOR, REQUEST, REPLY)
+
+
+def settings_for(scenario: Scenario, robot_id: str, reply_timeout_s: float | None = None) -> AgentSettings:
+    c = scenario.config
+    return AgentSettings(
+        robot_id=robot_id,
+        team=scenario.team,
+        seed=scenario.seed,
+        period_steps=c.period_steps,
+        control_noise=ControlNoise("fixed", c.sigma_v_mps, c.sigma_omega_radps),
+        measurement_noise=MeasurementNoise(c.range_std_m, c.bearing_std_rad),
+        gate_nis=c.gate_nis,
+        reply_timeout_s=reply_timeout_s,
+    )
+
+
+@dataclass
+class FakeBus:
+    nodes: dict[str, AgentNode]
+    shuffle_seed: int | None = None
+    estimates: dict[tuple[int, str], Estimate] = field(default_factory=dict)
+    inter_agent: list[tuple[int, str, str | None, Message]] = field(default_factory=list)  # (step, channel, to, msg)
+    ready: set[str] = field(default_factory=set)
+    drop: set[str] = field(default_factory=set)  # robots whose agents are dead
+
+    def __post_init__(self) -> None:
+        self._rng = random.Random(self.shuffle_seed)
+        self._queue: list[tuple[str | None, str, Message]] = []  # (destination robot, kind, msg)
+
+    def _route(self, sender: str, out: list[Send]) -> None:
+        for s in out:
+            if s.channel in INTER_AGENT:
+                self.inter_agent.append((getattr(s.msg, "step", -1), s.channel, s.to, s.msg))
+            if s.channel == ESTIMATE:
+                assert isinstance(s.msg, Estimate)
+                self.estimates[(s.msg.step, s.msg.sender)] = s.msg
+            elif s.channel == READY:
+                self.ready.add(s.msg.sender)
+            elif s.channel == ANCHOR:
+                for rid in self.nodes:
+                    if rid != sender:
+                        self._queue.append((rid, "msg", s.msg))
+            else:
+                self._queue.append((s.to, "msg", s.msg))
+
+    def deliver(self, robot_id: str, msg: Message) -> None:
+        self._queue.append((robot_id, "msg", msg))
+
+    def run_until_quiet(self, now_s: float = 0.0) -> None:
+        while self._queue:
+            i = self._rng.randrange(len(self._queue)) if self.shuffle_seed is not None else 0
+            to, _, msg = self._queue.pop(i)
+            if to in self.drop or to not in self.nodes:
+                continue
+            self._route(to, self.nodes[to].handle(msg, now_s))
+
+    def start(self, scenario: Scenario) -> None:
+        for rid, node in self.nodes.items():
+            for other in self.nodes:
+                self._route(rid, node.peer_alive(other, 0.0))
+        for prior in scenario.priors:
+            self.deliver(prior.sender, prior)
+        self.run_until_quiet()
+
+    def step(self, scenario: Scenario, k: int) -> None:
+        step = scenario.steps[k]
+        msgs: list[Message] = [*step.odometry, *step.detections]
+        if self.shuffle_seed is not None:
+            self._rng.shuffle(msgs)
+        for m in msgs:
+            self.deliver(m.sender, m)
+        self.run_until_quiet()
+
+
+def run_lockstep(scenario: Scenario, shuffle_seed: int | None = None) -> tuple[FakeBus, np.ndarray]:
+    """Drive one agent per robot through the whole scenario; return the states."""
+    nodes = {rid: AgentNode(settings_for(scenario, rid)) for rid in scenario.team}
+    bus = FakeBus(nodes, shuffle_seed)
+    bus.start(scenario)
+    states = np.full((len(scenario.steps), len(scenario.team), 9), np.nan)
+    for k in range(len(scenario.steps)):
+        bus.step(scenario, k)
+        for i, rid in enumerate(scenario.team):
+            e = bus.estimates.get((k, rid))
+            if e is not None:
+                c = e.cov
+                states[k, i] = (e.x_m, e.y_m, e.yaw_rad, c[0], c[1], c[2], c[4], c[5], c[8])
+    return bus, states
+
+
+def detections_per_step(scenario: Scenario) -> dict[int, int]:
+    counts: dict[int, int] = defaultdict(int)
+    for s in scenario.steps:
+        counts[s.tick.step] = sum(1 for d in s.detections if d.target in scenario.team and d.sender != s.tick.stationary)
+    return counts

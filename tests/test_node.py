@@ -1,0 +1,118 @@
+"""The agent logic over an in-memory bus: it computes exactly what the
+in-process DE-EKF computes, whatever order messages arrive in, and talks
+only because of detections."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from agent.node import REPLY, REQUEST, ANCHOR, AgentNode
+from protocol.messages import Belief, BeliefRequest, Detection, Odometry, Refusal
+from simhub.config import ScenarioConfig
+from simhub.scenario import simulate
+from swarmloc.methods import run_de_ekf
+from tests.fakebus import FakeBus, detections_per_step, run_lockstep, settings_for
+
+
+@pytest.fixture(scope="module", params=[0.2, 1.0])
+def scenario(request):
+    return simulate(dataclasses.replace(ScenarioConfig(), steps=250, p=request.param), seed=5)
+
+
+def test_equals_the_in_process_reference(scenario):
+    bus, states = run_lockstep(scenario)
+    ref = run_de_ekf(scenario)
+    assert np.array_equal(states, ref.states)
+    for rid, node in bus.nodes.items():
+        assert node.counters.fused == ref.fused[rid]
+        assert node.counters.gated == ref.gated[rid]
+        assert node.counters.skipped == ref.skipped[rid]
+
+
+@pytest.mark.parametrize("shuffle_seed", [1, 2, 3])
+def test_any_delivery_order_gives_the_same_result(scenario, shuffle_seed):
+    _, fifo = run_lockstep(scenario)
+    _, shuffled = run_lockstep(scenario, shuffle_seed=shuffle_seed)
+    assert np.array_equal(fifo, shuffled)
+
+
+def test_messages_only_because_of_detections(scenario):
+    bus, _ = run_lockstep(scenario)
+    per_step = detections_per_step(scenario)
+    by_step: dict[int, list] = {}
+    for step, channel, _, _ in bus.inter_agent:
+        by_step.setdefault(step, []).append(channel)
+    K = scenario.config.period_steps
+    for k in range(len(scenario.steps)):
+        channels = by_step.get(k, [])
+        anchors = channels.count(ANCHOR)
+        assert anchors == (1 if k % K == 0 else 0)
+        # One request and one reply per detection by a moving robot, nothing else.
+        assert channels.count(REQUEST) == per_step[k]
+        assert channels.count(REPLY) == per_step[k]
+        assert len(channels) == anchors + 2 * per_step[k]
+    quiet = [k for k in range(len(scenario.steps)) if per_step[k] == 0 and k % K]
+    if scenario.config.p < 0.5:
+        assert quiet, "the scenario should have steps without detections"
+    for k in quiet:
+        assert k not in by_step
+
+
+def test_bad_inputs_are_counted_and_change_nothing(scenario):
+    node = AgentNode(settings_for(scenario, "r1"))
+    for other in scenario.team:
+        node.peer_alive(other, 0.0)
+    node.handle(scenario.priors[0], 0.0)
+    before = (node.filter.pose, node.filter.cov)
+    out = []
+    out += node.handle(Odometry("r2", 0.05, 0, 0.2, 0.0, 0.05, 0), 0.0)  # someone else's odometry
+    out += node.handle(Detection("r3", 0.05, 0, "r1", 1.0, 0.0), 0.0)  # someone else's detection
+    out += node.handle(BeliefRequest("r2", 0.05, 0, "r4", 1.0), 0.0)  # misaddressed
+    out += node.handle(BeliefRequest("x9", 0.05, 0, "r1", 1.0), 0.0)  # unknown robot
+    out += node.handle(Refusal("r2", 0.05, 0, "r3", "order"), 0.0)  # misaddressed reply
+    assert out == []
+    assert node.counters.rejected == 5 and len(node.log) == 5
+    assert (node.filter.pose, node.filter.cov) == before
+    # A reply nobody asked for is stale, not fatal.
+    node.handle(Belief("r2", 0.05, 0, "r1", 0.5, 0.0, 0.0, 0.0, (1e-4, 0, 0, 0, 1e-4, 0, 0, 0, 1e-4)), 0.0)
+    assert node.counters.stale == 1
+
+
+def test_lost_partner_is_skipped_not_waited_for():
+    sc = simulate(dataclasses.replace(ScenarioConfig(), steps=60, p=1.0), seed=2)
+    nodes = {rid: AgentNode(settings_for(sc, rid)) for rid in sc.team}
+    bus = FakeBus(nodes)
+    bus.start(sc)
+    dead = next(r for r in sc.team if r != sc.steps[0].tick.stationary)
+    bus.drop.add(dead)
+    for rid, node in nodes.items():
+        if rid != dead:
+            bus._route(rid, node.peer_lost(dead, 0.0))
+    for k in range(len(sc.steps)):
+        bus.step(sc, k)
+        for rid in sc.team:
+            if rid != dead:
+                assert (k, rid) in bus.estimates, (k, rid)
+    assert sum(n.counters.skipped_lost for r, n in nodes.items() if r != dead) > 0
+
+
+def test_realtime_deadline_skips_a_silent_partner():
+    sc = simulate(dataclasses.replace(ScenarioConfig(), steps=5, p=1.0), seed=4)
+    nodes = {rid: AgentNode(settings_for(sc, rid, reply_timeout_s=0.01)) for rid in sc.team}
+    bus = FakeBus(nodes)
+    bus.start(sc)
+    # A partner that is alive but never answers: its messages are dropped.
+    silent = next(r for r in sc.team if r != sc.steps[0].tick.stationary)
+    bus.drop.add(silent)
+    bus.step(sc, 0)
+    waiting = [r for r, n in nodes.items() if r != silent and (0, r) not in bus.estimates]
+    for rid in waiting:
+        bus._route(rid, nodes[rid].tick(1.0))
+    bus.run_until_quiet(1.0)
+    for rid in sc.team:
+        if rid != silent:
+            assert (0, rid) in bus.estimates
+    assert sum(n.counters.skipped_timeout for n in nodes.values()) > 0
