@@ -297,6 +297,8 @@ class AgentNode:
                 break
             still = self.stationary_at(k)
             period = k // self.settings.period_steps
+            # A dead anchor will never announce itself: go on without it.
+            anchor_timed_out = anchor_timed_out or still in self._lost
             if still != self.me and period not in self._anchors and not anchor_timed_out:
                 if self._anchor_wait_since_s is None:
                     self._anchor_wait_since_s = now_s

@@ -9,7 +9,7 @@
     swarmloc/<team>/robot/<id>/estimate           Estimate      agent <id> -> simhub barrier, viewer, launcher
     swarmloc/<team>/robot/<id>/belief/request     BeliefRequest agent -> agent <id>
     swarmloc/<team>/robot/<id>/belief/reply       Belief, Refusal  agent -> agent <id>
-    swarmloc/<team>/robot/<id>/report             AgentReport   agent <id> -> launcher, at exit
+    swarmloc/<team>/robot/<id>/ready              Ready         agent <id> -> simhub, before step 0
     swarmloc/<team>/alive/agent/<id>              liveliness token of agent <id>
     swarmloc/<team>/alive/simhub                  liveliness token of the simhub
 
@@ -71,8 +71,8 @@ class Keys:
     def belief_reply(self, robot_id: str) -> str:
         return self.robot(robot_id, "belief/reply")
 
-    def report(self, robot_id: str) -> str:
-        return self.robot(robot_id, "report")
+    def ready(self, robot_id: str) -> str:
+        return self.robot(robot_id, "ready")
 
     def alive_agent(self, robot_id: str) -> str:
         return f"{self.prefix}/alive/agent/{validate_robot_id(robot_id)}"

@@ -17,6 +17,7 @@ those at p = 0.5.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Iterator
 
@@ -93,7 +94,16 @@ def _initial_positions(config: ScenarioConfig, rng: np.random.Generator) -> np.n
 
 
 def simulate(config: ScenarioConfig, seed: int) -> Scenario:
-    """Generate the whole event stream of one seeded run."""
+    """Generate the whole event stream of one seeded run, in memory."""
+    header, steps = open_stream(config, seed)
+    return dataclasses.replace(header, steps=tuple(steps))
+
+
+def open_stream(config: ScenarioConfig, seed: int) -> tuple[Scenario, Iterator[StepEvents]]:
+    """The run's header (team, priors, initial truth) and its steps, generated lazily.
+
+    The simhub publishes from the iterator, so a long run never sits in memory.
+    """
     rngs = dict(zip(_STREAMS, (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(len(_STREAMS)))))
     team = team_ids(config.robots)
     landmarks = landmark_positions(config)
@@ -117,10 +127,25 @@ def simulate(config: ScenarioConfig, seed: int) -> Scenario:
     initial_truth = tuple(Truth(team[i], 0.0, 0, *truth[i]) for i in range(n))
 
     omega_nominal = rngs["omega"].standard_normal(n) * config.omega_std_radps
-    hw, hh = 0.5 * config.area_width_m, 0.5 * config.area_height_m
     lm_items = list(landmarks.items())
     p_lm = config.effective_landmark_p
-    steps: list[StepEvents] = []
+    header = Scenario(config, seed, team, landmarks, priors, initial_truth, ())
+    return header, _steps(config, seed, team, truth, omega_nominal, rngs, lm_items, p_lm)
+
+
+def _steps(
+    config: ScenarioConfig,
+    seed: int,
+    team: tuple[str, ...],
+    truth: list[Pose],
+    omega_nominal: np.ndarray,
+    rngs: dict[str, np.random.Generator],
+    lm_items: list[tuple[str, tuple[float, float]]],
+    p_lm: float,
+) -> Iterator[StepEvents]:
+    n = len(team)
+    dt = config.dt_s
+    hw, hh = 0.5 * config.area_width_m, 0.5 * config.area_height_m
     for k in range(config.steps):
         stamp = (k + 1) * dt
         still = stationary_robot(seed, k, team, config.period_steps)
@@ -169,15 +194,12 @@ def simulate(config: ScenarioConfig, seed: int) -> Scenario:
         odometry = tuple(
             Odometry(rid, stamp, k, v, w, dt, per_observer[rid]) for rid, (v, w) in zip(team, controls)
         )
-        steps.append(
-            StepEvents(
-                tick=Tick("simhub", stamp, k, dt, still),
-                odometry=odometry,
-                detections=tuple(detections),
-                truth=tuple(Truth(team[i], stamp, k, *truth[i]) for i in range(n)),
-            )
+        yield StepEvents(
+            tick=Tick("simhub", stamp, k, dt, still),
+            odometry=odometry,
+            detections=tuple(detections),
+            truth=tuple(Truth(team[i], stamp, k, *truth[i]) for i in range(n)),
         )
-    return Scenario(config, seed, team, landmarks, priors, initial_truth, tuple(steps))
 
 
 def _detect(

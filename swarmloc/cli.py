@@ -15,7 +15,8 @@ from typing import NoReturn, Sequence
 
 from simhub.config import SCENARIOS, ConfigError, ScenarioConfig, config_from_mapping, read_config_file
 from swarmloc import __version__
-from swarmloc.methods import METHODS
+from swarmloc import METHODS
+from swarmloc.net import NetError
 
 EXIT_USAGE = 1
 MAX_SWEEP_VALUES = 1000
@@ -74,10 +75,19 @@ def parse_sweep(text: str) -> tuple[float, ...]:
     return tuple(round(start + k * step, 10) for k in range(n))
 
 
-def _add_scenario_flags(parser: argparse.ArgumentParser) -> None:
+# The scenario settings an agent uses: its team, the schedule and its noise models.
+AGENT_FIELDS = ("robots", "period_steps", "sigma_v_mps", "sigma_omega_radps", "range_std_m", "bearing_std_rad", "gate_nis")
+
+
+def _add_scenario_flags(parser: argparse.ArgumentParser, only: Sequence[str] | None = None) -> None:
     group = parser.add_argument_group("scenario (defaults: the paper's experiment; a --config file overrides them, flags override both)")
+    group.add_argument("--scenario", choices=sorted(SCENARIOS), default="paper", help="named scenario (default: paper)")
+    group.add_argument("--config", type=Path, metavar="FILE.json",
+                       help="JSON object of scenario settings, e.g. {\"robots\": 8}, or a run's config.json")
     defaults = ScenarioConfig()
     for f in dataclasses.fields(ScenarioConfig):
+        if only is not None and f.name not in only:
+            continue
         meta = f.metadata
         default = getattr(defaults, f.name)
         unit = f" [{meta['unit']}]" if meta.get("unit") else ""
@@ -94,12 +104,83 @@ def _add_scenario_flags(parser: argparse.ArgumentParser) -> None:
 
 
 def _build_parser() -> argparse.ArgumentParser:
+    from swarmloc.net import add_zenoh_args
+
     parser = _Parser(
         prog="swarmloc",
         description="Decentralized cooperative localization of robot teams (Han et al., DE-EKF).",
     )
     parser.add_argument("--version", action="version", version=f"swarmloc {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    swarm = sub.add_parser(
+        "swarm",
+        help="run a whole team: simhub and one agent process per robot over Zenoh, with a run folder",
+        description=(
+            "Start the simhub and N agent processes (and a Zenoh router with --router), supervise them, "
+            "and write a run folder: run.json, summary.json (methods.de-ekf and a transport section), "
+            "estimates/de-ekf.csv, truth.csv, transport_per_step.csv, agents/<id>.json and logs/."
+        ),
+    )
+    _add_run_mode_flags(swarm)
+    swarm.add_argument("--seed", type=int, default=0, help="seed of the world and of the stationary schedule (default: 0)")
+    swarm.add_argument("--out", type=Path, metavar="DIR", help="run folder to write (default: runs/swarm-<time>)")
+    swarm.add_argument("--force", action="store_true", help="overwrite a run folder that already holds a summary")
+    swarm.add_argument("--router", action="store_true",
+                       help="run a Zenoh router and make every process its client (for many agents)")
+    swarm.add_argument("--rerun", choices=("none", "save", "serve", "connect"), default="none",
+                       help="live viewer and recording (not built yet: accepted, no recording made)")
+    swarm.add_argument("--team", default="team", help="team name, the second level of every key (default: team)")
+    swarm.add_argument("--reply-timeout-s", type=_finite_float, metavar="S",
+                       help="real time: skip a partner's reply after this long (default: half a step)")
+    swarm.add_argument("--startup-timeout-s", type=_finite_float, default=60.0, metavar="S",
+                       help="give up if the agents are not all up after this long (default: 60)")
+    swarm.add_argument("--barrier-timeout-s", type=_finite_float, default=10.0, metavar="S",
+                       help="lockstep: drop an agent that is silent for this long (default: 10)")
+    swarm.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_scenario_flags(swarm)
+
+    agent = sub.add_parser(
+        "agent",
+        help="run the EKF agent of one robot (normally started by swarm)",
+        description="One robot's DE-EKF agent. It subscribes only to its own odometry and detections, "
+                    "exchanges beliefs with teammates only when a detection happens, and publishes its estimate.",
+    )
+    agent.add_argument("--id", required=True, help="this robot's id, e.g. r1")
+    agent.add_argument("--seed", type=int, default=0, help="seed of the stationary schedule (default: 0)")
+    agent.add_argument("--team", default="team", help="team name (default: team)")
+    agent.add_argument("--reply-timeout-s", type=_finite_float, metavar="S",
+                       help="skip a partner's reply after this long (real time); default: wait (lockstep)")
+    agent.add_argument("--report", type=Path, metavar="FILE.json", help="write the counters here on exit")
+    _add_scenario_flags(agent, only=AGENT_FIELDS)
+    add_zenoh_args(agent)
+
+    simhub = sub.add_parser(
+        "simhub",
+        help="publish the simulated world over Zenoh (normally started by swarm)",
+        description="Publishes odometry, detections and truth of the scenario, step by step.",
+    )
+    _add_run_mode_flags(simhub)
+    simhub.add_argument("--seed", type=int, default=0, help="seed of the world (default: 0)")
+    simhub.add_argument("--team", default="team", help="team name (default: team)")
+    simhub.add_argument("--startup-timeout-s", type=_finite_float, default=60.0, metavar="S",
+                        help="give up if the agents are not all up after this long (default: 60)")
+    simhub.add_argument("--barrier-timeout-s", type=_finite_float, default=10.0, metavar="S",
+                        help="lockstep: drop an agent that is silent for this long (default: 10)")
+    simhub.add_argument("--report", type=Path, metavar="FILE.json", help="write the run's statistics here")
+    _add_scenario_flags(simhub)
+    add_zenoh_args(simhub)
+
+    router = sub.add_parser(
+        "router",
+        help="run a Zenoh router (a Python session in router mode)",
+        description="A Zenoh router for many agents or several hosts. Agents then run with "
+                    "--mode client --connect tcp/<host>:<port>.",
+    )
+    add_zenoh_args(router, default_mode="router")
+    router.add_argument("--config", dest="zenoh_config_alias", type=Path, metavar="FILE.json5",
+                        help="same as --zenoh-config")
+
     sim = sub.add_parser(
         "sim",
         help="run a simulated scenario for the chosen methods over many seeds, in one process per seed",
@@ -111,8 +192,6 @@ def _build_parser() -> argparse.ArgumentParser:
             "errors/<method>.csv and plots/*.png."
         ),
     )
-    sim.add_argument("--scenario", choices=sorted(SCENARIOS), default="paper", help="named scenario (default: paper)")
-    sim.add_argument("--config", type=Path, metavar="FILE.json", help="JSON object of scenario settings, e.g. {\"robots\": 8}")
     sim.add_argument("--seeds", default="0:20", help="seeds: N, START:STOP (STOP excluded) or N,M,... (default: 0:20)")
     sim.add_argument("--methods", default="all", help=f"comma-separated subset of {','.join(METHODS)}, or all (default: all)")
     sim.add_argument("--out", type=Path, metavar="DIR", help="run folder to write (default: runs/sim-<time>)")
@@ -126,15 +205,136 @@ def _build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _add_run_mode_flags(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_mutually_exclusive_group()
+    g.add_argument("--lockstep", dest="run_mode", action="store_const", const="lockstep",
+                   help="advance a step only when every live agent has published its estimate (default; deterministic)")
+    g.add_argument("--realtime", dest="run_mode", action="store_const", const="realtime",
+                   help="run on the wall clock at speed / dt_s steps per second")
+    parser.set_defaults(run_mode="lockstep")
+    parser.add_argument("--speed", type=_finite_float, default=1.0,
+                        help="real time: how many times faster than the wall clock (default: 1)")
+
+
 def _scenario_config(args: argparse.Namespace) -> ScenarioConfig:
     from_file = read_config_file(args.config) if args.config is not None else {}
     flags = {
         f.name: getattr(args, "cfg_" + f.name)
         for f in dataclasses.fields(ScenarioConfig)
-        if getattr(args, "cfg_" + f.name) is not None
+        if getattr(args, "cfg_" + f.name, None) is not None
     }
     source = "the command line" + (f" and {args.config}" if from_file else "")
     return config_from_mapping(SCENARIOS[args.scenario], {**from_file, **flags}, source)
+
+
+def _check_out(out: Path, force: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise CliError(f"--out {out} exists and is not a folder")
+    if (out / "summary.json").exists() and not force:
+        raise CliError(f"{out} already holds a run (summary.json); pick another --out or add --force")
+
+
+def _session_opener(args: argparse.Namespace, default_mode: str = "peer"):
+    from swarmloc.net import NetError, open_session, zenoh_options_from_args
+
+    try:
+        opts = zenoh_options_from_args(args, default_mode)
+    except NetError as exc:
+        raise CliError(str(exc)) from None
+    return lambda: open_session(opts)
+
+
+def _cmd_agent(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    from agent.filter import ControlNoise, MeasurementNoise
+    from agent.node import AgentSettings
+    from agent.process import run_agent
+    from protocol.ids import IdError, team_ids, validate_robot_id
+    from protocol.keys import Keys
+
+    config = _scenario_config(args)
+    try:
+        validate_robot_id(args.id)
+        keys = Keys(args.team)
+    except IdError as exc:
+        raise CliError(str(exc)) from None
+    team = team_ids(config.robots)
+    if args.id not in team:
+        raise CliError(f"--id {args.id!r} is not in the team {', '.join(team)} (--robots {config.robots})")
+    if args.reply_timeout_s is not None and not args.reply_timeout_s > 0:
+        raise CliError("--reply-timeout-s must be > 0")
+    settings = AgentSettings(
+        robot_id=args.id, team=team, seed=args.seed, period_steps=config.period_steps,
+        control_noise=ControlNoise("fixed", config.sigma_v_mps, config.sigma_omega_radps),
+        measurement_noise=MeasurementNoise(config.range_std_m, config.bearing_std_rad),
+        gate_nis=config.gate_nis, reply_timeout_s=args.reply_timeout_s,
+    )
+    run_agent(settings, _session_opener(args), keys, args.report)
+    return 0
+
+
+def _cmd_simhub(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    from protocol.ids import IdError
+    from protocol.keys import Keys
+    from simhub.process import SimhubError, SimhubOptions, run_simhub
+
+    config = _scenario_config(args)
+    try:
+        keys = Keys(args.team)
+        options = SimhubOptions(args.run_mode, args.speed, args.startup_timeout_s, args.barrier_timeout_s)
+    except (IdError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    try:
+        run_simhub(_session_opener(args), keys, config, args.seed, options, args.report)
+    except SimhubError as exc:
+        raise CliError(str(exc)) from None
+    return 0
+
+
+def _cmd_router(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    from swarmloc.net import DEFAULT_ROUTER_PORT, NetError, ZenohOptions, loopback
+    from swarmloc.router import run_router
+
+    config_file = args.zenoh_config or args.zenoh_config_alias
+    try:
+        opts = ZenohOptions(
+            mode=args.mode or ("router" if config_file is None else None),
+            listen=tuple(args.listen) or (() if config_file else (loopback(DEFAULT_ROUTER_PORT),)),
+            connect=tuple(args.connect),
+            config_file=config_file,
+            allow_remote=args.allow_remote,
+        )
+        run_router(opts)
+    except NetError as exc:
+        raise CliError(str(exc)) from None
+    return 0
+
+
+def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    from protocol.ids import IdError
+    from protocol.keys import Keys
+    from swarmloc.swarm import SwarmError, SwarmRequest, run_swarm
+
+    config = _scenario_config(args)
+    try:
+        Keys(args.team)
+    except IdError as exc:
+        raise CliError(str(exc)) from None
+    if not args.speed > 0:
+        raise CliError("--speed must be > 0")
+    if args.seed < 0:
+        raise CliError("--seed must be >= 0")
+    out = args.out or Path("runs") / time.strftime("swarm-%Y%m%d-%H%M%S")
+    _check_out(out, args.force)
+    req = SwarmRequest(
+        config=config, seed=args.seed, out_dir=out, mode=args.run_mode, speed=args.speed,
+        router=args.router, team_name=args.team, rerun=args.rerun, reply_timeout_s=args.reply_timeout_s,
+        startup_timeout_s=args.startup_timeout_s, barrier_timeout_s=args.barrier_timeout_s,
+        progress=not args.quiet, command=("swarmloc", *argv),
+    )
+    try:
+        return run_swarm(req)
+    except SwarmError as exc:
+        raise CliError(str(exc)) from None
 
 
 def _cmd_sim(args: argparse.Namespace, argv: Sequence[str]) -> int:
@@ -148,10 +348,7 @@ def _cmd_sim(args: argparse.Namespace, argv: Sequence[str]) -> int:
     if args.jobs < 0:
         raise CliError("--jobs must be >= 0")
     out = args.out or Path("runs") / time.strftime("sim-%Y%m%d-%H%M%S")
-    if (out / "summary.json").exists() and not args.force:
-        raise CliError(f"{out} already holds a run (summary.json); pick another --out or add --force")
-    if out.exists() and not out.is_dir():
-        raise CliError(f"--out {out} exists and is not a folder")
+    _check_out(out, args.force)
     req = SimRequest(
         scenario_name=args.scenario,
         config=config,
@@ -179,9 +376,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return EXIT_USAGE
+    commands = {"sim": _cmd_sim, "swarm": _cmd_swarm, "agent": _cmd_agent, "simhub": _cmd_simhub, "router": _cmd_router}
     try:
-        return _cmd_sim(args, argv)
-    except (CliError, ConfigError) as exc:
+        return commands[args.command](args, argv)
+    except (CliError, ConfigError, NetError) as exc:
         print(f"swarmloc {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except OSError as exc:

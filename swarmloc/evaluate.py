@@ -104,8 +104,13 @@ def run_seeds(
     return run_tasks([(config, s) for s in seeds], methods, jobs, keep_states, on_done)
 
 
-def _mean_dicts(dicts: list[dict[str, float]]) -> dict[str, float]:
-    return {k: float(np.mean([d[k] for d in dicts])) for k in dicts[0]}
+def _mean_dicts(dicts: list[dict[str, float | None]]) -> dict[str, float | None]:
+    """Mean of each key over the dicts; None values (no data) are left out."""
+    out: dict[str, float | None] = {}
+    for k in dicts[0]:
+        values = [d[k] for d in dicts if d[k] is not None]
+        out[k] = float(np.mean(values)) if values else None
+    return out
 
 
 def aggregate(results: list[SeedResult], methods: Sequence[str]) -> dict[str, dict]:

@@ -30,8 +30,8 @@ from agent.ordering import RankKey, correction_order, may_fuse, rank_key
 from protocol.messages import Detection
 from simhub.config import ScenarioConfig
 from simhub.scenario import Scenario
+from swarmloc import METHODS  # noqa: F401  (re-exported)
 
-METHODS = ("dr", "l-ekf", "de-ekf", "c-ekf")
 
 # Per robot and step: x, y, yaw, then the upper triangle of the covariance.
 STATE_COLUMNS = ("x_m", "y_m", "yaw_rad", "cov_xx", "cov_xy", "cov_xt", "cov_yy", "cov_yt", "cov_tt")

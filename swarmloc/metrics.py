@@ -28,7 +28,14 @@ def wrap_angles_rad(a: np.ndarray) -> np.ndarray:
 
 
 def errors(states: np.ndarray, truth: np.ndarray) -> Errors:
-    """Errors of estimates (steps, robots, 9) against truth (steps, robots, 3)."""
+    """Errors of estimates (steps, robots, 9) against truth (steps, robots, 3).
+
+    A missing estimate or truth (NaN, e.g. an agent that died) gives NaN errors.
+    """
+    present = np.isfinite(states).all(axis=-1) & np.isfinite(truth).all(axis=-1)
+    if not present.all():
+        states = np.where(present[..., None], states, _UNIT_STATE)
+        truth = np.where(present[..., None], truth, 0.0)
     e = np.empty(truth.shape)
     e[..., :2] = truth[..., :2] - states[..., :2]
     e[..., 2] = wrap_angles_rad(truth[..., 2] - states[..., 2])
@@ -37,16 +44,25 @@ def errors(states: np.ndarray, truth: np.ndarray) -> Errors:
         [np.stack([xx, xy, xt], -1), np.stack([xy, yy, yt], -1), np.stack([xt, yt, tt], -1)], -2
     )
     nees = np.einsum("...i,...i->...", e, np.linalg.solve(cov, e[..., None])[..., 0])
-    return Errors(np.hypot(e[..., 0], e[..., 1]), e[..., 2], nees)
+    out = Errors(np.hypot(e[..., 0], e[..., 1]), e[..., 2], nees)
+    if not present.all():
+        out = Errors(*(np.where(present, a, np.nan) for a in out))
+    return out
+
+
+# A harmless stand-in for missing rows: zero pose, unit covariance.
+_UNIT_STATE = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0])
 
 
 def summarize(err: Errors) -> dict[str, float]:
-    """Scalar metrics over every step and robot of one run."""
+    """Scalar metrics over every step and robot of one run (missing rows left out)."""
+    if not np.isfinite(err.pos_err_m).any():
+        return dict.fromkeys(("pos_mean_err_m", "pos_rmse_m", "yaw_rmse_rad", "anees"), None)
     return {
-        "pos_mean_err_m": float(np.mean(err.pos_err_m)),
-        "pos_rmse_m": float(np.sqrt(np.mean(err.pos_err_m**2))),
-        "yaw_rmse_rad": float(np.sqrt(np.mean(err.yaw_err_rad**2))),
-        "anees": float(np.mean(err.nees)),
+        "pos_mean_err_m": float(np.nanmean(err.pos_err_m)),
+        "pos_rmse_m": float(np.sqrt(np.nanmean(err.pos_err_m**2))),
+        "yaw_rmse_rad": float(np.sqrt(np.nanmean(err.yaw_err_rad**2))),
+        "anees": float(np.nanmean(err.nees)),
     }
 
 

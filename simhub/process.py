@@ -1,0 +1,245 @@
+"""The simhub process: publishes the simulated world over Zenoh.
+
+It publishes exactly the stream of ``simhub.scenario`` (the in-process
+reference reads the same one), plus truth on keys that agents never
+subscribe to.
+
+- Start-up: it waits for every agent's liveliness token, then hands out the
+  priors, again every 0.25 s, until every agent has said Ready. Messages
+  published before a link is up are lost; this handshake makes sure none is.
+- ``lockstep``: step k+1 starts only when every live agent has published its
+  estimate of step k. Deterministic.
+- ``realtime``: steps go out on the wall clock at speed / dt Hz; an estimate
+  that arrives after the next step went out is late, and counted.
+- A dead agent (its token disappears) is dropped from the barrier with one
+  logged line; so is one that stays silent past ``barrier_timeout_s``.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TextIO
+
+from protocol.keys import Keys
+from protocol.messages import Estimate, ProtocolError, Ready, decode
+from simhub.config import ScenarioConfig
+from simhub.scenario import open_stream
+
+LOCKSTEP, REALTIME = "lockstep", "realtime"
+_PRIOR_RESEND_S = 0.25
+
+
+class SimhubError(RuntimeError):
+    """The run cannot go on (agents never came up)."""
+
+
+@dataclass(frozen=True)
+class SimhubOptions:
+    mode: str = LOCKSTEP
+    speed: float = 1.0
+    startup_timeout_s: float = 60.0
+    barrier_timeout_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        if self.mode not in (LOCKSTEP, REALTIME):
+            raise ValueError(f"mode must be {LOCKSTEP} or {REALTIME}")
+        if not self.speed > 0:
+            raise ValueError("speed must be > 0")
+
+
+class _Inbox:
+    """Estimates, Ready messages and liveliness, from Zenoh threads to the loop."""
+
+    def __init__(self, keys: Keys) -> None:
+        self.q: queue.SimpleQueue = queue.SimpleQueue()
+        self.keys = keys
+
+    def on_sample(self, sample: Any) -> None:
+        self.q.put(("msg", str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
+
+    def on_alive(self, sample: Any) -> None:
+        import zenoh
+
+        kind = "lost" if sample.kind == zenoh.SampleKind.DELETE else "alive"
+        self.q.put((kind, str(sample.key_expr), b"", time.monotonic()))
+
+
+class Simhub:
+    def __init__(self, session: Any, keys: Keys, config: ScenarioConfig, seed: int,
+                 options: SimhubOptions, log: TextIO = sys.stderr) -> None:
+        import zenoh
+
+        self.keys = keys
+        self.config = config
+        self.seed = seed
+        self.opt = options
+        self.log = log
+        self.header, self.steps = open_stream(config, seed)
+        self.team = self.header.team
+        block = zenoh.CongestionControl.BLOCK
+        pub = lambda key: session.declare_publisher(key, congestion_control=block, express=True)  # noqa: E731
+        self.pub_clock = pub(keys.clock)
+        self.pubs = {(leaf, r): pub(keys.robot(r, leaf)) for r in self.team
+                     for leaf in ("prior", "odom", "detection", "truth")}
+        self.inbox = _Inbox(keys)
+        self._subs = [
+            session.declare_subscriber(keys.all_robots("estimate"), self.inbox.on_sample),
+            session.declare_subscriber(keys.all_robots("ready"), self.inbox.on_sample),
+            session.liveliness().declare_subscriber(keys.all_alive_agents, self.inbox.on_alive, history=True),
+        ]
+        self._token = session.liveliness().declare_token(keys.alive_simhub)
+        self.alive: set[str] = set()
+        self.ready: set[str] = set()
+        self.dropped: set[str] = set()
+        self.estimates_of: dict[int, set[str]] = {}
+        self.stats: dict[str, Any] = {"late_estimates": 0, "late_steps": 0, "rejected": 0, "steps": 0,
+                                      "dropped_agents": [], "mode": options.mode, "speed": options.speed}
+        self._published_step = -1
+
+    def _say(self, text: str) -> None:
+        print(f"simhub: {text}", file=self.log, flush=True)
+
+    def _drain(self, timeout_s: float) -> None:
+        """Handle what is queued; wait up to ``timeout_s`` for the first item."""
+        try:
+            item = self.inbox.q.get(timeout=max(0.0, timeout_s))
+        except queue.Empty:
+            return
+        while True:
+            self._handle(*item)
+            try:
+                item = self.inbox.q.get_nowait()
+            except queue.Empty:
+                return
+
+    def _handle(self, kind: str, key: str, raw: bytes, _t: float) -> None:
+        if kind in ("alive", "lost"):
+            try:
+                robot = self.keys.robot_of(key)
+            except ValueError:
+                return
+            if robot not in self.team:
+                return
+            if kind == "alive":
+                self.alive.add(robot)
+            elif robot in self.alive:
+                self.alive.discard(robot)
+                self._drop(robot, "its liveliness token is gone (the process died or left)")
+            return
+        try:
+            msg = decode(raw)
+        except ProtocolError as exc:
+            self.stats["rejected"] += 1
+            self._say(f"dropped a bad message on {key}: {exc}")
+            return
+        if isinstance(msg, Ready) and msg.sender in self.team:
+            self.ready.add(msg.sender)
+        elif isinstance(msg, Estimate) and msg.sender in self.team:
+            if self.opt.mode == REALTIME and msg.step < self._published_step:
+                self.stats["late_estimates"] += 1  # its step's successor is already out
+            else:
+                self.estimates_of.setdefault(msg.step, set()).add(msg.sender)
+
+    def _drop(self, robot: str, why: str) -> None:
+        if robot not in self.dropped:
+            self.dropped.add(robot)
+            self.stats["dropped_agents"].append(robot)
+            self._say(f"dropping agent {robot} from the barrier: {why}")
+
+    def wait_for_agents(self) -> None:
+        deadline = time.monotonic() + self.opt.startup_timeout_s
+        while self.alive < set(self.team):
+            if time.monotonic() > deadline:
+                missing = sorted(set(self.team) - self.alive)
+                raise SimhubError(f"agents {missing} did not come up within {self.opt.startup_timeout_s:g} s")
+            self._drain(0.05)
+        next_send = 0.0
+        while self.ready < set(self.team):
+            now = time.monotonic()
+            if now > deadline:
+                missing = sorted(set(self.team) - self.ready)
+                raise SimhubError(f"agents {missing} never became ready within {self.opt.startup_timeout_s:g} s")
+            if now >= next_send:
+                for prior in self.header.priors:
+                    if prior.sender not in self.ready:
+                        self.pubs[("prior", prior.sender)].put(prior.encode())
+                next_send = now + _PRIOR_RESEND_S
+            self._drain(0.02)
+        for t in self.header.initial_truth:
+            self.pubs[("truth", t.sender)].put(t.encode())
+        self._say(f"all {len(self.team)} agents ready; running {self.config.steps} steps ({self.opt.mode})")
+
+    def _publish(self, step) -> None:
+        self.pub_clock.put(step.tick.encode())
+        for d in step.detections:
+            self.pubs[("detection", d.sender)].put(d.encode())
+        for o in step.odometry:
+            self.pubs[("odom", o.sender)].put(o.encode())
+        for t in step.truth:
+            self.pubs[("truth", t.sender)].put(t.encode())
+        self._published_step = step.tick.step
+
+    def _barrier(self, k: int) -> None:
+        deadline = time.monotonic() + self.opt.barrier_timeout_s
+        while True:
+            waiting = set(self.team) - self.dropped - self.estimates_of.get(k, set())
+            if not waiting:
+                break
+            if time.monotonic() > deadline:
+                for robot in sorted(waiting):
+                    self._drop(robot, f"no estimate of step {k} within {self.opt.barrier_timeout_s:g} s")
+                break
+            self._drain(0.05)
+        self.estimates_of.pop(k, None)
+
+    def run(self) -> dict[str, Any]:
+        self.wait_for_agents()
+        period_s = self.config.dt_s / self.opt.speed
+        t0 = time.monotonic()
+        for step in self.steps:
+            k = step.tick.step
+            if self.opt.mode == REALTIME:
+                while (remaining_s := t0 + k * period_s - time.monotonic()) > 0:
+                    self._drain(remaining_s)
+                if k > 0:
+                    got = self.estimates_of.pop(k - 1, set())
+                    if (set(self.team) - self.dropped) - got:
+                        self.stats["late_steps"] += 1
+            self._publish(step)
+            self.stats["steps"] += 1
+            if self.opt.mode == LOCKSTEP:
+                self._barrier(k)
+        if self.opt.mode == REALTIME:
+            # Give the last step one period, like every other.
+            end = time.monotonic() + period_s
+            while (remaining_s := end - time.monotonic()) > 0:
+                self._drain(remaining_s)
+            got = self.estimates_of.pop(self._published_step, set())
+            if (set(self.team) - self.dropped) - got:
+                self.stats["late_steps"] += 1
+        self.stats["wall_s"] = time.monotonic() - t0
+        self._say(f"done: {self.stats['steps']} steps in {self.stats['wall_s']:.2f} s"
+                  + (f", {self.stats['late_steps']} late" if self.opt.mode == REALTIME else ""))
+        return self.stats
+
+    def close(self) -> None:
+        self._token.undeclare()
+
+
+def run_simhub(session_opener: Any, keys: Keys, config: ScenarioConfig, seed: int,
+               options: SimhubOptions, report_path: Path | None = None, log: TextIO = sys.stderr) -> dict[str, Any]:
+    with session_opener() as session:
+        hub = Simhub(session, keys, config, seed, options, log)
+        try:
+            stats = hub.run()
+        finally:
+            hub.close()
+    if report_path is not None:
+        report_path.parent.mkdir(parents=True, exist_ok=True)
+        report_path.write_text(json.dumps(stats, indent=2) + "\n")
+    return stats

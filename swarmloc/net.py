@@ -1,0 +1,175 @@
+"""Zenoh at the edge: safe session configs, shared flags, free ports.
+
+Defaults (SPEC.md, security): multicast scouting off, explicit endpoints on
+127.0.0.1 only. Listening anywhere else needs ``--allow-remote``. Gossip
+stays on: over the explicit links it lets peers that share one endpoint
+find and connect to each other, without any multicast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+MODES = ("peer", "client", "router")
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "[::1]")
+DEFAULT_ROUTER_PORT = 7447
+
+
+class NetError(ValueError):
+    """A bad endpoint, mode or Zenoh config file."""
+
+
+@dataclass(frozen=True)
+class ZenohOptions:
+    mode: str | None = "peer"  # None: the config file's mode
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    config_file: Path | None = None
+    allow_remote: bool = False
+    extra: dict[str, Any] = field(default_factory=dict)  # raw key -> JSON value, for tests and tuning
+
+    def __post_init__(self) -> None:
+        if self.mode is not None and self.mode not in MODES:
+            raise NetError(f"zenoh mode must be one of {MODES}, got {self.mode!r}")
+        for ep in self.listen + self.connect:
+            endpoint_host_port(ep)
+        if not self.allow_remote:
+            for ep in self.listen:
+                host, _ = endpoint_host_port(ep)
+                if host not in LOOPBACK_HOSTS:
+                    raise NetError(f"refusing to listen on {ep}: not loopback (add --allow-remote to listen there)")
+
+    def to_args(self) -> list[str]:
+        """The same options as command-line flags, for a child process."""
+        args = ["--mode", self.mode] if self.mode else []
+        for ep in self.listen:
+            args += ["--listen", ep]
+        for ep in self.connect:
+            args += ["--connect", ep]
+        if self.config_file:
+            args += ["--zenoh-config", str(self.config_file)]
+        if self.allow_remote:
+            args.append("--allow-remote")
+        return args
+
+
+def endpoint_host_port(endpoint: str) -> tuple[str, int]:
+    """Split 'tcp/127.0.0.1:7447' into ('127.0.0.1', 7447); raise NetError if malformed."""
+    proto, sep, rest = endpoint.partition("/")
+    if not sep or proto not in ("tcp", "udp", "tls", "quic", "ws"):
+        raise NetError(f"bad endpoint {endpoint!r}: use e.g. tcp/127.0.0.1:7447")
+    host, sep, port = rest.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise NetError(f"bad endpoint {endpoint!r}: use e.g. tcp/127.0.0.1:7447")
+    return host, int(port)
+
+
+def loopback(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago (Zenoh cannot report the one it bound)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def free_ports(n: int) -> list[int]:
+    """n distinct free ports, held together while they are chosen."""
+    socks = []
+    try:
+        for _ in range(n):
+            s = socket.socket()
+            s.bind(("127.0.0.1", 0))
+            socks.append(s)
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def wait_for_port(endpoint: str, timeout_s: float) -> bool:
+    """Wait until something accepts TCP connections at ``endpoint``."""
+    host, port = endpoint_host_port(endpoint)
+    host = host.strip("[]")
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection((host, port), timeout=0.2):
+                return True
+        except OSError:
+            time.sleep(0.02)
+    return False
+
+
+def zenoh_config(opts: ZenohOptions):
+    """A zenoh.Config: the file if given, then the flags; safe defaults otherwise."""
+    import zenoh
+
+    if opts.config_file is not None:
+        try:
+            conf = zenoh.Config.from_file(str(opts.config_file))
+        except Exception as exc:  # zenoh raises ZError with the parser's text
+            raise NetError(f"cannot load zenoh config {opts.config_file}: {exc}") from None
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("scouting/gossip/enabled", "true")
+        conf.insert_json5("scouting/delay", "0")
+        # Retry unreachable endpoints soon: the other processes start at about the same time.
+        conf.insert_json5("connect/retry", json.dumps({"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 2}))
+        if not opts.listen:
+            conf.insert_json5("listen/endpoints", json.dumps([loopback(0)] if opts.mode != "client" else []))
+        if opts.mode == "client":
+            conf.insert_json5("connect/timeout_ms", "10000")
+    if opts.mode is not None:
+        conf.insert_json5("mode", json.dumps(opts.mode))
+    if opts.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(opts.listen)))
+    if opts.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
+    for key, value in opts.extra.items():
+        conf.insert_json5(key, json.dumps(value))
+    return conf
+
+
+def open_session(opts: ZenohOptions):
+    import zenoh
+
+    try:
+        return zenoh.open(zenoh_config(opts))
+    except zenoh.ZError as exc:
+        where = ", ".join(opts.connect) or "(no endpoint)"
+        raise NetError(f"cannot open a zenoh {opts.mode or ''} session (connect: {where}): {exc}") from None
+
+
+def add_zenoh_args(parser: argparse.ArgumentParser, default_mode: str = "peer") -> None:
+    g = parser.add_argument_group("zenoh (defaults: loopback only, multicast scouting off)")
+    g.add_argument("--mode", choices=MODES, default=None,
+                   help=f"zenoh session mode (default: {default_mode}, or the --zenoh-config file's)")
+    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; default: a free loopback port)")
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    g.add_argument("--zenoh-config", type=Path, metavar="FILE.json5",
+                   help="a zenoh config file; --mode, --listen and --connect override it")
+    g.add_argument("--allow-remote", action="store_true",
+                   help="allow listening on addresses other than loopback (multi-host use)")
+
+
+def zenoh_options_from_args(args: argparse.Namespace, default_mode: str = "peer") -> ZenohOptions:
+    mode = args.mode if args.mode is not None or args.zenoh_config is not None else default_mode
+    return ZenohOptions(
+        mode=mode,
+        listen=tuple(args.listen),
+        connect=tuple(args.connect),
+        config_file=args.zenoh_config,
+        allow_remote=args.allow_remote,
+    )
