@@ -34,6 +34,7 @@ from typing import NamedTuple
 
 from agent.ekf import Outcome
 from agent.filter import ControlNoise, MeasurementNoise, RobotFilter
+from agent.histogram import LatencyHistogram
 from agent.models import Cov3, Pose
 from agent.ordering import RankKey, may_fuse, rank_key
 from protocol.messages import (
@@ -91,6 +92,7 @@ class AgentCounters:
     skipped_lost: int = 0  # the target's agent is gone
     skipped_no_anchor: int = 0  # the anchor's position never came
     late_steps: int = 0  # the next step's inputs were already waiting
+    robot_detections: int = 0  # detections of teammates received
     rejected: int = 0  # invalid or misaddressed input
     stale: int = 0  # replies or requests for a step no longer current
     dropped_inputs: int = 0  # inputs beyond max_buffered_steps
@@ -116,6 +118,8 @@ class _StepWork:
     key: RankKey
     is_anchor: bool
     deadline_s: float | None
+    started_s: float = 0.0
+    had_detections: bool = False
     # Per target: my detections of it, and its answer (Belief, Refusal or "lost").
     detections: dict[str, list[Detection]] = field(default_factory=dict)
     answers: dict[str, Belief | Refusal | str] = field(default_factory=dict)
@@ -153,6 +157,8 @@ class AgentNode:
         self._seen: set[str] = set()
         self._lost: set[str] = set()
         self.log: list[str] = []  # one line per rejected input; the transport prints and clears it
+        # From a step's inputs being complete to its estimate, for steps with detections.
+        self.latency = LatencyHistogram()
 
     # --- helpers -----------------------------------------------------------
 
@@ -314,13 +320,14 @@ class AgentNode:
         assert f is not None and inputs.odom is not None
         out: list[Send] = []
         robot_detections = [d for d in inputs.detections if d.target in self.team_set]
+        self.counters.robot_detections += len(robot_detections)
         stamp = inputs.odom.stamp_s
         if still == self.me:
             if self._announced_period != period:
                 self._announced_period = period
                 out.append(Send(ANCHOR, None, Anchor(self.me, stamp, k, period, f.pose.x_m, f.pose.y_m)))
             self.counters.skipped_order += len(robot_detections)
-            self._work = _StepWork(k, stamp, RankKey(0.0, self.me), True, None)
+            self._work = _StepWork(k, stamp, RankKey(0.0, self.me), True, None, now_s, bool(robot_detections))
         else:
             odo = inputs.odom
             f.predict(odo.v_mps, odo.omega_radps, odo.dt_s)
@@ -333,7 +340,8 @@ class AgentNode:
                 key = RankKey(float("inf"), self.me)
             else:
                 key = rank_key(self.me, f.pose.x_m, f.pose.y_m, anchor[0], anchor[1])
-            self._work = _StepWork(k, stamp, key, False, None if timeout is None else now_s + timeout)
+            self._work = _StepWork(k, stamp, key, False, None if timeout is None else now_s + timeout,
+                                   now_s, bool(robot_detections))
             for det in robot_detections:
                 if det.target in self._lost:
                     self.counters.skipped_lost += 1
@@ -377,6 +385,8 @@ class AgentNode:
                 else:
                     c.gated += 1
         c.steps += 1
+        if w.had_detections:
+            self.latency.add(now_s - w.started_s)
         self.done_step = w.step
         self._final_key = w.key
         self._final_is_anchor = w.is_anchor

@@ -1,8 +1,8 @@
 """The agent process: one AgentNode behind a Zenoh transport.
 
-Zenoh runs subscriber callbacks on its own threads; they only decode and
-queue. One loop thread owns the node, so the agent logic stays
-single-threaded and deterministic. Publishers are declared once.
+Zenoh runs subscriber callbacks on its own threads; each one handles its
+message under one lock, so the agent logic stays single-threaded and
+deterministic. Publishers are declared once.
 
 Bad input (undecodable bytes, an invalid message, a misaddressed one) is
 logged in one line, counted, and dropped; the agent carries on.
@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import os
-import queue
 import resource
 import signal
 import sys
@@ -26,9 +25,10 @@ from typing import Any, TextIO
 from agent.node import ANCHOR, ESTIMATE, READY, REPLY, REQUEST, AgentNode, AgentSettings, Send
 from protocol.keys import Keys
 from protocol.messages import ProtocolError, decode
+from swarmloc.net import direct
 
 # Subscriber kinds the agent accepts on each of its keys.
-_MSG, _ALIVE, _LOST, _STOP = "msg", "alive", "lost", "stop"
+_MSG, _ALIVE, _LOST = "msg", "alive", "lost"
 
 
 def rss_mb() -> float:
@@ -53,12 +53,12 @@ class TransportCounters:
 class ZenohAgentTransport:
     """This robot's keys on a Zenoh session."""
 
-    def __init__(self, session: Any, keys: Keys, settings: AgentSettings, inbox: "queue.SimpleQueue") -> None:
+    def __init__(self, session: Any, keys: Keys, settings: AgentSettings, sink: Any) -> None:
         import zenoh
 
         self.counters = TransportCounters()
         me = settings.robot_id
-        self._inbox = inbox
+        self._sink = sink  # sink(kind, key, raw), called on Zenoh's thread
         block = zenoh.CongestionControl.BLOCK
         pub = lambda key, **kw: session.declare_publisher(key, congestion_control=block, express=True, **kw)  # noqa: E731
         others = [r for r in settings.team if r != me]
@@ -72,17 +72,17 @@ class ZenohAgentTransport:
             self._pubs[(REQUEST, other)] = pub(keys.belief_request(other))
             self._pubs[(REPLY, other)] = pub(keys.belief_reply(other))
         self._subs = [
-            session.declare_subscriber(key, self._on_sample)
+            session.declare_subscriber(key, direct(self._on_sample))
             for key in (keys.prior(me), keys.odom(me), keys.detection(me),
                         keys.belief_request(me), keys.belief_reply(me), keys.anchor)
         ]
         self._keys = keys
-        self._alive_sub = session.liveliness().declare_subscriber(keys.all_alive_agents, self._on_alive, history=True)
+        self._alive_sub = session.liveliness().declare_subscriber(keys.all_alive_agents, direct(self._on_alive), history=True)
         # Declared last: whoever sees this token also sees our subscribers.
         self._token = session.liveliness().declare_token(keys.alive_agent(me))
 
     def _on_sample(self, sample: Any) -> None:
-        self._inbox.put((_MSG, str(sample.key_expr), sample.payload.to_bytes()))
+        self._sink(_MSG, str(sample.key_expr), sample.payload.to_bytes())
 
     def _on_alive(self, sample: Any) -> None:
         import zenoh
@@ -91,7 +91,7 @@ class ZenohAgentTransport:
             robot = self._keys.robot_of(str(sample.key_expr))
         except ValueError:
             return
-        self._inbox.put((_LOST if sample.kind == zenoh.SampleKind.DELETE else _ALIVE, robot, b""))
+        self._sink(_LOST if sample.kind == zenoh.SampleKind.DELETE else _ALIVE, robot, b"")
 
     def decode(self, key: str, raw: bytes):
         leaf = key.rsplit("/", 1)[-1]
@@ -113,6 +113,82 @@ class ZenohAgentTransport:
         self._token.undeclare()
 
 
+class AgentLoop:
+    """Feeds one node from Zenoh callbacks, under a lock, and sends what it returns.
+
+    Messages are handled on Zenoh's thread as they arrive (no hand-off to
+    another thread: each hand-off costs a wake-up on the critical path of a
+    step). The main thread only wakes for real-time deadlines and for stop.
+    """
+
+    def __init__(self, node: AgentNode, log: TextIO) -> None:
+        self.node = node
+        self.log = log
+        # Re-entrant: Zenoh may call back on the declaring thread itself.
+        self.lock = threading.RLock()
+        self.wake = threading.Event()
+        self.transport: ZenohAgentTransport | None = None
+        self._early: list[tuple[str, str, bytes]] = []  # events before the transport was set up
+        self.rss_samples: list[tuple[int, float]] = []
+        self._next_rss_step = 0
+
+    def process(self, kind: str, key: str, raw: bytes) -> None:
+        node = self.node
+        with self.lock:
+            transport = self.transport
+            if transport is None:
+                self._early.append((kind, key, raw))
+                return
+            now = time.monotonic()
+            if kind == _ALIVE:
+                out = node.peer_alive(key, now)
+            elif kind == _LOST:
+                out = node.peer_lost(key, now)
+                if key != node.me and key in node.team_set:
+                    self._say(f"teammate {key} is gone; skipping its detections")
+            else:
+                try:
+                    msg = transport.decode(key, raw)
+                except ProtocolError as exc:
+                    node.counters.rejected += 1
+                    self._say(f"dropped a bad message {exc}")
+                    return
+                out = node.handle(msg, now)
+            self._send(out)
+        if node.next_deadline_s() is not None:
+            self.wake.set()
+
+    def attach(self, transport: "ZenohAgentTransport") -> None:
+        with self.lock:
+            self.transport = transport
+            early, self._early = self._early, []
+            for event in early:
+                self.process(*event)
+
+    def tick(self) -> float | None:
+        """Run deadlines; return the next one."""
+        with self.lock:
+            if self.transport is not None:
+                self._send(self.node.tick(time.monotonic()))
+            return self.node.next_deadline_s()
+
+    def _send(self, out: list[Send]) -> None:
+        assert self.transport is not None
+        for s in out:
+            self.transport.send(s)
+        for line in self.node.log:
+            self._say(f"rejected input: {line}")
+        self.node.log.clear()
+        if self.node.done_step >= self._next_rss_step:
+            self.rss_samples.append((self.node.done_step, rss_mb()))
+            if len(self.rss_samples) > 64:
+                self.rss_samples = self.rss_samples[::2]
+            self._next_rss_step = self.node.done_step + 1000
+
+    def _say(self, text: str) -> None:
+        print(f"agent {self.node.me}: {text}", file=self.log, flush=True)
+
+
 def run_agent(
     settings: AgentSettings,
     session_opener: Any,
@@ -123,63 +199,33 @@ def run_agent(
 ) -> dict[str, Any]:
     """Run until ``stop`` is set (or SIGTERM/SIGINT); return the counters."""
     stop = stop or threading.Event()
-    inbox: queue.SimpleQueue = queue.SimpleQueue()
     node = AgentNode(settings)
+    loop = AgentLoop(node, log)
     me = settings.robot_id
     started = time.monotonic()
-    rss_samples: list[tuple[int, float]] = []
-    next_rss_step = 0
 
     def on_signal(signum: int, _frame: Any) -> None:
         stop.set()
-        inbox.put((_STOP, "", b""))
+        loop.wake.set()
 
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, on_signal)
         signal.signal(signal.SIGINT, on_signal)
 
     with session_opener() as session:
-        transport = ZenohAgentTransport(session, keys, settings, inbox)
-        print(f"agent {me}: up, waiting for {len(settings.team) - 1} teammates and the simhub", file=log, flush=True)
+        loop.attach(ZenohAgentTransport(session, keys, settings, loop.process))
+        loop._say(f"up, waiting for {len(settings.team) - 1} teammates and the simhub")
+        deadline = None
         while not stop.is_set():
-            deadline = node.next_deadline_s()
             timeout = 0.5 if deadline is None else max(0.0, min(0.5, deadline - time.monotonic()))
-            try:
-                kind, key, raw = inbox.get(timeout=timeout)
-            except queue.Empty:
-                out = node.tick(time.monotonic())
-            else:
-                now = time.monotonic()
-                if kind == _STOP:
-                    break
-                if kind == _ALIVE:
-                    out = node.peer_alive(key, now)
-                elif kind == _LOST:
-                    out = node.peer_lost(key, now)
-                    if key != me and key in node.team_set:
-                        print(f"agent {me}: teammate {key} is gone; skipping its detections", file=log, flush=True)
-                else:
-                    try:
-                        msg = transport.decode(key, raw)
-                    except ProtocolError as exc:
-                        node.counters.rejected += 1
-                        print(f"agent {me}: dropped a bad message {exc}", file=log, flush=True)
-                        continue
-                    out = node.handle(msg, now)
-                if deadline is not None:
-                    out += node.tick(now)
-            for s in out:
-                transport.send(s)
-            for line in node.log:
-                print(f"agent {me}: rejected input: {line}", file=log, flush=True)
-            node.log.clear()
-            if node.done_step >= next_rss_step:
-                rss_samples.append((node.done_step, rss_mb()))
-                if len(rss_samples) > 64:
-                    rss_samples = rss_samples[::2]
-                next_rss_step = node.done_step + 1000
+            loop.wake.wait(timeout)
+            loop.wake.clear()
+            deadline = loop.tick()
+        with loop.lock:
+            transport = loop.transport
+            loop.transport = None
         transport.close()
-    report = agent_report(node, transport.counters, time.monotonic() - started, rss_samples)
+    report = agent_report(node, transport.counters, time.monotonic() - started, loop.rss_samples)
     text = (f"agent {me}: done at step {node.done_step}: fused {report['fused']}, gated {report['gated']}, "
             f"skipped {report['skipped']}, rejected {report['rejected']}; inter-agent messages out "
             f"{report['inter_agent_messages_out']} ({report['inter_agent_bytes_out']} B), in "
@@ -216,4 +262,6 @@ def agent_report(node: AgentNode, t: TransportCounters, wall_s: float, rss_sampl
         "rss_mb": rss_mb(),
         "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3,
         "rss_samples": rss_samples,
+        "latency_histogram": node.latency.counts,
+        "latency_ms": node.latency.summary_ms(),
     }

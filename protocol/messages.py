@@ -133,11 +133,11 @@ class Message:
         """Checks of the payload beyond the field types, per message kind."""
 
     def to_map(self) -> dict[str, Any]:
-        body = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        for key, value in body.items():
-            if isinstance(value, tuple):
-                body[key] = list(value)
-        return {"kind": self.KIND, "v": [SCHEMA_MAJOR, SCHEMA_MINOR], **body}
+        body: dict[str, Any] = {"kind": self.KIND, "v": [SCHEMA_MAJOR, SCHEMA_MINOR]}
+        for name, _ in _field_checks(type(self)):
+            value = getattr(self, name)
+            body[name] = list(value) if isinstance(value, tuple) else value
+        return body
 
     def encode(self) -> bytes:
         return msgpack.packb(self.to_map(), use_bin_type=True)
@@ -308,6 +308,16 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
 }
 
 
+_FIELD_NAMES: dict[type, frozenset[str]] = {}
+
+
+def _field_names(cls: type) -> frozenset[str]:
+    names = _FIELD_NAMES.get(cls)
+    if names is None:
+        names = _FIELD_NAMES[cls] = frozenset(f.name for f in dataclasses.fields(cls))
+    return names
+
+
 def from_map(data: Mapping[str, Any]) -> Message:
     """Build a message from a decoded map; raise ProtocolError if invalid."""
     if not isinstance(data, Mapping):
@@ -328,17 +338,19 @@ def from_map(data: Mapping[str, Any]) -> Message:
         raise ProtocolError(
             f"{kind}: schema major version {major} is not supported (this build speaks {SCHEMA_MAJOR})"
         )
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(data) - names - {"kind", "v"}
-    if unknown and minor <= SCHEMA_MINOR:
-        raise ProtocolError(f"{kind}: unknown fields {sorted(unknown)}")
-    missing = names - set(data)
-    if missing:
-        raise ProtocolError(f"{kind}: missing fields {sorted(missing)}")
+    names = _field_names(cls)
+    keys = data.keys()
+    if len(keys) != len(names) + 2 or not names <= keys:
+        unknown = set(keys) - names - {"kind", "v"}
+        if unknown and minor <= SCHEMA_MINOR:
+            raise ProtocolError(f"{kind}: unknown fields {sorted(unknown)}")
+        missing = names - set(keys)
+        if missing:
+            raise ProtocolError(f"{kind}: missing fields {sorted(missing)}")
     kwargs = {name: data[name] for name in names}
-    for f in dataclasses.fields(cls):
-        if isinstance(kwargs[f.name], list):
-            kwargs[f.name] = tuple(kwargs[f.name])
+    for name, value in kwargs.items():
+        if isinstance(value, list):
+            kwargs[name] = tuple(value)
     try:
         return cls(**kwargs)
     except ProtocolError as exc:

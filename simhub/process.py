@@ -29,6 +29,7 @@ from protocol.keys import Keys
 from protocol.messages import Estimate, ProtocolError, Ready, decode
 from simhub.config import ScenarioConfig
 from simhub.scenario import open_stream
+from swarmloc.net import direct
 
 LOCKSTEP, REALTIME = "lockstep", "realtime"
 _PRIOR_RESEND_S = 0.25
@@ -82,15 +83,15 @@ class Simhub:
         self.header, self.steps = open_stream(config, seed)
         self.team = self.header.team
         block = zenoh.CongestionControl.BLOCK
-        pub = lambda key: session.declare_publisher(key, congestion_control=block, express=True)  # noqa: E731
+        pub = lambda key: session.declare_publisher(key, congestion_control=block, express=False)  # noqa: E731
         self.pub_clock = pub(keys.clock)
         self.pubs = {(leaf, r): pub(keys.robot(r, leaf)) for r in self.team
                      for leaf in ("prior", "odom", "detection", "truth")}
         self.inbox = _Inbox(keys)
         self._subs = [
-            session.declare_subscriber(keys.all_robots("estimate"), self.inbox.on_sample),
-            session.declare_subscriber(keys.all_robots("ready"), self.inbox.on_sample),
-            session.liveliness().declare_subscriber(keys.all_alive_agents, self.inbox.on_alive, history=True),
+            session.declare_subscriber(keys.all_robots("estimate"), direct(self.inbox.on_sample)),
+            session.declare_subscriber(keys.all_robots("ready"), direct(self.inbox.on_sample)),
+            session.liveliness().declare_subscriber(keys.all_alive_agents, direct(self.inbox.on_alive), history=True),
         ]
         self._token = session.liveliness().declare_token(keys.alive_simhub)
         self.alive: set[str] = set()

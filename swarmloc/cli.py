@@ -138,6 +138,9 @@ def _build_parser() -> argparse.ArgumentParser:
     swarm.add_argument("--barrier-timeout-s", type=_finite_float, default=10.0, metavar="S",
                        help="lockstep: drop an agent that is silent for this long (default: 10)")
     swarm.add_argument("--quiet", action="store_true", help="no progress bar")
+    swarm.add_argument("--tap", action="store_true",
+                       help="also record every detection and inter-agent message: an independent count per step "
+                            "(transport_per_step.csv) and end-to-end latency; costs some CPU")
     _add_scenario_flags(swarm)
 
     agent = sub.add_parser(
@@ -314,6 +317,11 @@ def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from protocol.keys import Keys
     from swarmloc.swarm import SwarmError, SwarmRequest, run_swarm
 
+    # DE-EKF agents use no landmarks: unless asked for, the swarm's world has
+    # none, which spares their messages. Motion and robot detections draw from
+    # their own random streams, so they are the same either way.
+    if args.cfg_landmarks is None:
+        args.cfg_landmarks = "none"
     config = _scenario_config(args)
     try:
         Keys(args.team)
@@ -329,7 +337,7 @@ def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
         config=config, seed=args.seed, out_dir=out, mode=args.run_mode, speed=args.speed,
         router=args.router, team_name=args.team, rerun=args.rerun, reply_timeout_s=args.reply_timeout_s,
         startup_timeout_s=args.startup_timeout_s, barrier_timeout_s=args.barrier_timeout_s,
-        progress=not args.quiet, command=("swarmloc", *argv),
+        progress=not args.quiet, tap=args.tap, command=("swarmloc", *argv),
     )
     try:
         return run_swarm(req)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import socket
 import time
 from dataclasses import dataclass, field
@@ -140,7 +141,14 @@ def zenoh_config(opts: ZenohOptions):
     return conf
 
 
+# One worker thread per Zenoh runtime pool. A team on a laptop runs many
+# small processes on few cores; the default pools of several threads each
+# mostly add context switches (measured in scripts/bench_runtime.py).
+SMALL_RUNTIME = "(app: (worker_threads: 1), acc: (worker_threads: 1), tx: (worker_threads: 1), rx: (worker_threads: 1), net: (worker_threads: 1))"
+
+
 def open_session(opts: ZenohOptions):
+    os.environ.setdefault("ZENOH_RUNTIME", SMALL_RUNTIME)  # an explicit setting wins
     import zenoh
 
     try:
@@ -173,3 +181,14 @@ def zenoh_options_from_args(args: argparse.Namespace, default_mode: str = "peer"
         config_file=args.zenoh_config,
         allow_remote=args.allow_remote,
     )
+
+
+def direct(fn: Any) -> Any:
+    """A subscriber callback run on Zenoh's own thread, not a Python thread of its own.
+
+    Our callbacks only decode and queue, so they are safe there, and this
+    saves a thread wake-up per message (measured in scripts/bench_runtime.py).
+    """
+    import zenoh
+
+    return zenoh.handlers.Callback(fn, indirect=False)

@@ -61,6 +61,10 @@ def write_errors(path: Path, results: Sequence[SeedResult], method: str) -> None
                     )
 
 
+def _num(v: float | None, fmt: str) -> str:
+    return "n/a" if v is None else format(v, fmt)
+
+
 def markdown_table(methods: dict[str, dict], n_seeds: int) -> str:
     lines = [
         f"Averaged over {n_seeds} seed(s). Mean position error is what the paper calls RMSE.",
@@ -70,8 +74,8 @@ def markdown_table(methods: dict[str, dict], n_seeds: int) -> str:
     ]
     for m, s in methods.items():
         lines.append(
-            f"| {METHOD_LABELS.get(m, m)} | {s['pos_mean_err_m']:.4f} | {s['pos_rmse_m']:.4f} | "
-            f"{s['yaw_rmse_rad']:.4f} | {s['anees']:.2f} | {s['n_fused']:.0f} | {s['n_gated']:.0f} | "
+            f"| {METHOD_LABELS.get(m, m)} | {_num(s['pos_mean_err_m'], '.4f')} | {_num(s['pos_rmse_m'], '.4f')} | "
+            f"{_num(s['yaw_rmse_rad'], '.4f')} | {_num(s['anees'], '.2f')} | {s['n_fused']:.0f} | {s['n_gated']:.0f} | "
             f"{s['n_skipped']:.0f} |"
         )
     lo, hi = next(iter(methods.values()))["anees_bounds_95"]

@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from agent.histogram import LatencyHistogram
+
 from protocol.ids import team_ids
 from protocol.keys import Keys
 from protocol.messages import Anchor, Belief, BeliefRequest, Detection, Estimate, ProtocolError, Refusal, Tick, Truth, decode
@@ -33,7 +35,7 @@ from simhub.config import ScenarioConfig
 from simhub.process import LOCKSTEP, REALTIME
 from swarmloc.evaluate import SeedResult, _method_seed_result, aggregate
 from swarmloc.methods import MethodResult
-from swarmloc.net import ZenohOptions, free_ports, loopback, open_session, wait_for_port
+from swarmloc.net import ZenohOptions, direct, free_ports, loopback, open_session, wait_for_port
 from swarmloc.progress import Progress
 from swarmloc.report import markdown_table, write_estimates, write_json, write_truth
 
@@ -60,6 +62,7 @@ class SwarmRequest:
     startup_timeout_s: float = 60.0
     barrier_timeout_s: float = 10.0
     progress: bool = True
+    tap: bool = False
     command: tuple[str, ...] = ()
 
 
@@ -108,16 +111,22 @@ class Collector:
         self._last_per_robot = np.full(n, -1)
         self._detections_seen: list[tuple[int, str]] = []
 
-    def subscribe(self, session: Any) -> list[Any]:
+    def subscribe(self, session: Any, tap: bool) -> list[Any]:
+        """Estimates, truth and the clock; with ``tap``, also every detection and
+        inter-agent message (an independent count, and end-to-end latency)."""
         k = self.keys
-        return [
-            session.declare_subscriber(k.all_robots("estimate"), self._on_estimate),
-            session.declare_subscriber(k.all_robots("truth"), self._on_truth),
-            session.declare_subscriber(k.all_robots("detection"), self._on_detection),
-            session.declare_subscriber(k.clock, self._on_clock),
-            session.declare_subscriber(k.all_belief_traffic, self._on_inter_agent),
-            session.declare_subscriber(k.anchor, self._on_inter_agent),
+        subs = [
+            session.declare_subscriber(k.all_robots("estimate"), direct(self._on_estimate)),
+            session.declare_subscriber(k.all_robots("truth"), direct(self._on_truth)),
+            session.declare_subscriber(k.clock, direct(self._on_clock)),
         ]
+        if tap:
+            subs += [
+                session.declare_subscriber(k.all_robots("detection"), direct(self._on_detection)),
+                session.declare_subscriber(k.all_belief_traffic, direct(self._on_inter_agent)),
+                session.declare_subscriber(k.anchor, direct(self._on_inter_agent)),
+            ]
+        return subs
 
     def _decode(self, sample: Any) -> Any:
         try:
@@ -311,7 +320,7 @@ def run_swarm(req: SwarmRequest) -> int:
             if not wait_for_port(topo.router.listen[0], 10.0):
                 raise SwarmError(f"the router did not listen on {topo.router.listen[0]} within 10 s")
         with open_session(topo.launcher) as session:
-            subs = collector.subscribe(session)
+            subs = collector.subscribe(session, req.tap)
             common = ["--config", str(scenario_path), "--seed", str(req.seed), "--team", req.team_name]
             simhub_args = ["simhub", *common, f"--{req.mode}", "--speed", repr(req.speed),
                            "--startup-timeout-s", repr(req.startup_timeout_s),
@@ -390,8 +399,10 @@ def run_swarm(req: SwarmRequest) -> int:
     if not interrupted:
         print(markdown_table(summary["methods"], 1), end="")
         t = summary["transport"]
+        lat = t["latency_ms"] or t["in_agent_latency_ms"]
+        which = "detection-to-estimate" if t["latency_ms"] else "in-agent"
         print(f"transport: {t['inter_agent_messages']} inter-agent messages ({t['inter_agent_bytes']} B) for "
-              f"{t['detections']} detections; latency p50 {t['latency_ms']['p50']} ms, p99 {t['latency_ms']['p99']} ms")
+              f"{t['detections']} detections; {which} latency p50 {lat['p50']} ms, p99 {lat['p99']} ms")
         print(f"run folder: {out}")
     for f in failures:
         say(f)
@@ -416,6 +427,14 @@ def _percentiles_ms(values_s: np.ndarray) -> dict[str, float | int | None]:
             "max": round(float(v.max()), 3)}
 
 
+def _merged_latency(reports: list[dict[str, Any]]) -> dict[str, Any]:
+    total = LatencyHistogram()
+    for rep in reports:
+        if "latency_histogram" in rep:
+            total = total.merge(LatencyHistogram(rep["latency_histogram"]))
+    return total.summary_ms()
+
+
 def _write_outputs(req: SwarmRequest, out: Path, team: tuple[str, ...], col: Collector,
                    run_info: dict[str, Any], failures: list[str], interrupted: list[int]) -> dict[str, Any]:
     cfg = req.config
@@ -438,14 +457,18 @@ def _write_outputs(req: SwarmRequest, out: Path, team: tuple[str, ...], col: Col
         "inter_agent_bytes": sum(rep["inter_agent_bytes_out"] for rep in agents_out),
         "inter_agent_messages_tapped": int(col.inter_agent_per_step.sum()),
         "inter_agent_bytes_tapped": col.inter_agent_bytes,
-        "detections": int(col.robot_detections_total),
-        "detections_by_moving_robots": int(col.robot_detections.sum()),
+        "detections": sum(int(rep.get("robot_detections", 0)) for rep in agents_out),
+        "detections_tapped": int(col.robot_detections_total) if req.tap else None,
+        "detections_by_moving_robots_tapped": int(col.robot_detections.sum()) if req.tap else None,
         "fused": sum(result.fused.values()),
         "gated": sum(result.gated.values()),
         "skipped": sum(result.skipped.values()),
         "messages_per_kind": per_kind,
         "inter_agent_messages_per_kind_tapped": col.kinds,
-        "latency_ms": _percentiles_ms(latency),
+        # End to end, detection published -> estimate received, as the launcher sees it (needs --tap).
+        "latency_ms": _percentiles_ms(latency) if req.tap else None,
+        # Inside each agent: its step's inputs complete -> its estimate sent (always measured).
+        "in_agent_latency_ms": _merged_latency(agents_out),
         "late_steps": simhub_stats.get("late_steps"),
         "late_estimates": simhub_stats.get("late_estimates"),
         "missing_estimates": int(np.isnan(col.states[..., 0]).sum()),
