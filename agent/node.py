@@ -185,6 +185,11 @@ class AgentNode:
         return Send(REPLY, req.sender, Refusal(self.me, req.stamp_s, req.step, req.sender, reason))
 
     @property
+    def busy(self) -> bool:
+        """Whether a step is in hand (waiting for replies or the anchor)."""
+        return self._work is not None or self._anchor_wait_since_s is not None
+
+    @property
     def ready(self) -> bool:
         return self.filter is not None and self._seen >= self.team_set - {self.me}
 

@@ -28,7 +28,9 @@ from protocol.messages import ProtocolError, decode
 from swarmloc.net import direct
 
 # Subscriber kinds the agent accepts on each of its keys.
-_MSG, _ALIVE, _LOST = "msg", "alive", "lost"
+_MSG, _ALIVE, _LOST, _SIMHUB_UP, _SIMHUB_GONE = "msg", "alive", "lost", "simhub-up", "simhub-gone"
+# After the simhub leaves, finish the step in hand, then exit.
+_LINGER_S = 0.5
 
 
 def rss_mb() -> float:
@@ -78,6 +80,7 @@ class ZenohAgentTransport:
         ]
         self._keys = keys
         self._alive_sub = session.liveliness().declare_subscriber(keys.all_alive_agents, direct(self._on_alive), history=True)
+        self._simhub_sub = session.liveliness().declare_subscriber(keys.alive_simhub, direct(self._on_simhub), history=True)
         # Declared last: whoever sees this token also sees our subscribers.
         self._token = session.liveliness().declare_token(keys.alive_agent(me))
 
@@ -92,6 +95,11 @@ class ZenohAgentTransport:
         except ValueError:
             return
         self._sink(_LOST if sample.kind == zenoh.SampleKind.DELETE else _ALIVE, robot, b"")
+
+    def _on_simhub(self, sample: Any) -> None:
+        import zenoh
+
+        self._sink(_SIMHUB_GONE if sample.kind == zenoh.SampleKind.DELETE else _SIMHUB_UP, "", b"")
 
     def decode(self, key: str, raw: bytes):
         leaf = key.rsplit("/", 1)[-1]
@@ -131,6 +139,8 @@ class AgentLoop:
         self._early: list[tuple[str, str, bytes]] = []  # events before the transport was set up
         self.rss_samples: list[tuple[int, float]] = []
         self._next_rss_step = 0
+        self.simhub_seen = False
+        self.exit_at_s: float | None = None  # set when the simhub is gone
 
     def process(self, kind: str, key: str, raw: bytes) -> None:
         node = self.node
@@ -140,6 +150,14 @@ class AgentLoop:
                 self._early.append((kind, key, raw))
                 return
             now = time.monotonic()
+            if kind in (_SIMHUB_UP, _SIMHUB_GONE):
+                if kind == _SIMHUB_UP:
+                    self.simhub_seen = True
+                elif self.simhub_seen and self.exit_at_s is None:
+                    self._say("the simhub is gone: finishing and exiting")
+                    self.exit_at_s = now + (_LINGER_S if node.busy else 0.0)
+                    self.wake.set()
+                return
             if kind == _ALIVE:
                 out = node.peer_alive(key, now)
             elif kind == _LOST:
@@ -217,6 +235,10 @@ def run_agent(
         loop._say(f"up, waiting for {len(settings.team) - 1} teammates and the simhub")
         deadline = None
         while not stop.is_set():
+            if loop.exit_at_s is not None:
+                deadline = loop.exit_at_s if deadline is None else min(deadline, loop.exit_at_s)
+                if time.monotonic() >= loop.exit_at_s:
+                    break
             timeout = 0.5 if deadline is None else max(0.0, min(0.5, deadline - time.monotonic()))
             loop.wake.wait(timeout)
             loop.wake.clear()

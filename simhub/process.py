@@ -18,8 +18,8 @@ subscribe to.
 from __future__ import annotations
 
 import json
-import queue
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,23 +53,6 @@ class SimhubOptions:
             raise ValueError("speed must be > 0")
 
 
-class _Inbox:
-    """Estimates, Ready messages and liveliness, from Zenoh threads to the loop."""
-
-    def __init__(self, keys: Keys) -> None:
-        self.q: queue.SimpleQueue = queue.SimpleQueue()
-        self.keys = keys
-
-    def on_sample(self, sample: Any) -> None:
-        self.q.put(("msg", str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
-
-    def on_alive(self, sample: Any) -> None:
-        import zenoh
-
-        kind = "lost" if sample.kind == zenoh.SampleKind.DELETE else "alive"
-        self.q.put((kind, str(sample.key_expr), b"", time.monotonic()))
-
-
 class Simhub:
     def __init__(self, session: Any, keys: Keys, config: ScenarioConfig, seed: int,
                  options: SimhubOptions, log: TextIO = sys.stderr) -> None:
@@ -87,13 +70,11 @@ class Simhub:
         self.pub_clock = pub(keys.clock)
         self.pubs = {(leaf, r): pub(keys.robot(r, leaf)) for r in self.team
                      for leaf in ("prior", "odom", "detection", "truth")}
-        self.inbox = _Inbox(keys)
-        self._subs = [
-            session.declare_subscriber(keys.all_robots("estimate"), direct(self.inbox.on_sample)),
-            session.declare_subscriber(keys.all_robots("ready"), direct(self.inbox.on_sample)),
-            session.liveliness().declare_subscriber(keys.all_alive_agents, direct(self.inbox.on_alive), history=True),
-        ]
-        self._token = session.liveliness().declare_token(keys.alive_simhub)
+        # Callbacks update the state below under this lock (on Zenoh's thread)
+        # and wake the loop only when what it waits for may have come.
+        self._lock = threading.RLock()
+        self._changed = threading.Event()
+        self._awaited_step = -1
         self.alive: set[str] = set()
         self.ready: set[str] = set()
         self.dropped: set[str] = set()
@@ -101,24 +82,34 @@ class Simhub:
         self.stats: dict[str, Any] = {"late_estimates": 0, "late_steps": 0, "rejected": 0, "steps": 0,
                                       "dropped_agents": [], "mode": options.mode, "speed": options.speed}
         self._published_step = -1
+        self._subs = [
+            session.declare_subscriber(keys.all_robots("estimate"), direct(self._on_sample)),
+            session.declare_subscriber(keys.all_robots("ready"), direct(self._on_sample)),
+            session.liveliness().declare_subscriber(keys.all_alive_agents, direct(self._on_alive), history=True),
+        ]
+        self._token = session.liveliness().declare_token(keys.alive_simhub)
+
+    def _on_sample(self, sample: Any) -> None:
+        with self._lock:
+            self._handle("msg", str(sample.key_expr), sample.payload.to_bytes())
+
+    def _on_alive(self, sample: Any) -> None:
+        import zenoh
+
+        with self._lock:
+            self._handle("lost" if sample.kind == zenoh.SampleKind.DELETE else "alive", str(sample.key_expr), b"")
+        self._changed.set()
 
     def _say(self, text: str) -> None:
         print(f"simhub: {text}", file=self.log, flush=True)
 
     def _drain(self, timeout_s: float) -> None:
-        """Handle what is queued; wait up to ``timeout_s`` for the first item."""
-        try:
-            item = self.inbox.q.get(timeout=max(0.0, timeout_s))
-        except queue.Empty:
-            return
-        while True:
-            self._handle(*item)
-            try:
-                item = self.inbox.q.get_nowait()
-            except queue.Empty:
-                return
+        """Wait up to ``timeout_s`` for news from the callbacks."""
+        if timeout_s > 0:
+            self._changed.wait(timeout_s)
+        self._changed.clear()
 
-    def _handle(self, kind: str, key: str, raw: bytes, _t: float) -> None:
+    def _handle(self, kind: str, key: str, raw: bytes) -> None:
         if kind in ("alive", "lost"):
             try:
                 robot = self.keys.robot_of(key)
@@ -140,11 +131,15 @@ class Simhub:
             return
         if isinstance(msg, Ready) and msg.sender in self.team:
             self.ready.add(msg.sender)
+            self._changed.set()
         elif isinstance(msg, Estimate) and msg.sender in self.team:
             if self.opt.mode == REALTIME and msg.step < self._published_step:
                 self.stats["late_estimates"] += 1  # its step's successor is already out
             else:
-                self.estimates_of.setdefault(msg.step, set()).add(msg.sender)
+                got = self.estimates_of.setdefault(msg.step, set())
+                got.add(msg.sender)
+                if msg.step == self._awaited_step and got >= set(self.team) - self.dropped:
+                    self._changed.set()
 
     def _drop(self, robot: str, why: str) -> None:
         if robot not in self.dropped:
@@ -154,20 +149,27 @@ class Simhub:
 
     def wait_for_agents(self) -> None:
         deadline = time.monotonic() + self.opt.startup_timeout_s
-        while self.alive < set(self.team):
+        team = set(self.team)
+        while True:
+            with self._lock:
+                missing = sorted(team - self.alive)
+            if not missing:
+                break
             if time.monotonic() > deadline:
-                missing = sorted(set(self.team) - self.alive)
                 raise SimhubError(f"agents {missing} did not come up within {self.opt.startup_timeout_s:g} s")
             self._drain(0.05)
         next_send = 0.0
-        while self.ready < set(self.team):
+        while True:
+            with self._lock:
+                missing = sorted(team - self.ready)
+            if not missing:
+                break
             now = time.monotonic()
             if now > deadline:
-                missing = sorted(set(self.team) - self.ready)
                 raise SimhubError(f"agents {missing} never became ready within {self.opt.startup_timeout_s:g} s")
             if now >= next_send:
                 for prior in self.header.priors:
-                    if prior.sender not in self.ready:
+                    if prior.sender in missing:
                         self.pubs[("prior", prior.sender)].put(prior.encode())
                 next_send = now + _PRIOR_RESEND_S
             self._drain(0.02)
@@ -187,8 +189,10 @@ class Simhub:
 
     def _barrier(self, k: int) -> None:
         deadline = time.monotonic() + self.opt.barrier_timeout_s
+        self._awaited_step = k
         while True:
-            waiting = set(self.team) - self.dropped - self.estimates_of.get(k, set())
+            with self._lock:
+                waiting = set(self.team) - self.dropped - self.estimates_of.get(k, set())
             if not waiting:
                 break
             if time.monotonic() > deadline:
@@ -196,7 +200,8 @@ class Simhub:
                     self._drop(robot, f"no estimate of step {k} within {self.opt.barrier_timeout_s:g} s")
                 break
             self._drain(0.05)
-        self.estimates_of.pop(k, None)
+        with self._lock:
+            self.estimates_of.pop(k, None)
 
     def run(self) -> dict[str, Any]:
         self.wait_for_agents()
@@ -208,7 +213,8 @@ class Simhub:
                 while (remaining_s := t0 + k * period_s - time.monotonic()) > 0:
                     self._drain(remaining_s)
                 if k > 0:
-                    got = self.estimates_of.pop(k - 1, set())
+                    with self._lock:
+                        got = self.estimates_of.pop(k - 1, set())
                     if (set(self.team) - self.dropped) - got:
                         self.stats["late_steps"] += 1
             self._publish(step)
@@ -220,7 +226,8 @@ class Simhub:
             end = time.monotonic() + period_s
             while (remaining_s := end - time.monotonic()) > 0:
                 self._drain(remaining_s)
-            got = self.estimates_of.pop(self._published_step, set())
+            with self._lock:
+                got = self.estimates_of.pop(self._published_step, set())
             if (set(self.team) - self.dropped) - got:
                 self.stats["late_steps"] += 1
         self.stats["wall_s"] = time.monotonic() - t0

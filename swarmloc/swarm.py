@@ -118,10 +118,10 @@ class Collector:
         subs = [
             session.declare_subscriber(k.all_robots("estimate"), direct(self._on_estimate)),
             session.declare_subscriber(k.all_robots("truth"), direct(self._on_truth)),
-            session.declare_subscriber(k.clock, direct(self._on_clock)),
         ]
         if tap:
             subs += [
+                session.declare_subscriber(k.clock, direct(self._on_clock)),
                 session.declare_subscriber(k.all_robots("detection"), direct(self._on_detection)),
                 session.declare_subscriber(k.all_belief_traffic, direct(self._on_inter_agent)),
                 session.declare_subscriber(k.anchor, direct(self._on_inter_agent)),
@@ -350,7 +350,8 @@ def run_swarm(req: SwarmRequest) -> int:
                     break
                 for rid, c in agent_children.items():
                     code = c.popen.poll()
-                    if code is not None and rid not in dead:
+                    # Exit code 0 is an agent leaving after the simhub: not a death.
+                    if code not in (None, 0) and rid not in dead:
                         dead.add(rid)
                         how = _signal_name(code) if code < 0 else f"exit code {code}"
                         msg = f"agent {rid} died ({how}) near step {collector.progress_step({rid}) + 1}"
@@ -382,7 +383,16 @@ def run_swarm(req: SwarmRequest) -> int:
             final = collector.progress_step(set(team) - dead)
             if final > shown:
                 bar.advance(final - shown)
+            # Agents leave by themselves once the simhub is gone; stop the rest.
             agents_alive = [c for c in agent_children.values() if c.popen.poll() is None]
+            end = time.monotonic() + 3.0
+            while agents_alive and time.monotonic() < end and not interrupted:
+                time.sleep(0.02)
+                agents_alive = [c for c in agents_alive if c.popen.poll() is None]
+            for c in agent_children.values():
+                c.expected_exit = True
+                if c.popen.poll() not in (None, 0) and c.name.removeprefix("agent-") not in dead:
+                    failures.append(f"{c.name} exited with {c.popen.returncode} at the end")
             stop_children(agents_alive)
             for c in agents_alive:
                 if c.popen.returncode not in (0, -signal.SIGTERM):

@@ -1,0 +1,231 @@
+"""The distributed runtime with real processes over localhost Zenoh.
+
+Every test runs the real `swarmloc swarm` command. A fixture kills, by PID,
+every process a run started, even when the test fails.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from simhub.config import ScenarioConfig
+from simhub.scenario import simulate
+from swarmloc.methods import STATE_COLUMNS, run_de_ekf
+
+SWARMLOC = [str(Path(sys.executable).with_name("swarmloc"))]
+
+
+class Runs:
+    """Starts swarm commands and cleans up every process they started."""
+
+    def __init__(self) -> None:
+        self.launchers: list[subprocess.Popen] = []
+        self.folders: list[Path] = []
+
+    def start(self, out: Path, *args: str) -> subprocess.Popen:
+        p = subprocess.Popen(
+            [*SWARMLOC, "swarm", "--out", str(out), "--quiet", *args],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+        )
+        self.launchers.append(p)
+        self.folders.append(out)
+        return p
+
+    def run(self, out: Path, *args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+        p = self.start(out, *args)
+        stdout, stderr = p.communicate(timeout=timeout)
+        return subprocess.CompletedProcess(p.args, p.returncode, stdout, stderr)
+
+    def cleanup(self) -> None:
+        for p in self.launchers:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+        for out in self.folders:
+            try:
+                pids = json.loads((out / "run.json").read_text())["processes"].values()
+            except (OSError, ValueError, KeyError):
+                continue
+            for pid in pids:
+                try:
+                    os.killpg(pid, signal.SIGKILL)  # each child leads its own group
+                except (ProcessLookupError, PermissionError):
+                    pass
+
+
+@pytest.fixture
+def runs():
+    r = Runs()
+    yield r
+    r.cleanup()
+
+
+def read_states(path: Path, steps: int, robots: int) -> np.ndarray:
+    rows = list(csv.DictReader(path.open()))
+    assert len(rows) == steps * robots
+    return np.array([[float(r[c]) for c in STATE_COLUMNS] for r in rows]).reshape(steps, robots, 9)
+
+
+@pytest.mark.parametrize("p", [0.2, 0.5, 1.0])
+def test_lockstep_swarm_equals_the_in_process_reference(runs, tmp_path, p):
+    out = tmp_path / "run"
+    r = runs.run(out, "--robots", "5", "--steps", "1000", "--seed", "3", "--p", str(p), "--lockstep", "--rerun", "none")
+    assert r.returncode == 0, r.stderr
+    got = read_states(out / "estimates" / "de-ekf.csv", 1000, 5)
+    ref = run_de_ekf(simulate(ScenarioConfig(p=p), 3))
+    assert np.max(np.abs(got - ref.states)) <= 1e-9
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["methods"]["de-ekf"]["n_fused"] == sum(ref.fused.values())
+    assert summary["methods"]["de-ekf"]["n_skipped"] == sum(ref.skipped.values())
+    t = summary["transport"]
+    assert t["missing_estimates"] == 0
+    assert t["inter_agent_messages"] <= 2 * t["detections"] + 1000 // 100
+    run = json.loads((out / "run.json").read_text())
+    assert run["key_prefix"] == "swarmloc/team" and run["zenoh"]["connect_endpoints_for_clients"]
+
+
+def test_messages_only_on_detections(runs, tmp_path):
+    """With the tap, count every inter-agent message per step on the wire."""
+    out = tmp_path / "run"
+    r = runs.run(out, "--robots", "5", "--steps", "300", "--seed", "1", "--p", "0.05", "--tap")
+    assert r.returncode == 0, r.stderr
+    rows = list(csv.DictReader((out / "transport_per_step.csv").open()))
+    assert len(rows) == 300
+    quiet = 0
+    for row in rows:
+        k, det = int(row["step"]), int(row["detections_by_moving_robots"])
+        anchors, req, rep = int(row["anchors"]), int(row["requests"]), int(row["replies"])
+        assert anchors == (1 if k % 100 == 0 else 0), row
+        assert req == rep == det, row  # one request and one reply per detection
+        if det == 0 and k % 100:
+            quiet += 1
+            assert anchors + req + rep == 0
+    assert quiet > 100  # most steps at p = 0.05 have no detection
+    t = json.loads((out / "summary.json").read_text())["transport"]
+    assert t["inter_agent_messages"] == t["inter_agent_messages_tapped"]
+    assert t["inter_agent_messages"] <= 2 * t["detections"] + 3
+
+
+def test_router_mode_gives_the_same_estimates(runs, tmp_path):
+    out = tmp_path / "run"
+    r = runs.run(out, "--robots", "4", "--steps", "200", "--seed", "8", "--p", "0.5", "--router")
+    assert r.returncode == 0, r.stderr
+    got = read_states(out / "estimates" / "de-ekf.csv", 200, 4)
+    ref = run_de_ekf(simulate(ScenarioConfig(robots=4, steps=200, p=0.5), 8))
+    assert np.max(np.abs(got - ref.states)) <= 1e-9
+    assert json.loads((out / "run.json").read_text())["zenoh"]["topology"] == "router"
+
+
+def test_killed_agent_is_reported_and_the_others_finish(runs, tmp_path):
+    out = tmp_path / "run"
+    p = runs.start(out, "--robots", "5", "--steps", "3000", "--seed", "2", "--p", "0.3")
+    deadline = time.monotonic() + 60
+    victim = None
+    while time.monotonic() < deadline:
+        try:
+            status = json.loads((out / "status.json").read_text())
+            victim = json.loads((out / "run.json").read_text())["processes"]["agent-r3"]
+        except (OSError, ValueError, KeyError):
+            status = {"step": -1}
+        if status["step"] > 300 and victim:
+            break
+        time.sleep(0.05)
+    assert victim, "the run never got going"
+    os.kill(victim, signal.SIGKILL)
+    _, stderr = p.communicate(timeout=120)
+    assert p.returncode != 0
+    assert "agent r3 died (SIGKILL)" in stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert any("r3" in f for f in summary["failures"])
+    states = read_states(out / "estimates" / "de-ekf.csv", 3000, 5)
+    others = [0, 1, 3, 4]
+    assert np.all(np.isfinite(states[:, others]))  # everyone else finished every step
+    assert np.isnan(states[-1, 2, 0])  # r3 did not
+    lost = sum(summary["agents"][r]["skipped_lost"] for r in ("r1", "r2", "r4", "r5"))
+    assert lost > 0
+
+
+def test_realtime_error_is_close_to_lockstep(runs, tmp_path):
+    args = ("--robots", "5", "--steps", "600", "--seed", "4", "--p", "0.5")
+    lock = runs.run(tmp_path / "lock", *args, "--lockstep")
+    real = runs.run(tmp_path / "real", *args, "--realtime", "--speed", "2", "--tap")
+    assert lock.returncode == 0, lock.stderr
+    assert real.returncode == 0, real.stderr
+    e_lock = json.loads((tmp_path / "lock" / "summary.json").read_text())["methods"]["de-ekf"]["pos_mean_err_m"]
+    s_real = json.loads((tmp_path / "real" / "summary.json").read_text())
+    e_real = s_real["methods"]["de-ekf"]["pos_mean_err_m"]
+    assert abs(e_real - e_lock) <= 0.10 * e_lock
+    t = s_real["transport"]
+    assert t["latency_ms"]["n"] > 100 and t["latency_ms"]["p50"] < 20
+    assert t["missing_estimates"] == 0
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["agent", "--id", "bad/id"],
+        ["agent", "--id", "r9"],
+        ["agent", "--id", "r1", "--listen", "tcp/0.0.0.0:7447"],
+        ["agent", "--id", "r1", "--connect", "nonsense"],
+        ["router", "--listen", "tcp/10.1.2.3:7447"],
+        ["swarm", "--robots", "0"],
+        ["swarm", "--speed", "0"],
+        ["swarm", "--team", "a/b"],
+        ["swarm", "--lockstep", "--realtime"],
+    ],
+)
+def test_bad_runtime_arguments_print_one_line_and_exit_1(args):
+    r = subprocess.run([*SWARMLOC, *args], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 1, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "error" in lines[0], r.stderr
+
+
+def test_a_running_agent_logs_counts_and_survives_bad_messages(runs, tmp_path):
+    """A stranger joins the mesh and sends garbage to r2's keys mid-run."""
+    import msgpack
+
+    from swarmloc.net import ZenohOptions, open_session
+
+    out = tmp_path / "run"
+    p = runs.start(out, "--robots", "5", "--steps", "1500", "--seed", "6", "--p", "0.5")
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        try:
+            if json.loads((out / "status.json").read_text())["step"] > 100:
+                break
+        except (OSError, ValueError, KeyError):
+            pass
+        time.sleep(0.05)
+    endpoints = json.loads((out / "run.json").read_text())["zenoh"]["connect_endpoints_for_clients"]
+    bad = [
+        b"\xc1not msgpack",
+        msgpack.packb({"kind": "odom", "v": [1, 0], "sender": "r2", "stamp_s": float("nan"), "step": 5,
+                       "v_mps": 0.1, "omega_radps": 0.0, "dt_s": 0.05, "n_detections": 0}),
+        msgpack.packb({"kind": "belief", "v": [9, 0]}),
+    ]
+    with open_session(ZenohOptions("peer", (), tuple(endpoints))) as s:
+        time.sleep(0.5)
+        for raw in bad:
+            s.put("swarmloc/team/robot/r2/odom", raw)
+            s.put("swarmloc/team/robot/r2/belief/reply", raw)
+        time.sleep(0.3)
+    _, stderr = p.communicate(timeout=120)
+    assert p.returncode == 0, stderr
+    report = json.loads((out / "agents" / "r2.json").read_text())
+    assert report["rejected"] == 2 * len(bad)
+    log = (out / "logs" / "agent-r2.log").read_text()
+    assert log.count("dropped a bad message") == 2 * len(bad)
+    got = read_states(out / "estimates" / "de-ekf.csv", 1500, 5)
+    ref = run_de_ekf(simulate(ScenarioConfig(steps=1500, p=0.5), 6))
+    assert np.max(np.abs(got - ref.states)) <= 1e-9
