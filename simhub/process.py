@@ -66,6 +66,7 @@ class Simhub:
         self.header, self.steps = open_stream(config, seed)
         self.team = self.header.team
         block = zenoh.CongestionControl.BLOCK
+        # Not express: a step's burst of messages is batched into few writes.
         pub = lambda key: session.declare_publisher(key, congestion_control=block, express=False)  # noqa: E731
         self.pub_clock = pub(keys.clock)
         self.pubs = {(leaf, r): pub(keys.robot(r, leaf)) for r in self.team

@@ -40,6 +40,7 @@ from swarmloc.progress import Progress
 from swarmloc.report import markdown_table, write_estimates, write_json, write_truth
 
 RERUN_MODES = ("none", "save", "serve", "connect")
+LAUNCHER_NICENESS = 10
 SWARM_OUTPUTS = ("run.json", "status.json", "scenario.json", "summary.json", "summary.md", "truth.csv",
                  "estimates", "agents", "logs", "simhub.json", "transport_per_step.csv")
 
@@ -335,6 +336,11 @@ def run_swarm(req: SwarmRequest) -> int:
                     args += ["--reply-timeout-s", repr(reply_timeout)]
                 agent_children[rid] = _spawn(f"agent-{rid}", args, logs, env)
                 children.append(agent_children[rid])
+            # The launcher only watches: let the agents and the simhub have the CPU first.
+            try:
+                os.nice(LAUNCHER_NICENESS)
+            except OSError:
+                pass
             run_info["processes"] = {c.name: c.popen.pid for c in children}
             write_json(out / "run.json", run_info)
             say(f"started {'router, ' if topo.router else ''}simhub and {len(team)} agents "

@@ -1,0 +1,153 @@
+#!/usr/bin/env python3
+"""Benchmark of the distributed runtime, with real processes over loopback.
+
+Each figure comes from the real `swarmloc swarm` command; times are medians
+of repeated runs, and the in-process reference is timed in the same run.
+
+1. Lockstep paper run (N = 5, 1000 steps, p = 0.5): the whole command,
+   start-up included (target <= 5 s, >= 10x real time), and its ratio to
+   the in-process DE-EKF on the same seed.
+2. Real time at N = 5: detection-to-corrected-estimate latency, end to end
+   as the launcher sees it (targets p50 <= 2 ms, p99 <= 10 ms).
+3. Scale in real time at 20 Hz: N = 5 and 20 as peers, N = 50 through the
+   router: late steps (target for N = 20: < 1 %), CPU and RSS per agent.
+4. Agent RSS over a long lockstep run (target: flat within 5 MB).
+5. Real-time mean error against lockstep on the same seeds (target: 10 %).
+
+The last line is JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+SWARMLOC = str(Path(sys.executable).with_name("swarmloc"))
+
+
+def swarm(out: Path, *args: str, timeout: float = 1800) -> tuple[float, dict]:
+    t0 = time.perf_counter()
+    r = subprocess.run([SWARMLOC, "swarm", "--out", str(out), "--quiet", "--force", *args],
+                       capture_output=True, text=True, timeout=timeout)
+    wall = time.perf_counter() - t0
+    if r.returncode != 0:
+        raise SystemExit(f"bench: swarm {' '.join(args)} failed ({r.returncode}):\n{r.stderr[-2000:]}")
+    return wall, json.loads((out / "summary.json").read_text())
+
+
+def in_process_s(seed: int, p: float, steps: int) -> float:
+    from simhub.config import ScenarioConfig
+    from simhub.scenario import simulate
+    from swarmloc.methods import run_de_ekf
+
+    t0 = time.perf_counter()
+    run_de_ekf(simulate(ScenarioConfig(p=p, steps=steps), seed))
+    return time.perf_counter() - t0
+
+
+def agents_stats(summary: dict, wall_s: float) -> dict:
+    reps = [a for a in summary["agents"].values() if a]
+    cpu = [a["cpu_s"] for a in reps]
+    rss = [a["max_rss_mb"] for a in reps]
+    return {
+        "agent_cpu_pct_mean": round(100 * statistics.mean(cpu) / wall_s, 1),
+        "agents_cpu_cores_total": round(sum(cpu) / wall_s, 2),
+        "agent_rss_mb_mean": round(statistics.mean(rss), 1),
+        "agent_rss_mb_max": round(max(rss), 1),
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--repeat", type=int, default=3, help="runs per timed figure; the median is reported (default: 3)")
+    ap.add_argument("--realtime-steps", type=int, default=400, help="steps of each real-time run (default: 400, 20 s)")
+    ap.add_argument("--long-steps", type=int, default=20000, help="steps of the RSS run (default: 20000)")
+    ap.add_argument("--seeds", type=int, default=3, help="seeds for real time against lockstep (default: 3)")
+    args = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="bench-runtime-"))
+    results: dict = {}
+
+    # 1. Lockstep paper run, side by side with the in-process reference.
+    walls, refs = [], []
+    for i in range(args.repeat):
+        wall, s = swarm(tmp / "lock", "--robots", "5", "--steps", "1000", "--seed", "3", "--p", "0.5", "--lockstep")
+        walls.append(wall)
+        refs.append(in_process_s(3, 0.5, 1000))
+    lock_s, ref_s = statistics.median(walls), statistics.median(refs)
+    results["lockstep"] = {"wall_s_median": round(lock_s, 3), "wall_s_all": [round(w, 3) for w in walls],
+                           "faster_than_real_time": round(50.0 / lock_s, 1),
+                           "in_process_s_median": round(ref_s, 3), "ratio_to_in_process": round(lock_s / ref_s, 1)}
+
+    # 2 and 3. Real time at 20 Hz.
+    scale = {}
+    for n, extra in ((5, ()), (20, ()), (50, ("--router",))):
+        # The same load per robot at every size: about 2 detections per robot and step.
+        p = round(min(1.0, 2.0 / (n - 1)), 4)
+        wall, s = swarm(tmp / f"rt{n}", "--robots", str(n), "--steps", str(args.realtime_steps), "--seed", "1",
+                        "--p", str(p), "--realtime", "--tap", *extra)
+        t = s["transport"]
+        late = t["late_steps"] or 0
+        scale[n] = {"topology": "router" if extra else "peer", "p": s["p"], "late_steps": late,
+                    "late_pct": round(100 * late / args.realtime_steps, 2),
+                    "latency_ms": t["latency_ms"], "in_agent_latency_ms": t["in_agent_latency_ms"],
+                    **agents_stats(s, s["wall_time_s"] or wall)}
+    results["realtime_scale"] = scale
+
+    # 4. RSS over a long run.
+    _, s = swarm(tmp / "long", "--robots", "5", "--steps", str(args.long_steps), "--seed", "5", "--p", "0.5", "--lockstep")
+    growth = []
+    for a in s["agents"].values():
+        samples = [mb for step, mb in a["rss_samples"] if step >= 1000]
+        growth.append(max(samples) - min(samples) if len(samples) >= 2 else 0.0)
+    results["rss_long_run"] = {"steps": args.long_steps, "max_growth_mb_after_step_1000": round(max(growth), 2)}
+
+    # 5. Real time against lockstep, same seeds.
+    pairs = []
+    for seed in range(args.seeds):
+        common = ("--robots", "5", "--steps", "1000", "--seed", str(seed), "--p", "0.5")
+        _, lock = swarm(tmp / "l", *common, "--lockstep")
+        _, real = swarm(tmp / "r", *common, "--realtime")
+        pairs.append((lock["methods"]["de-ekf"]["pos_mean_err_m"], real["methods"]["de-ekf"]["pos_mean_err_m"]))
+    lock_mean = statistics.mean(a for a, _ in pairs)
+    real_mean = statistics.mean(b for _, b in pairs)
+    results["realtime_vs_lockstep"] = {"seeds": args.seeds, "lockstep_mean_err_m": round(lock_mean, 5),
+                                       "realtime_mean_err_m": round(real_mean, 5),
+                                       "relative_difference_pct": round(100 * (real_mean - lock_mean) / lock_mean, 2),
+                                       "per_seed": pairs}
+
+    r = results
+    print(f"machine: {os.cpu_count()} cores, python {sys.version.split()[0]}")
+    print(f"{'figure':<58} {'value':>14} {'target':>12}")
+    rows = [
+        ("lockstep N=5, 1000 steps, whole command [s, median]", r["lockstep"]["wall_s_median"], "<= 5"),
+        ("  faster than real time [x]", r["lockstep"]["faster_than_real_time"], ">= 10"),
+        ("  ratio to the in-process DE-EKF [x]", r["lockstep"]["ratio_to_in_process"], ""),
+        ("real time N=5: detection -> estimate p50 [ms]", scale[5]["latency_ms"]["p50"], "<= 2"),
+        ("real time N=5: detection -> estimate p99 [ms]", scale[5]["latency_ms"]["p99"], "<= 10"),
+    ]
+    for n in (5, 20, 50):
+        x = scale[n]
+        rows += [
+            (f"real time N={n} ({x['topology']}, p={x['p']}): late steps [%]", x["late_pct"], "< 1" if n == 20 else ""),
+            (f"  agent CPU [% of a core, mean]", x["agent_cpu_pct_mean"], ""),
+            (f"  agent RSS [MB, mean / max]", f"{x['agent_rss_mb_mean']} / {x['agent_rss_mb_max']}", ""),
+        ]
+    rows += [
+        (f"agent RSS growth over {args.long_steps} steps [MB]", r["rss_long_run"]["max_growth_mb_after_step_1000"], "<= 5"),
+        (f"real time vs lockstep mean error, {args.seeds} seeds [%]", r["realtime_vs_lockstep"]["relative_difference_pct"], "within 10"),
+    ]
+    for name, value, target in rows:
+        print(f"{name:<58} {str(value):>14} {target:>12}")
+    print(json.dumps({"bench": "runtime", "results": results}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
