@@ -139,6 +139,7 @@ class AgentLoop:
         self._early: list[tuple[str, str, bytes]] = []  # events before the transport was set up
         self.rss_samples: list[tuple[int, float]] = []
         self._next_rss_step = 0
+        self.sleeping_until_s = float("inf")  # when the main thread wakes next
         self.simhub_seen = False
         self.exit_at_s: float | None = None  # set when the simhub is gone
 
@@ -173,8 +174,9 @@ class AgentLoop:
                     return
                 out = node.handle(msg, now)
             self._send(out)
-        if node.next_deadline_s() is not None:
-            self.wake.set()
+        deadline = node.next_deadline_s()
+        if deadline is not None and deadline < self.sleeping_until_s:
+            self.wake.set()  # only when the main thread would sleep past it
 
     def attach(self, transport: "ZenohAgentTransport") -> None:
         with self.lock:
@@ -239,9 +241,12 @@ def run_agent(
                 deadline = loop.exit_at_s if deadline is None else min(deadline, loop.exit_at_s)
                 if time.monotonic() >= loop.exit_at_s:
                     break
-            timeout = 0.5 if deadline is None else max(0.0, min(0.5, deadline - time.monotonic()))
+            now = time.monotonic()
+            timeout = 0.5 if deadline is None else max(0.0, min(0.5, deadline - now))
+            loop.sleeping_until_s = now + timeout
             loop.wake.wait(timeout)
             loop.wake.clear()
+            loop.sleeping_until_s = float("-inf")  # awake: no need to be woken
             deadline = loop.tick()
         with loop.lock:
             transport = loop.transport

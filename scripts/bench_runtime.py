@@ -90,13 +90,17 @@ def main() -> int:
     for n, extra in ((5, ()), (20, ()), (50, ("--router",))):
         # The same load per robot at every size: about 2 detections per robot and step.
         p = round(min(1.0, 2.0 / (n - 1)), 4)
+        # Only N = 5 taps the traffic (for end-to-end latency): the tap itself costs CPU.
+        tap = ("--tap",) if n == 5 else ()
         wall, s = swarm(tmp / f"rt{n}", "--robots", str(n), "--steps", str(args.realtime_steps), "--seed", "1",
-                        "--p", str(p), "--realtime", "--tap", *extra)
+                        "--p", str(p), "--realtime", *tap, *extra)
         t = s["transport"]
         late = t["late_steps"] or 0
         scale[n] = {"topology": "router" if extra else "peer", "p": s["p"], "late_steps": late,
                     "late_pct": round(100 * late / args.realtime_steps, 2),
                     "latency_ms": t["latency_ms"], "in_agent_latency_ms": t["in_agent_latency_ms"],
+                    "reply_timeouts": sum(a["skipped_timeout"] for a in s["agents"].values() if a),
+                    "detections": t["detections"],
                     **agents_stats(s, s["wall_time_s"] or wall)}
     results["realtime_scale"] = scale
 
@@ -136,6 +140,8 @@ def main() -> int:
         x = scale[n]
         rows += [
             (f"real time N={n} ({x['topology']}, p={x['p']}): late steps [%]", x["late_pct"], "< 1" if n == 20 else ""),
+            (f"  in-agent latency p50 / p99 [ms]", f"{x['in_agent_latency_ms']['p50']} / {x['in_agent_latency_ms']['p99']}", ""),
+            (f"  replies skipped at the deadline / detections", f"{x['reply_timeouts']} / {x['detections']}", ""),
             (f"  agent CPU [% of a core, mean]", x["agent_cpu_pct_mean"], ""),
             (f"  agent RSS [MB, mean / max]", f"{x['agent_rss_mb_mean']} / {x['agent_rss_mb_max']}", ""),
         ]
