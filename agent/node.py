@@ -398,9 +398,9 @@ class AgentNode:
         self._work = None
         if self.done_step + 1 in self._inputs and self._inputs[self.done_step + 1].complete():
             c.late_steps += 1
-        out = [Send(ESTIMATE, None, self._estimate(w.step, w.stamp_s))]
-        for req in w.waiting_for_me:
-            out.append(Send(REPLY, req.sender, self._belief_for(req, w.key)))
+        # Replies first: farther robots wait on them; the estimate waits on no one.
+        out = [Send(REPLY, req.sender, self._belief_for(req, w.key)) for req in w.waiting_for_me]
+        out.append(Send(ESTIMATE, None, self._estimate(w.step, w.stamp_s)))
         return out + self._advance(now_s)
 
     # --- partners ------------------------------------------------------------

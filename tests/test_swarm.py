@@ -155,19 +155,45 @@ def test_killed_agent_is_reported_and_the_others_finish(runs, tmp_path):
     assert lost > 0
 
 
-def test_realtime_error_is_close_to_lockstep(runs, tmp_path):
-    args = ("--robots", "5", "--steps", "600", "--seed", "4", "--p", "0.5")
+def test_realtime_acceptance_invocation_is_close_to_lockstep(runs, tmp_path):
+    """The exact invocation, in real time at 20 Hz (50 s), against lockstep on the same seed."""
+    args = ("--robots", "5", "--steps", "1000", "--seed", "3", "--p", "0.5", "--rerun", "none")
+    real = runs.run(tmp_path / "real", *args, "--realtime", "--tap")
     lock = runs.run(tmp_path / "lock", *args, "--lockstep")
-    real = runs.run(tmp_path / "real", *args, "--realtime", "--speed", "2", "--tap")
-    assert lock.returncode == 0, lock.stderr
     assert real.returncode == 0, real.stderr
+    assert lock.returncode == 0, lock.stderr
     e_lock = json.loads((tmp_path / "lock" / "summary.json").read_text())["methods"]["de-ekf"]["pos_mean_err_m"]
     s_real = json.loads((tmp_path / "real" / "summary.json").read_text())
     e_real = s_real["methods"]["de-ekf"]["pos_mean_err_m"]
     assert abs(e_real - e_lock) <= 0.10 * e_lock
     t = s_real["transport"]
-    assert t["latency_ms"]["n"] > 100 and t["latency_ms"]["p50"] < 20
     assert t["missing_estimates"] == 0
+    assert t["latency_ms"]["n"] > 1000 and t["latency_ms"]["p99"] < 50
+    assert t["late_steps"] < 50
+
+
+def test_ctrl_c_stops_every_process(runs, tmp_path):
+    out = tmp_path / "run"
+    p = runs.start(out, "--robots", "3", "--steps", "100000", "--seed", "0", "--p", "0.3")
+    deadline = time.monotonic() + 60
+    pids: list[int] = []
+    while time.monotonic() < deadline:
+        try:
+            if json.loads((out / "status.json").read_text())["step"] > 50:
+                pids = list(json.loads((out / "run.json").read_text())["processes"].values())
+                break
+        except (OSError, ValueError, KeyError):
+            pass
+        time.sleep(0.05)
+    assert pids
+    p.send_signal(signal.SIGINT)
+    _, stderr = p.communicate(timeout=60)
+    assert p.returncode == 130, stderr
+    assert "SIGINT: stopping every process" in stderr
+    for pid in pids:
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+    assert json.loads((out / "summary.json").read_text())["interrupted"] is True
 
 
 @pytest.mark.parametrize(
