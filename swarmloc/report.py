@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -16,6 +17,16 @@ METHOD_LABELS = {"dr": "DR", "l-ekf": "L-EKF", "de-ekf": "DE-EKF", "c-ekf": "C-E
 
 def _fmt(v: float) -> str:
     return repr(float(v))
+
+
+def clear_outputs(out: Path, names: Sequence[str]) -> None:
+    """Remove a run's known outputs, so a reused folder holds one run only."""
+    for name in names:
+        path = out / name
+        if path.is_dir():
+            shutil.rmtree(path)
+        elif path.exists():
+            path.unlink()
 
 
 def write_json(path: Path, data: Any) -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -21,6 +20,7 @@ from swarmloc.plots import (
 )
 from swarmloc.progress import Progress
 from swarmloc.report import (
+    clear_outputs,
     markdown_table,
     sweep_table,
     write_errors,
@@ -61,20 +61,11 @@ def _config_record(req: SimRequest) -> dict:
 RUN_OUTPUTS = ("config.json", "summary.json", "summary.md", "truth.csv", "estimates", "errors", "plots")
 
 
-def clear_run_outputs(out: Path) -> None:
-    for name in RUN_OUTPUTS:
-        path = out / name
-        if path.is_dir():
-            shutil.rmtree(path)
-        elif path.exists():
-            path.unlink()
-
-
 def run_sim(req: SimRequest) -> dict:
     """Run the request and write its folder; return summary.json's content."""
     out = req.out_dir
     out.mkdir(parents=True, exist_ok=True)
-    clear_run_outputs(out)
+    clear_outputs(out, RUN_OUTPUTS)
     write_json(out / "config.json", _config_record(req))
     want_plots = req.plots and matplotlib_available()
     if req.plots and not want_plots:

@@ -37,7 +37,7 @@ from swarmloc.evaluate import SeedResult, _method_seed_result, aggregate
 from swarmloc.methods import MethodResult
 from swarmloc.net import ZenohOptions, direct, free_ports, loopback, open_session, wait_for_port
 from swarmloc.progress import Progress
-from swarmloc.report import markdown_table, write_estimates, write_json, write_truth
+from swarmloc.report import clear_outputs, markdown_table, write_estimates, write_json, write_truth
 
 RERUN_MODES = ("none", "save", "serve", "connect")
 LAUNCHER_NICENESS = 10
@@ -269,14 +269,7 @@ def run_swarm(req: SwarmRequest) -> int:
     keys = Keys(req.team_name)
     out = req.out_dir
     out.mkdir(parents=True, exist_ok=True)
-    for name in SWARM_OUTPUTS:
-        path = out / name
-        if path.is_dir():
-            import shutil
-
-            shutil.rmtree(path)
-        elif path.exists():
-            path.unlink()
+    clear_outputs(out, SWARM_OUTPUTS)
     logs = out / "logs"
     scenario_path = out / "scenario.json"
     write_json(scenario_path, cfg.to_dict())
