@@ -148,6 +148,7 @@ class AgentNode:
         self.done_step = -1
         self._final_key: RankKey | None = None
         self._final_is_anchor = False
+        self._final_belief: tuple[Pose, Cov3] | None = None
         self._inputs: dict[int, _StepInputs] = {}
         self._anchors: dict[int, tuple[float, float]] = {}
         self._announced_period = -1
@@ -176,10 +177,11 @@ class AgentNode:
         return Estimate(self.me, stamp_s, step, f.pose.x_m, f.pose.y_m, f.pose.yaw_rad, cov9(f.cov))
 
     def _belief_for(self, req: BeliefRequest, key: RankKey) -> Belief:
-        f = self.filter
-        assert f is not None
+        """Our final belief at ``req.step`` (the step just finalized)."""
+        assert self._final_belief is not None and self.done_step == req.step
+        pose, cov = self._final_belief
         return Belief(self.me, req.stamp_s, req.step, req.sender, key.distance_m,
-                      f.pose.x_m, f.pose.y_m, f.pose.yaw_rad, cov9(f.cov))
+                      pose.x_m, pose.y_m, pose.yaw_rad, cov9(cov))
 
     def _refusal(self, req: BeliefRequest, reason: str) -> Send:
         return Send(REPLY, req.sender, Refusal(self.me, req.stamp_s, req.step, req.sender, reason))
@@ -232,7 +234,7 @@ class AgentNode:
         self._early_requests = [r for r in self._early_requests if r.sender != robot_id]
         w = self._work
         if w is None:
-            return []
+            return self._advance(now_s)  # we may be waiting for a dead anchor
         w.waiting_for_me = [r for r in w.waiting_for_me if r.sender != robot_id]
         if robot_id in w.detections and robot_id not in w.answers:
             w.answers[robot_id] = "lost"
@@ -377,7 +379,10 @@ class AgentNode:
                     if isinstance(answer, Belief):
                         granted.append((RankKey(answer.distance_m, target), order, det, answer))
                     elif isinstance(answer, Refusal):
-                        c.skipped_order += 1
+                        if answer.reason == "stale":
+                            c.skipped_timeout += 1  # the partner had moved on: a timing loss
+                        else:
+                            c.skipped_order += 1
                     elif answer == "lost":
                         c.skipped_lost += 1
                     else:
@@ -395,6 +400,8 @@ class AgentNode:
         self.done_step = w.step
         self._final_key = w.key
         self._final_is_anchor = w.is_anchor
+        # What we answer for this step later, even once the next step has predicted.
+        self._final_belief = (f.pose, f.cov)
         self._work = None
         if self.done_step + 1 in self._inputs and self._inputs[self.done_step + 1].complete():
             c.late_steps += 1

@@ -174,9 +174,9 @@ class AgentLoop:
                     return
                 out = node.handle(msg, now)
             self._send(out)
-        deadline = node.next_deadline_s()
-        if deadline is not None and deadline < self.sleeping_until_s:
-            self.wake.set()  # only when the main thread would sleep past it
+            deadline = node.next_deadline_s()
+            if deadline is not None and deadline < self.sleeping_until_s:
+                self.wake.set()  # only when the main thread would sleep past it
 
     def attach(self, transport: "ZenohAgentTransport") -> None:
         with self.lock:
@@ -185,12 +185,22 @@ class AgentLoop:
             for event in early:
                 self.process(*event)
 
-    def tick(self) -> float | None:
-        """Run deadlines; return the next one."""
+    def tick_and_plan_sleep(self, exit_at_s: float | None) -> float:
+        """Run due deadlines; return how long the main thread may sleep.
+
+        Done under the lock together, so a callback that sets an earlier
+        deadline afterwards sees the planned wake-up time and wakes us.
+        """
         with self.lock:
+            now = time.monotonic()
             if self.transport is not None:
-                self._send(self.node.tick(time.monotonic()))
-            return self.node.next_deadline_s()
+                self._send(self.node.tick(now))
+            deadline = self.node.next_deadline_s()
+            if exit_at_s is not None:
+                deadline = exit_at_s if deadline is None else min(deadline, exit_at_s)
+            timeout = 0.5 if deadline is None else max(0.0, min(0.5, deadline - now))
+            self.sleeping_until_s = now + timeout
+            return timeout
 
     def _send(self, out: list[Send]) -> None:
         assert self.transport is not None
@@ -216,8 +226,9 @@ def run_agent(
     report_path: Path | None = None,
     stop: threading.Event | None = None,
     log: TextIO = sys.stderr,
+    exit_with_parent: bool = False,
 ) -> dict[str, Any]:
-    """Run until ``stop`` is set (or SIGTERM/SIGINT); return the counters."""
+    """Run until ``stop`` is set (or SIGTERM/SIGINT, or the simhub leaves); return the counters."""
     stop = stop or threading.Event()
     node = AgentNode(settings)
     loop = AgentLoop(node, log)
@@ -235,19 +246,15 @@ def run_agent(
     with session_opener() as session:
         loop.attach(ZenohAgentTransport(session, keys, settings, loop.process))
         loop._say(f"up, waiting for {len(settings.team) - 1} teammates and the simhub")
-        deadline = None
+        parent = os.getppid()
         while not stop.is_set():
-            if loop.exit_at_s is not None:
-                deadline = loop.exit_at_s if deadline is None else min(deadline, loop.exit_at_s)
-                if time.monotonic() >= loop.exit_at_s:
-                    break
-            now = time.monotonic()
-            timeout = 0.5 if deadline is None else max(0.0, min(0.5, deadline - now))
-            loop.sleeping_until_s = now + timeout
-            loop.wake.wait(timeout)
+            if loop.exit_at_s is not None and time.monotonic() >= loop.exit_at_s:
+                break
+            if exit_with_parent and os.getppid() != parent:
+                loop._say("the launcher is gone: exiting")
+                break
+            loop.wake.wait(loop.tick_and_plan_sleep(loop.exit_at_s))
             loop.wake.clear()
-            loop.sleeping_until_s = float("-inf")  # awake: no need to be woken
-            deadline = loop.tick()
         with loop.lock:
             transport = loop.transport
             loop.transport = None

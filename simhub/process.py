@@ -18,6 +18,7 @@ subscribe to.
 from __future__ import annotations
 
 import json
+import os
 import sys
 import threading
 import time
@@ -33,6 +34,8 @@ from swarmloc.net import direct
 
 LOCKSTEP, REALTIME = "lockstep", "realtime"
 _PRIOR_RESEND_S = 0.25
+# A barrier nobody answers is given up after this many barrier timeouts.
+_STALL_LIMIT_FACTOR = 6
 
 
 class SimhubError(RuntimeError):
@@ -45,6 +48,7 @@ class SimhubOptions:
     speed: float = 1.0
     startup_timeout_s: float = 60.0
     barrier_timeout_s: float = 10.0
+    exit_with_parent: bool = False
 
     def __post_init__(self) -> None:
         if self.mode not in (LOCKSTEP, REALTIME):
@@ -77,12 +81,15 @@ class Simhub:
         self._changed = threading.Event()
         self._awaited_step = -1
         self.alive: set[str] = set()
+        self.gone: set[str] = set()  # tokens that disappeared: dead for good
         self.ready: set[str] = set()
         self.dropped: set[str] = set()
         self.estimates_of: dict[int, set[str]] = {}
         self.stats: dict[str, Any] = {"late_estimates": 0, "late_steps": 0, "rejected": 0, "steps": 0,
-                                      "dropped_agents": [], "mode": options.mode, "speed": options.speed}
+                                      "dropped_agents": [], "readmitted": 0, "mode": options.mode, "speed": options.speed}
         self._published_step = -1
+        self._closed_step = -1  # estimates of this step and earlier were already judged
+        self._parent = os.getppid()
         self._subs = [
             session.declare_subscriber(keys.all_robots("estimate"), direct(self._on_sample)),
             session.declare_subscriber(keys.all_robots("ready"), direct(self._on_sample)),
@@ -109,6 +116,8 @@ class Simhub:
         if timeout_s > 0:
             self._changed.wait(timeout_s)
         self._changed.clear()
+        if self.opt.exit_with_parent and os.getppid() != self._parent:
+            raise SimhubError("the launcher is gone")
 
     def _handle(self, kind: str, key: str, raw: bytes) -> None:
         if kind in ("alive", "lost"):
@@ -122,6 +131,7 @@ class Simhub:
                 self.alive.add(robot)
             elif robot in self.alive:
                 self.alive.discard(robot)
+                self.gone.add(robot)
                 self._drop(robot, "its liveliness token is gone (the process died or left)")
             return
         try:
@@ -134,8 +144,13 @@ class Simhub:
             self.ready.add(msg.sender)
             self._changed.set()
         elif isinstance(msg, Estimate) and msg.sender in self.team:
-            if self.opt.mode == REALTIME and msg.step < self._published_step:
-                self.stats["late_estimates"] += 1  # its step's successor is already out
+            if msg.sender in self.dropped and msg.sender not in self.gone:
+                # It was only slow: take it back into the barrier.
+                self.dropped.discard(msg.sender)
+                self.stats["readmitted"] += 1
+                self._say(f"agent {msg.sender} is back (estimate of step {msg.step}); it rejoins the barrier")
+            if msg.step <= self._closed_step or (self.opt.mode == REALTIME and msg.step < self._published_step):
+                self.stats["late_estimates"] += 1  # its step was already judged, or its successor is out
             else:
                 got = self.estimates_of.setdefault(msg.step, set())
                 got.add(msg.sender)
@@ -166,6 +181,10 @@ class Simhub:
             if not missing:
                 break
             now = time.monotonic()
+            with self._lock:
+                gone = sorted(self.gone)
+            if gone:
+                raise SimhubError(f"agents {gone} left before the run started")
             if now > deadline:
                 raise SimhubError(f"agents {missing} never became ready within {self.opt.startup_timeout_s:g} s")
             if now >= next_send:
@@ -189,20 +208,34 @@ class Simhub:
         self._published_step = step.tick.step
 
     def _barrier(self, k: int) -> None:
-        deadline = time.monotonic() + self.opt.barrier_timeout_s
+        start = time.monotonic()
+        deadline = start + self.opt.barrier_timeout_s
         self._awaited_step = k
+        said_stall = False
         while True:
             with self._lock:
-                waiting = set(self.team) - self.dropped - self.estimates_of.get(k, set())
+                members = set(self.team) - self.dropped
+                waiting = members - self.estimates_of.get(k, set())
             if not waiting:
                 break
-            if time.monotonic() > deadline:
-                for robot in sorted(waiting):
-                    self._drop(robot, f"no estimate of step {k} within {self.opt.barrier_timeout_s:g} s")
-                break
+            now = time.monotonic()
+            if now > deadline:
+                if waiting == members:
+                    # Nobody answers: dropping them all would only race ahead. Wait, up to a limit.
+                    if now - start > _STALL_LIMIT_FACTOR * self.opt.barrier_timeout_s:
+                        raise SimhubError(f"no agent has answered step {k} for {now - start:.0f} s: giving up")
+                    if not said_stall:
+                        self._say(f"every agent is silent at step {k}; waiting")
+                        said_stall = True
+                else:
+                    with self._lock:
+                        for robot in sorted(waiting):
+                            self._drop(robot, f"no estimate of step {k} within {self.opt.barrier_timeout_s:g} s")
+                    break
             self._drain(0.05)
         with self._lock:
             self.estimates_of.pop(k, None)
+            self._closed_step = k
 
     def run(self) -> dict[str, Any]:
         self.wait_for_agents()
@@ -216,6 +249,7 @@ class Simhub:
                 if k > 0:
                     with self._lock:
                         got = self.estimates_of.pop(k - 1, set())
+                        self._closed_step = k - 1
                     if (set(self.team) - self.dropped) - got:
                         self.stats["late_steps"] += 1
             self._publish(step)

@@ -155,6 +155,8 @@ def _build_parser() -> argparse.ArgumentParser:
     agent.add_argument("--reply-timeout-s", type=_finite_float, metavar="S",
                        help="skip a partner's reply after this long (real time); default: wait (lockstep)")
     agent.add_argument("--report", type=Path, metavar="FILE.json", help="write the counters here on exit")
+    agent.add_argument("--exit-with-parent", action="store_true",
+                       help="exit when the process that started this one goes away (set by swarm)")
     _add_scenario_flags(agent, only=AGENT_FIELDS)
     add_zenoh_args(agent)
 
@@ -171,6 +173,8 @@ def _build_parser() -> argparse.ArgumentParser:
     simhub.add_argument("--barrier-timeout-s", type=_finite_float, default=10.0, metavar="S",
                         help="lockstep: drop an agent that is silent for this long (default: 10)")
     simhub.add_argument("--report", type=Path, metavar="FILE.json", help="write the run's statistics here")
+    simhub.add_argument("--exit-with-parent", action="store_true",
+                        help="exit when the process that started this one goes away (set by swarm)")
     _add_scenario_flags(simhub)
     add_zenoh_args(simhub)
 
@@ -183,6 +187,8 @@ def _build_parser() -> argparse.ArgumentParser:
     add_zenoh_args(router, default_mode="router")
     router.add_argument("--config", dest="zenoh_config_alias", type=Path, metavar="FILE.json5",
                         help="same as --zenoh-config")
+    router.add_argument("--exit-with-parent", action="store_true",
+                        help="exit when the process that started this one goes away (set by swarm)")
 
     sim = sub.add_parser(
         "sim",
@@ -271,7 +277,7 @@ def _cmd_agent(args: argparse.Namespace, argv: Sequence[str]) -> int:
         measurement_noise=MeasurementNoise(config.range_std_m, config.bearing_std_rad),
         gate_nis=config.gate_nis, reply_timeout_s=args.reply_timeout_s,
     )
-    run_agent(settings, _session_opener(args), keys, args.report)
+    run_agent(settings, _session_opener(args), keys, args.report, exit_with_parent=args.exit_with_parent)
     return 0
 
 
@@ -281,9 +287,12 @@ def _cmd_simhub(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from simhub.process import SimhubError, SimhubOptions, run_simhub
 
     config = _scenario_config(args)
+    if not (args.startup_timeout_s > 0 and args.barrier_timeout_s > 0):
+        raise CliError("--startup-timeout-s and --barrier-timeout-s must be > 0")
     try:
         keys = Keys(args.team)
-        options = SimhubOptions(args.run_mode, args.speed, args.startup_timeout_s, args.barrier_timeout_s)
+        options = SimhubOptions(args.run_mode, args.speed, args.startup_timeout_s, args.barrier_timeout_s,
+                                args.exit_with_parent)
     except (IdError, ValueError) as exc:
         raise CliError(str(exc)) from None
     try:
@@ -306,7 +315,7 @@ def _cmd_router(args: argparse.Namespace, argv: Sequence[str]) -> int:
             config_file=config_file,
             allow_remote=args.allow_remote,
         )
-        run_router(opts)
+        run_router(opts, exit_with_parent=args.exit_with_parent)
     except NetError as exc:
         raise CliError(str(exc)) from None
     return 0
@@ -329,6 +338,10 @@ def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
         raise CliError(str(exc)) from None
     if not args.speed > 0:
         raise CliError("--speed must be > 0")
+    for flag in ("reply_timeout_s", "startup_timeout_s", "barrier_timeout_s"):
+        value = getattr(args, flag)
+        if value is not None and not value > 0:
+            raise CliError(f"--{flag.replace('_', '-')} must be > 0, got {value}")
     if args.seed < 0:
         raise CliError("--seed must be >= 0")
     out = args.out or Path("runs") / time.strftime("swarm-%Y%m%d-%H%M%S")

@@ -119,6 +119,8 @@ def zenoh_config(opts: ZenohOptions):
             conf = zenoh.Config.from_file(str(opts.config_file))
         except Exception as exc:  # zenoh raises ZError with the parser's text
             raise NetError(f"cannot load zenoh config {opts.config_file}: {exc}") from None
+        # swarmloc never scouts by multicast, whatever a file says.
+        conf.insert_json5("scouting/multicast/enabled", "false")
     else:
         conf = zenoh.Config()
         conf.insert_json5("scouting/multicast/enabled", "false")
@@ -138,7 +140,28 @@ def zenoh_config(opts: ZenohOptions):
         conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
     for key, value in opts.extra.items():
         conf.insert_json5(key, json.dumps(value))
+    if not opts.allow_remote:
+        _check_listen_loopback(conf)
     return conf
+
+
+def _check_listen_loopback(conf: Any) -> None:
+    """Refuse a config (from a file, or zenoh's defaults) that listens beyond loopback."""
+    try:
+        listen = json.loads(conf.get_json("listen/endpoints"))
+    except Exception:
+        return
+    if isinstance(listen, dict):  # per-mode values
+        endpoints = [e for v in listen.values() for e in (v if isinstance(v, list) else [v])]
+    else:
+        endpoints = listen or []
+    for ep in endpoints:
+        try:
+            host, _ = endpoint_host_port(str(ep))
+        except NetError:
+            continue  # not tcp/udp (e.g. unixsock): nothing reachable from outside
+        if host not in LOOPBACK_HOSTS:
+            raise NetError(f"refusing to listen on {ep}: not loopback (add --allow-remote to listen there)")
 
 
 # One worker thread per Zenoh runtime pool. A team on a laptop runs many

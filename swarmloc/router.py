@@ -6,6 +6,7 @@ of it, and it forwards between them.
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import threading
@@ -14,13 +15,17 @@ from typing import TextIO
 from swarmloc.net import ZenohOptions, open_session
 
 
-def run_router(opts: ZenohOptions, stop: threading.Event | None = None, log: TextIO = sys.stderr) -> None:
+def run_router(opts: ZenohOptions, stop: threading.Event | None = None, log: TextIO = sys.stderr,
+               exit_with_parent: bool = False) -> None:
     stop = stop or threading.Event()
+    parent = os.getppid()
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
         signal.signal(signal.SIGINT, lambda *_: stop.set())
     with open_session(opts):
-        print(f"router: listening on {', '.join(opts.listen)}", file=log, flush=True)
+        print(f"router: listening on {', '.join(opts.listen) or 'the endpoints of its config file'}", file=log, flush=True)
         while not stop.wait(0.5):
-            pass
+            if exit_with_parent and os.getppid() != parent:
+                print("router: the launcher is gone", file=log, flush=True)
+                break
     print("router: stopped", file=log, flush=True)

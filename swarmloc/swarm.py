@@ -73,6 +73,7 @@ class Child:
     popen: subprocess.Popen
     log_path: Path
     expected_exit: bool = False
+    reaped: bool = False  # stopped and its group cleaned: never signal its ids again
 
     def tail(self, lines: int = 5) -> str:
         try:
@@ -214,6 +215,22 @@ def _spawn(name: str, args: list[str], logs: Path, env: dict[str, str]) -> Child
     return Child(name, popen, log_path)
 
 
+def _nice_all_threads(niceness: int) -> None:
+    """The launcher only watches: let the agents and the simhub have the CPU first.
+
+    Linux applies nice per thread, so Zenoh's threads are niced one by one.
+    """
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    for tid in tids:
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, niceness)
+        except OSError:
+            pass
+
+
 def _signal_group(child: Child, sig: int) -> None:
     try:
         os.killpg(child.popen.pid, sig)
@@ -229,6 +246,8 @@ def stop_children(children: list[Child], grace_s: float = 5.0) -> None:
             _signal_group(c, signal.SIGTERM)
     deadline = time.monotonic() + grace_s
     for c in children:
+        if c.popen.returncode is not None and c.reaped:
+            continue
         try:
             c.popen.wait(timeout=max(0.0, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
@@ -236,6 +255,7 @@ def stop_children(children: list[Child], grace_s: float = 5.0) -> None:
             c.popen.wait()
         # The group may hold grandchildren; make sure nothing outlives us.
         _signal_group(c, signal.SIGKILL)
+        c.reaped = True
 
 
 @dataclass
@@ -301,6 +321,7 @@ def run_swarm(req: SwarmRequest) -> int:
     children: list[Child] = []
     interrupted: list[int] = []
     failures: list[str] = []
+    dead: set[str] = set()
 
     def on_signal(signum: int, _frame: Any) -> None:
         interrupted.append(signum)
@@ -310,7 +331,7 @@ def run_swarm(req: SwarmRequest) -> int:
     agent_children: dict[str, Child] = {}
     try:
         if topo.router is not None:
-            children.append(_spawn("router", ["router", *topo.router.to_args()], logs, env))
+            children.append(_spawn("router", ["router", "--exit-with-parent", *topo.router.to_args()], logs, env))
             if not wait_for_port(topo.router.listen[0], 10.0):
                 raise SwarmError(f"the router did not listen on {topo.router.listen[0]} within 10 s")
         with open_session(topo.launcher) as session:
@@ -319,28 +340,23 @@ def run_swarm(req: SwarmRequest) -> int:
             simhub_args = ["simhub", *common, f"--{req.mode}", "--speed", repr(req.speed),
                            "--startup-timeout-s", repr(req.startup_timeout_s),
                            "--barrier-timeout-s", repr(req.barrier_timeout_s),
-                           "--report", str(out / "simhub.json"), *topo.simhub.to_args()]
+                           "--report", str(out / "simhub.json"), "--exit-with-parent", *topo.simhub.to_args()]
             simhub = _spawn("simhub", simhub_args, logs, env)
             children.append(simhub)
             for rid in team:
                 args = ["agent", "--id", rid, *common, "--report", str(out / "agents" / f"{rid}.json"),
-                        *topo.agents[rid].to_args()]
+                        "--exit-with-parent", *topo.agents[rid].to_args()]
                 if reply_timeout is not None:
                     args += ["--reply-timeout-s", repr(reply_timeout)]
                 agent_children[rid] = _spawn(f"agent-{rid}", args, logs, env)
                 children.append(agent_children[rid])
-            # The launcher only watches: let the agents and the simhub have the CPU first.
-            try:
-                os.nice(LAUNCHER_NICENESS)
-            except OSError:
-                pass
+            _nice_all_threads(LAUNCHER_NICENESS)
             run_info["processes"] = {c.name: c.popen.pid for c in children}
             write_json(out / "run.json", run_info)
             say(f"started {'router, ' if topo.router else ''}simhub and {len(team)} agents "
                 f"({req.mode}{'' if req.mode == LOCKSTEP else f', speed {req.speed:g}'}); logs in {logs}")
 
             bar = Progress(cfg.steps, "steps", enabled=req.progress)
-            dead: set[str] = set()
             shown = -1
             last_status = 0.0
             while True:
@@ -404,6 +420,9 @@ def run_swarm(req: SwarmRequest) -> int:
             signal.signal(s, h)
 
     collector.finalize()
+    if not interrupted:
+        for r, n in _missing_of_survivors(collector, dead).items():
+            failures.append(f"agent {r} is missing {n} of {cfg.steps} estimates")
     summary = _write_outputs(req, out, team, collector, run_info, failures, interrupted)
     if not interrupted:
         print(markdown_table(summary["methods"], 1), end="")
@@ -413,7 +432,7 @@ def run_swarm(req: SwarmRequest) -> int:
         print(f"transport: {t['inter_agent_messages']} inter-agent messages ({t['inter_agent_bytes']} B) for "
               f"{t['detections']} detections; {which} latency p50 {lat['p50']} ms, p99 {lat['p99']} ms")
         print(f"run folder: {out}")
-    for f in failures:
+    for f in failures + summary["warnings"]:
         say(f)
     if interrupted:
         return 130 if interrupted[0] == signal.SIGINT else 143
@@ -496,6 +515,8 @@ def _write_outputs(req: SwarmRequest, out: Path, team: tuple[str, ...], col: Col
         "transport": transport,
         "agents": {r: rep for r, rep in reports.items()},
         "failures": failures,
+        "warnings": [f"agent {r} was dropped from the lockstep barrier for silence: the run is no longer "
+                     "deterministic" for r in simhub_stats.get("dropped_agents", []) if r not in failures_dead(failures)],
         "interrupted": bool(interrupted),
     }
     write_json(out / "summary.json", summary)
@@ -511,5 +532,20 @@ def _write_outputs(req: SwarmRequest, out: Path, team: tuple[str, ...], col: Col
     run_info["failures"] = failures
     write_json(out / "run.json", run_info)
     return summary
+
+
+def failures_dead(failures: list[str]) -> set[str]:
+    """Robot ids named in 'agent <id> died' failures."""
+    return {f.split()[1] for f in failures if f.startswith("agent ") and " died " in f}
+
+
+def _missing_of_survivors(col: "Collector", dead: set[str]) -> dict[str, int]:
+    """Estimates missing from agents that did not die: a run that lost them failed."""
+    out = {}
+    for r, i in col.index.items():
+        n = int(np.isnan(col.states[:, i, 0]).sum())
+        if n and r not in dead:
+            out[r] = n
+    return out
 
 

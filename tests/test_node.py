@@ -116,3 +116,58 @@ def test_realtime_deadline_skips_a_silent_partner():
         if rid != silent:
             assert (0, rid) in bus.estimates
     assert sum(n.counters.skipped_timeout for n in nodes.values()) > 0
+
+
+def test_a_dead_anchor_does_not_stall_its_period():
+    """The robot scheduled to stand still dies before its period begins."""
+    sc = simulate(dataclasses.replace(ScenarioConfig(), steps=150, p=1.0), seed=3)
+    anchor_next = sc.steps[100].tick.stationary
+    assert anchor_next != sc.steps[99].tick.stationary
+    nodes = {rid: AgentNode(settings_for(sc, rid)) for rid in sc.team}
+    bus = FakeBus(nodes)
+    bus.start(sc)
+    for k in range(100):
+        bus.step(sc, k)
+    # Its death is seen only after the next step's inputs are in: agents wait for its anchor.
+    bus.drop.add(anchor_next)
+    for m in (*sc.steps[100].odometry, *sc.steps[100].detections):
+        bus.deliver(m.sender, m)
+    bus.run_until_quiet()
+    alive = [r for r in sc.team if r != anchor_next]
+    assert all((100, r) not in bus.estimates for r in alive)
+    for r in alive:
+        bus._route(r, nodes[r].peer_lost(anchor_next, 0.0))
+    bus.run_until_quiet()
+    for k in range(101, 150):
+        bus.step(sc, k)
+    for k in range(100, 150):
+        for r in alive:
+            assert (k, r) in bus.estimates, (k, r)
+    assert sum(nodes[r].counters.skipped_no_anchor for r in alive) > 0
+
+
+def test_a_late_request_gets_the_belief_of_its_own_step():
+    """In real time a partner may already be predicting the next step when a
+    request for the last one arrives: it answers from that step's belief."""
+    sc = simulate(dataclasses.replace(ScenarioConfig(), steps=20, p=1.0), seed=1)
+    nodes = {rid: AgentNode(settings_for(sc, rid, reply_timeout_s=10.0)) for rid in sc.team}
+    bus = FakeBus(nodes)
+    bus.start(sc)
+    for k in range(10):
+        bus.step(sc, k)
+    mover = next(r for r in sc.team if r not in (sc.steps[9].tick.stationary, sc.steps[10].tick.stationary))
+    node = nodes[mover]
+    for m in (*sc.steps[10].odometry, *sc.steps[10].detections):
+        if m.sender == mover:
+            node.handle(m, 0.0)  # it predicts step 10 and asks its partners; nobody answers yet
+    assert node.busy and node.done_step == 9
+    asker = next(r for r in sc.team if r != mover)
+    out = node.handle(BeliefRequest(asker, 0.5, 9, mover, 1e9), 0.0)
+    assert len(out) == 1 and isinstance(out[0].msg, Belief)
+    final9 = bus.estimates[(9, mover)]
+    assert (out[0].msg.x_m, out[0].msg.y_m, out[0].msg.yaw_rad, out[0].msg.cov) == (
+        final9.x_m, final9.y_m, final9.yaw_rad, final9.cov)
+    assert (node.filter.pose.x_m, node.filter.pose.y_m) != (final9.x_m, final9.y_m)
+    # A request for a step older than the last final one is stale.
+    out = node.handle(BeliefRequest(asker, 0.45, 8, mover, 1e9), 0.0)
+    assert [s.msg.reason for s in out] == ["stale"]

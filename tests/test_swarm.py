@@ -208,6 +208,8 @@ def test_ctrl_c_stops_every_process(runs, tmp_path):
         ["swarm", "--speed", "0"],
         ["swarm", "--team", "a/b"],
         ["swarm", "--lockstep", "--realtime"],
+        ["swarm", "--barrier-timeout-s", "0"],
+        ["swarm", "--reply-timeout-s", "-1"],
     ],
 )
 def test_bad_runtime_arguments_print_one_line_and_exit_1(args):
@@ -241,10 +243,14 @@ def test_a_running_agent_logs_counts_and_survives_bad_messages(runs, tmp_path):
         msgpack.packb({"kind": "belief", "v": [9, 0]}),
     ]
     with open_session(ZenohOptions("peer", (), tuple(endpoints))) as s:
-        time.sleep(0.5)
+        pubs = [s.declare_publisher(f"swarmloc/team/robot/r2/{leaf}") for leaf in ("odom", "belief/reply")]
+        until = time.monotonic() + 20
+        while not all(p.matching_status.matching for p in pubs) and time.monotonic() < until:
+            time.sleep(0.02)  # the links to r2 are up once its subscribers match
+        assert all(p.matching_status.matching for p in pubs)
         for raw in bad:
-            s.put("swarmloc/team/robot/r2/odom", raw)
-            s.put("swarmloc/team/robot/r2/belief/reply", raw)
+            for pub in pubs:
+                pub.put(raw)
         time.sleep(0.3)
     _, stderr = p.communicate(timeout=120)
     assert p.returncode == 0, stderr
@@ -255,3 +261,13 @@ def test_a_running_agent_logs_counts_and_survives_bad_messages(runs, tmp_path):
     got = read_states(out / "estimates" / "de-ekf.csv", 1500, 5)
     ref = run_de_ekf(simulate(ScenarioConfig(steps=1500, p=0.5), 6))
     assert np.max(np.abs(got - ref.states)) <= 1e-9
+
+
+def test_a_zenoh_config_file_cannot_open_the_node_to_the_network(tmp_path):
+    """A file that sets no listen endpoints falls back to zenoh's default,
+    which listens on every interface: refused without --allow-remote."""
+    conf = tmp_path / "z.json5"
+    conf.write_text('{mode: "router"}\n')
+    r = subprocess.run([*SWARMLOC, "router", "--config", str(conf)], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 1 and "not loopback" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
