@@ -12,6 +12,7 @@
     swarmloc/<team>/robot/<id>/ready              Ready         agent <id> -> simhub, before step 0
     swarmloc/<team>/alive/agent/<id>              liveliness token of agent <id>
     swarmloc/<team>/alive/simhub                  liveliness token of the simhub
+    swarmloc/<team>/alive/viewer                  liveliness token of the viewer
 
 Agents subscribe only to their own robot's keys, the anchor, and liveliness.
 """
@@ -80,6 +81,10 @@ class Keys:
     @property
     def alive_simhub(self) -> str:
         return f"{self.prefix}/alive/simhub"
+
+    @property
+    def alive_viewer(self) -> str:
+        return f"{self.prefix}/alive/viewer"
 
     # Wildcards for subscribers.
     def all_robots(self, leaf: str) -> str:

@@ -86,9 +86,10 @@ class Simhub:
         self.dropped: set[str] = set()
         self.estimates_of: dict[int, set[str]] = {}
         self.stats: dict[str, Any] = {"late_estimates": 0, "late_steps": 0, "rejected": 0, "steps": 0,
-                                      "dropped_agents": [], "readmitted": 0, "mode": options.mode, "speed": options.speed}
+                                      "dropped_agents": [], "dropped_for_silence": [], "readmitted": 0, "mode": options.mode, "speed": options.speed}
         self._published_step = -1
         self._closed_step = -1  # estimates of this step and earlier were already judged
+        self.finished = False  # after the last step, agents leaving is expected
         self._parent = os.getppid()
         self._subs = [
             session.declare_subscriber(keys.all_robots("estimate"), direct(self._on_sample)),
@@ -129,7 +130,7 @@ class Simhub:
                 return
             if kind == "alive":
                 self.alive.add(robot)
-            elif robot in self.alive:
+            elif robot in self.alive and not self.finished:
                 self.alive.discard(robot)
                 self.gone.add(robot)
                 self._drop(robot, "its liveliness token is gone (the process died or left)")
@@ -157,10 +158,12 @@ class Simhub:
                 if msg.step == self._awaited_step and got >= set(self.team) - self.dropped:
                     self._changed.set()
 
-    def _drop(self, robot: str, why: str) -> None:
+    def _drop(self, robot: str, why: str, silent: bool = False) -> None:
         if robot not in self.dropped:
             self.dropped.add(robot)
             self.stats["dropped_agents"].append(robot)
+            if silent:
+                self.stats["dropped_for_silence"].append(robot)
             self._say(f"dropping agent {robot} from the barrier: {why}")
 
     def wait_for_agents(self) -> None:
@@ -230,7 +233,7 @@ class Simhub:
                 else:
                     with self._lock:
                         for robot in sorted(waiting):
-                            self._drop(robot, f"no estimate of step {k} within {self.opt.barrier_timeout_s:g} s")
+                            self._drop(robot, f"no estimate of step {k} within {self.opt.barrier_timeout_s:g} s", silent=True)
                     break
             self._drain(0.05)
         with self._lock:
@@ -265,6 +268,7 @@ class Simhub:
                 got = self.estimates_of.pop(self._published_step, set())
             if (set(self.team) - self.dropped) - got:
                 self.stats["late_steps"] += 1
+        self.finished = True
         self.stats["wall_s"] = time.monotonic() - t0
         self._say(f"done: {self.stats['steps']} steps in {self.stats['wall_s']:.2f} s"
                   + (f", {self.stats['late_steps']} late" if self.opt.mode == REALTIME else ""))

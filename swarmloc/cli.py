@@ -129,7 +129,8 @@ def _build_parser() -> argparse.ArgumentParser:
     swarm.add_argument("--router", action="store_true",
                        help="run a Zenoh router and make every process its client (for many agents)")
     swarm.add_argument("--rerun", choices=("none", "save", "serve", "connect"), default="none",
-                       help="live viewer and recording (not built yet: accepted, no recording made)")
+                       help="save: run the viewer and write recording.rrd into the run folder; "
+                            "serve and connect are not built yet (default: none)")
     swarm.add_argument("--team", default="team", help="team name, the second level of every key (default: team)")
     swarm.add_argument("--reply-timeout-s", type=_finite_float, metavar="S",
                        help="real time: skip a partner's reply after this long (default: half a step)")
@@ -189,6 +190,19 @@ def _build_parser() -> argparse.ArgumentParser:
                         help="same as --zenoh-config")
     router.add_argument("--exit-with-parent", action="store_true",
                         help="exit when the process that started this one goes away (set by swarm)")
+
+    viewer = sub.add_parser(
+        "viewer",
+        help="subscribe to a running team and log it to Rerun (normally started by swarm --rerun save)",
+        description="Logs every estimate (position, heading, 95 %% ellipse, trace of the covariance), "
+                    "truth and the errors to a Rerun recording. The only process that imports rerun.",
+    )
+    viewer.add_argument("--save", type=Path, metavar="FILE.rrd", required=True, help="write the recording here")
+    viewer.add_argument("--team", default="team", help="team name (default: team)")
+    viewer.add_argument("--recording-id", default=None, help="Rerun recording id (default: a new one)")
+    viewer.add_argument("--exit-with-parent", action="store_true",
+                        help="exit when the process that started this one goes away (set by swarm)")
+    add_zenoh_args(viewer)
 
     sim = sub.add_parser(
         "sim",
@@ -321,6 +335,22 @@ def _cmd_router(args: argparse.Namespace, argv: Sequence[str]) -> int:
     return 0
 
 
+def _cmd_viewer(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    import uuid
+
+    from protocol.ids import IdError
+    from protocol.keys import Keys
+    from swarmloc.viewer import run_viewer
+
+    try:
+        keys = Keys(args.team)
+    except IdError as exc:
+        raise CliError(str(exc)) from None
+    run_viewer(_session_opener(args), keys, args.save, args.recording_id or str(uuid.uuid4()),
+               exit_with_parent=args.exit_with_parent)
+    return 0
+
+
 def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from protocol.ids import IdError
     from protocol.keys import Keys
@@ -397,7 +427,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return EXIT_USAGE
-    commands = {"sim": _cmd_sim, "swarm": _cmd_swarm, "agent": _cmd_agent, "simhub": _cmd_simhub, "router": _cmd_router}
+    commands = {"sim": _cmd_sim, "swarm": _cmd_swarm, "agent": _cmd_agent, "simhub": _cmd_simhub,
+                "router": _cmd_router, "viewer": _cmd_viewer}
     try:
         return commands[args.command](args, argv)
     except (CliError, ConfigError, NetError) as exc:

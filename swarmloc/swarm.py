@@ -41,7 +41,7 @@ from swarmloc.report import clear_outputs, markdown_table, write_estimates, writ
 
 RERUN_MODES = ("none", "save", "serve", "connect")
 LAUNCHER_NICENESS = 10
-SWARM_OUTPUTS = ("run.json", "status.json", "scenario.json", "summary.json", "summary.md", "truth.csv",
+SWARM_OUTPUTS = ("run.json", "status.json", "scenario.json", "summary.json", "summary.md", "truth.csv", "recording.rrd",
                  "estimates", "agents", "logs", "simhub.json", "transport_per_step.csv")
 
 
@@ -215,6 +215,15 @@ def _spawn(name: str, args: list[str], logs: Path, env: dict[str, str]) -> Child
     return Child(name, popen, log_path)
 
 
+def _wait_for_token(session: Any, key: str, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if any(r.ok is not None for r in session.liveliness().get(key, timeout=0.5)):
+            return True
+        time.sleep(0.05)
+    return False
+
+
 def _nice_all_threads(niceness: int) -> None:
     """The launcher only watches: let the agents and the simhub have the CPU first.
 
@@ -263,6 +272,7 @@ class Topology:
     launcher: ZenohOptions
     router: ZenohOptions | None
     simhub: ZenohOptions
+    viewer: ZenohOptions
     agents: dict[str, ZenohOptions]
     client_endpoints: list[str] = field(default_factory=list)
 
@@ -272,14 +282,14 @@ def plan_topology(team: tuple[str, ...], router: bool) -> Topology:
         (port,) = free_ports(1)
         ep = loopback(port)
         client = ZenohOptions("client", (), (ep,))
-        return Topology(client, ZenohOptions("router", (ep,), ()), client, {r: client for r in team}, [ep])
-    ports = free_ports(2 + len(team))
+        return Topology(client, ZenohOptions("router", (ep,), ()), client, client, {r: client for r in team}, [ep])
+    ports = free_ports(3 + len(team))
     eps = [loopback(p) for p in ports]
 
     def peer(i: int) -> ZenohOptions:
         return ZenohOptions("peer", (eps[i],), tuple(e for j, e in enumerate(eps) if j != i))
 
-    return Topology(peer(0), None, peer(1), {r: peer(2 + i) for i, r in enumerate(team)}, [eps[0]])
+    return Topology(peer(0), None, peer(1), peer(2), {r: peer(3 + i) for i, r in enumerate(team)}, [eps[0]])
 
 
 def run_swarm(req: SwarmRequest) -> int:
@@ -316,8 +326,10 @@ def run_swarm(req: SwarmRequest) -> int:
         "rerun": req.rerun,
         "processes": {},
     }
-    if req.rerun != "none":
-        say(f"--rerun {req.rerun}: the viewer is not built yet (next issue), so no recording is made")
+    if req.rerun in ("serve", "connect"):
+        say(f"--rerun {req.rerun} is not built yet; no viewer runs (use --rerun save)")
+    recording = out / "recording.rrd" if req.rerun == "save" else None
+    run_info["recording"] = str(recording) if recording else None
     children: list[Child] = []
     interrupted: list[int] = []
     failures: list[str] = []
@@ -336,6 +348,14 @@ def run_swarm(req: SwarmRequest) -> int:
                 raise SwarmError(f"the router did not listen on {topo.router.listen[0]} within 10 s")
         with open_session(topo.launcher) as session:
             subs = collector.subscribe(session, req.tap)
+            viewer = None
+            if recording is not None:
+                viewer = _spawn("viewer", ["viewer", "--save", str(recording), "--team", req.team_name,
+                                           "--recording-id", f"{keys.prefix}/seed-{req.seed}/{time.strftime('%Y%m%dT%H%M%S')}",
+                                           "--exit-with-parent", *topo.viewer.to_args()], logs, env)
+                children.append(viewer)
+                if not _wait_for_token(session, keys.alive_viewer, 30.0):
+                    raise SwarmError(f"the viewer did not come up within 30 s; see {viewer.log_path}")
             common = ["--config", str(scenario_path), "--seed", str(req.seed), "--team", req.team_name]
             simhub_args = ["simhub", *common, f"--{req.mode}", "--speed", repr(req.speed),
                            "--startup-timeout-s", repr(req.startup_timeout_s),
@@ -412,6 +432,13 @@ def run_swarm(req: SwarmRequest) -> int:
             for c in agents_alive:
                 if c.popen.returncode not in (0, -signal.SIGTERM):
                     failures.append(f"{c.name} exited with {c.popen.returncode} when stopped")
+            if viewer is not None:
+                try:  # it leaves by itself a moment after the simhub
+                    viewer.popen.wait(timeout=15.0)
+                except subprocess.TimeoutExpired:
+                    failures.append("the viewer did not finish its recording within 15 s")
+                if viewer.popen.returncode not in (None, 0):
+                    failures.append(f"the viewer failed (exit code {viewer.popen.returncode}); see {viewer.log_path}")
             for s in subs:
                 s.undeclare()
     finally:
@@ -516,7 +543,7 @@ def _write_outputs(req: SwarmRequest, out: Path, team: tuple[str, ...], col: Col
         "agents": {r: rep for r, rep in reports.items()},
         "failures": failures,
         "warnings": [f"agent {r} was dropped from the lockstep barrier for silence: the run is no longer "
-                     "deterministic" for r in simhub_stats.get("dropped_agents", []) if r not in failures_dead(failures)],
+                     "deterministic" for r in simhub_stats.get("dropped_for_silence", [])],
         "interrupted": bool(interrupted),
     }
     write_json(out / "summary.json", summary)
@@ -532,11 +559,6 @@ def _write_outputs(req: SwarmRequest, out: Path, team: tuple[str, ...], col: Col
     run_info["failures"] = failures
     write_json(out / "run.json", run_info)
     return summary
-
-
-def failures_dead(failures: list[str]) -> set[str]:
-    """Robot ids named in 'agent <id> died' failures."""
-    return {f.split()[1] for f in failures if f.startswith("agent ") and " died " in f}
 
 
 def _missing_of_survivors(col: "Collector", dead: set[str]) -> dict[str, int]:

@@ -3,6 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -19,3 +25,51 @@ def paper_config() -> ScenarioConfig:
 def short_scenario():
     """300 steps (3 stationary periods) of the paper scenario at p = 0.5."""
     return simulate(dataclasses.replace(ScenarioConfig(), steps=300, p=0.5), seed=7)
+
+
+SWARMLOC = [str(Path(sys.executable).with_name("swarmloc"))]
+
+
+class Runs:
+    """Starts swarm commands and cleans up every process they started."""
+
+    def __init__(self) -> None:
+        self.launchers: list[subprocess.Popen] = []
+        self.folders: list[Path] = []
+
+    def start(self, out: Path, *args: str) -> subprocess.Popen:
+        p = subprocess.Popen(
+            [*SWARMLOC, "swarm", "--out", str(out), "--quiet", *args],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+        )
+        self.launchers.append(p)
+        self.folders.append(out)
+        return p
+
+    def run(self, out: Path, *args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+        p = self.start(out, *args)
+        stdout, stderr = p.communicate(timeout=timeout)
+        return subprocess.CompletedProcess(p.args, p.returncode, stdout, stderr)
+
+    def cleanup(self) -> None:
+        for p in self.launchers:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+        for out in self.folders:
+            try:
+                pids = json.loads((out / "run.json").read_text())["processes"].values()
+            except (OSError, ValueError, KeyError):
+                continue
+            for pid in pids:
+                try:
+                    os.killpg(pid, signal.SIGKILL)  # each child leads its own group
+                except (ProcessLookupError, PermissionError):
+                    pass
+
+
+@pytest.fixture
+def runs():
+    r = Runs()
+    yield r
+    r.cleanup()

@@ -22,52 +22,7 @@ from simhub.config import ScenarioConfig
 from simhub.scenario import simulate
 from swarmloc.methods import STATE_COLUMNS, run_de_ekf
 
-SWARMLOC = [str(Path(sys.executable).with_name("swarmloc"))]
-
-
-class Runs:
-    """Starts swarm commands and cleans up every process they started."""
-
-    def __init__(self) -> None:
-        self.launchers: list[subprocess.Popen] = []
-        self.folders: list[Path] = []
-
-    def start(self, out: Path, *args: str) -> subprocess.Popen:
-        p = subprocess.Popen(
-            [*SWARMLOC, "swarm", "--out", str(out), "--quiet", *args],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
-        )
-        self.launchers.append(p)
-        self.folders.append(out)
-        return p
-
-    def run(self, out: Path, *args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-        p = self.start(out, *args)
-        stdout, stderr = p.communicate(timeout=timeout)
-        return subprocess.CompletedProcess(p.args, p.returncode, stdout, stderr)
-
-    def cleanup(self) -> None:
-        for p in self.launchers:
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait()
-        for out in self.folders:
-            try:
-                pids = json.loads((out / "run.json").read_text())["processes"].values()
-            except (OSError, ValueError, KeyError):
-                continue
-            for pid in pids:
-                try:
-                    os.killpg(pid, signal.SIGKILL)  # each child leads its own group
-                except (ProcessLookupError, PermissionError):
-                    pass
-
-
-@pytest.fixture
-def runs():
-    r = Runs()
-    yield r
-    r.cleanup()
+from tests.conftest import SWARMLOC
 
 
 def read_states(path: Path, steps: int, robots: int) -> np.ndarray:

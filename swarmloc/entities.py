@@ -1,0 +1,52 @@
+"""Rerun entity paths and timeline names: the one place that defines them.
+
+This module does not import rerun, so tests and tools can use the names.
+"""
+
+from __future__ import annotations
+
+APPLICATION_ID = "swarmloc"
+
+# Timelines.
+STEP = "step"  # sequence: the simulation step
+SIM_TIME = "sim_time"  # duration: the step's stamp in seconds
+
+WORLD = "world"
+LANDMARKS = "world/landmarks"
+
+
+def robot(robot_id: str) -> str:
+    return f"world/robots/{robot_id}"
+
+
+def estimate(robot_id: str) -> str:
+    """The estimated position (Points2D) of a robot."""
+    return f"{robot(robot_id)}/estimate"
+
+
+def estimate_heading(robot_id: str) -> str:
+    return f"{robot(robot_id)}/estimate/heading"
+
+
+def estimate_ellipse(robot_id: str) -> str:
+    """The 95 % covariance ellipse of the estimated position."""
+    return f"{robot(robot_id)}/estimate/ellipse"
+
+
+def truth(robot_id: str) -> str:
+    return f"{robot(robot_id)}/truth"
+
+
+def position_error(robot_id: str) -> str:
+    return f"metrics/{robot_id}/pos_err_m"
+
+
+def yaw_error(robot_id: str) -> str:
+    return f"metrics/{robot_id}/yaw_err_rad"
+
+
+def trace_cov(robot_id: str) -> str:
+    return f"metrics/{robot_id}/trace_cov"
+
+
+TEAM_MEAN_ERROR = "metrics/team/mean_pos_err_m"

@@ -1,0 +1,178 @@
+"""``swarmloc viewer``: subscribes over Zenoh and logs to Rerun.
+
+The only process that imports rerun. Zenoh callbacks decode and queue; one
+thread logs. Every estimate is logged at its own step: the position as a
+point, the heading as an arrow, the 95 % covariance ellipse, and the trace
+of the covariance; truth, when it comes, gives the errors.
+
+Rerun's usage analytics are switched off by the project's set-up (and by
+CI=true); servers bind 127.0.0.1 only.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, TextIO
+
+from protocol.keys import Keys
+from protocol.messages import Estimate, ProtocolError, Truth, decode
+from swarmloc import entities as ent
+from swarmloc.net import direct
+
+# chi-square(2) 95 %: the radius scale of a 95 % position ellipse.
+_CHI2_2DOF_95 = 5.991464547107979
+_ELLIPSE_POINTS = 33
+_LINGER_S = 1.0
+
+
+def ellipse_points(x_m: float, y_m: float, cxx: float, cxy: float, cyy: float) -> list[tuple[float, float]]:
+    """The 95 % ellipse of a 2-D Gaussian, as a closed polyline."""
+    tr = cxx + cyy
+    det = cxx * cyy - cxy * cxy
+    disc = math.sqrt(max(0.0, tr * tr / 4 - det))
+    l1, l2 = max(0.0, tr / 2 + disc), max(0.0, tr / 2 - disc)
+    angle = 0.5 * math.atan2(2 * cxy, cxx - cyy)
+    a, b = math.sqrt(_CHI2_2DOF_95 * l1), math.sqrt(_CHI2_2DOF_95 * l2)
+    ca, sa = math.cos(angle), math.sin(angle)
+    pts = []
+    for k in range(_ELLIPSE_POINTS):
+        t = 2 * math.pi * k / (_ELLIPSE_POINTS - 1)
+        u, v = a * math.cos(t), b * math.sin(t)
+        pts.append((x_m + ca * u - sa * v, y_m + sa * u + ca * v))
+    return pts
+
+
+class Viewer:
+    def __init__(self, rec: Any, keys: Keys, log: TextIO) -> None:
+        self.rec = rec
+        self.keys = keys
+        self.log = log
+        self.q: queue.SimpleQueue = queue.SimpleQueue()
+        self.truth: dict[tuple[int, str], Truth] = {}
+        self.est: dict[tuple[int, str], Estimate] = {}
+        self.logged_estimates = 0
+        self.rejected = 0
+        self.simhub_seen = False
+        self.simhub_gone_at: float | None = None
+
+    def on_sample(self, sample: Any) -> None:
+        self.q.put(("msg", sample.payload.to_bytes()))
+
+    def on_simhub(self, sample: Any) -> None:
+        import zenoh
+
+        self.q.put(("gone" if sample.kind == zenoh.SampleKind.DELETE else "up", b""))
+
+    def handle(self, kind: str, raw: bytes) -> None:
+        if kind == "up":
+            self.simhub_seen = True
+            return
+        if kind == "gone":
+            if self.simhub_seen:
+                self.simhub_gone_at = time.monotonic()
+            return
+        try:
+            msg = decode(raw)
+        except ProtocolError as exc:
+            self.rejected += 1
+            print(f"viewer: dropped a bad message: {exc}", file=self.log, flush=True)
+            return
+        if isinstance(msg, Estimate):
+            self._log_estimate(msg)
+            t = self.truth.pop((msg.step, msg.sender), None)
+            if t is not None:
+                self._log_errors(msg, t)
+            else:
+                self.est[(msg.step, msg.sender)] = msg
+        elif isinstance(msg, Truth) and msg.stamp_s > 0:
+            self._log_truth(msg)
+            e = self.est.pop((msg.step, msg.sender), None)
+            if e is not None:
+                self._log_errors(e, msg)
+            else:
+                self.truth[(msg.step, msg.sender)] = msg
+        # Keep only recent pairs: O(1) memory in the run's length.
+        for store in (self.truth, self.est):
+            if len(store) > 10_000:
+                for key in sorted(store)[: len(store) - 5_000]:
+                    del store[key]
+
+    def _time(self, step: int, stamp_s: float) -> None:
+        self.rec.set_time(ent.STEP, sequence=step)
+        self.rec.set_time(ent.SIM_TIME, duration=stamp_s)
+
+    def _log_estimate(self, m: Estimate) -> None:
+        import rerun as rr
+
+        self._time(m.step, m.stamp_s)
+        c = m.cov
+        self.rec.log(ent.estimate(m.sender), rr.Points2D([[m.x_m, m.y_m]], labels=[m.sender], radii=[0.05]))
+        self.rec.log(ent.estimate_heading(m.sender),
+                     rr.Arrows2D(origins=[[m.x_m, m.y_m]], vectors=[[0.3 * math.cos(m.yaw_rad), 0.3 * math.sin(m.yaw_rad)]]))
+        self.rec.log(ent.estimate_ellipse(m.sender), rr.LineStrips2D([ellipse_points(m.x_m, m.y_m, c[0], c[1], c[4])]))
+        self.rec.log(ent.trace_cov(m.sender), rr.Scalars(c[0] + c[4] + c[8]))
+        self.logged_estimates += 1
+
+    def _log_truth(self, t: Truth) -> None:
+        import rerun as rr
+
+        self._time(t.step, t.stamp_s)
+        self.rec.log(ent.truth(t.sender), rr.Points2D([[t.x_m, t.y_m]], radii=[0.03], colors=[[0, 0, 0]]))
+
+    def _log_errors(self, e: Estimate, t: Truth) -> None:
+        import rerun as rr
+
+        self._time(e.step, e.stamp_s)
+        self.rec.log(ent.position_error(e.sender), rr.Scalars(math.hypot(t.x_m - e.x_m, t.y_m - e.y_m)))
+        yaw = math.atan2(math.sin(t.yaw_rad - e.yaw_rad), math.cos(t.yaw_rad - e.yaw_rad))
+        self.rec.log(ent.yaw_error(e.sender), rr.Scalars(yaw))
+
+
+def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id: str,
+               stop: threading.Event | None = None, log: TextIO = sys.stderr,
+               exit_with_parent: bool = False) -> dict[str, int]:
+    os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
+    import rerun as rr
+
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, lambda *_: stop.set())
+        signal.signal(signal.SIGINT, lambda *_: stop.set())
+    rec = rr.RecordingStream(ent.APPLICATION_ID, recording_id=recording_id)
+    if save is not None:
+        save.parent.mkdir(parents=True, exist_ok=True)
+        rec.save(str(save))
+    viewer = Viewer(rec, keys, log)
+    parent = os.getppid()
+    with session_opener() as session:
+        subs = [
+            session.declare_subscriber(keys.all_robots("estimate"), direct(viewer.on_sample)),
+            session.declare_subscriber(keys.all_robots("truth"), direct(viewer.on_sample)),
+            session.liveliness().declare_subscriber(keys.alive_simhub, direct(viewer.on_simhub), history=True),
+        ]
+        token = session.liveliness().declare_token(keys.alive_viewer)
+        print(f"viewer: up{f', recording to {save}' if save else ''}", file=log, flush=True)
+        while not stop.is_set():
+            try:
+                kind, raw = viewer.q.get(timeout=0.2)
+            except queue.Empty:
+                if viewer.simhub_gone_at is not None and time.monotonic() - viewer.simhub_gone_at > _LINGER_S:
+                    break
+                if exit_with_parent and os.getppid() != parent:
+                    break
+                continue
+            viewer.handle(kind, raw)
+        token.undeclare()
+        for s in subs:
+            s.undeclare()
+    rec.flush()
+    rec.disconnect()
+    print(f"viewer: done, {viewer.logged_estimates} estimates logged, {viewer.rejected} rejected", file=log, flush=True)
+    return {"logged_estimates": viewer.logged_estimates, "rejected": viewer.rejected}

@@ -1,0 +1,71 @@
+"""The viewer's Rerun recording, read back with rerun.chunk.RrdReader."""
+
+from __future__ import annotations
+
+import csv
+from collections import defaultdict
+
+import numpy as np
+import pytest
+
+from swarmloc import entities as ent
+from swarmloc.viewer import ellipse_points
+
+STEPS, ROBOTS = 300, 5
+
+
+def _column(rb, name):
+    return rb.column(rb.schema.get_field_index(name)).to_pylist()
+
+
+def test_recording_equals_the_estimates_csv(runs, tmp_path):
+    import rerun.chunk as rc
+
+    out = tmp_path / "run"
+    r = runs.run(out, "--robots", str(ROBOTS), "--steps", str(STEPS), "--seed", "3", "--p", "0.5", "--rerun", "save")
+    assert r.returncode == 0, r.stderr
+    reader = rc.RrdReader(out / "recording.rrd")
+    (entry,) = reader.recordings()
+    assert entry.application_id == ent.APPLICATION_ID
+    positions: dict[str, dict[int, list[float]]] = defaultdict(dict)
+    traces: dict[str, dict[int, float]] = defaultdict(dict)
+    paths = set()
+    for chunk in reader.stream():
+        if chunk.is_static or chunk.num_rows == 0:
+            continue
+        path = chunk.entity_path
+        paths.add(path)
+        rb = chunk.to_record_batch()
+        steps = _column(rb, ent.STEP)
+        if path.endswith("/estimate") and "Points2D:positions" in rb.schema.names:
+            robot = path.split("/")[3]
+            for k, pts in zip(steps, _column(rb, "Points2D:positions")):
+                assert k not in positions[robot], "an estimate logged twice"
+                positions[robot][k] = pts[0]
+        elif path.endswith("/trace_cov"):
+            robot = path.split("/")[2]
+            for k, v in zip(steps, _column(rb, "Scalars:scalars")):
+                traces[robot][k] = v[0]
+    team = [f"r{i + 1}" for i in range(ROBOTS)]
+    expected_paths = {"/" + p(r) for r in team for p in (ent.estimate, ent.estimate_heading, ent.estimate_ellipse,
+                                                          ent.truth, ent.trace_cov, ent.position_error, ent.yaw_error)}
+    assert expected_paths <= paths
+    rows = list(csv.DictReader((out / "estimates" / "de-ekf.csv").open()))
+    assert len(rows) == STEPS * ROBOTS
+    for row in rows:
+        k, robot = int(row["step"]), row["robot"]
+        x, y = positions[robot][k]
+        # Rerun stores positions as float32.
+        assert x == pytest.approx(float(row["x_m"]), rel=1e-6, abs=1e-6)
+        assert y == pytest.approx(float(row["y_m"]), rel=1e-6, abs=1e-6)
+        assert traces[robot][k] == pytest.approx(float(row["cov_xx"]) + float(row["cov_yy"]) + float(row["cov_tt"]), rel=1e-12)
+    assert all(len(positions[r]) == STEPS for r in team)
+
+
+def test_ellipse_is_the_95_percent_contour():
+    pts = np.array(ellipse_points(1.0, 2.0, 4.0, 0.0, 1.0))
+    d = pts - [1.0, 2.0]
+    # On the contour, the Mahalanobis distance squared is the chi-square(2) 95 % value.
+    m2 = d[:, 0] ** 2 / 4.0 + d[:, 1] ** 2 / 1.0
+    assert np.allclose(m2, 5.991464547107979)
+    assert np.allclose(pts[0], pts[-1])
