@@ -200,6 +200,7 @@ def _build_parser() -> argparse.ArgumentParser:
     viewer.add_argument("--save", type=Path, metavar="FILE.rrd", required=True, help="write the recording here")
     viewer.add_argument("--team", default="team", help="team name (default: team)")
     viewer.add_argument("--recording-id", default=None, help="Rerun recording id (default: a new one)")
+    _add_scenario_flags(viewer, only=("robots", "landmarks", "area_width_m", "area_height_m"))
     viewer.add_argument("--exit-with-parent", action="store_true",
                         help="exit when the process that started this one goes away (set by swarm)")
     add_zenoh_args(viewer)
@@ -346,8 +347,12 @@ def _cmd_viewer(args: argparse.Namespace, argv: Sequence[str]) -> int:
         keys = Keys(args.team)
     except IdError as exc:
         raise CliError(str(exc)) from None
+    from simhub.scenario import landmark_positions
+
+    config = _scenario_config(args)
     run_viewer(_session_opener(args), keys, args.save, args.recording_id or str(uuid.uuid4()),
-               exit_with_parent=args.exit_with_parent)
+               exit_with_parent=args.exit_with_parent, n_robots=config.robots,
+               landmarks=landmark_positions(config))
     return 0
 
 

@@ -50,3 +50,19 @@ def trace_cov(robot_id: str) -> str:
 
 
 TEAM_MEAN_ERROR = "metrics/team/mean_pos_err_m"
+
+
+def nees(robot_id: str) -> str:
+    return f"metrics/{robot_id}/nees"
+
+
+def fused_link(robot_id: str) -> str:
+    """A line from a partner to this robot, at each belief it was granted."""
+    return f"{robot(robot_id)}/fused"
+
+
+ANCHOR = "world/anchor"  # the stationary robot, highlighted
+INTER_AGENT_MESSAGES = "metrics/transport/inter_agent_messages"
+INTER_AGENT_BYTES = "metrics/transport/inter_agent_bytes"
+# How far back the world view shows points, as trails.
+TRAIL_S = 10.0

@@ -351,6 +351,7 @@ def run_swarm(req: SwarmRequest) -> int:
             viewer = None
             if recording is not None:
                 viewer = _spawn("viewer", ["viewer", "--save", str(recording), "--team", req.team_name,
+                                           "--config", str(scenario_path),
                                            "--recording-id", f"{keys.prefix}/seed-{req.seed}/{time.strftime('%Y%m%dT%H%M%S')}",
                                            "--exit-with-parent", *topo.viewer.to_args()], logs, env)
                 children.append(viewer)

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from protocol.keys import Keys
-from protocol.messages import Estimate, ProtocolError, Truth, decode
+from protocol.messages import Anchor, Belief, BeliefRequest, Estimate, ProtocolError, Refusal, Tick, Truth, decode
 from swarmloc import entities as ent
 from swarmloc.net import direct
 
@@ -30,6 +30,55 @@ from swarmloc.net import direct
 _CHI2_2DOF_95 = 5.991464547107979
 _ELLIPSE_POINTS = 33
 _LINGER_S = 1.0
+
+
+def nees3(e: tuple[float, float, float], cov9: tuple[float, ...]) -> float | None:
+    """e^T Sigma^-1 e for a 3x3 covariance given row-major; None if singular."""
+    a, b, c, _, d, f, _, _, g = cov9
+    # Inverse by cofactors of the symmetric matrix [[a,b,c],[b,d,f],[c,f,g]].
+    A = d * g - f * f
+    B = -(b * g - f * c)
+    C = b * f - d * c
+    det = a * A + b * B + c * C
+    if not det > 0:
+        return None
+    D = a * g - c * c
+    E = -(a * f - b * c)
+    F = a * d - b * b
+    x, y, z = e
+    q = A * x * x + D * y * y + F * z * z + 2 * (B * x * y + C * x * z + E * y * z)
+    return q / det
+
+
+def blueprint() -> Any:
+    """The default layout: the world view large, the error plots beside it."""
+    import rerun.blueprint as rrb
+
+    trail = rrb.VisibleTimeRange(ent.SIM_TIME, start=rrb.TimeRangeBoundary.cursor_relative(seconds=-ent.TRAIL_S),
+                                 end=rrb.TimeRangeBoundary.cursor_relative())
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial2DView(origin=ent.WORLD, name="world", time_ranges=[trail]),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="metrics", contents=["metrics/*/pos_err_m", ent.TEAM_MEAN_ERROR],
+                                   name="position error [m]"),
+                rrb.TimeSeriesView(origin="metrics", contents="metrics/*/yaw_err_rad", name="yaw error [rad]"),
+                rrb.TimeSeriesView(origin="metrics", contents="metrics/*/nees", name="NEES (3 = consistent)"),
+                rrb.TimeSeriesView(origin="metrics", contents=["metrics/*/trace_cov"], name="trace of the covariance"),
+                rrb.TimeSeriesView(origin="metrics/transport", name="inter-agent traffic"),
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
+def log_landmarks(rec: Any, landmarks: dict[str, tuple[float, float]]) -> None:
+    import rerun as rr
+
+    if landmarks:
+        rec.log(ent.LANDMARKS, rr.Points2D(list(landmarks.values()), labels=list(landmarks), radii=[0.12],
+                                           colors=[[120, 120, 120]]), static=True)
 
 
 def ellipse_points(x_m: float, y_m: float, cxx: float, cxy: float, cyy: float) -> list[tuple[float, float]]:
@@ -50,10 +99,15 @@ def ellipse_points(x_m: float, y_m: float, cxx: float, cxy: float, cyy: float) -
 
 
 class Viewer:
-    def __init__(self, rec: Any, keys: Keys, log: TextIO) -> None:
+    def __init__(self, rec: Any, keys: Keys, log: TextIO, n_robots: int = 0) -> None:
         self.rec = rec
         self.keys = keys
         self.log = log
+        self.n_robots = n_robots
+        self.last_xy: dict[str, tuple[float, float]] = {}
+        self.errors_of: dict[int, list[float]] = {}  # step -> position errors so far
+        self.inter_agent_messages = 0
+        self.inter_agent_bytes = 0
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self.truth: dict[tuple[int, str], Truth] = {}
         self.est: dict[tuple[int, str], Estimate] = {}
@@ -83,6 +137,18 @@ class Viewer:
         except ProtocolError as exc:
             self.rejected += 1
             print(f"viewer: dropped a bad message: {exc}", file=self.log, flush=True)
+            return
+        if isinstance(msg, Tick):
+            xy = self.last_xy.get(msg.stationary)
+            if xy is not None:
+                import rerun as rr
+
+                self._time(msg.step, msg.stamp_s)
+                self.rec.log(ent.ANCHOR, rr.Points2D([xy], radii=[0.15], colors=[[230, 60, 60]],
+                                                     labels=[f"anchor {msg.stationary}"]))
+            return
+        if isinstance(msg, Anchor | BeliefRequest | Belief | Refusal):
+            self._log_traffic(msg, len(raw))
             return
         if isinstance(msg, Estimate):
             self._log_estimate(msg)
@@ -118,7 +184,22 @@ class Viewer:
                      rr.Arrows2D(origins=[[m.x_m, m.y_m]], vectors=[[0.3 * math.cos(m.yaw_rad), 0.3 * math.sin(m.yaw_rad)]]))
         self.rec.log(ent.estimate_ellipse(m.sender), rr.LineStrips2D([ellipse_points(m.x_m, m.y_m, c[0], c[1], c[4])]))
         self.rec.log(ent.trace_cov(m.sender), rr.Scalars(c[0] + c[4] + c[8]))
+        self.last_xy[m.sender] = (m.x_m, m.y_m)
         self.logged_estimates += 1
+
+    def _log_traffic(self, m: Any, n_bytes: int) -> None:
+        import rerun as rr
+
+        self.inter_agent_messages += 1
+        self.inter_agent_bytes += n_bytes
+        self.rec.set_time(ent.STEP, sequence=m.step)
+        self.rec.log(ent.INTER_AGENT_MESSAGES, rr.Scalars(self.inter_agent_messages))
+        self.rec.log(ent.INTER_AGENT_BYTES, rr.Scalars(self.inter_agent_bytes))
+        if isinstance(m, Belief):
+            # A granted belief: draw the partner -> observer link at the observer's last position.
+            to = self.last_xy.get(m.target)
+            if to is not None:
+                self.rec.log(ent.fused_link(m.target), rr.LineStrips2D([[(m.x_m, m.y_m), to]], colors=[[60, 160, 60]]))
 
     def _log_truth(self, t: Truth) -> None:
         import rerun as rr
@@ -133,11 +214,23 @@ class Viewer:
         self.rec.log(ent.position_error(e.sender), rr.Scalars(math.hypot(t.x_m - e.x_m, t.y_m - e.y_m)))
         yaw = math.atan2(math.sin(t.yaw_rad - e.yaw_rad), math.cos(t.yaw_rad - e.yaw_rad))
         self.rec.log(ent.yaw_error(e.sender), rr.Scalars(yaw))
+        n = nees3((t.x_m - e.x_m, t.y_m - e.y_m, yaw), e.cov)
+        if n is not None:
+            self.rec.log(ent.nees(e.sender), rr.Scalars(n))
+        errs = self.errors_of.setdefault(e.step, [])
+        errs.append(math.hypot(t.x_m - e.x_m, t.y_m - e.y_m))
+        if self.n_robots and len(errs) == self.n_robots:
+            self.rec.log(ent.TEAM_MEAN_ERROR, rr.Scalars(sum(errs) / len(errs)))
+            del self.errors_of[e.step]
+        if len(self.errors_of) > 1000:
+            for k in sorted(self.errors_of)[:500]:
+                del self.errors_of[k]
 
 
 def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id: str,
                stop: threading.Event | None = None, log: TextIO = sys.stderr,
-               exit_with_parent: bool = False) -> dict[str, int]:
+               exit_with_parent: bool = False, n_robots: int = 0,
+               landmarks: dict[str, tuple[float, float]] | None = None) -> dict[str, int]:
     os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
     import rerun as rr
 
@@ -149,12 +242,17 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
     if save is not None:
         save.parent.mkdir(parents=True, exist_ok=True)
         rec.save(str(save))
-    viewer = Viewer(rec, keys, log)
+    rec.send_blueprint(blueprint())
+    log_landmarks(rec, landmarks or {})
+    viewer = Viewer(rec, keys, log, n_robots)
     parent = os.getppid()
     with session_opener() as session:
         subs = [
             session.declare_subscriber(keys.all_robots("estimate"), direct(viewer.on_sample)),
             session.declare_subscriber(keys.all_robots("truth"), direct(viewer.on_sample)),
+            session.declare_subscriber(keys.clock, direct(viewer.on_sample)),
+            session.declare_subscriber(keys.all_belief_traffic, direct(viewer.on_sample)),
+            session.declare_subscriber(keys.anchor, direct(viewer.on_sample)),
             session.liveliness().declare_subscriber(keys.alive_simhub, direct(viewer.on_simhub), history=True),
         ]
         token = session.liveliness().declare_token(keys.alive_viewer)
