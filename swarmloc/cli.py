@@ -205,6 +205,14 @@ def _build_parser() -> argparse.ArgumentParser:
                         help="exit when the process that started this one goes away (set by swarm)")
     add_zenoh_args(viewer)
 
+    view = sub.add_parser(
+        "view",
+        help="open a finished run's recording in the Rerun web viewer, served on 127.0.0.1",
+        description="Serves RUN_DIR/recording.rrd with the Rerun web viewer on 127.0.0.1 and prints the URL.",
+    )
+    view.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a run folder (or a .rrd file)")
+    view.add_argument("--web-port", type=int, default=0, help="HTTP port of the web viewer (default: a free one)")
+
     sim = sub.add_parser(
         "sim",
         help="run a simulated scenario for the chosen methods over many seeds, in one process per seed",
@@ -356,6 +364,15 @@ def _cmd_viewer(args: argparse.Namespace, argv: Sequence[str]) -> int:
     return 0
 
 
+def _cmd_view(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    from swarmloc.view import ViewError, run_view
+
+    try:
+        return run_view(args.run_dir, args.web_port)
+    except ViewError as exc:
+        raise CliError(str(exc)) from None
+
+
 def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from protocol.ids import IdError
     from protocol.keys import Keys
@@ -433,7 +450,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return EXIT_USAGE
     commands = {"sim": _cmd_sim, "swarm": _cmd_swarm, "agent": _cmd_agent, "simhub": _cmd_simhub,
-                "router": _cmd_router, "viewer": _cmd_viewer}
+                "router": _cmd_router, "viewer": _cmd_viewer, "view": _cmd_view}
     try:
         return commands[args.command](args, argv)
     except (CliError, ConfigError, NetError) as exc:

@@ -66,3 +66,14 @@ INTER_AGENT_MESSAGES = "metrics/transport/inter_agent_messages"
 INTER_AGENT_BYTES = "metrics/transport/inter_agent_bytes"
 # How far back the world view shows points, as trails.
 TRAIL_S = 10.0
+
+
+def estimate_trail(robot_id: str) -> str:
+    return f"{robot(robot_id)}/estimate_trail"
+
+
+def truth_trail(robot_id: str) -> str:
+    return f"{robot(robot_id)}/truth_trail"
+
+
+TRAIL_EVERY_STEPS = 5  # trails are re-logged this often

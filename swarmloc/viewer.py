@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections import deque
 import queue
 import signal
 import sys
@@ -50,22 +51,22 @@ def nees3(e: tuple[float, float, float], cov9: tuple[float, ...]) -> float | Non
     return q / det
 
 
-def blueprint() -> Any:
+def blueprint(team: list[str]) -> Any:
     """The default layout: the world view large, the error plots beside it."""
     import rerun.blueprint as rrb
 
-    trail = rrb.VisibleTimeRange(ent.SIM_TIME, start=rrb.TimeRangeBoundary.cursor_relative(seconds=-ent.TRAIL_S),
-                                 end=rrb.TimeRangeBoundary.cursor_relative())
+    def series(name: str, paths: list[str]) -> Any:
+        return rrb.TimeSeriesView(origin="/", contents=["/" + p for p in paths], name=name)
+
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial2DView(origin=ent.WORLD, name="world", time_ranges=[trail]),
+            rrb.Spatial2DView(origin=ent.WORLD, name="world"),
             rrb.Vertical(
-                rrb.TimeSeriesView(origin="metrics", contents=["metrics/*/pos_err_m", ent.TEAM_MEAN_ERROR],
-                                   name="position error [m]"),
-                rrb.TimeSeriesView(origin="metrics", contents="metrics/*/yaw_err_rad", name="yaw error [rad]"),
-                rrb.TimeSeriesView(origin="metrics", contents="metrics/*/nees", name="NEES (3 = consistent)"),
-                rrb.TimeSeriesView(origin="metrics", contents=["metrics/*/trace_cov"], name="trace of the covariance"),
-                rrb.TimeSeriesView(origin="metrics/transport", name="inter-agent traffic"),
+                series("position error [m]", [ent.position_error(r) for r in team] + [ent.TEAM_MEAN_ERROR]),
+                series("yaw error [rad]", [ent.yaw_error(r) for r in team]),
+                series("NEES (3 = consistent)", [ent.nees(r) for r in team]),
+                series("trace of the covariance", [ent.trace_cov(r) for r in team]),
+                series("inter-agent traffic", [ent.INTER_AGENT_MESSAGES]),
             ),
             column_shares=[3, 2],
         ),
@@ -108,6 +109,7 @@ class Viewer:
         self.errors_of: dict[int, list[float]] = {}  # step -> position errors so far
         self.inter_agent_messages = 0
         self.inter_agent_bytes = 0
+        self.trails: dict[tuple[str, str], deque] = {}  # (kind, robot) -> recent positions
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self.truth: dict[tuple[int, str], Truth] = {}
         self.est: dict[tuple[int, str], Estimate] = {}
@@ -185,6 +187,7 @@ class Viewer:
         self.rec.log(ent.estimate_ellipse(m.sender), rr.LineStrips2D([ellipse_points(m.x_m, m.y_m, c[0], c[1], c[4])]))
         self.rec.log(ent.trace_cov(m.sender), rr.Scalars(c[0] + c[4] + c[8]))
         self.last_xy[m.sender] = (m.x_m, m.y_m)
+        self._trail("estimate", m.sender, m.step, m.x_m, m.y_m)
         self.logged_estimates += 1
 
     def _log_traffic(self, m: Any, n_bytes: int) -> None:
@@ -206,6 +209,18 @@ class Viewer:
 
         self._time(t.step, t.stamp_s)
         self.rec.log(ent.truth(t.sender), rr.Points2D([[t.x_m, t.y_m]], radii=[0.03], colors=[[0, 0, 0]]))
+        self._trail("truth", t.sender, t.step, t.x_m, t.y_m)
+
+    def _trail(self, kind: str, robot_id: str, step: int, x_m: float, y_m: float) -> None:
+        """The last TRAIL_S seconds of a path, re-logged every few steps."""
+        import rerun as rr
+
+        trail = self.trails.setdefault((kind, robot_id), deque(maxlen=int(ent.TRAIL_S / 0.05)))
+        trail.append((x_m, y_m))
+        if step % ent.TRAIL_EVERY_STEPS == 0 and len(trail) > 1:
+            path = ent.estimate_trail(robot_id) if kind == "estimate" else ent.truth_trail(robot_id)
+            color = [[0, 0, 0]] if kind == "truth" else None
+            self.rec.log(path, rr.LineStrips2D([list(trail)], colors=color, radii=[0.01 if kind == "truth" else 0.015]))
 
     def _log_errors(self, e: Estimate, t: Truth) -> None:
         import rerun as rr
@@ -241,8 +256,7 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
     rec = rr.RecordingStream(ent.APPLICATION_ID, recording_id=recording_id)
     if save is not None:
         save.parent.mkdir(parents=True, exist_ok=True)
-        rec.save(str(save))
-    rec.send_blueprint(blueprint())
+        rec.save(str(save), default_blueprint=blueprint([f"r{i + 1}" for i in range(n_robots)]))
     log_landmarks(rec, landmarks or {})
     viewer = Viewer(rec, keys, log, n_robots)
     parent = os.getppid()
