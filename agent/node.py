@@ -74,6 +74,9 @@ class AgentSettings:
     reply_timeout_s: float | None = None
     # Inputs held for future steps at most; more means the agent is hopelessly behind.
     max_buffered_steps: int = 1000
+    # Observers (launcher, viewer) whose tokens must be seen before Ready: then our
+    # estimates reach them from the first step.
+    observers: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.robot_id not in self.team:
@@ -156,6 +159,7 @@ class AgentNode:
         self._work: _StepWork | None = None
         self._early_requests: list[BeliefRequest] = []
         self._seen: set[str] = set()
+        self._observers_seen: set[str] = set()
         self._lost: set[str] = set()
         self.log: list[str] = []  # one line per rejected input; the transport prints and clears it
         # From a step's inputs being complete to its estimate, for steps with detections.
@@ -193,7 +197,13 @@ class AgentNode:
 
     @property
     def ready(self) -> bool:
-        return self.filter is not None and self._seen >= self.team_set - {self.me}
+        return (self.filter is not None and self._seen >= self.team_set - {self.me}
+                and self._observers_seen >= set(self.settings.observers))
+
+    def observer_alive(self, name: str, now_s: float) -> list[Send]:
+        was_ready = self.ready
+        self._observers_seen.add(name)
+        return self._ready_message(now_s) if self.ready and not was_ready else []
 
     def next_deadline_s(self) -> float | None:
         """When ``tick`` next has something to do, or None."""

@@ -28,7 +28,7 @@ from protocol.messages import ProtocolError, decode
 from swarmloc.net import direct
 
 # Subscriber kinds the agent accepts on each of its keys.
-_MSG, _ALIVE, _LOST, _SIMHUB_UP, _SIMHUB_GONE = "msg", "alive", "lost", "simhub-up", "simhub-gone"
+_MSG, _ALIVE, _LOST, _SIMHUB_UP, _SIMHUB_GONE, _OBSERVER = "msg", "alive", "lost", "simhub-up", "simhub-gone", "observer"
 # After the simhub leaves, finish the step in hand, then exit.
 _LINGER_S = 0.5
 
@@ -81,6 +81,8 @@ class ZenohAgentTransport:
         self._keys = keys
         self._alive_sub = session.liveliness().declare_subscriber(keys.all_alive_agents, direct(self._on_alive), history=True)
         self._simhub_sub = session.liveliness().declare_subscriber(keys.alive_simhub, direct(self._on_simhub), history=True)
+        self._observer_sub = session.liveliness().declare_subscriber(
+            keys.all_alive_observers, direct(self._on_observer), history=True)
         # Declared last: whoever sees this token also sees our subscribers.
         self._token = session.liveliness().declare_token(keys.alive_agent(me))
 
@@ -95,6 +97,12 @@ class ZenohAgentTransport:
         except ValueError:
             return
         self._sink(_LOST if sample.kind == zenoh.SampleKind.DELETE else _ALIVE, robot, b"")
+
+    def _on_observer(self, sample: Any) -> None:
+        import zenoh
+
+        if sample.kind != zenoh.SampleKind.DELETE:
+            self._sink(_OBSERVER, str(sample.key_expr).rsplit("/", 1)[-1], b"")
 
     def _on_simhub(self, sample: Any) -> None:
         import zenoh
@@ -159,7 +167,9 @@ class AgentLoop:
                     self.exit_at_s = now + (_LINGER_S if node.busy else 0.0)
                     self.wake.set()
                 return
-            if kind == _ALIVE:
+            if kind == _OBSERVER:
+                out = node.observer_alive(key, now)
+            elif kind == _ALIVE:
                 out = node.peer_alive(key, now)
             elif kind == _LOST:
                 out = node.peer_lost(key, now)

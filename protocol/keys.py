@@ -12,7 +12,7 @@
     swarmloc/<team>/robot/<id>/ready              Ready         agent <id> -> simhub, before step 0
     swarmloc/<team>/alive/agent/<id>              liveliness token of agent <id>
     swarmloc/<team>/alive/simhub                  liveliness token of the simhub
-    swarmloc/<team>/alive/viewer                  liveliness token of the viewer
+    swarmloc/<team>/alive/observer/<name>         liveliness token of an observer (launcher, viewer)
 
 Agents subscribe only to their own robot's keys, the anchor, and liveliness.
 """
@@ -82,9 +82,13 @@ class Keys:
     def alive_simhub(self) -> str:
         return f"{self.prefix}/alive/simhub"
 
+    def alive_observer(self, name: str) -> str:
+        """Token of an observer (the launcher, a viewer): declared after its subscribers."""
+        return f"{self.prefix}/alive/observer/{validate_robot_id(name)}"
+
     @property
-    def alive_viewer(self) -> str:
-        return f"{self.prefix}/alive/viewer"
+    def all_alive_observers(self) -> str:
+        return f"{self.prefix}/alive/observer/*"
 
     # Wildcards for subscribers.
     def all_robots(self, leaf: str) -> str:

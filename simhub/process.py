@@ -49,6 +49,7 @@ class SimhubOptions:
     startup_timeout_s: float = 60.0
     barrier_timeout_s: float = 10.0
     exit_with_parent: bool = False
+    observers: tuple[str, ...] = ()  # tokens to see before step 0, so truth reaches them
 
     def __post_init__(self) -> None:
         if self.mode not in (LOCKSTEP, REALTIME):
@@ -82,6 +83,7 @@ class Simhub:
         self._awaited_step = -1
         self.alive: set[str] = set()
         self.gone: set[str] = set()  # tokens that disappeared: dead for good
+        self.observers_seen: set[str] = set()
         self.ready: set[str] = set()
         self.dropped: set[str] = set()
         self.estimates_of: dict[int, set[str]] = {}
@@ -95,12 +97,21 @@ class Simhub:
             session.declare_subscriber(keys.all_robots("estimate"), direct(self._on_sample)),
             session.declare_subscriber(keys.all_robots("ready"), direct(self._on_sample)),
             session.liveliness().declare_subscriber(keys.all_alive_agents, direct(self._on_alive), history=True),
+            session.liveliness().declare_subscriber(keys.all_alive_observers, direct(self._on_observer), history=True),
         ]
         self._token = session.liveliness().declare_token(keys.alive_simhub)
 
     def _on_sample(self, sample: Any) -> None:
         with self._lock:
             self._handle("msg", str(sample.key_expr), sample.payload.to_bytes())
+
+    def _on_observer(self, sample: Any) -> None:
+        import zenoh
+
+        if sample.kind != zenoh.SampleKind.DELETE:
+            with self._lock:
+                self.observers_seen.add(str(sample.key_expr).rsplit("/", 1)[-1])
+            self._changed.set()
 
     def _on_alive(self, sample: Any) -> None:
         import zenoh
@@ -171,7 +182,7 @@ class Simhub:
         team = set(self.team)
         while True:
             with self._lock:
-                missing = sorted(team - self.alive)
+                missing = sorted(team - self.alive) + sorted(set(self.opt.observers) - self.observers_seen)
             if not missing:
                 break
             if time.monotonic() > deadline:

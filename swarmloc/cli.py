@@ -19,6 +19,7 @@ from swarmloc import METHODS
 from swarmloc.net import NetError
 
 EXIT_USAGE = 1
+DEFAULT_RERUN_URL = "rerun+http://127.0.0.1:9876/proxy"
 MAX_SWEEP_VALUES = 1000
 
 
@@ -129,8 +130,9 @@ def _build_parser() -> argparse.ArgumentParser:
     swarm.add_argument("--router", action="store_true",
                        help="run a Zenoh router and make every process its client (for many agents)")
     swarm.add_argument("--rerun", choices=("none", "save", "serve", "connect"), default="none",
-                       help="save: run the viewer and write recording.rrd into the run folder; "
-                            "serve and connect are not built yet (default: none)")
+                       help="save: the viewer writes recording.rrd into the run folder; serve: also serve it live "
+                            "in a web viewer on 127.0.0.1 (the URL is printed); connect: also stream to a native "
+                            f"viewer at {DEFAULT_RERUN_URL} (default: none)")
     swarm.add_argument("--team", default="team", help="team name, the second level of every key (default: team)")
     swarm.add_argument("--reply-timeout-s", type=_finite_float, metavar="S",
                        help="real time: skip a partner's reply after this long (default: half a step)")
@@ -156,6 +158,8 @@ def _build_parser() -> argparse.ArgumentParser:
     agent.add_argument("--reply-timeout-s", type=_finite_float, metavar="S",
                        help="skip a partner's reply after this long (real time); default: wait (lockstep)")
     agent.add_argument("--report", type=Path, metavar="FILE.json", help="write the counters here on exit")
+    agent.add_argument("--observers", default="", metavar="NAME,...",
+                       help="observers (e.g. launcher,viewer) whose liveliness tokens must be seen before step 0")
     agent.add_argument("--exit-with-parent", action="store_true",
                        help="exit when the process that started this one goes away (set by swarm)")
     _add_scenario_flags(agent, only=AGENT_FIELDS)
@@ -174,6 +178,8 @@ def _build_parser() -> argparse.ArgumentParser:
     simhub.add_argument("--barrier-timeout-s", type=_finite_float, default=10.0, metavar="S",
                         help="lockstep: drop an agent that is silent for this long (default: 10)")
     simhub.add_argument("--report", type=Path, metavar="FILE.json", help="write the run's statistics here")
+    simhub.add_argument("--observers", default="", metavar="NAME,...",
+                        help="observers (e.g. launcher,viewer) whose liveliness tokens must be seen before step 0")
     simhub.add_argument("--exit-with-parent", action="store_true",
                         help="exit when the process that started this one goes away (set by swarm)")
     _add_scenario_flags(simhub)
@@ -197,7 +203,9 @@ def _build_parser() -> argparse.ArgumentParser:
         description="Logs every estimate (position, heading, 95 %% ellipse, trace of the covariance), "
                     "truth and the errors to a Rerun recording. The only process that imports rerun.",
     )
-    viewer.add_argument("--save", type=Path, metavar="FILE.rrd", required=True, help="write the recording here")
+    viewer.add_argument("--save", type=Path, metavar="FILE.rrd", help="write the recording here")
+    viewer.add_argument("--rerun-connect", dest="rerun_connect", metavar="URL", nargs="?", const=DEFAULT_RERUN_URL,
+                        help=f"stream live to a Rerun viewer at URL (default: {DEFAULT_RERUN_URL}, a native `rerun`)")
     viewer.add_argument("--team", default="team", help="team name (default: team)")
     viewer.add_argument("--recording-id", default=None, help="Rerun recording id (default: a new one)")
     _add_scenario_flags(viewer, only=("robots", "landmarks", "area_width_m", "area_height_m"))
@@ -299,6 +307,7 @@ def _cmd_agent(args: argparse.Namespace, argv: Sequence[str]) -> int:
         control_noise=ControlNoise("fixed", config.sigma_v_mps, config.sigma_omega_radps),
         measurement_noise=MeasurementNoise(config.range_std_m, config.bearing_std_rad),
         gate_nis=config.gate_nis, reply_timeout_s=args.reply_timeout_s,
+        observers=tuple(o for o in args.observers.split(",") if o),
     )
     run_agent(settings, _session_opener(args), keys, args.report, exit_with_parent=args.exit_with_parent)
     return 0
@@ -315,7 +324,7 @@ def _cmd_simhub(args: argparse.Namespace, argv: Sequence[str]) -> int:
     try:
         keys = Keys(args.team)
         options = SimhubOptions(args.run_mode, args.speed, args.startup_timeout_s, args.barrier_timeout_s,
-                                args.exit_with_parent)
+                                args.exit_with_parent, tuple(o for o in args.observers.split(",") if o))
     except (IdError, ValueError) as exc:
         raise CliError(str(exc)) from None
     try:
@@ -358,9 +367,11 @@ def _cmd_viewer(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from simhub.scenario import landmark_positions
 
     config = _scenario_config(args)
+    if args.save is None and args.rerun_connect is None:
+        raise CliError("give --save FILE.rrd, --rerun-connect [URL], or both")
     run_viewer(_session_opener(args), keys, args.save, args.recording_id or str(uuid.uuid4()),
                exit_with_parent=args.exit_with_parent, n_robots=config.robots,
-               landmarks=landmark_positions(config))
+               landmarks=landmark_positions(config), connect_url=args.rerun_connect)
     return 0
 
 

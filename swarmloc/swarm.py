@@ -326,10 +326,9 @@ def run_swarm(req: SwarmRequest) -> int:
         "rerun": req.rerun,
         "processes": {},
     }
-    if req.rerun in ("serve", "connect"):
-        say(f"--rerun {req.rerun} is not built yet; no viewer runs (use --rerun save)")
-    recording = out / "recording.rrd" if req.rerun == "save" else None
+    recording = out / "recording.rrd" if req.rerun != "none" else None
     run_info["recording"] = str(recording) if recording else None
+    live_server = None
     children: list[Child] = []
     interrupted: list[int] = []
     failures: list[str] = []
@@ -348,25 +347,39 @@ def run_swarm(req: SwarmRequest) -> int:
                 raise SwarmError(f"the router did not listen on {topo.router.listen[0]} within 10 s")
         with open_session(topo.launcher) as session:
             subs = collector.subscribe(session, req.tap)
+            # Declared after our subscribers: agents wait for it, so no estimate is missed.
+            observer_token = session.liveliness().declare_token(keys.alive_observer("launcher"))
+            observers = "launcher" + (",viewer" if recording is not None else "")
             viewer = None
             if recording is not None:
-                viewer = _spawn("viewer", ["viewer", "--save", str(recording), "--team", req.team_name,
+                live = []
+                if req.rerun == "serve":
+                    from swarmloc.view import serve_live
+
+                    live_server, url, grpc_url = serve_live()
+                    live = ["--rerun-connect", grpc_url]
+                    run_info["rerun_web_viewer"] = url
+                    say(f"live web viewer on 127.0.0.1 only: open {url}")
+                elif req.rerun == "connect":
+                    live = ["--rerun-connect"]
+                viewer = _spawn("viewer", ["viewer", "--save", str(recording), *live, "--team", req.team_name,
                                            "--config", str(scenario_path),
                                            "--recording-id", f"{keys.prefix}/seed-{req.seed}/{time.strftime('%Y%m%dT%H%M%S')}",
                                            "--exit-with-parent", *topo.viewer.to_args()], logs, env)
                 children.append(viewer)
-                if not _wait_for_token(session, keys.alive_viewer, 30.0):
+                if not _wait_for_token(session, keys.alive_observer("viewer"), 30.0):
                     raise SwarmError(f"the viewer did not come up within 30 s; see {viewer.log_path}")
             common = ["--config", str(scenario_path), "--seed", str(req.seed), "--team", req.team_name]
             simhub_args = ["simhub", *common, f"--{req.mode}", "--speed", repr(req.speed),
                            "--startup-timeout-s", repr(req.startup_timeout_s),
                            "--barrier-timeout-s", repr(req.barrier_timeout_s),
-                           "--report", str(out / "simhub.json"), "--exit-with-parent", *topo.simhub.to_args()]
+                           "--report", str(out / "simhub.json"), "--exit-with-parent", "--observers", observers,
+                           *topo.simhub.to_args()]
             simhub = _spawn("simhub", simhub_args, logs, env)
             children.append(simhub)
             for rid in team:
                 args = ["agent", "--id", rid, *common, "--report", str(out / "agents" / f"{rid}.json"),
-                        "--exit-with-parent", *topo.agents[rid].to_args()]
+                        "--exit-with-parent", "--observers", observers, *topo.agents[rid].to_args()]
                 if reply_timeout is not None:
                     args += ["--reply-timeout-s", repr(reply_timeout)]
                 agent_children[rid] = _spawn(f"agent-{rid}", args, logs, env)
@@ -442,8 +455,13 @@ def run_swarm(req: SwarmRequest) -> int:
                     failures.append(f"the viewer failed (exit code {viewer.popen.returncode}); see {viewer.log_path}")
             for s in subs:
                 s.undeclare()
+            observer_token.undeclare()
     finally:
         stop_children(children)
+        if live_server is not None:
+            from swarmloc.view import stop as stop_server
+
+            stop_server(live_server)
         for s, h in old_handlers.items():
             signal.signal(s, h)
 

@@ -61,6 +61,27 @@ def serve(run_dir: Path, web_port: int = 0, grpc_port: int = 0, log: TextIO = sy
     return proc, url
 
 
+def serve_live(ready_timeout_s: float = 30.0) -> tuple[subprocess.Popen, str, str]:
+    """A web viewer with a gRPC proxy, both on 127.0.0.1, for a live stream.
+
+    Returns the process, the URL to open, and the URL a viewer process streams to.
+    """
+    web_port, grpc_port = free_ports(2)
+    env = {**os.environ, "RERUN_TELEMETRY_ENABLED": "false"}
+    proc = subprocess.Popen(
+        [rerun_executable(), "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web_port),
+         "--port", str(grpc_port)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
+        start_new_session=True, env=env,
+    )
+    for port in (web_port, grpc_port):
+        if not wait_for_port(f"tcp/127.0.0.1:{port}", ready_timeout_s):
+            stop(proc)
+            raise ViewError(f"the live web viewer did not start on 127.0.0.1:{port}")
+    grpc_url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
+    return proc, f"http://127.0.0.1:{web_port}/?url={grpc_url.replace('+', '%2B')}", grpc_url
+
+
 def stop(proc: subprocess.Popen) -> None:
     for sig in (signal.SIGTERM, signal.SIGKILL):
         try:

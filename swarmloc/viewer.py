@@ -242,10 +242,21 @@ class Viewer:
                 del self.errors_of[k]
 
 
+def _reachable(url: str) -> bool:
+    """Whether something accepts TCP connections at a rerun+http://host:port/... URL."""
+    import re
+
+    from swarmloc.net import wait_for_port
+
+    m = re.match(r"rerun\+https?://([^:/]+):(\d+)", url)
+    return bool(m) and wait_for_port(f"tcp/{m.group(1)}:{m.group(2)}", 1.0)
+
+
 def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id: str,
                stop: threading.Event | None = None, log: TextIO = sys.stderr,
                exit_with_parent: bool = False, n_robots: int = 0,
-               landmarks: dict[str, tuple[float, float]] | None = None) -> dict[str, int]:
+               landmarks: dict[str, tuple[float, float]] | None = None,
+               connect_url: str | None = None) -> dict[str, int]:
     os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
     import rerun as rr
 
@@ -254,9 +265,19 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
         signal.signal(signal.SIGINT, lambda *_: stop.set())
     rec = rr.RecordingStream(ent.APPLICATION_ID, recording_id=recording_id)
+    sinks = []
     if save is not None:
         save.parent.mkdir(parents=True, exist_ok=True)
-        rec.save(str(save), default_blueprint=blueprint([f"r{i + 1}" for i in range(n_robots)]))
+        sinks.append(rr.FileSink(str(save)))
+    if connect_url is not None:
+        if _reachable(connect_url):
+            sinks.append(rr.GrpcSink(connect_url))  # a live viewer: native, or `rerun --serve-web`
+        else:
+            print(f"viewer: no Rerun viewer answers at {connect_url} (start one with `rerun`); not streaming",
+                  file=log, flush=True)
+    if not sinks:
+        raise ValueError("the viewer needs --save or --connect")
+    rec.set_sinks(*sinks, default_blueprint=blueprint([f"r{i + 1}" for i in range(n_robots)]))
     log_landmarks(rec, landmarks or {})
     viewer = Viewer(rec, keys, log, n_robots)
     parent = os.getppid()
@@ -269,8 +290,9 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
             session.declare_subscriber(keys.anchor, direct(viewer.on_sample)),
             session.liveliness().declare_subscriber(keys.alive_simhub, direct(viewer.on_simhub), history=True),
         ]
-        token = session.liveliness().declare_token(keys.alive_viewer)
-        print(f"viewer: up{f', recording to {save}' if save else ''}", file=log, flush=True)
+        token = session.liveliness().declare_token(keys.alive_observer("viewer"))
+        print(f"viewer: up{f', recording to {save}' if save else ''}{f', streaming to {connect_url}' if connect_url else ''}",
+              file=log, flush=True)
         while not stop.is_set():
             try:
                 kind, raw = viewer.q.get(timeout=0.2)
