@@ -13,6 +13,8 @@ of repeated runs, and the in-process reference is timed in the same run.
    router: late steps (target for N = 20: < 1 %), CPU and RSS per agent.
 4. Agent RSS over a long lockstep run (target: flat within 5 MB).
 5. Real-time mean error against lockstep on the same seeds (target: 10 %).
+6. The viewer in real time at N = 20 (--rerun save): its lag from a
+   message's arrival to its logging, its largest backlog, and its CPU.
 
 The last line is JSON.
 """
@@ -64,13 +66,30 @@ def agents_stats(summary: dict, wall_s: float) -> dict:
     }
 
 
+def viewer_section(tmp: Path, steps: int) -> int:
+    wall, s = swarm(tmp / "v20", "--robots", "20", "--steps", str(steps), "--seed", "1", "--p", "0.1053",
+                    "--realtime", "--rerun", "save")
+    v = s["viewer"]
+    res = {"steps": steps, "lag_ms": v["lag_ms"], "max_backlog": v["max_backlog"],
+           "viewer_cpu_pct": round(100 * v["cpu_s"] / v["wall_s"], 1), "late_steps": s["transport"]["late_steps"],
+           "estimates_logged": v["logged_estimates"]}
+    print(f"viewer, real time N=20, {steps} steps: lag p50 {v['lag_ms']['p50']} ms, p99 {v['lag_ms']['p99']} ms; "
+          f"max backlog {v['max_backlog']} messages; CPU {res['viewer_cpu_pct']} % of a core; "
+          f"late steps {res['late_steps']}")
+    print(json.dumps({"bench": "runtime-viewer", "results": res}))
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeat", type=int, default=3, help="runs per timed figure; the median is reported (default: 3)")
     ap.add_argument("--realtime-steps", type=int, default=400, help="steps of each real-time run (default: 400, 20 s)")
     ap.add_argument("--long-steps", type=int, default=20000, help="steps of the RSS run (default: 20000)")
     ap.add_argument("--seeds", type=int, default=3, help="seeds for real time against lockstep (default: 3)")
+    ap.add_argument("--only", choices=("viewer",), help="run one section only")
     args = ap.parse_args()
+    if args.only == "viewer":
+        return viewer_section(Path(tempfile.mkdtemp(prefix="bench-viewer-")), args.realtime_steps)
     tmp = Path(tempfile.mkdtemp(prefix="bench-runtime-"))
     results: dict = {}
 

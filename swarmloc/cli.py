@@ -208,6 +208,7 @@ def _build_parser() -> argparse.ArgumentParser:
                         help=f"stream live to a Rerun viewer at URL (default: {DEFAULT_RERUN_URL}, a native `rerun`)")
     viewer.add_argument("--team", default="team", help="team name (default: team)")
     viewer.add_argument("--recording-id", default=None, help="Rerun recording id (default: a new one)")
+    viewer.add_argument("--report", type=Path, metavar="FILE.json", help="write lag, backlog and CPU here on exit")
     _add_scenario_flags(viewer, only=("robots", "landmarks", "area_width_m", "area_height_m"))
     viewer.add_argument("--exit-with-parent", action="store_true",
                         help="exit when the process that started this one goes away (set by swarm)")
@@ -371,7 +372,7 @@ def _cmd_viewer(args: argparse.Namespace, argv: Sequence[str]) -> int:
         raise CliError("give --save FILE.rrd, --rerun-connect [URL], or both")
     run_viewer(_session_opener(args), keys, args.save, args.recording_id or str(uuid.uuid4()),
                exit_with_parent=args.exit_with_parent, n_robots=config.robots,
-               landmarks=landmark_positions(config), connect_url=args.rerun_connect)
+               landmarks=landmark_positions(config), connect_url=args.rerun_connect, report_path=args.report)
     return 0
 
 

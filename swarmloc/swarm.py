@@ -42,6 +42,7 @@ from swarmloc.report import clear_outputs, markdown_table, write_estimates, writ
 RERUN_MODES = ("none", "save", "serve", "connect")
 LAUNCHER_NICENESS = 10
 SWARM_OUTPUTS = ("run.json", "status.json", "scenario.json", "summary.json", "summary.md", "truth.csv", "recording.rrd",
+                 "viewer.json",
                  "estimates", "agents", "logs", "simhub.json", "transport_per_step.csv")
 
 
@@ -363,6 +364,7 @@ def run_swarm(req: SwarmRequest) -> int:
                 elif req.rerun == "connect":
                     live = ["--rerun-connect"]
                 viewer = _spawn("viewer", ["viewer", "--save", str(recording), *live, "--team", req.team_name,
+                                           "--report", str(out / "viewer.json"),
                                            "--config", str(scenario_path),
                                            "--recording-id", f"{keys.prefix}/seed-{req.seed}/{time.strftime('%Y%m%dT%H%M%S')}",
                                            "--exit-with-parent", *topo.viewer.to_args()], logs, env)
@@ -560,6 +562,7 @@ def _write_outputs(req: SwarmRequest, out: Path, team: tuple[str, ...], col: Col
         "methods": methods,
         "transport": transport,
         "agents": {r: rep for r, rep in reports.items()},
+        "viewer": _read_json(out / "viewer.json"),
         "failures": failures,
         "warnings": [f"agent {r} was dropped from the lockstep barrier for silence: the run is no longer "
                      "deterministic" for r in simhub_stats.get("dropped_for_silence", [])],

@@ -11,6 +11,7 @@ CI=true); servers bind 127.0.0.1 only.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 from collections import deque
@@ -22,6 +23,7 @@ import time
 from pathlib import Path
 from typing import Any, TextIO
 
+from agent.histogram import LatencyHistogram
 from protocol.keys import Keys
 from protocol.messages import Anchor, Belief, BeliefRequest, Estimate, ProtocolError, Refusal, Tick, Truth, decode
 from swarmloc import entities as ent
@@ -119,12 +121,12 @@ class Viewer:
         self.simhub_gone_at: float | None = None
 
     def on_sample(self, sample: Any) -> None:
-        self.q.put(("msg", sample.payload.to_bytes()))
+        self.q.put(("msg", sample.payload.to_bytes(), time.monotonic()))
 
     def on_simhub(self, sample: Any) -> None:
         import zenoh
 
-        self.q.put(("gone" if sample.kind == zenoh.SampleKind.DELETE else "up", b""))
+        self.q.put(("gone" if sample.kind == zenoh.SampleKind.DELETE else "up", b"", time.monotonic()))
 
     def handle(self, kind: str, raw: bytes) -> None:
         if kind == "up":
@@ -141,11 +143,14 @@ class Viewer:
             print(f"viewer: dropped a bad message: {exc}", file=self.log, flush=True)
             return
         if isinstance(msg, Tick):
+            import rerun as rr
+
+            # The traffic counters, once per step.
+            self._time(msg.step, msg.stamp_s)
+            self.rec.log(ent.INTER_AGENT_MESSAGES, rr.Scalars(self.inter_agent_messages))
+            self.rec.log(ent.INTER_AGENT_BYTES, rr.Scalars(self.inter_agent_bytes))
             xy = self.last_xy.get(msg.stationary)
             if xy is not None:
-                import rerun as rr
-
-                self._time(msg.step, msg.stamp_s)
                 self.rec.log(ent.ANCHOR, rr.Points2D([xy], radii=[0.15], colors=[[230, 60, 60]],
                                                      labels=[f"anchor {msg.stationary}"]))
             return
@@ -195,10 +200,8 @@ class Viewer:
 
         self.inter_agent_messages += 1
         self.inter_agent_bytes += n_bytes
-        self.rec.set_time(ent.STEP, sequence=m.step)
-        self.rec.log(ent.INTER_AGENT_MESSAGES, rr.Scalars(self.inter_agent_messages))
-        self.rec.log(ent.INTER_AGENT_BYTES, rr.Scalars(self.inter_agent_bytes))
         if isinstance(m, Belief):
+            self.rec.set_time(ent.STEP, sequence=m.step)
             # A granted belief: draw the partner -> observer link at the observer's last position.
             to = self.last_xy.get(m.target)
             if to is not None:
@@ -256,11 +259,12 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
                stop: threading.Event | None = None, log: TextIO = sys.stderr,
                exit_with_parent: bool = False, n_robots: int = 0,
                landmarks: dict[str, tuple[float, float]] | None = None,
-               connect_url: str | None = None) -> dict[str, int]:
+               connect_url: str | None = None, report_path: Path | None = None) -> dict[str, Any]:
     os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
     import rerun as rr
 
     stop = stop or threading.Event()
+    started = time.monotonic()
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
         signal.signal(signal.SIGINT, lambda *_: stop.set())
@@ -293,9 +297,11 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
         token = session.liveliness().declare_token(keys.alive_observer("viewer"))
         print(f"viewer: up{f', recording to {save}' if save else ''}{f', streaming to {connect_url}' if connect_url else ''}",
               file=log, flush=True)
+        lag = LatencyHistogram()
+        max_backlog = 0
         while not stop.is_set():
             try:
-                kind, raw = viewer.q.get(timeout=0.2)
+                kind, raw, arrived = viewer.q.get(timeout=0.2)
             except queue.Empty:
                 if viewer.simhub_gone_at is not None and time.monotonic() - viewer.simhub_gone_at > _LINGER_S:
                     break
@@ -303,10 +309,19 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
                     break
                 continue
             viewer.handle(kind, raw)
+            lag.add(time.monotonic() - arrived)  # from arrival to logged: the viewer's lag
+            max_backlog = max(max_backlog, viewer.q.qsize())
         token.undeclare()
         for s in subs:
             s.undeclare()
     rec.flush()
     rec.disconnect()
-    print(f"viewer: done, {viewer.logged_estimates} estimates logged, {viewer.rejected} rejected", file=log, flush=True)
-    return {"logged_estimates": viewer.logged_estimates, "rejected": viewer.rejected}
+    times = os.times()
+    report = {"logged_estimates": viewer.logged_estimates, "rejected": viewer.rejected,
+              "lag_ms": lag.summary_ms(), "max_backlog": max_backlog,
+              "cpu_s": times.user + times.system, "wall_s": time.monotonic() - started}
+    print(f"viewer: done, {viewer.logged_estimates} estimates logged, {viewer.rejected} rejected, "
+          f"lag p99 {report['lag_ms']['p99']} ms, max backlog {max_backlog}", file=log, flush=True)
+    if report_path is not None:
+        report_path.write_text(json.dumps(report, indent=2) + "\n")
+    return report

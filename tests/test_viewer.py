@@ -69,3 +69,37 @@ def test_ellipse_is_the_95_percent_contour():
     m2 = d[:, 0] ** 2 / 4.0 + d[:, 1] ** 2 / 1.0
     assert np.allclose(m2, 5.991464547107979)
     assert np.allclose(pts[0], pts[-1])
+
+
+def test_live_serve_is_loopback_only_and_leaves_nothing_behind(runs, tmp_path):
+    import json
+    import socket
+    from urllib.parse import urlparse
+
+    out = tmp_path / "run"
+    r = runs.run(out, "--robots", "3", "--steps", "200", "--seed", "1", "--p", "0.5", "--rerun", "serve")
+    assert r.returncode == 0, r.stderr
+    url = json.loads((out / "run.json").read_text())["rerun_web_viewer"]
+    assert url.startswith("http://127.0.0.1:") and "live web viewer on 127.0.0.1 only" in r.stderr
+    assert (out / "recording.rrd").stat().st_size > 0
+    # The server is gone with the run.
+    port = urlparse(url).port
+    with socket.socket() as s:
+        assert s.connect_ex(("127.0.0.1", port)) != 0
+
+
+def test_connect_without_a_native_viewer_still_records(runs, tmp_path):
+    out = tmp_path / "run"
+    r = runs.run(out, "--robots", "3", "--steps", "100", "--seed", "1", "--p", "0.5", "--rerun", "connect")
+    assert r.returncode == 0, r.stderr
+    assert "no Rerun viewer answers" in (out / "logs" / "viewer.log").read_text()
+    assert (out / "recording.rrd").stat().st_size > 0
+
+
+def test_agents_never_import_rerun():
+    import subprocess
+    import sys
+
+    code = ("import sys, agent.process, agent.node, simhub.process, swarmloc.cli; "
+            "sys.exit(1 if 'rerun' in sys.modules else 0)")
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
