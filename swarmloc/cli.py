@@ -158,10 +158,7 @@ def _build_parser() -> argparse.ArgumentParser:
     agent.add_argument("--reply-timeout-s", type=_finite_float, metavar="S",
                        help="skip a partner's reply after this long (real time); default: wait (lockstep)")
     agent.add_argument("--report", type=Path, metavar="FILE.json", help="write the counters here on exit")
-    agent.add_argument("--observers", default="", metavar="NAME,...",
-                       help="observers (e.g. launcher,viewer) whose liveliness tokens must be seen before step 0")
-    agent.add_argument("--exit-with-parent", action="store_true",
-                       help="exit when the process that started this one goes away (set by swarm)")
+    _add_child_flags(agent)
     _add_scenario_flags(agent, only=AGENT_FIELDS)
     add_zenoh_args(agent)
 
@@ -178,10 +175,7 @@ def _build_parser() -> argparse.ArgumentParser:
     simhub.add_argument("--barrier-timeout-s", type=_finite_float, default=10.0, metavar="S",
                         help="lockstep: drop an agent that is silent for this long (default: 10)")
     simhub.add_argument("--report", type=Path, metavar="FILE.json", help="write the run's statistics here")
-    simhub.add_argument("--observers", default="", metavar="NAME,...",
-                        help="observers (e.g. launcher,viewer) whose liveliness tokens must be seen before step 0")
-    simhub.add_argument("--exit-with-parent", action="store_true",
-                        help="exit when the process that started this one goes away (set by swarm)")
+    _add_child_flags(simhub)
     _add_scenario_flags(simhub)
     add_zenoh_args(simhub)
 
@@ -244,6 +238,14 @@ def _build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--quiet", action="store_true", help="no progress bar and no table on stdout")
     _add_scenario_flags(sim)
     return parser
+
+
+def _add_child_flags(parser: argparse.ArgumentParser) -> None:
+    """Flags that swarm sets on the processes it starts."""
+    parser.add_argument("--observers", default="", metavar="NAME,...",
+                        help="observers (e.g. launcher,viewer) whose liveliness tokens must be seen before step 0")
+    parser.add_argument("--exit-with-parent", action="store_true",
+                        help="exit when the process that started this one goes away (set by swarm)")
 
 
 def _add_run_mode_flags(parser: argparse.ArgumentParser) -> None:
