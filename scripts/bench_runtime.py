@@ -72,10 +72,10 @@ def viewer_section(tmp: Path, steps: int) -> int:
     v = s["viewer"]
     res = {"steps": steps, "lag_ms": v["lag_ms"], "max_backlog": v["max_backlog"],
            "viewer_cpu_pct": round(100 * v["cpu_s"] / v["wall_s"], 1), "late_steps": s["transport"]["late_steps"],
-           "estimates_logged": v["logged_estimates"]}
+           "estimates_logged": v["logged_estimates"], "max_backlog_per_10s": v["max_backlog_per_10s"]}
     print(f"viewer, real time N=20, {steps} steps: lag p50 {v['lag_ms']['p50']} ms, p99 {v['lag_ms']['p99']} ms; "
           f"max backlog {v['max_backlog']} messages; CPU {res['viewer_cpu_pct']} % of a core; "
-          f"late steps {res['late_steps']}")
+          f"late steps {res['late_steps']}; largest backlog per 10 s: {v['max_backlog_per_10s']}")
     print(json.dumps({"bench": "runtime-viewer", "results": res}))
     return 0
 

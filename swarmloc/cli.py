@@ -198,6 +198,8 @@ def _build_parser() -> argparse.ArgumentParser:
                     "truth and the errors to a Rerun recording. The only process that imports rerun.",
     )
     viewer.add_argument("--save", type=Path, metavar="FILE.rrd", help="write the recording here")
+    viewer.add_argument("--serve", action="store_true",
+                        help="also serve the stream live in a web viewer on 127.0.0.1, and print its URL")
     viewer.add_argument("--rerun-connect", dest="rerun_connect", metavar="URL", nargs="?", const=DEFAULT_RERUN_URL,
                         help=f"stream live to a Rerun viewer at URL (default: {DEFAULT_RERUN_URL}, a native `rerun`)")
     viewer.add_argument("--team", default="team", help="team name (default: team)")
@@ -370,11 +372,36 @@ def _cmd_viewer(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from simhub.scenario import landmark_positions
 
     config = _scenario_config(args)
-    if args.save is None and args.rerun_connect is None:
-        raise CliError("give --save FILE.rrd, --rerun-connect [URL], or both")
-    run_viewer(_session_opener(args), keys, args.save, args.recording_id or str(uuid.uuid4()),
-               exit_with_parent=args.exit_with_parent, n_robots=config.robots,
-               landmarks=landmark_positions(config), connect_url=args.rerun_connect, report_path=args.report)
+    if args.save is None and args.rerun_connect is None and not args.serve:
+        raise CliError("give --save FILE.rrd, --serve, --rerun-connect [URL], or several")
+    if args.serve and args.rerun_connect:
+        raise CliError("--serve and --rerun-connect are two live sinks: pick one")
+    import signal
+    import threading
+
+    # Handlers first: a signal during start-up must still stop the web viewer we start.
+    stop_event = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop_event.set())
+    server = None
+    connect_url = args.rerun_connect
+    if args.serve:
+        from swarmloc.view import ViewError, serve_live
+
+        try:
+            server, url, connect_url = serve_live()
+        except ViewError as exc:
+            raise CliError(str(exc)) from None
+        print(f"viewer: live web viewer on 127.0.0.1 only: open {url}", file=sys.stderr, flush=True)
+    try:
+        run_viewer(_session_opener(args), keys, args.save, args.recording_id or str(uuid.uuid4()),
+                   stop=stop_event, exit_with_parent=args.exit_with_parent, n_robots=config.robots,
+                   landmarks=landmark_positions(config), connect_url=connect_url, report_path=args.report)
+    finally:
+        if server is not None:
+            from swarmloc.view import stop
+
+            stop(server)
     return 0
 
 

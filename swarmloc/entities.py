@@ -37,6 +37,10 @@ def truth(robot_id: str) -> str:
     return f"{robot(robot_id)}/truth"
 
 
+def truth_heading(robot_id: str) -> str:
+    return f"{robot(robot_id)}/truth/heading"
+
+
 def position_error(robot_id: str) -> str:
     return f"metrics/{robot_id}/pos_err_m"
 

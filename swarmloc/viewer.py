@@ -101,6 +101,49 @@ def ellipse_points(x_m: float, y_m: float, cxx: float, cxy: float, cyy: float) -
     return pts
 
 
+class ColumnBatcher:
+    """Rows of scalars and of single points, per entity, sent with send_columns.
+
+    One `rr.log` per value costs tens of microseconds; a column of ten rows
+    costs about as much as one. The viewer flushes every BATCH_STEPS steps,
+    and at the end.
+    """
+
+    BATCH_STEPS = 10
+
+    def __init__(self, rec: Any) -> None:
+        self.rec = rec
+        self.scalars: dict[str, list[tuple[int, float, float]]] = {}
+        self.points: dict[str, list[tuple[int, float, float, float]]] = {}
+        self.arrows: dict[str, list[tuple[int, float, float, float, float, float]]] = {}
+
+    def scalar(self, path: str, step: int, stamp_s: float, value: float) -> None:
+        self.scalars.setdefault(path, []).append((step, stamp_s, value))
+
+    def point(self, path: str, step: int, stamp_s: float, x_m: float, y_m: float) -> None:
+        self.points.setdefault(path, []).append((step, stamp_s, x_m, y_m))
+
+    def arrow(self, path: str, step: int, stamp_s: float, x_m: float, y_m: float, yaw_rad: float,
+              length_m: float = 0.3) -> None:
+        self.arrows.setdefault(path, []).append(
+            (step, stamp_s, x_m, y_m, length_m * math.cos(yaw_rad), length_m * math.sin(yaw_rad)))
+
+    def flush(self, force: bool = False) -> None:
+        import numpy as np
+        import rerun as rr
+
+        for store, make in ((self.scalars, lambda r: rr.Scalars.columns(scalars=np.array([v for *_, v in r]))),
+                            (self.points, lambda r: rr.Points2D.columns(positions=np.array([(x, y) for _, _, x, y in r]))),
+                            (self.arrows, lambda r: rr.Arrows2D.columns(origins=np.array([a[2:4] for a in r]),
+                                                                        vectors=np.array([a[4:6] for a in r])))):
+            for path, rows in store.items():
+                if rows and (force or len(rows) >= self.BATCH_STEPS):
+                    indexes = [rr.TimeColumn(ent.STEP, sequence=[r[0] for r in rows]),
+                               rr.TimeColumn(ent.SIM_TIME, duration=[r[1] for r in rows])]
+                    self.rec.send_columns(path, indexes=indexes, columns=make(rows))
+                    rows.clear()
+
+
 class Viewer:
     def __init__(self, rec: Any, keys: Keys, log: TextIO, n_robots: int = 0) -> None:
         self.rec = rec
@@ -112,6 +155,8 @@ class Viewer:
         self.inter_agent_messages = 0
         self.inter_agent_bytes = 0
         self.trails: dict[tuple[str, str], deque] = {}  # (kind, robot) -> recent positions
+        self.batch = ColumnBatcher(rec)
+        self.styled: set[str] = set()  # robots whose static point styles are logged
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self.truth: dict[tuple[int, str], Truth] = {}
         self.est: dict[tuple[int, str], Estimate] = {}
@@ -147,8 +192,10 @@ class Viewer:
 
             # The traffic counters, once per step.
             self._time(msg.step, msg.stamp_s)
-            self.rec.log(ent.INTER_AGENT_MESSAGES, rr.Scalars(self.inter_agent_messages))
-            self.rec.log(ent.INTER_AGENT_BYTES, rr.Scalars(self.inter_agent_bytes))
+            self.batch.scalar(ent.INTER_AGENT_MESSAGES, msg.step, msg.stamp_s, self.inter_agent_messages)
+            self.batch.scalar(ent.INTER_AGENT_BYTES, msg.step, msg.stamp_s, self.inter_agent_bytes)
+            if msg.step % ColumnBatcher.BATCH_STEPS == 0:
+                self.batch.flush()
             xy = self.last_xy.get(msg.stationary)
             if xy is not None:
                 self.rec.log(ent.ANCHOR, rr.Points2D([xy], radii=[0.15], colors=[[230, 60, 60]],
@@ -186,11 +233,11 @@ class Viewer:
 
         self._time(m.step, m.stamp_s)
         c = m.cov
-        self.rec.log(ent.estimate(m.sender), rr.Points2D([[m.x_m, m.y_m]], labels=[m.sender], radii=[0.05]))
-        self.rec.log(ent.estimate_heading(m.sender),
-                     rr.Arrows2D(origins=[[m.x_m, m.y_m]], vectors=[[0.3 * math.cos(m.yaw_rad), 0.3 * math.sin(m.yaw_rad)]]))
+        self._style(m.sender)
+        self.batch.point(ent.estimate(m.sender), m.step, m.stamp_s, m.x_m, m.y_m)
+        self.batch.arrow(ent.estimate_heading(m.sender), m.step, m.stamp_s, m.x_m, m.y_m, m.yaw_rad)
         self.rec.log(ent.estimate_ellipse(m.sender), rr.LineStrips2D([ellipse_points(m.x_m, m.y_m, c[0], c[1], c[4])]))
-        self.rec.log(ent.trace_cov(m.sender), rr.Scalars(c[0] + c[4] + c[8]))
+        self.batch.scalar(ent.trace_cov(m.sender), m.step, m.stamp_s, c[0] + c[4] + c[8])
         self.last_xy[m.sender] = (m.x_m, m.y_m)
         self._trail("estimate", m.sender, m.step, m.x_m, m.y_m)
         self.logged_estimates += 1
@@ -198,7 +245,8 @@ class Viewer:
     def _log_traffic(self, m: Any, n_bytes: int) -> None:
         import rerun as rr
 
-        self.inter_agent_messages += 1
+        # Each reply answers one request: count both (the request's size is about a fifth).
+        self.inter_agent_messages += 1 if isinstance(m, Anchor) else 2
         self.inter_agent_bytes += n_bytes
         if isinstance(m, Belief):
             self.rec.set_time(ent.STEP, sequence=m.step)
@@ -207,11 +255,24 @@ class Viewer:
             if to is not None:
                 self.rec.log(ent.fused_link(m.target), rr.LineStrips2D([[(m.x_m, m.y_m), to]], colors=[[60, 160, 60]]))
 
+    def _style(self, robot_id: str) -> None:
+        """Labels, sizes and colours of a robot's points: static, logged once."""
+        import rerun as rr
+
+        if robot_id in self.styled:
+            return
+        self.styled.add(robot_id)
+        self.rec.log(ent.estimate(robot_id), rr.Points2D.from_fields(labels=[robot_id], radii=[0.05]), static=True)
+        self.rec.log(ent.truth(robot_id), rr.Points2D.from_fields(radii=[0.03], colors=[[0, 0, 0]]), static=True)
+        self.rec.log(ent.truth_heading(robot_id), rr.Arrows2D.from_fields(colors=[[0, 0, 0]]), static=True)
+
     def _log_truth(self, t: Truth) -> None:
         import rerun as rr
 
         self._time(t.step, t.stamp_s)
-        self.rec.log(ent.truth(t.sender), rr.Points2D([[t.x_m, t.y_m]], radii=[0.03], colors=[[0, 0, 0]]))
+        self._style(t.sender)
+        self.batch.point(ent.truth(t.sender), t.step, t.stamp_s, t.x_m, t.y_m)
+        self.batch.arrow(ent.truth_heading(t.sender), t.step, t.stamp_s, t.x_m, t.y_m, t.yaw_rad, 0.2)
         self._trail("truth", t.sender, t.step, t.x_m, t.y_m)
 
     def _trail(self, kind: str, robot_id: str, step: int, x_m: float, y_m: float) -> None:
@@ -229,16 +290,16 @@ class Viewer:
         import rerun as rr
 
         self._time(e.step, e.stamp_s)
-        self.rec.log(ent.position_error(e.sender), rr.Scalars(math.hypot(t.x_m - e.x_m, t.y_m - e.y_m)))
+        self.batch.scalar(ent.position_error(e.sender), e.step, e.stamp_s, math.hypot(t.x_m - e.x_m, t.y_m - e.y_m))
         yaw = math.atan2(math.sin(t.yaw_rad - e.yaw_rad), math.cos(t.yaw_rad - e.yaw_rad))
-        self.rec.log(ent.yaw_error(e.sender), rr.Scalars(yaw))
+        self.batch.scalar(ent.yaw_error(e.sender), e.step, e.stamp_s, yaw)
         n = nees3((t.x_m - e.x_m, t.y_m - e.y_m, yaw), e.cov)
         if n is not None:
-            self.rec.log(ent.nees(e.sender), rr.Scalars(n))
+            self.batch.scalar(ent.nees(e.sender), e.step, e.stamp_s, n)
         errs = self.errors_of.setdefault(e.step, [])
         errs.append(math.hypot(t.x_m - e.x_m, t.y_m - e.y_m))
         if self.n_robots and len(errs) == self.n_robots:
-            self.rec.log(ent.TEAM_MEAN_ERROR, rr.Scalars(sum(errs) / len(errs)))
+            self.batch.scalar(ent.TEAM_MEAN_ERROR, e.step, e.stamp_s, sum(errs) / len(errs))
             del self.errors_of[e.step]
         if len(self.errors_of) > 1000:
             for k in sorted(self.errors_of)[:500]:
@@ -290,7 +351,8 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
             session.declare_subscriber(keys.all_robots("estimate"), direct(viewer.on_sample)),
             session.declare_subscriber(keys.all_robots("truth"), direct(viewer.on_sample)),
             session.declare_subscriber(keys.clock, direct(viewer.on_sample)),
-            session.declare_subscriber(keys.all_belief_traffic, direct(viewer.on_sample)),
+            # Replies only (one per request): half the traffic, and the granted beliefs are among them.
+            session.declare_subscriber(keys.all_robots("belief/reply"), direct(viewer.on_sample)),
             session.declare_subscriber(keys.anchor, direct(viewer.on_sample)),
             session.liveliness().declare_subscriber(keys.alive_simhub, direct(viewer.on_simhub), history=True),
         ]
@@ -299,6 +361,8 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
               file=log, flush=True)
         lag = LatencyHistogram()
         max_backlog = 0
+        backlog_windows: list[int] = []  # the largest backlog of each 10 s of wall time, to see a trend
+        window_end = time.monotonic() + 10.0
         while not stop.is_set():
             try:
                 kind, raw, arrived = viewer.q.get(timeout=0.2)
@@ -309,16 +373,27 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
                     break
                 continue
             viewer.handle(kind, raw)
-            lag.add(time.monotonic() - arrived)  # from arrival to logged: the viewer's lag
-            max_backlog = max(max_backlog, viewer.q.qsize())
+            now = time.monotonic()
+            lag.add(now - arrived)  # from arrival to logged: the viewer's lag
+            backlog = viewer.q.qsize()
+            max_backlog = max(max_backlog, backlog)
+            if now > window_end:
+                backlog_windows.append(0)
+                window_end = now + 10.0
+            if not backlog_windows:
+                backlog_windows.append(0)
+            backlog_windows[-1] = max(backlog_windows[-1], backlog)
+            if len(backlog_windows) > 64:
+                backlog_windows = backlog_windows[-64:]
         token.undeclare()
         for s in subs:
             s.undeclare()
+    viewer.batch.flush(force=True)
     rec.flush()
     rec.disconnect()
     times = os.times()
     report = {"logged_estimates": viewer.logged_estimates, "rejected": viewer.rejected,
-              "lag_ms": lag.summary_ms(), "max_backlog": max_backlog,
+              "lag_ms": lag.summary_ms(), "max_backlog": max_backlog, "max_backlog_per_10s": backlog_windows,
               "cpu_s": times.user + times.system, "wall_s": time.monotonic() - started}
     print(f"viewer: done, {viewer.logged_estimates} estimates logged, {viewer.rejected} rejected, "
           f"lag p99 {report['lag_ms']['p99']} ms, max backlog {max_backlog}", file=log, flush=True)

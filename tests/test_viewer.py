@@ -103,3 +103,35 @@ def test_agents_never_import_rerun():
     code = ("import sys, agent.process, agent.node, simhub.process, swarmloc.cli; "
             "sys.exit(1 if 'rerun' in sys.modules else 0)")
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_viewer_serve_prints_a_loopback_url_and_cleans_up():
+    import os
+    import signal
+    import socket
+    import subprocess
+    import time
+    from urllib.parse import urlparse
+
+    from tests.conftest import SWARMLOC
+
+    p = subprocess.Popen([*SWARMLOC, "viewer", "--serve", "--team", "lonely"], stderr=subprocess.PIPE, text=True,
+                         start_new_session=True)
+    try:
+        line = ""
+        deadline = time.monotonic() + 30
+        while "open http" not in line and time.monotonic() < deadline:
+            line = p.stderr.readline()
+        url = line.split("open ", 1)[1].strip()
+        host, port = urlparse(url).hostname, urlparse(url).port
+        assert host == "127.0.0.1"
+        with socket.socket() as s:
+            assert s.connect_ex((host, port)) == 0
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(timeout=30) == 0
+        with socket.socket() as s:
+            assert s.connect_ex((host, port)) != 0
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
