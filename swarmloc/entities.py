@@ -67,7 +67,7 @@ def fused_link(robot_id: str) -> str:
 
 ANCHOR = "world/anchor"  # the stationary robot, highlighted
 INTER_AGENT_MESSAGES = "metrics/transport/inter_agent_messages"
-INTER_AGENT_BYTES = "metrics/transport/inter_agent_bytes"
+INTER_AGENT_BYTES = "metrics/transport/belief_reply_bytes"  # the viewer taps replies only
 # How far back the world view shows points, as trails.
 TRAIL_S = 10.0
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import uuid
 import subprocess
 import sys
 import threading
@@ -358,6 +359,7 @@ def run_swarm(req: SwarmRequest) -> int:
                     from swarmloc.view import serve_live
 
                     live_server, url, grpc_url = serve_live()
+                    run_info["processes"]["rerun-web-viewer"] = live_server.pid  # for cleanup by others too
                     live = ["--rerun-connect", grpc_url]
                     run_info["rerun_web_viewer"] = url
                     say(f"live web viewer on 127.0.0.1 only: open {url}")
@@ -366,7 +368,7 @@ def run_swarm(req: SwarmRequest) -> int:
                 viewer = _spawn("viewer", ["viewer", "--save", str(recording), *live, "--team", req.team_name,
                                            "--report", str(out / "viewer.json"),
                                            "--config", str(scenario_path),
-                                           "--recording-id", f"{keys.prefix}/seed-{req.seed}/{time.strftime('%Y%m%dT%H%M%S')}",
+                                           "--recording-id", f"{keys.prefix}/seed-{req.seed}/{uuid.uuid4()}",
                                            "--exit-with-parent", *topo.viewer.to_args()], logs, env)
                 children.append(viewer)
                 if not _wait_for_token(session, keys.alive_observer("viewer"), 30.0):
@@ -387,7 +389,7 @@ def run_swarm(req: SwarmRequest) -> int:
                 agent_children[rid] = _spawn(f"agent-{rid}", args, logs, env)
                 children.append(agent_children[rid])
             _nice_all_threads(LAUNCHER_NICENESS)
-            run_info["processes"] = {c.name: c.popen.pid for c in children}
+            run_info["processes"].update({c.name: c.popen.pid for c in children})
             write_json(out / "run.json", run_info)
             say(f"started {'router, ' if topo.router else ''}simhub and {len(team)} agents "
                 f"({req.mode}{'' if req.mode == LOCKSTEP else f', speed {req.speed:g}'}); logs in {logs}")

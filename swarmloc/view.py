@@ -51,12 +51,13 @@ def serve(run_dir: Path, web_port: int = 0, grpc_port: int = 0, log: TextIO = sy
     proc = subprocess.Popen(
         [rerun_executable(), "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web_port),
          "--port", str(grpc_port), str(rrd)],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
         start_new_session=True, env=env,
     )
-    if not wait_for_port(f"tcp/127.0.0.1:{web_port}", ready_timeout_s):
-        stop(proc)
-        raise ViewError(f"the web viewer did not start on 127.0.0.1:{web_port}")
+    for port in (web_port, grpc_port):
+        if not wait_for_port(f"tcp/127.0.0.1:{port}", ready_timeout_s):
+            stop(proc)
+            raise ViewError(f"the web viewer did not start on 127.0.0.1:{port}")
     url = f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp://127.0.0.1:{grpc_port}/proxy"
     return proc, url
 

@@ -29,6 +29,9 @@ from protocol.messages import Anchor, Belief, BeliefRequest, Estimate, ProtocolE
 from swarmloc import entities as ent
 from swarmloc.net import direct
 
+# Robots' colours: blues, purples and oranges, far from the anchor's red and the links' green.
+ROBOT_COLORS = ([40, 90, 200], [140, 70, 190], [230, 140, 20], [20, 150, 190], [110, 110, 230], [190, 90, 150])
+
 # chi-square(2) 95 %: the radius scale of a 95 % position ellipse.
 _CHI2_2DOF_95 = 5.991464547107979
 _ELLIPSE_POINTS = 33
@@ -68,7 +71,7 @@ def blueprint(team: list[str]) -> Any:
                 series("yaw error [rad]", [ent.yaw_error(r) for r in team]),
                 series("NEES (3 = consistent)", [ent.nees(r) for r in team]),
                 series("trace of the covariance", [ent.trace_cov(r) for r in team]),
-                series("inter-agent traffic", [ent.INTER_AGENT_MESSAGES]),
+                series("inter-agent traffic", [ent.INTER_AGENT_MESSAGES, ent.INTER_AGENT_BYTES]),
             ),
             column_shares=[3, 2],
         ),
@@ -157,6 +160,7 @@ class Viewer:
         self.trails: dict[tuple[str, str], deque] = {}  # (kind, robot) -> recent positions
         self.batch = ColumnBatcher(rec)
         self.styled: set[str] = set()  # robots whose static point styles are logged
+        self.color_of: dict[str, list[int]] = {}
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self.truth: dict[tuple[int, str], Truth] = {}
         self.est: dict[tuple[int, str], Estimate] = {}
@@ -236,7 +240,8 @@ class Viewer:
         self._style(m.sender)
         self.batch.point(ent.estimate(m.sender), m.step, m.stamp_s, m.x_m, m.y_m)
         self.batch.arrow(ent.estimate_heading(m.sender), m.step, m.stamp_s, m.x_m, m.y_m, m.yaw_rad)
-        self.rec.log(ent.estimate_ellipse(m.sender), rr.LineStrips2D([ellipse_points(m.x_m, m.y_m, c[0], c[1], c[4])]))
+        self.rec.log(ent.estimate_ellipse(m.sender), rr.LineStrips2D([ellipse_points(m.x_m, m.y_m, c[0], c[1], c[4])],
+                                                                  colors=[self.color_of[m.sender]]))
         self.batch.scalar(ent.trace_cov(m.sender), m.step, m.stamp_s, c[0] + c[4] + c[8])
         self.last_xy[m.sender] = (m.x_m, m.y_m)
         self._trail("estimate", m.sender, m.step, m.x_m, m.y_m)
@@ -249,7 +254,7 @@ class Viewer:
         self.inter_agent_messages += 1 if isinstance(m, Anchor) else 2
         self.inter_agent_bytes += n_bytes
         if isinstance(m, Belief):
-            self.rec.set_time(ent.STEP, sequence=m.step)
+            self._time(m.step, m.stamp_s)
             # A granted belief: draw the partner -> observer link at the observer's last position.
             to = self.last_xy.get(m.target)
             if to is not None:
@@ -262,7 +267,11 @@ class Viewer:
         if robot_id in self.styled:
             return
         self.styled.add(robot_id)
-        self.rec.log(ent.estimate(robot_id), rr.Points2D.from_fields(labels=[robot_id], radii=[0.05]), static=True)
+        color = [ROBOT_COLORS[len(self.styled) % len(ROBOT_COLORS)]]
+        self.color_of[robot_id] = color[0]
+        self.rec.log(ent.estimate(robot_id), rr.Points2D.from_fields(labels=[robot_id], radii=[0.05], colors=color),
+                     static=True)
+        self.rec.log(ent.estimate_heading(robot_id), rr.Arrows2D.from_fields(colors=color), static=True)
         self.rec.log(ent.truth(robot_id), rr.Points2D.from_fields(radii=[0.03], colors=[[0, 0, 0]]), static=True)
         self.rec.log(ent.truth_heading(robot_id), rr.Arrows2D.from_fields(colors=[[0, 0, 0]]), static=True)
 
@@ -283,7 +292,7 @@ class Viewer:
         trail.append((x_m, y_m))
         if step % ent.TRAIL_EVERY_STEPS == 0 and len(trail) > 1:
             path = ent.estimate_trail(robot_id) if kind == "estimate" else ent.truth_trail(robot_id)
-            color = [[0, 0, 0]] if kind == "truth" else None
+            color = [[0, 0, 0]] if kind == "truth" else [self.color_of.get(robot_id, ROBOT_COLORS[0])]
             self.rec.log(path, rr.LineStrips2D([list(trail)], colors=color, radii=[0.01 if kind == "truth" else 0.015]))
 
     def _log_errors(self, e: Estimate, t: Truth) -> None:

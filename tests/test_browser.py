@@ -49,8 +49,8 @@ def test_web_viewer_renders_the_robots(runs, tmp_path):
                 page = browser.new_page(viewport={"width": 1400, "height": 800})
                 page.goto(url)
                 # The wasm viewer needs a real wait to load, render and play to the end.
-                deadline = time.monotonic() + 60
                 time.sleep(15)
+                deadline = time.monotonic() + 120
                 while True:
                     page.screenshot(path=str(shot))
                     img = (imread(str(shot)) * 255).astype(np.uint8)

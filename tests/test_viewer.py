@@ -115,13 +115,22 @@ def test_viewer_serve_prints_a_loopback_url_and_cleans_up():
 
     from tests.conftest import SWARMLOC
 
+    import queue
+    import threading
+
     p = subprocess.Popen([*SWARMLOC, "viewer", "--serve", "--team", "lonely"], stderr=subprocess.PIPE, text=True,
                          start_new_session=True)
+    lines: queue.Queue = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(x) for x in p.stderr], daemon=True).start()
     try:
         line = ""
         deadline = time.monotonic() + 30
-        while "open http" not in line and time.monotonic() < deadline:
-            line = p.stderr.readline()
+        while "open http" not in line:
+            assert time.monotonic() < deadline, "the viewer never printed its URL"
+            try:
+                line = lines.get(timeout=1.0)
+            except queue.Empty:
+                continue
         url = line.split("open ", 1)[1].strip()
         host, port = urlparse(url).hostname, urlparse(url).port
         assert host == "127.0.0.1"
@@ -132,6 +141,10 @@ def test_viewer_serve_prints_a_loopback_url_and_cleans_up():
         with socket.socket() as s:
             assert s.connect_ex((host, port)) != 0
     finally:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
+        if p.poll() is None:  # SIGTERM first: the viewer then stops its web server's group too
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
