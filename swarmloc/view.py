@@ -41,16 +41,20 @@ def rerun_executable() -> str:
     return found
 
 
-def serve(run_dir: Path, web_port: int = 0, grpc_port: int = 0, log: TextIO = sys.stderr,
-          ready_timeout_s: float = 30.0) -> tuple[subprocess.Popen, str]:
-    """Start serving; return the process and the URL to open."""
-    rrd = recording_of(run_dir)
-    if not web_port or not grpc_port:
+def _start_server(rrd: Path | None, web_port: int = 0,
+                  ready_timeout_s: float = 30.0) -> tuple[subprocess.Popen, str, str]:
+    """`rerun --serve-web` on 127.0.0.1, with the recording ``rrd`` or none (live).
+
+    Returns the process, the URL to open in a browser, and the gRPC URL a
+    viewer process streams to.
+    """
+    grpc_port = free_ports(1)[0] if web_port else 0
+    if not web_port:
         web_port, grpc_port = free_ports(2)
     env = {**os.environ, "RERUN_TELEMETRY_ENABLED": "false"}
     proc = subprocess.Popen(
         [rerun_executable(), "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web_port),
-         "--port", str(grpc_port), str(rrd)],
+         "--port", str(grpc_port), *([str(rrd)] if rrd is not None else [])],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
         start_new_session=True, env=env,
     )
@@ -58,29 +62,19 @@ def serve(run_dir: Path, web_port: int = 0, grpc_port: int = 0, log: TextIO = sy
         if not wait_for_port(f"tcp/127.0.0.1:{port}", ready_timeout_s):
             stop(proc)
             raise ViewError(f"the web viewer did not start on 127.0.0.1:{port}")
-    url = f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp://127.0.0.1:{grpc_port}/proxy"
+    grpc_url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
+    return proc, f"http://127.0.0.1:{web_port}/?url={grpc_url.replace('+', '%2B')}", grpc_url
+
+
+def serve(run_dir: Path, web_port: int = 0) -> tuple[subprocess.Popen, str]:
+    """Serve a finished run's recording; return the process and the URL to open."""
+    proc, url, _ = _start_server(recording_of(run_dir), web_port)
     return proc, url
 
 
-def serve_live(ready_timeout_s: float = 30.0) -> tuple[subprocess.Popen, str, str]:
-    """A web viewer with a gRPC proxy, both on 127.0.0.1, for a live stream.
-
-    Returns the process, the URL to open, and the URL a viewer process streams to.
-    """
-    web_port, grpc_port = free_ports(2)
-    env = {**os.environ, "RERUN_TELEMETRY_ENABLED": "false"}
-    proc = subprocess.Popen(
-        [rerun_executable(), "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web_port),
-         "--port", str(grpc_port)],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
-        start_new_session=True, env=env,
-    )
-    for port in (web_port, grpc_port):
-        if not wait_for_port(f"tcp/127.0.0.1:{port}", ready_timeout_s):
-            stop(proc)
-            raise ViewError(f"the live web viewer did not start on 127.0.0.1:{port}")
-    grpc_url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
-    return proc, f"http://127.0.0.1:{web_port}/?url={grpc_url.replace('+', '%2B')}", grpc_url
+def serve_live() -> tuple[subprocess.Popen, str, str]:
+    """A web viewer with a gRPC proxy for a live stream: process, browser URL, stream URL."""
+    return _start_server(None)
 
 
 def stop(proc: subprocess.Popen) -> None:
