@@ -7,7 +7,8 @@ tests drive several nodes through an in-memory bus instead.
 
 One step k of robot i (SPEC.md, "one protocol that keeps the order"):
 
-1. Inputs: Odometry(k) and the Detection(k) messages it announces.
+1. Inputs: Sensors(k), or Odometry(k) and the Detection(k) messages it
+   announces (a sensor bridge may send either form).
 2. If i stands still at k (``protocol.schedule``): no prediction, no fusion.
    At the first step of its period it announces its position (Anchor).
    It is final at once.
@@ -48,6 +49,7 @@ from protocol.messages import (
     Prior,
     Ready,
     Refusal,
+    Sensors,
 )
 from protocol.schedule import stationary_robot
 
@@ -109,6 +111,7 @@ class AgentCounters:
 class _StepInputs:
     odom: Odometry | None = None
     detections: list[Detection] = field(default_factory=list)
+    sent_s: float = 0.0  # the sender's wall clock at publication (Sensors only), 0.0 if unknown
 
     def complete(self) -> bool:
         return self.odom is not None and len(self.detections) >= self.odom.n_detections
@@ -123,6 +126,7 @@ class _StepWork:
     deadline_s: float | None
     started_s: float = 0.0
     had_detections: bool = False
+    sent_s: float = 0.0
     # Per target: my detections of it, and its answer (Belief, Refusal or "lost").
     detections: dict[str, list[Detection]] = field(default_factory=dict)
     answers: dict[str, Belief | Refusal | str] = field(default_factory=dict)
@@ -162,8 +166,14 @@ class AgentNode:
         self._observers_seen: set[str] = set()
         self._lost: set[str] = set()
         self.log: list[str] = []  # one line per rejected input; the transport prints and clears it
-        # From a step's inputs being complete to its estimate, for steps with detections.
+        # For steps with detections of teammates: from the step's inputs being
+        # complete to its estimate (in-agent), and from the inputs' publication
+        # to the estimate (end to end, when the inputs carry ``sent_s``).
         self.latency = LatencyHistogram()
+        self.e2e_latency = LatencyHistogram()
+        # Wall clock minus the monotonic clock of ``now_s``; the transport keeps it
+        # current. None: no end-to-end measure (no wall clock, e.g. in unit tests).
+        self.wall_minus_now_s: float | None = None
 
     # --- helpers -----------------------------------------------------------
 
@@ -216,6 +226,8 @@ class AgentNode:
     # --- inputs ------------------------------------------------------------
 
     def handle(self, msg: Message, now_s: float) -> list[Send]:
+        if isinstance(msg, Sensors):
+            return self._on_sensors(msg, now_s)
         if isinstance(msg, Odometry | Detection):
             return self._on_sensor(msg, now_s)
         if isinstance(msg, BeliefRequest):
@@ -278,19 +290,40 @@ class AgentNode:
         out = self._ready_message(now_s) if self.ready else []
         return out + self._advance(now_s)
 
-    def _on_sensor(self, msg: Odometry | Detection, now_s: float) -> list[Send]:
-        if msg.sender != self.me:
-            return self._reject(f"{msg.KIND} of {msg.sender!r} sent to {self.me!r}")
+    def _inputs_of(self, msg: Sensors | Odometry | Detection) -> _StepInputs | None:
+        """The buffer of the step ``msg`` belongs to, or None if it is stale or too far ahead."""
         k = msg.step
         if k <= self.done_step or (self._work is not None and k == self._work.step):
             self.counters.stale += 1
-            return []
+            return None
         inputs = self._inputs.get(k)
         if inputs is None:
             if len(self._inputs) >= self.settings.max_buffered_steps:
                 self.counters.dropped_inputs += 1
-                return []
+                return None
             inputs = self._inputs[k] = _StepInputs()
+        return inputs
+
+    def _on_sensors(self, msg: Sensors, now_s: float) -> list[Send]:
+        if msg.sender != self.me:
+            return self._reject(f"{msg.KIND} of {msg.sender!r} sent to {self.me!r}")
+        inputs = self._inputs_of(msg)
+        if inputs is None:
+            return []
+        if inputs.odom is not None or inputs.detections:
+            return self._reject(f"second set of inputs for step {msg.step}")
+        inputs.odom = msg.odometry()
+        inputs.detections = list(msg.detection_messages())
+        inputs.sent_s = msg.sent_s
+        return self._advance(now_s)
+
+    def _on_sensor(self, msg: Odometry | Detection, now_s: float) -> list[Send]:
+        if msg.sender != self.me:
+            return self._reject(f"{msg.KIND} of {msg.sender!r} sent to {self.me!r}")
+        inputs = self._inputs_of(msg)
+        if inputs is None:
+            return []
+        k = msg.step
         if isinstance(msg, Odometry):
             if inputs.odom is not None:
                 return self._reject(f"second odometry for step {k}")
@@ -344,7 +377,8 @@ class AgentNode:
                 self._announced_period = period
                 out.append(Send(ANCHOR, None, Anchor(self.me, stamp, k, period, f.pose.x_m, f.pose.y_m)))
             self.counters.skipped_order += len(robot_detections)
-            self._work = _StepWork(k, stamp, RankKey(0.0, self.me), True, None, now_s, bool(robot_detections))
+            self._work = _StepWork(k, stamp, RankKey(0.0, self.me), True, None, now_s, bool(robot_detections),
+                                   inputs.sent_s)
         else:
             odo = inputs.odom
             f.predict(odo.v_mps, odo.omega_radps, odo.dt_s)
@@ -358,7 +392,7 @@ class AgentNode:
             else:
                 key = rank_key(self.me, f.pose.x_m, f.pose.y_m, anchor[0], anchor[1])
             self._work = _StepWork(k, stamp, key, False, None if timeout is None else now_s + timeout,
-                                   now_s, bool(robot_detections))
+                                   now_s, bool(robot_detections), inputs.sent_s)
             for det in robot_detections:
                 if det.target in self._lost:
                     self.counters.skipped_lost += 1
@@ -407,6 +441,8 @@ class AgentNode:
         c.steps += 1
         if w.had_detections:
             self.latency.add(now_s - w.started_s)
+            if w.sent_s > 0.0 and self.wall_minus_now_s is not None:
+                self.e2e_latency.add(now_s + self.wall_minus_now_s - w.sent_s)
         self.done_step = w.step
         self._final_key = w.key
         self._final_is_anchor = w.is_anchor

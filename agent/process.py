@@ -62,7 +62,9 @@ class ZenohAgentTransport:
         me = settings.robot_id
         self._sink = sink  # sink(kind, key, raw), called on Zenoh's thread
         block = zenoh.CongestionControl.BLOCK
-        pub = lambda key, **kw: session.declare_publisher(key, congestion_control=block, express=True, **kw)  # noqa: E731
+        # Not express: we publish from Zenoh's only thread (swarmloc.net.ONE_THREAD_RUNTIME),
+        # and what one callback sends leaves in one write per link when it returns.
+        pub = lambda key, **kw: session.declare_publisher(key, congestion_control=block, express=False, **kw)  # noqa: E731
         others = [r for r in settings.team if r != me]
         self._pubs: dict[tuple[str, str | None], Any] = {
             (ESTIMATE, None): pub(keys.estimate(me)),
@@ -73,11 +75,12 @@ class ZenohAgentTransport:
         for other in others:
             self._pubs[(REQUEST, other)] = pub(keys.belief_request(other))
             self._pubs[(REPLY, other)] = pub(keys.belief_reply(other))
-        self._subs = [
-            session.declare_subscriber(key, direct(self._on_sample))
-            for key in (keys.prior(me), keys.odom(me), keys.detection(me),
-                        keys.belief_request(me), keys.belief_reply(me), keys.anchor)
-        ]
+        # One subscriber per input; each callback knows its own key, so none parses one.
+        inputs = {"prior": keys.prior(me), "sensors": keys.sensors(me), "odom": keys.odom(me),
+                  "detection": keys.detection(me), "request": keys.belief_request(me),
+                  "reply": keys.belief_reply(me), "anchor": keys.anchor}
+        self._subs = [session.declare_subscriber(key, direct(self._on_sample_of(leaf)))
+                      for leaf, key in inputs.items()]
         self._keys = keys
         self._alive_sub = session.liveliness().declare_subscriber(keys.all_alive_agents, direct(self._on_alive), history=True)
         self._simhub_sub = session.liveliness().declare_subscriber(keys.alive_simhub, direct(self._on_simhub), history=True)
@@ -86,8 +89,12 @@ class ZenohAgentTransport:
         # Declared last: whoever sees this token also sees our subscribers.
         self._token = session.liveliness().declare_token(keys.alive_agent(me))
 
-    def _on_sample(self, sample: Any) -> None:
-        self._sink(_MSG, str(sample.key_expr), sample.payload.to_bytes())
+    def _on_sample_of(self, leaf: str) -> Any:
+        sink = self._sink
+
+        def on_sample(sample: Any) -> None:
+            sink(_MSG, leaf, sample.payload.to_bytes())
+        return on_sample
 
     def _on_alive(self, sample: Any) -> None:
         import zenoh
@@ -109,15 +116,15 @@ class ZenohAgentTransport:
 
         self._sink(_SIMHUB_GONE if sample.kind == zenoh.SampleKind.DELETE else _SIMHUB_UP, "", b"")
 
-    def decode(self, key: str, raw: bytes):
-        leaf = key.rsplit("/", 1)[-1]
+    def decode(self, leaf: str, raw: bytes):
+        """Count and decode a message that came on our input ``leaf`` (e.g. ``sensors``)."""
         self.counters.msgs_in[leaf] += 1
         self.counters.bytes_in[leaf] += len(raw)
         try:
             return decode(raw)
         except ProtocolError as exc:
             self.counters.undecodable += 1
-            raise ProtocolError(f"on {key}: {exc}") from None
+            raise ProtocolError(f"on {leaf}: {exc}") from None
 
     def send(self, s: Send) -> None:
         raw = s.msg.encode()
@@ -152,6 +159,7 @@ class AgentLoop:
         self.exit_at_s: float | None = None  # set when the simhub is gone
 
     def process(self, kind: str, key: str, raw: bytes) -> None:
+        """One event from Zenoh: ``key`` is the input leaf of a message, or the robot or observer of a token."""
         node = self.node
         with self.lock:
             transport = self.transport
@@ -182,6 +190,7 @@ class AgentLoop:
                     node.counters.rejected += 1
                     self._say(f"dropped a bad message {exc}")
                     return
+                node.wall_minus_now_s = time.time() - now
                 out = node.handle(msg, now)
             self._send(out)
             deadline = node.next_deadline_s()
@@ -308,4 +317,6 @@ def agent_report(node: AgentNode, t: TransportCounters, wall_s: float, rss_sampl
         "rss_samples": rss_samples,
         "latency_histogram": node.latency.counts,
         "latency_ms": node.latency.summary_ms(),
+        "e2e_latency_histogram": node.e2e_latency.counts,
+        "e2e_latency_ms": node.e2e_latency.summary_ms(),
     }

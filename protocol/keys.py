@@ -3,8 +3,9 @@
     swarmloc/<team>/clock                         Tick          simhub -> viewer, launcher
     swarmloc/<team>/anchor                        Anchor        stationary agent -> agents (once per period)
     swarmloc/<team>/robot/<id>/prior              Prior         simhub -> agent <id>
-    swarmloc/<team>/robot/<id>/odom               Odometry      simhub -> agent <id>
-    swarmloc/<team>/robot/<id>/detection          Detection     simhub -> agent <id> (its own detections)
+    swarmloc/<team>/robot/<id>/sensors            Sensors       simhub -> agent <id>: its odometry and detections of one step
+    swarmloc/<team>/robot/<id>/odom               Odometry      a sensor bridge -> agent <id> (the same, one message each)
+    swarmloc/<team>/robot/<id>/detection          Detection     a sensor bridge -> agent <id>
     swarmloc/<team>/robot/<id>/truth              Truth         simhub -> viewer, evaluator (never agents)
     swarmloc/<team>/robot/<id>/estimate           Estimate      agent <id> -> simhub barrier, viewer, launcher
     swarmloc/<team>/robot/<id>/belief/request     BeliefRequest agent -> agent <id>
@@ -53,6 +54,9 @@ class Keys:
 
     def prior(self, robot_id: str) -> str:
         return self.robot(robot_id, "prior")
+
+    def sensors(self, robot_id: str) -> str:
+        return self.robot(robot_id, "sensors")
 
     def odom(self, robot_id: str) -> str:
         return self.robot(robot_id, "odom")

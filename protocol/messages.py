@@ -188,11 +188,70 @@ class Detection(Message):
     bearing_rad: float
 
     def _validate(self) -> None:
-        if self.target == self.sender:
-            raise ProtocolError(f"robot {self.sender!r} cannot detect itself")
-        _non_negative("range_m", self.range_m)
-        if abs(self.bearing_rad) > math.pi + 1e-9:
-            raise ProtocolError(f"bearing_rad must be in [-pi, pi], got {self.bearing_rad}")
+        _check_detection(self.sender, self.target, self.range_m, self.bearing_rad)
+
+
+def _check_detection(sender: str, target: str, range_m: float, bearing_rad: float) -> None:
+    if target == sender:
+        raise ProtocolError(f"robot {sender!r} cannot detect itself")
+    _non_negative("range_m", range_m)
+    if abs(bearing_rad) > math.pi + 1e-9:
+        raise ProtocolError(f"bearing_rad must be in [-pi, pi], got {bearing_rad}")
+
+
+@dataclass(frozen=True, slots=True)
+class Sensors(Message):
+    """One robot's inputs of one step in one message: its odometry and detections.
+
+    The simhub sends this instead of an Odometry and its Detection messages:
+    one delivery per robot and step, which halves an agent's wake-ups (see
+    README, "Real time"). ``detections`` holds (target, range_m, bearing_rad)
+    triples. ``sent_s`` is the sender's wall clock (Unix time) when it
+    published the message, so that a receiver on the same host can measure
+    end-to-end latency; 0.0 if unknown. It plays no part in the estimate.
+    """
+
+    KIND: ClassVar[str] = "sensors"
+    step: int
+    v_mps: float
+    omega_radps: float
+    dt_s: float
+    detections: tuple[tuple[str, float, float], ...]
+    sent_s: float
+
+    def _validate(self) -> None:
+        _non_negative("dt_s", self.dt_s)
+        _non_negative("sent_s", self.sent_s)
+        if not isinstance(self.detections, (list, tuple)):
+            raise ProtocolError("detections must be a list of [target, range_m, bearing_rad]")
+        triples = []
+        for n, d in enumerate(self.detections):
+            if not isinstance(d, (list, tuple)) or len(d) != 3:
+                raise ProtocolError(f"detections[{n}] must be [target, range_m, bearing_rad]")
+            target = _robot_id(f"detections[{n}].target", d[0])
+            range_m = _finite(f"detections[{n}].range_m", d[1])
+            bearing_rad = _finite(f"detections[{n}].bearing_rad", d[2])
+            _check_detection(self.sender, target, range_m, bearing_rad)
+            triples.append((target, range_m, bearing_rad))
+        object.__setattr__(self, "detections", tuple(triples))
+
+    @classmethod
+    def bundle(cls, odometry: "Odometry", detections: "tuple[Detection, ...] | list[Detection]",
+               sent_s: float = 0.0) -> "Sensors":
+        """Odometry and the detections it announces, as one message."""
+        o = odometry
+        if len(detections) != o.n_detections or any(d.sender != o.sender or d.step != o.step for d in detections):
+            raise ProtocolError(f"odometry of {o.sender!r} at step {o.step} announces {o.n_detections} "
+                                f"detections, got {len(detections)} of this robot and step")
+        return cls(o.sender, o.stamp_s, o.step, o.v_mps, o.omega_radps, o.dt_s,
+                   tuple((d.target, d.range_m, d.bearing_rad) for d in detections), sent_s)
+
+    def odometry(self) -> "Odometry":
+        return Odometry(self.sender, self.stamp_s, self.step, self.v_mps, self.omega_radps, self.dt_s,
+                        len(self.detections))
+
+    def detection_messages(self) -> "tuple[Detection, ...]":
+        return tuple(Detection(self.sender, self.stamp_s, self.step, t, r, b) for t, r, b in self.detections)
 
 
 @dataclass(frozen=True, slots=True)
@@ -304,7 +363,7 @@ class Refusal(Message):
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.KIND: cls
-    for cls in (Tick, Odometry, Detection, Truth, Estimate, Prior, Ready, Anchor, BeliefRequest, Belief, Refusal)
+    for cls in (Tick, Odometry, Detection, Sensors, Truth, Estimate, Prior, Ready, Anchor, BeliefRequest, Belief, Refusal)
 }
 
 

@@ -7,8 +7,13 @@ of repeated runs, and the in-process reference is timed in the same run.
 1. Lockstep paper run (N = 5, 1000 steps, p = 0.5): the whole command,
    start-up included (target <= 5 s, >= 10x real time), and its ratio to
    the in-process DE-EKF on the same seed.
-2. Real time at N = 5: detection-to-corrected-estimate latency, end to end
-   as the launcher sees it (targets p50 <= 2 ms, p99 <= 10 ms).
+2. Real time at N = 5: detection-to-corrected-estimate latency (targets
+   p50 <= 2 ms, p99 <= 10 ms), end to end: from the simhub publishing a
+   robot's sensors (stamped with the wall clock) to its agent publishing
+   the corrected estimate, as the agents measure it; medians over --repeat
+   runs. Also inside the agents (inputs complete -> estimate), and as an
+   observer sees it (one run with --tap: the launcher receives the sensors
+   -> it receives the estimate).
 3. Scale in real time at 20 Hz: N = 5 and 20 as peers, N = 50 through the
    router: late steps (target for N = 20: < 1 %), CPU and RSS per agent.
 4. Agent RSS over a long lockstep run (target: flat within 5 MB).
@@ -104,15 +109,31 @@ def main() -> int:
                            "faster_than_real_time": round(50.0 / lock_s, 1),
                            "in_process_s_median": round(ref_s, 3), "ratio_to_in_process": round(lock_s / ref_s, 1)}
 
-    # 2 and 3. Real time at 20 Hz.
+    # 2. Latency in real time at N = 5, p = 0.5: medians over repeated runs, then one tapped run.
+    rt5 = ("--robots", "5", "--steps", str(args.realtime_steps), "--seed", "1", "--p", "0.5", "--realtime")
+    lat_runs = []
+    for i in range(args.repeat):
+        _, s = swarm(tmp / "lat", *rt5)
+        t = s["transport"]
+        lat_runs.append((t["latency_ms"]["p50"], t["latency_ms"]["p99"],
+                         t["in_agent_latency_ms"]["p50"], t["in_agent_latency_ms"]["p99"]))
+    _, tapped = swarm(tmp / "lat-tap", *rt5, "--tap")
+    med = lambda i: statistics.median(r[i] for r in lat_runs)  # noqa: E731
+    results["latency_n5"] = {
+        "runs": args.repeat, "steps": args.realtime_steps, "p": 0.5,
+        "e2e_p50_ms": med(0), "e2e_p99_ms": med(1), "in_agent_p50_ms": med(2), "in_agent_p99_ms": med(3),
+        "per_run_e2e_p50_p99_in_agent_p50_p99_ms": lat_runs,
+        "observed_by_tap_ms": tapped["transport"]["observed_latency_ms"],
+        "note": "percentiles from the agents are upper edges of 12 % histogram bins",
+    }
+
+    # 3. Scale in real time at 20 Hz.
     scale = {}
     for n, extra in ((5, ()), (20, ()), (50, ("--router",))):
         # The same load per robot at every size: about 2 detections per robot and step.
         p = round(min(1.0, 2.0 / (n - 1)), 4)
-        # Only N = 5 taps the traffic (for end-to-end latency): the tap itself costs CPU.
-        tap = ("--tap",) if n == 5 else ()
         wall, s = swarm(tmp / f"rt{n}", "--robots", str(n), "--steps", str(args.realtime_steps), "--seed", "1",
-                        "--p", str(p), "--realtime", *tap, *extra)
+                        "--p", str(p), "--realtime", *extra)
         t = s["transport"]
         late = t["late_steps"] or 0
         scale[n] = {"topology": "router" if extra else "peer", "p": s["p"], "late_steps": late,
@@ -146,19 +167,24 @@ def main() -> int:
                                        "per_seed": pairs}
 
     r = results
+    lat = r["latency_n5"]
     print(f"machine: {os.cpu_count()} cores, python {sys.version.split()[0]}")
-    print(f"{'figure':<58} {'value':>14} {'target':>12}")
+    print(f"{'figure':<74} {'value':>14} {'target':>12}")
     rows = [
         ("lockstep N=5, 1000 steps, whole command [s, median]", r["lockstep"]["wall_s_median"], "<= 5"),
         ("  faster than real time [x]", r["lockstep"]["faster_than_real_time"], ">= 10"),
         ("  ratio to the in-process DE-EKF [x]", r["lockstep"]["ratio_to_in_process"], ""),
-        ("real time N=5: detection -> estimate p50 [ms]", scale[5]["latency_ms"]["p50"], "<= 2"),
-        ("real time N=5: detection -> estimate p99 [ms]", scale[5]["latency_ms"]["p99"], "<= 10"),
+        (f"real time N=5, p=0.5: detection -> estimate p50 [ms, median of {args.repeat}]", lat["e2e_p50_ms"], "<= 2"),
+        (f"real time N=5, p=0.5: detection -> estimate p99 [ms, median of {args.repeat}]", lat["e2e_p99_ms"], "<= 10"),
+        ("  inside the agents p50 / p99 [ms]", f"{lat['in_agent_p50_ms']} / {lat['in_agent_p99_ms']}", ""),
+        ("  as the launcher's tap sees it p50 / p99 [ms]",
+         f"{lat['observed_by_tap_ms']['p50']} / {lat['observed_by_tap_ms']['p99']}", ""),
     ]
     for n in (5, 20, 50):
         x = scale[n]
         rows += [
             (f"real time N={n} ({x['topology']}, p={x['p']}): late steps [%]", x["late_pct"], "< 1" if n == 20 else ""),
+            (f"  latency end to end p50 / p99 [ms]", f"{x['latency_ms']['p50']} / {x['latency_ms']['p99']}", ""),
             (f"  in-agent latency p50 / p99 [ms]", f"{x['in_agent_latency_ms']['p50']} / {x['in_agent_latency_ms']['p99']}", ""),
             (f"  replies skipped at the deadline / detections", f"{x['reply_timeouts']} / {x['detections']}", ""),
             (f"  agent CPU [% of a core, mean]", x["agent_cpu_pct_mean"], ""),
@@ -169,7 +195,7 @@ def main() -> int:
         (f"real time vs lockstep mean error, {args.seeds} seeds [%]", r["realtime_vs_lockstep"]["relative_difference_pct"], "within 10"),
     ]
     for name, value, target in rows:
-        print(f"{name:<58} {str(value):>14} {target:>12}")
+        print(f"{name:<74} {str(value):>14} {target:>12}")
     print(json.dumps({"bench": "runtime", "results": results}))
     return 0
 

@@ -2,7 +2,8 @@
 
 It publishes exactly the stream of ``simhub.scenario`` (the in-process
 reference reads the same one), plus truth on keys that agents never
-subscribe to.
+subscribe to. Each robot's odometry and detections of a step go out as one
+``Sensors`` message, stamped with the wall clock for end-to-end latency.
 
 - Start-up: it waits for every agent's liveliness token, then hands out the
   priors, again every 0.25 s, until every agent has said Ready. Messages
@@ -29,7 +30,7 @@ from typing import Any, TextIO
 from protocol.keys import Keys
 from protocol.messages import Estimate, ProtocolError, Ready, decode
 from simhub.config import ScenarioConfig
-from simhub.scenario import open_stream
+from simhub.scenario import StepEvents, open_stream
 from swarmloc.net import direct
 
 LOCKSTEP, REALTIME = "lockstep", "realtime"
@@ -75,7 +76,7 @@ class Simhub:
         pub = lambda key: session.declare_publisher(key, congestion_control=block, express=False)  # noqa: E731
         self.pub_clock = pub(keys.clock)
         self.pubs = {(leaf, r): pub(keys.robot(r, leaf)) for r in self.team
-                     for leaf in ("prior", "odom", "detection", "truth")}
+                     for leaf in ("prior", "sensors", "truth")}
         # Callbacks update the state below under this lock (on Zenoh's thread)
         # and wake the loop only when what it waits for may have come.
         self._lock = threading.RLock()
@@ -211,12 +212,11 @@ class Simhub:
             self.pubs[("truth", t.sender)].put(t.encode())
         self._say(f"all {len(self.team)} agents ready; running {self.config.steps} steps ({self.opt.mode})")
 
-    def _publish(self, step) -> None:
+    def _publish(self, step: StepEvents) -> None:
+        # The agents' inputs first: they are on the critical path of the step.
+        for sensors in step.sensors(time.time()):
+            self.pubs[("sensors", sensors.sender)].put(sensors.encode())
         self.pub_clock.put(step.tick.encode())
-        for d in step.detections:
-            self.pubs[("detection", d.sender)].put(d.encode())
-        for o in step.odometry:
-            self.pubs[("odom", o.sender)].put(o.encode())
         for t in step.truth:
             self.pubs[("truth", t.sender)].put(t.encode())
         self._published_step = step.tick.step

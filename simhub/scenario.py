@@ -25,7 +25,7 @@ import numpy as np
 
 from agent.models import Pose, motion_step, range_bearing, wrap_angle_rad
 from protocol.ids import team_ids
-from protocol.messages import Detection, Message, Odometry, Prior, Tick, Truth
+from protocol.messages import Detection, Message, Odometry, Prior, Sensors, Tick, Truth
 from protocol.schedule import stationary_robot
 from simhub.config import ScenarioConfig
 from simhub.world import sensor_sees, steer_turn_rate_radps
@@ -56,6 +56,13 @@ class StepEvents:
         yield from self.odometry
         yield from self.detections
         yield from self.truth
+
+    def sensors(self, sent_s: float = 0.0) -> list[Sensors]:
+        """Each robot's odometry and detections of this step as one message, in team order."""
+        mine: dict[str, list[Detection]] = {o.sender: [] for o in self.odometry}
+        for d in self.detections:
+            mine[d.sender].append(d)
+        return [Sensors.bundle(o, mine[o.sender], sent_s) for o in self.odometry]
 
 
 @dataclass(frozen=True)

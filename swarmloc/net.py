@@ -164,14 +164,31 @@ def _check_listen_loopback(conf: Any) -> None:
             raise NetError(f"refusing to listen on {ep}: not loopback (add --allow-remote to listen there)")
 
 
-# One worker thread per Zenoh runtime pool. A team on a laptop runs many
-# small processes on few cores; the default pools of several threads each
-# mostly add context switches (measured in scripts/bench_runtime.py).
-SMALL_RUNTIME = "(app: (worker_threads: 1), acc: (worker_threads: 1), tx: (worker_threads: 1), rx: (worker_threads: 1), net: (worker_threads: 1))"
+# Zenoh's runtime pools (the ZENOH_RUNTIME variable; an explicit setting wins).
+# A team on a laptop runs many small processes on few cores, and every hand-off
+# between Zenoh's threads costs a wake-up on the critical path of a step.
+#
+# ONE_THREAD_RUNTIME hands every pool over to the single rx thread: a message
+# published from a subscriber callback is written by that same thread once the
+# callback returns, with no wake-up of a tx thread. Two rules follow, and the
+# agents keep both: publishers are not ``express`` (an express message needs a
+# free batch of its own, and the only thread that frees batches is the one
+# waiting), and no callback calls a blocking Zenoh API (get, declare, close).
+# A receiver that stops reading for seconds then stalls the sender until
+# Zenoh closes that link, where a tx thread would only have queued.
+# Measured in scripts/bench_runtime.py: real-time latency and CPU per step
+# both drop by about a fifth against SMALL_RUNTIME.
+ONE_THREAD_RUNTIME = ("(rx: (worker_threads: 1), tx: (handover: rx), app: (handover: rx), "
+                      "acc: (handover: rx), net: (handover: rx))")
+# One worker per pool, for the router: it forwards on its receiving thread into
+# other links' queues, so a slow receiver must not stop its sending thread.
+SMALL_RUNTIME = ("(app: (worker_threads: 1), acc: (worker_threads: 1), tx: (worker_threads: 1), "
+                 "rx: (worker_threads: 1), net: (worker_threads: 1))")
 
 
-def open_session(opts: ZenohOptions):
-    os.environ.setdefault("ZENOH_RUNTIME", SMALL_RUNTIME)  # an explicit setting wins
+def open_session(opts: ZenohOptions, runtime: str = ONE_THREAD_RUNTIME):
+    """A Zenoh session; ``runtime`` applies to the first session of the process only."""
+    os.environ.setdefault("ZENOH_RUNTIME", runtime)
     import zenoh
 
     try:

@@ -12,7 +12,7 @@ import sys
 import threading
 from typing import TextIO
 
-from swarmloc.net import ZenohOptions, open_session
+from swarmloc.net import SMALL_RUNTIME, ZenohOptions, open_session
 
 
 def run_router(opts: ZenohOptions, stop: threading.Event | None = None, log: TextIO = sys.stderr,
@@ -22,7 +22,7 @@ def run_router(opts: ZenohOptions, stop: threading.Event | None = None, log: Tex
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
         signal.signal(signal.SIGINT, lambda *_: stop.set())
-    with open_session(opts):
+    with open_session(opts, runtime=SMALL_RUNTIME):
         print(f"router: listening on {', '.join(opts.listen) or 'the endpoints of its config file'}", file=log, flush=True)
         while not stop.wait(0.5):
             if exit_with_parent and os.getppid() != parent:

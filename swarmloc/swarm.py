@@ -31,7 +31,7 @@ from agent.histogram import LatencyHistogram
 
 from protocol.ids import team_ids
 from protocol.keys import Keys
-from protocol.messages import Anchor, Belief, BeliefRequest, Detection, Estimate, ProtocolError, Refusal, Tick, Truth, decode
+from protocol.messages import Anchor, Belief, BeliefRequest, Estimate, ProtocolError, Refusal, Sensors, Tick, Truth, decode
 from simhub.config import ScenarioConfig
 from simhub.process import LOCKSTEP, REALTIME
 from swarmloc.evaluate import SeedResult, _method_seed_result, aggregate
@@ -117,7 +117,7 @@ class Collector:
 
     def subscribe(self, session: Any, tap: bool) -> list[Any]:
         """Estimates, truth and the clock; with ``tap``, also every detection and
-        inter-agent message (an independent count, and end-to-end latency)."""
+        inter-agent message (an independent count, and latency as an observer sees it)."""
         k = self.keys
         subs = [
             session.declare_subscriber(k.all_robots("estimate"), direct(self._on_estimate)),
@@ -126,7 +126,7 @@ class Collector:
         if tap:
             subs += [
                 session.declare_subscriber(k.clock, direct(self._on_clock)),
-                session.declare_subscriber(k.all_robots("detection"), direct(self._on_detection)),
+                session.declare_subscriber(k.all_robots("sensors"), direct(self._on_sensors)),
                 session.declare_subscriber(k.all_belief_traffic, direct(self._on_inter_agent)),
                 session.declare_subscriber(k.anchor, direct(self._on_inter_agent)),
             ]
@@ -165,17 +165,19 @@ class Collector:
         if isinstance(m, Tick) and self._in_range(m.step):
             self.stationary[m.step] = m.stationary
 
-    def _on_detection(self, sample: Any) -> None:
+    def _on_sensors(self, sample: Any) -> None:
         now = time.monotonic()
         m = self._decode(sample)
-        if not isinstance(m, Detection) or m.target not in self.index or not self._in_range(m.step):
+        if not isinstance(m, Sensors) or m.sender not in self.index or not self._in_range(m.step):
             return
-        i = self.index[m.sender]
+        teammates = sum(1 for target, _, _ in m.detections if target in self.index)
+        if not teammates:
+            return
         with self.lock:
-            self.robot_detections_total += 1
-            self._detections_seen.append((m.step, m.sender))
-            if np.isnan(self.det_arrival_s[m.step, i]):
-                self.det_arrival_s[m.step, i] = now
+            self.robot_detections_total += teammates
+            self._detections_seen.extend([(m.step, m.sender)] * teammates)
+            if np.isnan(self.det_arrival_s[m.step, self.index[m.sender]]):
+                self.det_arrival_s[m.step, self.index[m.sender]] = now
 
     def _on_inter_agent(self, sample: Any) -> None:
         raw = sample.payload.to_bytes()
@@ -477,8 +479,8 @@ def run_swarm(req: SwarmRequest) -> int:
     if not interrupted:
         print(markdown_table(summary["methods"], 1), end="")
         t = summary["transport"]
-        lat = t["latency_ms"] or t["in_agent_latency_ms"]
-        which = "detection-to-estimate" if t["latency_ms"] else "in-agent"
+        lat = t["latency_ms"] if t["latency_ms"]["n"] else t["in_agent_latency_ms"]
+        which = "detection-to-estimate" if t["latency_ms"]["n"] else "in-agent"
         print(f"transport: {t['inter_agent_messages']} inter-agent messages ({t['inter_agent_bytes']} B) for "
               f"{t['detections']} detections; {which} latency p50 {lat['p50']} ms, p99 {lat['p99']} ms")
         print(f"run folder: {out}")
@@ -505,11 +507,11 @@ def _percentiles_ms(values_s: np.ndarray) -> dict[str, float | int | None]:
             "max": round(float(v.max()), 3)}
 
 
-def _merged_latency(reports: list[dict[str, Any]]) -> dict[str, Any]:
+def _merged_latency(reports: list[dict[str, Any]], key: str = "latency_histogram") -> dict[str, Any]:
     total = LatencyHistogram()
     for rep in reports:
-        if "latency_histogram" in rep:
-            total = total.merge(LatencyHistogram(rep["latency_histogram"]))
+        if key in rep:
+            total = total.merge(LatencyHistogram(rep[key]))
     return total.summary_ms()
 
 
@@ -543,10 +545,16 @@ def _write_outputs(req: SwarmRequest, out: Path, team: tuple[str, ...], col: Col
         "skipped": sum(result.skipped.values()),
         "messages_per_kind": per_kind,
         "inter_agent_messages_per_kind_tapped": col.kinds,
-        # End to end, detection published -> estimate received, as the launcher sees it (needs --tap).
-        "latency_ms": _percentiles_ms(latency) if req.tap else None,
-        # Inside each agent: its step's inputs complete -> its estimate sent (always measured).
+        # Detection -> corrected estimate, end to end: the simhub publishes a robot's
+        # sensors (stamped with the wall clock) -> its agent publishes the estimate.
+        # Measured by every agent, for steps with detections of teammates; each
+        # percentile is the upper edge of a 12 % histogram bin.
+        "latency_ms": _merged_latency(agents_out, "e2e_latency_histogram"),
+        # Inside each agent: its step's inputs complete -> its estimate sent.
         "in_agent_latency_ms": _merged_latency(agents_out),
+        # As an observer sees it (needs --tap): the launcher receives the sensors ->
+        # it receives the estimate. One more hop, and the tap's own load.
+        "observed_latency_ms": _percentiles_ms(latency) if req.tap else None,
         "late_steps": simhub_stats.get("late_steps"),
         "late_estimates": simhub_stats.get("late_estimates"),
         "missing_estimates": int(np.isnan(col.states[..., 0]).sum()),

@@ -83,9 +83,10 @@ class FakeBus:
             self.deliver(prior.sender, prior)
         self.run_until_quiet()
 
-    def step(self, scenario: Scenario, k: int) -> None:
+    def step(self, scenario: Scenario, k: int, bundled: bool = False) -> None:
+        """Deliver step k's inputs: Odometry and Detection messages, or one Sensors per robot."""
         step = scenario.steps[k]
-        msgs: list[Message] = [*step.odometry, *step.detections]
+        msgs: list[Message] = step.sensors() if bundled else [*step.odometry, *step.detections]
         if self.shuffle_seed is not None:
             self._rng.shuffle(msgs)
         for m in msgs:
@@ -93,14 +94,15 @@ class FakeBus:
         self.run_until_quiet()
 
 
-def run_lockstep(scenario: Scenario, shuffle_seed: int | None = None) -> tuple[FakeBus, np.ndarray]:
+def run_lockstep(scenario: Scenario, shuffle_seed: int | None = None,
+                 bundled: bool = False) -> tuple[FakeBus, np.ndarray]:
     """Drive one agent per robot through the whole scenario; return the states."""
     nodes = {rid: AgentNode(settings_for(scenario, rid)) for rid in scenario.team}
     bus = FakeBus(nodes, shuffle_seed)
     bus.start(scenario)
     states = np.full((len(scenario.steps), len(scenario.team), 9), np.nan)
     for k in range(len(scenario.steps)):
-        bus.step(scenario, k)
+        bus.step(scenario, k, bundled)
         for i, rid in enumerate(scenario.team):
             e = bus.estimates.get((k, rid))
             if e is not None:

@@ -39,6 +39,15 @@ def test_any_delivery_order_gives_the_same_result(scenario, shuffle_seed):
     assert np.array_equal(fifo, shuffled)
 
 
+@pytest.mark.parametrize("shuffle_seed", [None, 4])
+def test_sensors_messages_give_the_same_result(scenario, shuffle_seed):
+    """One Sensors message per robot and step (what the simhub sends) equals the separate messages."""
+    _, separate = run_lockstep(scenario)
+    bus, bundled = run_lockstep(scenario, shuffle_seed=shuffle_seed, bundled=True)
+    assert np.array_equal(separate, bundled)
+    assert all(node.counters.rejected == 0 for node in bus.nodes.values())
+
+
 def test_messages_only_because_of_detections(scenario):
     bus, _ = run_lockstep(scenario)
     per_step = detections_per_step(scenario)
@@ -79,6 +88,50 @@ def test_bad_inputs_are_counted_and_change_nothing(scenario):
     # A reply nobody asked for is stale, not fatal.
     node.handle(Belief("r2", 0.05, 0, "r1", 0.5, 0.0, 0.0, 0.0, (1e-4, 0, 0, 0, 1e-4, 0, 0, 0, 1e-4)), 0.0)
     assert node.counters.stale == 1
+
+
+def test_bad_sensors_are_counted_and_change_nothing(scenario):
+    me = scenario.steps[0].tick.stationary  # final at once at step 0: it needs no anchor
+    node = AgentNode(settings_for(scenario, me))
+    for other in scenario.team:
+        node.peer_alive(other, 0.0)
+    node.handle(next(p for p in scenario.priors if p.sender == me), 0.0)
+    by_robot = {m.sender: m for m in scenario.steps[0].sensors()}
+    theirs = next(m for r, m in by_robot.items() if r != me)
+    assert node.handle(theirs, 0.0) == []  # someone else's inputs
+    assert node.counters.rejected == 1 and node.done_step == -1
+    node.handle(by_robot[me], 0.0)
+    assert node.done_step == 0
+    node.handle(by_robot[me], 0.0)  # step 0 again: stale
+    assert node.counters.stale == 1
+    future = next(m for m in scenario.steps[5].sensors() if m.sender == me)
+    node.handle(future, 0.0)
+    node.handle(future, 0.0)  # a second set of inputs for a buffered step
+    assert node.counters.rejected == 2 and node.done_step == 0
+
+
+def test_end_to_end_latency_runs_from_the_sensors_publication():
+    """The agent times a step from its Sensors' sent_s (a wall clock) to its estimate."""
+    sc = simulate(dataclasses.replace(ScenarioConfig(), steps=3, p=1.0), seed=4)
+    nodes = {rid: AgentNode(settings_for(sc, rid)) for rid in sc.team}
+    for node in nodes.values():
+        node.wall_minus_now_s = 1000.0  # wall clock = now_s + 1000 s
+    bus = FakeBus(nodes)
+    bus.start(sc)
+    for m in sc.steps[0].sensors(sent_s=1000.0 - 0.004):  # published 4 ms before now_s = 0
+        bus.deliver(m.sender, m)
+    bus.run_until_quiet(0.0)
+    # p = 1: every robot detected a teammate, so every step is timed, the anchor's too.
+    assert all(n.e2e_latency.n == 1 and n.latency.n == 1 for n in nodes.values())
+    for n in nodes.values():
+        assert 0.004 <= n.e2e_latency.percentile_s(50) <= 0.004 * 1.13
+    # Without a wall clock (or without sent_s) nothing is timed end to end.
+    plain = {rid: AgentNode(settings_for(sc, rid)) for rid in sc.team}
+    bus = FakeBus(plain)
+    bus.start(sc)
+    bus.step(sc, 0, bundled=True)
+    assert all(n.e2e_latency.n == 0 for n in plain.values())
+    assert sum(n.latency.n for n in plain.values()) == len(plain)
 
 
 def test_lost_partner_is_skipped_not_waited_for():

@@ -22,6 +22,7 @@ from protocol.messages import (
     ProtocolError,
     Ready,
     Refusal,
+    Sensors,
     Tick,
     Truth,
     decode,
@@ -41,6 +42,8 @@ EXAMPLES = [
     BeliefRequest("r1", 0.05, 0, "r2", 1.25),
     Belief("r2", 0.05, 0, "r1", 0.5, 1.5, -2.0, 0.3, COV),
     Refusal("r2", 0.05, 0, "r1", "order"),
+    Sensors("r1", 0.05, 0, 0.2, -0.4, 0.05, (("r3", 2.5, -3.1), ("L2", 7.0, math.pi)), 1.7e9),
+    Sensors("r4", 0.05, 0, 0.2, 0.0, 0.05, (), 0.0),
 ]
 
 
@@ -175,3 +178,35 @@ def test_invalid_robot_ids(bad):
 @pytest.mark.parametrize("good", ["r1", "1", "robot_7", "A-b-9", "x" * 64])
 def test_valid_robot_ids(good):
     assert validate_robot_id(good) == good
+
+
+def test_sensors_bundle_one_robots_odometry_and_detections():
+    odom = Odometry("r1", 0.05, 3, 0.2, -0.4, 0.05, 2)
+    dets = [Detection("r1", 0.05, 3, "r3", 2.5, -3.1), Detection("r1", 0.05, 3, "L2", 7.0, 0.5)]
+    s = Sensors.bundle(odom, dets, sent_s=12.5)
+    back = decode(s.encode())
+    assert back.odometry() == odom
+    assert back.detection_messages() == tuple(dets)
+    assert back.sent_s == 12.5
+    # The odometry's count must match, and every detection be this robot's, of this step.
+    with pytest.raises(ProtocolError, match="announces 2 detections, got 1"):
+        Sensors.bundle(odom, dets[:1])
+    with pytest.raises(ProtocolError, match="announces"):
+        Sensors.bundle(odom, [dets[0], Detection("r2", 0.05, 3, "r3", 1.0, 0.0)])
+
+
+@pytest.mark.parametrize("entry, why", [
+    (["r1", 1.0, 0.0], "cannot detect itself"),
+    (["r2", -1.0, 0.0], "range_m must be >= 0"),
+    (["r2", 1.0, math.nan], r"detections\[0\].bearing_rad must be finite"),
+    (["r2", math.inf, 0.0], r"detections\[0\].range_m must be finite"),
+    (["r2", 1.0, 4.0], "bearing_rad must be in"),
+    (["r/2", 1.0, 0.0], "invalid robot id"),
+    (["r2", "1.0", 0.0], "must be a number"),
+    (["r2", 1.0], r"detections\[0\] must be \[target, range_m, bearing_rad\]"),
+    ("r2", r"detections\[0\] must be"),
+])
+def test_sensors_reject_a_bad_detection(entry, why):
+    data = _map(EXAMPLES[-2])
+    with pytest.raises(ProtocolError, match=why):
+        decode(_bad({**data, "detections": [entry]}))

@@ -123,7 +123,10 @@ def test_realtime_acceptance_invocation_is_close_to_lockstep(runs, tmp_path):
     assert abs(e_real - e_lock) <= 0.10 * e_lock
     t = s_real["transport"]
     assert t["missing_estimates"] == 0
-    assert t["latency_ms"]["n"] > 1000 and t["latency_ms"]["p99"] < 50
+    # Every step with detections is timed end to end (by the agents) and by the tap.
+    assert t["latency_ms"]["n"] == t["in_agent_latency_ms"]["n"] > 1000
+    assert t["in_agent_latency_ms"]["p50"] <= t["latency_ms"]["p50"] < t["latency_ms"]["p99"] < 50
+    assert t["observed_latency_ms"]["n"] > 1000 and t["observed_latency_ms"]["p99"] < 50
     assert t["late_steps"] < 50
 
 
