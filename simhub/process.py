@@ -11,7 +11,8 @@ subscribe to. Each robot's odometry and detections of a step go out as one
 - ``lockstep``: step k+1 starts only when every live agent has published its
   estimate of step k. Deterministic.
 - ``realtime``: steps go out on the wall clock at speed / dt Hz; an estimate
-  that arrives after the next step went out is late, and counted.
+  that arrives after the next step went out is late, and counted. Truth
+  follows each step half a period later.
 - A dead agent (its token disappears) is dropped from the barrier with one
   logged line; so is one that stays silent past ``barrier_timeout_s``.
 """
@@ -212,14 +213,22 @@ class Simhub:
             self.pubs[("truth", t.sender)].put(t.encode())
         self._say(f"all {len(self.team)} agents ready; running {self.config.steps} steps ({self.opt.mode})")
 
-    def _publish(self, step: StepEvents) -> None:
+    def _publish(self, step: StepEvents, truth: bool = True) -> None:
         # The agents' inputs first: they are on the critical path of the step.
         for sensors in step.sensors(time.time()):
             self.pubs[("sensors", sensors.sender)].put(sensors.encode())
         self.pub_clock.put(step.tick.encode())
+        if truth:
+            self._publish_truth(step)
+        self._published_step = step.tick.step
+
+    def _publish_truth(self, step: StepEvents) -> None:
         for t in step.truth:
             self.pubs[("truth", t.sender)].put(t.encode())
-        self._published_step = step.tick.step
+
+    def _sleep_until(self, when_s: float) -> None:
+        while (remaining_s := when_s - time.monotonic()) > 0:
+            self._drain(remaining_s)
 
     def _barrier(self, k: int) -> None:
         start = time.monotonic()
@@ -258,23 +267,26 @@ class Simhub:
         for step in self.steps:
             k = step.tick.step
             if self.opt.mode == REALTIME:
-                while (remaining_s := t0 + k * period_s - time.monotonic()) > 0:
-                    self._drain(remaining_s)
+                self._sleep_until(t0 + k * period_s)
                 if k > 0:
                     with self._lock:
                         got = self.estimates_of.pop(k - 1, set())
                         self._closed_step = k - 1
                     if (set(self.team) - self.dropped) - got:
                         self.stats["late_steps"] += 1
-            self._publish(step)
+            # In real time truth waits half a period: it is for observers only, and
+            # kept out of the burst of agent traffic that opens each step (on a busy
+            # machine, 10 % lower latency; scripts/bench_runtime.py).
+            self._publish(step, truth=self.opt.mode == LOCKSTEP)
             self.stats["steps"] += 1
             if self.opt.mode == LOCKSTEP:
                 self._barrier(k)
+            else:
+                self._sleep_until(t0 + (k + 0.5) * period_s)
+                self._publish_truth(step)
         if self.opt.mode == REALTIME:
             # Give the last step one period, like every other.
-            end = time.monotonic() + period_s
-            while (remaining_s := end - time.monotonic()) > 0:
-                self._drain(remaining_s)
+            self._sleep_until(time.monotonic() + period_s)
             with self._lock:
                 got = self.estimates_of.pop(self._published_step, set())
             if (set(self.team) - self.dropped) - got:
