@@ -15,7 +15,8 @@ of repeated runs, and the in-process reference is timed in the same run.
    observer sees it (one run with --tap: the launcher receives the sensors
    -> it receives the estimate).
 3. Scale in real time at 20 Hz: N = 5 and 20 as peers, N = 50 through the
-   router: late steps (target for N = 20: < 1 %), CPU and RSS per agent.
+   router: late steps (target for N = 20: < 1 %, median of --repeat runs),
+   CPU and RSS per agent.
 4. Agent RSS over a long lockstep run (target: flat within 5 MB).
 5. Real-time mean error against lockstep on the same seeds (target: 10 %).
 6. The viewer in real time at N = 20 (--rerun save): its lag from a
@@ -132,11 +133,16 @@ def main() -> int:
     for n, extra in ((5, ()), (20, ()), (50, ("--router",))):
         # The same load per robot at every size: about 2 detections per robot and step.
         p = round(min(1.0, 2.0 / (n - 1)), 4)
-        wall, s = swarm(tmp / f"rt{n}", "--robots", str(n), "--steps", str(args.realtime_steps), "--seed", "1",
-                        "--p", str(p), "--realtime", *extra)
+        # N = 20 carries a target: repeated, and the run with the median late steps is reported.
+        runs = []
+        for _ in range(args.repeat if n == 20 else 1):
+            wall, s = swarm(tmp / f"rt{n}", "--robots", str(n), "--steps", str(args.realtime_steps), "--seed", "1",
+                            "--p", str(p), "--realtime", *extra)
+            runs.append((s["transport"]["late_steps"] or 0, wall, s))
+        late, wall, s = sorted(runs, key=lambda r: r[0])[len(runs) // 2]
         t = s["transport"]
-        late = t["late_steps"] or 0
         scale[n] = {"topology": "router" if extra else "peer", "p": s["p"], "late_steps": late,
+                    "late_steps_all_runs": [r[0] for r in runs],
                     "late_pct": round(100 * late / args.realtime_steps, 2),
                     "latency_ms": t["latency_ms"], "in_agent_latency_ms": t["in_agent_latency_ms"],
                     "reply_timeouts": sum(a["skipped_timeout"] for a in s["agents"].values() if a),
@@ -183,7 +189,9 @@ def main() -> int:
     for n in (5, 20, 50):
         x = scale[n]
         rows += [
-            (f"real time N={n} ({x['topology']}, p={x['p']}): late steps [%]", x["late_pct"], "< 1" if n == 20 else ""),
+            (f"real time N={n} ({x['topology']}, p={x['p']}): late steps [%"
+             + (f", median of {len(x['late_steps_all_runs'])} runs: {x['late_steps_all_runs']} steps]" if n == 20 else "]"),
+             x["late_pct"], "< 1" if n == 20 else ""),
             (f"  latency end to end p50 / p99 [ms]", f"{x['latency_ms']['p50']} / {x['latency_ms']['p99']}", ""),
             (f"  in-agent latency p50 / p99 [ms]", f"{x['in_agent_latency_ms']['p50']} / {x['in_agent_latency_ms']['p99']}", ""),
             (f"  replies skipped at the deadline / detections", f"{x['reply_timeouts']} / {x['detections']}", ""),
