@@ -167,10 +167,12 @@ class AgentNode:
         self._lost: set[str] = set()
         self.log: list[str] = []  # one line per rejected input; the transport prints and clears it
         # For steps with detections of teammates: from the step's inputs being
-        # complete to its estimate (in-agent), and from the inputs' publication
-        # to the estimate (end to end, when the inputs carry ``sent_s``).
+        # complete to its estimate's publication (in-agent), and from the inputs'
+        # publication to it (end to end, when the inputs carry ``sent_s``). The
+        # transport reports each publication with ``estimate_sent``.
         self.latency = LatencyHistogram()
         self.e2e_latency = LatencyHistogram()
+        self._timing: dict[int, tuple[float, float]] = {}  # step -> (started_s, sent_s), until published
         # Wall clock minus the monotonic clock of ``now_s``; the transport keeps it
         # current. None: no end-to-end measure (no wall clock, e.g. in unit tests).
         self.wall_minus_now_s: float | None = None
@@ -327,8 +329,13 @@ class AgentNode:
         if isinstance(msg, Odometry):
             if inputs.odom is not None:
                 return self._reject(f"second odometry for step {k}")
+            if len(inputs.detections) > msg.n_detections:
+                return self._reject(f"odometry for step {k} announces {msg.n_detections} detections, "
+                                    f"{len(inputs.detections)} came")
             inputs.odom = msg
         else:
+            if inputs.odom is not None and len(inputs.detections) >= inputs.odom.n_detections:
+                return self._reject(f"more detections for step {k} than its odometry announced")
             inputs.detections.append(msg)
         return self._advance(now_s)
 
@@ -440,9 +447,9 @@ class AgentNode:
                     c.gated += 1
         c.steps += 1
         if w.had_detections:
-            self.latency.add(now_s - w.started_s)
-            if w.sent_s > 0.0 and self.wall_minus_now_s is not None:
-                self.e2e_latency.add(now_s + self.wall_minus_now_s - w.sent_s)
+            self._timing[w.step] = (w.started_s, w.sent_s)
+            while len(self._timing) > 8:  # estimates the transport never reported: forget
+                del self._timing[min(self._timing)]
         self.done_step = w.step
         self._final_key = w.key
         self._final_is_anchor = w.is_anchor
@@ -455,6 +462,16 @@ class AgentNode:
         out = [Send(REPLY, req.sender, self._belief_for(req, w.key)) for req in w.waiting_for_me]
         out.append(Send(ESTIMATE, None, self._estimate(w.step, w.stamp_s)))
         return out + self._advance(now_s)
+
+    def estimate_sent(self, step: int, now_s: float) -> None:
+        """The transport published our estimate of ``step`` at ``now_s``: time it."""
+        timing = self._timing.pop(step, None)
+        if timing is None:
+            return  # a step without detections of teammates is not timed
+        started_s, sent_s = timing
+        self.latency.add(now_s - started_s)
+        if sent_s > 0.0 and self.wall_minus_now_s is not None:
+            self.e2e_latency.add(now_s + self.wall_minus_now_s - sent_s)
 
     # --- partners ------------------------------------------------------------
 

@@ -1,8 +1,9 @@
 """The agent process: one AgentNode behind a Zenoh transport.
 
-Zenoh runs subscriber callbacks on its own threads; each one handles its
-message under one lock, so the agent logic stays single-threaded and
-deterministic. Publishers are declared once.
+Zenoh runs subscriber callbacks on its one thread (``swarmloc.net.
+ONE_THREAD_RUNTIME``); each handles its message under one lock, which the
+main thread also takes for real-time deadlines, so the agent logic stays
+single-threaded and deterministic. Publishers are declared once.
 
 Bad input (undecodable bytes, an invalid message, a misaddressed one) is
 logged in one line, counted, and dropped; the agent carries on.
@@ -190,7 +191,6 @@ class AgentLoop:
                     node.counters.rejected += 1
                     self._say(f"dropped a bad message {exc}")
                     return
-                node.wall_minus_now_s = time.time() - now
                 out = node.handle(msg, now)
             self._send(out)
             deadline = node.next_deadline_s()
@@ -225,6 +225,10 @@ class AgentLoop:
         assert self.transport is not None
         for s in out:
             self.transport.send(s)
+            if s.channel == ESTIMATE:
+                now = time.monotonic()
+                self.node.wall_minus_now_s = time.time() - now
+                self.node.estimate_sent(s.msg.step, now)
         for line in self.node.log:
             self._say(f"rejected input: {line}")
         self.node.log.clear()

@@ -23,7 +23,7 @@ import msgpack
 from protocol.ids import IdError, validate_robot_id
 
 SCHEMA_MAJOR = 1
-SCHEMA_MINOR = 0
+SCHEMA_MINOR = 1  # 1.1: the Sensors message
 
 # Tolerances for covariance checks on decode: values come from filters that
 # keep symmetry by construction, so only rounding is forgiven.
@@ -87,6 +87,15 @@ def check_cov3_rowmajor(name: str, cov: Any) -> tuple[float, ...]:
     return c
 
 
+def encode_map(body: Mapping[str, Any]) -> bytes:
+    """The wire form of a message's ``to_map()``, perhaps with a field updated.
+
+    For a sender that prepares a message ahead and fills in one last field
+    (the simhub stamps ``Sensors.sent_s`` as it publishes).
+    """
+    return msgpack.packb(body, use_bin_type=True)
+
+
 # String fields that hold a robot (or landmark) id.
 _ID_FIELDS = frozenset({"sender", "target", "stationary"})
 
@@ -140,7 +149,7 @@ class Message:
         return body
 
     def encode(self) -> bytes:
-        return msgpack.packb(self.to_map(), use_bin_type=True)
+        return encode_map(self.to_map())
 
 
 @dataclass(frozen=True, slots=True)

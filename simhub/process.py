@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from protocol.keys import Keys
-from protocol.messages import Estimate, ProtocolError, Ready, decode
+from protocol.messages import Estimate, ProtocolError, Ready, Sensors, decode, encode_map
 from simhub.config import ScenarioConfig
 from simhub.scenario import StepEvents, open_stream
 from swarmloc.net import direct
@@ -38,6 +38,18 @@ LOCKSTEP, REALTIME = "lockstep", "realtime"
 _PRIOR_RESEND_S = 0.25
 # A barrier nobody answers is given up after this many barrier timeouts.
 _STALL_LIMIT_FACTOR = 6
+
+
+def sensors_in_publish_order(step: StepEvents) -> list[Sensors]:
+    """The stationary robot's Sensors first, then the others' in team order.
+
+    The stationary robot answers every request at once, so the others wait
+    on it first. It comes from the public schedule, which every agent also
+    computes; a sensor bridge can do the same. In lockstep the order changes
+    nothing; in real time only which replies beat their deadline.
+    """
+    still = step.tick.stationary
+    return sorted(step.sensors(), key=lambda m: m.sender != still)  # stable: team order after it
 
 
 class SimhubError(RuntimeError):
@@ -213,10 +225,15 @@ class Simhub:
             self.pubs[("truth", t.sender)].put(t.encode())
         self._say(f"all {len(self.team)} agents ready; running {self.config.steps} steps ({self.opt.mode})")
 
-    def _publish(self, step: StepEvents, truth: bool = True) -> None:
+    def _prepare(self, step: StepEvents) -> list[tuple[Any, dict[str, Any]]]:
+        """Step k's Sensors, built and validated ahead of their publication."""
+        return [(self.pubs[("sensors", m.sender)], m.to_map()) for m in sensors_in_publish_order(step)]
+
+    def _publish(self, step: StepEvents, prepared: list[tuple[Any, dict[str, Any]]], truth: bool = True) -> None:
         # The agents' inputs first: they are on the critical path of the step.
-        for sensors in step.sensors(time.time()):
-            self.pubs[("sensors", sensors.sender)].put(sensors.encode())
+        for pub, body in prepared:
+            body["sent_s"] = time.time()
+            pub.put(encode_map(body))
         self.pub_clock.put(step.tick.encode())
         if truth:
             self._publish_truth(step)
@@ -266,6 +283,7 @@ class Simhub:
         t0 = time.monotonic()
         for step in self.steps:
             k = step.tick.step
+            prepared = self._prepare(step)
             if self.opt.mode == REALTIME:
                 self._sleep_until(t0 + k * period_s)
                 if k > 0:
@@ -277,7 +295,7 @@ class Simhub:
             # In real time truth waits half a period: it is for observers only, and
             # kept out of the burst of agent traffic that opens each step (on a busy
             # machine, 10 % lower latency; scripts/bench_runtime.py).
-            self._publish(step, truth=self.opt.mode == LOCKSTEP)
+            self._publish(step, prepared, truth=self.opt.mode == LOCKSTEP)
             self.stats["steps"] += 1
             if self.opt.mode == LOCKSTEP:
                 self._barrier(k)
@@ -286,7 +304,7 @@ class Simhub:
                 self._publish_truth(step)
         if self.opt.mode == REALTIME:
             # Give the last step one period, like every other.
-            self._sleep_until(time.monotonic() + period_s)
+            self._sleep_until(t0 + (self._published_step + 1) * period_s)
             with self._lock:
                 got = self.estimates_of.pop(self._published_step, set())
             if (set(self.team) - self.dropped) - got:

@@ -187,15 +187,22 @@ SMALL_RUNTIME = ("(app: (worker_threads: 1), acc: (worker_threads: 1), tx: (work
 
 
 def open_session(opts: ZenohOptions, runtime: str = ONE_THREAD_RUNTIME):
-    """A Zenoh session; ``runtime`` applies to the first session of the process only."""
-    os.environ.setdefault("ZENOH_RUNTIME", runtime)
+    """A Zenoh session. ``runtime`` applies to the first session of the process
+    only, and only if ZENOH_RUNTIME is not set; it does not leak into the
+    environment of processes started later."""
     import zenoh
 
+    ours = "ZENOH_RUNTIME" not in os.environ
+    if ours:
+        os.environ["ZENOH_RUNTIME"] = runtime  # read by Zenoh when its runtime starts
     try:
         return zenoh.open(zenoh_config(opts))
     except zenoh.ZError as exc:
         where = ", ".join(opts.connect) or "(no endpoint)"
         raise NetError(f"cannot open a zenoh {opts.mode or ''} session (connect: {where}): {exc}") from None
+    finally:
+        if ours:
+            del os.environ["ZENOH_RUNTIME"]
 
 
 def add_zenoh_args(parser: argparse.ArgumentParser, default_mode: str = "peer") -> None:

@@ -48,13 +48,14 @@ class FakeBus:
         self._rng = random.Random(self.shuffle_seed)
         self._queue: list[tuple[str | None, str, Message]] = []  # (destination robot, kind, msg)
 
-    def _route(self, sender: str, out: list[Send]) -> None:
+    def _route(self, sender: str, out: list[Send], now_s: float = 0.0) -> None:
         for s in out:
             if s.channel in INTER_AGENT:
                 self.inter_agent.append((getattr(s.msg, "step", -1), s.channel, s.to, s.msg))
             if s.channel == ESTIMATE:
                 assert isinstance(s.msg, Estimate)
                 self.estimates[(s.msg.step, s.msg.sender)] = s.msg
+                self.nodes[sender].estimate_sent(s.msg.step, now_s)  # published at once
             elif s.channel == READY:
                 self.ready.add(s.msg.sender)
             elif s.channel == ANCHOR:
@@ -73,7 +74,7 @@ class FakeBus:
             to, _, msg = self._queue.pop(i)
             if to in self.drop or to not in self.nodes:
                 continue
-            self._route(to, self.nodes[to].handle(msg, now_s))
+            self._route(to, self.nodes[to].handle(msg, now_s), now_s)
 
     def start(self, scenario: Scenario) -> None:
         for rid, node in self.nodes.items():

@@ -110,6 +110,27 @@ def test_bad_sensors_are_counted_and_change_nothing(scenario):
     assert node.counters.rejected == 2 and node.done_step == 0
 
 
+def test_extra_detections_are_rejected_not_fused(scenario):
+    me = scenario.steps[0].tick.stationary
+    node = AgentNode(settings_for(scenario, me))
+    for other in scenario.team:
+        node.peer_alive(other, 0.0)
+    node.handle(next(p for p in scenario.priors if p.sender == me), 0.0)
+    k = 7  # buffered: the node is still before step 0
+    odom = Odometry(me, 0.4, k, 0.2, 0.0, 0.05, 1)
+    det = Detection(me, 0.4, k, next(r for r in scenario.team if r != me), 1.0, 0.0)
+    node.handle(odom, 0.0)
+    node.handle(det, 0.0)
+    node.handle(det, 0.0)  # one more than the odometry announced
+    assert node.counters.rejected == 1
+    # Detections first, then an odometry that announces fewer of them.
+    k2 = 8
+    for _ in range(2):
+        node.handle(dataclasses.replace(det, step=k2), 0.0)
+    node.handle(dataclasses.replace(odom, step=k2), 0.0)
+    assert node.counters.rejected == 2
+
+
 def test_end_to_end_latency_runs_from_the_sensors_publication():
     """The agent times a step from its Sensors' sent_s (a wall clock) to its estimate."""
     sc = simulate(dataclasses.replace(ScenarioConfig(), steps=3, p=1.0), seed=4)
@@ -224,3 +245,40 @@ def test_a_late_request_gets_the_belief_of_its_own_step():
     # A request for a step older than the last final one is stale.
     out = node.handle(BeliefRequest(asker, 0.45, 8, mover, 1e9), 0.0)
     assert [s.msg.reason for s in out] == ["stale"]
+
+
+def test_agent_loop_times_the_estimate_when_it_is_published():
+    """The Zenoh edge (with a fake transport) stamps the wall clock and reports each estimate's publication."""
+    import io
+    import time
+
+    from agent.process import AgentLoop
+    from protocol.messages import decode
+
+    sc = simulate(dataclasses.replace(ScenarioConfig(), steps=3, p=1.0), seed=4)
+    me = sc.steps[0].tick.stationary  # final at once: no partner needed
+
+    class FakeTransport:
+        def __init__(self):
+            self.sent = []
+
+        def decode(self, leaf, raw):
+            return decode(raw)
+
+        def send(self, s):
+            self.sent.append(s)
+
+    loop = AgentLoop(AgentNode(settings_for(sc, me)), io.StringIO())
+    transport = FakeTransport()
+    loop.attach(transport)
+    for other in sc.team:
+        loop.process("alive", other, b"")
+    loop.process("msg", "prior", next(p for p in sc.priors if p.sender == me).encode())
+    mine = next(m for m in sc.steps[0].sensors() if m.sender == me)
+    assert mine.detections, "the scenario should give the anchor a detection at p = 1"
+    sent = dataclasses.replace(mine, sent_s=time.time() - 0.003)  # published 3 ms ago
+    loop.process("msg", "sensors", sent.encode())
+    assert [s.channel for s in transport.sent][-1] == "estimate"
+    node = loop.node
+    assert node.e2e_latency.n == 1 and node.latency.n == 1
+    assert 0.003 <= node.e2e_latency.percentile_s(50) < 0.1

@@ -26,6 +26,7 @@ from protocol.messages import (
     Tick,
     Truth,
     decode,
+    encode_map,
 )
 
 COV = (0.01, 0.001, 0.0, 0.001, 0.02, 0.0, 0.0, 0.0, 0.005)
@@ -210,3 +211,14 @@ def test_sensors_reject_a_bad_detection(entry, why):
     data = _map(EXAMPLES[-2])
     with pytest.raises(ProtocolError, match=why):
         decode(_bad({**data, "detections": [entry]}))
+
+
+def test_a_prepared_map_with_a_late_field_encodes_like_the_message():
+    """The simhub builds Sensors ahead and stamps sent_s as it publishes."""
+    import dataclasses
+
+    s = EXAMPLES[-2]
+    body = s.to_map()
+    body["sent_s"] = 1.8e9 + 0.25
+    assert encode_map(body) == dataclasses.replace(s, sent_s=1.8e9 + 0.25).encode()
+    assert decode(encode_map(body)).sent_s == 1.8e9 + 0.25

@@ -142,3 +142,15 @@ def test_detection_messages_are_valid(short_scenario):
             assert isinstance(d, Detection)
             assert d.sender != d.target
             assert d.range_m >= 0
+
+
+def test_simhub_publishes_the_stationary_robot_first_then_the_team_in_order(short_scenario):
+    from simhub.process import sensors_in_publish_order
+
+    for step in short_scenario.steps[:50]:
+        order = [m.sender for m in sensors_in_publish_order(step)]
+        still = step.tick.stationary
+        assert order == [still] + [r for r in short_scenario.team if r != still]
+        # The same messages as the stream's, only reordered.
+        assert sorted(sensors_in_publish_order(step), key=lambda m: m.sender) == \
+            sorted(step.sensors(), key=lambda m: m.sender)

@@ -125,7 +125,7 @@ def test_realtime_acceptance_invocation_is_close_to_lockstep(runs, tmp_path):
     assert t["missing_estimates"] == 0
     # Every step with detections is timed end to end (by the agents) and by the tap.
     assert t["latency_ms"]["n"] == t["in_agent_latency_ms"]["n"] > 1000
-    assert t["in_agent_latency_ms"]["p50"] <= t["latency_ms"]["p50"] < t["latency_ms"]["p99"] < 50
+    assert t["in_agent_latency_ms"]["p50"] <= t["latency_ms"]["p50"] <= t["latency_ms"]["p99"] < 50
     assert t["observed_latency_ms"]["n"] > 1000 and t["observed_latency_ms"]["p99"] < 50
     assert t["late_steps"] < 50
 
