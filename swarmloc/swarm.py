@@ -482,7 +482,7 @@ def run_swarm(req: SwarmRequest) -> int:
         lat = t["latency_ms"] if t["latency_ms"]["n"] else t["in_agent_latency_ms"]
         which = "detection-to-estimate" if t["latency_ms"]["n"] else "in-agent"
         print(f"transport: {t['inter_agent_messages']} inter-agent messages ({t['inter_agent_bytes']} B) for "
-              f"{t['detections']} detections; {which} latency p50 {lat['p50']} ms, p99 {lat['p99']} ms")
+              f"{t['detections']} detections; {which} latency ({req.mode}) p50 {lat['p50']} ms, p99 {lat['p99']} ms")
         print(f"run folder: {out}")
     for f in failures + summary["warnings"]:
         say(f)
