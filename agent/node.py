@@ -107,14 +107,20 @@ class AgentCounters:
         return self.skipped_order + self.skipped_timeout + self.skipped_lost + self.skipped_no_anchor
 
 
+# One detection as the agent keeps it: (target, range_m, bearing_rad), the
+# form Sensors carries on the wire, so its inputs are validated once, on decode.
+Sighting = tuple[str, float, float]
+
+
 @dataclass
 class _StepInputs:
-    odom: Odometry | None = None
-    detections: list[Detection] = field(default_factory=list)
+    odom: Odometry | Sensors | None = None  # the control of the step: v_mps, omega_radps, dt_s, stamp_s
+    expected: int = 0  # detections the odometry announced
+    detections: list[Sighting] = field(default_factory=list)
     sent_s: float = 0.0  # the sender's wall clock at publication (Sensors only), 0.0 if unknown
 
     def complete(self) -> bool:
-        return self.odom is not None and len(self.detections) >= self.odom.n_detections
+        return self.odom is not None and len(self.detections) >= self.expected
 
 
 @dataclass
@@ -127,8 +133,9 @@ class _StepWork:
     started_s: float = 0.0
     had_detections: bool = False
     sent_s: float = 0.0
-    # Per target: my detections of it, and its answer (Belief, Refusal or "lost").
-    detections: dict[str, list[Detection]] = field(default_factory=dict)
+    # Per target: my detections of it as (range_m, bearing_rad), and its answer
+    # (Belief, Refusal or "lost").
+    detections: dict[str, list[tuple[float, float]]] = field(default_factory=dict)
     answers: dict[str, Belief | Refusal | str] = field(default_factory=dict)
     waiting_for_me: list[BeliefRequest] = field(default_factory=list)
 
@@ -173,9 +180,6 @@ class AgentNode:
         self.latency = LatencyHistogram()
         self.e2e_latency = LatencyHistogram()
         self._timing: dict[int, tuple[float, float]] = {}  # step -> (started_s, sent_s), until published
-        # Wall clock minus the monotonic clock of ``now_s``; the transport keeps it
-        # current. None: no end-to-end measure (no wall clock, e.g. in unit tests).
-        self.wall_minus_now_s: float | None = None
 
     # --- helpers -----------------------------------------------------------
 
@@ -314,8 +318,9 @@ class AgentNode:
             return []
         if inputs.odom is not None or inputs.detections:
             return self._reject(f"second set of inputs for step {msg.step}")
-        inputs.odom = msg.odometry()
-        inputs.detections = list(msg.detection_messages())
+        inputs.odom = msg
+        inputs.expected = len(msg.detections)
+        inputs.detections = list(msg.detections)
         inputs.sent_s = msg.sent_s
         return self._advance(now_s)
 
@@ -333,10 +338,11 @@ class AgentNode:
                 return self._reject(f"odometry for step {k} announces {msg.n_detections} detections, "
                                     f"{len(inputs.detections)} came")
             inputs.odom = msg
+            inputs.expected = msg.n_detections
         else:
-            if inputs.odom is not None and len(inputs.detections) >= inputs.odom.n_detections:
+            if inputs.odom is not None and len(inputs.detections) >= inputs.expected:
                 return self._reject(f"more detections for step {k} than its odometry announced")
-            inputs.detections.append(msg)
+            inputs.detections.append((msg.target, msg.range_m, msg.bearing_rad))
         return self._advance(now_s)
 
     def _on_anchor(self, msg: Anchor, now_s: float) -> list[Send]:
@@ -376,7 +382,7 @@ class AgentNode:
         f = self.filter
         assert f is not None and inputs.odom is not None
         out: list[Send] = []
-        robot_detections = [d for d in inputs.detections if d.target in self.team_set]
+        robot_detections = [d for d in inputs.detections if d[0] in self.team_set]
         self.counters.robot_detections += len(robot_detections)
         stamp = inputs.odom.stamp_s
         if still == self.me:
@@ -400,11 +406,11 @@ class AgentNode:
                 key = rank_key(self.me, f.pose.x_m, f.pose.y_m, anchor[0], anchor[1])
             self._work = _StepWork(k, stamp, key, False, None if timeout is None else now_s + timeout,
                                    now_s, bool(robot_detections), inputs.sent_s)
-            for det in robot_detections:
-                if det.target in self._lost:
+            for target, range_m, bearing_rad in robot_detections:
+                if target in self._lost:
                     self.counters.skipped_lost += 1
                     continue
-                self._work.detections.setdefault(det.target, []).append(det)
+                self._work.detections.setdefault(target, []).append((range_m, bearing_rad))
             for target in self._work.detections:
                 out.append(Send(REQUEST, target, BeliefRequest(self.me, stamp, k, target, key.distance_m)))
         # Requests that came before we knew our key for this step.
@@ -422,7 +428,7 @@ class AgentNode:
         assert w is not None and f is not None
         c = self.counters
         if not w.is_anchor:
-            granted: list[tuple[RankKey, int, Detection, Belief]] = []
+            granted: list[tuple[RankKey, int, tuple[float, float], Belief]] = []
             order = 0
             for target, dets in w.detections.items():
                 answer = w.answers.get(target)
@@ -439,8 +445,8 @@ class AgentNode:
                     else:
                         c.skipped_timeout += 1
                     order += 1
-            for _, _, det, b in sorted(granted, key=lambda g: (g[0], g[1])):
-                outcome = f.fuse_robot(Pose(b.x_m, b.y_m, b.yaw_rad), cov3_of(b.cov), det.range_m, det.bearing_rad)
+            for _, _, (range_m, bearing_rad), b in sorted(granted, key=lambda g: (g[0], g[1])):
+                outcome = f.fuse_robot(Pose(b.x_m, b.y_m, b.yaw_rad), cov3_of(b.cov), range_m, bearing_rad)
                 if outcome is Outcome.FUSED:
                     c.fused += 1
                 else:
@@ -463,15 +469,16 @@ class AgentNode:
         out.append(Send(ESTIMATE, None, self._estimate(w.step, w.stamp_s)))
         return out + self._advance(now_s)
 
-    def estimate_sent(self, step: int, now_s: float) -> None:
-        """The transport published our estimate of ``step`` at ``now_s``: time it."""
+    def estimate_sent(self, step: int, now_s: float, wall_s: float | None = None) -> None:
+        """The transport published our estimate of ``step`` at ``now_s`` (the clock of
+        ``handle``) and ``wall_s`` (the wall clock, or None if it has none): time it."""
         timing = self._timing.pop(step, None)
         if timing is None:
             return  # a step without detections of teammates is not timed
         started_s, sent_s = timing
         self.latency.add(now_s - started_s)
-        if sent_s > 0.0 and self.wall_minus_now_s is not None:
-            self.e2e_latency.add(now_s + self.wall_minus_now_s - sent_s)
+        if sent_s > 0.0 and wall_s is not None:
+            self.e2e_latency.add(wall_s - sent_s)
 
     # --- partners ------------------------------------------------------------
 

@@ -26,7 +26,7 @@ from typing import Any, TextIO
 from agent.node import ANCHOR, ESTIMATE, READY, REPLY, REQUEST, AgentNode, AgentSettings, Send
 from protocol.keys import Keys
 from protocol.messages import ProtocolError, decode
-from swarmloc.net import direct
+from swarmloc.net import declare_publisher, direct
 
 # Subscriber kinds the agent accepts on each of its keys.
 _MSG, _ALIVE, _LOST, _SIMHUB_UP, _SIMHUB_GONE, _OBSERVER = "msg", "alive", "lost", "simhub-up", "simhub-gone", "observer"
@@ -62,10 +62,7 @@ class ZenohAgentTransport:
         self.counters = TransportCounters()
         me = settings.robot_id
         self._sink = sink  # sink(kind, key, raw), called on Zenoh's thread
-        block = zenoh.CongestionControl.BLOCK
-        # Not express: we publish from Zenoh's only thread (swarmloc.net.ONE_THREAD_RUNTIME),
-        # and what one callback sends leaves in one write per link when it returns.
-        pub = lambda key, **kw: session.declare_publisher(key, congestion_control=block, express=False, **kw)  # noqa: E731
+        pub = lambda key, **kw: declare_publisher(session, key, **kw)  # noqa: E731
         others = [r for r in settings.team if r != me]
         self._pubs: dict[tuple[str, str | None], Any] = {
             (ESTIMATE, None): pub(keys.estimate(me)),
@@ -226,9 +223,7 @@ class AgentLoop:
         for s in out:
             self.transport.send(s)
             if s.channel == ESTIMATE:
-                now = time.monotonic()
-                self.node.wall_minus_now_s = time.time() - now
-                self.node.estimate_sent(s.msg.step, now)
+                self.node.estimate_sent(s.msg.step, time.monotonic(), time.time())
         for line in self.node.log:
             self._say(f"rejected input: {line}")
         self.node.log.clear()

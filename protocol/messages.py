@@ -255,13 +255,6 @@ class Sensors(Message):
         return cls(o.sender, o.stamp_s, o.step, o.v_mps, o.omega_radps, o.dt_s,
                    tuple((d.target, d.range_m, d.bearing_rad) for d in detections), sent_s)
 
-    def odometry(self) -> "Odometry":
-        return Odometry(self.sender, self.stamp_s, self.step, self.v_mps, self.omega_radps, self.dt_s,
-                        len(self.detections))
-
-    def detection_messages(self) -> "tuple[Detection, ...]":
-        return tuple(Detection(self.sender, self.stamp_s, self.step, t, r, b) for t, r, b in self.detections)
-
 
 @dataclass(frozen=True, slots=True)
 class Truth(Message):

@@ -60,12 +60,10 @@ def run_subscriber(port: int, n: int) -> None:
 
 
 def run_publisher(port: int, n: int, rate_hz: float) -> None:
-    import zenoh
-
-    from swarmloc.net import loopback
+    from swarmloc.net import declare_publisher, loopback
 
     with _session(None, loopback(port)) as s:
-        pub = s.declare_publisher(_KEY, congestion_control=zenoh.CongestionControl.BLOCK, express=False)
+        pub = declare_publisher(s, _KEY)
         deadline = time.monotonic() + 20.0
         while not any(r.ok is not None for r in s.liveliness().get(_KEY + "/sub", timeout=0.5)):
             if time.monotonic() > deadline:

@@ -32,7 +32,7 @@ from protocol.keys import Keys
 from protocol.messages import Estimate, ProtocolError, Ready, Sensors, decode, encode_map
 from simhub.config import ScenarioConfig
 from simhub.scenario import StepEvents, open_stream
-from swarmloc.net import direct
+from swarmloc.net import declare_publisher, direct
 
 LOCKSTEP, REALTIME = "lockstep", "realtime"
 _PRIOR_RESEND_S = 0.25
@@ -75,8 +75,6 @@ class SimhubOptions:
 class Simhub:
     def __init__(self, session: Any, keys: Keys, config: ScenarioConfig, seed: int,
                  options: SimhubOptions, log: TextIO = sys.stderr) -> None:
-        import zenoh
-
         self.keys = keys
         self.config = config
         self.seed = seed
@@ -84,9 +82,7 @@ class Simhub:
         self.log = log
         self.header, self.steps = open_stream(config, seed)
         self.team = self.header.team
-        block = zenoh.CongestionControl.BLOCK
-        # Not express: a step's burst of messages is batched into few writes.
-        pub = lambda key: session.declare_publisher(key, congestion_control=block, express=False)  # noqa: E731
+        pub = lambda key: declare_publisher(session, key)  # noqa: E731
         self.pub_clock = pub(keys.clock)
         self.pubs = {(leaf, r): pub(keys.robot(r, leaf)) for r in self.team
                      for leaf in ("prior", "sensors", "truth")}

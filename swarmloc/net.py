@@ -205,6 +205,15 @@ def open_session(opts: ZenohOptions, runtime: str = ONE_THREAD_RUNTIME):
             del os.environ["ZENOH_RUNTIME"]
 
 
+def declare_publisher(session: Any, key: str, **kw: Any) -> Any:
+    """A publisher as swarmloc's processes need it: lossless (BLOCK) and not
+    express, the rule of ONE_THREAD_RUNTIME. What one callback or one step
+    publishes then leaves in one write per link."""
+    import zenoh
+
+    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK, express=False, **kw)
+
+
 def add_zenoh_args(parser: argparse.ArgumentParser, default_mode: str = "peer") -> None:
     g = parser.add_argument_group("zenoh (defaults: loopback only, multicast scouting off)")
     g.add_argument("--mode", choices=MODES, default=None,

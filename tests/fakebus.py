@@ -43,6 +43,7 @@ class FakeBus:
     inter_agent: list[tuple[int, str, str | None, Message]] = field(default_factory=list)  # (step, channel, to, msg)
     ready: set[str] = field(default_factory=set)
     drop: set[str] = field(default_factory=set)  # robots whose agents are dead
+    wall_minus_now_s: float | None = None  # a wall clock for the nodes, or none
 
     def __post_init__(self) -> None:
         self._rng = random.Random(self.shuffle_seed)
@@ -55,7 +56,8 @@ class FakeBus:
             if s.channel == ESTIMATE:
                 assert isinstance(s.msg, Estimate)
                 self.estimates[(s.msg.step, s.msg.sender)] = s.msg
-                self.nodes[sender].estimate_sent(s.msg.step, now_s)  # published at once
+                wall_s = None if self.wall_minus_now_s is None else now_s + self.wall_minus_now_s
+                self.nodes[sender].estimate_sent(s.msg.step, now_s, wall_s)  # published at once
             elif s.channel == READY:
                 self.ready.add(s.msg.sender)
             elif s.channel == ANCHOR:

@@ -135,9 +135,7 @@ def test_end_to_end_latency_runs_from_the_sensors_publication():
     """The agent times a step from its Sensors' sent_s (a wall clock) to its estimate."""
     sc = simulate(dataclasses.replace(ScenarioConfig(), steps=3, p=1.0), seed=4)
     nodes = {rid: AgentNode(settings_for(sc, rid)) for rid in sc.team}
-    for node in nodes.values():
-        node.wall_minus_now_s = 1000.0  # wall clock = now_s + 1000 s
-    bus = FakeBus(nodes)
+    bus = FakeBus(nodes, wall_minus_now_s=1000.0)  # wall clock = now_s + 1000 s
     bus.start(sc)
     for m in sc.steps[0].sensors(sent_s=1000.0 - 0.004):  # published 4 ms before now_s = 0
         bus.deliver(m.sender, m)

@@ -186,8 +186,10 @@ def test_sensors_bundle_one_robots_odometry_and_detections():
     dets = [Detection("r1", 0.05, 3, "r3", 2.5, -3.1), Detection("r1", 0.05, 3, "L2", 7.0, 0.5)]
     s = Sensors.bundle(odom, dets, sent_s=12.5)
     back = decode(s.encode())
-    assert back.odometry() == odom
-    assert back.detection_messages() == tuple(dets)
+    # Everything the odometry and the detections said, and nothing lost.
+    assert (back.sender, back.stamp_s, back.step, back.v_mps, back.omega_radps, back.dt_s, len(back.detections)) == \
+        (odom.sender, odom.stamp_s, odom.step, odom.v_mps, odom.omega_radps, odom.dt_s, odom.n_detections)
+    assert back.detections == tuple((d.target, d.range_m, d.bearing_rad) for d in dets)
     assert back.sent_s == 12.5
     # The odometry's count must match, and every detection be this robot's, of this step.
     with pytest.raises(ProtocolError, match="announces 2 detections, got 1"):
