@@ -289,8 +289,8 @@ class Simhub:
                     if (set(self.team) - self.dropped) - got:
                         self.stats["late_steps"] += 1
             # In real time truth waits half a period: it is for observers only, and
-            # kept out of the burst of agent traffic that opens each step (on a busy
-            # machine, 10 % lower latency; scripts/bench_runtime.py).
+            # kept out of the burst of agent traffic that opens each step (on 2 cores,
+            # about 10 % lower latency in paired runs).
             self._publish(step, prepared, truth=self.opt.mode == LOCKSTEP)
             self.stats["steps"] += 1
             if self.opt.mode == LOCKSTEP:

@@ -173,11 +173,12 @@ class Collector:
         teammates = sum(1 for target, _, _ in m.detections if target in self.index)
         if not teammates:
             return
+        i = self.index[m.sender]
         with self.lock:
             self.robot_detections_total += teammates
             self._detections_seen.extend([(m.step, m.sender)] * teammates)
-            if np.isnan(self.det_arrival_s[m.step, self.index[m.sender]]):
-                self.det_arrival_s[m.step, self.index[m.sender]] = now
+            if np.isnan(self.det_arrival_s[m.step, i]):
+                self.det_arrival_s[m.step, i] = now
 
     def _on_inter_agent(self, sample: Any) -> None:
         raw = sample.payload.to_bytes()
