@@ -13,7 +13,9 @@ One step k of robot i (SPEC.md, "one protocol that keeps the order"):
    At the first step of its period it announces its position (Anchor).
    It is final at once.
 3. Otherwise i predicts, ranks itself by d_i = |p_i - p_anchor| (ties by id)
-   and sends one BeliefRequest(k, d_i) to each robot it detected.
+   and sends one BeliefRequest(k, d_i) to each robot it detected. The
+   anchor's belief does not change during its period, so i asks it once a
+   period and keeps the answer for its later detections of the anchor.
 4. A robot j asked by i answers with its final belief at k if j is the
    anchor or (d_j, j) < (d_i, i), once j is final; otherwise at once with
    Refusal("order"). Waits point only toward smaller keys and end at the
@@ -25,7 +27,7 @@ One step k of robot i (SPEC.md, "one protocol that keeps the order"):
 In real time a step that waits longer than ``reply_timeout_s`` for replies
 (or for the anchor) skips what is missing and counts it. Memory is O(1) in
 the run's length: one pose and covariance, inputs only as far as the agent
-lags behind, and the anchor of the current period.
+lags behind, and the anchor (position and belief) of the current period.
 """
 
 from __future__ import annotations
@@ -96,6 +98,7 @@ class AgentCounters:
     skipped_timeout: int = 0  # no reply before the deadline
     skipped_lost: int = 0  # the target's agent is gone
     skipped_no_anchor: int = 0  # the anchor's position never came
+    anchor_reused: int = 0  # detections of the anchor fused from its belief kept for the period
     late_steps: int = 0  # the next step's inputs were already waiting
     robot_detections: int = 0  # detections of teammates received
     rejected: int = 0  # invalid or misaddressed input
@@ -165,6 +168,10 @@ class AgentNode:
         self._final_belief: tuple[Pose, Cov3] | None = None
         self._inputs: dict[int, _StepInputs] = {}
         self._anchors: dict[int, tuple[float, float]] = {}
+        # The anchor's belief, as it answered our first request of its period.
+        # It neither predicts nor fuses while it stands still, so this is its
+        # belief at every step of the period: later detections of it need no message.
+        self._anchor_belief: tuple[int, Belief] | None = None
         self._announced_period = -1
         self._anchor_wait_since_s: float | None = None
         self._work: _StepWork | None = None
@@ -411,8 +418,13 @@ class AgentNode:
                     self.counters.skipped_lost += 1
                     continue
                 self._work.detections.setdefault(target, []).append((range_m, bearing_rad))
-            for target in self._work.detections:
-                out.append(Send(REQUEST, target, BeliefRequest(self.me, stamp, k, target, key.distance_m)))
+            kept = self._anchor_belief
+            for target, dets in self._work.detections.items():
+                if target == still and kept is not None and kept[0] == period:
+                    self._work.answers[target] = kept[1]
+                    self.counters.anchor_reused += len(dets)
+                else:
+                    out.append(Send(REQUEST, target, BeliefRequest(self.me, stamp, k, target, key.distance_m)))
         # Requests that came before we knew our key for this step.
         early = [r for r in self._early_requests if r.step == k]
         self._early_requests = [r for r in self._early_requests if r.step > k]
@@ -521,4 +533,6 @@ class AgentNode:
             self.counters.stale += 1
             return []
         w.answers[msg.sender] = msg
+        if isinstance(msg, Belief) and msg.sender == self.stationary_at(msg.step):
+            self._anchor_belief = (msg.step // self.settings.period_steps, msg)
         return self._finalize(now_s) if w.answered() else []

@@ -542,6 +542,9 @@ def _write_outputs(req: SwarmRequest, out: Path, team: tuple[str, ...], col: Col
         "detections_tapped": int(col.robot_detections_total) if req.tap else None,
         "detections_by_moving_robots_tapped": int(col.robot_detections.sum()) if req.tap else None,
         "fused": sum(result.fused.values()),
+        # Detections of the anchor fused from the belief it gave earlier in its
+        # period (it does not change while the anchor stands still): no message.
+        "anchor_reused": sum(int(rep.get("anchor_reused", 0)) for rep in agents_out),
         "gated": sum(result.gated.values()),
         "skipped": sum(result.skipped.values()),
         "messages_per_kind": per_kind,

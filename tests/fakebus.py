@@ -114,6 +114,29 @@ def run_lockstep(scenario: Scenario, shuffle_seed: int | None = None,
     return bus, states
 
 
+def requests_per_step(scenario: Scenario) -> dict[int, int]:
+    """Belief requests the protocol sends at each step, computed from the scenario alone.
+
+    One per detection of a teammate by a moving robot, except detections of the
+    anchor after an observer's first of the period: it keeps the anchor's
+    belief, which does not change while the anchor stands still.
+    """
+    period_steps = scenario.config.period_steps
+    asked_anchor: set[tuple[str, int]] = set()  # (observer, period)
+    counts: dict[int, int] = defaultdict(int)
+    for s in scenario.steps:
+        k, still = s.tick.step, s.tick.stationary
+        for d in s.detections:
+            if d.target not in scenario.team or d.sender == still:
+                continue
+            if d.target == still:
+                if (d.sender, k // period_steps) in asked_anchor:
+                    continue
+                asked_anchor.add((d.sender, k // period_steps))
+            counts[k] += 1
+    return counts
+
+
 def detections_per_step(scenario: Scenario) -> dict[int, int]:
     counts: dict[int, int] = defaultdict(int)
     for s in scenario.steps:

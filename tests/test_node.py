@@ -14,7 +14,7 @@ from protocol.messages import Belief, BeliefRequest, Detection, Odometry, Refusa
 from simhub.config import ScenarioConfig
 from simhub.scenario import simulate
 from swarmloc.methods import run_de_ekf
-from tests.fakebus import FakeBus, detections_per_step, run_lockstep, settings_for
+from tests.fakebus import FakeBus, detections_per_step, requests_per_step, run_lockstep, settings_for
 
 
 @pytest.fixture(scope="module", params=[0.2, 1.0])
@@ -51,6 +51,7 @@ def test_sensors_messages_give_the_same_result(scenario, shuffle_seed):
 def test_messages_only_because_of_detections(scenario):
     bus, _ = run_lockstep(scenario)
     per_step = detections_per_step(scenario)
+    requests = requests_per_step(scenario)
     by_step: dict[int, list] = {}
     for step, channel, _, _ in bus.inter_agent:
         by_step.setdefault(step, []).append(channel)
@@ -59,15 +60,25 @@ def test_messages_only_because_of_detections(scenario):
         channels = by_step.get(k, [])
         anchors = channels.count(ANCHOR)
         assert anchors == (1 if k % K == 0 else 0)
-        # One request and one reply per detection by a moving robot, nothing else.
-        assert channels.count(REQUEST) == per_step[k]
-        assert channels.count(REPLY) == per_step[k]
-        assert len(channels) == anchors + 2 * per_step[k]
+        # One request and one reply per detection by a moving robot, but for the
+        # anchor's belief, which each observer asks for once a period.
+        assert channels.count(REQUEST) == requests[k] <= per_step[k]
+        assert channels.count(REPLY) == requests[k]
+        assert len(channels) == anchors + 2 * requests[k]
     quiet = [k for k in range(len(scenario.steps)) if per_step[k] == 0 and k % K]
     if scenario.config.p < 0.5:
         assert quiet, "the scenario should have steps without detections"
     for k in quiet:
         assert k not in by_step
+
+
+def test_the_anchors_belief_is_asked_for_once_a_period(scenario):
+    """Later detections of the anchor reuse the belief it gave: it does not change while it stands still."""
+    bus, _ = run_lockstep(scenario)
+    saved = sum(detections_per_step(scenario).values()) - sum(requests_per_step(scenario).values())
+    assert sum(node.counters.anchor_reused for node in bus.nodes.values()) == saved
+    if scenario.config.p == 1.0:
+        assert saved > 0, "at p = 1 observers should see the anchor more than once a period"
 
 
 def test_bad_inputs_are_counted_and_change_nothing(scenario):

@@ -57,16 +57,21 @@ def test_messages_only_on_detections(runs, tmp_path):
     rows = list(csv.DictReader((out / "transport_per_step.csv").open()))
     assert len(rows) == 300
     quiet = 0
+    unasked = 0
     for row in rows:
         k, det = int(row["step"]), int(row["detections_by_moving_robots"])
         anchors, req, rep = int(row["anchors"]), int(row["requests"]), int(row["replies"])
         assert anchors == (1 if k % 100 == 0 else 0), row
-        assert req == rep == det, row  # one request and one reply per detection
+        # One request and one reply per detection, but for a detection of the
+        # anchor whose belief the observer already has for this period.
+        assert req == rep <= det, row
+        unasked += det - req
         if det == 0 and k % 100:
             quiet += 1
             assert anchors + req + rep == 0
     assert quiet > 100  # most steps at p = 0.05 have no detection
     t = json.loads((out / "summary.json").read_text())["transport"]
+    assert t["anchor_reused"] == unasked
     assert t["inter_agent_messages"] == t["inter_agent_messages_tapped"]
     assert t["inter_agent_messages"] <= 2 * t["detections"] + 3
 
