@@ -16,7 +16,8 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any, ClassVar, Mapping
+from operator import attrgetter
+from typing import Any, Callable, ClassVar, Mapping, NamedTuple
 
 import msgpack
 
@@ -35,10 +36,35 @@ class ProtocolError(ValueError):
     """A message that cannot be decoded or is not valid."""
 
 
+# Validation has a fast path, for the messages of every step: C-level checks
+# of whole groups of fields that only say "all fine". When one fails, the
+# field-by-field checks run and raise the precise error. Both accept exactly
+# the same messages (tests/test_protocol.py compares them).
+_NUMBER_TYPES = frozenset({float, int})
+_INT_TYPES = frozenset({int})
+_isfinite = math.isfinite
+
+# Ids that passed validate_robot_id: a team has a handful, so most checks are
+# one set lookup. Bounded, in case a sender makes up new ids.
+_VALID_IDS: set[str] = {"simhub"}
+_MAX_CACHED_IDS = 4096
+
+
+def _all_finite_numbers(values: Any) -> bool:
+    """Whether every value is an int or a float (not a bool) and finite: a fast, no-raise check."""
+    try:
+        return _NUMBER_TYPES.issuperset(map(type, values)) and all(map(_isfinite, values))
+    except OverflowError:  # an int too large for a float
+        return False
+
+
 def _finite(name: str, value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ProtocolError(f"{name} must be a number, got {type(value).__name__}")
-    value = float(value)
+    try:
+        value = float(value)
+    except OverflowError:
+        raise ProtocolError(f"{name} must be finite, got an integer too large for a float") from None
     if not math.isfinite(value):
         raise ProtocolError(f"{name} must be finite, got {value}")
     return value
@@ -56,14 +82,48 @@ def _int(name: str, value: Any) -> int:
 
 
 def _robot_id(name: str, value: Any) -> str:
+    if type(value) is str and value in _VALID_IDS:
+        return value
     try:
-        return validate_robot_id(value)
+        validate_robot_id(value)
     except IdError as exc:
         raise ProtocolError(f"{name}: {exc}") from None
+    if len(_VALID_IDS) >= _MAX_CACHED_IDS:
+        _VALID_IDS.clear()
+        _VALID_IDS.add("simhub")
+    _VALID_IDS.add(value)
+    return value
 
 
 def check_cov3_rowmajor(name: str, cov: Any) -> tuple[float, ...]:
-    """Validate a 3x3 covariance given as 9 numbers, row-major."""
+    """Validate a 3x3 covariance given as 9 numbers, row-major; return them as floats."""
+    if type(cov) in (tuple, list) and len(cov) == 9 and _all_finite_numbers(cov):
+        c = tuple(map(float, cov))
+        a00, a01, a02, a10, a11, a12, a20, a21, a22 = c
+        if (abs(a01 - a10) <= _SYMMETRY_TOL * max(1.0, abs(a01), abs(a10))
+                and abs(a02 - a20) <= _SYMMETRY_TOL * max(1.0, abs(a02), abs(a20))
+                and abs(a12 - a21) <= _SYMMETRY_TOL * max(1.0, abs(a12), abs(a21))
+                and _is_psd(a00, a01, a02, a11, a12, a22)):
+            return c
+    return _check_cov3_slowly(name, cov)
+
+
+def _is_psd(a00: float, a01: float, a02: float, a11: float, a12: float, a22: float) -> bool:
+    """Positive semi-definite iff all principal minors are >= 0 (up to rounding)."""
+    scale = max(abs(a00), abs(a11), abs(a22), 1e-300)
+    tol = _PSD_TOL * scale
+    det = (
+        a00 * (a11 * a22 - a12 * a12)
+        - a01 * (a01 * a22 - a12 * a02)
+        + a02 * (a01 * a12 - a11 * a02)
+    )
+    return (min(a00, a11, a22) >= -tol
+            and min(a00 * a11 - a01 * a01, a00 * a22 - a02 * a02, a11 * a22 - a12 * a12) >= -tol * scale
+            and det >= -tol * scale * scale)
+
+
+def _check_cov3_slowly(name: str, cov: Any) -> tuple[float, ...]:
+    """``check_cov3_rowmajor`` field by field, raising the precise error."""
     if not isinstance(cov, (list, tuple)) or len(cov) != 9:
         raise ProtocolError(f"{name} must be 9 numbers (3x3 row-major)")
     c = tuple(_finite(f"{name}[{k}]", v) for k, v in enumerate(cov))
@@ -71,18 +131,7 @@ def check_cov3_rowmajor(name: str, cov: Any) -> tuple[float, ...]:
         a, b = c[3 * i + j], c[3 * j + i]
         if abs(a - b) > _SYMMETRY_TOL * max(1.0, abs(a), abs(b)):
             raise ProtocolError(f"{name} is not symmetric ([{i}][{j}]={a} vs [{j}][{i}]={b})")
-    # Positive semi-definite iff all principal minors are >= 0 (up to rounding).
-    a00, a01, a02, a11, a12, a22 = c[0], c[1], c[2], c[4], c[5], c[8]
-    scale = max(abs(a00), abs(a11), abs(a22), 1e-300)
-    tol = _PSD_TOL * scale
-    minors1 = (a00, a11, a22)
-    minors2 = (a00 * a11 - a01 * a01, a00 * a22 - a02 * a02, a11 * a22 - a12 * a12)
-    det = (
-        a00 * (a11 * a22 - a12 * a12)
-        - a01 * (a01 * a22 - a12 * a02)
-        + a02 * (a01 * a12 - a11 * a02)
-    )
-    if min(minors1) < -tol or min(minors2) < -tol * scale or det < -tol * scale * scale:
+    if not _is_psd(c[0], c[1], c[2], c[4], c[5], c[8]):
         raise ProtocolError(f"{name} is not positive semi-definite")
     return c
 
@@ -111,6 +160,55 @@ def _field_checks(cls: type) -> tuple[tuple[str, str], ...]:
     return checks
 
 
+def _tuple_getter(names: tuple[str, ...]) -> Callable[[Any], tuple[Any, ...]]:
+    """Like ``attrgetter(*names)``, but always a tuple, even of one or no name."""
+    if not names:
+        return lambda obj: ()
+    if len(names) == 1:
+        one = attrgetter(names[0])
+        return lambda obj: (one(obj),)
+    return attrgetter(*names)
+
+
+class _FieldGroups(NamedTuple):
+    """A message class's header and payload fields, grouped by the check they need."""
+
+    floats: Callable[[Any], tuple[Any, ...]]
+    ints: Callable[[Any], tuple[Any, ...]]
+    ids: Callable[[Any], tuple[Any, ...]]
+    strs: Callable[[Any], tuple[Any, ...]]
+
+
+_FIELD_GROUPS: dict[type, _FieldGroups] = {}
+
+
+def _field_groups(cls: type) -> _FieldGroups:
+    groups = _FIELD_GROUPS.get(cls)
+    if groups is None:
+        checks = _field_checks(cls)
+        of = lambda kind: tuple(n for n, k in checks if k == kind)  # noqa: E731
+        groups = _FIELD_GROUPS[cls] = _FieldGroups(
+            _tuple_getter(of("float")), _tuple_getter(of("int")),
+            _tuple_getter(tuple(n for n, k in checks if k == "str" and n in _ID_FIELDS)),
+            _tuple_getter(tuple(n for n, k in checks if k == "str" and n not in _ID_FIELDS)))
+    return groups
+
+
+def _fields_look_valid(msg: Any) -> bool:
+    """The fast path of ``Message.__post_init__``: True only if every field check would pass."""
+    g = _field_groups(type(msg))
+    ints = g.ints(msg)
+    ids = g.ids(msg)
+    try:
+        ids_known = _VALID_IDS.issuperset(ids)
+    except TypeError:  # an unhashable value where an id belongs
+        return False
+    return (ids_known
+            and _all_finite_numbers(g.floats(msg))
+            and _INT_TYPES.issuperset(map(type, ints)) and min(ints, default=0) >= 0
+            and all(type(v) is str for v in g.strs(msg)))
+
+
 @dataclass(frozen=True, slots=True)
 class Message:
     """Header shared by every message.
@@ -125,6 +223,12 @@ class Message:
     stamp_s: float
 
     def __post_init__(self) -> None:
+        if not _fields_look_valid(self):
+            self._check_fields_slowly()
+        self._validate()
+
+    def _check_fields_slowly(self) -> None:
+        """Each field by its declared type; raises the precise ProtocolError."""
         for name, kind in _field_checks(type(self)):
             value = getattr(self, name)
             if kind == "float":
@@ -136,7 +240,6 @@ class Message:
                     _robot_id(name, value)
                 elif not isinstance(value, str):
                     raise ProtocolError(f"{name} must be a string, got {type(value).__name__}")
-        self._validate()
 
     def _validate(self) -> None:
         """Checks of the payload beyond the field types, per message kind."""
@@ -200,11 +303,15 @@ class Detection(Message):
         _check_detection(self.sender, self.target, self.range_m, self.bearing_rad)
 
 
+_MAX_FLOAT = 1.7976931348623157e308
+_MAX_BEARING = math.pi + 1e-9
+
+
 def _check_detection(sender: str, target: str, range_m: float, bearing_rad: float) -> None:
     if target == sender:
         raise ProtocolError(f"robot {sender!r} cannot detect itself")
     _non_negative("range_m", range_m)
-    if abs(bearing_rad) > math.pi + 1e-9:
+    if abs(bearing_rad) > _MAX_BEARING:
         raise ProtocolError(f"bearing_rad must be in [-pi, pi], got {bearing_rad}")
 
 
@@ -231,6 +338,28 @@ class Sensors(Message):
     def _validate(self) -> None:
         _non_negative("dt_s", self.dt_s)
         _non_negative("sent_s", self.sent_s)
+        if not self._detections_look_valid():
+            self._check_detections_slowly()
+
+    def _detections_look_valid(self) -> bool:
+        """The fast path: True only if every detection passes the checks below; stores them as tuples."""
+        dets = self.detections
+        if type(dets) not in (tuple, list):
+            return False
+        sender = self.sender
+        for d in dets:
+            if type(d) not in (tuple, list) or len(d) != 3:
+                return False
+            target, range_m, bearing_rad = d
+            if not (type(target) is str and target in _VALID_IDS and target != sender
+                    and type(range_m) is float and 0.0 <= range_m <= _MAX_FLOAT
+                    and type(bearing_rad) is float and -_MAX_BEARING <= bearing_rad <= _MAX_BEARING):
+                return False
+        if type(dets) is not tuple or not all(type(d) is tuple for d in dets):
+            object.__setattr__(self, "detections", tuple(map(tuple, dets)))
+        return True
+
+    def _check_detections_slowly(self) -> None:
         if not isinstance(self.detections, (list, tuple)):
             raise ProtocolError("detections must be a list of [target, range_m, bearing_rad]")
         triples = []
@@ -381,14 +510,14 @@ def _field_names(cls: type) -> frozenset[str]:
 
 def from_map(data: Mapping[str, Any]) -> Message:
     """Build a message from a decoded map; raise ProtocolError if invalid."""
-    if not isinstance(data, Mapping):
+    if type(data) is not dict and not isinstance(data, Mapping):
         raise ProtocolError(f"a message must be a map, got {type(data).__name__}")
     kind = data.get("kind")
     cls = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else None
     if cls is None:
         raise ProtocolError(f"unknown message kind {kind!r}")
     version = data.get("v")
-    if (
+    if not (type(version) is list and len(version) == 2 and type(version[0]) is int and type(version[1]) is int) and (
         not isinstance(version, (list, tuple))
         or len(version) != 2
         or not all(isinstance(x, int) and not isinstance(x, bool) for x in version)

@@ -32,7 +32,7 @@ from protocol.keys import Keys
 from protocol.messages import Estimate, ProtocolError, Ready, Sensors, decode, encode_map
 from simhub.config import ScenarioConfig
 from simhub.scenario import StepEvents, open_stream
-from swarmloc.net import declare_publisher, direct
+from swarmloc.net import QueuedSubscriber, declare_publisher, direct
 
 LOCKSTEP, REALTIME = "lockstep", "realtime"
 _PRIOR_RESEND_S = 0.25
@@ -103,13 +103,27 @@ class Simhub:
         self._closed_step = -1  # estimates of this step and earlier were already judged
         self.finished = False  # after the last step, agents leaving is expected
         self._parent = os.getppid()
+        # Lockstep waits on each estimate. In real time they only feed the late
+        # count, so they wait in Zenoh's queue until the simhub looks, between
+        # the agents' bursts (``_take_estimates``).
+        self._queued_estimates: QueuedSubscriber | None = None
+        if options.mode == REALTIME:
+            self._queued_estimates = QueuedSubscriber(session, keys.all_robots("estimate"), self._on_sample)
+            estimates = self._queued_estimates
+        else:
+            estimates = session.declare_subscriber(keys.all_robots("estimate"), direct(self._on_sample))
         self._subs = [
-            session.declare_subscriber(keys.all_robots("estimate"), direct(self._on_sample)),
+            estimates,
             session.declare_subscriber(keys.all_robots("ready"), direct(self._on_sample)),
             session.liveliness().declare_subscriber(keys.all_alive_agents, direct(self._on_alive), history=True),
             session.liveliness().declare_subscriber(keys.all_alive_observers, direct(self._on_observer), history=True),
         ]
         self._token = session.liveliness().declare_token(keys.alive_simhub)
+
+    def _take_estimates(self) -> None:
+        """Real time: handle the estimates that came since we last looked."""
+        if self._queued_estimates is not None:
+            self._queued_estimates.drain()
 
     def _on_sample(self, sample: Any) -> None:
         with self._lock:
@@ -282,6 +296,7 @@ class Simhub:
             prepared = self._prepare(step)
             if self.opt.mode == REALTIME:
                 self._sleep_until(t0 + k * period_s)
+                self._take_estimates()  # the ones published before step k goes out are on time
                 if k > 0:
                     with self._lock:
                         got = self.estimates_of.pop(k - 1, set())
@@ -297,10 +312,12 @@ class Simhub:
                 self._barrier(k)
             else:
                 self._sleep_until(t0 + (k + 0.5) * period_s)
+                self._take_estimates()
                 self._publish_truth(step)
         if self.opt.mode == REALTIME:
             # Give the last step one period, like every other.
             self._sleep_until(t0 + (self._published_step + 1) * period_s)
+            self._take_estimates()
             with self._lock:
                 got = self.estimates_of.pop(self._published_step, set())
             if (set(self.team) - self.dropped) - got:

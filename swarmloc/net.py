@@ -239,6 +239,42 @@ def zenoh_options_from_args(args: argparse.Namespace, default_mode: str = "peer"
     )
 
 
+# Samples a queued subscriber may hold before Zenoh's thread waits for the
+# reader: minutes of a large team's estimates. A reader drains far more often.
+QUEUE_CAPACITY = 1 << 16
+
+
+class QueuedSubscriber:
+    """Samples kept by Zenoh, in Rust, until ``drain`` hands them to ``fn``.
+
+    For processes off the critical path of a step (the launcher, the real-time
+    simhub's late count): a sample costs no Python, and no GIL, when it
+    arrives in the middle of the agents' burst of traffic, and is handled
+    when the process next looks, between bursts. A ``direct`` callback would
+    run there and then, on one of the cores the agents need (on 2 cores,
+    about 0.1 ms lower median and 0.4 ms lower p99 latency in paired runs of
+    the launcher and the simhub together).
+    """
+
+    def __init__(self, session: Any, key: str, fn: Any) -> None:
+        import zenoh
+
+        self._sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(QUEUE_CAPACITY))
+        self._fn = fn
+
+    def drain(self) -> int:
+        """Hand every waiting sample to ``fn``; return how many."""
+        n = 0
+        while (sample := self._sub.try_recv()) is not None:
+            self._fn(sample)
+            n += 1
+        return n
+
+    def undeclare(self) -> None:
+        self.drain()
+        self._sub.undeclare()
+
+
 def direct(fn: Any) -> Any:
     """A subscriber callback run on Zenoh's own thread, not a Python thread of its own.
 

@@ -36,7 +36,7 @@ from simhub.config import ScenarioConfig
 from simhub.process import LOCKSTEP, REALTIME
 from swarmloc.evaluate import SeedResult, _method_seed_result, aggregate
 from swarmloc.methods import MethodResult
-from swarmloc.net import ZenohOptions, direct, free_ports, loopback, open_session, wait_for_port
+from swarmloc.net import QueuedSubscriber, ZenohOptions, direct, free_ports, loopback, open_session, wait_for_port
 from swarmloc.progress import Progress
 from swarmloc.report import clear_outputs, markdown_table, write_estimates, write_json, write_truth
 
@@ -114,15 +114,26 @@ class Collector:
         self.done_step = -1
         self._last_per_robot = np.full(n, -1)
         self._detections_seen: list[tuple[int, str]] = []
+        self._queued: list[QueuedSubscriber] = []
 
     def subscribe(self, session: Any, tap: bool) -> list[Any]:
         """Estimates, truth and the clock; with ``tap``, also every detection and
-        inter-agent message (an independent count, and latency as an observer sees it)."""
+        inter-agent message (an independent count, and latency as an observer sees it).
+
+        Without the tap, estimates and truth wait in Zenoh's queue until
+        ``drain`` (the launcher's loop, every 50 ms): the launcher then does no
+        Python work during the agents' bursts. The tap times arrivals, so it
+        takes each message as it comes.
+        """
         k = self.keys
-        subs = [
-            session.declare_subscriber(k.all_robots("estimate"), direct(self._on_estimate)),
-            session.declare_subscriber(k.all_robots("truth"), direct(self._on_truth)),
-        ]
+        subs: list[Any]
+        if tap:
+            subs = [session.declare_subscriber(k.all_robots("estimate"), direct(self._on_estimate)),
+                    session.declare_subscriber(k.all_robots("truth"), direct(self._on_truth))]
+        else:
+            self._queued = [QueuedSubscriber(session, k.all_robots("estimate"), self._on_estimate),
+                            QueuedSubscriber(session, k.all_robots("truth"), self._on_truth)]
+            subs = list(self._queued)
         if tap:
             subs += [
                 session.declare_subscriber(k.clock, direct(self._on_clock)),
@@ -131,6 +142,11 @@ class Collector:
                 session.declare_subscriber(k.anchor, direct(self._on_inter_agent)),
             ]
         return subs
+
+    def drain(self) -> None:
+        """Handle what the queued subscribers hold (none with the tap)."""
+        for sub in self._queued:
+            sub.drain()
 
     def _decode(self, sample: Any) -> Any:
         try:
@@ -192,10 +208,12 @@ class Collector:
             self.kinds[m.KIND] = self.kinds.get(m.KIND, 0) + 1
 
     def any_estimate(self) -> bool:
+        self.drain()
         with self.lock:
             return bool((self._last_per_robot >= 0).any())
 
     def progress_step(self, alive: set[str]) -> int:
+        self.drain()
         with self.lock:
             idx = [self.index[r] for r in alive if r in self.index]
             return int(self._last_per_robot[idx].min()) if idx else -1
