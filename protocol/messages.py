@@ -16,8 +16,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from operator import attrgetter
-from typing import Any, Callable, ClassVar, Mapping, NamedTuple
+from typing import Any, Callable, ClassVar, Mapping
 
 import msgpack
 
@@ -36,26 +35,14 @@ class ProtocolError(ValueError):
     """A message that cannot be decoded or is not valid."""
 
 
-# Validation has a fast path, for the messages of every step: C-level checks
-# of whole groups of fields that only say "all fine". When one fails, the
-# field-by-field checks run and raise the precise error. Both accept exactly
+# Validation has a fast path, for the messages of every step: straight-line
+# checks that only say "all fine". When one fails, the field-by-field checks
+# run and accept the value or raise the precise error, so both accept exactly
 # the same messages (tests/test_protocol.py compares them).
-_NUMBER_TYPES = frozenset({float, int})
-_INT_TYPES = frozenset({int})
-_isfinite = math.isfinite
-
 # Ids that passed validate_robot_id: a team has a handful, so most checks are
 # one set lookup. Bounded, in case a sender makes up new ids.
 _VALID_IDS: set[str] = {"simhub"}
 _MAX_CACHED_IDS = 4096
-
-
-def _all_finite_numbers(values: Any) -> bool:
-    """Whether every value is an int or a float (not a bool) and finite: a fast, no-raise check."""
-    try:
-        return _NUMBER_TYPES.issuperset(map(type, values)) and all(map(_isfinite, values))
-    except OverflowError:  # an int too large for a float
-        return False
 
 
 def _finite(name: str, value: Any) -> float:
@@ -97,14 +84,16 @@ def _robot_id(name: str, value: Any) -> str:
 
 def check_cov3_rowmajor(name: str, cov: Any) -> tuple[float, ...]:
     """Validate a 3x3 covariance given as 9 numbers, row-major; return them as floats."""
-    if type(cov) in (tuple, list) and len(cov) == 9 and _all_finite_numbers(cov):
-        c = tuple(map(float, cov))
-        a00, a01, a02, a10, a11, a12, a20, a21, a22 = c
-        if (abs(a01 - a10) <= _SYMMETRY_TOL * max(1.0, abs(a01), abs(a10))
-                and abs(a02 - a20) <= _SYMMETRY_TOL * max(1.0, abs(a02), abs(a20))
-                and abs(a12 - a21) <= _SYMMETRY_TOL * max(1.0, abs(a12), abs(a21))
+    if cov.__class__ is tuple and len(cov) == 9:
+        # The fast path: 9 finite floats, exactly symmetric (as filters send them), PSD.
+        a00, a01, a02, a10, a11, a12, a20, a21, a22 = cov
+        if (a00.__class__ is float and a01.__class__ is float and a02.__class__ is float
+                and a10.__class__ is float and a11.__class__ is float and a12.__class__ is float
+                and a20.__class__ is float and a21.__class__ is float and a22.__class__ is float
+                and a01 == a10 and a02 == a20 and a12 == a21
+                and (a00 - a00) + (a01 - a01) + (a02 - a02) + (a11 - a11) + (a12 - a12) + (a22 - a22) == 0.0
                 and _is_psd(a00, a01, a02, a11, a12, a22)):
-            return c
+            return cov
     return _check_cov3_slowly(name, cov)
 
 
@@ -160,53 +149,46 @@ def _field_checks(cls: type) -> tuple[tuple[str, str], ...]:
     return checks
 
 
-def _tuple_getter(names: tuple[str, ...]) -> Callable[[Any], tuple[Any, ...]]:
-    """Like ``attrgetter(*names)``, but always a tuple, even of one or no name."""
-    if not names:
-        return lambda obj: ()
-    if len(names) == 1:
-        one = attrgetter(names[0])
-        return lambda obj: (one(obj),)
-    return attrgetter(*names)
+def _fast_check_source(cls: type) -> str:
+    """Python source of ``cls``'s fast field check: one line per field, no calls.
+
+    It returns True only if every field passes its check in
+    ``Message._check_fields_slowly``; it may return False for a valid value
+    (an int where a float belongs, a str subclass, an id not seen yet), which
+    the slow checks then accept. ``v - v != 0.0`` is true for NaN and
+    infinities only.
+    """
+    lines = ["def fast_check(m):", "    try:"]
+    for name, kind in _field_checks(cls):
+        if kind == "float":
+            lines += [f"        v = m.{name}", "        if v.__class__ is not float or v - v != 0.0: return False"]
+        elif kind == "int":
+            lines += [f"        v = m.{name}", "        if v.__class__ is not int or v < 0: return False"]
+        elif kind == "str" and name in _ID_FIELDS:
+            lines.append(f"        if m.{name} not in valid_ids: return False")
+        elif kind == "str":
+            lines.append(f"        if m.{name}.__class__ is not str: return False")
+    lines += ["    except TypeError:  # an unhashable value where an id belongs", "        return False",
+              "    return True"]
+    return "\n".join(lines)
 
 
-class _FieldGroups(NamedTuple):
-    """A message class's header and payload fields, grouped by the check they need."""
-
-    floats: Callable[[Any], tuple[Any, ...]]
-    ints: Callable[[Any], tuple[Any, ...]]
-    ids: Callable[[Any], tuple[Any, ...]]
-    strs: Callable[[Any], tuple[Any, ...]]
+_FAST_CHECKS: dict[type, Callable[[Any], bool]] = {}
 
 
-_FIELD_GROUPS: dict[type, _FieldGroups] = {}
+def _fast_check(cls: type) -> Callable[[Any], bool]:
+    """``cls``'s fast field check, compiled once (as ``dataclasses`` builds ``__init__``).
 
-
-def _field_groups(cls: type) -> _FieldGroups:
-    groups = _FIELD_GROUPS.get(cls)
-    if groups is None:
-        checks = _field_checks(cls)
-        of = lambda kind: tuple(n for n, k in checks if k == kind)  # noqa: E731
-        groups = _FIELD_GROUPS[cls] = _FieldGroups(
-            _tuple_getter(of("float")), _tuple_getter(of("int")),
-            _tuple_getter(tuple(n for n, k in checks if k == "str" and n in _ID_FIELDS)),
-            _tuple_getter(tuple(n for n, k in checks if k == "str" and n not in _ID_FIELDS)))
-    return groups
-
-
-def _fields_look_valid(msg: Any) -> bool:
-    """The fast path of ``Message.__post_init__``: True only if every field check would pass."""
-    g = _field_groups(type(msg))
-    ints = g.ints(msg)
-    ids = g.ids(msg)
-    try:
-        ids_known = _VALID_IDS.issuperset(ids)
-    except TypeError:  # an unhashable value where an id belongs
-        return False
-    return (ids_known
-            and _all_finite_numbers(g.floats(msg))
-            and _INT_TYPES.issuperset(map(type, ints)) and min(ints, default=0) >= 0
-            and all(type(v) is str for v in g.strs(msg)))
+    Generated straight-line code because a step's messages are decoded after
+    the process slept: with cold caches, each helper call and loop of a
+    generic check costs far more than its warm time (scripts/bench_decode.py).
+    """
+    check = _FAST_CHECKS.get(cls)
+    if check is None:
+        namespace: dict[str, Any] = {"valid_ids": _VALID_IDS}
+        exec(_fast_check_source(cls), namespace)  # noqa: S102 - our own source, from field names
+        check = _FAST_CHECKS[cls] = namespace["fast_check"]
+    return check
 
 
 @dataclass(frozen=True, slots=True)
@@ -223,7 +205,7 @@ class Message:
     stamp_s: float
 
     def __post_init__(self) -> None:
-        if not _fields_look_valid(self):
+        if not _fast_check(type(self))(self):
             self._check_fields_slowly()
         self._validate()
 

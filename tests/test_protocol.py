@@ -224,3 +224,114 @@ def test_a_prepared_map_with_a_late_field_encodes_like_the_message():
     body["sent_s"] = 1.8e9 + 0.25
     assert encode_map(body) == dataclasses.replace(s, sent_s=1.8e9 + 0.25).encode()
     assert decode(encode_map(body)).sent_s == 1.8e9 + 0.25
+
+
+# --- the fast path of validation accepts nothing the field-by-field checks refuse
+
+
+class _Id(str):
+    pass
+
+
+ODD_VALUES = [0, 1, -1, 0.0, 0.5, -0.5, 1e308, -1e308, math.nan, math.inf, -math.inf, True, False, None,
+              2**63, 10**400, "", "r1", "simhub", "a/b", "x" * 65, _Id("r2"), [1], (1,), {"a": 1}, b"r1"]
+
+
+def _unchecked(cls, fields):
+    """An instance with the given fields and no validation at all."""
+    msg = object.__new__(cls)
+    for name, value in fields.items():
+        object.__setattr__(msg, name, value)
+    return msg
+
+
+def _slow_verdict(check) -> bool:
+    try:
+        check()
+    except ProtocolError:
+        return False
+    return True
+
+
+@pytest.mark.parametrize("example", EXAMPLES, ids=lambda m: m.KIND)
+def test_fast_field_checks_pass_only_what_the_slow_checks_pass(example):
+    from dataclasses import fields
+
+    from protocol.messages import _fast_check
+
+    cls = type(example)
+    base = {f.name: getattr(example, f.name) for f in fields(cls)}
+    assert _fast_check(cls)(_unchecked(cls, base))  # a valid message takes the fast path
+    for name in base:
+        for value in ODD_VALUES:
+            msg = _unchecked(cls, {**base, name: value})
+            fast = _fast_check(cls)(msg)
+            slow = _slow_verdict(msg._check_fields_slowly)
+            assert slow or not fast, f"{cls.__name__}.{name} = {value!r}: fast path accepts what is invalid"
+
+
+def _cov_variants():
+    yield COV
+    yield list(COV)
+    yield tuple(int(v) for v in (1, 0, 0, 0, 1, 0, 0, 0, 1))
+    yield COV[:8]
+    yield COV + (0.0,)
+    for k in range(9):
+        for bad in (math.nan, math.inf, True, "0.1", None, 10**400):
+            c = list(COV)
+            c[k] = bad
+            yield tuple(c)
+    for eps in (1e-15, 1e-6):  # asymmetric within and beyond the rounding tolerance
+        c = list(COV)
+        c[1] += eps
+        yield tuple(c)
+    yield (1.0, 2.0, 0.0, 2.0, 1.0, 0.0, 0.0, 0.0, 1.0)  # symmetric, not PSD
+    yield (-1e-20, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)  # PSD up to rounding
+
+
+@pytest.mark.parametrize("cov", list(_cov_variants()), ids=repr)
+def test_fast_covariance_check_agrees_with_the_slow_one(cov):
+    from protocol.messages import _check_cov3_slowly, check_cov3_rowmajor
+
+    try:
+        expected = _check_cov3_slowly("cov", cov)
+    except ProtocolError as exc:
+        with pytest.raises(ProtocolError) as got:
+            check_cov3_rowmajor("cov", cov)
+        assert str(got.value) == str(exc)
+    else:
+        assert check_cov3_rowmajor("cov", cov) == expected
+
+
+def _detection_variants():
+    good = ("r3", 2.5, -3.1)
+    yield ()
+    yield (good,)
+    yield [list(good)]
+    yield (good, ("L2", 7.0, math.pi))
+    for k in range(3):
+        for bad in ODD_VALUES:
+            d = list(good)
+            d[k] = bad
+            yield (tuple(d),)
+    yield (("r1", 1.0, 0.0),)  # itself
+    yield (("r3", 1.0, math.pi + 1e-6),)
+    yield (("r3", 1.0),)
+    yield ("r3",)
+    yield "r3"
+
+
+@pytest.mark.parametrize("detections", list(_detection_variants()), ids=repr)
+def test_fast_detection_checks_pass_only_what_the_slow_checks_pass(detections):
+    example = EXAMPLES[-2]
+    assert isinstance(example, Sensors)
+    fields = {"sender": "r1", "stamp_s": 0.05, "step": 0, "v_mps": 0.2, "omega_radps": 0.0, "dt_s": 0.05,
+              "detections": detections, "sent_s": 0.0}
+    fast = _unchecked(Sensors, fields)._detections_look_valid()
+    slow = _slow_verdict(_unchecked(Sensors, fields)._check_detections_slowly)
+    assert slow or not fast
+    if fast:  # and both keep the same triples
+        a, b = _unchecked(Sensors, fields), _unchecked(Sensors, fields)
+        a._detections_look_valid()
+        b._check_detections_slowly()
+        assert a.detections == b.detections
