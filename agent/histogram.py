@@ -5,8 +5,11 @@ from __future__ import annotations
 import bisect
 import math
 
-# Log-spaced bin edges from 10 us to 10 s, 20 bins per decade (about 12 % wide).
-_EDGES_S = tuple(10 ** (-5 + k / 20) for k in range(121))
+# Log-spaced bin edges from 10 us to 10 s, 100 bins per decade (about 2.3 % wide).
+BINS_PER_DECADE = 100
+_EDGES_S = tuple(10 ** (-5 + k / BINS_PER_DECADE) for k in range(6 * BINS_PER_DECADE + 1))
+# How far a percentile's upper edge may lie above the true value.
+BIN_WIDTH = 10 ** (1 / BINS_PER_DECADE) - 1
 
 
 class LatencyHistogram:
@@ -27,7 +30,7 @@ class LatencyHistogram:
         return LatencyHistogram([a + b for a, b in zip(self.counts, other.counts)])
 
     def percentile_s(self, q: float) -> float | None:
-        """The upper edge of the bin holding the q-th percentile (an upper bound, within 12 %)."""
+        """The upper edge of the bin holding the q-th percentile (an upper bound, within BIN_WIDTH)."""
         total = self.n
         if total == 0:
             return None

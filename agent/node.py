@@ -186,7 +186,11 @@ class AgentNode:
         # transport reports each publication with ``estimate_sent``.
         self.latency = LatencyHistogram()
         self.e2e_latency = LatencyHistogram()
-        self._timing: dict[int, tuple[float, float]] = {}  # step -> (started_s, sent_s), until published
+        # End to end again, for the steps whose estimate a teammate's belief
+        # corrected: detection -> corrected estimate. It leaves out the anchor's
+        # steps (it never fuses) and detections refused by the order, gated or lost.
+        self.e2e_corrected_latency = LatencyHistogram()
+        self._timing: dict[int, tuple[float, float, bool]] = {}  # step -> (started_s, sent_s, corrected)
 
     # --- helpers -----------------------------------------------------------
 
@@ -439,6 +443,7 @@ class AgentNode:
         f = self.filter
         assert w is not None and f is not None
         c = self.counters
+        fused_before = c.fused
         if not w.is_anchor:
             granted: list[tuple[RankKey, int, tuple[float, float], Belief]] = []
             order = 0
@@ -465,7 +470,7 @@ class AgentNode:
                     c.gated += 1
         c.steps += 1
         if w.had_detections:
-            self._timing[w.step] = (w.started_s, w.sent_s)
+            self._timing[w.step] = (w.started_s, w.sent_s, c.fused > fused_before)
             while len(self._timing) > 8:  # estimates the transport never reported: forget
                 del self._timing[min(self._timing)]
         self.done_step = w.step
@@ -487,10 +492,12 @@ class AgentNode:
         timing = self._timing.pop(step, None)
         if timing is None:
             return  # a step without detections of teammates is not timed
-        started_s, sent_s = timing
+        started_s, sent_s, corrected = timing
         self.latency.add(now_s - started_s)
         if sent_s > 0.0 and wall_s is not None:
             self.e2e_latency.add(wall_s - sent_s)
+            if corrected:
+                self.e2e_corrected_latency.add(wall_s - sent_s)
 
     # --- partners ------------------------------------------------------------
 

@@ -318,4 +318,6 @@ def agent_report(node: AgentNode, t: TransportCounters, wall_s: float, rss_sampl
         "latency_ms": node.latency.summary_ms(),
         "e2e_latency_histogram": node.e2e_latency.counts,
         "e2e_latency_ms": node.e2e_latency.summary_ms(),
+        "e2e_corrected_latency_histogram": node.e2e_corrected_latency.counts,
+        "e2e_corrected_latency_ms": node.e2e_corrected_latency.summary_ms(),
     }

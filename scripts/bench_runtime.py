@@ -10,8 +10,10 @@ of repeated runs, and the in-process reference is timed in the same run.
 2. Real time at N = 5: detection-to-corrected-estimate latency (targets
    p50 <= 2 ms, p99 <= 10 ms), end to end: from the simhub publishing a
    robot's sensors (stamped with the wall clock) to its agent publishing
-   the corrected estimate, as the agents measure it; medians over --repeat
-   runs. Also inside the agents (inputs complete -> estimate), and as an
+   the estimate a teammate's belief corrected, as the agents measure it;
+   medians over --repeat runs. Also over every step with a detection of a
+   teammate (the anchor's, which never fuse, and detections refused by the
+   order too), inside the agents (inputs complete -> estimate), and as an
    observer sees it (one run with --tap: the launcher receives the sensors
    -> it receives the estimate).
 3. Scale in real time at 20 Hz: N = 5 and 20 as peers, N = 50 through the
@@ -117,15 +119,18 @@ def main() -> int:
         _, s = swarm(tmp / "lat", *rt5)
         t = s["transport"]
         lat_runs.append((t["latency_ms"]["p50"], t["latency_ms"]["p99"],
-                         t["in_agent_latency_ms"]["p50"], t["in_agent_latency_ms"]["p99"]))
+                         t["in_agent_latency_ms"]["p50"], t["in_agent_latency_ms"]["p99"],
+                         t["latency_all_detection_steps_ms"]["p50"], t["latency_all_detection_steps_ms"]["p99"]))
     _, tapped = swarm(tmp / "lat-tap", *rt5, "--tap")
     med = lambda i: statistics.median(r[i] for r in lat_runs)  # noqa: E731
     results["latency_n5"] = {
         "runs": args.repeat, "steps": args.realtime_steps, "p": 0.5,
         "e2e_p50_ms": med(0), "e2e_p99_ms": med(1), "in_agent_p50_ms": med(2), "in_agent_p99_ms": med(3),
-        "per_run_e2e_p50_p99_in_agent_p50_p99_ms": lat_runs,
+        "all_detection_steps_p50_ms": med(4), "all_detection_steps_p99_ms": med(5),
+        "per_run_e2e_p50_p99_in_agent_p50_p99_all_steps_p50_p99_ms": lat_runs,
         "observed_by_tap_ms": tapped["transport"]["observed_latency_ms"],
-        "note": "percentiles from the agents are upper edges of 12 % histogram bins",
+        "note": "e2e: detection -> estimate corrected by a teammate's belief; all_detection_steps: every step "
+                "with a detection of a teammate; percentiles from the agents are upper edges of 2.3 % bins",
     }
 
     # 3. Scale in real time at 20 Hz.
@@ -180,8 +185,12 @@ def main() -> int:
         ("lockstep N=5, 1000 steps, whole command [s, median]", r["lockstep"]["wall_s_median"], "<= 5"),
         ("  faster than real time [x]", r["lockstep"]["faster_than_real_time"], ">= 10"),
         ("  ratio to the in-process DE-EKF [x]", r["lockstep"]["ratio_to_in_process"], ""),
-        (f"real time N=5, p=0.5: detection -> estimate p50 [ms, median of {args.repeat}]", lat["e2e_p50_ms"], "<= 2"),
-        (f"real time N=5, p=0.5: detection -> estimate p99 [ms, median of {args.repeat}]", lat["e2e_p99_ms"], "<= 10"),
+        (f"real time N=5, p=0.5: detection -> corrected estimate p50 [ms, median of {args.repeat}]",
+         lat["e2e_p50_ms"], "<= 2"),
+        (f"real time N=5, p=0.5: detection -> corrected estimate p99 [ms, median of {args.repeat}]",
+         lat["e2e_p99_ms"], "<= 10"),
+        ("  every step with a detection of a teammate p50 / p99 [ms]",
+         f"{lat['all_detection_steps_p50_ms']} / {lat['all_detection_steps_p99_ms']}", ""),
         ("  inside the agents p50 / p99 [ms]", f"{lat['in_agent_p50_ms']} / {lat['in_agent_p99_ms']}", ""),
         ("  as the launcher's tap sees it p50 / p99 [ms]",
          f"{lat['observed_by_tap_ms']['p50']} / {lat['observed_by_tap_ms']['p99']}", ""),

@@ -499,7 +499,7 @@ def run_swarm(req: SwarmRequest) -> int:
         print(markdown_table(summary["methods"], 1), end="")
         t = summary["transport"]
         lat = t["latency_ms"] if t["latency_ms"]["n"] else t["in_agent_latency_ms"]
-        which = "detection-to-estimate" if t["latency_ms"]["n"] else "in-agent"
+        which = "detection-to-corrected-estimate" if t["latency_ms"]["n"] else "in-agent"
         print(f"transport: {t['inter_agent_messages']} inter-agent messages ({t['inter_agent_bytes']} B) for "
               f"{t['detections']} detections; {which} latency ({req.mode}) p50 {lat['p50']} ms, p99 {lat['p99']} ms")
         print(f"run folder: {out}")
@@ -568,10 +568,13 @@ def _write_outputs(req: SwarmRequest, out: Path, team: tuple[str, ...], col: Col
         "messages_per_kind": per_kind,
         "inter_agent_messages_per_kind_tapped": col.kinds,
         # Detection -> corrected estimate, end to end: the simhub publishes a robot's
-        # sensors (stamped with the wall clock) -> its agent publishes the estimate.
-        # Measured by every agent, for steps with detections of teammates; each
-        # percentile is the upper edge of a 12 % histogram bin.
-        "latency_ms": _merged_latency(agents_out, "e2e_latency_histogram"),
+        # sensors (stamped with the wall clock) -> its agent publishes the estimate
+        # that a teammate's belief corrected. Measured by every agent; each
+        # percentile is the upper edge of a 2.3 % histogram bin.
+        "latency_ms": _merged_latency(agents_out, "e2e_corrected_latency_histogram"),
+        # The same clock, over every step with a detection of a teammate: also the
+        # anchor's (which never fuses) and detections refused by the order.
+        "latency_all_detection_steps_ms": _merged_latency(agents_out, "e2e_latency_histogram"),
         # Inside each agent: its step's inputs complete -> its estimate sent.
         "in_agent_latency_ms": _merged_latency(agents_out),
         # As an observer sees it (needs --tap): the launcher receives the sensors ->

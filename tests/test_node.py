@@ -9,6 +9,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from agent.histogram import BIN_WIDTH
 from agent.node import REPLY, REQUEST, ANCHOR, AgentNode
 from protocol.messages import Belief, BeliefRequest, Detection, Odometry, Refusal
 from simhub.config import ScenarioConfig
@@ -154,7 +155,13 @@ def test_end_to_end_latency_runs_from_the_sensors_publication():
     # p = 1: every robot detected a teammate, so every step is timed, the anchor's too.
     assert all(n.e2e_latency.n == 1 and n.latency.n == 1 for n in nodes.values())
     for n in nodes.values():
-        assert 0.004 <= n.e2e_latency.percentile_s(50) <= 0.004 * 1.13
+        assert 0.004 <= n.e2e_latency.percentile_s(50) <= 0.004 * (1 + BIN_WIDTH)
+    # Detection -> corrected estimate: only the steps a teammate's belief corrected.
+    anchor = sc.steps[0].tick.stationary
+    assert nodes[anchor].e2e_corrected_latency.n == 0
+    for n in nodes.values():
+        assert n.e2e_corrected_latency.n == (1 if n.counters.fused else 0)
+    assert any(n.counters.fused for n in nodes.values())
     # Without a wall clock (or without sent_s) nothing is timed end to end.
     plain = {rid: AgentNode(settings_for(sc, rid)) for rid in sc.team}
     bus = FakeBus(plain)

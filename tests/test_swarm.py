@@ -129,8 +129,12 @@ def test_realtime_acceptance_invocation_is_close_to_lockstep(runs, tmp_path):
     t = s_real["transport"]
     assert t["missing_estimates"] == 0
     # Every step with detections is timed end to end (by the agents) and by the tap.
-    assert t["latency_ms"]["n"] == t["in_agent_latency_ms"]["n"] > 1000
-    assert t["in_agent_latency_ms"]["p50"] <= t["latency_ms"]["p50"] <= t["latency_ms"]["p99"] < 50
+    assert t["latency_all_detection_steps_ms"]["n"] == t["in_agent_latency_ms"]["n"] > 1000
+    a = t["latency_all_detection_steps_ms"]
+    assert t["in_agent_latency_ms"]["p50"] <= a["p50"] <= a["p99"] < 50
+    # Detection -> corrected estimate: the steps whose estimate fused a teammate's belief.
+    assert 0 < t["latency_ms"]["n"] < a["n"]
+    assert t["latency_ms"]["p50"] <= t["latency_ms"]["p99"] < 50
     assert t["observed_latency_ms"]["n"] > 1000 and t["observed_latency_ms"]["p99"] < 50
     assert t["late_steps"] < 50
 
