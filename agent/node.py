@@ -20,7 +20,7 @@ One step k of robot i (SPEC.md, "one protocol that keeps the order"):
    anchor or (d_j, j) < (d_i, i), once j is final; otherwise at once with
    Refusal("order"). Waits point only toward smaller keys and end at the
    anchor, so nothing deadlocks.
-5. When every request is answered, i fuses the beliefs in order of the
+5. When every detection is answered, i fuses the beliefs in order of the
    partners' keys, publishes Estimate(k), and answers the requests that
    were waiting for it.
 
@@ -98,7 +98,7 @@ class AgentCounters:
     skipped_timeout: int = 0  # no reply before the deadline
     skipped_lost: int = 0  # the target's agent is gone
     skipped_no_anchor: int = 0  # the anchor's position never came
-    anchor_reused: int = 0  # detections of the anchor fused from its belief kept for the period
+    anchor_reused: int = 0  # detections of the anchor answered by its belief kept for the period (then fused or gated)
     late_steps: int = 0  # the next step's inputs were already waiting
     robot_detections: int = 0  # detections of teammates received
     rejected: int = 0  # invalid or misaddressed input
@@ -186,11 +186,14 @@ class AgentNode:
         # transport reports each publication with ``estimate_sent``.
         self.latency = LatencyHistogram()
         self.e2e_latency = LatencyHistogram()
-        # End to end again, for the steps whose estimate a teammate's belief
-        # corrected: detection -> corrected estimate. It leaves out the anchor's
-        # steps (it never fuses) and detections refused by the order, gated or lost.
+        # End to end again, detection -> corrected estimate: the steps in which a
+        # teammate's belief came and was tested (fused, or gated), or was due and
+        # missed the deadline (those count at their late publication). It leaves
+        # out the steps where no correction was due: the anchor's (it never
+        # fuses), and those whose detections were all refused by the order or
+        # were of lost teammates.
         self.e2e_corrected_latency = LatencyHistogram()
-        self._timing: dict[int, tuple[float, float, bool]] = {}  # step -> (started_s, sent_s, corrected)
+        self._timing: dict[int, tuple[float, float, bool]] = {}  # step -> (started_s, sent_s, correction due)
 
     # --- helpers -----------------------------------------------------------
 
@@ -443,7 +446,7 @@ class AgentNode:
         f = self.filter
         assert w is not None and f is not None
         c = self.counters
-        fused_before = c.fused
+        due_before = c.fused + c.gated + c.skipped_timeout
         if not w.is_anchor:
             granted: list[tuple[RankKey, int, tuple[float, float], Belief]] = []
             order = 0
@@ -470,7 +473,7 @@ class AgentNode:
                     c.gated += 1
         c.steps += 1
         if w.had_detections:
-            self._timing[w.step] = (w.started_s, w.sent_s, c.fused > fused_before)
+            self._timing[w.step] = (w.started_s, w.sent_s, c.fused + c.gated + c.skipped_timeout > due_before)
             while len(self._timing) > 8:  # estimates the transport never reported: forget
                 del self._timing[min(self._timing)]
         self.done_step = w.step

@@ -75,10 +75,11 @@ def _robot_id(name: str, value: Any) -> str:
         validate_robot_id(value)
     except IdError as exc:
         raise ProtocolError(f"{name}: {exc}") from None
-    if len(_VALID_IDS) >= _MAX_CACHED_IDS:
-        _VALID_IDS.clear()
-        _VALID_IDS.add("simhub")
-    _VALID_IDS.add(value)
+    if type(value) is str:  # a str subclass could compare or hash its own way
+        if len(_VALID_IDS) >= _MAX_CACHED_IDS:
+            _VALID_IDS.clear()
+            _VALID_IDS.add("simhub")
+        _VALID_IDS.add(value)
     return value
 
 

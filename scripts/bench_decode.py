@@ -57,7 +57,7 @@ def median_us(op: Callable[[], object], n: int, gap_s: float) -> float:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--n", type=int, default=100, help="timed calls per operation and setting (default: 100)")
+    ap.add_argument("--n", type=int, default=100, help="calls after a sleep, per operation (default: 100); warm figures take 1000 or more")
     ap.add_argument("--gap-ms", type=float, default=50.0, help="sleep before each cold call (default: 50, one step at 20 Hz)")
     args = ap.parse_args()
     if args.n < 1 or args.gap_ms <= 0:

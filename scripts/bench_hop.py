@@ -10,8 +10,9 @@ messages, as the agents do between steps, so each hop starts cold.
     python scripts/bench_hop.py                 # 20 Hz and 1 kHz, prints a table and a JSON line
     python scripts/bench_hop.py --rates 20      # one rate
 
-A corrected estimate needs at least three such hops one after the other
-(sensors to the observer, its request, the reply), plus the work in between.
+A corrected estimate needs three such hops one after the other (sensors to
+the observer, its request, the reply), plus the work in between; one, when
+the observer fuses the anchor's belief kept from earlier in its period.
 """
 
 from __future__ import annotations

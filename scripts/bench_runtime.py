@@ -10,8 +10,9 @@ of repeated runs, and the in-process reference is timed in the same run.
 2. Real time at N = 5: detection-to-corrected-estimate latency (targets
    p50 <= 2 ms, p99 <= 10 ms), end to end: from the simhub publishing a
    robot's sensors (stamped with the wall clock) to its agent publishing
-   the estimate a teammate's belief corrected, as the agents measure it;
-   medians over --repeat runs. Also over every step with a detection of a
+   its estimate, over the steps where a teammate's belief came and was
+   tested, or was due and missed the deadline; as the agents measure it;
+   medians over --repeat runs (--only latency runs this section alone). Also over every step with a detection of a
    teammate (the anchor's, which never fuse, and detections refused by the
    order too), inside the agents (inputs complete -> estimate), and as an
    observer sees it (one run with --tap: the launcher receives the sensors
@@ -88,16 +89,60 @@ def viewer_section(tmp: Path, steps: int) -> int:
     return 0
 
 
+def latency_section(tmp: Path, repeat: int, steps: int) -> dict:
+    """Latency in real time at N = 5, p = 0.5: medians over repeated runs, then one tapped run."""
+    rt5 = ("--robots", "5", "--steps", str(steps), "--seed", "1", "--p", "0.5", "--realtime")
+    lat_runs = []
+    for i in range(repeat):
+        _, s = swarm(tmp / "lat", *rt5)
+        t = s["transport"]
+        lat_runs.append((t["latency_ms"]["p50"], t["latency_ms"]["p99"],
+                         t["in_agent_latency_ms"]["p50"], t["in_agent_latency_ms"]["p99"],
+                         t["latency_all_detection_steps_ms"]["p50"], t["latency_all_detection_steps_ms"]["p99"]))
+    _, tapped = swarm(tmp / "lat-tap", *rt5, "--tap")
+    med = lambda i: statistics.median(r[i] for r in lat_runs)  # noqa: E731
+    return {
+        "runs": repeat, "steps": steps, "p": 0.5,
+        "e2e_p50_ms": med(0), "e2e_p99_ms": med(1), "in_agent_p50_ms": med(2), "in_agent_p99_ms": med(3),
+        "all_detection_steps_p50_ms": med(4), "all_detection_steps_p99_ms": med(5),
+        "per_run_e2e_p50_p99_in_agent_p50_p99_all_steps_p50_p99_ms": lat_runs,
+        "observed_by_tap_ms": tapped["transport"]["observed_latency_ms"],
+        "note": "e2e: detection -> corrected estimate, over the steps where a teammate's belief came and was "
+                "tested or was due and missed the deadline; all_detection_steps: every step with a detection of "
+                "a teammate; percentiles from the agents are upper edges of 2.3 % bins",
+    }
+
+
+def latency_rows(lat: dict, repeat: int) -> list[tuple[str, object, str]]:
+    return [
+        (f"real time N=5, p=0.5: detection -> corrected estimate p50 [ms, median of {repeat}]",
+         lat["e2e_p50_ms"], "<= 2"),
+        (f"real time N=5, p=0.5: detection -> corrected estimate p99 [ms, median of {repeat}]",
+         lat["e2e_p99_ms"], "<= 10"),
+        ("  every step with a detection of a teammate p50 / p99 [ms]",
+         f"{lat['all_detection_steps_p50_ms']} / {lat['all_detection_steps_p99_ms']}", ""),
+        ("  inside the agents p50 / p99 [ms]", f"{lat['in_agent_p50_ms']} / {lat['in_agent_p99_ms']}", ""),
+        ("  as the launcher's tap sees it p50 / p99 [ms]",
+         f"{lat['observed_by_tap_ms']['p50']} / {lat['observed_by_tap_ms']['p99']}", ""),
+    ]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeat", type=int, default=3, help="runs per timed figure; the median is reported (default: 3)")
     ap.add_argument("--realtime-steps", type=int, default=400, help="steps of each real-time run (default: 400, 20 s)")
     ap.add_argument("--long-steps", type=int, default=20000, help="steps of the RSS run (default: 20000)")
     ap.add_argument("--seeds", type=int, default=3, help="seeds for real time against lockstep (default: 3)")
-    ap.add_argument("--only", choices=("viewer",), help="run one section only")
+    ap.add_argument("--only", choices=("viewer", "latency"), help="run one section only")
     args = ap.parse_args()
     if args.only == "viewer":
         return viewer_section(Path(tempfile.mkdtemp(prefix="bench-viewer-")), args.realtime_steps)
+    if args.only == "latency":
+        lat = latency_section(Path(tempfile.mkdtemp(prefix="bench-latency-")), args.repeat, args.realtime_steps)
+        for name, value, target in latency_rows(lat, args.repeat):
+            print(f"{name:<74} {str(value):>14} {target:>12}")
+        print(json.dumps({"bench": "runtime", "results": {"latency_n5": lat}}))
+        return 0
     tmp = Path(tempfile.mkdtemp(prefix="bench-runtime-"))
     results: dict = {}
 
@@ -112,26 +157,7 @@ def main() -> int:
                            "faster_than_real_time": round(50.0 / lock_s, 1),
                            "in_process_s_median": round(ref_s, 3), "ratio_to_in_process": round(lock_s / ref_s, 1)}
 
-    # 2. Latency in real time at N = 5, p = 0.5: medians over repeated runs, then one tapped run.
-    rt5 = ("--robots", "5", "--steps", str(args.realtime_steps), "--seed", "1", "--p", "0.5", "--realtime")
-    lat_runs = []
-    for i in range(args.repeat):
-        _, s = swarm(tmp / "lat", *rt5)
-        t = s["transport"]
-        lat_runs.append((t["latency_ms"]["p50"], t["latency_ms"]["p99"],
-                         t["in_agent_latency_ms"]["p50"], t["in_agent_latency_ms"]["p99"],
-                         t["latency_all_detection_steps_ms"]["p50"], t["latency_all_detection_steps_ms"]["p99"]))
-    _, tapped = swarm(tmp / "lat-tap", *rt5, "--tap")
-    med = lambda i: statistics.median(r[i] for r in lat_runs)  # noqa: E731
-    results["latency_n5"] = {
-        "runs": args.repeat, "steps": args.realtime_steps, "p": 0.5,
-        "e2e_p50_ms": med(0), "e2e_p99_ms": med(1), "in_agent_p50_ms": med(2), "in_agent_p99_ms": med(3),
-        "all_detection_steps_p50_ms": med(4), "all_detection_steps_p99_ms": med(5),
-        "per_run_e2e_p50_p99_in_agent_p50_p99_all_steps_p50_p99_ms": lat_runs,
-        "observed_by_tap_ms": tapped["transport"]["observed_latency_ms"],
-        "note": "e2e: detection -> estimate corrected by a teammate's belief; all_detection_steps: every step "
-                "with a detection of a teammate; percentiles from the agents are upper edges of 2.3 % bins",
-    }
+    results["latency_n5"] = latency_section(tmp, args.repeat, args.realtime_steps)
 
     # 3. Scale in real time at 20 Hz.
     scale = {}
@@ -185,15 +211,7 @@ def main() -> int:
         ("lockstep N=5, 1000 steps, whole command [s, median]", r["lockstep"]["wall_s_median"], "<= 5"),
         ("  faster than real time [x]", r["lockstep"]["faster_than_real_time"], ">= 10"),
         ("  ratio to the in-process DE-EKF [x]", r["lockstep"]["ratio_to_in_process"], ""),
-        (f"real time N=5, p=0.5: detection -> corrected estimate p50 [ms, median of {args.repeat}]",
-         lat["e2e_p50_ms"], "<= 2"),
-        (f"real time N=5, p=0.5: detection -> corrected estimate p99 [ms, median of {args.repeat}]",
-         lat["e2e_p99_ms"], "<= 10"),
-        ("  every step with a detection of a teammate p50 / p99 [ms]",
-         f"{lat['all_detection_steps_p50_ms']} / {lat['all_detection_steps_p99_ms']}", ""),
-        ("  inside the agents p50 / p99 [ms]", f"{lat['in_agent_p50_ms']} / {lat['in_agent_p99_ms']}", ""),
-        ("  as the launcher's tap sees it p50 / p99 [ms]",
-         f"{lat['observed_by_tap_ms']['p50']} / {lat['observed_by_tap_ms']['p99']}", ""),
+        *latency_rows(lat, args.repeat),
     ]
     for n in (5, 20, 50):
         x = scale[n]

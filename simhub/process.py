@@ -323,6 +323,8 @@ class Simhub:
             if (set(self.team) - self.dropped) - got:
                 self.stats["late_steps"] += 1
         self.finished = True
+        if self._queued_estimates is not None:
+            self.stats["rejected"] += self._queued_estimates.errors
         self.stats["wall_s"] = time.monotonic() - t0
         self._say(f"done: {self.stats['steps']} steps in {self.stats['wall_s']:.2f} s"
                   + (f", {self.stats['late_steps']} late" if self.opt.mode == REALTIME else ""))

@@ -261,17 +261,26 @@ class QueuedSubscriber:
 
         self._sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(QUEUE_CAPACITY))
         self._fn = fn
+        self._closed = False
+        self.errors = 0  # samples ``fn`` raised on: counted and skipped, as Zenoh does for callbacks
+        self.last_error = ""
 
     def drain(self) -> int:
-        """Hand every waiting sample to ``fn``; return how many."""
+        """Hand every waiting sample to ``fn``; return how many. Nothing once undeclared."""
         n = 0
-        while (sample := self._sub.try_recv()) is not None:
-            self._fn(sample)
+        while not self._closed and (sample := self._sub.try_recv()) is not None:
+            try:
+                self._fn(sample)
+            except Exception as exc:  # one bad sample must not stop the reader's loop
+                self.errors += 1
+                self.last_error = f"{type(exc).__name__}: {exc}"
             n += 1
         return n
 
     def undeclare(self) -> None:
+        """Drain what is left, then stop the subscription."""
         self.drain()
+        self._closed = True
         self._sub.undeclare()
 
 

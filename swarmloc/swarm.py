@@ -92,7 +92,9 @@ def _signal_name(code: int) -> str:
 
 
 class Collector:
-    """The launcher's view of the run, filled from Zenoh callbacks."""
+    """The launcher's view of the run, filled from Zenoh callbacks and, without
+    the tap, from queued samples the launcher's loop drains (``drain``): then
+    ``est_arrival_s`` holds when an estimate was drained, not when it came."""
 
     def __init__(self, keys: Keys, team: tuple[str, ...], steps: int) -> None:
         self.keys = keys
@@ -220,6 +222,7 @@ class Collector:
 
     def finalize(self) -> None:
         """Counts that need the schedule (which robot stood still at each step)."""
+        self.rejected += sum(q.errors for q in self._queued)
         for step, observer in self._detections_seen:
             if self.stationary[step] != observer:
                 self.robot_detections[step] += 1
@@ -498,8 +501,10 @@ def run_swarm(req: SwarmRequest) -> int:
     if not interrupted:
         print(markdown_table(summary["methods"], 1), end="")
         t = summary["transport"]
-        lat = t["latency_ms"] if t["latency_ms"]["n"] else t["in_agent_latency_ms"]
-        which = "detection-to-corrected-estimate" if t["latency_ms"]["n"] else "in-agent"
+        lat, which = next(((t[k], name) for k, name in (
+            ("latency_ms", "detection-to-corrected-estimate"),
+            ("latency_all_detection_steps_ms", "detection-to-estimate"),
+            ("in_agent_latency_ms", "in-agent")) if t[k]["n"]), (t["in_agent_latency_ms"], "in-agent"))
         print(f"transport: {t['inter_agent_messages']} inter-agent messages ({t['inter_agent_bytes']} B) for "
               f"{t['detections']} detections; {which} latency ({req.mode}) p50 {lat['p50']} ms, p99 {lat['p99']} ms")
         print(f"run folder: {out}")
@@ -568,9 +573,10 @@ def _write_outputs(req: SwarmRequest, out: Path, team: tuple[str, ...], col: Col
         "messages_per_kind": per_kind,
         "inter_agent_messages_per_kind_tapped": col.kinds,
         # Detection -> corrected estimate, end to end: the simhub publishes a robot's
-        # sensors (stamped with the wall clock) -> its agent publishes the estimate
-        # that a teammate's belief corrected. Measured by every agent; each
-        # percentile is the upper edge of a 2.3 % histogram bin.
+        # sensors (stamped with the wall clock) -> its agent publishes the estimate,
+        # for the steps where a teammate's belief came and was tested, or was due
+        # and missed the deadline (AgentNode.e2e_corrected_latency). Measured by
+        # every agent; each percentile is the upper edge of a 2.3 % histogram bin.
         "latency_ms": _merged_latency(agents_out, "e2e_corrected_latency_histogram"),
         # The same clock, over every step with a detection of a teammate: also the
         # anchor's (which never fuses) and detections refused by the order.
