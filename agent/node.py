@@ -118,9 +118,18 @@ Sighting = tuple[str, float, float]
 @dataclass
 class _StepInputs:
     odom: Odometry | Sensors | None = None  # the control of the step: v_mps, omega_radps, dt_s, stamp_s
-    expected: int = 0  # detections the odometry announced
     detections: list[Sighting] = field(default_factory=list)
-    sent_s: float = 0.0  # the sender's wall clock at publication (Sensors only), 0.0 if unknown
+
+    @property
+    def expected(self) -> int:
+        """Detections the odometry announced (all of them come with a Sensors)."""
+        o = self.odom
+        return 0 if o is None else len(o.detections) if isinstance(o, Sensors) else o.n_detections
+
+    @property
+    def sent_s(self) -> float:
+        """The sender's wall clock at publication (Sensors only), 0.0 if unknown."""
+        return self.odom.sent_s if isinstance(self.odom, Sensors) else 0.0
 
     def complete(self) -> bool:
         return self.odom is not None and len(self.detections) >= self.expected
@@ -131,7 +140,8 @@ class _StepWork:
     step: int
     stamp_s: float
     key: RankKey
-    is_anchor: bool
+    anchor: str  # the stationary robot of the step
+    is_anchor: bool  # whether that is us
     deadline_s: float | None
     started_s: float = 0.0
     had_detections: bool = False
@@ -333,9 +343,7 @@ class AgentNode:
         if inputs.odom is not None or inputs.detections:
             return self._reject(f"second set of inputs for step {msg.step}")
         inputs.odom = msg
-        inputs.expected = len(msg.detections)
         inputs.detections = list(msg.detections)
-        inputs.sent_s = msg.sent_s
         return self._advance(now_s)
 
     def _on_sensor(self, msg: Odometry | Detection, now_s: float) -> list[Send]:
@@ -352,7 +360,6 @@ class AgentNode:
                 return self._reject(f"odometry for step {k} announces {msg.n_detections} detections, "
                                     f"{len(inputs.detections)} came")
             inputs.odom = msg
-            inputs.expected = msg.n_detections
         else:
             if inputs.odom is not None and len(inputs.detections) >= inputs.expected:
                 return self._reject(f"more detections for step {k} than its odometry announced")
@@ -404,8 +411,8 @@ class AgentNode:
                 self._announced_period = period
                 out.append(Send(ANCHOR, None, Anchor(self.me, stamp, k, period, f.pose.x_m, f.pose.y_m)))
             self.counters.skipped_order += len(robot_detections)
-            self._work = _StepWork(k, stamp, RankKey(0.0, self.me), True, None, now_s, bool(robot_detections),
-                                   inputs.sent_s)
+            self._work = _StepWork(k, stamp, RankKey(0.0, self.me), still, True, None, now_s,
+                                   bool(robot_detections), inputs.sent_s)
         else:
             odo = inputs.odom
             f.predict(odo.v_mps, odo.omega_radps, odo.dt_s)
@@ -418,7 +425,7 @@ class AgentNode:
                 key = RankKey(float("inf"), self.me)
             else:
                 key = rank_key(self.me, f.pose.x_m, f.pose.y_m, anchor[0], anchor[1])
-            self._work = _StepWork(k, stamp, key, False, None if timeout is None else now_s + timeout,
+            self._work = _StepWork(k, stamp, key, still, False, None if timeout is None else now_s + timeout,
                                    now_s, bool(robot_detections), inputs.sent_s)
             for target, range_m, bearing_rad in robot_detections:
                 if target in self._lost:
@@ -446,7 +453,8 @@ class AgentNode:
         f = self.filter
         assert w is not None and f is not None
         c = self.counters
-        due_before = c.fused + c.gated + c.skipped_timeout
+        # A correction was due: a belief came (then fused or gated), or one missed the deadline.
+        due = False
         if not w.is_anchor:
             granted: list[tuple[RankKey, int, tuple[float, float], Belief]] = []
             order = 0
@@ -455,16 +463,15 @@ class AgentNode:
                 for det in dets:
                     if isinstance(answer, Belief):
                         granted.append((RankKey(answer.distance_m, target), order, det, answer))
-                    elif isinstance(answer, Refusal):
-                        if answer.reason == "stale":
-                            c.skipped_timeout += 1  # the partner had moved on: a timing loss
-                        else:
-                            c.skipped_order += 1
+                    elif isinstance(answer, Refusal) and answer.reason != "stale":
+                        c.skipped_order += 1
                     elif answer == "lost":
                         c.skipped_lost += 1
-                    else:
+                    else:  # no reply by the deadline, or "stale": the partner had moved on
                         c.skipped_timeout += 1
+                        due = True
                     order += 1
+            due = due or bool(granted)
             for _, _, (range_m, bearing_rad), b in sorted(granted, key=lambda g: (g[0], g[1])):
                 outcome = f.fuse_robot(Pose(b.x_m, b.y_m, b.yaw_rad), cov3_of(b.cov), range_m, bearing_rad)
                 if outcome is Outcome.FUSED:
@@ -473,7 +480,7 @@ class AgentNode:
                     c.gated += 1
         c.steps += 1
         if w.had_detections:
-            self._timing[w.step] = (w.started_s, w.sent_s, c.fused + c.gated + c.skipped_timeout > due_before)
+            self._timing[w.step] = (w.started_s, w.sent_s, due)
             while len(self._timing) > 8:  # estimates the transport never reported: forget
                 del self._timing[min(self._timing)]
         self.done_step = w.step
@@ -543,6 +550,6 @@ class AgentNode:
             self.counters.stale += 1
             return []
         w.answers[msg.sender] = msg
-        if isinstance(msg, Belief) and msg.sender == self.stationary_at(msg.step):
-            self._anchor_belief = (msg.step // self.settings.period_steps, msg)
+        if isinstance(msg, Belief) and msg.sender == w.anchor:
+            self._anchor_belief = (w.step // self.settings.period_steps, msg)
         return self._finalize(now_s) if w.answered() else []

@@ -493,14 +493,14 @@ def _field_names(cls: type) -> frozenset[str]:
 
 def from_map(data: Mapping[str, Any]) -> Message:
     """Build a message from a decoded map; raise ProtocolError if invalid."""
-    if type(data) is not dict and not isinstance(data, Mapping):
+    if not isinstance(data, Mapping):
         raise ProtocolError(f"a message must be a map, got {type(data).__name__}")
     kind = data.get("kind")
     cls = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else None
     if cls is None:
         raise ProtocolError(f"unknown message kind {kind!r}")
     version = data.get("v")
-    if not (type(version) is list and len(version) == 2 and type(version[0]) is int and type(version[1]) is int) and (
+    if (
         not isinstance(version, (list, tuple))
         or len(version) != 2
         or not all(isinstance(x, int) and not isinstance(x, bool) for x in version)

@@ -43,10 +43,12 @@ _STALL_LIMIT_FACTOR = 6
 def sensors_in_publish_order(step: StepEvents) -> list[Sensors]:
     """The stationary robot's Sensors first, then the others' in team order.
 
-    The stationary robot answers every request at once, so the others wait
-    on it first. It comes from the public schedule, which every agent also
-    computes; a sensor bridge can do the same. In lockstep the order changes
-    nothing; in real time only which replies beat their deadline.
+    The stationary robot answers requests at once (each observer's first of
+    the period; later ones use the belief it kept), so it goes first. It
+    comes from the public schedule, which every agent also computes; a
+    sensor bridge can do the same. In lockstep the order changes nothing; in
+    real time only which replies beat their deadline (publishing it last
+    instead measured within noise, README "Benchmarks").
     """
     still = step.tick.stationary
     return sorted(step.sensors(), key=lambda m: m.sender != still)  # stable: team order after it

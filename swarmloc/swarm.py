@@ -115,11 +115,11 @@ class Collector:
         self.rejected = 0
         self.done_step = -1
         self._last_per_robot = np.full(n, -1)
-        self._detections_seen: list[tuple[int, str]] = []
+        self._detections_seen: list[tuple[int, str, int]] = []  # (step, observer, detections of teammates)
         self._queued: list[QueuedSubscriber] = []
 
     def subscribe(self, session: Any, tap: bool) -> list[Any]:
-        """Estimates, truth and the clock; with ``tap``, also every detection and
+        """Estimates and truth; with ``tap``, also the clock, every detection and
         inter-agent message (an independent count, and latency as an observer sees it).
 
         Without the tap, estimates and truth wait in Zenoh's queue until
@@ -128,22 +128,16 @@ class Collector:
         takes each message as it comes.
         """
         k = self.keys
-        subs: list[Any]
-        if tap:
-            subs = [session.declare_subscriber(k.all_robots("estimate"), direct(self._on_estimate)),
-                    session.declare_subscriber(k.all_robots("truth"), direct(self._on_truth))]
-        else:
+        if not tap:
             self._queued = [QueuedSubscriber(session, k.all_robots("estimate"), self._on_estimate),
                             QueuedSubscriber(session, k.all_robots("truth"), self._on_truth)]
-            subs = list(self._queued)
-        if tap:
-            subs += [
+            return list(self._queued)
+        return [session.declare_subscriber(k.all_robots("estimate"), direct(self._on_estimate)),
+                session.declare_subscriber(k.all_robots("truth"), direct(self._on_truth)),
                 session.declare_subscriber(k.clock, direct(self._on_clock)),
                 session.declare_subscriber(k.all_robots("sensors"), direct(self._on_sensors)),
                 session.declare_subscriber(k.all_belief_traffic, direct(self._on_inter_agent)),
-                session.declare_subscriber(k.anchor, direct(self._on_inter_agent)),
-            ]
-        return subs
+                session.declare_subscriber(k.anchor, direct(self._on_inter_agent))]
 
     def drain(self) -> None:
         """Handle what the queued subscribers hold (none with the tap)."""
@@ -194,7 +188,7 @@ class Collector:
         i = self.index[m.sender]
         with self.lock:
             self.robot_detections_total += teammates
-            self._detections_seen.extend([(m.step, m.sender)] * teammates)
+            self._detections_seen.append((m.step, m.sender, teammates))
             if np.isnan(self.det_arrival_s[m.step, i]):
                 self.det_arrival_s[m.step, i] = now
 
@@ -223,9 +217,9 @@ class Collector:
     def finalize(self) -> None:
         """Counts that need the schedule (which robot stood still at each step)."""
         self.rejected += sum(q.errors for q in self._queued)
-        for step, observer in self._detections_seen:
+        for step, observer, n in self._detections_seen:
             if self.stationary[step] != observer:
-                self.robot_detections[step] += 1
+                self.robot_detections[step] += n
 
 
 def _spawn(name: str, args: list[str], logs: Path, env: dict[str, str]) -> Child:
@@ -501,10 +495,9 @@ def run_swarm(req: SwarmRequest) -> int:
     if not interrupted:
         print(markdown_table(summary["methods"], 1), end="")
         t = summary["transport"]
-        lat, which = next(((t[k], name) for k, name in (
-            ("latency_ms", "detection-to-corrected-estimate"),
-            ("latency_all_detection_steps_ms", "detection-to-estimate"),
-            ("in_agent_latency_ms", "in-agent")) if t[k]["n"]), (t["in_agent_latency_ms"], "in-agent"))
+        # The first of these with any sample: a run without fused detections has none of the first.
+        which, lat = next(((name, t[k]) for k, name in _HEADLINE_LATENCIES if t[k]["n"]),
+                          ("in-agent", t["in_agent_latency_ms"]))
         print(f"transport: {t['inter_agent_messages']} inter-agent messages ({t['inter_agent_bytes']} B) for "
               f"{t['detections']} detections; {which} latency ({req.mode}) p50 {lat['p50']} ms, p99 {lat['p99']} ms")
         print(f"run folder: {out}")
@@ -529,6 +522,11 @@ def _percentiles_ms(values_s: np.ndarray) -> dict[str, float | int | None]:
     return {"n": int(v.size), "p50": round(float(np.percentile(v, 50)), 3),
             "p90": round(float(np.percentile(v, 90)), 3), "p99": round(float(np.percentile(v, 99)), 3),
             "max": round(float(v.max()), 3)}
+
+
+_HEADLINE_LATENCIES = (("latency_ms", "detection-to-corrected-estimate"),
+                       ("latency_all_detection_steps_ms", "detection-to-estimate"),
+                       ("in_agent_latency_ms", "in-agent"))
 
 
 def _merged_latency(reports: list[dict[str, Any]], key: str = "latency_histogram") -> dict[str, Any]:
