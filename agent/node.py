@@ -13,9 +13,12 @@ One step k of robot i (SPEC.md, "one protocol that keeps the order"):
    At the first step of its period it announces its position (Anchor).
    It is final at once.
 3. Otherwise i predicts, ranks itself by d_i = |p_i - p_anchor| (ties by id)
-   and sends one BeliefRequest(k, d_i) to each robot it detected. The
-   anchor's belief does not change during its period, so i asks it once a
-   period and keeps the answer for its later detections of the anchor.
+   and sends one BeliefRequest(k, d_i) to each robot it detected, except:
+   - the anchor's belief does not change during its period, so i asks it
+     once a period and keeps the answer for its later detections of it;
+   - a robot that i's own detection places clearly farther from the anchor
+     than i would refuse (4.), so i does not ask it
+     (``agent.ordering.seen_ranking_after``; ``skipped_by_sight``).
 4. A robot j asked by i answers with its final belief at k if j is the
    anchor or (d_j, j) < (d_i, i), once j is final; otherwise at once with
    Refusal("order"). Waits point only toward smaller keys and end at the
@@ -39,7 +42,7 @@ from agent.ekf import Outcome
 from agent.filter import ControlNoise, MeasurementNoise, RobotFilter
 from agent.histogram import LatencyHistogram
 from agent.models import Cov3, Pose
-from agent.ordering import RankKey, may_fuse, rank_key
+from agent.ordering import RankKey, may_fuse, rank_key, seen_ranking_after
 from protocol.messages import (
     Anchor,
     Belief,
@@ -74,6 +77,9 @@ class AgentSettings:
     control_noise: ControlNoise = field(default_factory=ControlNoise)
     measurement_noise: MeasurementNoise = field(default_factory=MeasurementNoise)
     gate_nis: float = 9.210340371976184
+    # Ask no belief of a teammate our detection places farther from the anchor
+    # than us by more than this many standard deviations; 0 always asks.
+    sight_margin_sigma: float = 5.0
     # None: wait for every reply (lockstep, deterministic). Else skip after this.
     reply_timeout_s: float | None = None
     # Inputs held for future steps at most; more means the agent is hopelessly behind.
@@ -95,6 +101,7 @@ class AgentCounters:
     fused: int = 0
     gated: int = 0
     skipped_order: int = 0  # the target ranked after us (or we stood still)
+    skipped_by_sight: int = 0  # our detection placed the target clearly after us: not asked
     skipped_timeout: int = 0  # no reply before the deadline
     skipped_lost: int = 0  # the target's agent is gone
     skipped_no_anchor: int = 0  # the anchor's position never came
@@ -107,7 +114,8 @@ class AgentCounters:
 
     @property
     def skipped(self) -> int:
-        return self.skipped_order + self.skipped_timeout + self.skipped_lost + self.skipped_no_anchor
+        return (self.skipped_order + self.skipped_by_sight + self.skipped_timeout + self.skipped_lost
+                + self.skipped_no_anchor)
 
 
 # One detection as the agent keeps it: (target, range_m, bearing_rad), the
@@ -432,6 +440,9 @@ class AgentNode:
                     self.counters.skipped_lost += 1
                     continue
                 self._work.detections.setdefault(target, []).append((range_m, bearing_rad))
+            if anchor is not None:
+                for target in self._seen_after(self._work.detections, still, key, anchor):
+                    self.counters.skipped_by_sight += len(self._work.detections.pop(target))
             kept = self._anchor_belief
             for target, dets in self._work.detections.items():
                 if target == still and kept is not None and kept[0] == period:
@@ -447,6 +458,19 @@ class AgentNode:
         if self._work.answered():
             out += self._finalize(now_s)
         return out
+
+    def _seen_after(self, detections: dict[str, list[tuple[float, float]]], still: str, key: RankKey,
+                    anchor: tuple[float, float]) -> list[str]:
+        """Teammates that every detection of this step places clearly after us: they would refuse."""
+        f = self.filter
+        assert f is not None
+        margin = self.settings.sight_margin_sigma
+        pose, cov = f.pose, f.cov
+        return [target for target, dets in detections.items()
+                if target != still and all(
+                    seen_ranking_after(key, pose.x_m, pose.y_m, pose.yaw_rad, cov, range_m, bearing_rad,
+                                       *f.measurement_noise.variances(range_m), anchor[0], anchor[1], margin)
+                    for range_m, bearing_rad in dets)]
 
     def _finalize(self, now_s: float) -> list[Send]:
         w = self._work

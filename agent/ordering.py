@@ -6,6 +6,11 @@ and an observer fuses a detection only if the target ranks before it or is
 the anchor. Information therefore flows from near to far and never back, and
 each robot can decide alone, with no messages: that is what lets the same
 rule run across processes.
+
+An observer also knows, from its own detection, roughly where the target
+is. When that places the target clearly farther from the anchor than the
+observer, the target would refuse ("not before you"), so the observer does
+not ask (``seen_ranking_after``). Half of all requests were such refusals.
 """
 
 from __future__ import annotations
@@ -27,6 +32,44 @@ def rank_key(robot_id: str, x_m: float, y_m: float, anchor_x_m: float, anchor_y_
 def may_fuse(observer: RankKey, target: RankKey, target_is_anchor: bool) -> bool:
     """Whether the observer may fuse its detection of the target in this step."""
     return target_is_anchor or target < observer
+
+
+def seen_ranking_after(
+    observer: RankKey,
+    x_m: float,
+    y_m: float,
+    yaw_rad: float,
+    cov: tuple[float, float, float, float, float, float],
+    range_m: float,
+    bearing_rad: float,
+    var_range_m2: float,
+    var_bearing_rad2: float,
+    anchor_x_m: float,
+    anchor_y_m: float,
+    margin_sigma: float,
+) -> bool:
+    """Whether the observer's own detection places the target farther from the
+    anchor than the observer, by more than ``margin_sigma`` standard deviations.
+
+    (x_m, y_m, yaw_rad) and ``cov`` (xx, xy, xyaw, yy, yyaw, yawyaw) are the
+    observer's predicted belief; the detection puts the target at
+    p + range (cos(yaw + bearing), sin(yaw + bearing)). The gap between the
+    two distances to the anchor is uncertain through:
+    - the observer's position, which enters both distances (variance at most
+      4 (xx + yy));
+    - the target's own estimate, whose covariance the observer does not
+      know: taken as the observer's (xx + yy);
+    - its yaw and the bearing noise, times the range; the range noise.
+    A non-positive margin, or a belief that is not finite, never skips.
+    """
+    if not margin_sigma > 0.0:
+        return False
+    heading = yaw_rad + bearing_rad
+    target_x_m = x_m + range_m * math.cos(heading)
+    target_y_m = y_m + range_m * math.sin(heading)
+    gap_m = math.hypot(target_x_m - anchor_x_m, target_y_m - anchor_y_m) - observer.distance_m
+    var_m2 = 5.0 * (cov[0] + cov[3]) + range_m * range_m * (cov[5] + var_bearing_rad2) + var_range_m2
+    return gap_m > 0.0 and gap_m * gap_m > margin_sigma * margin_sigma * var_m2
 
 
 def correction_order(keys: Mapping[str, RankKey], anchor_id: str) -> list[str]:

@@ -60,6 +60,9 @@ class ScenarioConfig:
     max_range_m: float = _f(0.0, "sensor range limit; 0 means unlimited", "m")
     fov_deg: float = _f(360.0, "sensor field of view, centred on the heading", "deg")
     gate_nis: float = _f(9.210340371976184, "chi-square(2) gate on the innovation; 9.21 is 99 %")
+    sight_margin_sigma: float = _f(
+        5.0, "DE-EKF asks no belief of a teammate that the observer's own detection places farther from the "
+        "anchor than itself by more than this many standard deviations (it would refuse); 0 always asks", "std")
 
     def __post_init__(self) -> None:
         checks = [
@@ -83,6 +86,7 @@ class ScenarioConfig:
             (self.max_range_m >= 0, "max_range_m must be >= 0"),
             (0 < self.fov_deg <= 360, "fov_deg must be in (0, 360]"),
             (self.gate_nis > 0, "gate_nis must be > 0"),
+            (self.sight_margin_sigma >= 0, "sight_margin_sigma must be >= 0 (0 always asks)"),
             (self.range_std_m > 0 and self.bearing_std_rad > 0, "measurement noise stds must be > 0"),
         ]
         for f in dataclasses.fields(self):

@@ -77,7 +77,8 @@ def parse_sweep(text: str) -> tuple[float, ...]:
 
 
 # The scenario settings an agent uses: its team, the schedule and its noise models.
-AGENT_FIELDS = ("robots", "period_steps", "sigma_v_mps", "sigma_omega_radps", "range_std_m", "bearing_std_rad", "gate_nis")
+AGENT_FIELDS = ("robots", "period_steps", "sigma_v_mps", "sigma_omega_radps", "range_std_m", "bearing_std_rad", "gate_nis",
+                "sight_margin_sigma")
 
 
 def _add_scenario_flags(parser: argparse.ArgumentParser, only: Sequence[str] | None = None) -> None:
@@ -311,7 +312,7 @@ def _cmd_agent(args: argparse.Namespace, argv: Sequence[str]) -> int:
         robot_id=args.id, team=team, seed=args.seed, period_steps=config.period_steps,
         control_noise=ControlNoise("fixed", config.sigma_v_mps, config.sigma_omega_radps),
         measurement_noise=MeasurementNoise(config.range_std_m, config.bearing_std_rad),
-        gate_nis=config.gate_nis, reply_timeout_s=args.reply_timeout_s,
+        gate_nis=config.gate_nis, sight_margin_sigma=config.sight_margin_sigma, reply_timeout_s=args.reply_timeout_s,
         observers=tuple(o for o in args.observers.split(",") if o),
     )
     run_agent(settings, _session_opener(args), keys, args.report, exit_with_parent=args.exit_with_parent)

@@ -6,7 +6,9 @@
   are corrected nearest first, and an observer fuses a detection only of a
   robot already corrected in this step (or of the anchor). This is the
   in-process reference of the distributed runtime: the same rule, the same
-  kernels.
+  kernels. Like the agents, it skips unasked the detections that place the
+  target clearly after the observer (``agent.ordering.seen_ranking_after``):
+  the target would refuse them anyway.
 - ``c-ekf``: one joint 3N-state EKF over all robot-robot detections, with
   the cross-correlations kept: the accuracy reference.
 
@@ -26,7 +28,7 @@ from agent.ekf import Outcome
 from agent.filter import ControlNoise, MeasurementNoise, RobotFilter
 from agent.joint import joseph_update, observer_jacobian, pose_of, predict_blocks, target_jacobian
 from agent.models import Cov3, Pose, motion_step, range_bearing, wrap_angle_rad
-from agent.ordering import RankKey, correction_order, may_fuse, rank_key
+from agent.ordering import RankKey, correction_order, may_fuse, rank_key, seen_ranking_after
 from protocol.messages import Detection
 from simhub.config import ScenarioConfig
 from simhub.scenario import Scenario
@@ -48,6 +50,7 @@ class FusionEvent(NamedTuple):
     observer_key: RankKey
     target_key: RankKey
     outcome: str  # "fused", "gated" or "skipped"
+    seen_after: bool = False  # skipped unasked: the observer's detection placed the target clearly after it
 
 
 @dataclass
@@ -141,8 +144,25 @@ def robot_detections_by_observer(
     return out
 
 
+def seen_after(f: RobotFilter, key: RankKey, detections: list[Detection], still: str, anchor: Pose,
+               margin_sigma: float) -> set[str]:
+    """Teammates that every one of ``f``'s detections places clearly after it (it does not ask them).
+
+    ``f`` holds its predicted belief: the agent decides before it fuses anything."""
+    by_target: dict[str, list[Detection]] = {}
+    for det in detections:
+        by_target.setdefault(det.target, []).append(det)
+    p = f.pose
+    return {target for target, dets in by_target.items()
+            if target != still and all(
+                seen_ranking_after(key, p.x_m, p.y_m, p.yaw_rad, f.cov, d.range_m, d.bearing_rad,
+                                   *f.measurement_noise.variances(d.range_m), anchor.x_m, anchor.y_m, margin_sigma)
+                for d in dets)}
+
+
 def run_de_ekf(scenario: Scenario, trace: Callable[[FusionEvent], None] | None = None) -> MethodResult:
     filters = _filters(scenario)
+    margin = scenario.config.sight_margin_sigma
     states = np.empty((len(scenario.steps), len(scenario.team), len(STATE_COLUMNS)))
     for k, step in enumerate(scenario.steps):
         still = step.tick.stationary
@@ -152,15 +172,17 @@ def run_de_ekf(scenario: Scenario, trace: Callable[[FusionEvent], None] | None =
         by_observer = robot_detections_by_observer(step.detections, scenario.team)
         for rid in correction_order(keys, still):
             f = filters[rid]
+            unasked = set() if rid == still else seen_after(f, keys[rid], by_observer[rid], still, anchor, margin)
             for det in sorted(by_observer[rid], key=lambda d: keys[d.target]):
-                if rid != still and may_fuse(keys[rid], keys[det.target], det.target == still):
+                if (rid != still and det.target not in unasked
+                        and may_fuse(keys[rid], keys[det.target], det.target == still)):
                     partner = filters[det.target]
                     outcome = f.fuse_robot(partner.pose, partner.cov, det.range_m, det.bearing_rad).value
                 else:
                     f.skip()
                     outcome = "skipped"
                 if trace is not None:
-                    trace(FusionEvent(k, rid, det.target, keys[rid], keys[det.target], outcome))
+                    trace(FusionEvent(k, rid, det.target, keys[rid], keys[det.target], outcome, det.target in unasked))
         _record(states, k, scenario.team, filters)
     return _result("de-ekf", states, filters)
 

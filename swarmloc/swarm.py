@@ -566,6 +566,9 @@ def _write_outputs(req: SwarmRequest, out: Path, team: tuple[str, ...], col: Col
         # Detections of the anchor fused from the belief it gave earlier in its
         # period (it does not change while the anchor stands still): no message.
         "anchor_reused": sum(int(rep.get("anchor_reused", 0)) for rep in agents_out),
+        # Detections whose target the observer saw clearly after itself in the
+        # order: it would refuse, so nobody asked it (agent.ordering.seen_ranking_after).
+        "skipped_by_sight": sum(int(rep.get("skipped_by_sight", 0)) for rep in agents_out),
         "gated": sum(result.gated.values()),
         "skipped": sum(result.skipped.values()),
         "messages_per_kind": per_kind,

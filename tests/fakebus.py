@@ -17,6 +17,7 @@ from agent.filter import ControlNoise, MeasurementNoise
 from agent.node import ANCHOR, ESTIMATE, READY, REPLY, REQUEST, AgentNode, AgentSettings, Send
 from protocol.messages import Estimate, Message
 from simhub.scenario import Scenario
+from swarmloc.methods import FusionEvent, run_de_ekf
 
 INTER_AGENT = (ANCHOR, REQUEST, REPLY)
 
@@ -31,6 +32,7 @@ def settings_for(scenario: Scenario, robot_id: str, reply_timeout_s: float | Non
         control_noise=ControlNoise("fixed", c.sigma_v_mps, c.sigma_omega_radps),
         measurement_noise=MeasurementNoise(c.range_std_m, c.bearing_std_rad),
         gate_nis=c.gate_nis,
+        sight_margin_sigma=c.sight_margin_sigma,
         reply_timeout_s=reply_timeout_s,
     )
 
@@ -114,20 +116,32 @@ def run_lockstep(scenario: Scenario, shuffle_seed: int | None = None,
     return bus, states
 
 
-def requests_per_step(scenario: Scenario) -> dict[int, int]:
-    """Belief requests the protocol sends at each step, computed from the scenario alone.
+def unasked_by_sight(scenario: Scenario) -> set[tuple[int, str, str]]:
+    """(step, observer, target) of the detections the in-process reference skips
+    unasked: the observer's own detection placed the target clearly after it."""
+    events: list[FusionEvent] = []
+    run_de_ekf(scenario, trace=events.append)
+    return {(e.step, e.observer, e.target) for e in events if e.seen_after}
 
-    One per detection of a teammate by a moving robot, except detections of the
-    anchor after an observer's first of the period: it keeps the anchor's
-    belief, which does not change while the anchor stands still.
+
+def requests_per_step(scenario: Scenario) -> dict[int, int]:
+    """Belief requests the protocol sends at each step, from the scenario and
+    the reference's sight decisions.
+
+    One per detection of a teammate by a moving robot, except:
+    - detections of the anchor after an observer's first of the period: it
+      keeps the anchor's belief, which does not change while it stands still;
+    - detections that place the target clearly after the observer
+      (``unasked_by_sight``).
     """
     period_steps = scenario.config.period_steps
+    unasked = unasked_by_sight(scenario)
     asked_anchor: set[tuple[str, int]] = set()  # (observer, period)
     counts: dict[int, int] = defaultdict(int)
     for s in scenario.steps:
         k, still = s.tick.step, s.tick.stationary
         for d in s.detections:
-            if d.target not in scenario.team or d.sender == still:
+            if d.target not in scenario.team or d.sender == still or (k, d.sender, d.target) in unasked:
                 continue
             if d.target == still:
                 if (d.sender, k // period_steps) in asked_anchor:

@@ -15,7 +15,7 @@ from protocol.messages import Belief, BeliefRequest, Detection, Odometry, Refusa
 from simhub.config import ScenarioConfig
 from simhub.scenario import simulate
 from swarmloc.methods import run_de_ekf
-from tests.fakebus import FakeBus, detections_per_step, requests_per_step, run_lockstep, settings_for
+from tests.fakebus import FakeBus, detections_per_step, requests_per_step, run_lockstep, settings_for, unasked_by_sight
 
 
 @pytest.fixture(scope="module", params=[0.2, 1.0])
@@ -62,7 +62,8 @@ def test_messages_only_because_of_detections(scenario):
         anchors = channels.count(ANCHOR)
         assert anchors == (1 if k % K == 0 else 0)
         # One request and one reply per detection by a moving robot, but for the
-        # anchor's belief, which each observer asks for once a period.
+        # anchor's belief, which each observer asks for once a period, and for
+        # teammates its detection places clearly after it.
         assert channels.count(REQUEST) == requests[k] <= per_step[k]
         assert channels.count(REPLY) == requests[k]
         assert len(channels) == anchors + 2 * requests[k]
@@ -76,10 +77,31 @@ def test_messages_only_because_of_detections(scenario):
 def test_the_anchors_belief_is_asked_for_once_a_period(scenario):
     """Later detections of the anchor reuse the belief it gave: it does not change while it stands still."""
     bus, _ = run_lockstep(scenario)
-    saved = sum(detections_per_step(scenario).values()) - sum(requests_per_step(scenario).values())
+    saved = (sum(detections_per_step(scenario).values()) - sum(requests_per_step(scenario).values())
+             - len(unasked_by_sight(scenario)))
     assert sum(node.counters.anchor_reused for node in bus.nodes.values()) == saved
     if scenario.config.p == 1.0:
         assert saved > 0, "at p = 1 observers should see the anchor more than once a period"
+
+
+def test_teammates_seen_after_us_are_not_asked(scenario):
+    """A detection that places the target clearly after the observer sends no request;
+    the reference skips the same detections, and none it would have fused."""
+    bus, _ = run_lockstep(scenario)
+    unasked = unasked_by_sight(scenario)
+    assert len(unasked) > 0
+    assert sum(node.counters.skipped_by_sight for node in bus.nodes.values()) == len(unasked)
+    asked = {(step, msg.sender, msg.target) for step, channel, _, msg in bus.inter_agent if channel == REQUEST}
+    assert not asked & unasked
+    # Without the rule every one of them is asked, and refused: the estimates do not change.
+    plain = dataclasses.replace(scenario, config=dataclasses.replace(scenario.config, sight_margin_sigma=0.0))
+    plain_bus, plain_states = run_lockstep(plain)
+    _, states = run_lockstep(scenario)
+    assert np.array_equal(plain_states, states)
+    assert sum(node.counters.skipped_by_sight for node in plain_bus.nodes.values()) == 0
+    refused = {(step, msg.target, msg.sender) for step, channel, _, msg in plain_bus.inter_agent
+               if channel == REPLY and isinstance(msg, Refusal) and msg.reason == "order"}
+    assert unasked <= refused
 
 
 def test_bad_inputs_are_counted_and_change_nothing(scenario):
@@ -245,11 +267,14 @@ def test_a_late_request_gets_the_belief_of_its_own_step():
     bus.start(sc)
     for k in range(10):
         bus.step(sc, k)
-    mover = next(r for r in sc.team if r not in (sc.steps[9].tick.stationary, sc.steps[10].tick.stationary))
-    node = nodes[mover]
-    for m in (*sc.steps[10].odometry, *sc.steps[10].detections):
-        if m.sender == mover:
-            node.handle(m, 0.0)  # it predicts step 10 and asks its partners; nobody answers yet
+    movers = [r for r in sc.team if r not in (sc.steps[9].tick.stationary, sc.steps[10].tick.stationary)]
+    for mover in movers:  # one that asks a partner (the others may see that all rank after them)
+        node = nodes[mover]
+        for m in (*sc.steps[10].odometry, *sc.steps[10].detections):
+            if m.sender == mover:
+                node.handle(m, 0.0)  # it predicts step 10 and asks its partners; nobody answers yet
+        if node.busy:
+            break
     assert node.busy and node.done_step == 9
     asker = next(r for r in sc.team if r != mover)
     out = node.handle(BeliefRequest(asker, 0.5, 9, mover, 1e9), 0.0)

@@ -63,7 +63,8 @@ def test_messages_only_on_detections(runs, tmp_path):
         anchors, req, rep = int(row["anchors"]), int(row["requests"]), int(row["replies"])
         assert anchors == (1 if k % 100 == 0 else 0), row
         # One request and one reply per detection, but for a detection of the
-        # anchor whose belief the observer already has for this period.
+        # anchor whose belief the observer already has for this period, and one
+        # that places the target clearly after the observer (it would refuse).
         assert req == rep <= det, row
         unasked += det - req
         if det == 0 and k % 100:
@@ -71,7 +72,8 @@ def test_messages_only_on_detections(runs, tmp_path):
             assert anchors + req + rep == 0
     assert quiet > 100  # most steps at p = 0.05 have no detection
     t = json.loads((out / "summary.json").read_text())["transport"]
-    assert t["anchor_reused"] == unasked
+    assert t["anchor_reused"] + t["skipped_by_sight"] == unasked
+    assert t["skipped_by_sight"] > 0
     assert t["inter_agent_messages"] == t["inter_agent_messages_tapped"]
     assert t["inter_agent_messages"] <= 2 * t["detections"] + 3
 
