@@ -18,7 +18,7 @@ One step k of robot i (SPEC.md, "one protocol that keeps the order"):
      once a period and keeps the answer for its later detections of it;
    - a robot that i's own detection places clearly farther from the anchor
      than i would refuse (4.), so i does not ask it
-     (``agent.ordering.seen_ranking_after``; ``skipped_by_sight``).
+     (``agent.ordering.sight_gap_sigma``; ``skipped_by_sight``).
 4. A robot j asked by i answers with its final belief at k if j is the
    anchor or (d_j, j) < (d_i, i), once j is final; otherwise at once with
    Refusal("order"). Waits point only toward smaller keys and end at the
@@ -42,7 +42,7 @@ from agent.ekf import Outcome
 from agent.filter import ControlNoise, MeasurementNoise, RobotFilter
 from agent.histogram import LatencyHistogram
 from agent.models import Cov3, Pose
-from agent.ordering import RankKey, may_fuse, rank_key, seen_ranking_after
+from agent.ordering import RankKey, may_fuse, rank_key, seen_ranking_after, sight_gap_sigma
 from protocol.messages import (
     Anchor,
     Belief,
@@ -463,14 +463,15 @@ class AgentNode:
                     anchor: tuple[float, float]) -> list[str]:
         """Teammates that every detection of this step places clearly after us: they would refuse."""
         f = self.filter
-        assert f is not None
         margin = self.settings.sight_margin_sigma
-        pose, cov = f.pose, f.cov
+        if f is None or not margin > 0.0:
+            return []
+        p, cov, noise = f.pose, f.cov, f.measurement_noise
         return [target for target, dets in detections.items()
-                if target != still and all(
-                    seen_ranking_after(key, pose.x_m, pose.y_m, pose.yaw_rad, cov, range_m, bearing_rad,
-                                       *f.measurement_noise.variances(range_m), anchor[0], anchor[1], margin)
-                    for range_m, bearing_rad in dets)]
+                if target != still and seen_ranking_after(
+                    (sight_gap_sigma(key, p.x_m, p.y_m, p.yaw_rad, cov, range_m, bearing_rad,
+                                     *noise.variances(range_m), anchor[0], anchor[1])
+                     for range_m, bearing_rad in dets), margin)]
 
     def _finalize(self, now_s: float) -> list[Send]:
         w = self._work

@@ -10,13 +10,13 @@ rule run across processes.
 An observer also knows, from its own detection, roughly where the target
 is. When that places the target clearly farther from the anchor than the
 observer, the target would refuse ("not before you"), so the observer does
-not ask (``seen_ranking_after``). Half of all requests were such refusals.
+not ask (``sight_gap_sigma``, ``seen_ranking_after``). Half of all requests were such refusals.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Mapping, NamedTuple
+from typing import Iterable, Mapping, NamedTuple
 
 
 class RankKey(NamedTuple):
@@ -34,7 +34,7 @@ def may_fuse(observer: RankKey, target: RankKey, target_is_anchor: bool) -> bool
     return target_is_anchor or target < observer
 
 
-def seen_ranking_after(
+def sight_gap_sigma(
     observer: RankKey,
     x_m: float,
     y_m: float,
@@ -46,10 +46,9 @@ def seen_ranking_after(
     var_bearing_rad2: float,
     anchor_x_m: float,
     anchor_y_m: float,
-    margin_sigma: float,
-) -> bool:
-    """Whether the observer's own detection places the target farther from the
-    anchor than the observer, by more than ``margin_sigma`` standard deviations.
+) -> float:
+    """How far beyond the observer, from the anchor, its own detection places
+    the target: in standard deviations of that gap (negative: nearer).
 
     (x_m, y_m, yaw_rad) and ``cov`` (xx, xy, xyaw, yy, yyaw, yawyaw) are the
     observer's predicted belief; the detection puts the target at
@@ -60,16 +59,23 @@ def seen_ranking_after(
     - the target's own estimate, whose covariance the observer does not
       know: taken as the observer's (xx + yy);
     - its yaw and the bearing noise, times the range; the range noise.
-    A non-positive margin, or a belief that is not finite, never skips.
+    NaN if the belief is not finite.
     """
-    if not margin_sigma > 0.0:
-        return False
     heading = yaw_rad + bearing_rad
     target_x_m = x_m + range_m * math.cos(heading)
     target_y_m = y_m + range_m * math.sin(heading)
     gap_m = math.hypot(target_x_m - anchor_x_m, target_y_m - anchor_y_m) - observer.distance_m
     var_m2 = 5.0 * (cov[0] + cov[3]) + range_m * range_m * (cov[5] + var_bearing_rad2) + var_range_m2
-    return gap_m > 0.0 and gap_m * gap_m > margin_sigma * margin_sigma * var_m2
+    if not var_m2 > 0.0:
+        return math.nan if var_m2 != var_m2 else math.copysign(math.inf, gap_m)
+    return gap_m / math.sqrt(var_m2)
+
+
+def seen_ranking_after(gaps_sigma: Iterable[float], margin_sigma: float) -> bool:
+    """Whether the observer need not ask: every detection of the target this
+    step (their ``sight_gap_sigma``) places it beyond the margin. A margin
+    of 0 always asks; so does a gap that is NaN."""
+    return margin_sigma > 0.0 and all(g > margin_sigma for g in gaps_sigma)
 
 
 def correction_order(keys: Mapping[str, RankKey], anchor_id: str) -> list[str]:

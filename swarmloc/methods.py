@@ -19,6 +19,7 @@ also fuse nothing, as the paper's anchor.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Callable, NamedTuple
 
@@ -28,7 +29,7 @@ from agent.ekf import Outcome
 from agent.filter import ControlNoise, MeasurementNoise, RobotFilter
 from agent.joint import joseph_update, observer_jacobian, pose_of, predict_blocks, target_jacobian
 from agent.models import Cov3, Pose, motion_step, range_bearing, wrap_angle_rad
-from agent.ordering import RankKey, correction_order, may_fuse, rank_key, seen_ranking_after
+from agent.ordering import RankKey, correction_order, may_fuse, rank_key, seen_ranking_after, sight_gap_sigma
 from protocol.messages import Detection
 from simhub.config import ScenarioConfig
 from simhub.scenario import Scenario
@@ -51,6 +52,7 @@ class FusionEvent(NamedTuple):
     target_key: RankKey
     outcome: str  # "fused", "gated" or "skipped"
     seen_after: bool = False  # skipped unasked: the observer's detection placed the target clearly after it
+    sight_gap_sigma: float = math.nan  # how far after the observer it placed the target (NaN: not judged)
 
 
 @dataclass
@@ -144,20 +146,20 @@ def robot_detections_by_observer(
     return out
 
 
-def seen_after(f: RobotFilter, key: RankKey, detections: list[Detection], still: str, anchor: Pose,
-               margin_sigma: float) -> set[str]:
-    """Teammates that every one of ``f``'s detections places clearly after it (it does not ask them).
+def sight_gaps(f: RobotFilter, key: RankKey, detections: list[Detection], still: str,
+               anchor: Pose) -> dict[str, list[float]]:
+    """Per teammate other than the anchor: how far beyond ``f`` each of its
+    detections places it, in standard deviations (``sight_gap_sigma``).
 
     ``f`` holds its predicted belief: the agent decides before it fuses anything."""
-    by_target: dict[str, list[Detection]] = {}
-    for det in detections:
-        by_target.setdefault(det.target, []).append(det)
     p = f.pose
-    return {target for target, dets in by_target.items()
-            if target != still and all(
-                seen_ranking_after(key, p.x_m, p.y_m, p.yaw_rad, f.cov, d.range_m, d.bearing_rad,
-                                   *f.measurement_noise.variances(d.range_m), anchor.x_m, anchor.y_m, margin_sigma)
-                for d in dets)}
+    gaps: dict[str, list[float]] = {}
+    for d in detections:
+        if d.target != still:
+            gaps.setdefault(d.target, []).append(sight_gap_sigma(
+                key, p.x_m, p.y_m, p.yaw_rad, f.cov, d.range_m, d.bearing_rad,
+                *f.measurement_noise.variances(d.range_m), anchor.x_m, anchor.y_m))
+    return gaps
 
 
 def run_de_ekf(scenario: Scenario, trace: Callable[[FusionEvent], None] | None = None) -> MethodResult:
@@ -172,7 +174,8 @@ def run_de_ekf(scenario: Scenario, trace: Callable[[FusionEvent], None] | None =
         by_observer = robot_detections_by_observer(step.detections, scenario.team)
         for rid in correction_order(keys, still):
             f = filters[rid]
-            unasked = set() if rid == still else seen_after(f, keys[rid], by_observer[rid], still, anchor, margin)
+            gaps = {} if rid == still else sight_gaps(f, keys[rid], by_observer[rid], still, anchor)
+            unasked = {target for target, g in gaps.items() if seen_ranking_after(g, margin)}
             for det in sorted(by_observer[rid], key=lambda d: keys[d.target]):
                 if (rid != still and det.target not in unasked
                         and may_fuse(keys[rid], keys[det.target], det.target == still)):
@@ -182,7 +185,8 @@ def run_de_ekf(scenario: Scenario, trace: Callable[[FusionEvent], None] | None =
                     f.skip()
                     outcome = "skipped"
                 if trace is not None:
-                    trace(FusionEvent(k, rid, det.target, keys[rid], keys[det.target], outcome, det.target in unasked))
+                    trace(FusionEvent(k, rid, det.target, keys[rid], keys[det.target], outcome,
+                                      det.target in unasked, min(gaps.get(det.target, [math.nan]))))
         _record(states, k, scenario.team, filters)
     return _result("de-ekf", states, filters)
 

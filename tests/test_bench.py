@@ -1,4 +1,5 @@
-"""The hop benchmark measures real messages between two real processes."""
+"""The small benchmarks run and report what they measure: a real hop between two
+processes, the cost of a message, the safety of skipping by sight."""
 
 from __future__ import annotations
 
@@ -30,4 +31,18 @@ def test_decode_benchmark_times_each_message_warm_and_after_a_sleep():
     assert {x["op"] for x in result["results"]} >= {"decode Sensors", "decode Belief"}
     assert all(x["warm_us"] > 0 and x["after_sleep_us"] > 0 for x in result["results"])
     bad = subprocess.run([sys.executable, str(script), "--gap-ms", "0"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 1 and "Traceback" not in bad.stderr
+
+
+def test_sight_benchmark_counts_refusals_seen_coming_and_no_lost_grant():
+    script = SCRIPT.parent / "bench_sight.py"
+    r = subprocess.run([sys.executable, str(script), "--seeds", "1", "--steps", "200", "--p", "0.5"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    result = json.loads(r.stdout.strip().splitlines()[-1])
+    (row,) = result["results"]
+    assert row["granted"] > 0 and row["refused"] > 0
+    assert 50.0 < row["refused_unasked_pct"] <= 100.0
+    assert row["granted_lost"] == 0 and row["max_granted_gap_sigma"] < result["margin_sigma"]
+    bad = subprocess.run([sys.executable, str(script), "--p", "2"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 1 and "Traceback" not in bad.stderr

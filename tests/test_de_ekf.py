@@ -45,6 +45,9 @@ def test_only_detections_that_break_the_order_are_skipped(traced):
         allowed = e.observer != stationary[e.step] and may_fuse(e.observer_key, e.target_key, e.target == stationary[e.step])
         assert (e.outcome != "skipped") == allowed
         assert not (e.seen_after and allowed)
+    # The margin is wide: detections the order allows stay far below it.
+    allowed_gaps = [e.sight_gap_sigma for e in events if e.outcome != "skipped" and e.target != stationary[e.step]]
+    assert max(allowed_gaps) < 3.0 < sc.config.sight_margin_sigma
     refused = sum(e.outcome == "skipped" and e.observer != stationary[e.step] for e in events)
     # Most refusals are seen coming (about 95 % at the default margin of 5 standard deviations).
     assert sum(e.seen_after for e in events) > 0.8 * refused
