@@ -17,8 +17,8 @@ One step k of robot i (SPEC.md, "one protocol that keeps the order"):
    - the anchor's belief does not change during its period, so i asks it
      once a period and keeps the answer for its later detections of it;
    - a robot that i's own detection places clearly farther from the anchor
-     than i would refuse (4.), so i does not ask it
-     (``agent.ordering.sight_gap_sigma``; ``skipped_by_sight``).
+     than i is expected to refuse (4.), so i does not ask it
+     (``agent.ordering.unasked_by_sight``; counted as ``skipped_by_sight``).
 4. A robot j asked by i answers with its final belief at k if j is the
    anchor or (d_j, j) < (d_i, i), once j is final; otherwise at once with
    Refusal("order"). Waits point only toward smaller keys and end at the
@@ -42,7 +42,7 @@ from agent.ekf import Outcome
 from agent.filter import ControlNoise, MeasurementNoise, RobotFilter
 from agent.histogram import LatencyHistogram
 from agent.models import Cov3, Pose
-from agent.ordering import RankKey, may_fuse, rank_key, seen_ranking_after, sight_gap_sigma
+from agent.ordering import RankKey, may_fuse, rank_key, sight_gaps_sigma, unasked_by_sight
 from protocol.messages import (
     Anchor,
     Belief,
@@ -101,7 +101,7 @@ class AgentCounters:
     fused: int = 0
     gated: int = 0
     skipped_order: int = 0  # the target ranked after us (or we stood still)
-    skipped_by_sight: int = 0  # our detection placed the target clearly after us: not asked
+    skipped_by_sight: int = 0  # our detection placed the target clearly after us: not asked (agent.ordering)
     skipped_timeout: int = 0  # no reply before the deadline
     skipped_lost: int = 0  # the target's agent is gone
     skipped_no_anchor: int = 0  # the anchor's position never came
@@ -208,8 +208,8 @@ class AgentNode:
         # teammate's belief came and was tested (fused, or gated), or was due and
         # missed the deadline (those count at their late publication). It leaves
         # out the steps where no correction was due: the anchor's (it never
-        # fuses), and those whose detections were all refused by the order or
-        # were of lost teammates.
+        # fuses), and those whose detections were all refused by the order,
+        # skipped by sight, or of lost teammates.
         self.e2e_corrected_latency = LatencyHistogram()
         self._timing: dict[int, tuple[float, float, bool]] = {}  # step -> (started_s, sent_s, correction due)
 
@@ -441,7 +441,10 @@ class AgentNode:
                     continue
                 self._work.detections.setdefault(target, []).append((range_m, bearing_rad))
             if anchor is not None:
-                for target in self._seen_after(self._work.detections, still, key, anchor):
+                sightings = ((t, r, b) for t, dets in self._work.detections.items() for r, b in dets)
+                gaps = sight_gaps_sigma(key.distance_m, f.pose, f.cov, f.measurement_noise, sightings,
+                                        still, anchor[0], anchor[1])
+                for target in unasked_by_sight(gaps, self.settings.sight_margin_sigma):
                     self.counters.skipped_by_sight += len(self._work.detections.pop(target))
             kept = self._anchor_belief
             for target, dets in self._work.detections.items():
@@ -458,20 +461,6 @@ class AgentNode:
         if self._work.answered():
             out += self._finalize(now_s)
         return out
-
-    def _seen_after(self, detections: dict[str, list[tuple[float, float]]], still: str, key: RankKey,
-                    anchor: tuple[float, float]) -> list[str]:
-        """Teammates that every detection of this step places clearly after us: they would refuse."""
-        f = self.filter
-        margin = self.settings.sight_margin_sigma
-        if f is None or not margin > 0.0:
-            return []
-        p, cov, noise = f.pose, f.cov, f.measurement_noise
-        return [target for target, dets in detections.items()
-                if target != still and seen_ranking_after(
-                    (sight_gap_sigma(key, p.x_m, p.y_m, p.yaw_rad, cov, range_m, bearing_rad,
-                                     *noise.variances(range_m), anchor[0], anchor[1])
-                     for range_m, bearing_rad in dets), margin)]
 
     def _finalize(self, now_s: float) -> list[Send]:
         w = self._work

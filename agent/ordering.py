@@ -9,14 +9,19 @@ rule run across processes.
 
 An observer also knows, from its own detection, roughly where the target
 is. When that places the target clearly farther from the anchor than the
-observer, the target would refuse ("not before you"), so the observer does
-not ask (``sight_gap_sigma``, ``seen_ranking_after``). Half of all requests were such refusals.
+observer, the target is expected to refuse ("not before you"), so the
+observer does not ask (``unasked_by_sight``). This is a heuristic, not part
+of the order: with too small a margin it can skip a detection the order
+allows. ``scripts/bench_sight.py`` measures both sides of that trade.
 """
 
 from __future__ import annotations
 
 import math
 from typing import Iterable, Mapping, NamedTuple
+
+from agent.filter import MeasurementNoise
+from agent.models import Cov3, Pose
 
 
 class RankKey(NamedTuple):
@@ -35,11 +40,9 @@ def may_fuse(observer: RankKey, target: RankKey, target_is_anchor: bool) -> bool
 
 
 def sight_gap_sigma(
-    observer: RankKey,
-    x_m: float,
-    y_m: float,
-    yaw_rad: float,
-    cov: tuple[float, float, float, float, float, float],
+    observer_distance_m: float,
+    pose: Pose,
+    cov: Cov3,
     range_m: float,
     bearing_rad: float,
     var_range_m2: float,
@@ -47,35 +50,68 @@ def sight_gap_sigma(
     anchor_x_m: float,
     anchor_y_m: float,
 ) -> float:
-    """How far beyond the observer, from the anchor, its own detection places
-    the target: in standard deviations of that gap (negative: nearer).
+    """How far beyond the observer, from the anchor, one detection places the
+    target, in standard deviations of that gap (negative: nearer).
 
-    (x_m, y_m, yaw_rad) and ``cov`` (xx, xy, xyaw, yy, yyaw, yawyaw) are the
-    observer's predicted belief; the detection puts the target at
-    p + range (cos(yaw + bearing), sin(yaw + bearing)). The gap between the
-    two distances to the anchor is uncertain through:
-    - the observer's position, which enters both distances (variance at most
-      4 (xx + yy));
-    - the target's own estimate, whose covariance the observer does not
-      know: taken as the observer's (xx + yy);
-    - its yaw and the bearing noise, times the range; the range noise.
-    NaN if the belief is not finite.
+    ``pose`` and ``cov`` are the observer's predicted belief, and
+    ``observer_distance_m`` is its rank key: the exact number it would send.
+    The detection puts the target at T = p + range (cos h, sin h), with
+    h = yaw + bearing; the gap is |T - anchor| - observer_distance_m. Its
+    variance, linearised, with a the unit vector from the anchor to T:
+    - the observer's pose through T (x, y and yaw, with their cross terms);
+    - the target's own estimate, which the target ranks itself by, and
+      whose covariance the observer does not know: taken as the observer's
+      position covariance along a (an assumption, not a bound);
+    - the range and bearing noise.
+    NaN (the observer then asks) if that variance is not positive, or T is
+    on the anchor; 0.0 if the covariance is infinite.
     """
-    heading = yaw_rad + bearing_rad
-    target_x_m = x_m + range_m * math.cos(heading)
-    target_y_m = y_m + range_m * math.sin(heading)
-    gap_m = math.hypot(target_x_m - anchor_x_m, target_y_m - anchor_y_m) - observer.distance_m
-    var_m2 = 5.0 * (cov[0] + cov[3]) + range_m * range_m * (cov[5] + var_bearing_rad2) + var_range_m2
+    heading = pose.yaw_rad + bearing_rad
+    ux, uy = math.cos(heading), math.sin(heading)
+    dx = pose.x_m + range_m * ux - anchor_x_m
+    dy = pose.y_m + range_m * uy - anchor_y_m
+    target_distance_m = math.hypot(dx, dy)
+    if not target_distance_m > 0.0:
+        return math.nan
+    ax, ay = dx / target_distance_m, dy / target_distance_m
+    c = range_m * (ay * ux - ax * uy)  # d gap / d yaw = d gap / d bearing = range (a . n), n = (-uy, ux)
+    xx, xy, xt, yy, yt, tt = cov
+    position_var_m2 = ax * ax * xx + 2.0 * ax * ay * xy + ay * ay * yy
+    au = ax * ux + ay * uy
+    var_m2 = (2.0 * position_var_m2 + 2.0 * c * (ax * xt + ay * yt) + c * c * (tt + var_bearing_rad2)
+              + au * au * var_range_m2)
     if not var_m2 > 0.0:
-        return math.nan if var_m2 != var_m2 else math.copysign(math.inf, gap_m)
-    return gap_m / math.sqrt(var_m2)
+        return math.nan
+    return (target_distance_m - observer_distance_m) / math.sqrt(var_m2)
 
 
-def seen_ranking_after(gaps_sigma: Iterable[float], margin_sigma: float) -> bool:
-    """Whether the observer need not ask: every detection of the target this
-    step (their ``sight_gap_sigma``) places it beyond the margin. A margin
-    of 0 always asks; so does a gap that is NaN."""
-    return margin_sigma > 0.0 and all(g > margin_sigma for g in gaps_sigma)
+def sight_gaps_sigma(
+    observer_distance_m: float,
+    pose: Pose,
+    cov: Cov3,
+    noise: MeasurementNoise,
+    sightings: Iterable[tuple[str, float, float]],
+    anchor_id: str,
+    anchor_x_m: float,
+    anchor_y_m: float,
+) -> dict[str, list[float]]:
+    """Per target other than the anchor: the ``sight_gap_sigma`` of each of
+    its sightings (target, range_m, bearing_rad) in this step."""
+    gaps: dict[str, list[float]] = {}
+    for target, range_m, bearing_rad in sightings:
+        if target != anchor_id:
+            gaps.setdefault(target, []).append(sight_gap_sigma(
+                observer_distance_m, pose, cov, range_m, bearing_rad, *noise.variances(range_m),
+                anchor_x_m, anchor_y_m))
+    return gaps
+
+
+def unasked_by_sight(gaps_sigma: Mapping[str, list[float]], margin_sigma: float) -> list[str]:
+    """The targets not to ask: every sighting of each places it beyond the
+    margin. A margin of 0 asks every target; so does a NaN gap."""
+    if not margin_sigma > 0.0:
+        return []
+    return [target for target, gaps in gaps_sigma.items() if gaps and all(g > margin_sigma for g in gaps)]
 
 
 def correction_order(keys: Mapping[str, RankKey], anchor_id: str) -> list[str]:

@@ -7,8 +7,8 @@
   robot already corrected in this step (or of the anchor). This is the
   in-process reference of the distributed runtime: the same rule, the same
   kernels. Like the agents, it skips unasked the detections that place the
-  target clearly after the observer (``agent.ordering.seen_ranking_after``):
-  the target would refuse them anyway.
+  target clearly after the observer (``agent.ordering.unasked_by_sight``),
+  which the target is expected to refuse.
 - ``c-ekf``: one joint 3N-state EKF over all robot-robot detections, with
   the cross-correlations kept: the accuracy reference.
 
@@ -29,7 +29,7 @@ from agent.ekf import Outcome
 from agent.filter import ControlNoise, MeasurementNoise, RobotFilter
 from agent.joint import joseph_update, observer_jacobian, pose_of, predict_blocks, target_jacobian
 from agent.models import Cov3, Pose, motion_step, range_bearing, wrap_angle_rad
-from agent.ordering import RankKey, correction_order, may_fuse, rank_key, seen_ranking_after, sight_gap_sigma
+from agent.ordering import RankKey, correction_order, may_fuse, rank_key, sight_gaps_sigma, unasked_by_sight
 from protocol.messages import Detection
 from simhub.config import ScenarioConfig
 from simhub.scenario import Scenario
@@ -51,8 +51,8 @@ class FusionEvent(NamedTuple):
     observer_key: RankKey
     target_key: RankKey
     outcome: str  # "fused", "gated" or "skipped"
-    seen_after: bool = False  # skipped unasked: the observer's detection placed the target clearly after it
-    sight_gap_sigma: float = math.nan  # how far after the observer it placed the target (NaN: not judged)
+    unasked_by_sight: bool = False  # skipped unasked: the observer's detection placed the target clearly after it
+    gap_sigma: float = math.nan  # how far after the observer that detection placed the target (NaN: not judged)
 
 
 @dataclass
@@ -146,22 +146,6 @@ def robot_detections_by_observer(
     return out
 
 
-def sight_gaps(f: RobotFilter, key: RankKey, detections: list[Detection], still: str,
-               anchor: Pose) -> dict[str, list[float]]:
-    """Per teammate other than the anchor: how far beyond ``f`` each of its
-    detections places it, in standard deviations (``sight_gap_sigma``).
-
-    ``f`` holds its predicted belief: the agent decides before it fuses anything."""
-    p = f.pose
-    gaps: dict[str, list[float]] = {}
-    for d in detections:
-        if d.target != still:
-            gaps.setdefault(d.target, []).append(sight_gap_sigma(
-                key, p.x_m, p.y_m, p.yaw_rad, f.cov, d.range_m, d.bearing_rad,
-                *f.measurement_noise.variances(d.range_m), anchor.x_m, anchor.y_m))
-    return gaps
-
-
 def run_de_ekf(scenario: Scenario, trace: Callable[[FusionEvent], None] | None = None) -> MethodResult:
     filters = _filters(scenario)
     margin = scenario.config.sight_margin_sigma
@@ -174,8 +158,11 @@ def run_de_ekf(scenario: Scenario, trace: Callable[[FusionEvent], None] | None =
         by_observer = robot_detections_by_observer(step.detections, scenario.team)
         for rid in correction_order(keys, still):
             f = filters[rid]
-            gaps = {} if rid == still else sight_gaps(f, keys[rid], by_observer[rid], still, anchor)
-            unasked = {target for target, g in gaps.items() if seen_ranking_after(g, margin)}
+            # Judged on the predicted belief, as the agent does before it fuses anything.
+            gaps = {} if rid == still else sight_gaps_sigma(
+                keys[rid].distance_m, f.pose, f.cov, f.measurement_noise,
+                ((d.target, d.range_m, d.bearing_rad) for d in by_observer[rid]), still, anchor.x_m, anchor.y_m)
+            unasked = set(unasked_by_sight(gaps, margin))
             for det in sorted(by_observer[rid], key=lambda d: keys[d.target]):
                 if (rid != still and det.target not in unasked
                         and may_fuse(keys[rid], keys[det.target], det.target == still)):

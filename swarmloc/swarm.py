@@ -567,7 +567,7 @@ def _write_outputs(req: SwarmRequest, out: Path, team: tuple[str, ...], col: Col
         # period (it does not change while the anchor stands still): no message.
         "anchor_reused": sum(int(rep.get("anchor_reused", 0)) for rep in agents_out),
         # Detections whose target the observer saw clearly after itself in the
-        # order: it would refuse, so nobody asked it (agent.ordering.seen_ranking_after).
+        # order: it was expected to refuse, so nobody asked it (agent.ordering.unasked_by_sight).
         "skipped_by_sight": sum(int(rep.get("skipped_by_sight", 0)) for rep in agents_out),
         "gated": sum(result.gated.values()),
         "skipped": sum(result.skipped.values()),

@@ -8,7 +8,7 @@ simhub and Zenoh do for real. It records every inter-agent message.
 from __future__ import annotations
 
 import random
-from collections import defaultdict
+from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -116,12 +116,13 @@ def run_lockstep(scenario: Scenario, shuffle_seed: int | None = None,
     return bus, states
 
 
-def unasked_by_sight(scenario: Scenario) -> set[tuple[int, str, str]]:
+def reference_unasked(scenario: Scenario) -> Counter[tuple[int, str, str]]:
     """(step, observer, target) of the detections the in-process reference skips
-    unasked: the observer's own detection placed the target clearly after it."""
+    unasked, as a multiset (one count per detection): the observer's own
+    detection placed the target clearly after it (``agent.ordering.unasked_by_sight``)."""
     events: list[FusionEvent] = []
     run_de_ekf(scenario, trace=events.append)
-    return {(e.step, e.observer, e.target) for e in events if e.seen_after}
+    return Counter((e.step, e.observer, e.target) for e in events if e.unasked_by_sight)
 
 
 def requests_per_step(scenario: Scenario) -> dict[int, int]:
@@ -132,10 +133,10 @@ def requests_per_step(scenario: Scenario) -> dict[int, int]:
     - detections of the anchor after an observer's first of the period: it
       keeps the anchor's belief, which does not change while it stands still;
     - detections that place the target clearly after the observer
-      (``unasked_by_sight``).
+      (``reference_unasked``).
     """
     period_steps = scenario.config.period_steps
-    unasked = unasked_by_sight(scenario)
+    unasked = reference_unasked(scenario)
     asked_anchor: set[tuple[str, int]] = set()  # (observer, period)
     counts: dict[int, int] = defaultdict(int)
     for s in scenario.steps:

@@ -37,20 +37,20 @@ def test_each_measurement_is_decided_once_and_fused_at_most_once(traced):
 
 def test_only_detections_that_break_the_order_are_skipped(traced):
     """Skipped: the target ranks after the observer, or the observer stands still.
-    Some of those the observer's own detection already showed (``seen_after``):
+    Some of those the observer's own detection already showed (``unasked_by_sight``):
     it does not ask. None of them is one the order allows."""
     sc, _, events = traced
     stationary = {s.tick.step: s.tick.stationary for s in sc.steps}
     for e in events:
         allowed = e.observer != stationary[e.step] and may_fuse(e.observer_key, e.target_key, e.target == stationary[e.step])
         assert (e.outcome != "skipped") == allowed
-        assert not (e.seen_after and allowed)
+        assert not (e.unasked_by_sight and allowed)
     # The margin is wide: detections the order allows stay far below it.
-    allowed_gaps = [e.sight_gap_sigma for e in events if e.outcome != "skipped" and e.target != stationary[e.step]]
+    allowed_gaps = [e.gap_sigma for e in events if e.outcome != "skipped" and e.target != stationary[e.step]]
     assert max(allowed_gaps) < 3.0 < sc.config.sight_margin_sigma
     refused = sum(e.outcome == "skipped" and e.observer != stationary[e.step] for e in events)
     # Most refusals are seen coming (about 95 % at the default margin of 5 standard deviations).
-    assert sum(e.seen_after for e in events) > 0.8 * refused
+    assert sum(e.unasked_by_sight for e in events) > 0.8 * refused
 
 
 def test_information_flows_near_to_far(traced):

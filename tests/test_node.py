@@ -5,17 +5,19 @@ only because of detections."""
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
 
 from agent.histogram import BIN_WIDTH
 from agent.node import REPLY, REQUEST, ANCHOR, AgentNode
-from protocol.messages import Belief, BeliefRequest, Detection, Odometry, Refusal
+from agent.ordering import may_fuse
+from protocol.messages import Anchor, Belief, BeliefRequest, Detection, Odometry, Refusal, Sensors
 from simhub.config import ScenarioConfig
 from simhub.scenario import simulate
 from swarmloc.methods import run_de_ekf
-from tests.fakebus import FakeBus, detections_per_step, requests_per_step, run_lockstep, settings_for, unasked_by_sight
+from tests.fakebus import FakeBus, detections_per_step, requests_per_step, run_lockstep, settings_for, reference_unasked
 
 
 @pytest.fixture(scope="module", params=[0.2, 1.0])
@@ -78,7 +80,7 @@ def test_the_anchors_belief_is_asked_for_once_a_period(scenario):
     """Later detections of the anchor reuse the belief it gave: it does not change while it stands still."""
     bus, _ = run_lockstep(scenario)
     saved = (sum(detections_per_step(scenario).values()) - sum(requests_per_step(scenario).values())
-             - len(unasked_by_sight(scenario)))
+             - sum(reference_unasked(scenario).values()))
     assert sum(node.counters.anchor_reused for node in bus.nodes.values()) == saved
     if scenario.config.p == 1.0:
         assert saved > 0, "at p = 1 observers should see the anchor more than once a period"
@@ -87,21 +89,64 @@ def test_the_anchors_belief_is_asked_for_once_a_period(scenario):
 def test_teammates_seen_after_us_are_not_asked(scenario):
     """A detection that places the target clearly after the observer sends no request;
     the reference skips the same detections, and none it would have fused."""
-    bus, _ = run_lockstep(scenario)
-    unasked = unasked_by_sight(scenario)
-    assert len(unasked) > 0
-    assert sum(node.counters.skipped_by_sight for node in bus.nodes.values()) == len(unasked)
+    bus, states = run_lockstep(scenario)
+    unasked = reference_unasked(scenario)
+    assert sum(unasked.values()) > 0
+    assert sum(node.counters.skipped_by_sight for node in bus.nodes.values()) == sum(unasked.values())
     asked = {(step, msg.sender, msg.target) for step, channel, _, msg in bus.inter_agent if channel == REQUEST}
-    assert not asked & unasked
+    assert not asked & set(unasked)
     # Without the rule every one of them is asked, and refused: the estimates do not change.
     plain = dataclasses.replace(scenario, config=dataclasses.replace(scenario.config, sight_margin_sigma=0.0))
     plain_bus, plain_states = run_lockstep(plain)
-    _, states = run_lockstep(scenario)
     assert np.array_equal(plain_states, states)
     assert sum(node.counters.skipped_by_sight for node in plain_bus.nodes.values()) == 0
     refused = {(step, msg.target, msg.sender) for step, channel, _, msg in plain_bus.inter_agent
                if channel == REPLY and isinstance(msg, Refusal) and msg.reason == "order"}
-    assert unasked <= refused
+    assert set(unasked) <= refused
+
+
+def test_with_too_small_a_margin_the_reference_loses_the_same_grants(scenario):
+    """The rule is a heuristic: at 0.1 standard deviations it skips detections the
+    order allows. The reference must skip exactly those too, or lockstep would differ."""
+    tight = dataclasses.replace(scenario, config=dataclasses.replace(scenario.config, sight_margin_sigma=0.1))
+    bus, states = run_lockstep(tight)
+    events = []
+    ref = run_de_ekf(tight, trace=events.append)
+    lost = [e for e in events if e.unasked_by_sight and may_fuse(e.observer_key, e.target_key, False)]
+    assert lost, "a margin of 0.1 std should skip some detections the order allows"
+    assert np.array_equal(states, ref.states)
+    assert not np.array_equal(states, run_de_ekf(scenario).states)  # those grants mattered
+    for rid, node in bus.nodes.items():
+        assert node.counters.fused == ref.fused[rid]
+
+
+def test_a_target_is_asked_unless_every_detection_of_it_is_beyond_the_margin():
+    """Two detections of one teammate in one step: one far beyond, one nearer. The observer asks."""
+    sc = simulate(dataclasses.replace(ScenarioConfig(), steps=1, p=0.0), seed=2)
+    still = sc.steps[0].tick.stationary
+    me, target = [r for r in sc.team if r != still][:2]
+    node = AgentNode(settings_for(sc, me))
+    for other in sc.team:
+        node.peer_alive(other, 0.0)
+    node.handle(next(p for p in sc.priors if p.sender == me), 0.0)
+    prior = next(p for p in sc.priors if p.sender == me)
+    ax, ay = prior.x_m + 1.0, prior.y_m  # the anchor 1 m east of the observer, whatever way it faces
+    node.handle(Anchor(still, 0.0, 0, 0, ax, ay), 0.0)
+    odo = next(o for o in sc.steps[0].odometry if o.sender == me)
+    away = math.pi - prior.yaw_rad  # a bearing that looks west, away from the anchor
+    far = (target, 8.0, math.atan2(math.sin(away), math.cos(away)))  # 9 m from the anchor, 8 m beyond
+    near = (target, 1.0, math.atan2(math.sin(-prior.yaw_rad), math.cos(-prior.yaw_rad)))  # on the anchor's side
+    out = node.handle(Sensors(me, odo.stamp_s, 0, 0.0, 0.0, odo.dt_s, (far, near), 1.0), 0.0)
+    assert [s.to for s in out if s.channel == REQUEST] == [target]
+    assert node.counters.skipped_by_sight == 0
+    node2 = AgentNode(settings_for(sc, me))
+    for other in sc.team:
+        node2.peer_alive(other, 0.0)
+    node2.handle(prior, 0.0)
+    node2.handle(Anchor(still, 0.0, 0, 0, ax, ay), 0.0)
+    out = node2.handle(Sensors(me, odo.stamp_s, 0, 0.0, 0.0, odo.dt_s, (far, far), 1.0), 0.0)
+    assert [s for s in out if s.channel == REQUEST] == []
+    assert node2.counters.skipped_by_sight == 2 and node2.done_step == 0  # nothing to wait for: final at once
 
 
 def test_bad_inputs_are_counted_and_change_nothing(scenario):
