@@ -12,6 +12,7 @@ logged in one line, counted, and dropped; the agent carries on.
 from __future__ import annotations
 
 import json
+import math
 import os
 import resource
 import signal
@@ -23,15 +24,95 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-from agent.node import ANCHOR, ESTIMATE, READY, REPLY, REQUEST, AgentNode, AgentSettings, Send
+from agent.filter import RobotFilter
+from agent.models import Pose
+from agent.node import ANCHOR, ESTIMATE, READY, REPLY, REQUEST, AgentNode, AgentSettings, Send, cov9
 from protocol.keys import Keys
-from protocol.messages import ProtocolError, decode
+from protocol.messages import Belief, BeliefRequest, Estimate, ProtocolError, Sensors, decode
 from swarmloc.net import declare_publisher, direct
 
 # Subscriber kinds the agent accepts on each of its keys.
 _MSG, _ALIVE, _LOST, _SIMHUB_UP, _SIMHUB_GONE, _OBSERVER = "msg", "alive", "lost", "simhub-up", "simhub-gone", "observer"
 # After the simhub leaves, finish the step in hand, then exit.
 _LINGER_S = 0.5
+
+# Real time: an agent sleeps for most of a step, and the next step's messages
+# then find its code and data cold (scripts/bench_decode.py: 20 to 25 times
+# slower than warm). So shortly before the next step's inputs are due, the
+# main thread rehearses a step on throwaway copies (``rehearse_step``).
+# In 3 alternating pairs of real-time runs (N = 5, p = 0.5, 600 steps), a
+# lead of 2 ms took 0.14 to 0.2 ms off the p50 latency; 0.7 ms was worse.
+DEFAULT_WARM_UP_LEAD_S = 0.002
+_WARM_UP_MIN_PERIOD_S = 0.005  # faster steps (lockstep, fast replay) come warm anyway
+_WARM_UP_MIN_BEFORE_S = 0.0002  # too close to the inputs: rehearsing would only delay them
+_PERIOD_SMOOTHING = 0.1
+
+
+@dataclass
+class WarmUp:
+    """When to rehearse: ``lead_s`` before each Sensors is due. The due times
+    come from the agent's own clock of arrivals (no other host's clock), one
+    period apart, so the main thread can plan its sleep without being woken
+    on the critical path of a step."""
+
+    lead_s: float = DEFAULT_WARM_UP_LEAD_S
+    last_arrival_s: float = 0.0
+    period_s: float = 0.0
+    sensors_raw: bytes | None = None  # the last Sensors, to rehearse on
+    done_for_s: float = 0.0  # the due time of the last rehearsal
+    count: int = 0
+
+    def saw_sensors(self, arrival_s: float, raw: bytes) -> None:
+        if self.last_arrival_s > 0.0 and arrival_s > self.last_arrival_s:
+            gap_s = arrival_s - self.last_arrival_s
+            # Smoothed: an arrival's own jitter (up to a millisecond, while the team
+            # shares the cores) must not move the next plan by as much.
+            self.period_s = gap_s if self.period_s == 0.0 else self.period_s + _PERIOD_SMOOTHING * (gap_s - self.period_s)
+        self.last_arrival_s = arrival_s
+        self.sensors_raw = raw
+
+    def next_due_s(self, now_s: float) -> float | None:
+        """When the next Sensors to rehearse for is due; None if there is none
+        (no period known, steps too fast, or inputs stopped two periods ago)."""
+        if not self.lead_s > 0.0 or self.sensors_raw is None or self.period_s < _WARM_UP_MIN_PERIOD_S:
+            return None
+        n = max(1, math.ceil((now_s + _WARM_UP_MIN_BEFORE_S - self.last_arrival_s) / self.period_s))
+        due_s = self.last_arrival_s + n * self.period_s
+        if due_s <= self.done_for_s + 0.5 * self.period_s:
+            due_s += self.period_s  # rehearsed for that one already
+        return due_s if due_s <= self.last_arrival_s + 2.0 * self.period_s + 1e-9 else None
+
+    def seconds_until(self, now_s: float) -> float | None:
+        """How long until the next rehearsal (0.0: now), or None if none is planned."""
+        due_s = self.next_due_s(now_s)
+        return None if due_s is None else max(0.0, due_s - self.lead_s - now_s)
+
+    def done(self, now_s: float) -> None:
+        due_s = self.next_due_s(now_s)
+        if due_s is not None:
+            self.done_for_s = due_s
+        self.count += 1
+
+
+def rehearse_step(node: AgentNode, sensors_raw: bytes) -> None:
+    """Run what a step runs, on throwaway copies, so that its code and data are
+    in the caches when the real one comes: decode its Sensors, predict and fuse
+    a copy of the filter, build, encode and decode the messages a step sends.
+    Sends nothing and changes no state of ``node``."""
+    f = node.filter
+    if f is None:
+        return
+    msg = decode(sensors_raw)
+    scratch = RobotFilter(node.me, f.pose, f.cov, f.control_noise, f.measurement_noise, f.gate_nis)
+    if isinstance(msg, Sensors):
+        scratch.predict(msg.v_mps, msg.omega_radps, msg.dt_s)
+    p = scratch.pose
+    scratch.fuse_robot(Pose(p.x_m + 1.0, p.y_m, p.yaw_rad), scratch.cov, 1.0, 0.0)
+    p, c = scratch.pose, cov9(scratch.cov)
+    for m in (BeliefRequest(node.me, 0.0, 0, node.me, 1.0),
+              Belief(node.me, 0.0, 0, node.me, 1.0, p.x_m, p.y_m, p.yaw_rad, c),
+              Estimate(node.me, 0.0, 0, p.x_m, p.y_m, p.yaw_rad, c)):
+        decode(m.encode())
 
 
 def rss_mb() -> float:
@@ -142,9 +223,10 @@ class AgentLoop:
     step). The main thread only wakes for real-time deadlines and for stop.
     """
 
-    def __init__(self, node: AgentNode, log: TextIO) -> None:
+    def __init__(self, node: AgentNode, log: TextIO, warm_up_lead_s: float = DEFAULT_WARM_UP_LEAD_S) -> None:
         self.node = node
         self.log = log
+        self.warm_up = WarmUp(warm_up_lead_s)
         # Re-entrant: Zenoh may call back on the declaring thread itself.
         self.lock = threading.RLock()
         self.wake = threading.Event()
@@ -188,6 +270,8 @@ class AgentLoop:
                     node.counters.rejected += 1
                     self._say(f"dropped a bad message {exc}")
                     return
+                if isinstance(msg, Sensors):
+                    self.warm_up.saw_sensors(now, raw)
                 out = node.handle(msg, now)
             self._send(out)
             deadline = node.next_deadline_s()
@@ -215,8 +299,24 @@ class AgentLoop:
             if exit_at_s is not None:
                 deadline = exit_at_s if deadline is None else min(deadline, exit_at_s)
             timeout = 0.5 if deadline is None else max(0.0, min(0.5, deadline - now))
+            warm_in_s = self.warm_up.seconds_until(now)
+            if warm_in_s == 0.0:
+                self._rehearse(now)
+                warm_in_s = self.warm_up.seconds_until(now)
+            if warm_in_s is not None:
+                timeout = min(timeout, warm_in_s)
             self.sleeping_until_s = now + timeout
             return timeout
+
+    def _rehearse(self, now_s: float) -> None:
+        assert self.warm_up.sensors_raw is not None
+        try:
+            rehearse_step(self.node, self.warm_up.sensors_raw)
+        except Exception as exc:  # a rehearsal must never cost the real step: stop rehearsing
+            self.warm_up.lead_s = 0.0
+            self._say(f"warm-up rehearsal failed, no more warm-ups: {type(exc).__name__}: {exc}")
+            return
+        self.warm_up.done(now_s)
 
     def _send(self, out: list[Send]) -> None:
         assert self.transport is not None
@@ -245,11 +345,12 @@ def run_agent(
     stop: threading.Event | None = None,
     log: TextIO = sys.stderr,
     exit_with_parent: bool = False,
+    warm_up_lead_s: float = DEFAULT_WARM_UP_LEAD_S,
 ) -> dict[str, Any]:
     """Run until ``stop`` is set (or SIGTERM/SIGINT, or the simhub leaves); return the counters."""
     stop = stop or threading.Event()
     node = AgentNode(settings)
-    loop = AgentLoop(node, log)
+    loop = AgentLoop(node, log, warm_up_lead_s)
     me = settings.robot_id
     started = time.monotonic()
 
@@ -278,6 +379,7 @@ def run_agent(
             loop.transport = None
         transport.close()
     report = agent_report(node, transport.counters, time.monotonic() - started, loop.rss_samples)
+    report["warm_ups"] = loop.warm_up.count
     text = (f"agent {me}: done at step {node.done_step}: fused {report['fused']}, gated {report['gated']}, "
             f"skipped {report['skipped']}, rejected {report['rejected']}; inter-agent messages out "
             f"{report['inter_agent_messages_out']} ({report['inter_agent_bytes_out']} B), in "

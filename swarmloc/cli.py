@@ -158,6 +158,10 @@ def _build_parser() -> argparse.ArgumentParser:
     agent.add_argument("--team", default="team", help="team name (default: team)")
     agent.add_argument("--reply-timeout-s", type=_finite_float, metavar="S",
                        help="skip a partner's reply after this long (real time); default: wait (lockstep)")
+    agent.add_argument("--warm-up-ms", type=_finite_float, default=2.0, metavar="MS",
+                       help="in real time, rehearse a step on throwaway copies this long before the next "
+                            "inputs are due, so they find the code and data in the CPU's caches; 0: never "
+                            "(default: 2; steps under 5 ms apart, as in lockstep, are never rehearsed)")
     agent.add_argument("--report", type=Path, metavar="FILE.json", help="write the counters here on exit")
     _add_child_flags(agent)
     _add_scenario_flags(agent, only=AGENT_FIELDS)
@@ -308,6 +312,8 @@ def _cmd_agent(args: argparse.Namespace, argv: Sequence[str]) -> int:
         raise CliError(f"--id {args.id!r} is not in the team {', '.join(team)} (--robots {config.robots})")
     if args.reply_timeout_s is not None and not args.reply_timeout_s > 0:
         raise CliError("--reply-timeout-s must be > 0")
+    if not 0.0 <= args.warm_up_ms <= 1000.0:
+        raise CliError("--warm-up-ms must be in [0, 1000]")
     settings = AgentSettings(
         robot_id=args.id, team=team, seed=args.seed, period_steps=config.period_steps,
         control_noise=ControlNoise("fixed", config.sigma_v_mps, config.sigma_omega_radps),
@@ -315,7 +321,8 @@ def _cmd_agent(args: argparse.Namespace, argv: Sequence[str]) -> int:
         gate_nis=config.gate_nis, sight_margin_sigma=config.sight_margin_sigma, reply_timeout_s=args.reply_timeout_s,
         observers=tuple(o for o in args.observers.split(",") if o),
     )
-    run_agent(settings, _session_opener(args), keys, args.report, exit_with_parent=args.exit_with_parent)
+    run_agent(settings, _session_opener(args), keys, args.report, exit_with_parent=args.exit_with_parent,
+              warm_up_lead_s=args.warm_up_ms / 1e3)
     return 0
 
 

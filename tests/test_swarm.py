@@ -139,6 +139,10 @@ def test_realtime_acceptance_invocation_is_close_to_lockstep(runs, tmp_path):
     assert t["latency_ms"]["p50"] <= t["latency_ms"]["p99"] < 50
     assert t["observed_latency_ms"]["n"] > 1000 and t["observed_latency_ms"]["p99"] < 50
     assert t["late_steps"] < 50
+    # In real time each agent rehearses most steps shortly before they come; in lockstep never.
+    assert all(a["warm_ups"] > 500 for a in s_real["agents"].values())
+    s_lock = json.loads((tmp_path / "lock" / "summary.json").read_text())
+    assert all(a["warm_ups"] == 0 for a in s_lock["agents"].values())
 
 
 def test_ctrl_c_stops_every_process(runs, tmp_path):
