@@ -15,7 +15,7 @@ import numpy as np
 
 from agent.filter import ControlNoise, MeasurementNoise
 from agent.node import ANCHOR, ESTIMATE, READY, REPLY, REQUEST, AgentNode, AgentSettings, Send
-from protocol.messages import Estimate, Message
+from protocol.messages import Estimate, Message, decode
 from simhub.scenario import Scenario
 from swarmloc.methods import FusionEvent, run_de_ekf
 
@@ -157,3 +157,16 @@ def detections_per_step(scenario: Scenario) -> dict[int, int]:
     for s in scenario.steps:
         counts[s.tick.step] = sum(1 for d in s.detections if d.target in scenario.team and d.sender != s.tick.stationary)
     return counts
+
+
+class RecordingTransport:
+    """What ``agent.process.AgentLoop`` needs of a transport: decode and record every send."""
+
+    def __init__(self) -> None:
+        self.sent: list[Send] = []
+
+    def decode(self, leaf: str, raw: bytes) -> Message:
+        return decode(raw)
+
+    def send(self, s: Send) -> None:
+        self.sent.append(s)

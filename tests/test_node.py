@@ -17,7 +17,8 @@ from protocol.messages import Anchor, Belief, BeliefRequest, Detection, Odometry
 from simhub.config import ScenarioConfig
 from simhub.scenario import simulate
 from swarmloc.methods import run_de_ekf
-from tests.fakebus import FakeBus, detections_per_step, requests_per_step, run_lockstep, settings_for, reference_unasked
+from tests.fakebus import (FakeBus, RecordingTransport, detections_per_step, reference_unasked, requests_per_step,
+                           run_lockstep, settings_for)
 
 
 @pytest.fixture(scope="module", params=[0.2, 1.0])
@@ -339,23 +340,12 @@ def test_agent_loop_times_the_estimate_when_it_is_published():
     import time
 
     from agent.process import AgentLoop
-    from protocol.messages import decode
 
     sc = simulate(dataclasses.replace(ScenarioConfig(), steps=3, p=1.0), seed=4)
     me = sc.steps[0].tick.stationary  # final at once: no partner needed
 
-    class FakeTransport:
-        def __init__(self):
-            self.sent = []
-
-        def decode(self, leaf, raw):
-            return decode(raw)
-
-        def send(self, s):
-            self.sent.append(s)
-
     loop = AgentLoop(AgentNode(settings_for(sc, me)), io.StringIO())
-    transport = FakeTransport()
+    transport = RecordingTransport()
     loop.attach(transport)
     for other in sc.team:
         loop.process("alive", other, b"")

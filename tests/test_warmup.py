@@ -8,10 +8,9 @@ import time
 
 from agent.node import AgentNode
 from agent.process import AgentLoop, WarmUp, rehearse_step
-from protocol.messages import decode
 from simhub.config import ScenarioConfig
 from simhub.scenario import simulate
-from tests.fakebus import run_lockstep, settings_for
+from tests.fakebus import RecordingTransport, run_lockstep, settings_for
 
 PERIOD_S = 0.05
 
@@ -69,18 +68,8 @@ def test_the_agent_loop_rehearses_on_its_main_thread_and_sends_nothing():
     sc = simulate(dataclasses.replace(ScenarioConfig(), steps=3, p=1.0), seed=4)
     me = sc.team[0]
 
-    class FakeTransport:
-        def __init__(self):
-            self.sent = []
-
-        def decode(self, leaf, raw):
-            return decode(raw)
-
-        def send(self, s):
-            self.sent.append(s)
-
     loop = AgentLoop(AgentNode(settings_for(sc, me)), io.StringIO(), warm_up_lead_s=0.02)
-    transport = FakeTransport()
+    transport = RecordingTransport()
     loop.attach(transport)
     loop.process("msg", "prior", next(p for p in sc.priors if p.sender == me).encode())
     sent_before = len(transport.sent)
@@ -94,7 +83,7 @@ def test_the_agent_loop_rehearses_on_its_main_thread_and_sends_nothing():
     # Then it sleeps until the rehearsal after that, one period on (minus the lead), or less.
     assert 0.0 < timeout <= PERIOD_S
     bad = AgentLoop(AgentNode(settings_for(sc, me)), io.StringIO(), warm_up_lead_s=0.02)
-    bad.attach(FakeTransport())
+    bad.attach(RecordingTransport())
     bad.process("msg", "prior", next(p for p in sc.priors if p.sender == me).encode())
     bad.warm_up.saw_sensors(now - 0.09, b"not msgpack")
     bad.warm_up.saw_sensors(now - 0.04, b"not msgpack")
