@@ -137,6 +137,9 @@ def _build_parser() -> argparse.ArgumentParser:
     swarm.add_argument("--team", default="team", help="team name, the second level of every key (default: team)")
     swarm.add_argument("--reply-timeout-s", type=_finite_float, metavar="S",
                        help="real time: skip a partner's reply after this long (default: half a step)")
+    swarm.add_argument("--warm-up-ms", type=_finite_float, metavar="MS",
+                       help="real time: each agent rehearses a step this long before its next inputs are due; "
+                            "0: never, e.g. for large teams on few cores (default: the agents', 2)")
     swarm.add_argument("--startup-timeout-s", type=_finite_float, default=60.0, metavar="S",
                        help="give up if the agents are not all up after this long (default: 60)")
     swarm.add_argument("--barrier-timeout-s", type=_finite_float, default=10.0, metavar="S",
@@ -445,12 +448,14 @@ def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
             raise CliError(f"--{flag.replace('_', '-')} must be > 0, got {value}")
     if args.seed < 0:
         raise CliError("--seed must be >= 0")
+    if args.warm_up_ms is not None and not 0.0 <= args.warm_up_ms <= 1000.0:
+        raise CliError("--warm-up-ms must be in [0, 1000]")
     out = args.out or Path("runs") / time.strftime("swarm-%Y%m%d-%H%M%S")
     _check_out(out, args.force)
     req = SwarmRequest(
         config=config, seed=args.seed, out_dir=out, mode=args.run_mode, speed=args.speed,
         router=args.router, team_name=args.team, rerun=args.rerun, reply_timeout_s=args.reply_timeout_s,
-        startup_timeout_s=args.startup_timeout_s, barrier_timeout_s=args.barrier_timeout_s,
+        warm_up_ms=args.warm_up_ms, startup_timeout_s=args.startup_timeout_s, barrier_timeout_s=args.barrier_timeout_s,
         progress=not args.quiet, tap=args.tap, command=("swarmloc", *argv),
     )
     try:

@@ -62,6 +62,7 @@ class SwarmRequest:
     team_name: str = "team"
     rerun: str = "none"
     reply_timeout_s: float | None = None  # real time: default half a period
+    warm_up_ms: float | None = None  # the agents' rehearsal lead (None: their default)
     startup_timeout_s: float = 60.0
     barrier_timeout_s: float = 10.0
     progress: bool = True
@@ -404,6 +405,8 @@ def run_swarm(req: SwarmRequest) -> int:
                         "--exit-with-parent", "--observers", observers, *topo.agents[rid].to_args()]
                 if reply_timeout is not None:
                     args += ["--reply-timeout-s", repr(reply_timeout)]
+                if req.warm_up_ms is not None:
+                    args += ["--warm-up-ms", repr(req.warm_up_ms)]
                 agent_children[rid] = _spawn(f"agent-{rid}", args, logs, env)
                 children.append(agent_children[rid])
             _nice_all_threads(LAUNCHER_NICENESS)

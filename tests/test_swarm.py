@@ -145,6 +145,14 @@ def test_realtime_acceptance_invocation_is_close_to_lockstep(runs, tmp_path):
     assert all(a["warm_ups"] == 0 for a in s_lock["agents"].values())
 
 
+def test_the_launcher_can_turn_the_agents_warm_up_off(runs, tmp_path):
+    out = tmp_path / "run"
+    r = runs.run(out, "--robots", "3", "--steps", "60", "--seed", "2", "--p", "0.5", "--realtime", "--warm-up-ms", "0")
+    assert r.returncode == 0, r.stderr
+    agents = json.loads((out / "summary.json").read_text())["agents"]
+    assert len(agents) == 3 and all(a["warm_ups"] == 0 for a in agents.values())
+
+
 def test_ctrl_c_stops_every_process(runs, tmp_path):
     out = tmp_path / "run"
     p = runs.start(out, "--robots", "3", "--steps", "100000", "--seed", "0", "--p", "0.3")
@@ -183,6 +191,8 @@ def test_ctrl_c_stops_every_process(runs, tmp_path):
         ["swarm", "--lockstep", "--realtime"],
         ["swarm", "--barrier-timeout-s", "0"],
         ["swarm", "--reply-timeout-s", "-1"],
+        ["swarm", "--warm-up-ms", "-1"],
+        ["agent", "--id", "r1", "--warm-up-ms", "5000"],
     ],
 )
 def test_bad_runtime_arguments_print_one_line_and_exit_1(args):
