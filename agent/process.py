@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
+from agent.ekf import Outcome
 from agent.filter import RobotFilter
 from agent.models import Pose
 from agent.node import ANCHOR, ESTIMATE, READY, REPLY, REQUEST, AgentNode, AgentSettings, Send, cov9
@@ -43,8 +44,8 @@ _LINGER_S = 0.5
 # In 3 alternating pairs of real-time runs (N = 5, p = 0.5, 600 steps), a
 # lead of 2 ms took 0.14 to 0.2 ms off the p50 latency; 0.7 ms was worse.
 DEFAULT_WARM_UP_LEAD_S = 0.002
-_WARM_UP_MIN_PERIOD_S = 0.005  # faster steps (lockstep, fast replay) come warm anyway
-_WARM_UP_MIN_BEFORE_S = 0.0002  # too close to the inputs: rehearsing would only delay them
+_WARM_UP_MIN_PERIOD_S = 0.005  # faster steps (a fast replay) come warm anyway
+_WARM_UP_MIN_BEFORE_S = 0.001  # closer to the inputs than a cold rehearsal lasts: it would only delay them
 _PERIOD_SMOOTHING = 0.1
 
 
@@ -53,66 +54,84 @@ class WarmUp:
     """When to rehearse: ``lead_s`` before each Sensors is due. The due times
     come from the agent's own clock of arrivals (no other host's clock), one
     period apart, so the main thread can plan its sleep without being woken
-    on the critical path of a step."""
+    on the critical path of a step. Only the combined Sensors message arms
+    it (not separate Odometry and Detection messages)."""
 
     lead_s: float = DEFAULT_WARM_UP_LEAD_S
     last_arrival_s: float = 0.0
+    last_step: int = -1
     period_s: float = 0.0
     sensors_raw: bytes | None = None  # the last Sensors, to rehearse on
-    done_for_s: float = 0.0  # the due time of the last rehearsal
+    done_for_n: int = 0  # the last rehearsal was for the arrival this many periods after the last one
     count: int = 0
 
-    def saw_sensors(self, arrival_s: float, raw: bytes) -> None:
+    def saw_sensors(self, arrival_s: float, step: int, raw: bytes) -> None:
+        """A new step's Sensors arrived (stale or repeated ones are ignored)."""
+        if step <= self.last_step:
+            return
         if self.last_arrival_s > 0.0 and arrival_s > self.last_arrival_s:
             gap_s = arrival_s - self.last_arrival_s
             # Smoothed: an arrival's own jitter (up to a millisecond, while the team
             # shares the cores) must not move the next plan by as much.
             self.period_s = gap_s if self.period_s == 0.0 else self.period_s + _PERIOD_SMOOTHING * (gap_s - self.period_s)
         self.last_arrival_s = arrival_s
+        self.last_step = step
         self.sensors_raw = raw
+        self.done_for_n = 0
 
-    def next_due_s(self, now_s: float) -> float | None:
-        """When the next Sensors to rehearse for is due; None if there is none
-        (no period known, steps too fast, or inputs stopped two periods ago)."""
-        if not self.lead_s > 0.0 or self.sensors_raw is None or self.period_s < _WARM_UP_MIN_PERIOD_S:
+    def _next(self, now_s: float) -> int | None:
+        """The next arrival to rehearse for, in periods after the last one; None if
+        there is none: no period known, steps too fast for the lead, the one due
+        too close, or no inputs for two periods (the run is over or stalled)."""
+        p = self.period_s
+        if (not self.lead_s > 0.0 or self.sensors_raw is None or p < _WARM_UP_MIN_PERIOD_S
+                or self.lead_s >= p - _WARM_UP_MIN_BEFORE_S):
             return None
-        n = max(1, math.ceil((now_s + _WARM_UP_MIN_BEFORE_S - self.last_arrival_s) / self.period_s))
-        due_s = self.last_arrival_s + n * self.period_s
-        if due_s <= self.done_for_s + 0.5 * self.period_s:
-            due_s += self.period_s  # rehearsed for that one already
-        return due_s if due_s <= self.last_arrival_s + 2.0 * self.period_s + 1e-9 else None
+        n = max(1, self.done_for_n + 1, math.ceil((now_s + _WARM_UP_MIN_BEFORE_S - self.last_arrival_s) / p))
+        return n if n <= 2 else None
 
     def seconds_until(self, now_s: float) -> float | None:
         """How long until the next rehearsal (0.0: now), or None if none is planned."""
-        due_s = self.next_due_s(now_s)
-        return None if due_s is None else max(0.0, due_s - self.lead_s - now_s)
+        n = self._next(now_s)
+        return None if n is None else max(0.0, self.last_arrival_s + n * self.period_s - self.lead_s - now_s)
 
     def done(self, now_s: float) -> None:
-        due_s = self.next_due_s(now_s)
-        if due_s is not None:
-            self.done_for_s = due_s
+        n = self._next(now_s)
+        if n is not None:
+            self.done_for_n = n
         self.count += 1
 
 
-def rehearse_step(node: AgentNode, sensors_raw: bytes) -> None:
-    """Run what a step runs, on throwaway copies, so that its code and data are
-    in the caches when the real one comes: decode its Sensors, predict and fuse
-    a copy of the filter, build, encode and decode the messages a step sends.
-    Sends nothing and changes no state of ``node``."""
+def warm_up_lead_for(settings: AgentSettings, lead_s: float) -> float:
+    """The warm-up lead an agent uses: none in lockstep (no reply deadline),
+    where the next step comes when the team is done, not on a clock."""
+    return lead_s if settings.reply_timeout_s is not None else 0.0
+
+
+def rehearse_step(node: AgentNode, sensors_raw: bytes) -> Outcome | None:
+    """Run the costly parts of a step on throwaway copies, so that their code
+    and data are in the caches when the real one comes: decode its Sensors,
+    predict a copy of the filter and fuse a detection consistent with it,
+    build, encode and decode the messages a step sends. Sends nothing and
+    changes no state of ``node``. Returns the fusion's outcome (None: no
+    filter yet, nothing rehearsed)."""
     f = node.filter
     if f is None:
-        return
+        return None
     msg = decode(sensors_raw)
     scratch = RobotFilter(node.me, f.pose, f.cov, f.control_noise, f.measurement_noise, f.gate_nis)
     if isinstance(msg, Sensors):
         scratch.predict(msg.v_mps, msg.omega_radps, msg.dt_s)
     p = scratch.pose
-    scratch.fuse_robot(Pose(p.x_m + 1.0, p.y_m, p.yaw_rad), scratch.cov, 1.0, 0.0)
+    # A partner 1 m straight ahead, seen there: the update is computed, not gated.
+    ahead = Pose(p.x_m + math.cos(p.yaw_rad), p.y_m + math.sin(p.yaw_rad), p.yaw_rad)
+    outcome = scratch.fuse_robot(ahead, scratch.cov, 1.0, 0.0)
     p, c = scratch.pose, cov9(scratch.cov)
     for m in (BeliefRequest(node.me, 0.0, 0, node.me, 1.0),
               Belief(node.me, 0.0, 0, node.me, 1.0, p.x_m, p.y_m, p.yaw_rad, c),
               Estimate(node.me, 0.0, 0, p.x_m, p.y_m, p.yaw_rad, c)):
         decode(m.encode())
+    return outcome
 
 
 def rss_mb() -> float:
@@ -220,7 +239,8 @@ class AgentLoop:
 
     Messages are handled on Zenoh's thread as they arrive (no hand-off to
     another thread: each hand-off costs a wake-up on the critical path of a
-    step). The main thread only wakes for real-time deadlines and for stop.
+    step). The main thread only wakes for real-time deadlines, for the
+    warm-up's rehearsals (``WarmUp``) and for stop.
     """
 
     def __init__(self, node: AgentNode, log: TextIO, warm_up_lead_s: float = DEFAULT_WARM_UP_LEAD_S) -> None:
@@ -271,7 +291,7 @@ class AgentLoop:
                     self._say(f"dropped a bad message {exc}")
                     return
                 if isinstance(msg, Sensors):
-                    self.warm_up.saw_sensors(now, raw)
+                    self.warm_up.saw_sensors(now, msg.step, raw)
                 out = node.handle(msg, now)
             self._send(out)
             deadline = node.next_deadline_s()
@@ -285,24 +305,27 @@ class AgentLoop:
             for event in early:
                 self.process(*event)
 
-    def tick_and_plan_sleep(self, exit_at_s: float | None) -> float:
+    def tick_and_plan_sleep(self, exit_at_s: float | None, now_s: float | None = None) -> float:
         """Run due deadlines; return how long the main thread may sleep.
 
         Done under the lock together, so a callback that sets an earlier
         deadline afterwards sees the planned wake-up time and wakes us.
         """
+        clock = time.monotonic if now_s is None else (lambda: now_s)
         with self.lock:
-            now = time.monotonic()
+            now = clock()
             if self.transport is not None:
                 self._send(self.node.tick(now))
+            if self.warm_up.seconds_until(now) == 0.0:
+                self._rehearse(now)
+                now = clock()  # the rehearsal took time: deadlines may have come meanwhile
+                if self.transport is not None:
+                    self._send(self.node.tick(now))
             deadline = self.node.next_deadline_s()
             if exit_at_s is not None:
                 deadline = exit_at_s if deadline is None else min(deadline, exit_at_s)
             timeout = 0.5 if deadline is None else max(0.0, min(0.5, deadline - now))
             warm_in_s = self.warm_up.seconds_until(now)
-            if warm_in_s == 0.0:
-                self._rehearse(now)
-                warm_in_s = self.warm_up.seconds_until(now)
             if warm_in_s is not None:
                 timeout = min(timeout, warm_in_s)
             self.sleeping_until_s = now + timeout
@@ -311,12 +334,13 @@ class AgentLoop:
     def _rehearse(self, now_s: float) -> None:
         assert self.warm_up.sensors_raw is not None
         try:
-            rehearse_step(self.node, self.warm_up.sensors_raw)
+            outcome = rehearse_step(self.node, self.warm_up.sensors_raw)
         except Exception as exc:  # a rehearsal must never cost the real step: stop rehearsing
             self.warm_up.lead_s = 0.0
             self._say(f"warm-up rehearsal failed, no more warm-ups: {type(exc).__name__}: {exc}")
             return
-        self.warm_up.done(now_s)
+        if outcome is not None:
+            self.warm_up.done(now_s)
 
     def _send(self, out: list[Send]) -> None:
         assert self.transport is not None
@@ -350,7 +374,7 @@ def run_agent(
     """Run until ``stop`` is set (or SIGTERM/SIGINT, or the simhub leaves); return the counters."""
     stop = stop or threading.Event()
     node = AgentNode(settings)
-    loop = AgentLoop(node, log, warm_up_lead_s)
+    loop = AgentLoop(node, log, warm_up_lead_for(settings, warm_up_lead_s))
     me = settings.robot_id
     started = time.monotonic()
 

@@ -164,7 +164,8 @@ def _build_parser() -> argparse.ArgumentParser:
     agent.add_argument("--warm-up-ms", type=_finite_float, default=2.0, metavar="MS",
                        help="in real time, rehearse a step on throwaway copies this long before the next "
                             "inputs are due, so they find the code and data in the CPU's caches; 0: never "
-                            "(default: 2; steps under 5 ms apart, as in lockstep, are never rehearsed)")
+                            "(default: 2; never in lockstep, that is without --reply-timeout-s, "
+                            "nor for steps under 5 ms apart)")
     agent.add_argument("--report", type=Path, metavar="FILE.json", help="write the counters here on exit")
     _add_child_flags(agent)
     _add_scenario_flags(agent, only=AGENT_FIELDS)

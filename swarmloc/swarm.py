@@ -405,7 +405,9 @@ def run_swarm(req: SwarmRequest) -> int:
                         "--exit-with-parent", "--observers", observers, *topo.agents[rid].to_args()]
                 if reply_timeout is not None:
                     args += ["--reply-timeout-s", repr(reply_timeout)]
-                if req.warm_up_ms is not None:
+                if req.mode == LOCKSTEP:
+                    args += ["--warm-up-ms", "0"]  # steps come when the team is done, not on a clock
+                elif req.warm_up_ms is not None:
                     args += ["--warm-up-ms", repr(req.warm_up_ms)]
                 agent_children[rid] = _spawn(f"agent-{rid}", args, logs, env)
                 children.append(agent_children[rid])
