@@ -440,7 +440,7 @@ class AgentNode:
                     self.counters.skipped_lost += 1
                     continue
                 self._work.detections.setdefault(target, []).append((range_m, bearing_rad))
-            if anchor is not None:
+            if anchor is not None and self.settings.sight_margin_sigma > 0.0:
                 sightings = ((t, r, b) for t, dets in self._work.detections.items() for r, b in dets)
                 gaps = sight_gaps_sigma(key.distance_m, f.pose, f.cov, f.measurement_noise, sightings,
                                         still, anchor[0], anchor[1])

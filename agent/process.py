@@ -20,12 +20,13 @@ import sys
 import threading
 import time
 from collections import Counter
+import dataclasses
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
 from agent.ekf import Outcome
-from agent.filter import RobotFilter
+from agent.filter import FilterCounters
 from agent.models import Pose
 from agent.node import ANCHOR, ESTIMATE, READY, REPLY, REQUEST, AgentNode, AgentSettings, Send, cov9
 from protocol.keys import Keys
@@ -119,9 +120,9 @@ def rehearse_step(node: AgentNode, sensors_raw: bytes) -> Outcome | None:
     if f is None:
         return None
     msg = decode(sensors_raw)
-    scratch = RobotFilter(node.me, f.pose, f.cov, f.control_noise, f.measurement_noise, f.gate_nis)
-    if isinstance(msg, Sensors):
-        scratch.predict(msg.v_mps, msg.omega_radps, msg.dt_s)
+    assert isinstance(msg, Sensors)  # WarmUp keeps Sensors only
+    scratch = dataclasses.replace(f, counters=FilterCounters())  # the same models and fusion rule
+    scratch.predict(msg.v_mps, msg.omega_radps, msg.dt_s)
     p = scratch.pose
     # A partner 1 m straight ahead, seen there: the update is computed, not gated.
     ahead = Pose(p.x_m + math.cos(p.yaw_rad), p.y_m + math.sin(p.yaw_rad), p.yaw_rad)
@@ -402,8 +403,7 @@ def run_agent(
             transport = loop.transport
             loop.transport = None
         transport.close()
-    report = agent_report(node, transport.counters, time.monotonic() - started, loop.rss_samples)
-    report["warm_ups"] = loop.warm_up.count
+    report = agent_report(node, transport.counters, time.monotonic() - started, loop.rss_samples, loop.warm_up.count)
     text = (f"agent {me}: done at step {node.done_step}: fused {report['fused']}, gated {report['gated']}, "
             f"skipped {report['skipped']}, rejected {report['rejected']}; inter-agent messages out "
             f"{report['inter_agent_messages_out']} ({report['inter_agent_bytes_out']} B), in "
@@ -419,7 +419,8 @@ INTER_AGENT_CHANNELS = (ANCHOR, REQUEST, REPLY)
 INTER_AGENT_LEAVES = ("anchor", "request", "reply")
 
 
-def agent_report(node: AgentNode, t: TransportCounters, wall_s: float, rss_samples: list) -> dict[str, Any]:
+def agent_report(node: AgentNode, t: TransportCounters, wall_s: float, rss_samples: list,
+                 warm_ups: int = 0) -> dict[str, Any]:
     c = node.counters
     times = os.times()
     return {
@@ -446,4 +447,5 @@ def agent_report(node: AgentNode, t: TransportCounters, wall_s: float, rss_sampl
         "e2e_latency_ms": node.e2e_latency.summary_ms(),
         "e2e_corrected_latency_histogram": node.e2e_corrected_latency.counts,
         "e2e_corrected_latency_ms": node.e2e_corrected_latency.summary_ms(),
+        "warm_ups": warm_ups,
     }

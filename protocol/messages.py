@@ -330,6 +330,7 @@ class Sensors(Message):
         if type(dets) not in (tuple, list):
             return False
         sender = self.sender
+        triples = []
         for d in dets:
             if type(d) not in (tuple, list) or len(d) != 3:
                 return False
@@ -338,8 +339,8 @@ class Sensors(Message):
                     and type(range_m) is float and 0.0 <= range_m <= _MAX_FLOAT
                     and type(bearing_rad) is float and -_MAX_BEARING <= bearing_rad <= _MAX_BEARING):
                 return False
-        if type(dets) is not tuple or not all(type(d) is tuple for d in dets):
-            object.__setattr__(self, "detections", tuple(map(tuple, dets)))
+            triples.append((target, range_m, bearing_rad))
+        object.__setattr__(self, "detections", tuple(triples))
         return True
 
     def _check_detections_slowly(self) -> None:

@@ -146,6 +146,11 @@ def robot_detections_by_observer(
     return out
 
 
+def _smallest(gaps_sigma: list[float]) -> float:
+    """The smallest gap that is a number (NaN: none was)."""
+    return min((g for g in gaps_sigma if not math.isnan(g)), default=math.nan)
+
+
 def run_de_ekf(scenario: Scenario, trace: Callable[[FusionEvent], None] | None = None) -> MethodResult:
     filters = _filters(scenario)
     margin = scenario.config.sight_margin_sigma
@@ -173,7 +178,7 @@ def run_de_ekf(scenario: Scenario, trace: Callable[[FusionEvent], None] | None =
                     outcome = "skipped"
                 if trace is not None:
                     trace(FusionEvent(k, rid, det.target, keys[rid], keys[det.target], outcome,
-                                      det.target in unasked, min(gaps.get(det.target, [math.nan]))))
+                                      det.target in unasked, _smallest(gaps.get(det.target, []))))
         _record(states, k, scenario.team, filters)
     return _result("de-ekf", states, filters)
 
