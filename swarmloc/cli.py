@@ -42,6 +42,14 @@ def _finite_float(text: str) -> float:
     return value
 
 
+def _warm_up_ms(text: str) -> float:
+    """--warm-up-ms, for the agent and the launcher alike: a lead in [0, 1000] ms."""
+    value = _finite_float(text)
+    if not 0.0 <= value <= 1000.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1000], got {text!r}")
+    return value
+
+
 def parse_seeds(text: str) -> tuple[int, ...]:
     """'3' -> (3,), '0:10' -> 0..9, '1,4,7' -> (1, 4, 7)."""
     try:
@@ -137,7 +145,7 @@ def _build_parser() -> argparse.ArgumentParser:
     swarm.add_argument("--team", default="team", help="team name, the second level of every key (default: team)")
     swarm.add_argument("--reply-timeout-s", type=_finite_float, metavar="S",
                        help="real time: skip a partner's reply after this long (default: half a step)")
-    swarm.add_argument("--warm-up-ms", type=_finite_float, metavar="MS",
+    swarm.add_argument("--warm-up-ms", type=_warm_up_ms, metavar="MS",
                        help="real time: each agent rehearses a step this long before its next inputs are due; "
                             "0: never, e.g. for large teams on few cores (default: the agents', 2)")
     swarm.add_argument("--startup-timeout-s", type=_finite_float, default=60.0, metavar="S",
@@ -161,7 +169,7 @@ def _build_parser() -> argparse.ArgumentParser:
     agent.add_argument("--team", default="team", help="team name (default: team)")
     agent.add_argument("--reply-timeout-s", type=_finite_float, metavar="S",
                        help="skip a partner's reply after this long (real time); default: wait (lockstep)")
-    agent.add_argument("--warm-up-ms", type=_finite_float, default=2.0, metavar="MS",
+    agent.add_argument("--warm-up-ms", type=_warm_up_ms, default=2.0, metavar="MS",
                        help="in real time, rehearse a step on throwaway copies this long before the next "
                             "inputs are due, so they find the code and data in the CPU's caches; 0: never "
                             "(default: 2; never in lockstep, that is without --reply-timeout-s, "
@@ -316,8 +324,6 @@ def _cmd_agent(args: argparse.Namespace, argv: Sequence[str]) -> int:
         raise CliError(f"--id {args.id!r} is not in the team {', '.join(team)} (--robots {config.robots})")
     if args.reply_timeout_s is not None and not args.reply_timeout_s > 0:
         raise CliError("--reply-timeout-s must be > 0")
-    if not 0.0 <= args.warm_up_ms <= 1000.0:
-        raise CliError("--warm-up-ms must be in [0, 1000]")
     settings = AgentSettings(
         robot_id=args.id, team=team, seed=args.seed, period_steps=config.period_steps,
         control_noise=ControlNoise("fixed", config.sigma_v_mps, config.sigma_omega_radps),
@@ -449,8 +455,6 @@ def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
             raise CliError(f"--{flag.replace('_', '-')} must be > 0, got {value}")
     if args.seed < 0:
         raise CliError("--seed must be >= 0")
-    if args.warm_up_ms is not None and not 0.0 <= args.warm_up_ms <= 1000.0:
-        raise CliError("--warm-up-ms must be in [0, 1000]")
     out = args.out or Path("runs") / time.strftime("swarm-%Y%m%d-%H%M%S")
     _check_out(out, args.force)
     req = SwarmRequest(
