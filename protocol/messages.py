@@ -533,10 +533,58 @@ def from_map(data: Mapping[str, Any]) -> Message:
         raise ProtocolError(f"{kind}: {exc}") from None
 
 
+def _fast_from_map_source(cls: type) -> str:
+    """Python source of ``cls``'s fast ``from_map``, for a map that is exactly this schema's.
+
+    That is: ``v`` is [SCHEMA_MAJOR, an int], and the keys are ``kind``, ``v``
+    and every field, nothing more. Then it builds the message as ``from_map``
+    does, field by field in declaration order, with no loops or helper calls:
+    a list becomes a tuple in a tuple field (elsewhere the message refuses
+    either). It returns None for any other map, and for one the
+    message refuses; ``from_map`` then decides, and explains.
+    """
+    checks = _field_checks(cls)
+    lines = ["def fast_from_map(data):",
+             "    v = data.get('v')",
+             f"    if (len(data) != {len(checks) + 2} or v.__class__ is not list or len(v) != 2",
+             f"            or v[0].__class__ is not int or v[1].__class__ is not int or v[0] != {SCHEMA_MAJOR}):",
+             "        return None",
+             "    try:"]
+    for k, (name, kind) in enumerate(checks):
+        lines.append(f"        a{k} = data[{name!r}]")
+        if kind.startswith("tuple"):  # any other field refuses a list as it refuses a tuple
+            lines.append(f"        if a{k}.__class__ is list: a{k} = tuple(a{k})")
+    lines += [f"        return cls({', '.join(f'a{k}' for k in range(len(checks)))})",
+              "    except (KeyError, ProtocolError, TypeError, ValueError):",
+              "        return None"]
+    return "\n".join(lines)
+
+
+def _fast_from_map(cls: type) -> Callable[[dict[str, Any]], Message | None]:
+    """``cls``'s fast ``from_map``, compiled once, like ``_fast_check``.
+
+    ``from_map`` is generic: an ABC check, a loop over the keys, a dict of
+    keyword arguments. After a sleep (as every step's first message finds an
+    agent) that costs about a third more than this (scripts/bench_decode.py).
+    """
+    namespace: dict[str, Any] = {"cls": cls, "ProtocolError": ProtocolError}
+    exec(_fast_from_map_source(cls), namespace)  # noqa: S102 - our own source, from field names
+    return namespace["fast_from_map"]
+
+
+_FAST_FROM_MAP: dict[str, Callable[[dict[str, Any]], Message | None]] = {
+    kind: _fast_from_map(cls) for kind, cls in MESSAGE_TYPES.items()}
+
+
 def decode(raw: bytes) -> Message:
     """Decode one msgpack-encoded message, or raise ProtocolError."""
     try:
         data = msgpack.unpackb(raw, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated types
         raise ProtocolError(f"not a msgpack message: {exc}") from None
+    if data.__class__ is dict:
+        kind = data.get("kind")
+        fast = _FAST_FROM_MAP.get(kind) if kind.__class__ is str else None
+        if fast is not None and (msg := fast(data)) is not None:
+            return msg
     return from_map(data)

@@ -335,3 +335,50 @@ def test_fast_detection_checks_pass_only_what_the_slow_checks_pass(detections):
         a._detections_look_valid()
         b._check_detections_slowly()
         assert a.detections == b.detections
+
+
+def _wire_variants(example):
+    """The example's map, and maps one change away from it, as msgpack gives them back."""
+    data = _map(example)
+    variants = [data, {**data, "extra": 1}, {**data, "v": [SCHEMA_MAJOR, SCHEMA_MINOR + 1], "extra": 1}]
+    variants += [{**data, "v": v} for v in (None, [1], [True, 0], [1.0, 0], [SCHEMA_MAJOR + 1, 0], [1, "0"],
+                                            [SCHEMA_MAJOR, SCHEMA_MINOR, 0])]
+    for key in data:
+        variants.append({k: v for k, v in data.items() if k != key})
+        variants += [{**data, key: value} for value in ODD_VALUES]
+    for variant in variants:
+        try:
+            raw = msgpack.packb(variant)
+        except (OverflowError, TypeError):  # not sendable (10**400)
+            continue
+        yield raw, msgpack.unpackb(raw)
+
+
+def _outcome(build):
+    try:
+        msg = build()
+    except ProtocolError as exc:
+        return "error", str(exc)
+    return type(msg), msg
+
+
+@pytest.mark.parametrize("example", EXAMPLES, ids=lambda m: m.KIND)
+def test_decode_fast_path_builds_what_from_map_builds(example):
+    """The generated decoder of each kind either declines (None) or builds the
+    message ``from_map`` builds; ``decode`` then gives what ``from_map`` gives,
+    the same message or the same error."""
+    from protocol.messages import _FAST_FROM_MAP, from_map
+
+    fast = _FAST_FROM_MAP[example.KIND]
+    assert fast(_map(example)) == example  # a valid message takes the fast path
+    declined = built = 0
+    for raw, data in _wire_variants(example):
+        expected = _outcome(lambda: from_map(data))
+        got = fast(data) if data.get("kind") == example.KIND else None  # decode picks it by kind
+        if got is None:
+            declined += 1
+        else:
+            built += 1
+            assert (type(got), got) == expected, data
+        assert _outcome(lambda: decode(raw)) == expected, data
+    assert declined > 0 and built > 0
