@@ -23,7 +23,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -32,6 +32,7 @@ from agent.histogram import LatencyHistogram
 from protocol.ids import team_ids
 from protocol.keys import Keys
 from protocol.messages import Anchor, Belief, BeliefRequest, Estimate, ProtocolError, Refusal, Sensors, Tick, Truth, decode
+from protocol.schedule import stationary_robot
 from simhub.config import ScenarioConfig
 from simhub.process import LOCKSTEP, REALTIME
 from swarmloc.evaluate import SeedResult, _method_seed_result, aggregate
@@ -215,9 +216,14 @@ class Collector:
             idx = [self.index[r] for r in alive if r in self.index]
             return int(self._last_per_robot[idx].min()) if idx else -1
 
-    def finalize(self) -> None:
-        """Counts that need the schedule (which robot stood still at each step)."""
+    def finalize(self, stationary_at: Callable[[int], str]) -> None:
+        """Counts that need the schedule (which robot stood still at each step).
+
+        Without the tap no clock was seen: the stationary robots then come from
+        ``stationary_at``, the public schedule that the agents follow too.
+        """
         self.rejected += sum(q.errors for q in self._queued)
+        self.stationary = [s if s is not None else stationary_at(k) for k, s in enumerate(self.stationary)]
         for step, observer, n in self._detections_seen:
             if self.stationary[step] != observer:
                 self.robot_detections[step] += n
@@ -492,7 +498,7 @@ def run_swarm(req: SwarmRequest) -> int:
         for s, h in old_handlers.items():
             signal.signal(s, h)
 
-    collector.finalize()
+    collector.finalize(lambda k: stationary_robot(req.seed, k, team, cfg.period_steps))
     if not interrupted:
         for r, n in _missing_of_survivors(collector, dead).items():
             failures.append(f"agent {r} is missing {n} of {cfg.steps} estimates")
