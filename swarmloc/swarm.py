@@ -630,7 +630,8 @@ def _write_outputs(req: SwarmRequest, out: Path, team: tuple[str, ...], col: Col
         f.write("step,stationary,detections_by_moving_robots,anchors,requests,replies\n")
         for k in range(cfg.steps):
             a, rq, rp = col.inter_agent_per_step[k]
-            f.write(f"{k},{col.stationary[k] or ''},{col.robot_detections[k]},{a},{rq},{rp}\n")
+            counts = f"{col.robot_detections[k]},{a},{rq},{rp}" if req.tap else ",,,"  # not counted: empty, not 0
+            f.write(f"{k},{col.stationary[k] or ''},{counts}\n")
     run_info["failures"] = failures
     write_json(out / "run.json", run_info)
     return summary
