@@ -516,8 +516,8 @@ def from_map(data: Mapping[str, Any]) -> Message:
     keys = data.keys()
     if len(keys) != len(names) + 2 or not names <= keys:
         unknown = set(keys) - names - {"kind", "v"}
-        if unknown and minor <= SCHEMA_MINOR:
-            raise ProtocolError(f"{kind}: unknown fields {sorted(unknown)}")
+        if unknown and minor <= SCHEMA_MINOR:  # keys may be str or bytes: sorted by their text
+            raise ProtocolError(f"{kind}: unknown fields {sorted(unknown, key=repr)}")
         missing = names - set(keys)
         if missing:
             raise ProtocolError(f"{kind}: missing fields {sorted(missing)}")

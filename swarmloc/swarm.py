@@ -568,8 +568,9 @@ def _write_outputs(req: SwarmRequest, out: Path, team: tuple[str, ...], col: Col
     transport = {
         "inter_agent_messages": sum(rep["inter_agent_messages_out"] for rep in agents_out),
         "inter_agent_bytes": sum(rep["inter_agent_bytes_out"] for rep in agents_out),
-        "inter_agent_messages_tapped": int(col.inter_agent_per_step.sum()),
-        "inter_agent_bytes_tapped": col.inter_agent_bytes,
+        # Counted on the wire by the tap; None without it (not counted is not 0).
+        "inter_agent_messages_tapped": int(col.inter_agent_per_step.sum()) if req.tap else None,
+        "inter_agent_bytes_tapped": col.inter_agent_bytes if req.tap else None,
         "detections": sum(int(rep.get("robot_detections", 0)) for rep in agents_out),
         "detections_tapped": int(col.robot_detections_total) if req.tap else None,
         "detections_by_moving_robots_tapped": int(col.robot_detections.sum()) if req.tap else None,
@@ -583,7 +584,7 @@ def _write_outputs(req: SwarmRequest, out: Path, team: tuple[str, ...], col: Col
         "gated": sum(result.gated.values()),
         "skipped": sum(result.skipped.values()),
         "messages_per_kind": per_kind,
-        "inter_agent_messages_per_kind_tapped": col.kinds,
+        "inter_agent_messages_per_kind_tapped": col.kinds if req.tap else None,
         # Detection -> corrected estimate, end to end: the simhub publishes a robot's
         # sensors (stamped with the wall clock) -> its agent publishes the estimate,
         # for the steps where a teammate's belief came and was tested, or was due

@@ -122,7 +122,8 @@ def test_versions():
 @pytest.mark.parametrize(
     "raw",
     [b"", b"\xc1", b"\x93\x01\x02\x03", msgpack.packb(5), msgpack.packb({"kind": "nope", "v": [1, 0]}),
-     msgpack.packb({1: 2}), b"\xff" * 10],
+     msgpack.packb({1: 2}), b"\xff" * 10,
+     msgpack.packb({"kind": "ready", "v": [1, 1], "sender": "r1", "stamp_s": 0.0, b"x": 1, "y": 1})],
 )
 def test_garbage_is_a_protocol_error(raw):
     with pytest.raises(ProtocolError):
@@ -343,9 +344,12 @@ def _wire_variants(example):
     variants = [data, {**data, "extra": 1}, {**data, "v": [SCHEMA_MAJOR, SCHEMA_MINOR + 1], "extra": 1}]
     variants += [{**data, "v": v} for v in (None, [1], [True, 0], [1.0, 0], [SCHEMA_MAJOR + 1, 0], [1, "0"],
                                             [SCHEMA_MAJOR, SCHEMA_MINOR, 0])]
+    newer = [SCHEMA_MAJOR, SCHEMA_MINOR + 1]
     for key in data:
-        variants.append({k: v for k, v in data.items() if k != key})
+        dropped = {k: v for k, v in data.items() if k != key}
+        variants += [dropped, {**dropped, "extra": 1}, {**dropped, "extra": 1, "v": newer}]  # same length, a field short
         variants += [{**data, key: value} for value in ODD_VALUES]
+    variants += [{**data, b"extra": 1}, {**data, b"x": 1, "y": 1}]  # keys msgpack gives as bytes
     for variant in variants:
         try:
             raw = msgpack.packb(variant)
@@ -355,11 +359,14 @@ def _wire_variants(example):
 
 
 def _outcome(build):
+    """What decoding gave: the error's text, or the message with the type of each field (1 == 1.0 == True)."""
     try:
         msg = build()
     except ProtocolError as exc:
         return "error", str(exc)
-    return type(msg), msg
+    from dataclasses import fields
+
+    return type(msg), msg, [type(getattr(msg, f.name)) for f in fields(msg)]
 
 
 @pytest.mark.parametrize("example", EXAMPLES, ids=lambda m: m.KIND)
@@ -379,6 +386,6 @@ def test_decode_fast_path_builds_what_from_map_builds(example):
             declined += 1
         else:
             built += 1
-            assert (type(got), got) == expected, data
+            assert _outcome(lambda: got) == expected, data
         assert _outcome(lambda: decode(raw)) == expected, data
     assert declined > 0 and built > 0

@@ -51,7 +51,9 @@ def test_lockstep_swarm_equals_the_in_process_reference(runs, tmp_path, p):
     rows = list(csv.DictReader((out / "transport_per_step.csv").open()))
     stood = [step.tick.stationary for step in simulate(ScenarioConfig(p=p), 3).steps]
     assert [r["stationary"] for r in rows] == stood and len(set(stood)) > 1
-    assert {r["requests"] for r in rows} == {""}  # nothing counted on the wire: empty, not 0
+    counted = ("detections_by_moving_robots", "anchors", "requests", "replies")
+    assert {r[c] for r in rows for c in counted} == {""}  # nothing counted on the wire: empty, not 0
+    assert t["inter_agent_messages_tapped"] is None and t["inter_agent_messages_per_kind_tapped"] is None
 
 
 def test_messages_only_on_detections(runs, tmp_path):
