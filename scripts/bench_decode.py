@@ -1,10 +1,11 @@
 #!/usr/bin/env python3
-"""What one step's messages cost an agent's Python, warm and after a sleep.
+"""What one step's messages and maths cost an agent's Python, warm and after a sleep.
 
 An agent sleeps between steps (50 ms at 20 Hz). On this kind of machine its
 caches are cold when the next step's messages arrive, and the same code then
 runs many times slower than in a tight loop. This prints, for the messages
-of a step, the median time of each operation:
+of a step and for the maths that starts it (the prediction, and the sight
+rule over two sightings), the median time of each operation:
 
 - warm: back to back, as a micro-benchmark sees it;
 - after a sleep of ``--gap-ms`` (default 50): as an agent in real time sees it.
@@ -27,6 +28,9 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from agent.filter import RobotFilter  # noqa: E402
+from agent.models import Pose  # noqa: E402
+from agent.ordering import rank_key, sight_gaps_sigma, unasked_by_sight  # noqa: E402
 from protocol.messages import Belief, BeliefRequest, Estimate, Sensors, decode  # noqa: E402
 
 _COV = (0.01, 0.001, 0.0, 0.001, 0.02, 0.0, 0.0, 0.0, 0.005)
@@ -36,11 +40,26 @@ def operations() -> dict[str, Callable[[], object]]:
     sensors = Sensors("r1", 1.0, 3, 0.2, 0.01, 0.05, (("r2", 3.0, 0.1), ("L1", 4.0, -0.2)), 5.0).encode()
     belief = Belief("r2", 1.0, 3, "r1", 1.0, 1.0, 2.0, 0.3, _COV).encode()
     request = BeliefRequest("r1", 1.0, 3, "r2", 1.5).encode()
+    robot = RobotFilter("r1", Pose(1.0, 2.0, 0.3), (0.01, 0.001, 0.0, 0.02, 0.0, 0.005))
+    sightings = (("r2", 3.0, 0.1), ("r3", 2.0, -1.2))
+
+    def sight_rule() -> list[str]:
+        key = rank_key("r1", robot.pose.x_m, robot.pose.y_m, 0.0, 0.0)
+        gaps = sight_gaps_sigma(key.distance_m, robot.pose, robot.cov, robot.measurement_noise, sightings,
+                                "r5", 0.0, 0.0)
+        return unasked_by_sight(gaps, 5.0)
+
+    def predict() -> None:
+        robot.predict(0.2, 0.1, 0.05)
+        robot.cov = (0.01, 0.001, 0.0, 0.02, 0.0, 0.005)  # keep it from growing over thousands of calls
+
     return {
         "decode Sensors": lambda: decode(sensors),
         "decode BeliefRequest": lambda: decode(request),
         "decode Belief": lambda: decode(belief),
         "build and encode Estimate": lambda: Estimate("r1", 1.0, 3, 1.0, 2.0, 0.3, _COV).encode(),
+        "predict (RobotFilter)": predict,
+        "rank and sight rule, 2 sightings": sight_rule,
     }
 
 
@@ -69,9 +88,9 @@ def main() -> int:
             op()
         results.append({"op": name, "warm_us": median_us(op, max(args.n, 1000), 0.0),
                         "after_sleep_us": median_us(op, args.n, args.gap_ms / 1e3)})
-    print(f"{'one message, median [us]':<30} {'warm':>8} {f'after {args.gap_ms:g} ms asleep':>22}")
+    print(f"{'one operation, median [us]':<34} {'warm':>8} {f'after {args.gap_ms:g} ms asleep':>22}")
     for r in results:
-        print(f"{r['op']:<30} {r['warm_us']:>8} {r['after_sleep_us']:>22}")
+        print(f"{r['op']:<34} {r['warm_us']:>8} {r['after_sleep_us']:>22}")
     print(json.dumps({"bench": "decode", "gap_ms": args.gap_ms, "results": results}))
     return 0
 

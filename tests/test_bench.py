@@ -28,7 +28,8 @@ def test_decode_benchmark_times_each_message_warm_and_after_a_sleep():
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     result = json.loads(r.stdout.strip().splitlines()[-1])
-    assert {x["op"] for x in result["results"]} >= {"decode Sensors", "decode Belief"}
+    assert {x["op"] for x in result["results"]} >= {"decode Sensors", "decode Belief", "predict (RobotFilter)",
+                                                     "rank and sight rule, 2 sightings"}
     assert all(x["warm_us"] > 0 and x["after_sleep_us"] > 0 for x in result["results"])
     bad = subprocess.run([sys.executable, str(script), "--gap-ms", "0"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 1 and "Traceback" not in bad.stderr
