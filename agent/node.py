@@ -441,8 +441,7 @@ class AgentNode:
                     continue
                 self._work.detections.setdefault(target, []).append((range_m, bearing_rad))
             if anchor is not None and self.settings.sight_margin_sigma > 0.0:
-                sightings = ((t, r, b) for t, dets in self._work.detections.items() for r, b in dets)
-                gaps = sight_gaps_sigma(key.distance_m, f.pose, f.cov, f.measurement_noise, sightings,
+                gaps = sight_gaps_sigma(key.distance_m, f.pose, f.cov, f.measurement_noise, self._work.detections,
                                         still, anchor[0], anchor[1])
                 for target in unasked_by_sight(gaps, self.settings.sight_margin_sigma):
                     self.counters.skipped_by_sight += len(self._work.detections.pop(target))

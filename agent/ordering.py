@@ -18,7 +18,7 @@ allows. ``scripts/bench_sight.py`` measures both sides of that trade.
 from __future__ import annotations
 
 import math
-from typing import Iterable, Mapping, NamedTuple
+from typing import Mapping, NamedTuple, Sequence
 
 from agent.filter import MeasurementNoise
 from agent.models import Cov3, Pose
@@ -90,20 +90,17 @@ def sight_gaps_sigma(
     pose: Pose,
     cov: Cov3,
     noise: MeasurementNoise,
-    sightings: Iterable[tuple[str, float, float]],
+    sightings: Mapping[str, Sequence[tuple[float, float]]],
     anchor_id: str,
     anchor_x_m: float,
     anchor_y_m: float,
 ) -> dict[str, list[float]]:
     """Per target other than the anchor: the ``sight_gap_sigma`` of each of
-    its sightings (target, range_m, bearing_rad) in this step."""
-    gaps: dict[str, list[float]] = {}
-    for target, range_m, bearing_rad in sightings:
-        if target != anchor_id:
-            gaps.setdefault(target, []).append(sight_gap_sigma(
-                observer_distance_m, pose, cov, range_m, bearing_rad, *noise.variances(range_m),
-                anchor_x_m, anchor_y_m))
-    return gaps
+    its sightings (range_m, bearing_rad) in this step, given by target."""
+    return {target: [sight_gap_sigma(observer_distance_m, pose, cov, range_m, bearing_rad,
+                                     *noise.variances(range_m), anchor_x_m, anchor_y_m)
+                     for range_m, bearing_rad in seen]
+            for target, seen in sightings.items() if target != anchor_id}
 
 
 def unasked_by_sight(gaps_sigma: Mapping[str, list[float]], margin_sigma: float) -> list[str]:

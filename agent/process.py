@@ -19,8 +19,8 @@ import signal
 import sys
 import threading
 import time
-from collections import Counter
 import dataclasses
+from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -317,16 +317,17 @@ class AgentLoop:
             now = clock()
             if self.transport is not None:
                 self._send(self.node.tick(now))
-            if self.warm_up.seconds_until(now) == 0.0:
+            warm_in_s = self.warm_up.seconds_until(now)
+            if warm_in_s == 0.0:
                 self._rehearse(now)
                 now = clock()  # the rehearsal took time: deadlines may have come meanwhile
                 if self.transport is not None:
                     self._send(self.node.tick(now))
+                warm_in_s = self.warm_up.seconds_until(now)  # the next one
             deadline = self.node.next_deadline_s()
             if exit_at_s is not None:
                 deadline = exit_at_s if deadline is None else min(deadline, exit_at_s)
             timeout = 0.5 if deadline is None else max(0.0, min(0.5, deadline - now))
-            warm_in_s = self.warm_up.seconds_until(now)
             if warm_in_s is not None:
                 timeout = min(timeout, warm_in_s)
             self.sleeping_until_s = now + timeout

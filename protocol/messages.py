@@ -174,6 +174,14 @@ def _fast_check_source(cls: type) -> str:
     return "\n".join(lines)
 
 
+def _compiled(source: str, name: str, **names: Any) -> Callable[..., Any]:
+    """The function ``name`` defined by ``source`` (our own code, generated from
+    a class's field names), with ``names`` as its globals."""
+    namespace: dict[str, Any] = dict(names)
+    exec(source, namespace)  # noqa: S102 - our own source, from field names
+    return namespace[name]
+
+
 _FAST_CHECKS: dict[type, Callable[[Any], bool]] = {}
 
 
@@ -186,9 +194,7 @@ def _fast_check(cls: type) -> Callable[[Any], bool]:
     """
     check = _FAST_CHECKS.get(cls)
     if check is None:
-        namespace: dict[str, Any] = {"valid_ids": _VALID_IDS}
-        exec(_fast_check_source(cls), namespace)  # noqa: S102 - our own source, from field names
-        check = _FAST_CHECKS[cls] = namespace["fast_check"]
+        check = _FAST_CHECKS[cls] = _compiled(_fast_check_source(cls), "fast_check", valid_ids=_VALID_IDS)
     return check
 
 
@@ -567,9 +573,7 @@ def _fast_from_map(cls: type) -> Callable[[dict[str, Any]], Message | None]:
     keyword arguments. After a sleep (as every step's first message finds an
     agent) that costs about a third more than this (scripts/bench_decode.py).
     """
-    namespace: dict[str, Any] = {"cls": cls, "ProtocolError": ProtocolError}
-    exec(_fast_from_map_source(cls), namespace)  # noqa: S102 - our own source, from field names
-    return namespace["fast_from_map"]
+    return _compiled(_fast_from_map_source(cls), "fast_from_map", cls=cls, ProtocolError=ProtocolError)
 
 
 _FAST_FROM_MAP: dict[str, Callable[[dict[str, Any]], Message | None]] = {

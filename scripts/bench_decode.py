@@ -41,7 +41,7 @@ def operations() -> dict[str, Callable[[], object]]:
     belief = Belief("r2", 1.0, 3, "r1", 1.0, 1.0, 2.0, 0.3, _COV).encode()
     request = BeliefRequest("r1", 1.0, 3, "r2", 1.5).encode()
     robot = RobotFilter("r1", Pose(1.0, 2.0, 0.3), (0.01, 0.001, 0.0, 0.02, 0.0, 0.005))
-    sightings = (("r2", 3.0, 0.1), ("r3", 2.0, -1.2))
+    sightings = {"r2": [(3.0, 0.1)], "r3": [(2.0, -1.2)]}
 
     def sight_rule() -> list[str]:
         key = rank_key("r1", robot.pose.x_m, robot.pose.y_m, 0.0, 0.0)

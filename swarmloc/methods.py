@@ -164,9 +164,13 @@ def run_de_ekf(scenario: Scenario, trace: Callable[[FusionEvent], None] | None =
         for rid in correction_order(keys, still):
             f = filters[rid]
             # Judged on the predicted belief, as the agent does before it fuses anything.
-            gaps = {} if rid == still else sight_gaps_sigma(
-                keys[rid].distance_m, f.pose, f.cov, f.measurement_noise,
-                ((d.target, d.range_m, d.bearing_rad) for d in by_observer[rid]), still, anchor.x_m, anchor.y_m)
+            gaps: dict[str, list[float]] = {}
+            if rid != still:
+                sightings: dict[str, list[tuple[float, float]]] = {}
+                for d in by_observer[rid]:
+                    sightings.setdefault(d.target, []).append((d.range_m, d.bearing_rad))
+                gaps = sight_gaps_sigma(keys[rid].distance_m, f.pose, f.cov, f.measurement_noise, sightings,
+                                        still, anchor.x_m, anchor.y_m)
             unasked = set(unasked_by_sight(gaps, margin))
             for det in sorted(by_observer[rid], key=lambda d: keys[d.target]):
                 if (rid != still and det.target not in unasked

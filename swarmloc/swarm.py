@@ -565,15 +565,18 @@ def _write_outputs(req: SwarmRequest, out: Path, team: tuple[str, ...], col: Col
     for rep in agents_out:
         for kind, n in rep.get("msgs_out", {}).items():
             per_kind[kind] = per_kind.get(kind, 0) + n
+    def tapped(value: Any) -> Any:
+        """A count the tap took on the wire; None without it (not counted is not 0)."""
+        return value if req.tap else None
+
     transport = {
         "inter_agent_messages": sum(rep["inter_agent_messages_out"] for rep in agents_out),
         "inter_agent_bytes": sum(rep["inter_agent_bytes_out"] for rep in agents_out),
-        # Counted on the wire by the tap; None without it (not counted is not 0).
-        "inter_agent_messages_tapped": int(col.inter_agent_per_step.sum()) if req.tap else None,
-        "inter_agent_bytes_tapped": col.inter_agent_bytes if req.tap else None,
+        "inter_agent_messages_tapped": tapped(int(col.inter_agent_per_step.sum())),
+        "inter_agent_bytes_tapped": tapped(col.inter_agent_bytes),
         "detections": sum(int(rep.get("robot_detections", 0)) for rep in agents_out),
-        "detections_tapped": int(col.robot_detections_total) if req.tap else None,
-        "detections_by_moving_robots_tapped": int(col.robot_detections.sum()) if req.tap else None,
+        "detections_tapped": tapped(int(col.robot_detections_total)),
+        "detections_by_moving_robots_tapped": tapped(int(col.robot_detections.sum())),
         "fused": sum(result.fused.values()),
         # Detections of the anchor fused from the belief it gave earlier in its
         # period (it does not change while the anchor stands still): no message.
@@ -584,7 +587,7 @@ def _write_outputs(req: SwarmRequest, out: Path, team: tuple[str, ...], col: Col
         "gated": sum(result.gated.values()),
         "skipped": sum(result.skipped.values()),
         "messages_per_kind": per_kind,
-        "inter_agent_messages_per_kind_tapped": col.kinds if req.tap else None,
+        "inter_agent_messages_per_kind_tapped": tapped(col.kinds),
         # Detection -> corrected estimate, end to end: the simhub publishes a robot's
         # sensors (stamped with the wall clock) -> its agent publishes the estimate,
         # for the steps where a teammate's belief came and was tested, or was due
@@ -598,7 +601,7 @@ def _write_outputs(req: SwarmRequest, out: Path, team: tuple[str, ...], col: Col
         "in_agent_latency_ms": _merged_latency(agents_out),
         # As an observer sees it (needs --tap): the launcher receives the sensors ->
         # it receives the estimate. One more hop, and the tap's own load.
-        "observed_latency_ms": _percentiles_ms(latency) if req.tap else None,
+        "observed_latency_ms": tapped(_percentiles_ms(latency)),
         "late_steps": simhub_stats.get("late_steps"),
         "late_estimates": simhub_stats.get("late_estimates"),
         "missing_estimates": int(np.isnan(col.states[..., 0]).sum()),
