@@ -12,6 +12,8 @@ import argparse
 import json
 import os
 import socket
+import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -284,12 +286,44 @@ class QueuedSubscriber:
         self._sub.undeclare()
 
 
+# Zenoh's threads, by ``threading.get_ident()``, whose Python thread state is kept.
+_KEPT_THREAD_STATES: set[int] = set()
+
+
+def _keep_thread_state() -> None:
+    """Keep the calling thread's Python thread state for good (the GIL held).
+
+    Zenoh's own thread is not a Python thread. Each time it calls Python, the
+    interpreter makes it a new thread state (a 16 KiB frame stack mapped from
+    the kernel and its first page faulted in), and drops it when the call
+    returns (the stack unmapped again): about 0.03 ms per message, cold. One
+    more ``PyGILState_Ensure``, never released, keeps the state, so every
+    later call on this thread only takes the GIL. The state goes with the
+    interpreter at exit.
+    """
+    import ctypes
+
+    _KEPT_THREAD_STATES.add(threading.get_ident())
+    if sys.implementation.name == "cpython":
+        ctypes.pythonapi.PyGILState_Ensure()
+
+
 def direct(fn: Any) -> Any:
     """A subscriber callback run on Zenoh's own thread, not a Python thread of its own.
 
     Our callbacks only decode and queue, so they are safe there, and this
     saves a thread wake-up per message (measured in scripts/bench_runtime.py).
+    The thread keeps its Python thread state from its first call on
+    (``_keep_thread_state``): in 6 alternating pairs of real-time runs (N = 5,
+    p = 0.5, 400 steps), the p50 latency went from 2.37 to 2.11 ms.
     """
     import zenoh
 
-    return zenoh.handlers.Callback(fn, indirect=False)
+    kept, get_ident = _KEPT_THREAD_STATES, threading.get_ident
+
+    def on_zenoh_thread(sample: Any) -> None:
+        if get_ident() not in kept:
+            _keep_thread_state()
+        fn(sample)
+
+    return zenoh.handlers.Callback(on_zenoh_thread, indirect=False)
