@@ -299,24 +299,29 @@ class Topology:
     launcher: ZenohOptions
     router: ZenohOptions | None
     simhub: ZenohOptions
-    viewer: ZenohOptions
+    viewer: ZenohOptions | None  # None: no viewer runs
     agents: dict[str, ZenohOptions]
     client_endpoints: list[str] = field(default_factory=list)
 
 
-def plan_topology(team: tuple[str, ...], router: bool) -> Topology:
+def plan_topology(team: tuple[str, ...], router: bool, viewer: bool = True) -> Topology:
+    """Every process's Zenoh options. Peers form a full mesh over loopback: each
+    listens on a port of its own and connects to every other process's, and
+    only to processes that run (a peer retries an endpoint nobody listens on)."""
     if router:
         (port,) = free_ports(1)
         ep = loopback(port)
         client = ZenohOptions("client", (), (ep,))
-        return Topology(client, ZenohOptions("router", (ep,), ()), client, client, {r: client for r in team}, [ep])
-    ports = free_ports(3 + len(team))
-    eps = [loopback(p) for p in ports]
+        return Topology(client, ZenohOptions("router", (ep,), ()), client, client if viewer else None,
+                        {r: client for r in team}, [ep])
+    names = ["launcher", "simhub", *(["viewer"] if viewer else []), *team]
+    eps = dict(zip(names, (loopback(p) for p in free_ports(len(names))), strict=True))
 
-    def peer(i: int) -> ZenohOptions:
-        return ZenohOptions("peer", (eps[i],), tuple(e for j, e in enumerate(eps) if j != i))
+    def peer(name: str) -> ZenohOptions:
+        return ZenohOptions("peer", (eps[name],), tuple(e for other, e in eps.items() if other != name))
 
-    return Topology(peer(0), None, peer(1), peer(2), {r: peer(3 + i) for i, r in enumerate(team)}, [eps[0]])
+    return Topology(peer("launcher"), None, peer("simhub"), peer("viewer") if viewer else None,
+                    {r: peer(r) for r in team}, [eps["launcher"]])
 
 
 def run_swarm(req: SwarmRequest) -> int:
@@ -330,7 +335,8 @@ def run_swarm(req: SwarmRequest) -> int:
     logs = out / "logs"
     scenario_path = out / "scenario.json"
     write_json(scenario_path, cfg.to_dict())
-    topo = plan_topology(team, req.router)
+    recording = out / "recording.rrd" if req.rerun != "none" else None
+    topo = plan_topology(team, req.router, viewer=recording is not None)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     reply_timeout = req.reply_timeout_s
     if req.mode == REALTIME and reply_timeout is None:
@@ -353,7 +359,6 @@ def run_swarm(req: SwarmRequest) -> int:
         "rerun": req.rerun,
         "processes": {},
     }
-    recording = out / "recording.rrd" if req.rerun != "none" else None
     run_info["recording"] = str(recording) if recording else None
     live_server = None
     children: list[Child] = []
@@ -379,6 +384,7 @@ def run_swarm(req: SwarmRequest) -> int:
             observers = "launcher" + (",viewer" if recording is not None else "")
             viewer = None
             if recording is not None:
+                assert topo.viewer is not None
                 live = []
                 if req.rerun == "serve":
                     from swarmloc.view import serve_live

@@ -21,8 +21,23 @@ import pytest
 from simhub.config import ScenarioConfig
 from simhub.scenario import simulate
 from swarmloc.methods import STATE_COLUMNS, run_de_ekf
+from swarmloc.swarm import plan_topology
 
 from tests.conftest import SWARMLOC
+
+
+
+@pytest.mark.parametrize("viewer", [True, False])
+def test_peer_mesh_connects_every_process_to_every_other_that_runs(viewer):
+    team = ("r1", "r2", "r3")
+    topo = plan_topology(team, router=False, viewer=viewer)
+    procs = [topo.launcher, topo.simhub, *([topo.viewer] if viewer else []), *topo.agents.values()]
+    assert (topo.viewer is not None) == viewer
+    listening = [ep for p in procs for ep in p.listen]
+    assert len(set(listening)) == len(procs) == len(listening)  # one port each
+    for p in procs:
+        assert p.mode == "peer"
+        assert sorted(p.connect) == sorted(ep for ep in listening if ep not in p.listen)  # nobody absent
 
 
 def read_states(path: Path, steps: int, robots: int) -> np.ndarray:
