@@ -31,19 +31,29 @@ from agent.models import Pose
 from agent.node import ANCHOR, ESTIMATE, READY, REPLY, REQUEST, AgentNode, AgentSettings, Send, cov9
 from protocol.keys import Keys
 from protocol.messages import Belief, BeliefRequest, Estimate, ProtocolError, Sensors, decode
-from swarmloc.net import declare_publisher, direct
+from swarmloc.net import NetError, ZenohOptions, declare_publisher, direct, open_session
 
 # Subscriber kinds the agent accepts on each of its keys.
 _MSG, _ALIVE, _LOST, _SIMHUB_UP, _SIMHUB_GONE, _OBSERVER = "msg", "alive", "lost", "simhub-up", "simhub-gone", "observer"
+_WARM_UP = "warm-up"  # our own poke: rehearse now, on Zenoh's thread
 # After the simhub leaves, finish the step in hand, then exit.
 _LINGER_S = 0.5
 
 # Real time: an agent sleeps for most of a step, and the next step's messages
 # then find its code and data cold (scripts/bench_decode.py: 20 to 25 times
 # slower than warm). So shortly before the next step's inputs are due, the
-# main thread rehearses a step on throwaway copies (``rehearse_step``).
+# agent rehearses a step on throwaway copies (``rehearse_step``).
 # In 3 alternating pairs of real-time runs (N = 5, p = 0.5, 600 steps), a
 # lead of 2 ms took 0.14 to 0.2 ms off the p50 latency; 0.7 ms was worse.
+#
+# The rehearsal runs where the inputs will be handled: on Zenoh's thread. The
+# main thread pokes it with an empty message from a second session of this
+# process, a client of our own listening endpoint, so the poke also takes
+# the path a real input takes (the socket, Zenoh's receive code, the
+# callback). Against the rehearsal on the main thread: -0.15 ms p50 in 6
+# alternating pairs (400 steps each); the poke without the rehearsal was
+# 0.08 ms worse than both together (5 pairs). A client agent (``--router``)
+# listens nowhere, so its main thread rehearses.
 DEFAULT_WARM_UP_LEAD_S = 0.002
 _WARM_UP_MIN_PERIOD_S = 0.005  # faster steps (a fast replay) come warm anyway
 _WARM_UP_MIN_BEFORE_S = 0.001  # closer to the inputs than a cold rehearsal lasts: it would only delay them
@@ -64,7 +74,7 @@ class WarmUp:
     period_s: float = 0.0
     sensors_raw: bytes | None = None  # the last Sensors, to rehearse on
     done_for_n: int = 0  # the last rehearsal was for the arrival this many periods after the last one
-    count: int = 0
+    count: int = 0  # rehearsals run
 
     def saw_sensors(self, arrival_s: float, step: int, raw: bytes) -> None:
         """A new step's Sensors arrived (stale or repeated ones are ignored)."""
@@ -97,10 +107,10 @@ class WarmUp:
         return None if n is None else max(0.0, self.last_arrival_s + n * self.period_s - self.lead_s - now_s)
 
     def done(self, now_s: float) -> None:
+        """The rehearsal planned for now is under way: plan the next one."""
         n = self._next(now_s)
         if n is not None:
             self.done_for_n = n
-        self.count += 1
 
 
 def warm_up_lead_for(settings: AgentSettings, lead_s: float) -> float:
@@ -157,7 +167,8 @@ class TransportCounters:
 class ZenohAgentTransport:
     """This robot's keys on a Zenoh session."""
 
-    def __init__(self, session: Any, keys: Keys, settings: AgentSettings, sink: Any) -> None:
+    def __init__(self, session: Any, keys: Keys, settings: AgentSettings, sink: Any, pokes: bool = False) -> None:
+        """``pokes``: also take our own warm-up pokes (``open_poke``)."""
         import zenoh
 
         self.counters = TransportCounters()
@@ -180,6 +191,8 @@ class ZenohAgentTransport:
                   "reply": keys.belief_reply(me), "anchor": keys.anchor}
         self._subs = [session.declare_subscriber(key, direct(self._on_sample_of(leaf)))
                       for leaf, key in inputs.items()]
+        if pokes:
+            self._subs.append(session.declare_subscriber(keys.warm_up(me), direct(self._on_poke)))
         self._keys = keys
         self._alive_sub = session.liveliness().declare_subscriber(keys.all_alive_agents, direct(self._on_alive), history=True)
         self._simhub_sub = session.liveliness().declare_subscriber(keys.alive_simhub, direct(self._on_simhub), history=True)
@@ -194,6 +207,9 @@ class ZenohAgentTransport:
         def on_sample(sample: Any) -> None:
             sink(_MSG, leaf, sample.payload.to_bytes())
         return on_sample
+
+    def _on_poke(self, sample: Any) -> None:
+        self._sink(_WARM_UP, "", b"")
 
     def _on_alive(self, sample: Any) -> None:
         import zenoh
@@ -256,6 +272,8 @@ class AgentLoop:
         self.rss_samples: list[tuple[int, float]] = []
         self._next_rss_step = 0
         self.sleeping_until_s = float("inf")  # when the main thread wakes next
+        # Publishes our warm-up pokes (``open_poke``); None: the main thread rehearses.
+        self.poke: Any | None = None
         self.simhub_seen = False
         self.exit_at_s: float | None = None  # set when the simhub is gone
 
@@ -268,6 +286,10 @@ class AgentLoop:
                 self._early.append((kind, key, raw))
                 return
             now = time.monotonic()
+            if kind == _WARM_UP:
+                if self.poke is not None:  # only pokes we sent
+                    self._rehearse()
+                return
             if kind in (_SIMHUB_UP, _SIMHUB_GONE):
                 if kind == _SIMHUB_UP:
                     self.simhub_seen = True
@@ -313,16 +335,20 @@ class AgentLoop:
         deadline afterwards sees the planned wake-up time and wakes us.
         """
         clock = time.monotonic if now_s is None else (lambda: now_s)
+        poke = None
         with self.lock:
             now = clock()
             if self.transport is not None:
                 self._send(self.node.tick(now))
             warm_in_s = self.warm_up.seconds_until(now)
             if warm_in_s == 0.0:
-                self._rehearse(now)
-                now = clock()  # the rehearsal took time: deadlines may have come meanwhile
-                if self.transport is not None:
-                    self._send(self.node.tick(now))
+                self.warm_up.done(now)
+                poke = self.poke
+                if poke is None:
+                    self._rehearse()
+                    now = clock()  # the rehearsal took time: deadlines may have come meanwhile
+                    if self.transport is not None:
+                        self._send(self.node.tick(now))
                 warm_in_s = self.warm_up.seconds_until(now)  # the next one
             deadline = self.node.next_deadline_s()
             if exit_at_s is not None:
@@ -331,18 +357,22 @@ class AgentLoop:
             if warm_in_s is not None:
                 timeout = min(timeout, warm_in_s)
             self.sleeping_until_s = now + timeout
-            return timeout
+        if poke is not None:
+            poke.put(b"")  # outside the lock, which the poke's own callback takes
+        return timeout
 
-    def _rehearse(self, now_s: float) -> None:
-        assert self.warm_up.sensors_raw is not None
+    def _rehearse(self) -> None:
+        raw = self.warm_up.sensors_raw
+        if raw is None:
+            return
         try:
-            outcome = rehearse_step(self.node, self.warm_up.sensors_raw)
+            outcome = rehearse_step(self.node, raw)
         except Exception as exc:  # a rehearsal must never cost the real step: stop rehearsing
             self.warm_up.lead_s = 0.0
             self._say(f"warm-up rehearsal failed, no more warm-ups: {type(exc).__name__}: {exc}")
             return
         if outcome is not None:
-            self.warm_up.done(now_s)
+            self.warm_up.count += 1
 
     def _send(self, out: list[Send]) -> None:
         assert self.transport is not None
@@ -363,6 +393,25 @@ class AgentLoop:
         print(f"agent {self.node.me}: {text}", file=self.log, flush=True)
 
 
+def open_poke(loop: AgentLoop, keys: Keys, endpoint: str) -> Any | None:
+    """A second Zenoh session of this process, a client of our own session at
+    ``endpoint``, and on it ``loop.poke``: what it publishes comes back to our
+    subscriber over loopback, on Zenoh's thread, as an input would. Returns the
+    session to close, or None (logged) if it cannot connect: then the main
+    thread rehearses."""
+    import zenoh
+
+    try:
+        session = open_session(ZenohOptions("client", (), (endpoint,)))
+    except NetError as exc:
+        loop._say(f"warm-up: no session to poke our own ({exc}); rehearsing on the main thread")
+        return None
+    # A lost poke only skips one rehearsal: never wait for room.
+    loop.poke = session.declare_publisher(keys.warm_up(loop.node.me), congestion_control=zenoh.CongestionControl.DROP,
+                                          express=False)
+    return session
+
+
 def run_agent(
     settings: AgentSettings,
     session_opener: Any,
@@ -372,11 +421,19 @@ def run_agent(
     log: TextIO = sys.stderr,
     exit_with_parent: bool = False,
     warm_up_lead_s: float = DEFAULT_WARM_UP_LEAD_S,
+    warm_up_endpoint: str | None = None,
 ) -> dict[str, Any]:
-    """Run until ``stop`` is set (or SIGTERM/SIGINT, or the simhub leaves); return the counters."""
+    """Run until ``stop`` is set (or SIGTERM/SIGINT, or the simhub leaves); return the counters.
+
+    ``warm_up_endpoint``: where our own session listens on loopback
+    (``swarmloc.net.self_endpoint``), for the warm-up's pokes; None: the main
+    thread rehearses.
+    """
     stop = stop or threading.Event()
     node = AgentNode(settings)
-    loop = AgentLoop(node, log, warm_up_lead_for(settings, warm_up_lead_s))
+    lead_s = warm_up_lead_for(settings, warm_up_lead_s)
+    loop = AgentLoop(node, log, lead_s)
+    poke_to = warm_up_endpoint if lead_s > 0.0 else None
     me = settings.robot_id
     started = time.monotonic()
 
@@ -389,22 +446,29 @@ def run_agent(
         signal.signal(signal.SIGINT, on_signal)
 
     with session_opener() as session:
-        loop.attach(ZenohAgentTransport(session, keys, settings, loop.process))
+        loop.attach(ZenohAgentTransport(session, keys, settings, loop.process, pokes=poke_to is not None))
+        poke_session = open_poke(loop, keys, poke_to) if poke_to is not None else None
         loop._say(f"up, waiting for {len(settings.team) - 1} teammates and the simhub")
         parent = os.getppid()
-        while not stop.is_set():
-            if loop.exit_at_s is not None and time.monotonic() >= loop.exit_at_s:
-                break
-            if exit_with_parent and os.getppid() != parent:
-                loop._say("the launcher is gone: exiting")
-                break
-            loop.wake.wait(loop.tick_and_plan_sleep(loop.exit_at_s))
-            loop.wake.clear()
-        with loop.lock:
-            transport = loop.transport
-            loop.transport = None
+        try:
+            while not stop.is_set():
+                if loop.exit_at_s is not None and time.monotonic() >= loop.exit_at_s:
+                    break
+                if exit_with_parent and os.getppid() != parent:
+                    loop._say("the launcher is gone: exiting")
+                    break
+                loop.wake.wait(loop.tick_and_plan_sleep(loop.exit_at_s))
+                loop.wake.clear()
+        finally:
+            with loop.lock:
+                transport = loop.transport
+                loop.transport = None
+                loop.poke = None
+            if poke_session is not None:
+                poke_session.close()
         transport.close()
-    report = agent_report(node, transport.counters, time.monotonic() - started, loop.rss_samples, loop.warm_up.count)
+    report = agent_report(node, transport.counters, time.monotonic() - started, loop.rss_samples, loop.warm_up.count,
+                          "off" if lead_s == 0.0 else "zenoh" if poke_session is not None else "main")
     text = (f"agent {me}: done at step {node.done_step}: fused {report['fused']}, gated {report['gated']}, "
             f"skipped {report['skipped']}, rejected {report['rejected']}; inter-agent messages out "
             f"{report['inter_agent_messages_out']} ({report['inter_agent_bytes_out']} B), in "
@@ -421,7 +485,9 @@ INTER_AGENT_LEAVES = ("anchor", "request", "reply")
 
 
 def agent_report(node: AgentNode, t: TransportCounters, wall_s: float, rss_samples: list,
-                 warm_ups: int = 0) -> dict[str, Any]:
+                 warm_ups: int = 0, warm_up_thread: str = "off") -> dict[str, Any]:
+    """``warm_ups``: rehearsals run; ``warm_up_thread``: where, "zenoh" or
+    "main" (the thread), or "off"."""
     c = node.counters
     times = os.times()
     return {
@@ -449,4 +515,5 @@ def agent_report(node: AgentNode, t: TransportCounters, wall_s: float, rss_sampl
         "e2e_corrected_latency_histogram": node.e2e_corrected_latency.counts,
         "e2e_corrected_latency_ms": node.e2e_corrected_latency.summary_ms(),
         "warm_ups": warm_ups,
+        "warm_up_thread": warm_up_thread,
     }

@@ -11,6 +11,7 @@
     swarmloc/<team>/robot/<id>/belief/request     BeliefRequest agent -> agent <id>
     swarmloc/<team>/robot/<id>/belief/reply       Belief, Refusal  agent -> agent <id>
     swarmloc/<team>/robot/<id>/ready              Ready         agent <id> -> simhub, before step 0
+    swarmloc/<team>/robot/<id>/warm-up            (empty)       agent <id> -> itself, over loopback: rehearse now
     swarmloc/<team>/alive/agent/<id>              liveliness token of agent <id>
     swarmloc/<team>/alive/simhub                  liveliness token of the simhub
     swarmloc/<team>/alive/observer/<name>         liveliness token of an observer (launcher, viewer)
@@ -78,6 +79,11 @@ class Keys:
 
     def ready(self, robot_id: str) -> str:
         return self.robot(robot_id, "ready")
+
+    def warm_up(self, robot_id: str) -> str:
+        """An agent's poke to itself, from a second session of its own process
+        (``agent.process``): nobody else publishes or subscribes to it."""
+        return self.robot(robot_id, "warm-up")
 
     def alive_agent(self, robot_id: str) -> str:
         return f"{self.prefix}/alive/agent/{validate_robot_id(robot_id)}"

@@ -171,7 +171,9 @@ def _build_parser() -> argparse.ArgumentParser:
                        help="skip a partner's reply after this long (real time); default: wait (lockstep)")
     agent.add_argument("--warm-up-ms", type=_warm_up_ms, default=2.0, metavar="MS",
                        help="in real time, rehearse a step on throwaway copies this long before the next "
-                            "inputs are due, so they find the code and data in the CPU's caches; 0: never "
+                            "inputs are due, so they find the code and data in the CPU's caches. It runs on "
+                            "Zenoh's thread, poked over loopback by a second session of the agent, where the "
+                            "agent listens on 127.0.0.1; else on its main thread. 0: never "
                             "(default: 2; never in lockstep, that is without --reply-timeout-s, "
                             "nor for steps under 5 ms apart)")
     agent.add_argument("--report", type=Path, metavar="FILE.json", help="write the counters here on exit")
@@ -296,13 +298,19 @@ def _check_out(out: Path, force: bool) -> None:
         raise CliError(f"{out} already holds a run (summary.json); pick another --out or add --force")
 
 
-def _session_opener(args: argparse.Namespace, default_mode: str = "peer"):
-    from swarmloc.net import NetError, open_session, zenoh_options_from_args
+def _zenoh_options(args: argparse.Namespace, default_mode: str = "peer"):
+    from swarmloc.net import NetError, zenoh_options_from_args
 
     try:
-        opts = zenoh_options_from_args(args, default_mode)
+        return zenoh_options_from_args(args, default_mode)
     except NetError as exc:
         raise CliError(str(exc)) from None
+
+
+def _session_opener(args: argparse.Namespace, default_mode: str = "peer"):
+    from swarmloc.net import open_session
+
+    opts = _zenoh_options(args, default_mode)
     return lambda: open_session(opts)
 
 
@@ -331,8 +339,15 @@ def _cmd_agent(args: argparse.Namespace, argv: Sequence[str]) -> int:
         gate_nis=config.gate_nis, sight_margin_sigma=config.sight_margin_sigma, reply_timeout_s=args.reply_timeout_s,
         observers=tuple(o for o in args.observers.split(",") if o),
     )
-    run_agent(settings, _session_opener(args), keys, args.report, exit_with_parent=args.exit_with_parent,
-              warm_up_lead_s=args.warm_up_ms / 1e3)
+    from swarmloc.net import NetError, open_session, self_endpoint
+
+    opts = _zenoh_options(args)
+    try:
+        warm_up_endpoint = self_endpoint(opts)  # for the warm-up's pokes (agent.process.open_poke)
+    except NetError as exc:
+        raise CliError(str(exc)) from None
+    run_agent(settings, lambda: open_session(opts), keys, args.report, exit_with_parent=args.exit_with_parent,
+              warm_up_lead_s=args.warm_up_ms / 1e3, warm_up_endpoint=warm_up_endpoint)
     return 0
 
 

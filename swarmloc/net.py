@@ -147,23 +147,47 @@ def zenoh_config(opts: ZenohOptions):
     return conf
 
 
-def _check_listen_loopback(conf: Any) -> None:
-    """Refuse a config (from a file, or zenoh's defaults) that listens beyond loopback."""
+def _listen_endpoints(conf: Any, mode: str | None = None) -> list[str]:
+    """The endpoints a config listens on: those of ``mode`` if they are given per
+    mode, else of every mode."""
     try:
         listen = json.loads(conf.get_json("listen/endpoints"))
     except Exception:
-        return
+        return []
     if isinstance(listen, dict):  # per-mode values
-        endpoints = [e for v in listen.values() for e in (v if isinstance(v, list) else [v])]
-    else:
-        endpoints = listen or []
-    for ep in endpoints:
+        values = [listen.get(mode)] if mode is not None else list(listen.values())
+        return [str(e) for v in values if v for e in (v if isinstance(v, list) else [v])]
+    return [str(e) for e in listen or []]
+
+
+def _check_listen_loopback(conf: Any) -> None:
+    """Refuse a config (from a file, or zenoh's defaults) that listens beyond loopback."""
+    for ep in _listen_endpoints(conf):
         try:
             host, _ = endpoint_host_port(str(ep))
         except NetError:
             continue  # not tcp/udp (e.g. unixsock): nothing reachable from outside
         if host not in LOOPBACK_HOSTS:
             raise NetError(f"refusing to listen on {ep}: not loopback (add --allow-remote to listen there)")
+
+
+def self_endpoint(opts: ZenohOptions) -> str | None:
+    """Where another session of this host can reach a session opened with
+    ``opts``: its first TCP listening endpoint on 127.0.0.1 (or on every
+    address) with a port given. None for a client, which listens nowhere, and
+    for port 0, whose number Zenoh does not tell."""
+    conf = zenoh_config(opts)
+    mode = json.loads(conf.get_json("mode"))
+    if mode == "client":
+        return None
+    for ep in _listen_endpoints(conf, mode):
+        try:
+            host, port = endpoint_host_port(ep)
+        except NetError:
+            continue
+        if ep.startswith("tcp/") and port != 0 and host in ("127.0.0.1", "localhost", "0.0.0.0"):
+            return loopback(port)
+    return None
 
 
 # Zenoh's runtime pools (the ZENOH_RUNTIME variable; an explicit setting wins).

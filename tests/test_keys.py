@@ -36,3 +36,17 @@ def test_robot_of_reads_ids_back_even_for_a_team_named_robot():
         k.robot_of("swarmloc/other/robot/r1/odom")
     with pytest.raises(ValueError):
         k.robot_of(k.clock)
+
+
+def test_an_agents_warm_up_poke_matches_no_other_subscription():
+    import zenoh
+
+    k = Keys("lab")
+    poke = zenoh.KeyExpr(k.warm_up("r1"))
+    # What the launcher, the simhub, the viewer and the other agents subscribe to.
+    theirs = [k.all_robots(leaf) for leaf in ("estimate", "truth", "sensors", "ready", "belief/reply")]
+    theirs += [k.all_belief_traffic, k.clock, k.anchor, k.all_alive_agents, k.all_alive_observers, k.alive_simhub]
+    theirs += [getattr(k, leaf)("r2") for leaf in ("prior", "sensors", "odom", "detection", "belief_request",
+                                                     "belief_reply", "warm_up")]
+    assert not [s for s in theirs if zenoh.KeyExpr(s).intersects(poke)]
+    assert zenoh.KeyExpr(k.all_robots("warm-up")).intersects(poke)  # the check can see a match

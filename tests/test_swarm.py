@@ -161,8 +161,9 @@ def test_realtime_acceptance_invocation_is_close_to_lockstep(runs, tmp_path):
     assert t["latency_ms"]["p50"] <= t["latency_ms"]["p99"] < 50
     assert t["observed_latency_ms"]["n"] > 1000 and t["observed_latency_ms"]["p99"] < 50
     assert t["late_steps"] < 50
-    # In real time each agent rehearses most steps shortly before they come; in lockstep never.
-    assert all(a["warm_ups"] > 500 for a in s_real["agents"].values())
+    # In real time each agent rehearses most steps shortly before they come, on Zenoh's
+    # thread, poked over loopback by its own second session; in lockstep never.
+    assert all(a["warm_ups"] > 500 and a["warm_up_thread"] == "zenoh" for a in s_real["agents"].values())
     s_lock = json.loads((tmp_path / "lock" / "summary.json").read_text())
     assert all(a["warm_ups"] == 0 for a in s_lock["agents"].values())
 
@@ -172,7 +173,15 @@ def test_the_launcher_can_turn_the_agents_warm_up_off(runs, tmp_path):
     r = runs.run(out, "--robots", "3", "--steps", "60", "--seed", "2", "--p", "0.5", "--realtime", "--warm-up-ms", "0")
     assert r.returncode == 0, r.stderr
     agents = json.loads((out / "summary.json").read_text())["agents"]
-    assert len(agents) == 3 and all(a["warm_ups"] == 0 for a in agents.values())
+    assert len(agents) == 3 and all(a["warm_ups"] == 0 and a["warm_up_thread"] == "off" for a in agents.values())
+
+
+def test_client_agents_listen_nowhere_so_they_rehearse_on_their_main_thread(runs, tmp_path):
+    out = tmp_path / "run"
+    r = runs.run(out, "--robots", "3", "--steps", "60", "--seed", "2", "--p", "0.5", "--realtime", "--router")
+    assert r.returncode == 0, r.stderr
+    agents = json.loads((out / "summary.json").read_text())["agents"]
+    assert len(agents) == 3 and all(a["warm_ups"] > 30 and a["warm_up_thread"] == "main" for a in agents.values())
 
 
 def test_ctrl_c_stops_every_process(runs, tmp_path):

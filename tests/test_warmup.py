@@ -125,3 +125,36 @@ def test_lockstep_agents_never_rehearse_however_slow_their_steps():
     sc = simulate(dataclasses.replace(ScenarioConfig(), steps=1), seed=1)
     assert warm_up_lead_for(settings_for(sc, "r1"), 0.002) == 0.0
     assert warm_up_lead_for(settings_for(sc, "r1", reply_timeout_s=0.025), 0.002) == 0.002
+
+
+class _Poke:
+    def __init__(self) -> None:
+        self.puts = 0
+
+    def put(self, payload: bytes) -> None:
+        self.puts += 1
+
+
+def test_with_a_poke_the_main_thread_only_pokes_and_zenohs_thread_rehearses():
+    sc = simulate(dataclasses.replace(ScenarioConfig(), steps=3, p=1.0), seed=4)
+    me = sc.team[0]
+    loop = AgentLoop(AgentNode(settings_for(sc, me)), io.StringIO(), warm_up_lead_s=0.002)
+    transport = RecordingTransport()
+    loop.attach(transport)
+    loop.process("warm-up", "", b"")  # a poke we did not send (no poke set up): ignored
+    assert loop.warm_up.count == 0
+    loop.process("msg", "prior", next(p for p in sc.priors if p.sender == me).encode())
+    loop.poke = poke = _Poke()
+    raw = next(m for m in sc.steps[0].sensors() if m.sender == me).encode()
+    loop.warm_up.saw_sensors(100.0, 0, raw)
+    loop.warm_up.saw_sensors(100.05, 1, raw)  # the next is due at 100.1
+    loop.tick_and_plan_sleep(None, now_s=100.07)
+    assert poke.puts == 0  # not yet
+    timeout = loop.tick_and_plan_sleep(None, now_s=100.098)
+    assert poke.puts == 1 and loop.warm_up.count == 0  # poked, not rehearsed here
+    assert abs(timeout - (100.15 - 0.002 - 100.098)) < 1e-9  # the next plan, a period on
+    sent_before = len(transport.sent)
+    loop.process("warm-up", "", b"")  # the poke arrives on Zenoh's thread
+    assert loop.warm_up.count == 1 and len(transport.sent) == sent_before
+    loop.tick_and_plan_sleep(None, now_s=100.0985)
+    assert poke.puts == 1  # once per arrival
