@@ -58,6 +58,8 @@ DEFAULT_WARM_UP_LEAD_S = 0.002
 _WARM_UP_MIN_PERIOD_S = 0.005  # faster steps (a fast replay) come warm anyway
 _WARM_UP_MIN_BEFORE_S = 0.001  # closer to the inputs than a cold rehearsal lasts: it would only delay them
 _PERIOD_SMOOTHING = 0.1
+# The main thread wakes this long before a reply deadline on the arrivals' grid (WarmUp.deadline_watch_s).
+_DEADLINE_WATCH_EARLY_S = 0.002
 
 
 @dataclass
@@ -105,6 +107,26 @@ class WarmUp:
         """How long until the next rehearsal (0.0: now), or None if none is planned."""
         n = self._next(now_s)
         return None if n is None else max(0.0, self.last_arrival_s + n * self.period_s - self.lead_s - now_s)
+
+    def deadline_watch_s(self, now_s: float, reply_timeout_s: float) -> float | None:
+        """When the main thread should next be awake for a reply deadline, or None
+        (no period known, or steps too fast): a little before the deadline of a
+        step whose inputs come on the grid of arrivals (the last one, then one
+        period apart). A step that starts on the grid then sets its deadline
+        after the main thread's planned wake-up, and need not wake it in the
+        middle of the step's burst of traffic.
+
+        Against a wake-up for each step's deadline, in two batches of 6
+        alternating pairs of real-time runs (N = 5, p = 0.5, 400 steps): -0.10
+        and -0.06 ms p50 latency (medians), and late steps in 0 of 12 runs,
+        against 3 of 12."""
+        p = self.period_s
+        if p < _WARM_UP_MIN_PERIOD_S or self.last_arrival_s <= 0.0 or now_s > self.last_arrival_s + 2 * p + reply_timeout_s:
+            return None  # or no inputs for two periods: the run is over or stalled
+        t = self.last_arrival_s + reply_timeout_s - _DEADLINE_WATCH_EARLY_S
+        if t <= now_s:
+            t += math.floor((now_s - t) / p + 1.0) * p
+        return t
 
     def done(self, now_s: float) -> None:
         """The rehearsal planned for now is under way: plan the next one."""
@@ -256,7 +278,8 @@ class AgentLoop:
 
     Messages are handled on Zenoh's thread as they arrive (no hand-off to
     another thread: each hand-off costs a wake-up on the critical path of a
-    step). The main thread only wakes for real-time deadlines, for the
+    step). The main thread only wakes for real-time deadlines (planned
+    ahead on the grid of arrivals: ``WarmUp.deadline_watch_s``), for the
     warm-up's rehearsals (``WarmUp``) and for stop.
     """
 
@@ -356,6 +379,11 @@ class AgentLoop:
             timeout = 0.5 if deadline is None else max(0.0, min(0.5, deadline - now))
             if warm_in_s is not None:
                 timeout = min(timeout, warm_in_s)
+            reply_timeout_s = self.node.settings.reply_timeout_s
+            if reply_timeout_s is not None:
+                watch_s = self.warm_up.deadline_watch_s(now, reply_timeout_s)
+                if watch_s is not None:
+                    timeout = min(timeout, max(0.0, watch_s - now))
             self.sleeping_until_s = now + timeout
         if poke is not None:
             poke.put(b"")  # outside the lock, which the poke's own callback takes

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import time
 
 from agent.ekf import Outcome
 from agent.node import AgentNode
 from agent.process import AgentLoop, WarmUp, rehearse_step, warm_up_lead_for
+from protocol.messages import Anchor
 from simhub.config import ScenarioConfig
 from simhub.scenario import simulate
 from tests.fakebus import RecordingTransport, run_lockstep, settings_for
@@ -158,3 +160,46 @@ def test_with_a_poke_the_main_thread_only_pokes_and_zenohs_thread_rehearses():
     assert loop.warm_up.count == 1 and len(transport.sent) == sent_before
     loop.tick_and_plan_sleep(None, now_s=100.0985)
     assert poke.puts == 1  # once per arrival
+
+
+def test_the_deadline_watch_lies_just_before_the_deadline_of_a_step_on_the_grid():
+    w = planned()  # arrivals at 10.0 and 10.05, one period apart
+    assert abs(w.deadline_watch_s(10.06, 0.025) - (10.05 + 0.025 - 0.002)) < 1e-9
+    assert abs(w.deadline_watch_s(10.074, 0.025) - (10.10 + 0.025 - 0.002)) < 1e-9  # that one passed: the next
+    assert abs(w.deadline_watch_s(10.17, 0.025) - (10.15 + 0.025 - 0.002)) < 1e-9
+    assert w.deadline_watch_s(10.2, 0.025) is None  # no inputs for two periods: nothing to watch
+    assert WarmUp().deadline_watch_s(1.0, 0.025) is None  # no period yet
+    fast = WarmUp()
+    fast.saw_sensors(1.0, 0, b"x")
+    fast.saw_sensors(1.001, 1, b"x")
+    assert fast.deadline_watch_s(1.0015, 0.025) is None  # a fast replay
+
+
+def _loop_waiting_for_inputs(early_s: float):
+    """An agent whose last inputs came a period ago (by the real clock), whose
+    next step's Sensors is ``early_s`` ahead of the grid, and whose main
+    thread has planned its sleep."""
+    sc = simulate(dataclasses.replace(ScenarioConfig(), steps=2, p=1.0), seed=4)
+    still = sc.steps[0].tick.stationary
+    me = next(r for r in sc.team if r != still)
+    loop = AgentLoop(AgentNode(settings_for(sc, me, reply_timeout_s=0.025)), io.StringIO(), warm_up_lead_s=0.0)
+    loop.attach(RecordingTransport())
+    loop.process("msg", "prior", next(p for p in sc.priors if p.sender == me).encode())
+    pose = next(p for p in sc.priors if p.sender == still)
+    loop.process("msg", "anchor", Anchor(still, 0.0, 0, 0, pose.x_m, pose.y_m).encode())
+    now = time.monotonic()
+    loop.warm_up.saw_sensors(now - 0.1 + early_s, 100, b"x")
+    loop.warm_up.saw_sensors(now - 0.05 + early_s, 101, b"x")  # the next is due about now + early_s
+    loop.tick_and_plan_sleep(None)
+    loop.wake.clear()
+    loop.process("msg", "sensors", next(m for m in sc.steps[0].sensors() if m.sender == me).encode())
+    assert loop.node.next_deadline_s() is not None  # it asked a teammate and waits
+    return loop
+
+
+def test_a_step_on_the_grid_of_arrivals_does_not_wake_the_main_thread_for_its_deadline():
+    loop = _loop_waiting_for_inputs(early_s=0.0)
+    assert not loop.wake.is_set()  # the main thread wakes before the deadline anyway
+    assert loop.sleeping_until_s < loop.node.next_deadline_s()
+    loop = _loop_waiting_for_inputs(early_s=0.02)  # 20 ms ahead of the grid: its deadline comes first
+    assert loop.wake.is_set()
