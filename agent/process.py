@@ -231,7 +231,7 @@ class ZenohAgentTransport:
         return on_sample
 
     def _on_poke(self, sample: Any) -> None:
-        self._sink(_WARM_UP, "", b"")
+        self._sink(_WARM_UP, "", sample.payload.to_bytes())
 
     def _on_alive(self, sample: Any) -> None:
         import zenoh
@@ -297,6 +297,13 @@ class AgentLoop:
         self.sleeping_until_s = float("inf")  # when the main thread wakes next
         # Publishes our warm-up pokes (``open_poke``); None: the main thread rehearses.
         self.poke: Any | None = None
+        # Each poke carries this process's random tag and a count. Only the one in
+        # flight, with no new Sensors since it left, starts a rehearsal.
+        self._poke_tag = os.urandom(8)
+        self._pokes_sent = 0
+        self._poke_pending: bytes | None = None
+        self._poke_step = -1  # the last step seen when it left
+        self.pokes_overtaken = 0  # our pokes that came after the inputs they were for, or twice
         self.simhub_seen = False
         self.exit_at_s: float | None = None  # set when the simhub is gone
 
@@ -310,8 +317,7 @@ class AgentLoop:
                 return
             now = time.monotonic()
             if kind == _WARM_UP:
-                if self.poke is not None:  # only pokes we sent
-                    self._rehearse()
+                self._on_poke(raw)
                 return
             if kind in (_SIMHUB_UP, _SIMHUB_GONE):
                 if kind == _SIMHUB_UP:
@@ -366,8 +372,11 @@ class AgentLoop:
             warm_in_s = self.warm_up.seconds_until(now)
             if warm_in_s == 0.0:
                 self.warm_up.done(now)
-                poke = self.poke
-                if poke is None:
+                if self.poke is not None:
+                    self._pokes_sent += 1
+                    poke = self._poke_pending = self._poke_tag + self._pokes_sent.to_bytes(8, "little")
+                    self._poke_step = self.warm_up.last_step
+                else:
                     self._rehearse()
                     now = clock()  # the rehearsal took time: deadlines may have come meanwhile
                     if self.transport is not None:
@@ -385,9 +394,24 @@ class AgentLoop:
                 if watch_s is not None:
                     timeout = min(timeout, max(0.0, watch_s - now))
             self.sleeping_until_s = now + timeout
-        if poke is not None:
-            poke.put(b"")  # outside the lock, which the poke's own callback takes
+        if poke is not None and self.poke is not None:
+            self.poke.put(poke)  # outside the lock, which the poke's own callback takes
+            timeout = max(0.0, self.sleeping_until_s - clock())  # the put took time too
         return timeout
+
+    def _on_poke(self, raw: bytes) -> None:
+        """A poke on our warm-up key (under the lock): rehearse if it is the one in
+        flight and the inputs it came before have not come first."""
+        if raw[:8] != self._poke_tag or len(raw) != 16:
+            self.node.counters.rejected += 1
+            self._say("rejected input: a warm-up poke this agent did not send")
+            return
+        if (raw != self._poke_pending or self.warm_up.last_step != self._poke_step or self.node.busy
+                or not self.warm_up.lead_s > 0.0):
+            self.pokes_overtaken += 1  # inputs came first, or a step is in hand: a rehearsal would only delay it
+            return
+        self._poke_pending = None
+        self._rehearse()
 
     def _rehearse(self) -> None:
         raw = self.warm_up.sensors_raw
@@ -429,8 +453,8 @@ def open_poke(loop: AgentLoop, keys: Keys, endpoint: str) -> Any | None:
     thread rehearses."""
     import zenoh
 
-    try:
-        session = open_session(ZenohOptions("client", (), (endpoint,)))
+    try:  # within half a second: the agent's own session listens there already
+        session = open_session(ZenohOptions("client", (), (endpoint,), extra={"connect/timeout_ms": 500}))
     except NetError as exc:
         loop._say(f"warm-up: no session to poke our own ({exc}); rehearsing on the main thread")
         return None
@@ -474,8 +498,10 @@ def run_agent(
         signal.signal(signal.SIGINT, on_signal)
 
     with session_opener() as session:
-        loop.attach(ZenohAgentTransport(session, keys, settings, loop.process, pokes=poke_to is not None))
+        # Before the transport: once its token is out, the team may start, and the
+        # main thread must be free for deadlines.
         poke_session = open_poke(loop, keys, poke_to) if poke_to is not None else None
+        loop.attach(ZenohAgentTransport(session, keys, settings, loop.process, pokes=poke_session is not None))
         loop._say(f"up, waiting for {len(settings.team) - 1} teammates and the simhub")
         parent = os.getppid()
         try:
@@ -496,7 +522,8 @@ def run_agent(
                 poke_session.close()
         transport.close()
     report = agent_report(node, transport.counters, time.monotonic() - started, loop.rss_samples, loop.warm_up.count,
-                          "off" if lead_s == 0.0 else "zenoh" if poke_session is not None else "main")
+                          "off" if lead_s == 0.0 else "zenoh" if poke_session is not None else "main",
+                          loop.pokes_overtaken)
     text = (f"agent {me}: done at step {node.done_step}: fused {report['fused']}, gated {report['gated']}, "
             f"skipped {report['skipped']}, rejected {report['rejected']}; inter-agent messages out "
             f"{report['inter_agent_messages_out']} ({report['inter_agent_bytes_out']} B), in "
@@ -513,9 +540,10 @@ INTER_AGENT_LEAVES = ("anchor", "request", "reply")
 
 
 def agent_report(node: AgentNode, t: TransportCounters, wall_s: float, rss_samples: list,
-                 warm_ups: int = 0, warm_up_thread: str = "off") -> dict[str, Any]:
-    """``warm_ups``: rehearsals run; ``warm_up_thread``: where, "zenoh" or
-    "main" (the thread), or "off"."""
+                 warm_ups: int = 0, warm_up_thread: str = "off", warm_up_pokes_late: int = 0) -> dict[str, Any]:
+    """``warm_ups``: rehearsals run; ``warm_up_thread``: where they are planned,
+    "zenoh" or "main" (the thread), or "off"; ``warm_up_pokes_late``: pokes
+    that came after the inputs they were for (no rehearsal then)."""
     c = node.counters
     times = os.times()
     return {
@@ -544,4 +572,5 @@ def agent_report(node: AgentNode, t: TransportCounters, wall_s: float, rss_sampl
         "e2e_corrected_latency_ms": node.e2e_corrected_latency.summary_ms(),
         "warm_ups": warm_ups,
         "warm_up_thread": warm_up_thread,
+        "warm_up_pokes_late": warm_up_pokes_late,
     }

@@ -112,10 +112,6 @@ class Keys:
     def all_belief_traffic(self) -> str:
         return f"{self.prefix}/robot/*/belief/*"
 
-    @property
-    def everything(self) -> str:
-        return f"{self.prefix}/**"
-
     def robot_of(self, key: str) -> str:
         """The robot id inside a ``<prefix>/robot/<id>/...`` or ``<prefix>/alive/agent/<id>`` key."""
         head = self.prefix + "/"

@@ -315,7 +315,8 @@ _KEPT_THREAD_STATES: set[int] = set()
 
 
 def _keep_thread_state() -> None:
-    """Keep the calling thread's Python thread state for good (the GIL held).
+    """Keep the calling thread's Python thread state for good. Called from a
+    callback on that thread, so with the GIL.
 
     Zenoh's own thread is not a Python thread. Each time it calls Python, the
     interpreter makes it a new thread state (a 16 KiB frame stack mapped from

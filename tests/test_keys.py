@@ -38,15 +38,22 @@ def test_robot_of_reads_ids_back_even_for_a_team_named_robot():
         k.robot_of(k.clock)
 
 
-def test_an_agents_warm_up_poke_matches_no_other_subscription():
+def test_an_agents_warm_up_poke_matches_no_other_key_of_the_team():
+    import inspect
+
     import zenoh
 
     k = Keys("lab")
-    poke = zenoh.KeyExpr(k.warm_up("r1"))
-    # What the launcher, the simhub, the viewer and the other agents subscribe to.
-    theirs = [k.all_robots(leaf) for leaf in ("estimate", "truth", "sensors", "ready", "belief/reply")]
-    theirs += [k.all_belief_traffic, k.clock, k.anchor, k.all_alive_agents, k.all_alive_observers, k.alive_simhub]
-    theirs += [getattr(k, leaf)("r2") for leaf in ("prior", "sensors", "odom", "detection", "belief_request",
-                                                     "belief_reply", "warm_up")]
-    assert not [s for s in theirs if zenoh.KeyExpr(s).intersects(poke)]
-    assert zenoh.KeyExpr(k.all_robots("warm-up")).intersects(poke)  # the check can see a match
+    poke = k.warm_up("r1")
+    # Every key Keys builds: its properties, its per-robot keys (of another robot),
+    # and the wildcard over all robots of each of their leaves.
+    keys = [getattr(k, name) for name, v in inspect.getmembers(Keys) if isinstance(v, property)]
+    per_robot = [getattr(k, name) for name, v in inspect.getmembers(Keys, inspect.isfunction)
+                 if not name.startswith("_") and name not in ("robot", "robot_of", "all_robots", "warm_up")]
+    keys += [f("r2") for f in per_robot]
+    leaves = {key.split("/robot/r2/", 1)[1] for key in keys if "/robot/r2/" in key}
+    assert {"sensors", "estimate", "belief/request", "belief/reply"} <= leaves
+    keys += [k.all_robots(leaf) for leaf in leaves]
+    assert not [key for key in keys if zenoh.KeyExpr(key).intersects(zenoh.KeyExpr(poke))]
+    assert zenoh.KeyExpr(k.all_robots("warm-up")).intersects(zenoh.KeyExpr(poke))  # the check can see a match
+    assert zenoh.KeyExpr(k.prefix + "/**").intersects(zenoh.KeyExpr(poke))  # a tool that takes everything sees pokes

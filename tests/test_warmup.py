@@ -131,35 +131,61 @@ def test_lockstep_agents_never_rehearse_however_slow_their_steps():
 
 class _Poke:
     def __init__(self) -> None:
-        self.puts = 0
+        self.sent: list[bytes] = []
 
     def put(self, payload: bytes) -> None:
-        self.puts += 1
+        self.sent.append(payload)
 
 
-def test_with_a_poke_the_main_thread_only_pokes_and_zenohs_thread_rehearses():
+def _poking_loop():
+    """An agent loop with a poke, whose next Sensors is due at 100.1."""
     sc = simulate(dataclasses.replace(ScenarioConfig(), steps=3, p=1.0), seed=4)
     me = sc.team[0]
     loop = AgentLoop(AgentNode(settings_for(sc, me)), io.StringIO(), warm_up_lead_s=0.002)
     transport = RecordingTransport()
     loop.attach(transport)
-    loop.process("warm-up", "", b"")  # a poke we did not send (no poke set up): ignored
-    assert loop.warm_up.count == 0
     loop.process("msg", "prior", next(p for p in sc.priors if p.sender == me).encode())
     loop.poke = poke = _Poke()
     raw = next(m for m in sc.steps[0].sensors() if m.sender == me).encode()
     loop.warm_up.saw_sensors(100.0, 0, raw)
-    loop.warm_up.saw_sensors(100.05, 1, raw)  # the next is due at 100.1
+    loop.warm_up.saw_sensors(100.05, 1, raw)
+    return loop, poke, transport, raw
+
+
+def test_with_a_poke_the_main_thread_only_pokes_and_zenohs_thread_rehearses():
+    loop, poke, transport, _ = _poking_loop()
     loop.tick_and_plan_sleep(None, now_s=100.07)
-    assert poke.puts == 0  # not yet
+    assert poke.sent == []  # not yet
     timeout = loop.tick_and_plan_sleep(None, now_s=100.098)
-    assert poke.puts == 1 and loop.warm_up.count == 0  # poked, not rehearsed here
+    assert len(poke.sent) == 1 and loop.warm_up.count == 0  # poked, not rehearsed here
     assert abs(timeout - (100.15 - 0.002 - 100.098)) < 1e-9  # the next plan, a period on
     sent_before = len(transport.sent)
-    loop.process("warm-up", "", b"")  # the poke arrives on Zenoh's thread
+    loop.process("warm-up", "", poke.sent[0])  # the poke arrives on Zenoh's thread
     assert loop.warm_up.count == 1 and len(transport.sent) == sent_before
+    loop.process("warm-up", "", poke.sent[0])  # the same poke again: once only
+    assert loop.warm_up.count == 1 and loop.pokes_overtaken == 1
     loop.tick_and_plan_sleep(None, now_s=100.0985)
-    assert poke.puts == 1  # once per arrival
+    assert len(poke.sent) == 1  # once per arrival
+    assert loop.node.counters.rejected == 0
+
+
+def test_a_poke_that_comes_after_the_inputs_it_was_for_rehearses_nothing():
+    loop, poke, _, raw = _poking_loop()
+    loop.tick_and_plan_sleep(None, now_s=100.098)
+    loop.warm_up.saw_sensors(100.1, 2, raw)  # the inputs overtook the poke
+    loop.process("warm-up", "", poke.sent[0])
+    assert loop.warm_up.count == 0 and loop.pokes_overtaken == 1
+
+
+def test_a_poke_this_agent_did_not_send_is_rejected_and_logged():
+    loop, poke, _, _ = _poking_loop()
+    loop.tick_and_plan_sleep(None, now_s=100.098)
+    for foreign in (b"", b"x" * 16, bytes(8) + poke.sent[0][8:]):
+        loop.process("warm-up", "", foreign)
+    assert loop.warm_up.count == 0 and loop.node.counters.rejected == 3
+    assert loop.log.getvalue().count("a warm-up poke this agent did not send") == 3
+    loop.process("warm-up", "", poke.sent[0])  # ours still works
+    assert loop.warm_up.count == 1
 
 
 def test_the_deadline_watch_lies_just_before_the_deadline_of_a_step_on_the_grid():
@@ -201,5 +227,5 @@ def test_a_step_on_the_grid_of_arrivals_does_not_wake_the_main_thread_for_its_de
     loop = _loop_waiting_for_inputs(early_s=0.0)
     assert not loop.wake.is_set()  # the main thread wakes before the deadline anyway
     assert loop.sleeping_until_s < loop.node.next_deadline_s()
-    loop = _loop_waiting_for_inputs(early_s=0.02)  # 20 ms ahead of the grid: its deadline comes first
+    loop = _loop_waiting_for_inputs(early_s=0.025)  # 25 ms ahead of the grid: its deadline comes first
     assert loop.wake.is_set()
