@@ -202,8 +202,9 @@ class Viewer:
                 self.batch.flush()
             xy = self.last_xy.get(msg.stationary)
             if xy is not None:
-                self.rec.log(ent.ANCHOR, rr.Points2D([xy], radii=[0.15], colors=[[230, 60, 60]],
-                                                     labels=[f"anchor {msg.stationary}"]))
+                # A red disk under the robot, with no label of its own: the robot's
+                # label names it, and a second one would be drawn over it.
+                self.rec.log(ent.ANCHOR, rr.Points2D([xy], radii=[0.15], colors=[[230, 60, 60]]))
             return
         if isinstance(msg, Anchor | BeliefRequest | Belief | Refusal):
             self._log_traffic(msg, len(raw))
