@@ -18,7 +18,7 @@ from simhub.scenario import simulate
 from swarmloc.methods import RUNNERS, MethodResult, truth_array
 from swarmloc.metrics import Errors, anees_bounds, errors, summarize
 
-COUNT_KEYS = ("n_fused", "n_gated", "n_skipped")
+COUNT_KEYS = ("n_fused", "n_gated", "n_skipped", "n_skipped_by_sight")
 METRIC_KEYS = ("pos_mean_err_m", "pos_rmse_m", "yaw_rmse_rad", "anees")
 
 
@@ -45,12 +45,12 @@ def _method_seed_result(
     result: MethodResult, truth: np.ndarray, team: tuple[str, ...], keep_states: bool
 ) -> MethodSeedResult:
     err = errors(result.states, truth)
-    counts = (result.fused, result.gated, result.skipped)
+    counts = (result.fused, result.gated, result.skipped, result.skipped_by_sight)
     metrics = summarize(err) | {k: float(sum(c.values())) for k, c in zip(COUNT_KEYS, counts)}
     per_robot = {}
     for i, rid in enumerate(team):
         one = Errors(err.pos_err_m[:, i], err.yaw_err_rad[:, i], err.nees[:, i])
-        per_robot[rid] = summarize(one) | {k: float(c[rid]) for k, c in zip(COUNT_KEYS, counts)}
+        per_robot[rid] = summarize(one) | {k: float(c.get(rid, 0)) for k, c in zip(COUNT_KEYS, counts)}
     return MethodSeedResult(metrics, per_robot, err, result.states if keep_states else None)
 
 

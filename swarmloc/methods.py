@@ -63,6 +63,9 @@ class MethodResult:
     fused: dict[str, int] = field(default_factory=dict)
     gated: dict[str, int] = field(default_factory=dict)
     skipped: dict[str, int] = field(default_factory=dict)
+    # Of the skipped: not asked, because the observer's detection placed the
+    # target clearly after it (DE-EKF only; a robot absent here skipped none so).
+    skipped_by_sight: dict[str, int] = field(default_factory=dict)
 
 
 def noise_models(config: ScenarioConfig) -> tuple[ControlNoise, MeasurementNoise]:
@@ -155,6 +158,7 @@ def run_de_ekf(scenario: Scenario, trace: Callable[[FusionEvent], None] | None =
     filters = _filters(scenario)
     margin = scenario.config.sight_margin_sigma
     states = np.empty((len(scenario.steps), len(scenario.team), len(STATE_COLUMNS)))
+    by_sight = dict.fromkeys(scenario.team, 0)
     for k, step in enumerate(scenario.steps):
         still = step.tick.stationary
         _predict_moving(filters, step, still)
@@ -180,11 +184,14 @@ def run_de_ekf(scenario: Scenario, trace: Callable[[FusionEvent], None] | None =
                 else:
                     f.skip()
                     outcome = "skipped"
+                    by_sight[rid] += det.target in unasked
                 if trace is not None:
                     trace(FusionEvent(k, rid, det.target, keys[rid], keys[det.target], outcome,
                                       det.target in unasked, _smallest(gaps.get(det.target, []))))
         _record(states, k, scenario.team, filters)
-    return _result("de-ekf", states, filters)
+    result = _result("de-ekf", states, filters)
+    result.skipped_by_sight = by_sight
+    return result
 
 
 def run_c_ekf(scenario: Scenario) -> MethodResult:

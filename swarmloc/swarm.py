@@ -560,7 +560,8 @@ def _write_outputs(req: SwarmRequest, out: Path, team: tuple[str, ...], col: Col
     reports = {r: _read_json(out / "agents" / f"{r}.json") for r in team}
     simhub_stats = _read_json(out / "simhub.json") or {}
     count = lambda key: {r: int((rep or {}).get(key, 0)) for r, rep in reports.items()}  # noqa: E731
-    result = MethodResult("de-ekf", col.states, count("fused"), count("gated"), count("skipped"))
+    result = MethodResult("de-ekf", col.states, count("fused"), count("gated"), count("skipped"),
+                          count("skipped_by_sight"))
     stamps = (np.arange(cfg.steps) + 1) * cfg.dt_s
     seed_result = SeedResult(req.seed, team, stamps, col.truth,
                              {"de-ekf": _method_seed_result(result, col.truth, team, keep_states=True)})

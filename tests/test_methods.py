@@ -101,3 +101,6 @@ def test_counts(paper_p02):
     assert 0.002 < c["n_gated"] / (c["n_fused"] + c["n_gated"]) < 0.03
     d = paper_p02["de-ekf"]
     assert d["n_fused"] + d["n_gated"] + d["n_skipped"] == pytest.approx(c["n_fused"] + c["n_gated"])
+    # Of DE-EKF's skips, the sight rule's (not asked); no other method skips so.
+    assert 0 < d["n_skipped_by_sight"] < d["n_skipped"]
+    assert all(paper_p02[m]["n_skipped_by_sight"] == 0 for m in ("dr", "l-ekf", "c-ekf"))

@@ -57,6 +57,10 @@ def test_lockstep_swarm_equals_the_in_process_reference(runs, tmp_path, p):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["methods"]["de-ekf"]["n_fused"] == sum(ref.fused.values())
     assert summary["methods"]["de-ekf"]["n_skipped"] == sum(ref.skipped.values())
+    by_sight = summary["methods"]["de-ekf"]["n_skipped_by_sight"]
+    assert by_sight == sum(ref.skipped_by_sight.values()) > 0  # the agents skip what the reference skips by sight
+    assert {r: v["n_skipped_by_sight"] for r, v in summary["methods"]["de-ekf"]["per_robot"].items()} == \
+        ref.skipped_by_sight
     t = summary["transport"]
     assert t["missing_estimates"] == 0
     assert t["inter_agent_messages"] <= 2 * t["detections"] + 1000 // 100
