@@ -35,7 +35,6 @@ from swarmloc.net import NetError, ZenohOptions, declare_publisher, direct, open
 
 # Subscriber kinds the agent accepts on each of its keys.
 _MSG, _ALIVE, _LOST, _SIMHUB_UP, _SIMHUB_GONE, _OBSERVER = "msg", "alive", "lost", "simhub-up", "simhub-gone", "observer"
-_WARM_UP = "warm-up"  # our own poke: rehearse now, on Zenoh's thread
 # After the simhub leaves, finish the step in hand, then exit.
 _LINGER_S = 0.5
 
@@ -189,8 +188,9 @@ class TransportCounters:
 class ZenohAgentTransport:
     """This robot's keys on a Zenoh session."""
 
-    def __init__(self, session: Any, keys: Keys, settings: AgentSettings, sink: Any, pokes: bool = False) -> None:
-        """``pokes``: also take our own warm-up pokes (``open_poke``)."""
+    def __init__(self, session: Any, keys: Keys, settings: AgentSettings, sink: Any,
+                 on_poke: Any | None = None) -> None:
+        """``on_poke(raw)``: also take our own warm-up pokes (``open_poke``), on Zenoh's thread."""
         import zenoh
 
         self.counters = TransportCounters()
@@ -213,8 +213,9 @@ class ZenohAgentTransport:
                   "reply": keys.belief_reply(me), "anchor": keys.anchor}
         self._subs = [session.declare_subscriber(key, direct(self._on_sample_of(leaf)))
                       for leaf, key in inputs.items()]
-        if pokes:
-            self._subs.append(session.declare_subscriber(keys.warm_up(me), direct(self._on_poke)))
+        if on_poke is not None:
+            self._subs.append(session.declare_subscriber(
+                keys.warm_up(me), direct(lambda sample: on_poke(sample.payload.to_bytes()))))
         self._keys = keys
         self._alive_sub = session.liveliness().declare_subscriber(keys.all_alive_agents, direct(self._on_alive), history=True)
         self._simhub_sub = session.liveliness().declare_subscriber(keys.alive_simhub, direct(self._on_simhub), history=True)
@@ -229,9 +230,6 @@ class ZenohAgentTransport:
         def on_sample(sample: Any) -> None:
             sink(_MSG, leaf, sample.payload.to_bytes())
         return on_sample
-
-    def _on_poke(self, sample: Any) -> None:
-        self._sink(_WARM_UP, "", sample.payload.to_bytes())
 
     def _on_alive(self, sample: Any) -> None:
         import zenoh
@@ -297,12 +295,10 @@ class AgentLoop:
         self.sleeping_until_s = float("inf")  # when the main thread wakes next
         # Publishes our warm-up pokes (``open_poke``); None: the main thread rehearses.
         self.poke: Any | None = None
-        # Each poke carries this process's random tag and a count. Only the one in
-        # flight, with no new Sensors since it left, starts a rehearsal.
+        # Each poke carries this process's random tag and the last step seen when
+        # it left. Only the one in flight, with no new Sensors since, rehearses.
         self._poke_tag = os.urandom(8)
-        self._pokes_sent = 0
         self._poke_pending: bytes | None = None
-        self._poke_step = -1  # the last step seen when it left
         self.pokes_overtaken = 0  # our pokes that came after the inputs they were for, or twice
         self.simhub_seen = False
         self.exit_at_s: float | None = None  # set when the simhub is gone
@@ -316,9 +312,6 @@ class AgentLoop:
                 self._early.append((kind, key, raw))
                 return
             now = time.monotonic()
-            if kind == _WARM_UP:
-                self._on_poke(raw)
-                return
             if kind in (_SIMHUB_UP, _SIMHUB_GONE):
                 if kind == _SIMHUB_UP:
                     self.simhub_seen = True
@@ -364,7 +357,7 @@ class AgentLoop:
         deadline afterwards sees the planned wake-up time and wakes us.
         """
         clock = time.monotonic if now_s is None else (lambda: now_s)
-        poke = None
+        payload = publisher = None
         with self.lock:
             now = clock()
             if self.transport is not None:
@@ -372,10 +365,9 @@ class AgentLoop:
             warm_in_s = self.warm_up.seconds_until(now)
             if warm_in_s == 0.0:
                 self.warm_up.done(now)
-                if self.poke is not None:
-                    self._pokes_sent += 1
-                    poke = self._poke_pending = self._poke_tag + self._pokes_sent.to_bytes(8, "little")
-                    self._poke_step = self.warm_up.last_step
+                publisher = self.poke
+                if publisher is not None:
+                    payload = self._poke_pending = self._poke_payload()
                 else:
                     self._rehearse()
                     now = clock()  # the rehearsal took time: deadlines may have come meanwhile
@@ -394,29 +386,32 @@ class AgentLoop:
                 if watch_s is not None:
                     timeout = min(timeout, max(0.0, watch_s - now))
             self.sleeping_until_s = now + timeout
-        if poke is not None and self.poke is not None:
-            self.poke.put(poke)  # outside the lock, which the poke's own callback takes
+        if publisher is not None:
+            publisher.put(payload)  # outside the lock, which the poke's own callback takes
             timeout = max(0.0, self.sleeping_until_s - clock())  # the put took time too
         return timeout
 
-    def _on_poke(self, raw: bytes) -> None:
-        """A poke on our warm-up key (under the lock): rehearse if it is the one in
-        flight and the inputs it came before have not come first."""
-        if raw[:8] != self._poke_tag or len(raw) != 16:
-            self.node.counters.rejected += 1
-            self._say("rejected input: a warm-up poke this agent did not send")
-            return
-        if (raw != self._poke_pending or self.warm_up.last_step != self._poke_step or self.node.busy
-                or not self.warm_up.lead_s > 0.0):
-            self.pokes_overtaken += 1  # inputs came first, or a step is in hand: a rehearsal would only delay it
-            return
-        self._poke_pending = None
-        self._rehearse()
+    def _poke_payload(self) -> bytes:
+        return self._poke_tag + self.warm_up.last_step.to_bytes(8, "little", signed=True)
+
+    def on_poke(self, raw: bytes) -> None:
+        """A poke on our warm-up key, on Zenoh's thread: rehearse if it is the one
+        in flight and the inputs it came before have not come first."""
+        with self.lock:
+            if raw[:8] != self._poke_tag or len(raw) != 16:
+                self.node.counters.rejected += 1
+                self._say("rejected input: a warm-up poke this agent did not send")
+                return
+            if (raw != self._poke_pending or raw != self._poke_payload() or self.node.busy
+                    or not self.warm_up.lead_s > 0.0):
+                self.pokes_overtaken += 1  # inputs came first, or a step is in hand: a rehearsal would only delay it
+                return
+            self._poke_pending = None
+            self._rehearse()
 
     def _rehearse(self) -> None:
         raw = self.warm_up.sensors_raw
-        if raw is None:
-            return
+        assert raw is not None  # planned only once a Sensors came
         try:
             outcome = rehearse_step(self.node, raw)
         except Exception as exc:  # a rehearsal must never cost the real step: stop rehearsing
@@ -501,7 +496,8 @@ def run_agent(
         # Before the transport: once its token is out, the team may start, and the
         # main thread must be free for deadlines.
         poke_session = open_poke(loop, keys, poke_to) if poke_to is not None else None
-        loop.attach(ZenohAgentTransport(session, keys, settings, loop.process, pokes=poke_session is not None))
+        loop.attach(ZenohAgentTransport(session, keys, settings, loop.process,
+                                        on_poke=loop.on_poke if poke_session is not None else None))
         loop._say(f"up, waiting for {len(settings.team) - 1} teammates and the simhub")
         parent = os.getppid()
         try:

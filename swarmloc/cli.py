@@ -339,15 +339,19 @@ def _cmd_agent(args: argparse.Namespace, argv: Sequence[str]) -> int:
         gate_nis=config.gate_nis, sight_margin_sigma=config.sight_margin_sigma, reply_timeout_s=args.reply_timeout_s,
         observers=tuple(o for o in args.observers.split(",") if o),
     )
+    from agent.process import warm_up_lead_for
     from swarmloc.net import NetError, open_session, self_endpoint
 
     opts = _zenoh_options(args)
-    try:
-        warm_up_endpoint = self_endpoint(opts)  # for the warm-up's pokes (agent.process.open_poke)
-    except NetError as exc:
-        raise CliError(str(exc)) from None
+    warm_up_lead_s = args.warm_up_ms / 1e3
+    warm_up_endpoint = None  # for the warm-up's pokes (agent.process.open_poke), if it warms up at all
+    if warm_up_lead_for(settings, warm_up_lead_s) > 0.0:
+        try:
+            warm_up_endpoint = self_endpoint(opts)
+        except NetError as exc:
+            raise CliError(str(exc)) from None
     run_agent(settings, lambda: open_session(opts), keys, args.report, exit_with_parent=args.exit_with_parent,
-              warm_up_lead_s=args.warm_up_ms / 1e3, warm_up_endpoint=warm_up_endpoint)
+              warm_up_lead_s=warm_up_lead_s, warm_up_endpoint=warm_up_endpoint)
     return 0
 
 

@@ -50,7 +50,7 @@ def _method_seed_result(
     per_robot = {}
     for i, rid in enumerate(team):
         one = Errors(err.pos_err_m[:, i], err.yaw_err_rad[:, i], err.nees[:, i])
-        per_robot[rid] = summarize(one) | {k: float(c.get(rid, 0)) for k, c in zip(COUNT_KEYS, counts)}
+        per_robot[rid] = summarize(one) | {k: float(c[rid]) for k, c in zip(COUNT_KEYS, counts)}
     return MethodSeedResult(metrics, per_robot, err, result.states if keep_states else None)
 
 

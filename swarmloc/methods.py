@@ -64,7 +64,7 @@ class MethodResult:
     gated: dict[str, int] = field(default_factory=dict)
     skipped: dict[str, int] = field(default_factory=dict)
     # Of the skipped: not asked, because the observer's detection placed the
-    # target clearly after it (DE-EKF only; a robot absent here skipped none so).
+    # target clearly after it (DE-EKF only; zero for the other methods).
     skipped_by_sight: dict[str, int] = field(default_factory=dict)
 
 
@@ -98,13 +98,15 @@ def _record(states: np.ndarray, k: int, team: tuple[str, ...], filters: dict[str
         states[k, i, 3:] = f.cov
 
 
-def _result(method: str, states: np.ndarray, filters: dict[str, RobotFilter]) -> MethodResult:
+def _result(method: str, states: np.ndarray, filters: dict[str, RobotFilter],
+            skipped_by_sight: dict[str, int] | None = None) -> MethodResult:
     return MethodResult(
         method,
         states,
         fused={r: f.counters.fused for r, f in filters.items()},
         gated={r: f.counters.gated for r, f in filters.items()},
         skipped={r: f.counters.skipped for r, f in filters.items()},
+        skipped_by_sight=skipped_by_sight if skipped_by_sight is not None else dict.fromkeys(filters, 0),
     )
 
 
@@ -177,21 +179,19 @@ def run_de_ekf(scenario: Scenario, trace: Callable[[FusionEvent], None] | None =
                                         still, anchor.x_m, anchor.y_m)
             unasked = set(unasked_by_sight(gaps, margin))
             for det in sorted(by_observer[rid], key=lambda d: keys[d.target]):
-                if (rid != still and det.target not in unasked
-                        and may_fuse(keys[rid], keys[det.target], det.target == still)):
+                not_asked = det.target in unasked
+                if rid != still and not not_asked and may_fuse(keys[rid], keys[det.target], det.target == still):
                     partner = filters[det.target]
                     outcome = f.fuse_robot(partner.pose, partner.cov, det.range_m, det.bearing_rad).value
                 else:
                     f.skip()
                     outcome = "skipped"
-                    by_sight[rid] += det.target in unasked
+                    by_sight[rid] += not_asked
                 if trace is not None:
                     trace(FusionEvent(k, rid, det.target, keys[rid], keys[det.target], outcome,
-                                      det.target in unasked, _smallest(gaps.get(det.target, []))))
+                                      not_asked, _smallest(gaps.get(det.target, []))))
         _record(states, k, scenario.team, filters)
-    result = _result("de-ekf", states, filters)
-    result.skipped_by_sight = by_sight
-    return result
+    return _result("de-ekf", states, filters, by_sight)
 
 
 def run_c_ekf(scenario: Scenario) -> MethodResult:
@@ -233,7 +233,7 @@ def run_c_ekf(scenario: Scenario) -> MethodResult:
             b = p[3 * i : 3 * i + 3, 3 * i : 3 * i + 3]
             states[k, i, :3] = x[3 * i : 3 * i + 3]
             states[k, i, 3:] = (b[0, 0], b[0, 1], b[0, 2], b[1, 1], b[1, 2], b[2, 2])
-    return MethodResult("c-ekf", states, counts["fused"], counts["gated"], counts["skipped"])
+    return MethodResult("c-ekf", states, counts["fused"], counts["gated"], counts["skipped"], dict.fromkeys(team, 0))
 
 
 RUNNERS: dict[str, Callable[[Scenario], MethodResult]] = {

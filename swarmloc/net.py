@@ -164,7 +164,7 @@ def _check_listen_loopback(conf: Any) -> None:
     """Refuse a config (from a file, or zenoh's defaults) that listens beyond loopback."""
     for ep in _listen_endpoints(conf):
         try:
-            host, _ = endpoint_host_port(str(ep))
+            host, _ = endpoint_host_port(ep)
         except NetError:
             continue  # not tcp/udp (e.g. unixsock): nothing reachable from outside
         if host not in LOOPBACK_HOSTS:

@@ -590,7 +590,7 @@ def _write_outputs(req: SwarmRequest, out: Path, team: tuple[str, ...], col: Col
         "anchor_reused": sum(int(rep.get("anchor_reused", 0)) for rep in agents_out),
         # Detections whose target the observer saw clearly after itself in the
         # order: it was expected to refuse, so nobody asked it (agent.ordering.unasked_by_sight).
-        "skipped_by_sight": sum(int(rep.get("skipped_by_sight", 0)) for rep in agents_out),
+        "skipped_by_sight": sum(result.skipped_by_sight.values()),
         "gated": sum(result.gated.values()),
         "skipped": sum(result.skipped.values()),
         "messages_per_kind": per_kind,

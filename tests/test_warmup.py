@@ -160,9 +160,9 @@ def test_with_a_poke_the_main_thread_only_pokes_and_zenohs_thread_rehearses():
     assert len(poke.sent) == 1 and loop.warm_up.count == 0  # poked, not rehearsed here
     assert abs(timeout - (100.15 - 0.002 - 100.098)) < 1e-9  # the next plan, a period on
     sent_before = len(transport.sent)
-    loop.process("warm-up", "", poke.sent[0])  # the poke arrives on Zenoh's thread
+    loop.on_poke(poke.sent[0])  # the poke arrives on Zenoh's thread
     assert loop.warm_up.count == 1 and len(transport.sent) == sent_before
-    loop.process("warm-up", "", poke.sent[0])  # the same poke again: once only
+    loop.on_poke(poke.sent[0])  # the same poke again: once only
     assert loop.warm_up.count == 1 and loop.pokes_overtaken == 1
     loop.tick_and_plan_sleep(None, now_s=100.0985)
     assert len(poke.sent) == 1  # once per arrival
@@ -173,7 +173,7 @@ def test_a_poke_that_comes_after_the_inputs_it_was_for_rehearses_nothing():
     loop, poke, _, raw = _poking_loop()
     loop.tick_and_plan_sleep(None, now_s=100.098)
     loop.warm_up.saw_sensors(100.1, 2, raw)  # the inputs overtook the poke
-    loop.process("warm-up", "", poke.sent[0])
+    loop.on_poke(poke.sent[0])
     assert loop.warm_up.count == 0 and loop.pokes_overtaken == 1
 
 
@@ -181,10 +181,10 @@ def test_a_poke_this_agent_did_not_send_is_rejected_and_logged():
     loop, poke, _, _ = _poking_loop()
     loop.tick_and_plan_sleep(None, now_s=100.098)
     for foreign in (b"", b"x" * 16, bytes(8) + poke.sent[0][8:]):
-        loop.process("warm-up", "", foreign)
+        loop.on_poke(foreign)
     assert loop.warm_up.count == 0 and loop.node.counters.rejected == 3
     assert loop.log.getvalue().count("a warm-up poke this agent did not send") == 3
-    loop.process("warm-up", "", poke.sent[0])  # ours still works
+    loop.on_poke(poke.sent[0])  # ours still works
     assert loop.warm_up.count == 1
 
 
