@@ -94,29 +94,36 @@ def test_a_rehearsal_sends_nothing_and_changes_no_state():
         assert after == before
 
 
+def _agent_loop(sc, me: str, lead_s: float = 0.002, reply_timeout_s: float | None = None,
+                arrivals: tuple[float, float] | None = (100.0, 100.05), raw: bytes | None = None):
+    """The AgentLoop of robot ``me`` after its prior, on a recording transport;
+    with ``arrivals``, two Sensors seen one period apart (steps 0 and 1, of
+    ``raw``, by default ``me``'s first Sensors)."""
+    loop = AgentLoop(AgentNode(settings_for(sc, me, reply_timeout_s=reply_timeout_s)), io.StringIO(),
+                     warm_up_lead_s=lead_s)
+    transport = RecordingTransport()
+    loop.attach(transport)
+    loop.process("msg", "prior", next(p for p in sc.priors if p.sender == me).encode())
+    if raw is None:
+        raw = next(m for m in sc.steps[0].sensors() if m.sender == me).encode()
+    if arrivals is not None:
+        for step, arrival_s in enumerate(arrivals):
+            loop.warm_up.saw_sensors(arrival_s, step, raw)
+    return loop, transport, raw
+
+
 def test_the_agent_loop_rehearses_on_its_main_thread_and_sends_nothing():
     sc = simulate(dataclasses.replace(ScenarioConfig(), steps=3, p=1.0), seed=4)
     me = sc.team[0]
-    prior = next(p for p in sc.priors if p.sender == me).encode()
-    loop = AgentLoop(AgentNode(settings_for(sc, me)), io.StringIO(), warm_up_lead_s=0.002)
-    transport = RecordingTransport()
-    loop.attach(transport)
-    loop.process("msg", "prior", prior)
+    loop, transport, _ = _agent_loop(sc, me)  # the next Sensors is due at 100.1
     sent_before = len(transport.sent)
-    raw = next(m for m in sc.steps[0].sensors() if m.sender == me).encode()
-    loop.warm_up.saw_sensors(100.0, 0, raw)
-    loop.warm_up.saw_sensors(100.05, 1, raw)  # the next is due at 100.1
     assert abs(loop.tick_and_plan_sleep(None, now_s=100.07) - 0.028) < 1e-9  # sleep until the rehearsal
     assert loop.warm_up.count == 0
     timeout = loop.tick_and_plan_sleep(None, now_s=100.098)
     assert loop.warm_up.count == 1
     assert len(transport.sent) == sent_before
     assert abs(timeout - (100.15 - 0.002 - 100.098)) < 1e-9  # then until the one after, a period on
-    bad = AgentLoop(AgentNode(settings_for(sc, me)), io.StringIO(), warm_up_lead_s=0.002)
-    bad.attach(RecordingTransport())
-    bad.process("msg", "prior", prior)
-    bad.warm_up.saw_sensors(100.0, 0, b"not msgpack")
-    bad.warm_up.saw_sensors(100.05, 1, b"not msgpack")
+    bad, _, _ = _agent_loop(sc, me, raw=b"not msgpack")
     bad.tick_and_plan_sleep(None, now_s=100.098)  # a failed rehearsal is logged once and turns warm-up off
     assert bad.warm_up.count == 0 and bad.warm_up.lead_s == 0.0
     assert "warm-up rehearsal failed" in bad.log.getvalue()
@@ -140,15 +147,8 @@ class _Poke:
 def _poking_loop():
     """An agent loop with a poke, whose next Sensors is due at 100.1."""
     sc = simulate(dataclasses.replace(ScenarioConfig(), steps=3, p=1.0), seed=4)
-    me = sc.team[0]
-    loop = AgentLoop(AgentNode(settings_for(sc, me)), io.StringIO(), warm_up_lead_s=0.002)
-    transport = RecordingTransport()
-    loop.attach(transport)
-    loop.process("msg", "prior", next(p for p in sc.priors if p.sender == me).encode())
+    loop, transport, raw = _agent_loop(sc, sc.team[0])
     loop.poke = poke = _Poke()
-    raw = next(m for m in sc.steps[0].sensors() if m.sender == me).encode()
-    loop.warm_up.saw_sensors(100.0, 0, raw)
-    loop.warm_up.saw_sensors(100.05, 1, raw)
     return loop, poke, transport, raw
 
 
@@ -208,9 +208,7 @@ def _loop_waiting_for_inputs(early_s: float):
     sc = simulate(dataclasses.replace(ScenarioConfig(), steps=2, p=1.0), seed=4)
     still = sc.steps[0].tick.stationary
     me = next(r for r in sc.team if r != still)
-    loop = AgentLoop(AgentNode(settings_for(sc, me, reply_timeout_s=0.025)), io.StringIO(), warm_up_lead_s=0.0)
-    loop.attach(RecordingTransport())
-    loop.process("msg", "prior", next(p for p in sc.priors if p.sender == me).encode())
+    loop, _, _ = _agent_loop(sc, me, lead_s=0.0, reply_timeout_s=0.025, arrivals=None)
     pose = next(p for p in sc.priors if p.sender == still)
     loop.process("msg", "anchor", Anchor(still, 0.0, 0, 0, pose.x_m, pose.y_m).encode())
     now = time.monotonic()
