@@ -6,12 +6,13 @@ the two beliefs are independent, the partner's uncertainty is measurement
 noise for the observer, R = Hj Sigma_j Hj^T + Q.
 
 Plain floats are used on purpose: for 3x3 maths they are several times
-faster than numpy (see scripts/bench_core.py). ``agent.joint`` holds the
-same steps in numpy matrix form; the tests prove the two agree.
+faster than numpy (see scripts/bench_core.py). ``swarmloc.eval.joint`` holds
+the same steps in numpy matrix form; the tests prove the two agree.
 """
 
 from __future__ import annotations
 
+import math
 from enum import Enum
 from typing import NamedTuple
 
@@ -31,11 +32,12 @@ CHI2_2DOF_99 = 9.210340371976184
 
 class Outcome(str, Enum):
     FUSED = "fused"
-    GATED = "gated"
+    GATED = "gated"  # the innovation failed the gate
+    DEGENERATE = "degenerate"  # no update exists: coincident positions, or S not positive definite
 
 
 class Correction(NamedTuple):
-    """Result of one measurement update. On GATED, pose and cov are the prior."""
+    """Result of one measurement update. Unless FUSED, pose and cov are the prior."""
 
     pose: Pose
     cov: Cov3
@@ -72,11 +74,17 @@ def update_range_bearing(
 
     The bearing innovation is wrapped to (-pi, pi]. A measurement whose
     normalized innovation squared exceeds ``gate_nis`` leaves the belief as
-    it is and returns GATED. The covariance is updated in Joseph form: the
+    it is and returns GATED. Where no update exists (the two positions
+    coincide, so the bearing is undefined, or the innovation covariance is
+    not positive definite or not finite) it returns DEGENERATE, also with
+    the belief unchanged: the caller counts it and carries on. The covariance is updated in Joseph form: the
     short form (I - K H) Sigma loses symmetry and definiteness to rounding
     after many updates, the Joseph form keeps both.
     """
-    rb = range_bearing(pose, target_x_m, target_y_m)
+    try:
+        rb = range_bearing(pose, target_x_m, target_y_m)
+    except ValueError:
+        return Correction(pose, cov, Outcome.DEGENERATE, math.nan)
     prx, pry, pbx, pby = rb.p_rx, rb.p_ry, rb.p_bx, rb.p_by
     a, b, c, d, e, f = cov
     # Columns of Sigma H^T. H's rows are -(prx, pry, 0) and -(pbx, pby, 1).
@@ -95,14 +103,16 @@ def update_range_bearing(
     s01 = -(prx * h1x + pry * h1y) + r01
     s11 = -(pbx * h1x + pby * h1y + h1t) + r11
     det = s00 * s11 - s01 * s01
-    if not det > 0.0:
-        raise ValueError(f"innovation covariance is not positive definite (det={det})")
+    if not (s00 > 0.0 and det > 0.0 and math.isfinite(det)):
+        return Correction(pose, cov, Outcome.DEGENERATE, math.nan)
     i00 = s11 / det
     i01 = -s01 / det
     i11 = s00 / det
     nu_r = range_m - rb.range_m
     nu_b = wrap_angle_rad(bearing_rad - rb.bearing_rad)
     nis = nu_r * (i00 * nu_r + i01 * nu_b) + nu_b * (i01 * nu_r + i11 * nu_b)
+    if not math.isfinite(nis):
+        return Correction(pose, cov, Outcome.DEGENERATE, nis)
     if nis > gate_nis:
         return Correction(pose, cov, Outcome.GATED, nis)
     # K = Sigma H^T S^-1, rows for x, y, yaw.

@@ -68,6 +68,7 @@ class FilterCounters:
     predicted: int = 0
     fused: int = 0
     gated: int = 0
+    degenerate: int = 0  # no update existed (agent.ekf.Outcome.DEGENERATE)
     skipped: int = 0
 
 
@@ -92,8 +93,10 @@ class RobotFilter:
     def _count(self, outcome: Outcome) -> Outcome:
         if outcome is Outcome.FUSED:
             self.counters.fused += 1
-        else:
+        elif outcome is Outcome.GATED:
             self.counters.gated += 1
+        else:
+            self.counters.degenerate += 1
         return outcome
 
     def fuse_robot(

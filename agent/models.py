@@ -19,7 +19,7 @@ Covariances are symmetric 3x3 matrices stored as their upper triangle,
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple, Sequence
 
 TWO_PI = 2.0 * math.pi
 
@@ -47,6 +47,22 @@ def wrap_angle_rad(angle_rad: float) -> float:
     if wrapped <= 0.0:
         wrapped += TWO_PI
     return wrapped - math.pi
+
+
+def wrap_angles_rad(angles_rad: Any) -> Any:
+    """``wrap_angle_rad`` for a numpy array of angles, element by element."""
+    return math.pi - (math.pi - angles_rad) % TWO_PI
+
+
+def rowmajor_of(cov: Cov3) -> tuple[float, ...]:
+    """A covariance as the 9 row-major numbers that messages carry."""
+    a, b, c, d, e, f = cov
+    return (a, b, c, b, d, e, c, e, f)
+
+
+def cov3_of(rowmajor: Sequence[float]) -> Cov3:
+    """The upper triangle of 9 row-major numbers (as messages carry them)."""
+    return (rowmajor[0], rowmajor[1], rowmajor[2], rowmajor[4], rowmajor[5], rowmajor[8])
 
 
 def _sinc_and_derivative(half_angle_rad: float) -> tuple[float, float]:

@@ -2,14 +2,14 @@
 
 No transport, no clock of its own: ``handle(msg, now_s)`` takes one input and
 returns what to send (``Send``: a channel, a destination robot, a message).
-The transport (``agent.transport``) maps channels to Zenoh keys; the unit
+The transport (``agent.process``) maps channels to Zenoh keys; the unit
 tests drive several nodes through an in-memory bus instead.
 
-One step k of robot i (SPEC.md, "one protocol that keeps the order"):
+One step k of robot i (``docs/design.md``, "One step across processes"):
 
 1. Inputs: Sensors(k), or Odometry(k) and the Detection(k) messages it
    announces (a sensor bridge may send either form).
-2. If i stands still at k (``protocol.schedule``): no prediction, no fusion.
+2. If i stands still at k (``protocol.schedule.Schedule``): no prediction, no fusion.
    At the first step of its period it announces its position (Anchor).
    It is final at once.
 3. Otherwise i predicts, ranks itself by d_i = |p_i - p_anchor| (ties by id)
@@ -38,11 +38,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
-from agent.ekf import Outcome
+from agent.ekf import CHI2_2DOF_99, Outcome
 from agent.filter import ControlNoise, MeasurementNoise, RobotFilter
 from agent.histogram import LatencyHistogram
-from agent.models import Cov3, Pose
-from agent.ordering import RankKey, may_fuse, rank_key, sight_gaps_sigma, unasked_by_sight
+from agent.models import Cov3, Pose, cov3_of, rowmajor_of
+from agent.ordering import DEFAULT_SIGHT_MARGIN_SIGMA, RankKey, may_fuse, rank_key, sight_gaps_sigma, unasked_by_sight
+from protocol.keys import Leaf
 from protocol.messages import (
     Anchor,
     Belief,
@@ -56,10 +57,13 @@ from protocol.messages import (
     Refusal,
     Sensors,
 )
-from protocol.schedule import stationary_robot
+from protocol.schedule import Schedule
 
-# Channels of outgoing messages; the transport maps each to a key.
-ANCHOR, ESTIMATE, REQUEST, REPLY, READY = "anchor", "estimate", "request", "reply", "ready"
+# Channels of outgoing messages. The team's anchor key, or the leaf of a
+# robot's key: the destination's (``Send.to``), or this robot's own.
+ANCHOR = "anchor"
+ESTIMATE, REQUEST, REPLY, READY = Leaf.ESTIMATE, Leaf.BELIEF_REQUEST, Leaf.BELIEF_REPLY, Leaf.READY
+INTER_AGENT_CHANNELS = (ANCHOR, REQUEST, REPLY)
 
 
 class Send(NamedTuple):
@@ -71,15 +75,13 @@ class Send(NamedTuple):
 @dataclass(frozen=True)
 class AgentSettings:
     robot_id: str
-    team: tuple[str, ...]
-    seed: int
-    period_steps: int
+    schedule: Schedule  # the team, in order, and who stands still when
     control_noise: ControlNoise = field(default_factory=ControlNoise)
     measurement_noise: MeasurementNoise = field(default_factory=MeasurementNoise)
-    gate_nis: float = 9.210340371976184
+    gate_nis: float = CHI2_2DOF_99
     # Ask no belief of a teammate our detection places farther from the anchor
     # than us by more than this many standard deviations; 0 always asks.
-    sight_margin_sigma: float = 5.0
+    sight_margin_sigma: float = DEFAULT_SIGHT_MARGIN_SIGMA
     # None: wait for every reply (lockstep, deterministic). Else skip after this.
     reply_timeout_s: float | None = None
     # Inputs held for future steps at most; more means the agent is hopelessly behind.
@@ -87,6 +89,10 @@ class AgentSettings:
     # Observers (launcher, viewer) whose tokens must be seen before Ready: then our
     # estimates reach them from the first step.
     observers: tuple[str, ...] = ()
+
+    @property
+    def team(self) -> tuple[str, ...]:
+        return self.schedule.team
 
     def __post_init__(self) -> None:
         if self.robot_id not in self.team:
@@ -100,6 +106,7 @@ class AgentCounters:
     steps: int = 0
     fused: int = 0
     gated: int = 0
+    degenerate: int = 0  # no update existed: the two estimates coincide, or S is not positive definite
     skipped_order: int = 0  # the target ranked after us (or we stood still)
     skipped_by_sight: int = 0  # our detection placed the target clearly after us: not asked (agent.ordering)
     skipped_timeout: int = 0  # no reply before the deadline
@@ -164,15 +171,6 @@ class _StepWork:
         return len(self.answers) == len(self.detections)
 
 
-def cov9(cov: Cov3) -> tuple[float, ...]:
-    a, b, c, d, e, f = cov
-    return (a, b, c, b, d, e, c, e, f)
-
-
-def cov3_of(cov: tuple[float, ...]) -> Cov3:
-    return (cov[0], cov[1], cov[2], cov[4], cov[5], cov[8])
-
-
 class AgentNode:
     def __init__(self, settings: AgentSettings) -> None:
         self.settings = settings
@@ -216,7 +214,10 @@ class AgentNode:
     # --- helpers -----------------------------------------------------------
 
     def stationary_at(self, step: int) -> str:
-        return stationary_robot(self.settings.seed, step, self.settings.team, self.settings.period_steps)
+        return self.settings.schedule.stationary_at(step)
+
+    def period_of(self, step: int) -> int:
+        return self.settings.schedule.period_of(step)
 
     def _reject(self, why: str) -> list[Send]:
         self.counters.rejected += 1
@@ -226,14 +227,14 @@ class AgentNode:
     def _estimate(self, step: int, stamp_s: float) -> Estimate:
         f = self.filter
         assert f is not None
-        return Estimate(self.me, stamp_s, step, f.pose.x_m, f.pose.y_m, f.pose.yaw_rad, cov9(f.cov))
+        return Estimate(self.me, stamp_s, step, f.pose.x_m, f.pose.y_m, f.pose.yaw_rad, rowmajor_of(f.cov))
 
     def _belief_for(self, req: BeliefRequest, key: RankKey) -> Belief:
         """Our final belief at ``req.step`` (the step just finalized)."""
         assert self._final_belief is not None and self.done_step == req.step
         pose, cov = self._final_belief
         return Belief(self.me, req.stamp_s, req.step, req.sender, key.distance_m,
-                      pose.x_m, pose.y_m, pose.yaw_rad, cov9(cov))
+                      pose.x_m, pose.y_m, pose.yaw_rad, rowmajor_of(cov))
 
     def _refusal(self, req: BeliefRequest, reason: str) -> Send:
         return Send(REPLY, req.sender, Refusal(self.me, req.stamp_s, req.step, req.sender, reason))
@@ -375,10 +376,10 @@ class AgentNode:
         return self._advance(now_s)
 
     def _on_anchor(self, msg: Anchor, now_s: float) -> list[Send]:
-        if msg.sender != self.stationary_at(msg.step) or msg.period != msg.step // self.settings.period_steps:
+        if msg.sender != self.stationary_at(msg.step) or msg.period != self.period_of(msg.step):
             return self._reject(f"anchor from {msg.sender!r} for step {msg.step} does not match the schedule")
         self._anchors[msg.period] = (msg.x_m, msg.y_m)
-        current = (self.done_step + 1) // self.settings.period_steps
+        current = self.period_of(self.done_step + 1)
         for period in [p for p in self._anchors if p < current]:
             del self._anchors[period]
         return self._advance(now_s)
@@ -394,7 +395,7 @@ class AgentNode:
             if inputs is None or not inputs.complete():
                 break
             still = self.stationary_at(k)
-            period = k // self.settings.period_steps
+            period = self.period_of(k)
             # A dead anchor will never announce itself: go on without it.
             anchor_timed_out = anchor_timed_out or still in self._lost
             if still != self.me and period not in self._anchors and not anchor_timed_out:
@@ -489,8 +490,10 @@ class AgentNode:
                 outcome = f.fuse_robot(Pose(b.x_m, b.y_m, b.yaw_rad), cov3_of(b.cov), range_m, bearing_rad)
                 if outcome is Outcome.FUSED:
                     c.fused += 1
-                else:
+                elif outcome is Outcome.GATED:
                     c.gated += 1
+                else:
+                    c.degenerate += 1
         c.steps += 1
         if w.had_detections:
             self._timing[w.step] = (w.started_s, w.sent_s, due)
@@ -564,5 +567,5 @@ class AgentNode:
             return []
         w.answers[msg.sender] = msg
         if isinstance(msg, Belief) and msg.sender == w.anchor:
-            self._anchor_belief = (w.step // self.settings.period_steps, msg)
+            self._anchor_belief = (self.period_of(w.step), msg)
         return self._finalize(now_s) if w.answered() else []

@@ -23,6 +23,9 @@ from typing import Mapping, NamedTuple, Sequence
 from agent.filter import MeasurementNoise
 from agent.models import Cov3, Pose
 
+# The default margin of the sight rule, in standard deviations of the gap.
+DEFAULT_SIGHT_MARGIN_SIGMA = 5.0
+
 
 class RankKey(NamedTuple):
     distance_m: float

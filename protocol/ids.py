@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import re
+from typing import Iterable
 
 _ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
+
+# The sender name of the simhub's messages; no robot may be called so.
+SIMHUB = "simhub"
 
 
 class IdError(ValueError):
@@ -29,5 +33,19 @@ def validate_robot_id(robot_id: object) -> str:
 def team_ids(n_robots: int) -> tuple[str, ...]:
     """The ids of a simulated team of n robots: r1 .. rN."""
     if n_robots < 1:
-        raise ValueError(f"a team needs at least one robot, got {n_robots}")
+        raise IdError(f"a team needs at least one robot, got {n_robots}")
     return tuple(f"r{i + 1}" for i in range(n_robots))
+
+
+def validate_team(names: Iterable[object]) -> tuple[str, ...]:
+    """A team as an ordered tuple of robot ids: each valid, none twice, at
+    least one, and none called ``simhub``."""
+    team = tuple(validate_robot_id(n) for n in names)
+    if not team:
+        raise IdError("a team needs at least one robot")
+    twice = sorted({r for r in team if team.count(r) > 1})
+    if twice:
+        raise IdError(f"the team lists {', '.join(twice)} more than once")
+    if SIMHUB in team:
+        raise IdError(f"no robot may be called {SIMHUB!r}: it is the simhub's name")
+    return team

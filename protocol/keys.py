@@ -11,12 +11,12 @@
     swarmloc/<team>/robot/<id>/belief/request     BeliefRequest agent -> agent <id>
     swarmloc/<team>/robot/<id>/belief/reply       Belief, Refusal  agent -> agent <id>
     swarmloc/<team>/robot/<id>/ready              Ready         agent <id> -> simhub, before step 0
-    swarmloc/<team>/robot/<id>/warm-up            (empty)       agent <id> -> itself, over loopback: rehearse now
     swarmloc/<team>/alive/agent/<id>              liveliness token of agent <id>
     swarmloc/<team>/alive/simhub                  liveliness token of the simhub
     swarmloc/<team>/alive/observer/<name>         liveliness token of an observer (launcher, viewer)
 
 Agents subscribe only to their own robot's keys, the anchor, and liveliness.
+``docs/protocol.md`` lists the same keys with their messages for implementers.
 """
 
 from __future__ import annotations
@@ -27,6 +27,21 @@ from protocol.ids import validate_robot_id
 
 ROOT = "swarmloc"
 DEFAULT_TEAM = "team"
+
+
+class Leaf:
+    """The last part of a robot's key, ``<prefix>/robot/<id>/<leaf>``."""
+
+    PRIOR = "prior"
+    SENSORS = "sensors"
+    ODOM = "odom"
+    DETECTION = "detection"
+    TRUTH = "truth"
+    ESTIMATE = "estimate"
+    BELIEF_REQUEST = "belief/request"
+    BELIEF_REPLY = "belief/reply"
+    READY = "ready"
+    ALL = (PRIOR, SENSORS, ODOM, DETECTION, TRUTH, ESTIMATE, BELIEF_REQUEST, BELIEF_REPLY, READY)
 
 
 @dataclass(frozen=True)
@@ -54,36 +69,31 @@ class Keys:
         return f"{self.prefix}/anchor"
 
     def prior(self, robot_id: str) -> str:
-        return self.robot(robot_id, "prior")
+        return self.robot(robot_id, Leaf.PRIOR)
 
     def sensors(self, robot_id: str) -> str:
-        return self.robot(robot_id, "sensors")
+        return self.robot(robot_id, Leaf.SENSORS)
 
     def odom(self, robot_id: str) -> str:
-        return self.robot(robot_id, "odom")
+        return self.robot(robot_id, Leaf.ODOM)
 
     def detection(self, robot_id: str) -> str:
-        return self.robot(robot_id, "detection")
+        return self.robot(robot_id, Leaf.DETECTION)
 
     def truth(self, robot_id: str) -> str:
-        return self.robot(robot_id, "truth")
+        return self.robot(robot_id, Leaf.TRUTH)
 
     def estimate(self, robot_id: str) -> str:
-        return self.robot(robot_id, "estimate")
+        return self.robot(robot_id, Leaf.ESTIMATE)
 
     def belief_request(self, robot_id: str) -> str:
-        return self.robot(robot_id, "belief/request")
+        return self.robot(robot_id, Leaf.BELIEF_REQUEST)
 
     def belief_reply(self, robot_id: str) -> str:
-        return self.robot(robot_id, "belief/reply")
+        return self.robot(robot_id, Leaf.BELIEF_REPLY)
 
     def ready(self, robot_id: str) -> str:
-        return self.robot(robot_id, "ready")
-
-    def warm_up(self, robot_id: str) -> str:
-        """An agent's poke to itself, from a second session of its own process
-        (``agent.process``): nobody else publishes or subscribes to it."""
-        return self.robot(robot_id, "warm-up")
+        return self.robot(robot_id, Leaf.READY)
 
     def alive_agent(self, robot_id: str) -> str:
         return f"{self.prefix}/alive/agent/{validate_robot_id(robot_id)}"
@@ -110,7 +120,7 @@ class Keys:
 
     @property
     def all_belief_traffic(self) -> str:
-        return f"{self.prefix}/robot/*/belief/*"
+        return self.all_robots("belief/*")
 
     def robot_of(self, key: str) -> str:
         """The robot id inside a ``<prefix>/robot/<id>/...`` or ``<prefix>/alive/agent/<id>`` key."""

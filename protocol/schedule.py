@@ -8,6 +8,7 @@ agree on it without exchanging a single message.
 from __future__ import annotations
 
 import hashlib
+from dataclasses import dataclass
 from functools import lru_cache
 from typing import Sequence
 
@@ -43,3 +44,35 @@ def stationary_robot(seed: int, step: int, team: Sequence[str], period_steps: in
     # Grow the cached prefix in chunks so a long run costs O(periods) in all.
     n_periods = (period // 256 + 1) * 256
     return team[_anchor_indices(seed, len(team), n_periods)[period]]
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """The stationary schedule of one team: who stands still at each step.
+
+    Every process (simhub, agents, launcher, in-process methods) builds the
+    same value from the same (seed, team, period) and needs no message to
+    agree on it. ``team`` is ordered; every process must use the same order.
+    """
+
+    seed: int
+    team: tuple[str, ...]
+    period_steps: int
+
+    def __post_init__(self) -> None:
+        if self.period_steps < 1:
+            raise ValueError(f"period_steps must be >= 1, got {self.period_steps}")
+        if not self.team:
+            raise ValueError("team is empty")
+
+    def period_of(self, step: int) -> int:
+        """The stationary period that ``step`` belongs to."""
+        return step // self.period_steps
+
+    def starts_period(self, step: int) -> bool:
+        """Whether ``step`` is the first of its period."""
+        return step % self.period_steps == 0
+
+    def stationary_at(self, step: int) -> str:
+        """The id of the robot that stands still during ``step``."""
+        return stationary_robot(self.seed, step, self.team, self.period_steps)

@@ -36,13 +36,13 @@ _STAMP = struct.Struct("<d")
 
 
 def _session(listen: str | None, connect: str | None):
-    from swarmloc.net import ZenohOptions, open_session
+    from protocol.session import ZenohOptions, open_session
 
     return open_session(ZenohOptions("peer", (listen,) if listen else (), (connect,) if connect else ()))
 
 
 def run_subscriber(port: int, n: int) -> None:
-    from swarmloc.net import direct, loopback
+    from protocol.session import direct, loopback
 
     ages: list[float] = []
 
@@ -61,7 +61,7 @@ def run_subscriber(port: int, n: int) -> None:
 
 
 def run_publisher(port: int, n: int, rate_hz: float) -> None:
-    from swarmloc.net import declare_publisher, loopback
+    from protocol.session import declare_publisher, loopback
 
     with _session(None, loopback(port)) as s:
         pub = declare_publisher(s, _KEY)
@@ -79,7 +79,7 @@ def run_publisher(port: int, n: int, rate_hz: float) -> None:
 
 
 def measure(rate_hz: float, n: int) -> dict:
-    from swarmloc.net import free_port
+    from protocol.session import free_port
 
     port = free_port()
     me = [sys.executable, str(Path(__file__).resolve())]

@@ -56,7 +56,7 @@ def swarm(out: Path, *args: str, timeout: float = 1800) -> tuple[float, dict]:
 def in_process_s(seed: int, p: float, steps: int) -> float:
     from simhub.config import ScenarioConfig
     from simhub.scenario import simulate
-    from swarmloc.methods import run_de_ekf
+    from swarmloc.eval.methods import run_de_ekf
 
     t0 = time.perf_counter()
     run_de_ekf(simulate(ScenarioConfig(p=p, steps=steps), seed))

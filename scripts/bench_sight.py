@@ -33,7 +33,7 @@ if str(ROOT) not in sys.path:
 from agent.ordering import may_fuse  # noqa: E402
 from simhub.config import ScenarioConfig  # noqa: E402
 from simhub.scenario import simulate  # noqa: E402
-from swarmloc.methods import FusionEvent, run_de_ekf  # noqa: E402
+from swarmloc.eval.methods import FusionEvent, run_de_ekf  # noqa: E402
 
 
 def sight_figures(p: float, seeds: int, steps: int, margin_sigma: float) -> dict[str, float | None]:

@@ -13,6 +13,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from agent.ekf import CHI2_2DOF_99
+from agent.filter import ControlNoise, MeasurementNoise
+from agent.node import AgentSettings
+from agent.ordering import DEFAULT_SIGHT_MARGIN_SIGMA
+from protocol.ids import IdError, team_ids, validate_team
+from protocol.schedule import Schedule
+
 OMEGA_LAWS = ("per-robot", "per-step")
 BORDER_POLICIES = ("steer", "none")
 LANDMARK_LAYOUTS = ("corners", "none")
@@ -23,7 +30,16 @@ MAX_ABS_VALUE = 1e6
 
 
 class ConfigError(ValueError):
-    """A configuration value that is missing, malformed or out of range."""
+    """A configuration value that is missing, malformed or out of range.
+
+    ``setting`` names the setting at fault (None: several), so that the
+    command line can name its flag and a file its key.
+    """
+
+    def __init__(self, text: str, setting: str | None = None) -> None:
+        super().__init__(text if setting is None else f"{setting} {text}")
+        self.setting = setting
+        self.text = text
 
 
 def _f(default: Any, help_text: str, unit: str = "", choices: tuple[str, ...] | None = None) -> Any:
@@ -35,6 +51,8 @@ class ScenarioConfig:
     """The paper's simulation (Han et al., section V) with every knob exposed."""
 
     robots: int = _f(5, "number of robots N")
+    robot_ids: str = _f("", "the robots' names, comma-separated, in the team's order; empty: r1..rN. "
+                            "Sets the number of robots")
     steps: int = _f(1000, "number of time steps")
     dt_s: float = _f(0.05, "duration of one step", "s")
     v_mps: float = _f(0.2, "commanded forward speed of every robot", "m/s")
@@ -59,48 +77,80 @@ class ScenarioConfig:
     landmark_p: float = _f(-1.0, "probability that a robot detects a landmark per step; < 0 means the same as p")
     max_range_m: float = _f(0.0, "sensor range limit; 0 means unlimited", "m")
     fov_deg: float = _f(360.0, "sensor field of view, centred on the heading", "deg")
-    gate_nis: float = _f(9.210340371976184, "chi-square(2) gate on the innovation; 9.21 is 99 %")
+    gate_nis: float = _f(CHI2_2DOF_99, "chi-square(2) gate on the innovation; 9.21 is 99 %")
     sight_margin_sigma: float = _f(
-        5.0, "DE-EKF asks no belief of a teammate that the observer's own detection places farther from the "
+        DEFAULT_SIGHT_MARGIN_SIGMA, "DE-EKF asks no belief of a teammate that the observer's own detection places farther from the "
         "anchor than itself by more than this many standard deviations (it would refuse); 0 always asks", "std")
 
     def __post_init__(self) -> None:
-        checks = [
-            (self.robots >= 1, "robots must be >= 1"),
-            (self.steps >= 1, "steps must be >= 1"),
-            (self.dt_s > 0, "dt_s must be > 0"),
-            (self.omega_law in OMEGA_LAWS, f"omega_law must be one of {OMEGA_LAWS}"),
-            (self.area_width_m > 0 and self.area_height_m > 0, "the area must have a positive size"),
-            (self.border in BORDER_POLICIES, f"border must be one of {BORDER_POLICIES}"),
-            (self.border_margin_m >= 0, "border_margin_m must be >= 0"),
-            (2 * self.border_margin_m < min(self.area_width_m, self.area_height_m), "border_margin_m must be under half the area"),
-            (self.max_turn_radps > 0, "max_turn_radps must be > 0"),
-            (
-                self.border != "steer" or self.v_mps < self.max_turn_radps * self.border_margin_m,
-                "with border steer, the turn radius v_mps / max_turn_radps must be under border_margin_m",
-            ),
-            (0.0 <= self.p <= 1.0, "p must be in [0, 1]"),
-            (self.landmark_p <= 1.0, "landmark_p must be <= 1"),
-            (self.period_steps >= 1, "period_steps must be >= 1"),
-            (self.landmarks in LANDMARK_LAYOUTS, f"landmarks must be one of {LANDMARK_LAYOUTS}"),
-            (self.max_range_m >= 0, "max_range_m must be >= 0"),
-            (0 < self.fov_deg <= 360, "fov_deg must be in (0, 360]"),
-            (self.gate_nis > 0, "gate_nis must be > 0"),
-            (self.sight_margin_sigma >= 0, "sight_margin_sigma must be >= 0 (0 always asks)"),
-            (self.range_std_m > 0 and self.bearing_std_rad > 0, "measurement noise stds must be > 0"),
-        ]
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
             if isinstance(value, float) and not (math.isfinite(value) and abs(value) <= MAX_ABS_VALUE):
-                raise ConfigError(f"{f.name} must be finite and at most {MAX_ABS_VALUE:g} in size, got {value}")
+                raise ConfigError(f"must be finite and at most {MAX_ABS_VALUE:g} in size, got {value}", f.name)
+        checks = [
+            (self.robots >= 1, "robots", "must be >= 1"),
+            (self.steps >= 1, "steps", "must be >= 1"),
+            (self.dt_s > 0, "dt_s", "must be > 0"),
+            (self.area_width_m > 0, "area_width_m", "must be > 0"),
+            (self.area_height_m > 0, "area_height_m", "must be > 0"),
+            (self.border_margin_m >= 0, "border_margin_m", "must be >= 0"),
+            (2 * self.border_margin_m < min(self.area_width_m, self.area_height_m), "border_margin_m",
+             "must be under half the area"),
+            (self.max_turn_radps > 0, "max_turn_radps", "must be > 0"),
+            (self.border != "steer" or self.v_mps < self.max_turn_radps * self.border_margin_m, None,
+             "with border steer, the turn radius v_mps / max_turn_radps must be under border_margin_m"),
+            (0.0 <= self.p <= 1.0, "p", "must be in [0, 1]"),
+            (self.landmark_p <= 1.0, "landmark_p", "must be <= 1"),
+            (self.period_steps >= 1, "period_steps", "must be >= 1"),
+            (self.max_range_m >= 0, "max_range_m", "must be >= 0"),
+            (0 < self.fov_deg <= 360, "fov_deg", "must be in (0, 360]"),
+            (self.gate_nis > 0, "gate_nis", "must be > 0"),
+            (self.sight_margin_sigma >= 0, "sight_margin_sigma", "must be >= 0 (0 always asks)"),
+            (self.range_std_m > 0, "range_std_m", "must be > 0"),
+            (self.bearing_std_rad > 0, "bearing_std_rad", "must be > 0"),
+        ]
+        for f in dataclasses.fields(self):
+            choices = f.metadata.get("choices")
+            if choices:
+                checks.append((getattr(self, f.name) in choices, f.name, f"must be one of {', '.join(choices)}"))
         for name in ("v_mps", "omega_std_radps", "sigma_v_mps", "sigma_omega_radps", "init_pos_std_m", "init_yaw_std_rad"):
-            checks.append((getattr(self, name) >= 0, f"{name} must be >= 0"))
+            checks.append((getattr(self, name) >= 0, name, "must be >= 0"))
         # A zero initial covariance makes the standing robot's belief singular.
         for name in ("init_err_pos_std_m", "init_err_yaw_std_rad"):
-            checks.append((getattr(self, name) > 0, f"{name} must be > 0"))
-        for ok, message in checks:
+            checks.append((getattr(self, name) > 0, name, "must be > 0"))
+        for ok, setting, text in checks:
             if not ok:
-                raise ConfigError(message)
+                raise ConfigError(text, setting)
+        if self.robot_ids:
+            try:
+                names = validate_team(self.robot_ids.split(","))
+            except IdError as exc:
+                raise ConfigError(f"is not a list of robot names: {exc}", "robot_ids") from None
+            if len(names) != self.robots:
+                raise ConfigError(f"names {len(names)} robots, but robots is {self.robots}", "robot_ids")
+
+    @property
+    def team(self) -> tuple[str, ...]:
+        """The robots' ids, in the team's order: ``robot_ids``, or r1..rN."""
+        return tuple(self.robot_ids.split(",")) if self.robot_ids else team_ids(self.robots)
+
+    def schedule(self, seed: int) -> Schedule:
+        """Who stands still when, in a run of this scenario with this seed."""
+        return Schedule(seed, self.team, self.period_steps)
+
+    def control_noise(self) -> ControlNoise:
+        """The control noise the filters assume: the simulator's odometry noise."""
+        return ControlNoise("fixed", self.sigma_v_mps, self.sigma_omega_radps)
+
+    def measurement_noise(self) -> MeasurementNoise:
+        return MeasurementNoise(self.range_std_m, self.bearing_std_rad)
+
+    def agent_settings(self, robot_id: str, seed: int, reply_timeout_s: float | None = None,
+                       observers: tuple[str, ...] = ()) -> AgentSettings:
+        """What the agent of ``robot_id`` needs to know of this scenario: the
+        team and its schedule, the noise models, the gate and the sight rule."""
+        return AgentSettings(robot_id, self.schedule(seed), self.control_noise(), self.measurement_noise(),
+                             self.gate_nis, self.sight_margin_sigma, reply_timeout_s, observers=observers)
 
     @property
     def effective_landmark_p(self) -> float:
@@ -130,13 +180,13 @@ def check_settings(values: dict[str, Any], source: str) -> dict[str, Any]:
     return clean
 
 
-def config_from_mapping(base: ScenarioConfig, values: dict[str, Any], source: str) -> ScenarioConfig:
-    """Overlay ``values`` on ``base``; unknown keys, wrong types and bad values are errors."""
-    clean = check_settings(values, source)
-    try:
-        return dataclasses.replace(base, **clean)
-    except ConfigError as exc:
-        raise ConfigError(f"{source}: {exc}") from None
+def config_from_mapping(base: ScenarioConfig, values: dict[str, Any]) -> ScenarioConfig:
+    """Overlay ``values`` on ``base``. Names and types are the caller's to
+    check (``check_settings``); a bad value raises ConfigError naming its
+    setting. Names of robots set their number, unless it is given too."""
+    if values.get("robot_ids") and "robots" not in values:
+        values = {**values, "robots": len(values["robot_ids"].split(","))}
+    return dataclasses.replace(base, **values)
 
 
 def read_config_file(path: Path) -> dict[str, Any]:

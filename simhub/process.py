@@ -3,7 +3,8 @@
 It publishes exactly the stream of ``simhub.scenario`` (the in-process
 reference reads the same one), plus truth on keys that agents never
 subscribe to. Each robot's odometry and detections of a step go out as one
-``Sensors`` message, stamped with the wall clock for end-to-end latency.
+``Sensors`` message, stamped with the wall clock for end-to-end latency,
+followed by the step's clock tick and truth.
 
 - Start-up: it waits for every agent's liveliness token, then hands out the
   priors, again every 0.25 s, until every agent has said Ready. Messages
@@ -11,8 +12,7 @@ subscribe to. Each robot's odometry and detections of a step go out as one
 - ``lockstep``: step k+1 starts only when every live agent has published its
   estimate of step k. Deterministic.
 - ``realtime``: steps go out on the wall clock at speed / dt Hz; an estimate
-  that arrives after the next step went out is late, and counted. Truth
-  follows each step half a period later.
+  that arrives after the next step went out is late, and counted.
 - A dead agent (its token disappears) is dropped from the barrier with one
   logged line; so is one that stays silent past ``barrier_timeout_s``.
 """
@@ -28,11 +28,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
-from protocol.keys import Keys
-from protocol.messages import Estimate, ProtocolError, Ready, Sensors, decode, encode_map
+from protocol.keys import Keys, Leaf
+from protocol.messages import Estimate, ProtocolError, Ready, Sensors, decode
+from protocol.session import QueuedSubscriber, declare_publisher, direct
 from simhub.config import ScenarioConfig
 from simhub.scenario import StepEvents, open_stream
-from swarmloc.net import QueuedSubscriber, declare_publisher, direct
 
 LOCKSTEP, REALTIME = "lockstep", "realtime"
 _PRIOR_RESEND_S = 0.25
@@ -40,18 +40,18 @@ _PRIOR_RESEND_S = 0.25
 _STALL_LIMIT_FACTOR = 6
 
 
-def sensors_in_publish_order(step: StepEvents) -> list[Sensors]:
-    """The stationary robot's Sensors first, then the others' in team order.
+def sensors_in_publish_order(step: StepEvents, sent_s: float = 0.0) -> list[Sensors]:
+    """The stationary robot's Sensors first, then the others' in team order,
+    each stamped ``sent_s`` (the wall clock at publication).
 
     The stationary robot answers requests at once (each observer's first of
     the period; later ones use the belief it kept), so it goes first. It
     comes from the public schedule, which every agent also computes; a
     sensor bridge can do the same. In lockstep the order changes nothing; in
-    real time only which replies beat their deadline (publishing it last
-    instead measured within noise, README "Benchmarks").
+    real time only which replies beat their deadline.
     """
     still = step.tick.stationary
-    return sorted(step.sensors(), key=lambda m: m.sender != still)  # stable: team order after it
+    return sorted(step.sensors(sent_s), key=lambda m: m.sender != still)  # stable: team order after it
 
 
 class SimhubError(RuntimeError):
@@ -87,7 +87,7 @@ class Simhub:
         pub = lambda key: declare_publisher(session, key)  # noqa: E731
         self.pub_clock = pub(keys.clock)
         self.pubs = {(leaf, r): pub(keys.robot(r, leaf)) for r in self.team
-                     for leaf in ("prior", "sensors", "truth")}
+                     for leaf in (Leaf.PRIOR, Leaf.SENSORS, Leaf.TRUTH)}
         # Callbacks update the state below under this lock (on Zenoh's thread)
         # and wake the loop only when what it waits for may have come.
         self._lock = threading.RLock()
@@ -110,13 +110,13 @@ class Simhub:
         # the agents' bursts (``_take_estimates``).
         self._queued_estimates: QueuedSubscriber | None = None
         if options.mode == REALTIME:
-            self._queued_estimates = QueuedSubscriber(session, keys.all_robots("estimate"), self._on_sample)
+            self._queued_estimates = QueuedSubscriber(session, keys.all_robots(Leaf.ESTIMATE), self._on_sample)
             estimates = self._queued_estimates
         else:
-            estimates = session.declare_subscriber(keys.all_robots("estimate"), direct(self._on_sample))
+            estimates = session.declare_subscriber(keys.all_robots(Leaf.ESTIMATE), direct(self._on_sample))
         self._subs = [
             estimates,
-            session.declare_subscriber(keys.all_robots("ready"), direct(self._on_sample)),
+            session.declare_subscriber(keys.all_robots(Leaf.READY), direct(self._on_sample)),
             session.liveliness().declare_subscriber(keys.all_alive_agents, direct(self._on_alive), history=True),
             session.liveliness().declare_subscriber(keys.all_alive_observers, direct(self._on_observer), history=True),
         ]
@@ -230,30 +230,21 @@ class Simhub:
             if now >= next_send:
                 for prior in self.header.priors:
                     if prior.sender in missing:
-                        self.pubs[("prior", prior.sender)].put(prior.encode())
+                        self.pubs[(Leaf.PRIOR, prior.sender)].put(prior.encode())
                 next_send = now + _PRIOR_RESEND_S
             self._drain(0.02)
         for t in self.header.initial_truth:
-            self.pubs[("truth", t.sender)].put(t.encode())
+            self.pubs[(Leaf.TRUTH, t.sender)].put(t.encode())
         self._say(f"all {len(self.team)} agents ready; running {self.config.steps} steps ({self.opt.mode})")
 
-    def _prepare(self, step: StepEvents) -> list[tuple[Any, dict[str, Any]]]:
-        """Step k's Sensors, built and validated ahead of their publication."""
-        return [(self.pubs[("sensors", m.sender)], m.to_map()) for m in sensors_in_publish_order(step)]
-
-    def _publish(self, step: StepEvents, prepared: list[tuple[Any, dict[str, Any]]], truth: bool = True) -> None:
+    def _publish(self, step: StepEvents) -> None:
         # The agents' inputs first: they are on the critical path of the step.
-        for pub, body in prepared:
-            body["sent_s"] = time.time()
-            pub.put(encode_map(body))
+        for m in sensors_in_publish_order(step, time.time()):
+            self.pubs[(Leaf.SENSORS, m.sender)].put(m.encode())
         self.pub_clock.put(step.tick.encode())
-        if truth:
-            self._publish_truth(step)
-        self._published_step = step.tick.step
-
-    def _publish_truth(self, step: StepEvents) -> None:
         for t in step.truth:
-            self.pubs[("truth", t.sender)].put(t.encode())
+            self.pubs[(Leaf.TRUTH, t.sender)].put(t.encode())
+        self._published_step = step.tick.step
 
     def _sleep_until(self, when_s: float) -> None:
         while (remaining_s := when_s - time.monotonic()) > 0:
@@ -295,7 +286,6 @@ class Simhub:
         t0 = time.monotonic()
         for step in self.steps:
             k = step.tick.step
-            prepared = self._prepare(step)
             if self.opt.mode == REALTIME:
                 self._sleep_until(t0 + k * period_s)
                 self._take_estimates()  # the ones published before step k goes out are on time
@@ -305,17 +295,10 @@ class Simhub:
                         self._closed_step = k - 1
                     if (set(self.team) - self.dropped) - got:
                         self.stats["late_steps"] += 1
-            # In real time truth waits half a period: it is for observers only, and
-            # kept out of the burst of agent traffic that opens each step (on 2 cores,
-            # about 10 % lower latency in paired runs).
-            self._publish(step, prepared, truth=self.opt.mode == LOCKSTEP)
+            self._publish(step)
             self.stats["steps"] += 1
             if self.opt.mode == LOCKSTEP:
                 self._barrier(k)
-            else:
-                self._sleep_until(t0 + (k + 0.5) * period_s)
-                self._take_estimates()
-                self._publish_truth(step)
         if self.opt.mode == REALTIME:
             # Give the last step one period, like every other.
             self._sleep_until(t0 + (self._published_step + 1) * period_s)

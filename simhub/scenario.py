@@ -23,10 +23,10 @@ from typing import Iterator
 
 import numpy as np
 
-from agent.models import Pose, motion_step, range_bearing, wrap_angle_rad
-from protocol.ids import team_ids
+from agent.models import Pose, motion_step, range_bearing, rowmajor_of, wrap_angle_rad
 from protocol.messages import Detection, Message, Odometry, Prior, Sensors, Tick, Truth
-from protocol.schedule import stationary_robot
+from protocol.ids import SIMHUB
+from protocol.schedule import Schedule
 from simhub.config import ScenarioConfig
 from simhub.world import sensor_sees, steer_turn_rate_radps
 
@@ -75,6 +75,10 @@ class Scenario:
     initial_truth: tuple[Truth, ...]
     steps: tuple[StepEvents, ...]
 
+    @property
+    def schedule(self) -> Schedule:
+        return self.config.schedule(self.seed)
+
     def messages(self) -> Iterator[Message]:
         yield from self.priors
         yield from self.initial_truth
@@ -112,7 +116,7 @@ def open_stream(config: ScenarioConfig, seed: int) -> tuple[Scenario, Iterator[S
     The simhub publishes from the iterator, so a long run never sits in memory.
     """
     rngs = dict(zip(_STREAMS, (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(len(_STREAMS)))))
-    team = team_ids(config.robots)
+    team = config.team
     landmarks = landmark_positions(config)
     n = len(team)
     dt = config.dt_s
@@ -125,7 +129,7 @@ def open_stream(config: ScenarioConfig, seed: int) -> tuple[Scenario, Iterator[S
     )
     var_p = config.init_err_pos_std_m**2
     var_t = config.init_err_yaw_std_rad**2
-    prior_cov = (var_p, 0.0, 0.0, 0.0, var_p, 0.0, 0.0, 0.0, var_t)
+    prior_cov = rowmajor_of((var_p, 0.0, 0.0, var_p, 0.0, var_t))
     priors = tuple(
         Prior(team[i], 0.0, 0, truth[i].x_m + float(err[i, 0]), truth[i].y_m + float(err[i, 1]),
               wrap_angle_rad(truth[i].yaw_rad + float(err[i, 2])), prior_cov)
@@ -137,25 +141,25 @@ def open_stream(config: ScenarioConfig, seed: int) -> tuple[Scenario, Iterator[S
     lm_items = list(landmarks.items())
     p_lm = config.effective_landmark_p
     header = Scenario(config, seed, team, landmarks, priors, initial_truth, ())
-    return header, _steps(config, seed, team, truth, omega_nominal, rngs, lm_items, p_lm)
+    return header, _steps(config, config.schedule(seed), truth, omega_nominal, rngs, lm_items, p_lm)
 
 
 def _steps(
     config: ScenarioConfig,
-    seed: int,
-    team: tuple[str, ...],
+    schedule: Schedule,
     truth: list[Pose],
     omega_nominal: np.ndarray,
     rngs: dict[str, np.random.Generator],
     lm_items: list[tuple[str, tuple[float, float]]],
     p_lm: float,
 ) -> Iterator[StepEvents]:
+    team = schedule.team
     n = len(team)
     dt = config.dt_s
     hw, hh = 0.5 * config.area_width_m, 0.5 * config.area_height_m
     for k in range(config.steps):
         stamp = (k + 1) * dt
-        still = stationary_robot(seed, k, team, config.period_steps)
+        still = schedule.stationary_at(k)
         if config.omega_law == "per-step":
             omega_nominal = rngs["omega"].standard_normal(n) * config.omega_std_radps
         odo_noise = rngs["odometry"].standard_normal((n, 2))
@@ -202,7 +206,7 @@ def _steps(
             Odometry(rid, stamp, k, v, w, dt, per_observer[rid]) for rid, (v, w) in zip(team, controls)
         )
         yield StepEvents(
-            tick=Tick("simhub", stamp, k, dt, still),
+            tick=Tick(SIMHUB, stamp, k, dt, still),
             odometry=odometry,
             detections=tuple(detections),
             truth=tuple(Truth(team[i], stamp, k, *truth[i]) for i in range(n)),

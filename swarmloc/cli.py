@@ -13,14 +13,27 @@ import time
 from pathlib import Path
 from typing import NoReturn, Sequence
 
-from simhub.config import SCENARIOS, ConfigError, ScenarioConfig, config_from_mapping, read_config_file
+from protocol.ids import IdError
+from protocol.session import MODES, NetError, ZenohOptions
+from simhub.config import (
+    SCENARIOS,
+    ConfigError,
+    ScenarioConfig,
+    check_settings,
+    config_from_mapping,
+    read_config_file,
+)
 from swarmloc import __version__
-from swarmloc import METHODS
-from swarmloc.net import NetError
+from swarmloc.eval.catalog import METHODS, parse_methods
+from swarmloc.viz.web import DEFAULT_RERUN_URL
 
 EXIT_USAGE = 1
-DEFAULT_RERUN_URL = "rerun+http://127.0.0.1:9876/proxy"
 MAX_SWEEP_VALUES = 1000
+# Where a swarm's scenario differs from the named scenario's defaults. DE-EKF
+# agents use no landmarks: unless asked for, the swarm's world has none,
+# which spares their messages. Motion and robot detections draw from their
+# own random streams, so they are the same either way.
+SWARM_DEFAULTS = {"landmarks": "none"}
 
 
 class CliError(Exception):
@@ -39,14 +52,6 @@ def _finite_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
     if not math.isfinite(value):
         raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
-    return value
-
-
-def _warm_up_ms(text: str) -> float:
-    """--warm-up-ms, for the agent and the launcher alike: a lead in [0, 1000] ms."""
-    value = _finite_float(text)
-    if not 0.0 <= value <= 1000.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1000], got {text!r}")
     return value
 
 
@@ -84,22 +89,31 @@ def parse_sweep(text: str) -> tuple[float, ...]:
     return tuple(round(start + k * step, 10) for k in range(n))
 
 
-# The scenario settings an agent uses: its team, the schedule and its noise models.
-AGENT_FIELDS = ("robots", "period_steps", "sigma_v_mps", "sigma_omega_radps", "range_std_m", "bearing_std_rad", "gate_nis",
-                "sight_margin_sigma")
+# The scenario settings an agent uses: its team, the schedule and its noise
+# models (``ScenarioConfig.agent_settings``).
+AGENT_FIELDS = ("robots", "robot_ids", "period_steps", "sigma_v_mps", "sigma_omega_radps", "range_std_m",
+                "bearing_std_rad", "gate_nis", "sight_margin_sigma")
 
 
-def _add_scenario_flags(parser: argparse.ArgumentParser, only: Sequence[str] | None = None) -> None:
+def _flag(setting: str) -> str:
+    return "--" + setting.replace("_", "-")
+
+
+def _add_scenario_flags(parser: argparse.ArgumentParser, only: Sequence[str] | None = None,
+                        overrides: dict[str, object] | None = None) -> None:
+    """One flag per scenario setting; ``overrides``: this command's own defaults."""
     group = parser.add_argument_group("scenario (defaults: the paper's experiment; a --config file overrides them, flags override both)")
     group.add_argument("--scenario", choices=sorted(SCENARIOS), default="paper", help="named scenario (default: paper)")
     group.add_argument("--config", type=Path, metavar="FILE.json",
                        help="JSON object of scenario settings, e.g. {\"robots\": 8}, or a run's config.json")
+    parser.set_defaults(scenario_overrides=dict(overrides or {}))
     defaults = ScenarioConfig()
     for f in dataclasses.fields(ScenarioConfig):
         if only is not None and f.name not in only:
             continue
         meta = f.metadata
-        default = getattr(defaults, f.name)
+        default = (overrides or {}).get(f.name, getattr(defaults, f.name))
+        shown = "r1..rN" if f.name == "robot_ids" else default
         unit = f" [{meta['unit']}]" if meta.get("unit") else ""
         kind = type(default)
         group.add_argument(
@@ -108,14 +122,27 @@ def _add_scenario_flags(parser: argparse.ArgumentParser, only: Sequence[str] | N
             type=_finite_float if kind is float else kind,
             choices=meta.get("choices"),
             default=None,
-            metavar=kind.__name__.upper() if not meta.get("choices") else None,
-            help=f"{meta['help']}{unit} (default: {default})".replace("%", "%%"),
+            metavar=("NAME,..." if f.name == "robot_ids" else kind.__name__.upper()) if not meta.get("choices") else None,
+            help=f"{meta['help']}{unit} (default: {shown})".replace("%", "%%"),
         )
 
 
-def _build_parser() -> argparse.ArgumentParser:
-    from swarmloc.net import add_zenoh_args
+def add_zenoh_args(parser: argparse.ArgumentParser, default_mode: str = "peer") -> None:
+    """The Zenoh flags every process takes (the zenoh-python examples' set)."""
+    g = parser.add_argument_group("zenoh (defaults: loopback only, multicast scouting off)")
+    g.add_argument("--mode", choices=MODES, default=None,
+                   help=f"zenoh session mode (default: {default_mode}, or the --zenoh-config file's)")
+    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; default: a free loopback port)")
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    g.add_argument("--zenoh-config", type=Path, metavar="FILE.json5",
+                   help="a zenoh config file; --mode, --listen and --connect override it")
+    g.add_argument("--allow-remote", action="store_true",
+                   help="allow listening on addresses other than loopback (multi-host use)")
 
+
+def _build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="swarmloc",
         description="Decentralized cooperative localization of robot teams (Han et al., DE-EKF).",
@@ -145,9 +172,6 @@ def _build_parser() -> argparse.ArgumentParser:
     swarm.add_argument("--team", default="team", help="team name, the second level of every key (default: team)")
     swarm.add_argument("--reply-timeout-s", type=_finite_float, metavar="S",
                        help="real time: skip a partner's reply after this long (default: half a step)")
-    swarm.add_argument("--warm-up-ms", type=_warm_up_ms, metavar="MS",
-                       help="real time: each agent rehearses a step this long before its next inputs are due; "
-                            "0: never, e.g. for large teams on few cores (default: the agents', 2)")
     swarm.add_argument("--startup-timeout-s", type=_finite_float, default=60.0, metavar="S",
                        help="give up if the agents are not all up after this long (default: 60)")
     swarm.add_argument("--barrier-timeout-s", type=_finite_float, default=10.0, metavar="S",
@@ -156,7 +180,7 @@ def _build_parser() -> argparse.ArgumentParser:
     swarm.add_argument("--tap", action="store_true",
                        help="also record every detection and inter-agent message: an independent count per step "
                             "(transport_per_step.csv) and end-to-end latency; costs some CPU")
-    _add_scenario_flags(swarm)
+    _add_scenario_flags(swarm, overrides=SWARM_DEFAULTS)
 
     agent = sub.add_parser(
         "agent",
@@ -169,13 +193,6 @@ def _build_parser() -> argparse.ArgumentParser:
     agent.add_argument("--team", default="team", help="team name (default: team)")
     agent.add_argument("--reply-timeout-s", type=_finite_float, metavar="S",
                        help="skip a partner's reply after this long (real time); default: wait (lockstep)")
-    agent.add_argument("--warm-up-ms", type=_warm_up_ms, default=2.0, metavar="MS",
-                       help="in real time, rehearse a step on throwaway copies this long before the next "
-                            "inputs are due, so they find the code and data in the CPU's caches. It runs on "
-                            "Zenoh's thread, poked over loopback by a second session of the agent, where the "
-                            "agent listens on 127.0.0.1; else on its main thread. 0: never "
-                            "(default: 2; never in lockstep, that is without --reply-timeout-s, "
-                            "nor for steps under 5 ms apart)")
     agent.add_argument("--report", type=Path, metavar="FILE.json", help="write the counters here on exit")
     _add_child_flags(agent)
     _add_scenario_flags(agent, only=AGENT_FIELDS)
@@ -213,7 +230,7 @@ def _build_parser() -> argparse.ArgumentParser:
     viewer = sub.add_parser(
         "viewer",
         help="subscribe to a running team and log it to Rerun (normally started by swarm --rerun save)",
-        description="Logs every estimate (position, heading, 95 %% ellipse, trace of the covariance), "
+        description="Logs every estimate (position, heading, 95 % ellipse, trace of the covariance), "
                     "truth and the errors to a Rerun recording. The only process that imports rerun.",
     )
     viewer.add_argument("--save", type=Path, metavar="FILE.rrd", help="write the recording here")
@@ -224,7 +241,7 @@ def _build_parser() -> argparse.ArgumentParser:
     viewer.add_argument("--team", default="team", help="team name (default: team)")
     viewer.add_argument("--recording-id", default=None, help="Rerun recording id (default: a new one)")
     viewer.add_argument("--report", type=Path, metavar="FILE.json", help="write lag, backlog and CPU here on exit")
-    _add_scenario_flags(viewer, only=("robots", "landmarks", "area_width_m", "area_height_m"))
+    _add_scenario_flags(viewer, only=("robots", "robot_ids", "landmarks", "area_width_m", "area_height_m"))
     viewer.add_argument("--exit-with-parent", action="store_true",
                         help="exit when the process that started this one goes away (set by swarm)")
     add_zenoh_args(viewer)
@@ -249,7 +266,9 @@ def _build_parser() -> argparse.ArgumentParser:
         ),
     )
     sim.add_argument("--seeds", default="0:20", help="seeds: N, START:STOP (STOP excluded) or N,M,... (default: 0:20)")
-    sim.add_argument("--methods", default="all", help=f"comma-separated subset of {','.join(METHODS)}, or all (default: all)")
+    sim.add_argument("--methods", default="all",
+                     help="comma-separated subset of " + "; ".join(f"{n} ({m.summary})" for n, m in METHODS.items())
+                          + "; or all (default: all)")
     sim.add_argument("--out", type=Path, metavar="DIR", help="run folder to write (default: runs/sim-<time>)")
     sim.add_argument("--force", action="store_true", help="overwrite a run folder that already holds a summary")
     sim.add_argument("--jobs", type=int, default=0, help="worker processes, one seed each (default: 0 = one per core)")
@@ -281,14 +300,24 @@ def _add_run_mode_flags(parser: argparse.ArgumentParser) -> None:
 
 
 def _scenario_config(args: argparse.Namespace) -> ScenarioConfig:
+    """The named scenario, then this command's own defaults, then the --config
+    file, then the flags. An error names the flag, or the file, at fault."""
     from_file = read_config_file(args.config) if args.config is not None else {}
     flags = {
         f.name: getattr(args, "cfg_" + f.name)
         for f in dataclasses.fields(ScenarioConfig)
         if getattr(args, "cfg_" + f.name, None) is not None
     }
-    source = "the command line" + (f" and {args.config}" if from_file else "")
-    return config_from_mapping(SCENARIOS[args.scenario], {**from_file, **flags}, source)
+    check_settings(flags, "the command line")
+    try:
+        return config_from_mapping(SCENARIOS[args.scenario], {**args.scenario_overrides, **from_file, **flags})
+    except ConfigError as exc:
+        if exc.setting in flags:
+            raise ConfigError(f"{_flag(exc.setting)} {exc.text}") from None
+        if exc.setting is not None and exc.setting in from_file:
+            raise ConfigError(f"{args.config}: {exc}") from None
+        where = "the command line" + (f" and {args.config}" if from_file else "")
+        raise ConfigError(f"{where}: {exc}") from None
 
 
 def _check_out(out: Path, force: bool) -> None:
@@ -298,77 +327,63 @@ def _check_out(out: Path, force: bool) -> None:
         raise CliError(f"{out} already holds a run (summary.json); pick another --out or add --force")
 
 
-def _zenoh_options(args: argparse.Namespace, default_mode: str = "peer"):
-    from swarmloc.net import NetError, zenoh_options_from_args
-
+def _zenoh_options(args: argparse.Namespace, default_mode: str = "peer") -> ZenohOptions:
+    mode = args.mode if args.mode is not None or args.zenoh_config is not None else default_mode
     try:
-        return zenoh_options_from_args(args, default_mode)
+        return ZenohOptions(mode=mode, listen=tuple(args.listen), connect=tuple(args.connect),
+                            config_file=args.zenoh_config, allow_remote=args.allow_remote)
     except NetError as exc:
         raise CliError(str(exc)) from None
 
 
 def _session_opener(args: argparse.Namespace, default_mode: str = "peer"):
-    from swarmloc.net import open_session
+    from protocol.session import open_session
 
     opts = _zenoh_options(args, default_mode)
     return lambda: open_session(opts)
 
 
-def _cmd_agent(args: argparse.Namespace, argv: Sequence[str]) -> int:
-    from agent.filter import ControlNoise, MeasurementNoise
-    from agent.node import AgentSettings
-    from agent.process import run_agent
-    from protocol.ids import IdError, team_ids, validate_robot_id
+def _keys(args: argparse.Namespace):
     from protocol.keys import Keys
 
-    config = _scenario_config(args)
     try:
-        validate_robot_id(args.id)
-        keys = Keys(args.team)
+        return Keys(args.team)
     except IdError as exc:
-        raise CliError(str(exc)) from None
-    team = team_ids(config.robots)
-    if args.id not in team:
-        raise CliError(f"--id {args.id!r} is not in the team {', '.join(team)} (--robots {config.robots})")
-    if args.reply_timeout_s is not None and not args.reply_timeout_s > 0:
-        raise CliError("--reply-timeout-s must be > 0")
-    settings = AgentSettings(
-        robot_id=args.id, team=team, seed=args.seed, period_steps=config.period_steps,
-        control_noise=ControlNoise("fixed", config.sigma_v_mps, config.sigma_omega_radps),
-        measurement_noise=MeasurementNoise(config.range_std_m, config.bearing_std_rad),
-        gate_nis=config.gate_nis, sight_margin_sigma=config.sight_margin_sigma, reply_timeout_s=args.reply_timeout_s,
-        observers=tuple(o for o in args.observers.split(",") if o),
-    )
-    from agent.process import warm_up_lead_for
-    from swarmloc.net import NetError, open_session, self_endpoint
+        raise CliError(f"--team: {exc}") from None
 
-    opts = _zenoh_options(args)
-    warm_up_lead_s = args.warm_up_ms / 1e3
-    warm_up_endpoint = None  # for the warm-up's pokes (agent.process.open_poke), if it warms up at all
-    if warm_up_lead_for(settings, warm_up_lead_s) > 0.0:
-        try:
-            warm_up_endpoint = self_endpoint(opts)
-        except NetError as exc:
-            raise CliError(str(exc)) from None
-    run_agent(settings, lambda: open_session(opts), keys, args.report, exit_with_parent=args.exit_with_parent,
-              warm_up_lead_s=warm_up_lead_s, warm_up_endpoint=warm_up_endpoint)
+
+def _observers(args: argparse.Namespace) -> tuple[str, ...]:
+    return tuple(o for o in args.observers.split(",") if o)
+
+
+def _positive(args: argparse.Namespace, *names: str) -> None:
+    for name in names:
+        value = getattr(args, name)
+        if value is not None and not value > 0:
+            raise CliError(f"{_flag(name)} must be > 0, got {value:g}")
+
+
+def _cmd_agent(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    from agent.process import run_agent
+
+    config = _scenario_config(args)
+    keys = _keys(args)
+    if args.id not in config.team:
+        raise CliError(f"--id {args.id!r} is not in the team {', '.join(config.team)}")
+    _positive(args, "reply_timeout_s")
+    settings = config.agent_settings(args.id, args.seed, args.reply_timeout_s, _observers(args))
+    run_agent(settings, _session_opener(args), keys, args.report, exit_with_parent=args.exit_with_parent)
     return 0
 
 
 def _cmd_simhub(args: argparse.Namespace, argv: Sequence[str]) -> int:
-    from protocol.ids import IdError
-    from protocol.keys import Keys
     from simhub.process import SimhubError, SimhubOptions, run_simhub
 
     config = _scenario_config(args)
-    if not (args.startup_timeout_s > 0 and args.barrier_timeout_s > 0):
-        raise CliError("--startup-timeout-s and --barrier-timeout-s must be > 0")
-    try:
-        keys = Keys(args.team)
-        options = SimhubOptions(args.run_mode, args.speed, args.startup_timeout_s, args.barrier_timeout_s,
-                                args.exit_with_parent, tuple(o for o in args.observers.split(",") if o))
-    except (IdError, ValueError) as exc:
-        raise CliError(str(exc)) from None
+    keys = _keys(args)
+    _positive(args, "startup_timeout_s", "barrier_timeout_s", "speed")
+    options = SimhubOptions(args.run_mode, args.speed, args.startup_timeout_s, args.barrier_timeout_s,
+                            args.exit_with_parent, _observers(args))
     try:
         run_simhub(_session_opener(args), keys, config, args.seed, options, args.report)
     except SimhubError as exc:
@@ -377,8 +392,8 @@ def _cmd_simhub(args: argparse.Namespace, argv: Sequence[str]) -> int:
 
 
 def _cmd_router(args: argparse.Namespace, argv: Sequence[str]) -> int:
-    from swarmloc.net import DEFAULT_ROUTER_PORT, NetError, ZenohOptions, loopback
-    from swarmloc.router import run_router
+    from protocol.session import DEFAULT_ROUTER_PORT, loopback
+    from swarmloc.launch.router import run_router
 
     config_file = args.zenoh_config or args.zenoh_config_alias
     try:
@@ -396,26 +411,20 @@ def _cmd_router(args: argparse.Namespace, argv: Sequence[str]) -> int:
 
 
 def _cmd_viewer(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    import signal
+    import threading
     import uuid
 
-    from protocol.ids import IdError
-    from protocol.keys import Keys
-    from swarmloc.viewer import run_viewer
-
-    try:
-        keys = Keys(args.team)
-    except IdError as exc:
-        raise CliError(str(exc)) from None
     from simhub.scenario import landmark_positions
+    from swarmloc.viz.viewer import run_viewer
+    from swarmloc.viz.web import ViewError, serve_live, stop
 
+    keys = _keys(args)
     config = _scenario_config(args)
     if args.save is None and args.rerun_connect is None and not args.serve:
         raise CliError("give --save FILE.rrd, --serve, --rerun-connect [URL], or several")
     if args.serve and args.rerun_connect:
         raise CliError("--serve and --rerun-connect are two live sinks: pick one")
-    import signal
-    import threading
-
     # Handlers first: a signal during start-up must still stop the web viewer we start.
     stop_event = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -423,8 +432,6 @@ def _cmd_viewer(args: argparse.Namespace, argv: Sequence[str]) -> int:
     server = None
     connect_url = args.rerun_connect
     if args.serve:
-        from swarmloc.view import ViewError, serve_live
-
         try:
             server, url, connect_url = serve_live()
         except ViewError as exc:
@@ -432,18 +439,16 @@ def _cmd_viewer(args: argparse.Namespace, argv: Sequence[str]) -> int:
         print(f"viewer: live web viewer on 127.0.0.1 only: open {url}", file=sys.stderr, flush=True)
     try:
         run_viewer(_session_opener(args), keys, args.save, args.recording_id or str(uuid.uuid4()),
-                   stop=stop_event, exit_with_parent=args.exit_with_parent, n_robots=config.robots,
+                   stop=stop_event, exit_with_parent=args.exit_with_parent, team=config.team,
                    landmarks=landmark_positions(config), connect_url=connect_url, report_path=args.report)
     finally:
         if server is not None:
-            from swarmloc.view import stop
-
             stop(server)
     return 0
 
 
 def _cmd_view(args: argparse.Namespace, argv: Sequence[str]) -> int:
-    from swarmloc.view import ViewError, run_view
+    from swarmloc.viz.web import ViewError, run_view
 
     try:
         return run_view(args.run_dir, args.web_port)
@@ -452,35 +457,21 @@ def _cmd_view(args: argparse.Namespace, argv: Sequence[str]) -> int:
 
 
 def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
-    from protocol.ids import IdError
-    from protocol.keys import Keys
-    from swarmloc.swarm import SwarmError, SwarmRequest, run_swarm
+    from swarmloc.launch.swarm import SwarmError, SwarmRequest, run_swarm
 
-    # DE-EKF agents use no landmarks: unless asked for, the swarm's world has
-    # none, which spares their messages. Motion and robot detections draw from
-    # their own random streams, so they are the same either way.
-    if args.cfg_landmarks is None:
-        args.cfg_landmarks = "none"
     config = _scenario_config(args)
-    try:
-        Keys(args.team)
-    except IdError as exc:
-        raise CliError(str(exc)) from None
-    if not args.speed > 0:
-        raise CliError("--speed must be > 0")
-    for flag in ("reply_timeout_s", "startup_timeout_s", "barrier_timeout_s"):
-        value = getattr(args, flag)
-        if value is not None and not value > 0:
-            raise CliError(f"--{flag.replace('_', '-')} must be > 0, got {value}")
+    _keys(args)
+    _positive(args, "speed", "reply_timeout_s", "startup_timeout_s", "barrier_timeout_s")
     if args.seed < 0:
         raise CliError("--seed must be >= 0")
     out = args.out or Path("runs") / time.strftime("swarm-%Y%m%d-%H%M%S")
     _check_out(out, args.force)
     req = SwarmRequest(
-        config=config, seed=args.seed, out_dir=out, mode=args.run_mode, speed=args.speed,
-        router=args.router, team_name=args.team, rerun=args.rerun, reply_timeout_s=args.reply_timeout_s,
-        warm_up_ms=args.warm_up_ms, startup_timeout_s=args.startup_timeout_s, barrier_timeout_s=args.barrier_timeout_s,
-        progress=not args.quiet, tap=args.tap, command=("swarmloc", *argv),
+        config=config, seed=args.seed, out_dir=out, scenario_name=args.scenario, mode=args.run_mode,
+        speed=args.speed, router=args.router, team_name=args.team, rerun=args.rerun,
+        reply_timeout_s=args.reply_timeout_s, startup_timeout_s=args.startup_timeout_s,
+        barrier_timeout_s=args.barrier_timeout_s, progress=not args.quiet, tap=args.tap,
+        command=("swarmloc", *argv), rerun_connect_url=DEFAULT_RERUN_URL,
     )
     try:
         return run_swarm(req)
@@ -489,11 +480,11 @@ def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
 
 
 def _cmd_sim(args: argparse.Namespace, argv: Sequence[str]) -> int:
-    from swarmloc.simrun import SimRequest, parse_methods, print_summary, run_sim
+    from swarmloc.eval.simrun import SimRequest, print_summary, run_sim
 
     config = _scenario_config(args)
     try:
-        methods = parse_methods(args.methods, METHODS)
+        methods = parse_methods(args.methods)
     except ValueError as exc:
         raise CliError(f"--methods: {exc}") from None
     if args.jobs < 0:
@@ -531,7 +522,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 "router": _cmd_router, "viewer": _cmd_viewer, "view": _cmd_view}
     try:
         return commands[args.command](args, argv)
-    except (CliError, ConfigError, NetError) as exc:
+    except (CliError, ConfigError, NetError, IdError) as exc:
         print(f"swarmloc {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except OSError as exc:

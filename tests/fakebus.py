@@ -13,28 +13,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agent.filter import ControlNoise, MeasurementNoise
 from agent.node import ANCHOR, ESTIMATE, READY, REPLY, REQUEST, AgentNode, AgentSettings, Send
 from protocol.messages import Estimate, Message, decode
 from simhub.scenario import Scenario
-from swarmloc.methods import FusionEvent, run_de_ekf
+from swarmloc.eval.methods import FusionEvent, run_de_ekf
 
 INTER_AGENT = (ANCHOR, REQUEST, REPLY)
 
 
 def settings_for(scenario: Scenario, robot_id: str, reply_timeout_s: float | None = None) -> AgentSettings:
-    c = scenario.config
-    return AgentSettings(
-        robot_id=robot_id,
-        team=scenario.team,
-        seed=scenario.seed,
-        period_steps=c.period_steps,
-        control_noise=ControlNoise("fixed", c.sigma_v_mps, c.sigma_omega_radps),
-        measurement_noise=MeasurementNoise(c.range_std_m, c.bearing_std_rad),
-        gate_nis=c.gate_nis,
-        sight_margin_sigma=c.sight_margin_sigma,
-        reply_timeout_s=reply_timeout_s,
-    )
+    """The settings the launcher gives the agent of ``robot_id`` in this scenario."""
+    return scenario.config.agent_settings(robot_id, scenario.seed, reply_timeout_s)
 
 
 @dataclass

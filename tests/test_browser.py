@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from swarmloc.view import serve, stop
+from swarmloc.viz.web import serve, stop
 
 CHROMIUM = "/usr/bin/chromium"
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts"

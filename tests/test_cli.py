@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 
 from simhub.config import ScenarioConfig
-from swarmloc.evaluate import run_seed
-from swarmloc.methods import METHODS, STATE_COLUMNS
+from swarmloc.eval.evaluate import run_seed
+from swarmloc.eval.catalog import METHODS
+from swarmloc.eval.methods import STATE_COLUMNS
 
 SUMMARY_KEYS = ("pos_mean_err_m", "pos_rmse_m", "yaw_rmse_rad", "anees", "n_fused", "n_gated")
 

@@ -12,7 +12,7 @@ import pytest
 from simhub.config import ScenarioConfig
 from simhub.scenario import simulate
 from agent.ordering import may_fuse
-from swarmloc.methods import FusionEvent, robot_detections_by_observer, run_de_ekf
+from swarmloc.eval.methods import FusionEvent, robot_detections_by_observer, run_de_ekf
 
 
 @pytest.fixture(scope="module", params=[0.2, 1.0])

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from protocol.ids import IdError
-from protocol.keys import Keys
+from protocol.keys import Keys, Leaf
 
 
 def test_keys_are_built_from_one_prefix():
@@ -38,22 +38,8 @@ def test_robot_of_reads_ids_back_even_for_a_team_named_robot():
         k.robot_of(k.clock)
 
 
-def test_an_agents_warm_up_poke_matches_no_other_key_of_the_team():
-    import inspect
-
-    import zenoh
-
+def test_every_robot_key_is_built_from_a_named_leaf():
     k = Keys("lab")
-    poke = k.warm_up("r1")
-    # Every key Keys builds: its properties, its per-robot keys (of another robot),
-    # and the wildcard over all robots of each of their leaves.
-    keys = [getattr(k, name) for name, v in inspect.getmembers(Keys) if isinstance(v, property)]
-    per_robot = [getattr(k, name) for name, v in inspect.getmembers(Keys, inspect.isfunction)
-                 if not name.startswith("_") and name not in ("robot", "robot_of", "all_robots", "warm_up")]
-    keys += [f("r2") for f in per_robot]
-    leaves = {key.split("/robot/r2/", 1)[1] for key in keys if "/robot/r2/" in key}
-    assert {"sensors", "estimate", "belief/request", "belief/reply"} <= leaves
-    keys += [k.all_robots(leaf) for leaf in leaves]
-    assert not [key for key in keys if zenoh.KeyExpr(key).intersects(zenoh.KeyExpr(poke))]
-    assert zenoh.KeyExpr(k.all_robots("warm-up")).intersects(zenoh.KeyExpr(poke))  # the check can see a match
-    assert zenoh.KeyExpr(k.prefix + "/**").intersects(zenoh.KeyExpr(poke))  # a tool that takes everything sees pokes
+    built = {k.prior("r1"), k.sensors("r1"), k.odom("r1"), k.detection("r1"), k.truth("r1"), k.estimate("r1"),
+             k.belief_request("r1"), k.belief_reply("r1"), k.ready("r1")}
+    assert built == {k.robot("r1", leaf) for leaf in Leaf.ALL}

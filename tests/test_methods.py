@@ -10,9 +10,10 @@ import pytest
 
 from simhub.config import ScenarioConfig
 from simhub.scenario import simulate
-from swarmloc.evaluate import aggregate, run_seed, run_seeds
-from swarmloc.methods import METHODS, RUNNERS, run_dr, truth_array
-from swarmloc.metrics import errors
+from swarmloc.eval.evaluate import aggregate, run_seed, run_seeds
+from swarmloc.eval.catalog import METHODS
+from swarmloc.eval.methods import run_dr, run_method, truth_array
+from swarmloc.eval.metrics import errors
 
 
 def test_same_seed_gives_identical_results():
@@ -50,7 +51,8 @@ def test_every_method_starts_from_the_prior(short_scenario):
     i = sc.team.index(still)
     prior = sc.priors[i]
     prior_state = (prior.x_m, prior.y_m, prior.yaw_rad, *(prior.cov[k] for k in (0, 1, 2, 4, 5, 8)))
-    for m, run in RUNNERS.items():
+    for m in METHODS:
+        run = lambda sc, m=m: run_method(m, sc)  # noqa: E731
         states = run(sc).states
         assert states.shape == (300, 5, 9)
         assert np.all(np.isfinite(states))

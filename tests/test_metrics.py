@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from swarmloc.metrics import anees_bounds, chi2_cdf, chi2_ppf, errors, summarize, wrap_angles_rad
+from swarmloc.eval.metrics import anees_bounds, chi2_cdf, chi2_ppf, errors, summarize, wrap_angles_rad
 
 
 @pytest.mark.parametrize("q", [0.01, 0.025, 0.5, 0.95, 0.975, 0.99])

@@ -1,12 +1,12 @@
-"""Zenoh helpers with real sessions: the queued subscriber of the launcher and
-the simhub, and the direct callbacks of every process."""
+"""Zenoh sessions for real: the queued subscriber of the launcher and the
+simhub, and the direct callbacks of every process."""
 
 from __future__ import annotations
 
 import threading
 import time
 
-from swarmloc.net import QueuedSubscriber, ZenohOptions, declare_publisher, direct, free_port, loopback, open_session
+from protocol.session import QueuedSubscriber, ZenohOptions, declare_publisher, direct, free_port, loopback, open_session
 
 
 def test_queued_subscriber_holds_samples_until_drained_and_survives_a_bad_one():
@@ -40,15 +40,11 @@ def test_queued_subscriber_holds_samples_until_drained_and_survives_a_bad_one():
         assert sub.drain() == 0  # and is a no-op afterwards
 
 
-def test_direct_callbacks_keep_one_python_thread_state_on_zenohs_thread():
-    # A threading.local lives in the thread state: it forgets between calls if
-    # Zenoh's thread gets a new state for each message (the cost direct() saves).
-    local = threading.local()
-    calls: list[tuple[int, bool]] = []
+def test_direct_callbacks_run_on_zenohs_thread_in_order():
+    got: list[tuple[int, bytes]] = []
 
     def on_sample(sample) -> None:
-        calls.append((threading.get_ident(), getattr(local, "seen", False)))
-        local.seen = True
+        got.append((threading.get_ident(), sample.payload.to_bytes()))
 
     port = free_port()
     with open_session(ZenohOptions("peer", (loopback(port),), ())) as sub_side, \
@@ -56,14 +52,12 @@ def test_direct_callbacks_keep_one_python_thread_state_on_zenohs_thread():
         sub_side.declare_subscriber("swarmloc/test/direct", direct(on_sample))
         pub = declare_publisher(pub_side, "swarmloc/test/direct")
         deadline = time.monotonic() + 10.0
-        while len(calls) < 10 and time.monotonic() < deadline:
-            pub.put(b"x")  # the first ones may go before the route is up
+        while not pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.02)  # messages published before the route is up are lost
+        for n in range(20):
+            pub.put(b"%d" % n)
+        deadline = time.monotonic() + 10.0
+        while len(got) < 20 and time.monotonic() < deadline:
             time.sleep(0.02)
-    assert len(calls) >= 10
-    assert all(ident != threading.get_ident() for ident, _ in calls)  # over the link, on Zenoh's thread
-    by_thread: dict[int, list[bool]] = {}
-    for ident, seen in calls:
-        by_thread.setdefault(ident, []).append(seen)
-    assert sum(len(seen) - 1 for seen in by_thread.values()) >= 8  # threads called again
-    for seen in by_thread.values():
-        assert all(seen[1:])  # after a thread's first call, it remembers
+    assert [raw for _, raw in got] == [b"%d" % n for n in range(20)]  # every one, in order
+    assert all(ident != threading.get_ident() for ident, _ in got)  # on Zenoh's thread, not ours

@@ -16,7 +16,7 @@ from agent.ordering import may_fuse
 from protocol.messages import Anchor, Belief, BeliefRequest, Detection, Odometry, Refusal, Sensors
 from simhub.config import ScenarioConfig
 from simhub.scenario import simulate
-from swarmloc.methods import run_de_ekf
+from swarmloc.eval.methods import run_de_ekf
 from tests.fakebus import (FakeBus, RecordingTransport, detections_per_step, reference_unasked, requests_per_step,
                            run_lockstep, settings_for)
 

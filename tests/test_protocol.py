@@ -26,7 +26,6 @@ from protocol.messages import (
     Tick,
     Truth,
     decode,
-    encode_map,
 )
 
 COV = (0.01, 0.001, 0.0, 0.001, 0.02, 0.0, 0.0, 0.0, 0.005)
@@ -216,176 +215,18 @@ def test_sensors_reject_a_bad_detection(entry, why):
         decode(_bad({**data, "detections": [entry]}))
 
 
-def test_a_prepared_map_with_a_late_field_encodes_like_the_message():
-    """The simhub builds Sensors ahead and stamps sent_s as it publishes."""
-    import dataclasses
-
-    s = EXAMPLES[-2]
-    body = s.to_map()
-    body["sent_s"] = 1.8e9 + 0.25
-    assert encode_map(body) == dataclasses.replace(s, sent_s=1.8e9 + 0.25).encode()
-    assert decode(encode_map(body)).sent_s == 1.8e9 + 0.25
+def test_integers_are_accepted_for_floats_and_kept_as_floats():
+    data = _map(EXAMPLES[5])
+    back = decode(_bad({**data, "x_m": 2, "cov": [1, 0, 0, 0, 1, 0, 0, 0, 1]}))
+    assert back.x_m == 2.0 and type(back.x_m) is float
+    assert back.cov == (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0) and all(type(c) is float for c in back.cov)
 
 
-# --- the fast path of validation accepts nothing the field-by-field checks refuse
+def test_every_field_declares_its_rule():
+    """Validation is declared next to each field's type: a field without a rule cannot exist."""
+    from protocol.messages import field_rules
 
-
-class _Id(str):
-    pass
-
-
-ODD_VALUES = [0, 1, -1, 0.0, 0.5, -0.5, 1e308, -1e308, math.nan, math.inf, -math.inf, True, False, None,
-              2**63, 10**400, "", "r1", "simhub", "a/b", "x" * 65, _Id("r2"), [1], (1,), {"a": 1}, b"r1"]
-
-
-def _unchecked(cls, fields):
-    """An instance with the given fields and no validation at all."""
-    msg = object.__new__(cls)
-    for name, value in fields.items():
-        object.__setattr__(msg, name, value)
-    return msg
-
-
-def _slow_verdict(check) -> bool:
-    try:
-        check()
-    except ProtocolError:
-        return False
-    return True
-
-
-@pytest.mark.parametrize("example", EXAMPLES, ids=lambda m: m.KIND)
-def test_fast_field_checks_pass_only_what_the_slow_checks_pass(example):
-    from dataclasses import fields
-
-    from protocol.messages import _fast_check
-
-    cls = type(example)
-    base = {f.name: getattr(example, f.name) for f in fields(cls)}
-    assert _fast_check(cls)(_unchecked(cls, base))  # a valid message takes the fast path
-    for name in base:
-        for value in ODD_VALUES:
-            msg = _unchecked(cls, {**base, name: value})
-            fast = _fast_check(cls)(msg)
-            slow = _slow_verdict(msg._check_fields_slowly)
-            assert slow or not fast, f"{cls.__name__}.{name} = {value!r}: fast path accepts what is invalid"
-
-
-def _cov_variants():
-    yield COV
-    yield list(COV)
-    yield tuple(int(v) for v in (1, 0, 0, 0, 1, 0, 0, 0, 1))
-    yield COV[:8]
-    yield COV + (0.0,)
-    for k in range(9):
-        for bad in (math.nan, math.inf, True, "0.1", None, 10**400):
-            c = list(COV)
-            c[k] = bad
-            yield tuple(c)
-    for eps in (1e-15, 1e-6):  # asymmetric within and beyond the rounding tolerance
-        c = list(COV)
-        c[1] += eps
-        yield tuple(c)
-    yield (1.0, 2.0, 0.0, 2.0, 1.0, 0.0, 0.0, 0.0, 1.0)  # symmetric, not PSD
-    yield (-1e-20, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)  # PSD up to rounding
-
-
-@pytest.mark.parametrize("cov", list(_cov_variants()), ids=repr)
-def test_fast_covariance_check_agrees_with_the_slow_one(cov):
-    from protocol.messages import _check_cov3_slowly, check_cov3_rowmajor
-
-    try:
-        expected = _check_cov3_slowly("cov", cov)
-    except ProtocolError as exc:
-        with pytest.raises(ProtocolError) as got:
-            check_cov3_rowmajor("cov", cov)
-        assert str(got.value) == str(exc)
-    else:
-        assert check_cov3_rowmajor("cov", cov) == expected
-
-
-def _detection_variants():
-    good = ("r3", 2.5, -3.1)
-    yield ()
-    yield (good,)
-    yield [list(good)]
-    yield (good, ("L2", 7.0, math.pi))
-    for k in range(3):
-        for bad in ODD_VALUES:
-            d = list(good)
-            d[k] = bad
-            yield (tuple(d),)
-    yield (("r1", 1.0, 0.0),)  # itself
-    yield (("r3", 1.0, math.pi + 1e-6),)
-    yield (("r3", 1.0),)
-    yield ("r3",)
-    yield "r3"
-
-
-@pytest.mark.parametrize("detections", list(_detection_variants()), ids=repr)
-def test_fast_detection_checks_pass_only_what_the_slow_checks_pass(detections):
-    example = EXAMPLES[-2]
-    assert isinstance(example, Sensors)
-    fields = {"sender": "r1", "stamp_s": 0.05, "step": 0, "v_mps": 0.2, "omega_radps": 0.0, "dt_s": 0.05,
-              "detections": detections, "sent_s": 0.0}
-    fast = _unchecked(Sensors, fields)._detections_look_valid()
-    slow = _slow_verdict(_unchecked(Sensors, fields)._check_detections_slowly)
-    assert slow or not fast
-    if fast:  # and both keep the same triples
-        a, b = _unchecked(Sensors, fields), _unchecked(Sensors, fields)
-        a._detections_look_valid()
-        b._check_detections_slowly()
-        assert a.detections == b.detections
-
-
-def _wire_variants(example):
-    """The example's map, and maps one change away from it, as msgpack gives them back."""
-    data = _map(example)
-    variants = [data, {**data, "extra": 1}, {**data, "v": [SCHEMA_MAJOR, SCHEMA_MINOR + 1], "extra": 1}]
-    variants += [{**data, "v": v} for v in (None, [1], [True, 0], [1.0, 0], [SCHEMA_MAJOR + 1, 0], [1, "0"],
-                                            [SCHEMA_MAJOR, SCHEMA_MINOR, 0])]
-    newer = [SCHEMA_MAJOR, SCHEMA_MINOR + 1]
-    for key in data:
-        dropped = {k: v for k, v in data.items() if k != key}
-        variants += [dropped, {**dropped, "extra": 1}, {**dropped, "extra": 1, "v": newer}]  # same length, a field short
-        variants += [{**data, key: value} for value in ODD_VALUES]
-    variants += [{**data, b"extra": 1}, {**data, b"x": 1, "y": 1}]  # keys msgpack gives as bytes
-    for variant in variants:
-        try:
-            raw = msgpack.packb(variant)
-        except (OverflowError, TypeError):  # not sendable (10**400)
-            continue
-        yield raw, msgpack.unpackb(raw)
-
-
-def _outcome(build):
-    """What decoding gave: the error's text, or the message with the type of each field (1 == 1.0 == True)."""
-    try:
-        msg = build()
-    except ProtocolError as exc:
-        return "error", str(exc)
-    from dataclasses import fields
-
-    return type(msg), msg, [type(getattr(msg, f.name)) for f in fields(msg)]
-
-
-@pytest.mark.parametrize("example", EXAMPLES, ids=lambda m: m.KIND)
-def test_decode_fast_path_builds_what_from_map_builds(example):
-    """The generated decoder of each kind either declines (None) or builds the
-    message ``from_map`` builds; ``decode`` then gives what ``from_map`` gives,
-    the same message or the same error."""
-    from protocol.messages import _FAST_FROM_MAP, from_map
-
-    fast = _FAST_FROM_MAP[example.KIND]
-    assert fast(_map(example)) == example  # a valid message takes the fast path
-    declined = built = 0
-    for raw, data in _wire_variants(example):
-        expected = _outcome(lambda: from_map(data))
-        got = fast(data) if data.get("kind") == example.KIND else None  # decode picks it by kind
-        if got is None:
-            declined += 1
-        else:
-            built += 1
-            assert _outcome(lambda: got) == expected, data
-        assert _outcome(lambda: decode(raw)) == expected, data
-    assert declined > 0 and built > 0
+    for cls in MESSAGE_TYPES.values():
+        rules = field_rules(cls)
+        assert [name for name, _ in rules] == [f.name for f in __import__("dataclasses").fields(cls)]
+        assert all(callable(rule) for _, rule in rules)

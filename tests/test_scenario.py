@@ -12,7 +12,7 @@ from agent.models import range_bearing
 from protocol.messages import Detection, decode
 from simhub.config import ConfigError, ScenarioConfig
 from simhub.scenario import simulate
-from swarmloc.methods import truth_array
+from swarmloc.eval.methods import truth_array
 
 
 def _stream_bytes(scenario) -> list[bytes]:

@@ -8,8 +8,8 @@ from collections import defaultdict
 import numpy as np
 import pytest
 
-from swarmloc import entities as ent
-from swarmloc.viewer import ellipse_points
+from swarmloc.viz import entities as ent
+from swarmloc.viz.viewer import ellipse_points
 
 STEPS, ROBOTS = 300, 5
 

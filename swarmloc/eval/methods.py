@@ -1,4 +1,4 @@
-"""The four localization methods, run in one process over one event stream.
+"""The localization methods of ``swarmloc.eval.catalog``, run in one process over one event stream.
 
 - ``dr``: dead reckoning, odometry only.
 - ``l-ekf``: each robot alone, with the known landmarks.
@@ -26,18 +26,16 @@ from typing import Callable, NamedTuple
 import numpy as np
 
 from agent.ekf import Outcome
-from agent.filter import ControlNoise, MeasurementNoise, RobotFilter
-from agent.joint import joseph_update, observer_jacobian, pose_of, predict_blocks, target_jacobian
-from agent.models import Cov3, Pose, motion_step, range_bearing, wrap_angle_rad
+from agent.filter import RobotFilter
+from agent.models import COV3_FIELDS, Pose, cov3_of, motion_step
 from agent.ordering import RankKey, correction_order, may_fuse, rank_key, sight_gaps_sigma, unasked_by_sight
 from protocol.messages import Detection
-from simhub.config import ScenarioConfig
 from simhub.scenario import Scenario
-from swarmloc import METHODS  # noqa: F401  (re-exported)
-
+from swarmloc.eval import joint
+from swarmloc.eval.catalog import METHODS
 
 # Per robot and step: x, y, yaw, then the upper triangle of the covariance.
-STATE_COLUMNS = ("x_m", "y_m", "yaw_rad", "cov_xx", "cov_xy", "cov_xt", "cov_yy", "cov_yt", "cov_tt")
+STATE_COLUMNS = ("x_m", "y_m", "yaw_rad", *COV3_FIELDS)
 # A landmark's position is known exactly.
 _LANDMARK_COV_XY = (0.0, 0.0, 0.0)
 
@@ -50,7 +48,7 @@ class FusionEvent(NamedTuple):
     target: str
     observer_key: RankKey
     target_key: RankKey
-    outcome: str  # "fused", "gated" or "skipped"
+    outcome: str  # "fused", "gated", "degenerate" or "skipped"
     unasked_by_sight: bool = False  # skipped unasked: the observer's detection placed the target clearly after it
     gap_sigma: float = math.nan  # how far after the observer that detection placed the target (NaN: not judged)
 
@@ -66,29 +64,16 @@ class MethodResult:
     # Of the skipped: not asked, because the observer's detection placed the
     # target clearly after it (DE-EKF only; zero for the other methods).
     skipped_by_sight: dict[str, int] = field(default_factory=dict)
-
-
-def noise_models(config: ScenarioConfig) -> tuple[ControlNoise, MeasurementNoise]:
-    return (
-        ControlNoise("fixed", config.sigma_v_mps, config.sigma_omega_radps),
-        MeasurementNoise(config.range_std_m, config.bearing_std_rad),
-    )
+    # Detections for which no update existed (coincident estimates, S not positive definite).
+    degenerate: dict[str, int] = field(default_factory=dict)
 
 
 def _filters(scenario: Scenario) -> dict[str, RobotFilter]:
-    control, measurement = noise_models(scenario.config)
-    out = {}
-    for prior in scenario.priors:
-        c = prior.cov
-        out[prior.sender] = RobotFilter(
-            prior.sender,
-            Pose(prior.x_m, prior.y_m, prior.yaw_rad),
-            (c[0], c[1], c[2], c[4], c[5], c[8]),
-            control,
-            measurement,
-            scenario.config.gate_nis,
-        )
-    return out
+    config = scenario.config
+    control, measurement = config.control_noise(), config.measurement_noise()
+    return {prior.sender: RobotFilter(prior.sender, Pose(prior.x_m, prior.y_m, prior.yaw_rad), cov3_of(prior.cov),
+                                      control, measurement, config.gate_nis)
+            for prior in scenario.priors}
 
 
 def _record(states: np.ndarray, k: int, team: tuple[str, ...], filters: dict[str, RobotFilter]) -> None:
@@ -107,6 +92,7 @@ def _result(method: str, states: np.ndarray, filters: dict[str, RobotFilter],
         gated={r: f.counters.gated for r, f in filters.items()},
         skipped={r: f.counters.skipped for r, f in filters.items()},
         skipped_by_sight=skipped_by_sight if skipped_by_sight is not None else dict.fromkeys(filters, 0),
+        degenerate={r: f.counters.degenerate for r, f in filters.items()},
     )
 
 
@@ -196,7 +182,7 @@ def run_de_ekf(scenario: Scenario, trace: Callable[[FusionEvent], None] | None =
 
 def run_c_ekf(scenario: Scenario) -> MethodResult:
     config = scenario.config
-    control, measurement = noise_models(config)
+    control, measurement = config.control_noise(), config.measurement_noise()
     team = scenario.team
     index = {r: i for i, r in enumerate(team)}
     n = len(team)
@@ -206,8 +192,7 @@ def run_c_ekf(scenario: Scenario) -> MethodResult:
         i = index[prior.sender]
         x[3 * i : 3 * i + 3] = (prior.x_m, prior.y_m, prior.yaw_rad)
         p[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] = np.array(prior.cov).reshape(3, 3)
-    yaw_indices = [3 * i + 2 for i in range(n)]
-    counts = {name: dict.fromkeys(team, 0) for name in ("fused", "gated", "skipped")}
+    counts = {o: dict.fromkeys(team, 0) for o in Outcome}
     states = np.empty((len(scenario.steps), n, len(STATE_COLUMNS)))
     for k, step in enumerate(scenario.steps):
         still = step.tick.stationary
@@ -216,38 +201,28 @@ def run_c_ekf(scenario: Scenario) -> MethodResult:
                 continue
             i = index[odo.sender]
             m_v, m_w = control.covariance(odo.v_mps, odo.omega_radps, odo.dt_s)
-            predict_blocks(x, p, i, motion_step(pose_of(x, i), odo.v_mps, odo.omega_radps, odo.dt_s), m_v, m_w)
+            joint.predict_blocks(x, p, i, motion_step(joint.pose_of(x, i), odo.v_mps, odo.omega_radps, odo.dt_s),
+                                 m_v, m_w)
         for det in step.detections:
             if det.target not in index:
                 continue
-            i, j = index[det.sender], index[det.target]
-            rb = range_bearing(pose_of(x, i), float(x[3 * j]), float(x[3 * j + 1]))
-            h = np.zeros((2, 3 * n))
-            h[:, 3 * i : 3 * i + 3] = observer_jacobian(rb)
-            h[:, 3 * j : 3 * j + 3] = target_jacobian(rb)
             var_r, var_b = measurement.variances(det.range_m)
-            innovation = np.array([det.range_m - rb.range_m, wrap_angle_rad(det.bearing_rad - rb.bearing_rad)])
-            outcome, _ = joseph_update(x, p, h, innovation, np.diag([var_r, var_b]), config.gate_nis, yaw_indices)
-            counts["fused" if outcome is Outcome.FUSED else "gated"][det.sender] += 1
+            outcome = joint.update_detection(x, p, index[det.sender], index[det.target], det.range_m,
+                                             det.bearing_rad, var_r, var_b, config.gate_nis)
+            counts[outcome][det.sender] += 1
         for i in range(n):
-            b = p[3 * i : 3 * i + 3, 3 * i : 3 * i + 3]
             states[k, i, :3] = x[3 * i : 3 * i + 3]
-            states[k, i, 3:] = (b[0, 0], b[0, 1], b[0, 2], b[1, 1], b[1, 2], b[2, 2])
-    return MethodResult("c-ekf", states, counts["fused"], counts["gated"], counts["skipped"], dict.fromkeys(team, 0))
+            states[k, i, 3:] = cov3_of(p[3 * i : 3 * i + 3, 3 * i : 3 * i + 3].ravel())
+    zeros = dict.fromkeys(team, 0)
+    return MethodResult("c-ekf", states, counts[Outcome.FUSED], counts[Outcome.GATED], dict(zeros), dict(zeros),
+                        counts[Outcome.DEGENERATE])
 
 
-RUNNERS: dict[str, Callable[[Scenario], MethodResult]] = {
-    "dr": run_dr,
-    "l-ekf": run_l_ekf,
-    "de-ekf": run_de_ekf,
-    "c-ekf": run_c_ekf,
-}
+def run_method(name: str, scenario: Scenario) -> MethodResult:
+    """Run the method called ``name`` in ``swarmloc.eval.catalog``."""
+    return globals()[METHODS[name].runner](scenario)
 
 
 def truth_array(scenario: Scenario) -> np.ndarray:
     """(steps, robots, 3): true x, y, yaw after each step."""
     return np.array([[(t.x_m, t.y_m, t.yaw_rad) for t in step.truth] for step in scenario.steps])
-
-
-def cov3_of(row: np.ndarray) -> Cov3:
-    return tuple(float(v) for v in row[3:9])  # type: ignore[return-value]

@@ -15,11 +15,10 @@ import numpy as np
 
 from simhub.config import ScenarioConfig
 from simhub.scenario import simulate
-from swarmloc.methods import RUNNERS, MethodResult, truth_array
-from swarmloc.metrics import Errors, anees_bounds, errors, summarize
+from swarmloc.eval.methods import MethodResult, run_method, truth_array
+from swarmloc.eval.metrics import Errors, anees_bounds, errors, summarize
 
-COUNT_KEYS = ("n_fused", "n_gated", "n_skipped", "n_skipped_by_sight")
-METRIC_KEYS = ("pos_mean_err_m", "pos_rmse_m", "yaw_rmse_rad", "anees")
+COUNT_KEYS = ("n_fused", "n_gated", "n_skipped", "n_skipped_by_sight", "n_degenerate")
 
 
 @dataclass
@@ -41,11 +40,12 @@ class SeedResult:
     methods: dict[str, MethodSeedResult]
 
 
-def _method_seed_result(
+def method_seed_result(
     result: MethodResult, truth: np.ndarray, team: tuple[str, ...], keep_states: bool
 ) -> MethodSeedResult:
+    """One method's metrics on one seed, against the truth."""
     err = errors(result.states, truth)
-    counts = (result.fused, result.gated, result.skipped, result.skipped_by_sight)
+    counts = (result.fused, result.gated, result.skipped, result.skipped_by_sight, result.degenerate)
     metrics = summarize(err) | {k: float(sum(c.values())) for k, c in zip(COUNT_KEYS, counts)}
     per_robot = {}
     for i, rid in enumerate(team):
@@ -58,7 +58,7 @@ def run_seed(config: ScenarioConfig, seed: int, methods: Sequence[str], keep_sta
     """Simulate one seed and run each method on the same event stream."""
     scenario = simulate(config, seed)
     truth = truth_array(scenario)
-    out = {m: _method_seed_result(RUNNERS[m](scenario), truth, scenario.team, keep_states) for m in methods}
+    out = {m: method_seed_result(run_method(m, scenario), truth, scenario.team, keep_states) for m in methods}
     stamps = np.array([s.tick.stamp_s for s in scenario.steps])
     return SeedResult(seed, scenario.team, stamps, truth if keep_states else None, out)
 
@@ -104,17 +104,20 @@ def run_seeds(
     return run_tasks([(config, s) for s in seeds], methods, jobs, keep_states, on_done)
 
 
-def _mean_dicts(dicts: list[dict[str, float | None]]) -> dict[str, float | None]:
-    """Mean of each key over the dicts; None values (no data) are left out."""
-    out: dict[str, float | None] = {}
-    for k in dicts[0]:
-        values = [d[k] for d in dicts if d[k] is not None]
-        out[k] = float(np.mean(values)) if values else None
-    return out
+def _mean_counts(dicts: list[dict[str, float | None]]) -> dict[str, float]:
+    """The mean of each count over seeds."""
+    return {k: float(np.mean([d[k] for d in dicts])) for k in COUNT_KEYS}
+
+
+def _pooled(errs: list[Errors], robot: int | None = None) -> dict[str, float | None]:
+    """Metrics over every step, robot and seed together (a pooled RMSE, not a
+    mean of per-seed RMSEs); ``robot``: one robot's column only."""
+    pick = (lambda a: a.ravel()) if robot is None else (lambda a: a[:, robot])
+    return summarize(Errors(*(np.concatenate([pick(getattr(e, f)) for e in errs]) for f in Errors._fields)))
 
 
 def aggregate(results: list[SeedResult], methods: Sequence[str]) -> dict[str, dict]:
-    """Per method: metrics averaged over seeds, per robot, and per seed."""
+    """Per method: metrics pooled over seeds (counts: their mean per seed), per robot, and per seed."""
     team = results[0].team
     # Robots of one seed share the team's common-mode error, so only seeds
     # are independent: the band for n = seeds is the safe (wider) one.
@@ -122,11 +125,13 @@ def aggregate(results: list[SeedResult], methods: Sequence[str]) -> dict[str, di
     out: dict[str, dict] = {}
     for m in methods:
         per_seed = {str(r.seed): r.methods[m].metrics for r in results}
-        nees_steps = np.mean([r.methods[m].errors.nees for r in results], axis=(0, 2))
-        out[m] = _mean_dicts(list(per_seed.values())) | {
+        errs = [r.methods[m].errors for r in results]
+        nees_steps = np.nanmean([e.nees for e in errs], axis=(0, 2))
+        out[m] = _pooled(errs) | _mean_counts(list(per_seed.values())) | {
             "anees_bounds_95": [lo, hi],
             "anees_steps_in_bounds_frac": float(np.mean((nees_steps >= lo) & (nees_steps <= hi))),
-            "per_robot": {rid: _mean_dicts([r.methods[m].per_robot[rid] for r in results]) for rid in team},
+            "per_robot": {rid: _pooled(errs, i) | _mean_counts([r.methods[m].per_robot[rid] for r in results])
+                          for i, rid in enumerate(team)},
             "per_seed": per_seed,
         }
     return out

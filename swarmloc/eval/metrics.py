@@ -9,9 +9,11 @@ consistent filter has ANEES near 3.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
+
+from agent.models import Cov3, wrap_angles_rad
 
 
 class Errors(NamedTuple):
@@ -22,9 +24,22 @@ class Errors(NamedTuple):
     nees: np.ndarray
 
 
-def wrap_angles_rad(a: np.ndarray) -> np.ndarray:
-    """Wrap angles to (-pi, pi]."""
-    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+def pose_nees(e_x: Any, e_y: Any, e_yaw: Any, cov: Cov3 | tuple[Any, ...]) -> Any:
+    """e^T Sigma^-1 e of a pose error, with Sigma given as its upper triangle
+    (xx, xy, xt, yy, yt, tt); floats or numpy arrays of one shape. NaN where
+    Sigma is not positive definite."""
+    a, b, c, d, f, g = cov
+    # Inverse by cofactors of the symmetric matrix [[a,b,c],[b,d,f],[c,f,g]].
+    ca = d * g - f * f
+    cb = c * f - b * g
+    cc = b * f - d * c
+    det = a * ca + b * cb + c * cc
+    q = (ca * e_x * e_x + (a * g - c * c) * e_y * e_y + (a * d - b * b) * e_yaw * e_yaw
+         + 2.0 * (cb * e_x * e_y + cc * e_x * e_yaw + (b * c - a * f) * e_y * e_yaw))
+    if isinstance(det, float):
+        return q / det if det > 0.0 else math.nan
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(det > 0.0, q / np.where(det > 0.0, det, 1.0), np.nan)
 
 
 def errors(states: np.ndarray, truth: np.ndarray) -> Errors:
@@ -36,15 +51,11 @@ def errors(states: np.ndarray, truth: np.ndarray) -> Errors:
     if not present.all():
         states = np.where(present[..., None], states, _UNIT_STATE)
         truth = np.where(present[..., None], truth, 0.0)
-    e = np.empty(truth.shape)
-    e[..., :2] = truth[..., :2] - states[..., :2]
-    e[..., 2] = wrap_angles_rad(truth[..., 2] - states[..., 2])
-    xx, xy, xt, yy, yt, tt = (states[..., 3 + k] for k in range(6))
-    cov = np.stack(
-        [np.stack([xx, xy, xt], -1), np.stack([xy, yy, yt], -1), np.stack([xt, yt, tt], -1)], -2
-    )
-    nees = np.einsum("...i,...i->...", e, np.linalg.solve(cov, e[..., None])[..., 0])
-    out = Errors(np.hypot(e[..., 0], e[..., 1]), e[..., 2], nees)
+    e_x = truth[..., 0] - states[..., 0]
+    e_y = truth[..., 1] - states[..., 1]
+    e_yaw = wrap_angles_rad(truth[..., 2] - states[..., 2])
+    nees = pose_nees(e_x, e_y, e_yaw, tuple(states[..., 3 + k] for k in range(6)))
+    out = Errors(np.hypot(e_x, e_y), e_yaw, nees)
     if not present.all():
         out = Errors(*(np.where(present, a, np.nan) for a in out))
     return out

@@ -24,10 +24,12 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from agent.histogram import LatencyHistogram
-from protocol.keys import Keys
+from agent.models import cov3_of, wrap_angle_rad
+from protocol.keys import Keys, Leaf
 from protocol.messages import Anchor, Belief, BeliefRequest, Estimate, ProtocolError, Refusal, Tick, Truth, decode
-from swarmloc import entities as ent
-from swarmloc.net import direct
+from protocol.session import direct, wait_for_port
+from swarmloc.eval.metrics import pose_nees
+from swarmloc.viz import entities as ent
 
 # Robots' colours: blues, purples and oranges, far from the anchor's red and the links' green.
 ROBOT_COLORS = ([40, 90, 200], [140, 70, 190], [230, 140, 20], [20, 150, 190], [110, 110, 230], [190, 90, 150])
@@ -36,24 +38,6 @@ ROBOT_COLORS = ([40, 90, 200], [140, 70, 190], [230, 140, 20], [20, 150, 190], [
 _CHI2_2DOF_95 = 5.991464547107979
 _ELLIPSE_POINTS = 33
 _LINGER_S = 1.0
-
-
-def nees3(e: tuple[float, float, float], cov9: tuple[float, ...]) -> float | None:
-    """e^T Sigma^-1 e for a 3x3 covariance given row-major; None if singular."""
-    a, b, c, _, d, f, _, _, g = cov9
-    # Inverse by cofactors of the symmetric matrix [[a,b,c],[b,d,f],[c,f,g]].
-    A = d * g - f * f
-    B = -(b * g - f * c)
-    C = b * f - d * c
-    det = a * A + b * B + c * C
-    if not det > 0:
-        return None
-    D = a * g - c * c
-    E = -(a * f - b * c)
-    F = a * d - b * b
-    x, y, z = e
-    q = A * x * x + D * y * y + F * z * z + 2 * (B * x * y + C * x * z + E * y * z)
-    return q / det
 
 
 def blueprint(team: list[str]) -> Any:
@@ -152,7 +136,7 @@ class Viewer:
         self.rec = rec
         self.keys = keys
         self.log = log
-        self.n_robots = n_robots
+        self.n_robots = n_robots  # 0: unknown, no team mean
         self.last_xy: dict[str, tuple[float, float]] = {}
         self.errors_of: dict[int, list[float]] = {}  # step -> position errors so far
         self.inter_agent_messages = 0
@@ -301,10 +285,10 @@ class Viewer:
 
         self._time(e.step, e.stamp_s)
         self.batch.scalar(ent.position_error(e.sender), e.step, e.stamp_s, math.hypot(t.x_m - e.x_m, t.y_m - e.y_m))
-        yaw = math.atan2(math.sin(t.yaw_rad - e.yaw_rad), math.cos(t.yaw_rad - e.yaw_rad))
+        yaw = wrap_angle_rad(t.yaw_rad - e.yaw_rad)
         self.batch.scalar(ent.yaw_error(e.sender), e.step, e.stamp_s, yaw)
-        n = nees3((t.x_m - e.x_m, t.y_m - e.y_m, yaw), e.cov)
-        if n is not None:
+        n = pose_nees(t.x_m - e.x_m, t.y_m - e.y_m, yaw, cov3_of(e.cov))
+        if not math.isnan(n):
             self.batch.scalar(ent.nees(e.sender), e.step, e.stamp_s, n)
         errs = self.errors_of.setdefault(e.step, [])
         errs.append(math.hypot(t.x_m - e.x_m, t.y_m - e.y_m))
@@ -320,15 +304,13 @@ def _reachable(url: str) -> bool:
     """Whether something accepts TCP connections at a rerun+http://host:port/... URL."""
     import re
 
-    from swarmloc.net import wait_for_port
-
     m = re.match(r"rerun\+https?://([^:/]+):(\d+)", url)
     return bool(m) and wait_for_port(f"tcp/{m.group(1)}:{m.group(2)}", 1.0)
 
 
 def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id: str,
                stop: threading.Event | None = None, log: TextIO = sys.stderr,
-               exit_with_parent: bool = False, n_robots: int = 0,
+               exit_with_parent: bool = False, team: tuple[str, ...] = (),
                landmarks: dict[str, tuple[float, float]] | None = None,
                connect_url: str | None = None, report_path: Path | None = None) -> dict[str, Any]:
     os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
@@ -352,17 +334,17 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
                   file=log, flush=True)
     if not sinks:
         raise ValueError("the viewer needs --save or --connect")
-    rec.set_sinks(*sinks, default_blueprint=blueprint([f"r{i + 1}" for i in range(n_robots)]))
+    rec.set_sinks(*sinks, default_blueprint=blueprint(list(team)))
     log_landmarks(rec, landmarks or {})
-    viewer = Viewer(rec, keys, log, n_robots)
+    viewer = Viewer(rec, keys, log, len(team))
     parent = os.getppid()
     with session_opener() as session:
         subs = [
-            session.declare_subscriber(keys.all_robots("estimate"), direct(viewer.on_sample)),
-            session.declare_subscriber(keys.all_robots("truth"), direct(viewer.on_sample)),
+            session.declare_subscriber(keys.all_robots(Leaf.ESTIMATE), direct(viewer.on_sample)),
+            session.declare_subscriber(keys.all_robots(Leaf.TRUTH), direct(viewer.on_sample)),
             session.declare_subscriber(keys.clock, direct(viewer.on_sample)),
             # Replies only (one per request): half the traffic, and the granted beliefs are among them.
-            session.declare_subscriber(keys.all_robots("belief/reply"), direct(viewer.on_sample)),
+            session.declare_subscriber(keys.all_robots(Leaf.BELIEF_REPLY), direct(viewer.on_sample)),
             session.declare_subscriber(keys.anchor, direct(viewer.on_sample)),
             session.liveliness().declare_subscriber(keys.alive_simhub, direct(viewer.on_simhub), history=True),
         ]

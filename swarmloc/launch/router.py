@@ -12,7 +12,7 @@ import sys
 import threading
 from typing import TextIO
 
-from swarmloc.net import SMALL_RUNTIME, ZenohOptions, open_session
+from protocol.session import SMALL_RUNTIME, ZenohOptions, open_session
 
 
 def run_router(opts: ZenohOptions, stop: threading.Event | None = None, log: TextIO = sys.stderr,

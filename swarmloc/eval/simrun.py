@@ -10,16 +10,16 @@ from typing import Sequence
 
 from simhub.config import ScenarioConfig
 from swarmloc import __version__
-from swarmloc.evaluate import aggregate, run_seeds, sweep_p
-from swarmloc.plots import (
+from swarmloc.eval.evaluate import aggregate, run_seeds, sweep_p
+from swarmloc.eval.plots import (
     matplotlib_available,
     plot_error_vs_p,
     plot_errors_over_time,
     plot_nees_over_time,
     plot_trajectory,
 )
-from swarmloc.progress import Progress
-from swarmloc.report import (
+from swarmloc.eval.progress import Progress
+from swarmloc.eval.report import (
     clear_outputs,
     markdown_table,
     sweep_table,
@@ -134,15 +134,3 @@ def print_summary(summary: dict, stream=sys.stdout) -> None:
         stream.write(markdown_table(summary["methods"], len(summary["seeds"])))
     else:
         stream.write(sweep_table(summary["sweep"]))
-
-
-def parse_methods(text: str, known: Sequence[str]) -> tuple[str, ...]:
-    if text == "all":
-        return tuple(known)
-    names = tuple(n.strip() for n in text.split(",") if n.strip())
-    bad = [n for n in names if n not in known]
-    if bad or not names:
-        raise ValueError(f"unknown method(s) {bad or text!r}; choose from {', '.join(known)} or 'all'")
-    if len(set(names)) != len(names):
-        raise ValueError(f"method listed twice in {text!r}")
-    return names

@@ -9,10 +9,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from swarmloc.evaluate import SeedResult
-from swarmloc.methods import STATE_COLUMNS
-
-METHOD_LABELS = {"dr": "DR", "l-ekf": "L-EKF", "de-ekf": "DE-EKF", "c-ekf": "C-EKF"}
+from swarmloc.eval.catalog import label_of
+from swarmloc.eval.evaluate import SeedResult
+from swarmloc.eval.methods import STATE_COLUMNS
 
 
 def _fmt(v: float) -> str:
@@ -85,7 +84,7 @@ def markdown_table(methods: dict[str, dict], n_seeds: int) -> str:
     ]
     for m, s in methods.items():
         lines.append(
-            f"| {METHOD_LABELS.get(m, m)} | {_num(s['pos_mean_err_m'], '.4f')} | {_num(s['pos_rmse_m'], '.4f')} | "
+            f"| {label_of(m)} | {_num(s['pos_mean_err_m'], '.4f')} | {_num(s['pos_rmse_m'], '.4f')} | "
             f"{_num(s['yaw_rmse_rad'], '.4f')} | {_num(s['anees'], '.2f')} | {s['n_fused']:.0f} | {s['n_gated']:.0f} | "
             f"{s['n_skipped']:.0f} |"
         )
@@ -96,8 +95,8 @@ def markdown_table(methods: dict[str, dict], n_seeds: int) -> str:
 
 def sweep_table(rows: list[dict]) -> str:
     methods = list(rows[0]["methods"])
-    head = "| p | " + " | ".join(f"{METHOD_LABELS.get(m, m)} mean err [m]" for m in methods)
-    head += " | " + " | ".join(f"{METHOD_LABELS.get(m, m)} ANEES" for m in methods) + " |"
+    head = "| p | " + " | ".join(f"{label_of(m)} mean err [m]" for m in methods)
+    head += " | " + " | ".join(f"{label_of(m)} ANEES" for m in methods) + " |"
     lines = [head, "|" + "---|" * (1 + 2 * len(methods))]
     for row in rows:
         ms = row["methods"]

@@ -1,4 +1,4 @@
-"""The same EKF steps in numpy matrix form, for a joint state of many robots.
+"""The C-EKF kernels: the EKF steps in numpy matrix form, for a joint state of many robots.
 
 The centralized reference (C-EKF) stacks all N robot poses into one state
 of size 3N with a full covariance, so it keeps the cross-correlations that
@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agent.ekf import Outcome
-from agent.models import Cov3, MotionStep, Pose, RangeBearing, wrap_angle_rad
+from agent.models import Cov3, MotionStep, Pose, RangeBearing, cov3_of, range_bearing, rowmajor_of, wrap_angle_rad
 
 Vec = NDArray[np.float64]
 Mat = NDArray[np.float64]
@@ -22,14 +22,13 @@ IX, IY, IYAW = 0, 1, 2
 
 
 def cov3_to_matrix(cov: Cov3) -> Mat:
-    a, b, c, d, e, f = cov
-    return np.array([[a, b, c], [b, d, e], [c, e, f]], dtype=float)
+    return np.array(rowmajor_of(cov), dtype=float).reshape(3, 3)
 
 
 def matrix_to_cov3(m: Mat) -> Cov3:
     """Upper triangle of a 3x3 block, symmetrized."""
     s = 0.5 * (m + m.T)
-    return (s[0, 0], s[0, 1], s[0, 2], s[1, 1], s[1, 2], s[2, 2])
+    return cov3_of([float(v) for v in s.ravel()])
 
 
 def motion_jacobians(step: MotionStep) -> tuple[Mat, Mat]:
@@ -80,11 +79,19 @@ def joseph_update(
     gate_nis: float,
     yaw_indices: list[int],
 ) -> tuple[Outcome, float]:
-    """Generic EKF update in Joseph form, in place; returns outcome and NIS."""
+    """Generic EKF update in Joseph form, in place; returns outcome and NIS.
+
+    DEGENERATE, with nothing changed, if the innovation covariance S is not
+    positive definite (or not finite): no update exists then.
+    """
     ph_t = p @ h.T
     s = h @ ph_t + r
+    if not np.all(np.isfinite(s)) or np.any(np.linalg.eigvalsh(0.5 * (s + s.T)) <= 0.0):
+        return Outcome.DEGENERATE, float("nan")
     s_inv = np.linalg.inv(s)
     nis = float(innovation @ s_inv @ innovation)
+    if not np.isfinite(nis):
+        return Outcome.DEGENERATE, nis
     if nis > gate_nis:
         return Outcome.GATED, nis
     k = ph_t @ s_inv
@@ -95,3 +102,35 @@ def joseph_update(
     p[:, :] = a @ p @ a.T + k @ r @ k.T
     p[:, :] = 0.5 * (p + p.T)
     return Outcome.FUSED, nis
+
+
+def update_detection(
+    x: Vec,
+    p: Mat,
+    observer_index: int,
+    target_index: int,
+    range_m: float,
+    bearing_rad: float,
+    var_range_m2: float,
+    var_bearing_rad2: float,
+    gate_nis: float,
+) -> Outcome:
+    """One robot-robot range-bearing detection fused into the joint state, in place.
+
+    Both robots' blocks (and their cross-covariances) move. The bearing
+    innovation is wrapped to (-pi, pi]. DEGENERATE, with nothing changed,
+    when the two positions coincide or S is not positive definite.
+    """
+    i, j = observer_index, target_index
+    try:
+        rb = range_bearing(pose_of(x, i), float(x[3 * j + IX]), float(x[3 * j + IY]))
+    except ValueError:
+        return Outcome.DEGENERATE
+    n = len(x)
+    h = np.zeros((2, n))
+    h[:, 3 * i : 3 * i + 3] = observer_jacobian(rb)
+    h[:, 3 * j : 3 * j + 3] = target_jacobian(rb)
+    innovation = np.array([range_m - rb.range_m, wrap_angle_rad(bearing_rad - rb.bearing_rad)])
+    yaw_indices = list(range(IYAW, n, 3))
+    outcome, _ = joseph_update(x, p, h, innovation, np.diag([var_range_m2, var_bearing_rad2]), gate_nis, yaw_indices)
+    return outcome

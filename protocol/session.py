@@ -1,6 +1,6 @@
-"""Zenoh at the edge: safe session configs, shared flags, free ports.
+"""Zenoh sessions as every swarmloc process opens them: safe configs, free ports.
 
-Defaults (SPEC.md, security): multicast scouting off, explicit endpoints on
+Defaults (security): multicast scouting off, explicit endpoints on
 127.0.0.1 only. Listening anywhere else needs ``--allow-remote``. Gossip
 stays on: over the explicit links it lets peers that share one endpoint
 find and connect to each other, without any multicast.
@@ -8,12 +8,9 @@ find and connect to each other, without any multicast.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import socket
-import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,19 +44,6 @@ class ZenohOptions:
                 host, _ = endpoint_host_port(ep)
                 if host not in LOOPBACK_HOSTS:
                     raise NetError(f"refusing to listen on {ep}: not loopback (add --allow-remote to listen there)")
-
-    def to_args(self) -> list[str]:
-        """The same options as command-line flags, for a child process."""
-        args = ["--mode", self.mode] if self.mode else []
-        for ep in self.listen:
-            args += ["--listen", ep]
-        for ep in self.connect:
-            args += ["--connect", ep]
-        if self.config_file:
-            args += ["--zenoh-config", str(self.config_file)]
-        if self.allow_remote:
-            args.append("--allow-remote")
-        return args
 
 
 def endpoint_host_port(endpoint: str) -> tuple[str, int]:
@@ -171,25 +155,6 @@ def _check_listen_loopback(conf: Any) -> None:
             raise NetError(f"refusing to listen on {ep}: not loopback (add --allow-remote to listen there)")
 
 
-def self_endpoint(opts: ZenohOptions) -> str | None:
-    """Where another session of this host can reach a session opened with
-    ``opts``: its first TCP listening endpoint on 127.0.0.1 (or on every
-    address) with a port given. None for a client, which listens nowhere, and
-    for port 0, whose number Zenoh does not tell."""
-    conf = zenoh_config(opts)
-    mode = json.loads(conf.get_json("mode"))
-    if mode == "client":
-        return None
-    for ep in _listen_endpoints(conf, mode):
-        try:
-            host, port = endpoint_host_port(ep)
-        except NetError:
-            continue
-        if ep.startswith("tcp/") and port != 0 and host in ("127.0.0.1", "localhost", "0.0.0.0"):
-            return loopback(port)
-    return None
-
-
 # Zenoh's runtime pools (the ZENOH_RUNTIME variable; an explicit setting wins).
 # A team on a laptop runs many small processes on few cores, and every hand-off
 # between Zenoh's threads costs a wake-up on the critical path of a step.
@@ -240,31 +205,6 @@ def declare_publisher(session: Any, key: str, **kw: Any) -> Any:
     return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK, express=False, **kw)
 
 
-def add_zenoh_args(parser: argparse.ArgumentParser, default_mode: str = "peer") -> None:
-    g = parser.add_argument_group("zenoh (defaults: loopback only, multicast scouting off)")
-    g.add_argument("--mode", choices=MODES, default=None,
-                   help=f"zenoh session mode (default: {default_mode}, or the --zenoh-config file's)")
-    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; default: a free loopback port)")
-    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    g.add_argument("--zenoh-config", type=Path, metavar="FILE.json5",
-                   help="a zenoh config file; --mode, --listen and --connect override it")
-    g.add_argument("--allow-remote", action="store_true",
-                   help="allow listening on addresses other than loopback (multi-host use)")
-
-
-def zenoh_options_from_args(args: argparse.Namespace, default_mode: str = "peer") -> ZenohOptions:
-    mode = args.mode if args.mode is not None or args.zenoh_config is not None else default_mode
-    return ZenohOptions(
-        mode=mode,
-        listen=tuple(args.listen),
-        connect=tuple(args.connect),
-        config_file=args.zenoh_config,
-        allow_remote=args.allow_remote,
-    )
-
-
 # Samples a queued subscriber may hold before Zenoh's thread waits for the
 # reader: minutes of a large team's estimates. A reader drains far more often.
 QUEUE_CAPACITY = 1 << 16
@@ -310,45 +250,11 @@ class QueuedSubscriber:
         self._sub.undeclare()
 
 
-# Zenoh's threads, by ``threading.get_ident()``, whose Python thread state is kept.
-_KEPT_THREAD_STATES: set[int] = set()
-
-
-def _keep_thread_state() -> None:
-    """Keep the calling thread's Python thread state for good. Called from a
-    callback on that thread, so with the GIL.
-
-    Zenoh's own thread is not a Python thread. Each time it calls Python, the
-    interpreter makes it a new thread state (a 16 KiB frame stack mapped from
-    the kernel and its first page faulted in), and drops it when the call
-    returns (the stack unmapped again): about 0.03 ms per message, cold. One
-    more ``PyGILState_Ensure``, never released, keeps the state, so every
-    later call on this thread only takes the GIL. The state goes with the
-    interpreter at exit.
-    """
-    import ctypes
-
-    _KEPT_THREAD_STATES.add(threading.get_ident())
-    if sys.implementation.name == "cpython":
-        ctypes.pythonapi.PyGILState_Ensure()
-
-
 def direct(fn: Any) -> Any:
-    """A subscriber callback run on Zenoh's own thread, not a Python thread of its own.
-
-    Our callbacks only decode and queue, so they are safe there, and this
-    saves a thread wake-up per message (measured in scripts/bench_runtime.py).
-    The thread keeps its Python thread state from its first call on
-    (``_keep_thread_state``): in 6 alternating pairs of real-time runs (N = 5,
-    p = 0.5, 400 steps), the p50 latency went from 2.37 to 2.11 ms.
-    """
+    """A subscriber callback run on Zenoh's own thread, with no hand-off to a
+    Python thread of its own. The callbacks of swarmloc's processes only
+    decode, update their state under a lock and publish (never a blocking
+    Zenoh call), so they are safe there."""
     import zenoh
 
-    kept, get_ident = _KEPT_THREAD_STATES, threading.get_ident
-
-    def on_zenoh_thread(sample: Any) -> None:
-        if get_ident() not in kept:
-            _keep_thread_state()
-        fn(sample)
-
-    return zenoh.handlers.Callback(on_zenoh_thread, indirect=False)
+    return zenoh.handlers.Callback(fn, indirect=False)

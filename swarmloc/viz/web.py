@@ -17,7 +17,11 @@ import time
 from pathlib import Path
 from typing import TextIO
 
-from swarmloc.net import free_ports, wait_for_port
+from protocol.session import free_ports, wait_for_port
+
+
+# Where a native Rerun viewer (`rerun`) listens for a live stream by default.
+DEFAULT_RERUN_URL = "rerun+http://127.0.0.1:9876/proxy"
 
 
 class ViewError(RuntimeError):

@@ -1,0 +1,68 @@
+"""The command lines of the launcher's children, built from typed values.
+
+Each builder writes the flags of one ``swarmloc`` command. The tests parse
+what they build with the real parser (``swarmloc.cli``), so the two cannot
+drift apart.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from protocol.session import ZenohOptions
+
+
+def zenoh_argv(opts: ZenohOptions) -> list[str]:
+    """The Zenoh flags that give a child these options."""
+    argv = ["--mode", opts.mode] if opts.mode else []
+    for ep in opts.listen:
+        argv += ["--listen", ep]
+    for ep in opts.connect:
+        argv += ["--connect", ep]
+    if opts.config_file:
+        argv += ["--zenoh-config", str(opts.config_file)]
+    if opts.allow_remote:
+        argv.append("--allow-remote")
+    return argv
+
+
+@dataclass(frozen=True)
+class RunArgs:
+    """What the simhub and every agent of one run share."""
+
+    scenario_path: Path  # the run's scenario.json: the settings every process reads
+    seed: int
+    team_name: str
+    observers: tuple[str, ...]  # tokens to see before step 0
+
+    def argv(self) -> list[str]:
+        return ["--config", str(self.scenario_path), "--seed", str(self.seed), "--team", self.team_name,
+                "--observers", ",".join(self.observers), "--exit-with-parent"]
+
+
+def agent_argv(run: RunArgs, robot_id: str, report: Path, zenoh: ZenohOptions,
+               reply_timeout_s: float | None) -> list[str]:
+    argv = ["agent", "--id", robot_id, *run.argv(), "--report", str(report), *zenoh_argv(zenoh)]
+    if reply_timeout_s is not None:
+        argv += ["--reply-timeout-s", repr(reply_timeout_s)]
+    return argv
+
+
+def simhub_argv(run: RunArgs, mode: str, speed: float, startup_timeout_s: float, barrier_timeout_s: float,
+                report: Path, zenoh: ZenohOptions) -> list[str]:
+    return ["simhub", *run.argv(), f"--{mode}", "--speed", repr(speed),
+            "--startup-timeout-s", repr(startup_timeout_s), "--barrier-timeout-s", repr(barrier_timeout_s),
+            "--report", str(report), *zenoh_argv(zenoh)]
+
+
+def viewer_argv(run: RunArgs, recording: Path, recording_id: str, report: Path, zenoh: ZenohOptions,
+                connect_url: str | None) -> list[str]:
+    """``connect_url``: also stream live to this Rerun gRPC URL."""
+    return ["viewer", "--save", str(recording), *(["--rerun-connect", connect_url] if connect_url else []),
+            "--team", run.team_name, "--config", str(run.scenario_path), "--recording-id", recording_id,
+            "--report", str(report), "--exit-with-parent", *zenoh_argv(zenoh)]
+
+
+def router_argv(zenoh: ZenohOptions) -> list[str]:
+    return ["router", "--exit-with-parent", *zenoh_argv(zenoh)]

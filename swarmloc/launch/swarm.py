@@ -1,0 +1,321 @@
+"""``swarmloc swarm``: the launcher of a distributed run.
+
+It starts the router (with --router), the viewer (with --rerun), the simhub
+and N agents as separate OS processes, each in its own process group, and
+supervises them. Its own Zenoh session records what a user or an evaluator
+sees (``swarmloc.launch.collector``). At the end it writes a run folder in
+the same formats as ``swarmloc sim`` (``swarmloc.launch.outputs``).
+
+A run goes through four phases, one method each of ``SwarmRun``: start the
+children, supervise them until the simhub is done, wind down (let the last
+estimates arrive, stop what is left), and write the run folder.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from protocol.keys import Keys
+from protocol.session import open_session, wait_for_port
+from simhub.config import ScenarioConfig
+from simhub.process import LOCKSTEP, REALTIME
+from swarmloc.eval.progress import Progress
+from swarmloc.eval.report import clear_outputs, markdown_table, write_json
+from swarmloc.launch import children as argv_of
+from swarmloc.launch.collector import Collector
+from swarmloc.launch.outputs import HEADLINE_LATENCIES, SWARM_OUTPUTS, summarize_run
+from swarmloc.launch.supervisor import Child, spawn, stop_children, wait_for_token
+from swarmloc.launch.topology import plan_topology
+
+RERUN_MODES = ("none", "save", "serve", "connect")
+# How long the last estimates may take to arrive once the simhub is done,
+# and the agents to leave by themselves after them.
+_LAST_ESTIMATES_S = 2.0
+_AGENTS_LEAVE_S = 3.0
+_VIEWER_FINISH_S = 15.0
+_STATUS_EVERY_S = 1.0
+
+
+class SwarmError(RuntimeError):
+    """The run could not be set up."""
+
+
+@dataclass(frozen=True)
+class SwarmRequest:
+    config: ScenarioConfig
+    seed: int
+    out_dir: Path
+    scenario_name: str = "paper"
+    mode: str = LOCKSTEP
+    speed: float = 1.0
+    router: bool = False
+    team_name: str = "team"
+    rerun: str = "none"
+    reply_timeout_s: float | None = None  # real time: default half a period
+    startup_timeout_s: float = 60.0
+    barrier_timeout_s: float = 10.0
+    progress: bool = True
+    tap: bool = False
+    command: tuple[str, ...] = ()
+    rerun_connect_url: str = ""  # --rerun connect: the native viewer's gRPC URL
+
+
+def _say(text: str) -> None:
+    print(f"swarm: {text}", file=sys.stderr, flush=True)
+
+
+@dataclass
+class SwarmRun:
+    """One run of the launcher, phase by phase."""
+
+    req: SwarmRequest
+    children: list[Child] = field(default_factory=list)
+    agents: dict[str, Child] = field(default_factory=dict)
+    simhub: Child | None = None
+    viewer: Child | None = None
+    live_server: subprocess.Popen | None = None
+    interrupted: list[int] = field(default_factory=list)
+    failures: list[str] = field(default_factory=list)
+    dead: set[str] = field(default_factory=set)
+
+    def __post_init__(self) -> None:
+        req = self.req
+        cfg = req.config
+        self.team = cfg.team
+        self.keys = Keys(req.team_name)
+        self.out = req.out_dir
+        self.logs = self.out / "logs"
+        self.scenario_path = self.out / "scenario.json"
+        self.recording = self.out / "recording.rrd" if req.rerun != "none" else None
+        self.topology = plan_topology(self.team, req.router, viewer=self.recording is not None)
+        self.env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        self.reply_timeout_s = req.reply_timeout_s
+        if req.mode == REALTIME and self.reply_timeout_s is None:
+            self.reply_timeout_s = 0.5 * cfg.dt_s / req.speed
+        self.collector = Collector(self.keys, self.team, cfg.steps)
+        self.record: dict[str, Any] = {
+            "command": list(req.command),
+            "scenario": req.scenario_name,
+            "mode": req.mode,
+            "speed": req.speed,
+            "seed": req.seed,
+            "team": list(self.team),
+            "key_prefix": self.keys.prefix,
+            "zenoh": {
+                "topology": "router" if req.router else "peer-mesh",
+                "connect_endpoints_for_clients": self.topology.client_endpoints,
+                "multicast_scouting": False,
+            },
+            "config": cfg.to_dict(),
+            "rerun": req.rerun,
+            "recording": str(self.recording) if self.recording else None,
+            "processes": {},
+        }
+
+    # --- phase 1 -----------------------------------------------------------
+
+    def start_router(self) -> None:
+        router = self.topology.router
+        if router is None:
+            return
+        self.children.append(spawn("router", argv_of.router_argv(router), self.logs, self.env))
+        if not wait_for_port(router.listen[0], 10.0):
+            raise SwarmError(f"the router did not listen on {router.listen[0]} within 10 s")
+
+    def start_viewer(self, session: Any, run: argv_of.RunArgs) -> None:
+        if self.recording is None:
+            return
+        assert self.topology.viewer is not None
+        connect_url = None
+        if self.req.rerun == "serve":
+            from swarmloc.viz.web import serve_live
+
+            self.live_server, url, connect_url = serve_live()
+            self.record["processes"]["rerun-web-viewer"] = self.live_server.pid  # for cleanup by others too
+            self.record["rerun_web_viewer"] = url
+            _say(f"live web viewer on 127.0.0.1 only: open {url}")
+        elif self.req.rerun == "connect":
+            connect_url = self.req.rerun_connect_url
+        recording_id = f"{self.keys.prefix}/seed-{self.req.seed}/{uuid.uuid4()}"
+        self.viewer = spawn("viewer", argv_of.viewer_argv(run, self.recording, recording_id, self.out / "viewer.json",
+                                                          self.topology.viewer, connect_url), self.logs, self.env)
+        self.children.append(self.viewer)
+        if not wait_for_token(session, self.keys.alive_observer("viewer"), 30.0):
+            raise SwarmError(f"the viewer did not come up within 30 s; see {self.viewer.log_path}")
+
+    def start_team(self, run: argv_of.RunArgs) -> None:
+        req = self.req
+        self.simhub = spawn("simhub", argv_of.simhub_argv(run, req.mode, req.speed, req.startup_timeout_s,
+                                                          req.barrier_timeout_s, self.out / "simhub.json",
+                                                          self.topology.simhub), self.logs, self.env)
+        self.children.append(self.simhub)
+        for rid in self.team:
+            argv = argv_of.agent_argv(run, rid, self.out / "agents" / f"{rid}.json", self.topology.agents[rid],
+                                      self.reply_timeout_s)
+            self.agents[rid] = spawn(f"agent-{rid}", argv, self.logs, self.env)
+            self.children.append(self.agents[rid])
+        self.record["processes"].update({c.name: c.popen.pid for c in self.children})
+        write_json(self.out / "run.json", self.record)
+        _say(f"started {'router, ' if self.topology.router else ''}simhub and {len(self.team)} agents "
+             f"({req.mode}{'' if req.mode == LOCKSTEP else f', speed {req.speed:g}'}); logs in {self.logs}")
+
+    # --- phase 2 -----------------------------------------------------------
+
+    def _note_dead_agents(self) -> None:
+        for rid, c in self.agents.items():
+            code = c.popen.poll()
+            # Exit code 0 is an agent leaving after the simhub: not a death.
+            if code not in (None, 0) and rid not in self.dead:
+                self.dead.add(rid)
+                msg = f"agent {rid} died ({c.how_it_ended()}) near step {self.collector.progress_step({rid}) + 1}"
+                self.failures.append(msg)
+                _say(msg + (f"; last log lines:\n{c.tail()}" if code > 0 else ""))
+
+    def _write_status(self, step: int, done: bool = False) -> None:
+        write_json(self.out / "status.json", {"step": step, "dead": sorted(self.dead), "done": done})
+
+    def supervise(self, bar: Progress) -> int:
+        """Until the simhub exits (or a signal, or the team fails before it
+        starts): watch for dead agents, advance the progress bar, keep
+        status.json fresh. Returns the last step every live agent finished."""
+        assert self.simhub is not None
+        shown = -1
+        last_status = 0.0
+        team = set(self.team)
+        while not self.interrupted:
+            self._note_dead_agents()
+            if self.dead and (self.collector.progress_step(team) < 0 and not self.collector.any_estimate()
+                              or self.dead == team):
+                _say("an agent failed before the run started; stopping")
+                break
+            step = self.collector.progress_step(team - self.dead)
+            if step > shown:
+                bar.advance(step - shown)
+                shown = step
+            now = time.monotonic()
+            if now - last_status > _STATUS_EVERY_S:
+                self._write_status(step)
+                last_status = now
+            if self.simhub.popen.poll() is not None:
+                self.simhub.expected_exit = True
+                if self.simhub.popen.returncode != 0:
+                    self.failures.append(f"simhub failed ({self.simhub.how_it_ended()})")
+                    _say(self.failures[-1] + f"; last log lines:\n{self.simhub.tail()}")
+                break
+            time.sleep(0.05)
+        if self.interrupted:
+            _say(f"{signal.Signals(self.interrupted[0]).name}: stopping every process")
+        return shown
+
+    # --- phase 3 -----------------------------------------------------------
+
+    def wind_down(self, bar: Progress, shown: int) -> None:
+        """Let the last estimates arrive, let the agents leave (stop those that
+        do not), and let the viewer finish its recording."""
+        live = set(self.team) - self.dead
+        end = time.monotonic() + _LAST_ESTIMATES_S
+        while (time.monotonic() < end and self.collector.progress_step(live) < self.req.config.steps - 1
+               and not self.interrupted):
+            time.sleep(0.02)
+        final = self.collector.progress_step(live)
+        if final > shown:
+            bar.advance(final - shown)
+        self._write_status(final, done=True)
+        agents_alive = [c for c in self.agents.values() if c.popen.poll() is None]
+        end = time.monotonic() + _AGENTS_LEAVE_S
+        while agents_alive and time.monotonic() < end and not self.interrupted:
+            time.sleep(0.02)
+            agents_alive = [c for c in agents_alive if c.popen.poll() is None]
+        for rid, c in self.agents.items():
+            c.expected_exit = True
+            if c.popen.poll() not in (None, 0) and rid not in self.dead:
+                self.failures.append(f"{c.name} exited with {c.popen.returncode} at the end")
+        stop_children(agents_alive)
+        for c in agents_alive:
+            if c.popen.returncode not in (0, -signal.SIGTERM):
+                self.failures.append(f"{c.name} exited with {c.popen.returncode} when stopped")
+        if self.viewer is not None:
+            try:  # it leaves by itself a moment after the simhub
+                self.viewer.popen.wait(timeout=_VIEWER_FINISH_S)
+            except subprocess.TimeoutExpired:
+                self.failures.append(f"the viewer did not finish its recording within {_VIEWER_FINISH_S:g} s")
+            if self.viewer.popen.returncode not in (None, 0):
+                self.failures.append(f"the viewer failed ({self.viewer.how_it_ended()}); see {self.viewer.log_path}")
+
+    def stop_all(self) -> None:
+        stop_children(self.children)
+        if self.live_server is not None:
+            from swarmloc.viz.web import stop
+
+            stop(self.live_server)
+
+    # --- phase 4 -----------------------------------------------------------
+
+    def finish(self) -> int:
+        """Write the run folder, print the summary, return the exit code."""
+        cfg = self.req.config
+        self.collector.finalize(cfg.schedule(self.req.seed))
+        if not self.interrupted:
+            for r, n in self.collector.missing_of_survivors(self.dead).items():
+                self.failures.append(f"agent {r} is missing {n} of {cfg.steps} estimates")
+        stamps_s = (np.arange(cfg.steps) + 1) * cfg.dt_s
+        summary = summarize_run(self.out, self.collector, stamps_s, self.req.seed, self.record, self.failures,
+                                bool(self.interrupted), self.req.tap)
+        if not self.interrupted:
+            print(markdown_table(summary["methods"], 1), end="")
+            t = summary["transport"]
+            which, lat = next(((name, t[k]) for k, name in HEADLINE_LATENCIES if t[k]["n"]),
+                              ("in-agent", t["in_agent_latency_ms"]))
+            print(f"transport: {t['inter_agent_messages']} inter-agent messages ({t['inter_agent_bytes']} B) for "
+                  f"{t['detections']} detections; {which} latency ({self.req.mode}) p50 {lat['p50']} ms, "
+                  f"p99 {lat['p99']} ms")
+            print(f"run folder: {self.out}")
+        for f in self.failures + summary["warnings"]:
+            _say(f)
+        if self.interrupted:
+            return 130 if self.interrupted[0] == signal.SIGINT else 143
+        return 1 if self.failures else 0
+
+
+def run_swarm(req: SwarmRequest) -> int:
+    """Run the whole team; write the run folder; return the exit code."""
+    run = SwarmRun(req)
+    run.out.mkdir(parents=True, exist_ok=True)
+    clear_outputs(run.out, SWARM_OUTPUTS)
+    write_json(run.scenario_path, req.config.to_dict())
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        run.interrupted.append(signum)
+
+    old_handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        run.start_router()
+        with open_session(run.topology.launcher) as session:
+            subs = run.collector.subscribe(session, req.tap)
+            # Declared after our subscribers: the others wait for it, so no estimate is missed.
+            token = session.liveliness().declare_token(run.keys.alive_observer("launcher"))
+            observers = ("launcher", "viewer") if run.recording is not None else ("launcher",)
+            args = argv_of.RunArgs(run.scenario_path, req.seed, req.team_name, observers)
+            run.start_viewer(session, args)
+            run.start_team(args)
+            bar = Progress(req.config.steps, "steps", enabled=req.progress)
+            shown = run.supervise(bar)
+            run.wind_down(bar, shown)
+            for s in subs:
+                s.undeclare()
+            token.undeclare()
+    finally:
+        run.stop_all()
+        for s, h in old_handlers.items():
+            signal.signal(s, h)
+    return run.finish()

@@ -1,0 +1,1 @@
+"""Rerun: the live viewer process, its entity paths, and serving recordings to a browser."""
