@@ -5,7 +5,7 @@ Prints the median time per call over many repeats, for the unrolled
 plain-float kernels and, side by side in the same run, for the same maths in
 numpy, with their ratio. The last line is JSON for scripts.
 
-Targets (issue 2): predict <= 3 us, update <= 8 us.
+Targets: predict <= 3 us, update <= 8 us.
 """
 
 from __future__ import annotations

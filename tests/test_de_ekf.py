@@ -1,4 +1,4 @@
-"""DE-EKF's invariants (SPEC.md): fused at most once, near to far, no
+"""DE-EKF's invariants (docs/design.md): fused at most once, near to far, no
 cycles, and a stationary robot that does not change."""
 
 from __future__ import annotations

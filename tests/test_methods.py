@@ -1,5 +1,5 @@
 """The four methods: reproducibility, agreement between kernels, and an
-accuracy regression over several seeds against the prototype's figures."""
+accuracy regression over several seeds against figures measured earlier."""
 
 from __future__ import annotations
 
@@ -69,9 +69,9 @@ def paper_p02():
 
 
 def test_accuracy_regression_at_p_0_2(paper_p02):
-    """Mean position error over 8 seeds, within about 30 % of the prototype's
-    figures (DR 0.055, L-EKF 0.003, DE-EKF 0.019, C-EKF 0.008 m), and the
-    paper's ceiling of 0.12 m for DE-EKF."""
+    """Mean position error over 8 seeds, within about 30 % of the figures
+    first measured for these methods (DR 0.055, L-EKF 0.003, DE-EKF 0.019,
+    C-EKF 0.008 m), and the paper's ceiling of 0.12 m for DE-EKF."""
     err = {m: paper_p02[m]["pos_mean_err_m"] for m in METHODS}
     assert err["de-ekf"] <= 0.12
     assert 0.013 <= err["de-ekf"] <= 0.025
@@ -89,7 +89,7 @@ def test_method_ranking(paper_p02):
 
 def test_consistency(paper_p02):
     """C-EKF and L-EKF are consistent (ANEES near 3); DE-EKF ignores the
-    cross-correlations and is overconfident, as SPEC.md predicts."""
+    cross-correlations and is overconfident, as docs/design.md explains."""
     assert 1.8 <= paper_p02["c-ekf"]["anees"] <= 4.5
     assert 1.8 <= paper_p02["l-ekf"]["anees"] <= 4.5
     assert paper_p02["de-ekf"]["anees"] > 3 * paper_p02["c-ekf"]["anees"]
