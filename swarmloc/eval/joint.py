@@ -86,7 +86,7 @@ def joseph_update(
     """
     ph_t = p @ h.T
     s = h @ ph_t + r
-    if not np.all(np.isfinite(s)) or np.any(np.linalg.eigvalsh(0.5 * (s + s.T)) <= 0.0):
+    if not np.all(np.isfinite(s)) or np.any(np.linalg.eigvalsh(0.5 * s + 0.5 * s.T) <= 0.0):
         return Outcome.DEGENERATE, float("nan")
     s_inv = np.linalg.inv(s)
     nis = float(innovation @ s_inv @ innovation)
@@ -95,12 +95,16 @@ def joseph_update(
     if nis > gate_nis:
         return Outcome.GATED, nis
     k = ph_t @ s_inv
-    x += k @ innovation
-    for i in yaw_indices:
-        x[i] = wrap_angle_rad(float(x[i]))
+    new_x = x + k @ innovation
     a = np.eye(len(x)) - k @ h
-    p[:, :] = a @ p @ a.T + k @ r @ k.T
-    p[:, :] = 0.5 * (p + p.T)
+    new_p = a @ p @ a.T + k @ r @ k.T
+    new_p = 0.5 * new_p + 0.5 * new_p.T
+    if not (np.all(np.isfinite(new_x)) and np.all(np.isfinite(new_p))):
+        return Outcome.DEGENERATE, nis  # the update overflowed: keep the prior
+    for i in yaw_indices:
+        new_x[i] = wrap_angle_rad(float(new_x[i]))
+    x[:] = new_x
+    p[:, :] = new_p
     return Outcome.FUSED, nis
 
 
