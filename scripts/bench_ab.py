@@ -41,9 +41,11 @@ def swarm(tree: Path, out: Path, *args: str) -> tuple[float, dict]:
     r = subprocess.run([SWARMLOC, "swarm", "--out", str(out), "--quiet", "--force", *args],
                        capture_output=True, text=True, env=env, cwd=tree, timeout=1800)
     wall = time.perf_counter() - t0
-    if r.returncode != 0:
+    summary_path = out / "summary.json"
+    # A run that finished but reports failures (exit 1, e.g. estimates lost at the end) still has its figures.
+    if r.returncode not in (0, 1) or not summary_path.is_file():
         raise SystemExit(f"bench_ab: {tree}: swarm {' '.join(args)} failed ({r.returncode}):\n{r.stderr[-2000:]}")
-    return wall, json.loads((out / "summary.json").read_text())
+    return wall, json.loads(summary_path.read_text())
 
 
 def cpu_pct_per_agent(summary: dict) -> float:
@@ -69,6 +71,7 @@ def figures_of(tree: Path, tmp: Path, steps: int) -> dict[str, float]:
         _, s = swarm(tree, tmp / f"rt{n}", *realtime_args(n, steps))
         out[f"n{n}_late_steps_pct"] = 100 * (s["transport"]["late_steps"] or 0) / steps
         out[f"n{n}_cpu_pct_per_agent"] = cpu_pct_per_agent(s)
+        out[f"n{n}_missing_estimates"] = s["transport"]["missing_estimates"]
     return out
 
 
