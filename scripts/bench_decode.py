@@ -25,13 +25,11 @@ from pathlib import Path
 from typing import Callable
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
 
-from agent.filter import RobotFilter  # noqa: E402
-from agent.models import Pose  # noqa: E402
-from agent.ordering import rank_key, sight_gaps_sigma, unasked_by_sight  # noqa: E402
-from protocol.messages import Belief, BeliefRequest, Estimate, Sensors, decode  # noqa: E402
+from agent.filter import RobotFilter
+from agent.models import Pose
+from agent.ordering import rank_key, sight_gaps_sigma, unasked_by_sight
+from protocol.messages import Belief, BeliefRequest, Estimate, Sensors, decode
 
 _COV = (0.01, 0.001, 0.0, 0.001, 0.02, 0.0, 0.0, 0.0, 0.005)
 

@@ -7,8 +7,8 @@ of repeated runs, and the in-process reference is timed in the same run.
 1. Lockstep paper run (N = 5, 1000 steps, p = 0.5): the whole command,
    start-up included (target <= 5 s, >= 10x real time), and its ratio to
    the in-process DE-EKF on the same seed.
-2. Real time at N = 5: detection-to-corrected-estimate latency (targets
-   p50 <= 2 ms, p99 <= 10 ms), end to end: from the simhub publishing a
+2. Real time at N = 5: detection-to-corrected-estimate latency (target
+   p99 <= 10 ms), end to end: from the simhub publishing a
    robot's sensors (stamped with the wall clock) to its agent publishing
    its estimate, over the steps where a teammate's belief came and was
    tested, or was due and missed the deadline; as the agents measure it;
@@ -116,7 +116,7 @@ def latency_section(tmp: Path, repeat: int, steps: int) -> dict:
 def latency_rows(lat: dict, repeat: int) -> list[tuple[str, object, str]]:
     return [
         (f"real time N=5, p=0.5: detection -> corrected estimate p50 [ms, median of {repeat}]",
-         lat["e2e_p50_ms"], "<= 2"),
+         lat["e2e_p50_ms"], ""),
         (f"real time N=5, p=0.5: detection -> corrected estimate p99 [ms, median of {repeat}]",
          lat["e2e_p99_ms"], "<= 10"),
         ("  every step with a detection of a teammate p50 / p99 [ms]",

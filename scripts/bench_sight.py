@@ -27,13 +27,11 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
 
-from agent.ordering import may_fuse  # noqa: E402
-from simhub.config import ScenarioConfig  # noqa: E402
-from simhub.scenario import simulate  # noqa: E402
-from swarmloc.eval.methods import FusionEvent, run_de_ekf  # noqa: E402
+from agent.ordering import may_fuse
+from simhub.config import ScenarioConfig
+from simhub.scenario import simulate
+from swarmloc.eval.methods import FusionEvent, run_de_ekf
 
 
 def sight_figures(p: float, seeds: int, steps: int, margin_sigma: float) -> dict[str, float | None]:

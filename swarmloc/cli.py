@@ -142,7 +142,7 @@ def add_zenoh_args(parser: argparse.ArgumentParser, default_mode: str = "peer") 
                    help="allow listening on addresses other than loopback (multi-host use)")
 
 
-def _build_parser() -> argparse.ArgumentParser:
+def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="swarmloc",
         description="Decentralized cooperative localization of robot teams (Han et al., DE-EKF).",
@@ -513,7 +513,7 @@ def _cmd_sim(args: argparse.Namespace, argv: Sequence[str]) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = _build_parser()
+    parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()

@@ -202,3 +202,32 @@ def test_force_leaves_only_the_new_run(tmp_path):
     r = swarmloc("sim", "--seeds", "1", "--steps", "20", "--methods", "dr", "--no-csv", "--no-plots", "--out", str(out), "--force", "--quiet")
     assert r.returncode == 0, r.stderr
     assert sorted(p.name for p in out.iterdir()) == ["config.json", "summary.json", "summary.md"]
+
+
+def test_the_launchers_child_command_lines_parse_as_their_commands(tmp_path):
+    """The launcher builds its children's flags with typed helpers
+    (swarmloc.launch.children); the real parser reads back what they meant."""
+    from protocol.session import ZenohOptions
+    from swarmloc.cli import build_parser
+    from swarmloc.launch import children
+
+    parser = build_parser()
+    run = children.RunArgs(tmp_path / "scenario.json", 7, "lab", ("launcher", "viewer"))
+    zenoh = ZenohOptions("peer", ("tcp/127.0.0.1:7001",), ("tcp/127.0.0.1:7002", "tcp/127.0.0.1:7003"))
+    a = parser.parse_args(children.agent_argv(run, "r2", tmp_path / "r2.json", zenoh, 0.025))
+    assert (a.command, a.id, a.seed, a.team, a.config, a.report) == \
+        ("agent", "r2", 7, "lab", tmp_path / "scenario.json", tmp_path / "r2.json")
+    assert (a.observers, a.exit_with_parent, a.reply_timeout_s) == ("launcher,viewer", True, 0.025)
+    assert (a.mode, a.listen, a.connect) == ("peer", ["tcp/127.0.0.1:7001"], ["tcp/127.0.0.1:7002", "tcp/127.0.0.1:7003"])
+    assert parser.parse_args(children.agent_argv(run, "r2", tmp_path / "r2.json", zenoh, None)).reply_timeout_s is None
+    s = parser.parse_args(children.simhub_argv(run, "realtime", 0.5, 30.0, 4.0, tmp_path / "s.json", zenoh))
+    assert (s.command, s.run_mode, s.speed, s.startup_timeout_s, s.barrier_timeout_s, s.seed, s.team) == \
+        ("simhub", "realtime", 0.5, 30.0, 4.0, 7, "lab")
+    v = parser.parse_args(children.viewer_argv(run, tmp_path / "r.rrd", "id-1", tmp_path / "v.json", zenoh,
+                                               "rerun+http://127.0.0.1:1/proxy"))
+    assert (v.command, v.save, v.recording_id, v.rerun_connect, v.team) == \
+        ("viewer", tmp_path / "r.rrd", "id-1", "rerun+http://127.0.0.1:1/proxy", "lab")
+    assert parser.parse_args(children.viewer_argv(run, tmp_path / "r.rrd", "id", tmp_path / "v.json", zenoh,
+                                                  None)).rerun_connect is None
+    r = parser.parse_args(children.router_argv(ZenohOptions("router", ("tcp/127.0.0.1:7447",), ())))
+    assert (r.command, r.mode, r.listen, r.exit_with_parent) == ("router", "router", ["tcp/127.0.0.1:7447"], True)

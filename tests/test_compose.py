@@ -13,7 +13,7 @@ from pathlib import Path
 import yaml
 
 from protocol.ids import team_ids
-from swarmloc.cli import _build_parser
+from swarmloc.cli import build_parser
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -26,7 +26,7 @@ def test_services_and_commands_parse_with_our_own_cli():
     services = _compose()["services"]
     agents = {name: s for name, s in services.items() if name.startswith("agent-")}
     assert set(services) == {"router", "simhub", *agents}
-    parser = _build_parser()
+    parser = build_parser()
     hub = parser.parse_args(services["simhub"]["command"])
     assert hub.command == "simhub" and hub.mode == "client"
     team = team_ids(hub.cfg_robots or 5)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import msgpack
 import pytest
@@ -230,3 +231,59 @@ def test_every_field_declares_its_rule():
         rules = field_rules(cls)
         assert [name for name, _ in rules] == [f.name for f in __import__("dataclasses").fields(cls)]
         assert all(callable(rule) for _, rule in rules)
+
+
+# --- docs/protocol.md describes these same messages, for implementers elsewhere
+
+DOC = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()
+
+
+def _documented_fields(heading: str) -> list[str]:
+    section = DOC.split(f"### {heading}\n", 1)[1].split("\n### ", 1)[0].split("\n## ", 1)[0]
+    rows = [line for line in section.splitlines() if line.startswith("| `")]
+    return [row.split("`")[1] for row in rows]
+
+
+@pytest.mark.parametrize("cls", list(MESSAGE_TYPES.values()), ids=lambda c: c.KIND)
+def test_the_protocol_document_lists_every_field_of_every_message(cls):
+    import dataclasses
+
+    payload = [f.name for f in dataclasses.fields(cls) if f.name not in ("sender", "stamp_s")]
+    assert _documented_fields(f"{cls.__name__} (`{cls.KIND}`)") == payload
+    assert _documented_fields("Header (every message)") == ["sender", "stamp_s"]
+
+
+def test_the_protocol_documents_worked_example_decodes_to_what_it_says():
+    hex_block = DOC.split("and on the wire these 89 bytes", 1)[1].split("`87` opens", 1)[0]
+    raw = bytes.fromhex(" ".join(line.strip() for line in hex_block.splitlines()[1:] if line.startswith("    ")))
+    assert len(raw) == 89
+    assert decode(raw) == BeliefRequest("r1", 2.5, 49, "r2", 1.25)
+    assert BeliefRequest("r1", 2.5, 49, "r2", 1.25).encode() == raw
+
+
+def test_the_protocol_documents_schedule_is_the_one_processes_compute():
+    import hashlib
+
+    from protocol.schedule import stationary_robot
+
+    team, seed, k_steps = ("a", "b", "c", "d"), 7, 10
+
+    def draw(q: int, m: int) -> int:
+        digest = hashlib.blake2b(f"swarmloc-anchor:{seed}:{q}".encode(), digest_size=8).digest()
+        return int.from_bytes(digest, "little") % m
+
+    picks = [draw(0, len(team))]
+    for q in range(1, 40):
+        picks.append((picks[-1] + 1 + draw(q, len(team) - 1)) % len(team))
+    assert [team[picks[k // k_steps]] for k in range(400)] == [stationary_robot(seed, k, team, k_steps) for k in range(400)]
+    assert "swarmloc-anchor:<seed>:<q>" in DOC and "digest_size = 8" in DOC
+
+
+def test_the_protocol_document_lists_every_key():
+    from protocol.keys import Keys, Leaf
+
+    k = Keys("team")
+    for leaf in Leaf.ALL:
+        assert f"`swarmloc/<team>/robot/<id>/{leaf}`" in DOC
+    for key in (k.clock, k.anchor, k.alive_simhub):
+        assert f"`{key.replace('/team/', '/<team>/')}`" in DOC
