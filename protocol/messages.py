@@ -39,6 +39,13 @@ class ProtocolError(ValueError):
     """A message that cannot be decoded or is not valid."""
 
 
+def encode_map(body: Mapping[str, Any]) -> bytes:
+    """The wire form of a message's ``to_map()``. A sender that builds a
+    message ahead may set one last field in the map as it publishes (the
+    simhub stamps ``Sensors.sent_s``); the field's rule is then its own to keep."""
+    return msgpack.packb(body, use_bin_type=True)
+
+
 # --- field rules: each takes (field name, value) and returns the value as kept
 
 
@@ -228,7 +235,7 @@ class Message:
         return body
 
     def encode(self) -> bytes:
-        return msgpack.packb(self.to_map(), use_bin_type=True)
+        return encode_map(self.to_map())
 
 
 @dataclass(frozen=True, slots=True)

@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from protocol.keys import Keys, Leaf
-from protocol.messages import Estimate, ProtocolError, Ready, Sensors, decode
+from protocol.messages import Estimate, ProtocolError, Ready, Sensors, decode, encode_map
 from protocol.session import QueuedSubscriber, declare_publisher, direct
 from simhub.config import ScenarioConfig
 from simhub.scenario import StepEvents, open_stream
@@ -237,10 +237,15 @@ class Simhub:
             self.pubs[(Leaf.TRUTH, t.sender)].put(t.encode())
         self._say(f"all {len(self.team)} agents ready; running {self.config.steps} steps ({self.opt.mode})")
 
-    def _publish(self, step: StepEvents) -> None:
+    def _outbox(self, step: StepEvents) -> list[tuple[Any, dict[str, Any]]]:
+        """Step k's inputs for the agents, built and checked before their time comes."""
+        return [(self.pubs[(Leaf.SENSORS, m.sender)], m.to_map()) for m in sensors_in_publish_order(step)]
+
+    def _publish(self, step: StepEvents, outbox: list[tuple[Any, dict[str, Any]]]) -> None:
         # The agents' inputs first: they are on the critical path of the step.
-        for m in sensors_in_publish_order(step, time.time()):
-            self.pubs[(Leaf.SENSORS, m.sender)].put(m.encode())
+        for pub, body in outbox:
+            body["sent_s"] = time.time()  # the wall clock as it goes out, for end-to-end latency
+            pub.put(encode_map(body))
         self.pub_clock.put(step.tick.encode())
         for t in step.truth:
             self.pubs[(Leaf.TRUTH, t.sender)].put(t.encode())
@@ -286,6 +291,7 @@ class Simhub:
         t0 = time.monotonic()
         for step in self.steps:
             k = step.tick.step
+            outbox = self._outbox(step)
             if self.opt.mode == REALTIME:
                 self._sleep_until(t0 + k * period_s)
                 self._take_estimates()  # the ones published before step k goes out are on time
@@ -295,7 +301,7 @@ class Simhub:
                         self._closed_step = k - 1
                     if (set(self.team) - self.dropped) - got:
                         self.stats["late_steps"] += 1
-            self._publish(step)
+            self._publish(step, outbox)
             self.stats["steps"] += 1
             if self.opt.mode == LOCKSTEP:
                 self._barrier(k)
