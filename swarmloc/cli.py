@@ -411,13 +411,11 @@ def _cmd_router(args: argparse.Namespace, argv: Sequence[str]) -> int:
 
 
 def _cmd_viewer(args: argparse.Namespace, argv: Sequence[str]) -> int:
-    import signal
-    import threading
     import uuid
 
     from simhub.scenario import landmark_positions
-    from swarmloc.viz.viewer import run_viewer
-    from swarmloc.viz.web import ViewError, serve_live, stop
+    from swarmloc.viz.viewer import run_viewer_process
+    from swarmloc.viz.web import ViewError
 
     keys = _keys(args)
     config = _scenario_config(args)
@@ -425,25 +423,12 @@ def _cmd_viewer(args: argparse.Namespace, argv: Sequence[str]) -> int:
         raise CliError("give --save FILE.rrd, --serve, --rerun-connect [URL], or several")
     if args.serve and args.rerun_connect:
         raise CliError("--serve and --rerun-connect are two live sinks: pick one")
-    # Handlers first: a signal during start-up must still stop the web viewer we start.
-    stop_event = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop_event.set())
-    server = None
-    connect_url = args.rerun_connect
-    if args.serve:
-        try:
-            server, url, connect_url = serve_live()
-        except ViewError as exc:
-            raise CliError(str(exc)) from None
-        print(f"viewer: live web viewer on 127.0.0.1 only: open {url}", file=sys.stderr, flush=True)
     try:
-        run_viewer(_session_opener(args), keys, args.save, args.recording_id or str(uuid.uuid4()),
-                   stop=stop_event, exit_with_parent=args.exit_with_parent, team=config.team,
-                   landmarks=landmark_positions(config), connect_url=connect_url, report_path=args.report)
-    finally:
-        if server is not None:
-            stop(server)
+        run_viewer_process(_session_opener(args), keys, args.save, args.recording_id or str(uuid.uuid4()),
+                           serve=args.serve, connect_url=args.rerun_connect, exit_with_parent=args.exit_with_parent,
+                           team=config.team, landmarks=landmark_positions(config), report_path=args.report)
+    except ViewError as exc:
+        raise CliError(str(exc)) from None
     return 0
 
 

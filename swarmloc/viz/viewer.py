@@ -392,3 +392,28 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
     if report_path is not None:
         report_path.write_text(json.dumps(report, indent=2) + "\n")
     return report
+
+
+def run_viewer_process(session_opener: Any, keys: Keys, save: Path | None, recording_id: str, serve: bool,
+                       connect_url: str | None, exit_with_parent: bool, team: tuple[str, ...],
+                       landmarks: dict[str, tuple[float, float]], report_path: Path | None,
+                       log: TextIO = sys.stderr) -> dict[str, Any]:
+    """``swarmloc viewer``: ``run_viewer`` until SIGTERM or SIGINT, with a web
+    viewer of its own on 127.0.0.1 if ``serve`` (stopped on the way out)."""
+    from swarmloc.viz.web import serve_live, stop
+
+    # Handlers first: a signal during start-up must still stop the web viewer we start.
+    stop_event = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop_event.set())
+    server = None
+    if serve:
+        server, url, connect_url = serve_live()
+        print(f"viewer: live web viewer on 127.0.0.1 only: open {url}", file=log, flush=True)
+    try:
+        return run_viewer(session_opener, keys, save, recording_id, stop=stop_event, log=log,
+                          exit_with_parent=exit_with_parent, team=team, landmarks=landmarks,
+                          connect_url=connect_url, report_path=report_path)
+    finally:
+        if server is not None:
+            stop(server)
