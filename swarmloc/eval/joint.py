@@ -70,6 +70,15 @@ def predict_blocks(
     p[blk, blk] += v @ np.diag([m_v, m_w]) @ v.T
 
 
+def positive_definite(s: Mat) -> bool:
+    """Sylvester's criterion: every leading principal minor of the symmetric ``s``
+    is > 0. A range-bearing S is 2x2: its minors in closed form."""
+    if len(s) == 2:
+        a, b, d = float(s[0, 0]), float(s[0, 1]), float(s[1, 1])
+        return a > 0.0 and a * d - b * b > 0.0
+    return bool(s[0, 0] > 0.0) and all(np.linalg.det(s[:k, :k]) > 0.0 for k in range(2, len(s) + 1))
+
+
 def joseph_update(
     x: Vec,
     p: Mat,
@@ -86,7 +95,7 @@ def joseph_update(
     """
     ph_t = p @ h.T
     s = h @ ph_t + r
-    if not np.all(np.isfinite(s)) or np.any(np.linalg.eigvalsh(0.5 * s + 0.5 * s.T) <= 0.0):
+    if not (np.isfinite(s).all() and positive_definite(s)):
         return Outcome.DEGENERATE, float("nan")
     s_inv = np.linalg.inv(s)
     nis = float(innovation @ s_inv @ innovation)
