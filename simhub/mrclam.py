@@ -1,0 +1,255 @@
+"""Reading a UTIAS MRCLAM log: its subjects, odometry, detections and truth.
+
+A log is a folder of ``.dat`` text files (Leung et al., "The UTIAS
+Multi-Robot Cooperative Localization and Mapping Dataset", IJRR 2011):
+
+- ``Barcodes.dat``: subject number, barcode number;
+- ``Landmark_Groundtruth.dat``: subject, x, y, x std, y std (metres);
+- ``Robot<N>_Odometry.dat``: time, v [m/s], omega [rad/s];
+- ``Robot<N>_Measurement.dat``: time, barcode, range [m], bearing [rad];
+- ``Robot<N>_Groundtruth.dat``: time, x, y, yaw (truth, for evaluation only).
+
+Times are Unix seconds; the reader makes them relative to the first
+odometry stamp of any robot. Robots are named ``robot<N>`` and landmarks
+``lm<subject>``. Nothing here is tuned to one log. Every kind of bad input
+is counted in ``ReadReport`` and dropped, never raised: a malformed line,
+a barcode of no subject, a detection of oneself, rows out of time order
+(sorted back, stably), a missing robot file. Only a folder that is not a
+log at all (no ``Barcodes.dat``, no robot) raises ``MrclamError``.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import NamedTuple
+
+from agent.models import Pose, wrap_angle_rad
+
+# Truth is never interpolated across a gap longer than this.
+MAX_TRUTH_GAP_S = 0.5
+_ROBOT_FILE = re.compile(r"Robot(\d+)_(Odometry|Measurement|Groundtruth)\.dat")
+
+
+class MrclamError(ValueError):
+    """A folder that cannot be read as an MRCLAM log."""
+
+
+class OdometrySample(NamedTuple):
+    stamp_s: float
+    v_mps: float
+    omega_radps: float
+
+
+class Sighting(NamedTuple):
+    stamp_s: float
+    target: str  # a robot or landmark id
+    range_m: float
+    bearing_rad: float
+
+
+class TruthSample(NamedTuple):
+    stamp_s: float
+    x_m: float
+    y_m: float
+    yaw_rad: float
+
+
+class Landmark(NamedTuple):
+    x_m: float
+    y_m: float
+    x_std_m: float
+    y_std_m: float
+
+
+@dataclass
+class ReadReport:
+    """What was wrong with the log, by kind; each count's rows were dropped."""
+
+    malformed_lines: dict[str, int] = field(default_factory=dict)  # file name -> lines
+    out_of_order_rows: dict[str, int] = field(default_factory=dict)  # file name -> rows sorted back
+    unknown_barcodes: dict[str, int] = field(default_factory=dict)  # robot -> detections dropped
+    self_detections: dict[str, int] = field(default_factory=dict)  # robot -> detections of itself dropped
+    missing_files: list[str] = field(default_factory=list)
+    robots_without_odometry: list[str] = field(default_factory=list)  # left out of the team
+
+    def total(self) -> int:
+        return (sum(self.malformed_lines.values()) + sum(self.out_of_order_rows.values())
+                + sum(self.unknown_barcodes.values()) + sum(self.self_detections.values())
+                + len(self.missing_files) + len(self.robots_without_odometry))
+
+
+class TruthTrack:
+    """One robot's ground truth, interpolated, never across a gap longer than
+    ``max_gap_s`` and never beyond its first or last sample."""
+
+    def __init__(self, samples: list[TruthSample], max_gap_s: float = MAX_TRUTH_GAP_S) -> None:
+        self.samples = samples
+        self.stamps_s = [s.stamp_s for s in samples]
+        self.max_gap_s = max_gap_s
+
+    def at(self, stamp_s: float) -> Pose | None:
+        """The true pose at ``stamp_s``, or None where truth is unknown."""
+        i = bisect.bisect_left(self.stamps_s, stamp_s)
+        if i < len(self.stamps_s) and self.stamps_s[i] == stamp_s:
+            s = self.samples[i]
+            return Pose(s.x_m, s.y_m, s.yaw_rad)
+        if i == 0 or i == len(self.stamps_s):
+            return None
+        a, b = self.samples[i - 1], self.samples[i]
+        if b.stamp_s - a.stamp_s > self.max_gap_s:
+            return None
+        w = (stamp_s - a.stamp_s) / (b.stamp_s - a.stamp_s)
+        yaw = a.yaw_rad + w * wrap_angle_rad(b.yaw_rad - a.yaw_rad)
+        return Pose(a.x_m + w * (b.x_m - a.x_m), a.y_m + w * (b.y_m - a.y_m), wrap_angle_rad(yaw))
+
+    def gaps(self) -> int:
+        """How many gaps longer than ``max_gap_s`` the track has."""
+        return sum(1 for a, b in zip(self.stamps_s, self.stamps_s[1:]) if b - a > self.max_gap_s)
+
+
+@dataclass
+class MrclamLog:
+    folder: Path
+    team: tuple[str, ...]  # robots with odometry, by subject number
+    landmarks: dict[str, Landmark]
+    start_unix_s: float  # the first odometry stamp: time 0 of every record below
+    odometry: dict[str, list[OdometrySample]]
+    detections: dict[str, list[Sighting]]
+    truth: dict[str, TruthTrack]
+    report: ReadReport
+
+    def until(self, end_s: float) -> MrclamLog:
+        """The first ``end_s`` seconds of the log (stamps <= end_s)."""
+        def cut(rows: list) -> list:
+            return rows[: bisect.bisect_right([r.stamp_s for r in rows], end_s)]
+        return MrclamLog(self.folder, self.team, self.landmarks, self.start_unix_s,
+                         {r: cut(v) for r, v in self.odometry.items()},
+                         {r: cut(v) for r, v in self.detections.items()},
+                         {r: TruthTrack(cut(t.samples), t.max_gap_s) for r, t in self.truth.items()}, self.report)
+
+
+def robot_id(subject: int) -> str:
+    return f"robot{subject}"
+
+
+def landmark_id(subject: int) -> str:
+    return f"lm{subject}"
+
+
+def _rows(path: Path, columns: int, report: ReadReport) -> list[tuple[float, ...]]:
+    """The numeric rows of a ``.dat`` file: comment lines skipped, a line with
+    the wrong number of fields or a value that is not a finite number counted
+    as malformed and dropped."""
+    rows = []
+    bad = 0
+    with path.open("r", encoding="utf-8", errors="replace") as f:
+        for line in f:
+            text = line.strip()
+            if not text or text.startswith("#"):
+                continue
+            parts = text.split()
+            try:
+                values = tuple(float(p) for p in parts)
+            except ValueError:
+                bad += 1
+                continue
+            if len(values) != columns or not all(math.isfinite(v) for v in values):
+                bad += 1
+                continue
+            rows.append(values)
+    if bad:
+        report.malformed_lines[path.name] = bad
+    return rows
+
+
+def _in_time_order(rows: list[tuple[float, ...]], name: str, report: ReadReport) -> list[tuple[float, ...]]:
+    """Rows sorted by their stamp, stably; the rows that came out of order are counted."""
+    late = sum(1 for a, b in zip(rows, rows[1:]) if b[0] < a[0])
+    if not late:
+        return rows
+    report.out_of_order_rows[name] = late
+    return sorted(rows, key=lambda r: r[0])
+
+
+def read_log(folder: Path) -> MrclamLog:
+    """Read every file of an MRCLAM log folder."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise MrclamError(f"{folder} is not a folder")
+    report = ReadReport()
+    barcodes_path = folder / "Barcodes.dat"
+    if not barcodes_path.is_file():
+        raise MrclamError(f"{folder} is not an MRCLAM log: it has no Barcodes.dat")
+    subject_of_barcode = {int(b): int(s) for s, b in _rows(barcodes_path, 2, report)}
+    subjects: dict[int, set[str]] = {}
+    for path in folder.iterdir():
+        m = _ROBOT_FILE.fullmatch(path.name)
+        if m:
+            subjects.setdefault(int(m.group(1)), set()).add(m.group(2))
+    if not subjects:
+        raise MrclamError(f"{folder} is not an MRCLAM log: it has no Robot<N>_*.dat file")
+    landmarks: dict[str, Landmark] = {}
+    landmark_path = folder / "Landmark_Groundtruth.dat"
+    if landmark_path.is_file():
+        for subject, x, y, sx, sy in _rows(landmark_path, 5, report):
+            landmarks[landmark_id(int(subject))] = Landmark(x, y, sx, sy)
+    else:
+        report.missing_files.append(landmark_path.name)
+
+    odometry_rows: dict[str, list[tuple[float, ...]]] = {}
+    for subject in sorted(subjects):
+        rid = robot_id(subject)
+        for kind in ("Odometry", "Measurement", "Groundtruth"):
+            if kind not in subjects[subject]:
+                report.missing_files.append(f"Robot{subject}_{kind}.dat")
+        path = folder / f"Robot{subject}_Odometry.dat"
+        rows = _in_time_order(_rows(path, 3, report), path.name, report) if path.is_file() else []
+        if rows:
+            odometry_rows[rid] = rows
+        else:
+            report.robots_without_odometry.append(rid)
+    if not odometry_rows:
+        raise MrclamError(f"{folder}: no robot has any odometry")
+    team = tuple(rid for rid in (robot_id(s) for s in sorted(subjects)) if rid in odometry_rows)
+    start = min(rows[0][0] for rows in odometry_rows.values())
+
+    def target_of(barcode: int) -> str | None:
+        subject = subject_of_barcode.get(barcode)
+        if subject is None:
+            return None
+        rid = robot_id(subject)
+        if rid in team:
+            return rid
+        lid = landmark_id(subject)
+        return lid if lid in landmarks else None
+
+    odometry = {rid: [OdometrySample(t - start, v, w) for t, v, w in rows] for rid, rows in odometry_rows.items()}
+    detections: dict[str, list[Sighting]] = {}
+    truth: dict[str, TruthTrack] = {}
+    for rid in team:
+        subject = int(rid.removeprefix("robot"))
+        path = folder / f"Robot{subject}_Measurement.dat"
+        sightings = []
+        if path.is_file():
+            for t, barcode, range_m, bearing_rad in _in_time_order(_rows(path, 4, report), path.name, report):
+                target = target_of(int(barcode))
+                if target is None:
+                    report.unknown_barcodes[rid] = report.unknown_barcodes.get(rid, 0) + 1
+                elif target == rid:
+                    report.self_detections[rid] = report.self_detections.get(rid, 0) + 1
+                elif range_m >= 0.0:
+                    sightings.append(Sighting(t - start, target, range_m, wrap_angle_rad(bearing_rad)))
+                else:
+                    report.malformed_lines[path.name] = report.malformed_lines.get(path.name, 0) + 1
+        detections[rid] = sightings
+        path = folder / f"Robot{subject}_Groundtruth.dat"
+        samples = []
+        if path.is_file():
+            samples = [TruthSample(t - start, x, y, wrap_angle_rad(yaw))
+                       for t, x, y, yaw in _in_time_order(_rows(path, 4, report), path.name, report)]
+        truth[rid] = TruthTrack(samples)
+    return MrclamLog(folder, team, landmarks, start, odometry, detections, truth, report)
