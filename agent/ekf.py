@@ -25,6 +25,7 @@ from agent.models import (
     range_bearing,
     wrap_angle_rad,
 )
+from protocol.messages import is_psd3
 
 # chi-square(2) 99 % quantile: the default innovation gate.
 CHI2_2DOF_99 = 9.210340371976184
@@ -162,4 +163,8 @@ def update_range_bearing(
         b10 * a20 + b11 * a21 + b12 * a22 + qy0 * kt0 + qy1 * kt1,
         b20 * a20 + b21 * a21 + b22 * a22 + qt0 * kt0 + qt1 * kt1,
     )
+    # A prior far wider than any real one (say 1e100 m^2) can round the result out
+    # of the covariances a message may carry: keep the prior then, as for S.
+    if not (all(math.isfinite(v) for v in (*new_pose, *new_cov)) and is_psd3(*new_cov)):
+        return Correction(pose, cov, Outcome.DEGENERATE, nis)
     return Correction(new_pose, new_cov, Outcome.FUSED, nis)

@@ -13,7 +13,8 @@ Model (REP-103: metres, radians, yaw counter-clockwise from the world x axis):
 
 Covariances are symmetric 3x3 matrices stored as their upper triangle,
 ``Cov3 = (xx, xy, xt, yy, yt, tt)``, where t is yaw. 2x2 ones likewise as
-``(aa, ab, bb)``. Everything here is pure: no I/O, no globals, no numpy.
+``(aa, ab, bb)``. Everything here is pure: no I/O, no globals, and no numpy
+import (``wrap_angles_rad`` takes numpy arrays through their operators).
 """
 
 from __future__ import annotations

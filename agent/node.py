@@ -5,7 +5,7 @@ returns what to send (``Send``: a channel, a destination robot, a message).
 The transport (``agent.process``) maps channels to Zenoh keys; the unit
 tests drive several nodes through an in-memory bus instead.
 
-One step k of robot i (``docs/design.md``, "One step across processes"):
+One step k of robot i (``docs/protocol.md``, "One step, across processes"):
 
 1. Inputs: Sensors(k), or Odometry(k) and the Detection(k) messages it
    announces (a sensor bridge may send either form).
@@ -316,7 +316,7 @@ class AgentNode:
         return []
 
     def _ready_message(self, now_s: float) -> list[Send]:
-        return [Send(READY, None, Ready(self.me, now_s))]
+        return [Send(READY, None, Ready(self.me, 0.0))]  # before step 0
 
     def _on_prior(self, msg: Prior, now_s: float) -> list[Send]:
         if msg.sender != self.me:

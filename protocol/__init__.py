@@ -1,1 +1,1 @@
-"""The contract between swarmloc processes: ids, messages and the schedule."""
+"""The contract between swarmloc processes: ids, keys, messages, the stationary schedule, and Zenoh sessions."""

@@ -21,10 +21,8 @@ import json
 import statistics
 import sys
 import time
-from pathlib import Path
 from typing import Callable
 
-ROOT = Path(__file__).resolve().parents[1]
 
 from agent.filter import RobotFilter
 from agent.models import Pose

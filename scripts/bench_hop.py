@@ -26,7 +26,6 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
 
 _KEY = "swarmloc/bench/hop"
 _WARM_UP = 20  # first messages not counted: connections warming up

@@ -24,9 +24,7 @@ import argparse
 import dataclasses
 import json
 import sys
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
 
 from agent.ordering import may_fuse
 from simhub.config import ScenarioConfig

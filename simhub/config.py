@@ -29,6 +29,11 @@ LANDMARK_LAYOUTS = ("corners", "none")
 MAX_ABS_VALUE = 1e6
 
 
+def landmark_ids(config: ScenarioConfig) -> tuple[str, ...]:
+    """The ids of the scenario's known landmarks: L1..L4 at the corners, or none."""
+    return () if config.landmarks == "none" else ("L1", "L2", "L3", "L4")
+
+
 class ConfigError(ValueError):
     """A configuration value that is missing, malformed or out of range.
 
@@ -128,6 +133,9 @@ class ScenarioConfig:
                 raise ConfigError(f"is not a list of robot names: {exc}", "robot_ids") from None
             if len(names) != self.robots:
                 raise ConfigError(f"names {len(names)} robots, but robots is {self.robots}", "robot_ids")
+            clash = sorted(set(names) & set(landmark_ids(self)))
+            if clash:
+                raise ConfigError(f"names {', '.join(clash)}, which is also a landmark's id", "robot_ids")
 
     @property
     def team(self) -> tuple[str, ...]:
@@ -144,6 +152,10 @@ class ScenarioConfig:
 
     def measurement_noise(self) -> MeasurementNoise:
         return MeasurementNoise(self.range_std_m, self.bearing_std_rad)
+
+    # The settings ``agent_settings`` reads: all an agent needs of a scenario.
+    AGENT_SETTINGS = ("robots", "robot_ids", "period_steps", "sigma_v_mps", "sigma_omega_radps", "range_std_m",
+                      "bearing_std_rad", "gate_nis", "sight_margin_sigma")
 
     def agent_settings(self, robot_id: str, seed: int, reply_timeout_s: float | None = None,
                        observers: tuple[str, ...] = ()) -> AgentSettings:

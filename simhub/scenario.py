@@ -27,7 +27,7 @@ from agent.models import Pose, motion_step, range_bearing, rowmajor_of, wrap_ang
 from protocol.messages import Detection, Message, Odometry, Prior, Sensors, Tick, Truth
 from protocol.ids import SIMHUB
 from protocol.schedule import Schedule
-from simhub.config import ScenarioConfig
+from simhub.config import ScenarioConfig, landmark_ids
 from simhub.world import sensor_sees, steer_turn_rate_radps
 
 # Child generators, by purpose. Appending a purpose keeps old streams intact.
@@ -36,12 +36,10 @@ _MAX_INIT_DRAWS = 10_000
 
 
 def landmark_positions(config: ScenarioConfig) -> dict[str, tuple[float, float]]:
-    """Known landmarks: id -> (x_m, y_m)."""
-    if config.landmarks == "none":
-        return {}
+    """Known landmarks: id -> (x_m, y_m), at the area's corners."""
     hw, hh = 0.5 * config.area_width_m, 0.5 * config.area_height_m
     corners = ((-hw, -hh), (hw, -hh), (hw, hh), (-hw, hh))
-    return {f"L{k + 1}": xy for k, xy in enumerate(corners)}
+    return dict(zip(landmark_ids(config), corners))
 
 
 @dataclass(frozen=True)

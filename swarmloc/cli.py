@@ -91,8 +91,7 @@ def parse_sweep(text: str) -> tuple[float, ...]:
 
 # The scenario settings an agent uses: its team, the schedule and its noise
 # models (``ScenarioConfig.agent_settings``).
-AGENT_FIELDS = ("robots", "robot_ids", "period_steps", "sigma_v_mps", "sigma_omega_radps", "range_std_m",
-                "bearing_std_rad", "gate_nis", "sight_margin_sigma")
+AGENT_FIELDS = ScenarioConfig.AGENT_SETTINGS
 
 
 def _flag(setting: str) -> str:
@@ -309,6 +308,8 @@ def _scenario_config(args: argparse.Namespace) -> ScenarioConfig:
         if getattr(args, "cfg_" + f.name, None) is not None
     }
     check_settings(flags, "the command line")
+    if flags.get("robot_ids") and "robots" not in flags:
+        flags["robots"] = len(flags["robot_ids"].split(","))  # the names set the number, over a file's
     try:
         return config_from_mapping(SCENARIOS[args.scenario], {**args.scenario_overrides, **from_file, **flags})
     except ConfigError as exc:
@@ -363,6 +364,11 @@ def _positive(args: argparse.Namespace, *names: str) -> None:
             raise CliError(f"{_flag(name)} must be > 0, got {value:g}")
 
 
+def _non_negative_seed(args: argparse.Namespace) -> None:
+    if args.seed < 0:
+        raise CliError(f"--seed must be >= 0, got {args.seed}")
+
+
 def _cmd_agent(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from agent.process import run_agent
 
@@ -371,6 +377,7 @@ def _cmd_agent(args: argparse.Namespace, argv: Sequence[str]) -> int:
     if args.id not in config.team:
         raise CliError(f"--id {args.id!r} is not in the team {', '.join(config.team)}")
     _positive(args, "reply_timeout_s")
+    _non_negative_seed(args)
     settings = config.agent_settings(args.id, args.seed, args.reply_timeout_s, _observers(args))
     run_agent(settings, _session_opener(args), keys, args.report, exit_with_parent=args.exit_with_parent)
     return 0
@@ -382,6 +389,7 @@ def _cmd_simhub(args: argparse.Namespace, argv: Sequence[str]) -> int:
     config = _scenario_config(args)
     keys = _keys(args)
     _positive(args, "startup_timeout_s", "barrier_timeout_s", "speed")
+    _non_negative_seed(args)
     options = SimhubOptions(args.run_mode, args.speed, args.startup_timeout_s, args.barrier_timeout_s,
                             args.exit_with_parent, _observers(args))
     try:
@@ -447,8 +455,7 @@ def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
     config = _scenario_config(args)
     _keys(args)
     _positive(args, "speed", "reply_timeout_s", "startup_timeout_s", "barrier_timeout_s")
-    if args.seed < 0:
-        raise CliError("--seed must be >= 0")
+    _non_negative_seed(args)
     out = args.out or Path("runs") / time.strftime("swarm-%Y%m%d-%H%M%S")
     _check_out(out, args.force)
     req = SwarmRequest(

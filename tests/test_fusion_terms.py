@@ -223,3 +223,25 @@ def test_prior_and_odometry_of_the_rewritten_scenario_are_valid_messages():
     sc = _coincident_scenario()
     assert all(isinstance(m, Prior) for m in sc.priors)
     assert all(isinstance(o, Odometry) and o.v_mps == 0.0 for s in sc.steps for o in s.odometry)
+
+
+def test_every_update_keeps_a_covariance_a_message_may_carry_or_keeps_the_prior():
+    """With priors far wider than any real one, rounding can push the Joseph
+    result out of the covariances a message may carry; the kernel then keeps
+    the prior (DEGENERATE) instead of handing the agent one it cannot send."""
+    from protocol.messages import is_psd3
+
+    rng = np.random.default_rng(5)
+    outcomes = set()
+    for _ in range(3000):
+        a = rng.standard_normal((3, 3)) * 10.0 ** rng.uniform(-3, 55)
+        m = a @ a.T + np.eye(3) * 1e-9
+        cov = (m[0, 0], m[0, 1], m[0, 2], m[1, 1], m[1, 2], m[2, 2])
+        c = update_range_bearing(OBSERVER, cov, PARTNER.x_m, PARTNER.y_m, (1e-4, 0.0, 1e-4),
+                                 *_measurement(), VAR_R, VAR_B, 1e300)
+        outcomes.add(c.outcome)
+        if c.outcome is Outcome.FUSED:
+            assert is_psd3(*c.cov) and all(math.isfinite(v) for v in c.cov)
+        else:
+            assert c.cov == cov and c.pose == OBSERVER
+    assert Outcome.FUSED in outcomes

@@ -96,3 +96,48 @@ def test_the_rerun_sdk_floor_has_the_scalars_archetype():
     (rerun,) = [d for d in deps if d.startswith("rerun-sdk")]
     floor = tuple(int(x) for x in rerun.split(">=")[1].split(",")[0].split("."))
     assert floor >= (0, 23)  # rr.Scalars came in 0.23
+
+
+def test_an_agents_settings_come_from_the_scenario_settings_it_names_and_no_others():
+    """``ScenarioConfig.AGENT_SETTINGS`` (what `swarmloc agent` takes as flags)
+    lists exactly what ``agent_settings`` reads."""
+    import dataclasses
+
+    base = ScenarioConfig()
+    probe = {"robots": 6, "robot_ids": "a,b,c,d,e", "period_steps": 7, "sigma_v_mps": 0.3, "sigma_omega_radps": 0.2,
+             "range_std_m": 0.05, "bearing_std_rad": 0.02, "gate_nis": 13.8, "sight_margin_sigma": 2.0}
+    assert set(probe) == set(ScenarioConfig.AGENT_SETTINGS)
+    names_robots = {"robots": 5}
+    for f in dataclasses.fields(ScenarioConfig):
+        if f.name in ("robots", "robot_ids", "landmarks"):
+            continue
+        value = probe.get(f.name)
+        if value is None:  # any other setting: the agent must not depend on it
+            default = getattr(base, f.name)
+            value = (default * 0.5 + 0.01) if isinstance(default, float) else default
+        changed = dataclasses.replace(base, **{f.name: value})
+        same = changed.agent_settings("r1", 3) == base.agent_settings("r1", 3)
+        assert same == (f.name not in ScenarioConfig.AGENT_SETTINGS), f.name
+    named = dataclasses.replace(base, **names_robots, robot_ids="a,b,c,d,e")
+    assert named.agent_settings("a", 3).team == ("a", "b", "c", "d", "e")
+
+
+def test_robot_names_may_not_be_landmark_ids(tmp_path):
+    r = subprocess.run([SWARMLOC, "sim", "--robot-ids", "L1,L2,r3", "--out", str(tmp_path / "x")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1
+    assert r.stderr.strip() == "swarmloc sim: error: --robot-ids names L1, L2, which is also a landmark's id"
+    ok = subprocess.run([SWARMLOC, "sim", "--robot-ids", "L1,L2,r3", "--landmarks", "none", "--steps", "20",
+                         "--seeds", "0", "--no-plots", "--quiet", "--out", str(tmp_path / "y")],
+                        capture_output=True, text=True, timeout=120)
+    assert ok.returncode == 0, ok.stderr
+
+
+def test_robot_names_set_the_team_size_over_a_config_file(tmp_path):
+    cfg = tmp_path / "c.json"
+    cfg.write_text('{"robots": 5}')
+    r = subprocess.run([SWARMLOC, "sim", "--config", str(cfg), "--robot-ids", "a,b,c", "--steps", "20", "--seeds", "0",
+                        "--no-plots", "--quiet", "--out", str(tmp_path / "x")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    import json
+    assert json.loads((tmp_path / "x" / "summary.json").read_text())["n_robots"] == 3

@@ -113,7 +113,7 @@ def test_router_mode_gives_the_same_estimates(runs, tmp_path):
     assert np.max(np.abs(got - ref.states)) <= 1e-9
     assert json.loads((out / "run.json").read_text())["zenoh"]["topology"] == "router"
     # status.json is fresh at the end, not a second old.
-    assert json.loads((out / "status.json").read_text()) == {"step": 199, "dead": [], "done": True}
+    assert json.loads((out / "status.json").read_text()) == {"step": 199, "dead": [], "done": True, "interrupted": False}
 
 
 def test_killed_agent_is_reported_and_the_others_finish(runs, tmp_path):

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from agent.histogram import MAX_S
 from protocol.keys import Keys
 from protocol.session import open_session, wait_for_port
 from simhub.config import ScenarioConfig
@@ -68,6 +69,11 @@ class SwarmRequest:
     tap: bool = False
     command: tuple[str, ...] = ()
     rerun_connect_url: str = ""  # --rerun connect: the native viewer's gRPC URL
+
+
+def _ms(value: float | None) -> str:
+    """A latency percentile as printed: None lies beyond the histogram's last edge."""
+    return f"{value} ms" if value is not None else f"over {MAX_S:g} s"
 
 
 def _say(text: str) -> None:
@@ -182,7 +188,8 @@ class SwarmRun:
                 _say(msg + (f"; last log lines:\n{c.tail()}" if code > 0 else ""))
 
     def _write_status(self, step: int, done: bool = False) -> None:
-        write_json(self.out / "status.json", {"step": step, "dead": sorted(self.dead), "done": done})
+        write_json(self.out / "status.json", {"step": step, "dead": sorted(self.dead), "done": done,
+                                              "interrupted": bool(self.interrupted)})
 
     def supervise(self, bar: Progress) -> int:
         """Until the simhub exits (or a signal, or the team fails before it
@@ -277,8 +284,8 @@ class SwarmRun:
             which, lat = next(((name, t[k]) for k, name in HEADLINE_LATENCIES if t[k]["n"]),
                               ("in-agent", t["in_agent_latency_ms"]))
             print(f"transport: {t['inter_agent_messages']} inter-agent messages ({t['inter_agent_bytes']} B) for "
-                  f"{t['detections']} detections; {which} latency ({self.req.mode}) p50 {lat['p50']} ms, "
-                  f"p99 {lat['p99']} ms")
+                  f"{t['detections']} detections; {which} latency ({self.req.mode}) p50 {_ms(lat['p50'])}, "
+                  f"p99 {_ms(lat['p99'])}")
             print(f"run folder: {self.out}")
         for f in self.failures + summary["warnings"]:
             _say(f)
