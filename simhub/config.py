@@ -20,10 +20,18 @@ from agent.ordering import DEFAULT_SIGHT_MARGIN_SIGMA
 from protocol.ids import IdError, team_ids, validate_team
 from protocol.schedule import Schedule
 
+# How the simhub paces its steps, and how long it waits for the agents.
+LOCKSTEP, REALTIME = "lockstep", "realtime"
+DEFAULT_STARTUP_TIMEOUT_S = 60.0  # every agent up and ready
+DEFAULT_BARRIER_TIMEOUT_S = 10.0  # lockstep: an agent silent this long is dropped
+
 OMEGA_LAWS = ("per-robot", "per-step")
 BORDER_POLICIES = ("steer", "none")
 LANDMARK_LAYOUTS = ("corners", "none")
 
+
+# The paper's noise defaults, which the simulator draws with and the filters assume.
+_CONTROL, _MEASUREMENT = ControlNoise(), MeasurementNoise()
 
 # Bound on every float setting: far beyond any real team, far below overflow.
 MAX_ABS_VALUE = 1e6
@@ -69,15 +77,15 @@ class ScenarioConfig:
     border_margin_m: float = _f(1.0, "distance from the wall at which steering starts", "m")
     max_turn_radps: float = _f(1.0, "largest turn rate used to steer back", "rad/s")
     p: float = _f(0.2, "probability that an ordered pair of robots yields a detection per step")
-    sigma_v_mps: float = _f(0.01, "std of the white odometry noise on v, per step", "m/s")
-    sigma_omega_radps: float = _f(0.05, "std of the white odometry noise on omega, per step", "rad/s")
+    sigma_v_mps: float = _f(_CONTROL.sigma_v_mps, "std of the white odometry noise on v, per step", "m/s")
+    sigma_omega_radps: float = _f(_CONTROL.sigma_omega_radps, "std of the white odometry noise on omega, per step", "rad/s")
     period_steps: int = _f(100, "stationary period K: one robot stands still for K steps", "steps")
     init_pos_std_m: float = _f(5.0, "std of the true initial x and y (5*randn)", "m")
     init_yaw_std_rad: float = _f(2.0, "std of the true initial yaw (2*randn)", "rad")
     init_err_pos_std_m: float = _f(0.01, "std of the initial estimate's error in x and y", "m")
     init_err_yaw_std_rad: float = _f(0.01, "std of the initial estimate's error in yaw", "rad")
-    range_std_m: float = _f(0.01, "std of the range noise", "m")
-    bearing_std_rad: float = _f(0.01, "std of the bearing noise", "rad")
+    range_std_m: float = _f(_MEASUREMENT.range_std_m, "std of the range noise", "m")
+    bearing_std_rad: float = _f(_MEASUREMENT.bearing_std_rad, "std of the bearing noise", "rad")
     landmarks: str = _f("corners", "known landmarks for L-EKF: the area's 4 corners, or none", choices=LANDMARK_LAYOUTS)
     landmark_p: float = _f(-1.0, "probability that a robot detects a landmark per step; < 0 means the same as p")
     max_range_m: float = _f(0.0, "sensor range limit; 0 means unlimited", "m")

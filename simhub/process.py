@@ -31,10 +31,9 @@ from typing import Any, TextIO
 from protocol.keys import Keys, Leaf
 from protocol.messages import Estimate, ProtocolError, Ready, Sensors, decode, encode_map
 from protocol.session import QueuedSubscriber, declare_publisher, direct
-from simhub.config import ScenarioConfig
+from simhub.config import DEFAULT_BARRIER_TIMEOUT_S, DEFAULT_STARTUP_TIMEOUT_S, LOCKSTEP, REALTIME, ScenarioConfig
 from simhub.scenario import StepEvents, open_stream
 
-LOCKSTEP, REALTIME = "lockstep", "realtime"
 _PRIOR_RESEND_S = 0.25
 # A barrier nobody answers is given up after this many barrier timeouts.
 _STALL_LIMIT_FACTOR = 6
@@ -62,8 +61,8 @@ class SimhubError(RuntimeError):
 class SimhubOptions:
     mode: str = LOCKSTEP
     speed: float = 1.0
-    startup_timeout_s: float = 60.0
-    barrier_timeout_s: float = 10.0
+    startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S
+    barrier_timeout_s: float = DEFAULT_BARRIER_TIMEOUT_S
     exit_with_parent: bool = False
     observers: tuple[str, ...] = ()  # tokens to see before step 0, so truth reaches them
 

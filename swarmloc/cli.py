@@ -14,8 +14,13 @@ from pathlib import Path
 from typing import NoReturn, Sequence
 
 from protocol.ids import IdError
+from protocol.keys import DEFAULT_TEAM
 from protocol.session import MODES, NetError, ZenohOptions
 from simhub.config import (
+    DEFAULT_BARRIER_TIMEOUT_S,
+    DEFAULT_STARTUP_TIMEOUT_S,
+    LOCKSTEP,
+    REALTIME,
     SCENARIOS,
     ConfigError,
     ScenarioConfig,
@@ -25,6 +30,7 @@ from simhub.config import (
 )
 from swarmloc import __version__
 from swarmloc.eval.catalog import METHODS, parse_methods
+from swarmloc.launch import RERUN_MODES
 from swarmloc.viz.web import DEFAULT_RERUN_URL
 
 EXIT_USAGE = 1
@@ -164,17 +170,17 @@ def build_parser() -> argparse.ArgumentParser:
     swarm.add_argument("--force", action="store_true", help="overwrite a run folder that already holds a summary")
     swarm.add_argument("--router", action="store_true",
                        help="run a Zenoh router and make every process its client (for many agents)")
-    swarm.add_argument("--rerun", choices=("none", "save", "serve", "connect"), default="none",
+    swarm.add_argument("--rerun", choices=RERUN_MODES, default="none",
                        help="save: the viewer writes recording.rrd into the run folder; serve: also serve it live "
                             "in a web viewer on 127.0.0.1 (the URL is printed); connect: also stream to a native "
                             f"viewer at {DEFAULT_RERUN_URL} (default: none)")
-    swarm.add_argument("--team", default="team", help="team name, the second level of every key (default: team)")
+    swarm.add_argument("--team", default=DEFAULT_TEAM, help=f"team name, the second level of every key (default: {DEFAULT_TEAM})")
     swarm.add_argument("--reply-timeout-s", type=_finite_float, metavar="S",
                        help="real time: skip a partner's reply after this long (default: half a step)")
-    swarm.add_argument("--startup-timeout-s", type=_finite_float, default=60.0, metavar="S",
-                       help="give up if the agents are not all up after this long (default: 60)")
-    swarm.add_argument("--barrier-timeout-s", type=_finite_float, default=10.0, metavar="S",
-                       help="lockstep: drop an agent that is silent for this long (default: 10)")
+    swarm.add_argument("--startup-timeout-s", type=_finite_float, default=DEFAULT_STARTUP_TIMEOUT_S, metavar="S",
+                       help=f"give up if the agents are not all up after this long (default: {DEFAULT_STARTUP_TIMEOUT_S:g})")
+    swarm.add_argument("--barrier-timeout-s", type=_finite_float, default=DEFAULT_BARRIER_TIMEOUT_S, metavar="S",
+                       help=f"lockstep: drop an agent that is silent for this long (default: {DEFAULT_BARRIER_TIMEOUT_S:g})")
     swarm.add_argument("--quiet", action="store_true", help="no progress bar")
     swarm.add_argument("--tap", action="store_true",
                        help="also record every detection and inter-agent message: an independent count per step "
@@ -189,7 +195,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     agent.add_argument("--id", required=True, help="this robot's id, e.g. r1")
     agent.add_argument("--seed", type=int, default=0, help="seed of the stationary schedule (default: 0)")
-    agent.add_argument("--team", default="team", help="team name (default: team)")
+    agent.add_argument("--team", default=DEFAULT_TEAM, help=f"team name (default: {DEFAULT_TEAM})")
     agent.add_argument("--reply-timeout-s", type=_finite_float, metavar="S",
                        help="skip a partner's reply after this long (real time); default: wait (lockstep)")
     agent.add_argument("--report", type=Path, metavar="FILE.json", help="write the counters here on exit")
@@ -204,11 +210,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_run_mode_flags(simhub)
     simhub.add_argument("--seed", type=int, default=0, help="seed of the world (default: 0)")
-    simhub.add_argument("--team", default="team", help="team name (default: team)")
-    simhub.add_argument("--startup-timeout-s", type=_finite_float, default=60.0, metavar="S",
-                        help="give up if the agents are not all up after this long (default: 60)")
-    simhub.add_argument("--barrier-timeout-s", type=_finite_float, default=10.0, metavar="S",
-                        help="lockstep: drop an agent that is silent for this long (default: 10)")
+    simhub.add_argument("--team", default=DEFAULT_TEAM, help=f"team name (default: {DEFAULT_TEAM})")
+    simhub.add_argument("--startup-timeout-s", type=_finite_float, default=DEFAULT_STARTUP_TIMEOUT_S, metavar="S",
+                        help=f"give up if the agents are not all up after this long (default: {DEFAULT_STARTUP_TIMEOUT_S:g})")
+    simhub.add_argument("--barrier-timeout-s", type=_finite_float, default=DEFAULT_BARRIER_TIMEOUT_S, metavar="S",
+                        help=f"lockstep: drop an agent that is silent for this long (default: {DEFAULT_BARRIER_TIMEOUT_S:g})")
     simhub.add_argument("--report", type=Path, metavar="FILE.json", help="write the run's statistics here")
     _add_child_flags(simhub)
     _add_scenario_flags(simhub)
@@ -237,7 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="also serve the stream live in a web viewer on 127.0.0.1, and print its URL")
     viewer.add_argument("--rerun-connect", dest="rerun_connect", metavar="URL", nargs="?", const=DEFAULT_RERUN_URL,
                         help=f"stream live to a Rerun viewer at URL (default: {DEFAULT_RERUN_URL}, a native `rerun`)")
-    viewer.add_argument("--team", default="team", help="team name (default: team)")
+    viewer.add_argument("--team", default=DEFAULT_TEAM, help=f"team name (default: {DEFAULT_TEAM})")
     viewer.add_argument("--recording-id", default=None, help="Rerun recording id (default: a new one)")
     viewer.add_argument("--report", type=Path, metavar="FILE.json", help="write lag, backlog and CPU here on exit")
     _add_scenario_flags(viewer, only=("robots", "robot_ids", "landmarks", "area_width_m", "area_height_m"))
@@ -289,11 +295,11 @@ def _add_child_flags(parser: argparse.ArgumentParser) -> None:
 
 def _add_run_mode_flags(parser: argparse.ArgumentParser) -> None:
     g = parser.add_mutually_exclusive_group()
-    g.add_argument("--lockstep", dest="run_mode", action="store_const", const="lockstep",
+    g.add_argument("--lockstep", dest="run_mode", action="store_const", const=LOCKSTEP,
                    help="advance a step only when every live agent has published its estimate (default; deterministic)")
-    g.add_argument("--realtime", dest="run_mode", action="store_const", const="realtime",
+    g.add_argument("--realtime", dest="run_mode", action="store_const", const=REALTIME,
                    help="run on the wall clock at speed / dt_s steps per second")
-    parser.set_defaults(run_mode="lockstep")
+    parser.set_defaults(run_mode=LOCKSTEP)
     parser.add_argument("--speed", type=_finite_float, default=1.0,
                         help="real time: how many times faster than the wall clock (default: 1)")
 

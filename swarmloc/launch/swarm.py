@@ -28,8 +28,8 @@ import numpy as np
 from agent.histogram import MAX_S
 from protocol.keys import Keys
 from protocol.session import open_session, wait_for_port
-from simhub.config import ScenarioConfig
-from simhub.process import LOCKSTEP, REALTIME
+from protocol.keys import DEFAULT_TEAM
+from simhub.config import DEFAULT_BARRIER_TIMEOUT_S, DEFAULT_STARTUP_TIMEOUT_S, LOCKSTEP, REALTIME, ScenarioConfig
 from swarmloc.eval.progress import Progress
 from swarmloc.eval.report import clear_outputs, markdown_table, write_json
 from swarmloc.launch import children as argv_of
@@ -38,7 +38,6 @@ from swarmloc.launch.outputs import HEADLINE_LATENCIES, SWARM_OUTPUTS, summarize
 from swarmloc.launch.supervisor import Child, spawn, stop_children, wait_for_token
 from swarmloc.launch.topology import plan_topology
 
-RERUN_MODES = ("none", "save", "serve", "connect")
 # How long the last estimates may take to arrive once the simhub is done,
 # and the agents to leave by themselves after them.
 _LAST_ESTIMATES_S = 2.0
@@ -60,11 +59,11 @@ class SwarmRequest:
     mode: str = LOCKSTEP
     speed: float = 1.0
     router: bool = False
-    team_name: str = "team"
+    team_name: str = DEFAULT_TEAM
     rerun: str = "none"
     reply_timeout_s: float | None = None  # real time: default half a period
-    startup_timeout_s: float = 60.0
-    barrier_timeout_s: float = 10.0
+    startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S
+    barrier_timeout_s: float = DEFAULT_BARRIER_TIMEOUT_S
     progress: bool = True
     tap: bool = False
     command: tuple[str, ...] = ()
