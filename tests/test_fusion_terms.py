@@ -236,7 +236,7 @@ def test_every_update_keeps_a_covariance_a_message_may_carry_or_keeps_the_prior(
     for _ in range(3000):
         a = rng.standard_normal((3, 3)) * 10.0 ** rng.uniform(-3, 55)
         m = a @ a.T + np.eye(3) * 1e-9
-        cov = (m[0, 0], m[0, 1], m[0, 2], m[1, 1], m[1, 2], m[2, 2])
+        cov = tuple(float(v) for v in (m[0, 0], m[0, 1], m[0, 2], m[1, 1], m[1, 2], m[2, 2]))
         c = update_range_bearing(OBSERVER, cov, PARTNER.x_m, PARTNER.y_m, (1e-4, 0.0, 1e-4),
                                  *_measurement(), VAR_R, VAR_B, 1e300)
         outcomes.add(c.outcome)
