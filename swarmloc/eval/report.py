@@ -77,7 +77,8 @@ def _num(v: float | None, fmt: str) -> str:
 
 def markdown_table(methods: dict[str, dict], n_seeds: int) -> str:
     lines = [
-        f"Averaged over {n_seeds} seed(s). Mean position error is what the paper calls RMSE.",
+        f"Pooled over every step, robot and {n_seeds} seed(s); counts are per seed. "
+        "Mean position error is what the paper calls RMSE.",
         "",
         "| method | mean position error [m] | position RMSE [m] | yaw RMSE [rad] | ANEES (consistent: 3) | fused | gated | skipped |",
         "|---|---|---|---|---|---|---|---|",
