@@ -165,6 +165,7 @@ def update_range_bearing(
     )
     # A prior far wider than any real one (say 1e100 m^2) can round the result out
     # of the covariances a message may carry: keep the prior then, as for S.
-    if not (all(math.isfinite(v) for v in (*new_pose, *new_cov)) and is_psd3(*new_cov)):
+    # NaN and infinity carry through a sum: one test for all nine numbers.
+    if not (math.isfinite(sum(new_pose) + sum(new_cov)) and is_psd3(*new_cov)):
         return Correction(pose, cov, Outcome.DEGENERATE, nis)
     return Correction(new_pose, new_cov, Outcome.FUSED, nis)

@@ -252,7 +252,7 @@ class AgentNode:
     def observer_alive(self, name: str, now_s: float) -> list[Send]:
         was_ready = self.ready
         self._observers_seen.add(name)
-        return self._ready_message(now_s) if self.ready and not was_ready else []
+        return self._ready_message() if self.ready and not was_ready else []
 
     def next_deadline_s(self) -> float | None:
         """When ``tick`` next has something to do, or None."""
@@ -285,7 +285,7 @@ class AgentNode:
         self._lost.discard(robot_id)
         was_ready = self.ready
         self._seen.add(robot_id)
-        return self._ready_message(now_s) if self.ready and not was_ready else []
+        return self._ready_message() if self.ready and not was_ready else []
 
     def peer_lost(self, robot_id: str, now_s: float) -> list[Send]:
         """A teammate's agent is gone: skip what we wait for from it."""
@@ -315,7 +315,7 @@ class AgentNode:
                 return self._advance(now_s, anchor_timed_out=True)
         return []
 
-    def _ready_message(self, now_s: float) -> list[Send]:
+    def _ready_message(self) -> list[Send]:
         return [Send(READY, None, Ready(self.me, 0.0))]  # before step 0
 
     def _on_prior(self, msg: Prior, now_s: float) -> list[Send]:
@@ -326,7 +326,7 @@ class AgentNode:
             self.filter = RobotFilter(self.me, Pose(msg.x_m, msg.y_m, msg.yaw_rad), cov3_of(msg.cov),
                                       s.control_noise, s.measurement_noise, s.gate_nis)
         # A repeated prior means our Ready was lost: say it again.
-        out = self._ready_message(now_s) if self.ready else []
+        out = self._ready_message() if self.ready else []
         return out + self._advance(now_s)
 
     def _inputs_of(self, msg: Sensors | Odometry | Detection) -> _StepInputs | None:

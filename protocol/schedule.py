@@ -69,10 +69,6 @@ class Schedule:
         """The stationary period that ``step`` belongs to."""
         return step // self.period_steps
 
-    def starts_period(self, step: int) -> bool:
-        """Whether ``step`` is the first of its period."""
-        return step % self.period_steps == 0
-
     def stationary_at(self, step: int) -> str:
         """The id of the robot that stands still during ``step``."""
         return stationary_robot(self.seed, step, self.team, self.period_steps)

@@ -95,11 +95,6 @@ def parse_sweep(text: str) -> tuple[float, ...]:
     return tuple(round(start + k * step, 10) for k in range(n))
 
 
-# The scenario settings an agent uses: its team, the schedule and its noise
-# models (``ScenarioConfig.agent_settings``).
-AGENT_FIELDS = ScenarioConfig.AGENT_SETTINGS
-
-
 def _flag(setting: str) -> str:
     return "--" + setting.replace("_", "-")
 
@@ -200,7 +195,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="skip a partner's reply after this long (real time); default: wait (lockstep)")
     agent.add_argument("--report", type=Path, metavar="FILE.json", help="write the counters here on exit")
     _add_child_flags(agent)
-    _add_scenario_flags(agent, only=AGENT_FIELDS)
+    _add_scenario_flags(agent, only=ScenarioConfig.AGENT_SETTINGS)
     add_zenoh_args(agent)
 
     simhub = sub.add_parser(

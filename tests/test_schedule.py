@@ -53,7 +53,6 @@ def test_the_schedule_value_is_the_function_and_knows_its_periods():
     s = Schedule(3, TEAM, 10)
     assert [s.stationary_at(k) for k in range(200)] == [stationary_robot(3, k, TEAM, 10) for k in range(200)]
     assert [s.period_of(k) for k in (0, 9, 10, 25)] == [0, 0, 1, 2]
-    assert [k for k in range(35) if s.starts_period(k)] == [0, 10, 20, 30]
     with pytest.raises(ValueError):
         Schedule(3, TEAM, 0)
     with pytest.raises(ValueError):
