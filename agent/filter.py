@@ -8,15 +8,18 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from agent.ekf import CHI2_2DOF_99, Outcome, predict, update_range_bearing
+from agent.ekf import CHI2_2DOF_99, Outcome, update_as_target, update_range_bearing
 from agent.fusion import FusionRule, IndependentEkf
 from agent.models import (
     Cov2,
     Cov3,
+    MotionStep,
     Pose,
     control_noise_alpha,
     control_noise_density,
     control_noise_fixed,
+    motion_step,
+    propagate_cov,
 )
 
 CONTROL_NOISE_MODELS = ("fixed", "alpha", "density")
@@ -85,10 +88,13 @@ class RobotFilter:
     fusion: FusionRule = field(default_factory=IndependentEkf)
     counters: FilterCounters = field(default_factory=FilterCounters)
 
-    def predict(self, v_mps: float, omega_radps: float, dt_s: float) -> None:
+    def predict(self, v_mps: float, omega_radps: float, dt_s: float) -> MotionStep:
+        """Predict over dt_s; return the motion step (its Jacobians) applied."""
         m_v, m_w = self.control_noise.covariance(v_mps, omega_radps, dt_s)
-        self.pose, self.cov = predict(self.pose, self.cov, v_mps, omega_radps, dt_s, m_v, m_w)
+        step = motion_step(self.pose, v_mps, omega_radps, dt_s)
+        self.pose, self.cov = step.pose, propagate_cov(self.cov, step, m_v, m_w)
         self.counters.predicted += 1
+        return step
 
     def _count(self, outcome: Outcome) -> Outcome:
         if outcome is Outcome.FUSED:
@@ -107,6 +113,16 @@ class RobotFilter:
         c = self.fusion.fuse(
             self.pose, self.cov, partner_pose, partner_cov, range_m, bearing_rad, var_r, var_b, self.gate_nis
         )
+        self.pose, self.cov = c.pose, c.cov
+        return self._count(c.outcome)
+
+    def fuse_seen_by(
+        self, observer_pose: Pose, observer_cov: Cov3, range_m: float, bearing_rad: float
+    ) -> Outcome:
+        """Correct with a partner's detection of this robot, the partner's belief given."""
+        var_r, var_b = self.measurement_noise.variances(range_m)
+        c = update_as_target(self.pose, self.cov, observer_pose, observer_cov, range_m, bearing_rad,
+                             var_r, var_b, self.gate_nis)
         self.pose, self.cov = c.pose, c.cov
         return self._count(c.outcome)
 

@@ -23,9 +23,12 @@ from __future__ import annotations
 import bisect
 import math
 import re
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
+
+import numpy as np
 
 from agent.models import Pose, wrap_angle_rad
 
@@ -143,7 +146,22 @@ def landmark_id(subject: int) -> str:
 def _rows(path: Path, columns: int, report: ReadReport) -> list[tuple[float, ...]]:
     """The numeric rows of a ``.dat`` file: comment lines skipped, a line with
     the wrong number of fields or a value that is not a finite number counted
-    as malformed and dropped."""
+    as malformed and dropped. A clean file is parsed in one numpy call; any
+    doubt sends it through the line-by-line reader, which counts what it drops."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # an empty file: the careful reader says so
+            table = np.loadtxt(path, comments="#", ndmin=2, dtype=float, encoding="utf-8")
+    except (ValueError, UnicodeDecodeError):
+        table = None
+    if table is not None and table.shape[1] == columns and np.isfinite(table).all():
+        return [tuple(row) for row in table.tolist()]
+    if table is not None and table.size == 0:
+        return []
+    return _rows_one_by_one(path, columns, report)
+
+
+def _rows_one_by_one(path: Path, columns: int, report: ReadReport) -> list[tuple[float, ...]]:
     rows = []
     bad = 0
     with path.open("r", encoding="utf-8", errors="replace") as f:

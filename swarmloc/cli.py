@@ -11,7 +11,7 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import NoReturn, Sequence
+from typing import TYPE_CHECKING, NoReturn, Sequence
 
 from protocol.ids import IdError
 from protocol.keys import DEFAULT_TEAM
@@ -32,6 +32,9 @@ from swarmloc import __version__
 from swarmloc.eval.catalog import METHODS, parse_methods
 from swarmloc.launch import RERUN_MODES
 from swarmloc.viz.web import DEFAULT_RERUN_URL
+
+if TYPE_CHECKING:
+    from simhub.replay import ReplayConfig
 
 EXIT_USAGE = 1
 MAX_SWEEP_VALUES = 1000
@@ -276,8 +279,25 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     sim.add_argument("--no-csv", action="store_true", help="skip truth.csv, estimates/ and errors/ (for runs over many seeds)")
     sim.add_argument("--quiet", action="store_true", help="no progress bar and no table on stdout")
+    _add_source_flags(sim)
     _add_scenario_flags(sim)
     return parser
+
+
+def _add_source_flags(parser: argparse.ArgumentParser) -> None:
+    """Flags of a real log as the source, in place of the simulated scenario."""
+    from agent.anchors import ANCHOR_POLICIES
+
+    g = parser.add_argument_group("real log (replaces the simulated scenario; its flags are then ignored)")
+    g.add_argument("--source", metavar="mrclam:DIR",
+                   help="replay an MRCLAM log folder (odometry, detections, truth at their own stamps)")
+    g.add_argument("--anchors", choices=ANCHOR_POLICIES, default="landmarks",
+                   help="what holds the estimates to the world: landmarks (known positions), stationary (robots "
+                        "truly standing still), none (robot-robot detections only; the less certain robot is "
+                        "corrected), schedule (the paper's standing duties) (default: landmarks)")
+    g.add_argument("--until-s", type=_finite_float, metavar="S", help="replay only the first S seconds of the log")
+    g.add_argument("--blind", default="", metavar="ROBOT,...",
+                   help="withhold landmark detections from these robots (they must be localized by teammates)")
 
 
 def _add_child_flags(parser: argparse.ArgumentParser) -> None:
@@ -472,9 +492,47 @@ def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
         raise CliError(str(exc)) from None
 
 
+def _replay_config(args: argparse.Namespace) -> ReplayConfig:
+    from simhub.replay import ReplayConfig, ReplayError
+
+    blind = tuple(r.strip() for r in args.blind.split(",") if r.strip())
+    try:
+        return ReplayConfig(anchors=args.anchors, until_s=args.until_s, blind=blind)
+    except ReplayError as exc:
+        raise CliError(str(exc).replace("until_s", "--until-s")) from None
+
+
+def _cmd_sim_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    from simhub.mrclam import MrclamError
+    from simhub.replay import ReplayError, parse_source
+    from swarmloc.eval.logrun import LogRequest, print_log_summary, run_log
+
+    if args.sweep_p:
+        raise CliError("--sweep-p runs the simulated scenario; it does not combine with --source")
+    try:
+        folder = Path(parse_source(args.source))
+        methods = parse_methods(args.methods)
+    except (ReplayError, ValueError) as exc:
+        raise CliError(f"--source/--methods: {exc}") from None
+    out = args.out or Path("runs") / time.strftime("log-%Y%m%d-%H%M%S")
+    _check_out(out, args.force)
+    req = LogRequest(folder, _replay_config(args), methods, out, plots=not args.no_plots,
+                     progress=not args.quiet, command=("swarmloc", *argv))
+    try:
+        summary = run_log(req)
+    except (MrclamError, ReplayError) as exc:
+        raise CliError(f"--source: {exc}") from None
+    if not args.quiet:
+        print_log_summary(summary)
+        print(f"run folder: {out}")
+    return 0
+
+
 def _cmd_sim(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from swarmloc.eval.simrun import SimRequest, print_summary, run_sim
 
+    if args.source:
+        return _cmd_sim_log(args, argv)
     config = _scenario_config(args)
     try:
         methods = parse_methods(args.methods)

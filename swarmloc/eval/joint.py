@@ -147,3 +147,38 @@ def update_detection(
     yaw_indices = list(range(IYAW, n, 3))
     outcome, _ = joseph_update(x, p, h, innovation, np.diag([var_range_m2, var_bearing_rad2]), gate_nis, yaw_indices)
     return outcome
+
+
+def update_landmark(
+    x: Vec,
+    p: Mat,
+    observer_index: int,
+    landmark_x_m: float,
+    landmark_y_m: float,
+    landmark_cov_xy: tuple[float, float, float],
+    range_m: float,
+    bearing_rad: float,
+    var_range_m2: float,
+    var_bearing_rad2: float,
+    gate_nis: float,
+) -> Outcome:
+    """One landmark detection fused into the joint state, in place.
+
+    Only the observer's block enters h; every block correlated with it moves.
+    The landmark's position uncertainty is measurement noise:
+    R = Hl Sigma_l Hl^T + Q.
+    """
+    i = observer_index
+    try:
+        rb = range_bearing(pose_of(x, i), landmark_x_m, landmark_y_m)
+    except ValueError:
+        return Outcome.DEGENERATE
+    n = len(x)
+    h = np.zeros((2, n))
+    h[:, 3 * i : 3 * i + 3] = observer_jacobian(rb)
+    hl = target_jacobian(rb)[:, :2]
+    a, b, d = landmark_cov_xy
+    r = hl @ np.array([[a, b], [b, d]]) @ hl.T + np.diag([var_range_m2, var_bearing_rad2])
+    innovation = np.array([range_m - rb.range_m, wrap_angle_rad(bearing_rad - rb.bearing_rad)])
+    outcome, _ = joseph_update(x, p, h, innovation, r, gate_nis, list(range(IYAW, n, 3)))
+    return outcome

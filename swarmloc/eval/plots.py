@@ -138,3 +138,47 @@ def plot_error_vs_p(path: Path, rows: list[dict], n_seeds: int) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def plot_log_run(folder: Path, runs: dict, truth: np.ndarray) -> None:
+    """A replayed log: every robot's path (truth and each method), and the
+    position error over time, averaged over robots."""
+    plt = _pyplot()
+    first = next(iter(runs.values()))
+    team = first.team
+    cols = min(3, len(team))
+    rows = (len(team) + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 4.2 * rows), squeeze=False)
+    for r, rid in enumerate(team):
+        ax = axes[r // cols][r % cols]
+        ax.plot(truth[:, r, 0], truth[:, r, 1], color=COLORS["truth"], lw=2.5, label="truth")
+        for m, run in runs.items():
+            ax.plot(run.states[:, r, 0], run.states[:, r, 1], color=COLORS.get(m), lw=1.0,
+                    ls="--" if m == "dr" else "-", label=label_of(m))
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(rid)
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.grid(alpha=0.3)
+    for k in range(len(team), rows * cols):
+        axes[k // cols][k % cols].axis("off")
+    axes[0][0].legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(folder / "trajectories.png", dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(9, 4))
+    for m, run in runs.items():
+        err = np.hypot(run.states[:, :, 0] - truth[:, :, 0], run.states[:, :, 1] - truth[:, :, 1])
+        with np.errstate(invalid="ignore"):
+            mean = np.nanmean(np.where(np.isfinite(err), err, np.nan), axis=1) if err.size else err
+        ax.plot(run.stamps_s, mean, color=COLORS.get(m), lw=1.0, label=label_of(m))
+    ax.set_yscale("log")
+    ax.set_xlabel("time in the log [s]")
+    ax.set_ylabel("position error, mean over robots [m]")
+    ax.set_title("Position error over time")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(loc="upper left")
+    fig.tight_layout()
+    fig.savefig(folder / "errors_over_time.png", dpi=110)
+    plt.close(fig)

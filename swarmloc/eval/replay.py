@@ -1,0 +1,307 @@
+"""The localization methods over a real log, in one process, by time stamp.
+
+Every method sees the same inputs in the same order (``simhub.replay``):
+each robot predicts to each of its inputs' stamps with the control it holds
+(``agent.timeline``), and a robot-robot detection at stamp t uses both
+robots' beliefs at t.
+
+- ``dr``: dead reckoning, odometry only.
+- ``l-ekf``: each robot alone, with the landmarks.
+- ``de-ekf``: one filter per robot. Landmarks correct the robot that sees
+  them (``--anchors landmarks``); a robot-robot detection corrects one of the
+  two robots, chosen by the anchor policy (``agent.anchors``), with the
+  other's belief taken as independent.
+- ``c-ekf``: one joint EKF over every robot, with landmarks and every
+  robot-robot detection, cross-correlations kept: the accuracy reference.
+
+The estimates are sampled on a regular grid of stamps (the state after every
+input at or before the stamp, predicted to it), where the evaluation
+compares them with truth.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from agent.anchors import Corrected, StillnessDetector, corrected_side
+from agent.ekf import Outcome
+from agent.filter import RobotFilter
+from agent.models import Cov3, Pose, cov3_of
+from agent.timeline import TimedFilter
+from protocol.schedule import Schedule
+from simhub.mrclam import Landmark
+from simhub.replay import FRAME, ReplayConfig, ReplayError, ReplayInputs
+from swarmloc.eval import joint
+from swarmloc.eval.methods import STATE_COLUMNS
+
+LOG_METHODS = ("dr", "l-ekf", "de-ekf", "c-ekf")
+# The paper's schedule, on a log: each duty lasts this long.
+DUTY_S = 10.0
+
+
+@dataclass
+class ReplayCounts:
+    """Per robot: what happened to its detections (robot-robot counted once, at the observer)."""
+
+    fused: dict[str, int]
+    gated: dict[str, int]
+    degenerate: dict[str, int]
+    skipped: dict[str, int]  # a detection of a robot that has not started, or no rule applied
+    corrected_target: dict[str, int]  # robot-robot detections that corrected the robot seen, not the observer
+    duty_broken: int = 0  # schedule: duties during which the robot on duty moved
+
+    @classmethod
+    def zero(cls, team: tuple[str, ...]) -> ReplayCounts:
+        return cls(*(dict.fromkeys(team, 0) for _ in range(5)))
+
+    def add(self, robot: str, outcome: Outcome) -> None:
+        {Outcome.FUSED: self.fused, Outcome.GATED: self.gated, Outcome.DEGENERATE: self.degenerate}[outcome][robot] += 1
+
+
+@dataclass
+class ReplayRun:
+    method: str
+    team: tuple[str, ...]
+    stamps_s: np.ndarray  # (samples,)
+    states: np.ndarray  # (samples, robots, 9), columns STATE_COLUMNS; NaN before a robot starts
+    counts: ReplayCounts
+    warnings: list[str] = field(default_factory=list)
+
+
+def _landmark_cov(lm: Landmark) -> tuple[float, float, float]:
+    return lm.x_std_m * lm.x_std_m, 0.0, lm.y_std_m * lm.y_std_m
+
+
+class _PerRobot:
+    """DR, L-EKF and DE-EKF: one timed filter per robot."""
+
+    def __init__(self, method: str, inputs: ReplayInputs, landmarks: dict[str, Landmark], config: ReplayConfig,
+                 counts: ReplayCounts) -> None:
+        self.method = method
+        self.team = inputs.team
+        self.landmarks = landmarks
+        self.config = config
+        self.counts = counts
+        self.use_landmarks = method == "l-ekf" or (method == "de-ekf" and config.anchors == "landmarks")
+        self.use_robots = method == "de-ekf"
+        control, measurement = config.control_noise(), config.measurement_noise()
+        self.filters: dict[str, TimedFilter] = {
+            rid: TimedFilter(RobotFilter(rid, s.pose, config.initial_cov(), control, measurement, config.gate_nis),
+                             s.stamp_s)
+            for rid, s in inputs.starts.items()}
+        self.still = {rid: StillnessDetector() for rid in self.filters}
+        self.schedule = Schedule(0, self.team, 1) if config.anchors == "schedule" else None
+        self._duty: tuple[int, bool] = (-1, False)  # (duty, broken) of the robot on duty
+
+    def odometry(self, robot: str, stamp_s: float, v_mps: float, omega_radps: float) -> None:
+        self.filters[robot].odometry(stamp_s, v_mps, omega_radps)
+        self.still[robot].odometry(stamp_s, v_mps, omega_radps)
+        if self.schedule is not None:
+            self._watch_duty(robot, stamp_s, v_mps, omega_radps)
+
+    def _on_duty(self, stamp_s: float) -> tuple[int, str]:
+        assert self.schedule is not None
+        duty = int(stamp_s // DUTY_S)
+        return duty, self.schedule.stationary_at(duty)
+
+    def _watch_duty(self, robot: str, stamp_s: float, v_mps: float, omega_radps: float) -> None:
+        duty, on_duty = self._on_duty(stamp_s)
+        if self._duty[0] != duty:
+            self._duty = (duty, False)
+        if robot == on_duty and (v_mps != 0.0 or omega_radps != 0.0) and not self._duty[1]:
+            self._duty = (duty, True)
+            self.counts.duty_broken += 1
+
+    def _standing(self, robot: str, stamp_s: float) -> bool:
+        """Whether the robot serves as an anchor at the stamp, under the policy."""
+        if self.config.anchors == "stationary":
+            return self.still[robot].still_at(stamp_s)
+        if self.schedule is not None:
+            duty, on_duty = self._on_duty(stamp_s)
+            return robot == on_duty and not (self._duty[0] == duty and self._duty[1])
+        return False
+
+    def frame(self, robot: str, stamp_s: float, sightings: tuple[tuple[str, float, float], ...]) -> None:
+        tf = self.filters[robot]
+        tf.predict_to(stamp_s)
+        for target, range_m, bearing_rad in sightings:
+            lm = self.landmarks.get(target)
+            if lm is not None:
+                if self.use_landmarks:
+                    self.counts.add(robot, tf.filter.fuse_landmark(lm.x_m, lm.y_m, _landmark_cov(lm), range_m,
+                                                                   bearing_rad))
+                continue
+            if not self.use_robots:
+                continue
+            other = self.filters.get(target)
+            if other is None or other.stamp_s > stamp_s:  # the target has not started yet
+                self.counts.skipped[robot] += 1
+                continue
+            other.predict_to(stamp_s)
+            side = corrected_side(tf.cov, other.cov, self._standing(robot, stamp_s), self._standing(target, stamp_s))
+            if side is Corrected.OBSERVER:
+                outcome = tf.filter.fuse_robot(other.pose, other.cov, range_m, bearing_rad)
+            else:
+                outcome = other.filter.fuse_seen_by(tf.pose, tf.cov, range_m, bearing_rad)
+                self.counts.corrected_target[robot] += 1
+            self.counts.add(robot, outcome)
+
+    def belief_at(self, robot: str, stamp_s: float) -> tuple[Pose, Cov3] | None:
+        tf = self.filters.get(robot)
+        return None if tf is None else tf.belief_at(stamp_s)
+
+
+class _Joint:
+    """C-EKF: one joint state; each robot's block has its own stamp and held control.
+
+    A prediction moves only its robot's block: Sigma_ii <- G Sigma_ii G^T + V M V^T
+    and Sigma_ij <- G Sigma_ij. Each G is the identity but for its yaw column,
+    so a run of them multiplies to one matrix of the same form, with the
+    columns summed. Each robot's pose and block are therefore predicted
+    alone (the agents' kernel) and the run's G is applied to the
+    cross-covariances only when an update needs the joint matrix: the same
+    result as predicting the joint state at every sample, far cheaper.
+    """
+
+    def __init__(self, inputs: ReplayInputs, landmarks: dict[str, Landmark], config: ReplayConfig,
+                 counts: ReplayCounts) -> None:
+        self.team = inputs.team
+        self.index = {r: i for i, r in enumerate(self.team)}
+        self.landmarks = landmarks
+        self.config = config
+        self.counts = counts
+        control, measurement = config.control_noise(), config.measurement_noise()
+        self.measurement = measurement
+        n = len(self.team)
+        self.x = np.zeros(3 * n)
+        self.p = np.zeros((3 * n, 3 * n))
+        self.blocks: dict[str, TimedFilter] = {}
+        self.pending: dict[str, tuple[float, float]] = {}  # the run's summed yaw column of G, per robot
+        for rid, s in inputs.starts.items():
+            k = 3 * self.index[rid]
+            self.x[k : k + 3] = s.pose
+            self.p[k : k + 3, k : k + 3] = joint.cov3_to_matrix(config.initial_cov())
+            self.blocks[rid] = TimedFilter(RobotFilter(rid, s.pose, config.initial_cov(), control, measurement,
+                                                       config.gate_nis), s.stamp_s)
+            self.pending[rid] = (0.0, 0.0)
+
+    def _predict_to(self, robot: str, stamp_s: float) -> None:
+        step = self.blocks[robot].predict_to(stamp_s)
+        if step is None:
+            return
+        gx, gy = self.pending[robot]
+        self.pending[robot] = (gx + step.g_xt, gy + step.g_yt)
+
+    def _flush(self) -> None:
+        """Bring the joint state up to every block's prediction."""
+        n = len(self.team)
+        f = np.eye(3 * n)
+        for rid, (gx, gy) in self.pending.items():
+            k = 3 * self.index[rid]
+            f[k, k + 2] = gx
+            f[k + 1, k + 2] = gy
+            self.pending[rid] = (0.0, 0.0)
+        self.p = f @ self.p @ f.T
+        for rid, b in self.blocks.items():
+            k = 3 * self.index[rid]
+            self.x[k : k + 3] = b.pose
+            self.p[k : k + 3, k : k + 3] = joint.cov3_to_matrix(b.cov)
+
+    def _absorb(self) -> None:
+        """Take the updated joint state back into the blocks."""
+        for rid, b in self.blocks.items():
+            k = 3 * self.index[rid]
+            b.filter.pose = joint.pose_of(self.x, self.index[rid])
+            b.filter.cov = cov3_of(self.p[k : k + 3, k : k + 3].ravel())
+
+    def odometry(self, robot: str, stamp_s: float, v_mps: float, omega_radps: float) -> None:
+        self._predict_to(robot, stamp_s)
+        b = self.blocks[robot]
+        b.v_mps, b.omega_radps = v_mps, omega_radps
+
+    def frame(self, robot: str, stamp_s: float, sightings: tuple[tuple[str, float, float], ...]) -> None:
+        self._predict_to(robot, stamp_s)
+        i = self.index[robot]
+        gate = self.config.gate_nis
+        for target, range_m, bearing_rad in sightings:
+            var_r, var_b = self.measurement.variances(range_m)
+            lm = self.landmarks.get(target)
+            other = self.blocks.get(target)
+            if lm is None and (other is None or other.stamp_s > stamp_s):
+                self.counts.skipped[robot] += 1
+                continue
+            if other is not None:
+                self._predict_to(target, stamp_s)
+            self._flush()
+            if lm is not None:
+                outcome = joint.update_landmark(self.x, self.p, i, lm.x_m, lm.y_m, _landmark_cov(lm), range_m,
+                                                bearing_rad, var_r, var_b, gate)
+            else:
+                outcome = joint.update_detection(self.x, self.p, i, self.index[target], range_m, bearing_rad,
+                                                 var_r, var_b, gate)
+            if outcome is Outcome.FUSED:
+                self._absorb()
+            self.counts.add(robot, outcome)
+
+    def belief_at(self, robot: str, stamp_s: float) -> tuple[Pose, Cov3] | None:
+        b = self.blocks.get(robot)
+        return None if b is None else b.belief_at(stamp_s)
+
+
+def sample_stamps_s(inputs: ReplayInputs, period_s: float) -> np.ndarray:
+    """The evaluation grid: every ``period_s`` from the first start to the last input."""
+    if not inputs.starts:
+        return np.empty(0)
+    first = min(s.stamp_s for s in inputs.starts.values())
+    k0 = math.ceil(first / period_s - 1e-9)
+    k1 = math.floor(inputs.end_s / period_s + 1e-9)
+    return np.arange(k0, k1 + 1) * period_s
+
+
+def run_replay(method: str, inputs: ReplayInputs, landmarks: dict[str, Landmark], config: ReplayConfig,
+               on_progress: Callable[[float], None] | None = None) -> ReplayRun:
+    """Run one method over the inputs; sample every robot on the grid."""
+    if method not in LOG_METHODS:
+        raise ReplayError(f"method {method!r} does not run on a log; choose from {', '.join(LOG_METHODS)}")
+    team = inputs.team
+    counts = ReplayCounts.zero(team)
+    estimator = _Joint(inputs, landmarks, config, counts) if method == "c-ekf" else _PerRobot(
+        method, inputs, landmarks, config, counts)
+    stamps = sample_stamps_s(inputs, config.sample_period_s)
+    states = np.full((len(stamps), len(team), len(STATE_COLUMNS)), np.nan)
+    g = 0
+    n_grid = len(stamps)
+    grid = stamps.tolist()
+    every = max(1, len(inputs.inputs) // 100)
+
+    def record(upto_s: float) -> None:
+        nonlocal g
+        while g < n_grid and grid[g] < upto_s:
+            t = grid[g]
+            for r, rid in enumerate(team):
+                belief = estimator.belief_at(rid, t) if rid in inputs.starts and inputs.starts[rid].stamp_s <= t else None
+                if belief is not None:
+                    states[g, r, :3] = belief[0]
+                    states[g, r, 3:] = belief[1]
+            g += 1
+
+    for n, item in enumerate(inputs.inputs):
+        if g < n_grid and grid[g] < item.stamp_s:
+            record(item.stamp_s)
+        rid = team[item.robot_index]
+        if item.kind == FRAME:
+            estimator.frame(rid, item.stamp_s, item.sightings)
+        else:
+            estimator.odometry(rid, item.stamp_s, item.v_mps, item.omega_radps)
+        if on_progress is not None and n % every == 0:
+            on_progress(n / len(inputs.inputs))
+    record(math.inf)
+    warnings = []
+    if counts.duty_broken:
+        warnings.append(f"{counts.duty_broken} duties of the schedule were broken: the robot on duty moved, "
+                        "so it was no anchor for that duty")
+    return ReplayRun(method, team, stamps, states, counts, warnings)
