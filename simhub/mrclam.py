@@ -135,6 +135,11 @@ class MrclamLog:
                          {r: TruthTrack(cut(t.samples), t.max_gap_s) for r, t in self.truth.items()}, self.report)
 
 
+def _within_pi(angle_rad: float) -> float:
+    """The angle as written when it is in [-pi, pi] already, else wrapped."""
+    return angle_rad if -math.pi <= angle_rad <= math.pi else wrap_angle_rad(angle_rad)
+
+
 def robot_id(subject: int) -> str:
     return f"robot{subject}"
 
@@ -260,7 +265,7 @@ def read_log(folder: Path) -> MrclamLog:
                 elif target == rid:
                     report.self_detections[rid] = report.self_detections.get(rid, 0) + 1
                 elif range_m >= 0.0:
-                    sightings.append(Sighting(t - start, target, range_m, wrap_angle_rad(bearing_rad)))
+                    sightings.append(Sighting(t - start, target, range_m, _within_pi(bearing_rad)))
                 else:
                     report.malformed_lines[path.name] = report.malformed_lines.get(path.name, 0) + 1
         detections[rid] = sightings

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from simhub.mrclam import MrclamLog, read_log
+from simhub.mrclam import MAX_TRUTH_GAP_S, MrclamLog, read_log
 from simhub.replay import ReplayConfig, ReplayInputs, replay_inputs
 from swarmloc import __version__
 from swarmloc.eval.catalog import label_of
@@ -107,7 +107,7 @@ def hard_inputs(log: MrclamLog, inputs: ReplayInputs) -> dict:
         "inputs_before_start": inputs.before_start,
         "truth_gaps": {rid: t.gaps() for rid, t in log.truth.items()},
         "truth_ends_early_s": {rid: odometry_end[rid] - end for rid, end in truth_end.items()
-                               if end is not None and rid in odometry_end and odometry_end[rid] - end > 1.0},
+                               if end is not None and rid in odometry_end and odometry_end[rid] - end > MAX_TRUTH_GAP_S},
         "odometry_rate_hz": rates,
         "low_rate_odometry": sorted(rid for rid, hz in rates.items() if hz < LOW_ODOMETRY_RATE_HZ),
         "landmark_detections_withheld": inputs.withheld,

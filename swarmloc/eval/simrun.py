@@ -19,6 +19,7 @@ from swarmloc.eval.plots import (
     plot_trajectory,
 )
 from swarmloc.eval.progress import Progress
+from swarmloc.eval.tum import write_tum
 from swarmloc.eval.report import (
     clear_outputs,
     markdown_table,
@@ -58,7 +59,7 @@ def _config_record(req: SimRequest) -> dict:
 
 
 # Everything a run writes; cleared first, so a reused folder holds one run only.
-RUN_OUTPUTS = ("config.json", "summary.json", "summary.md", "truth.csv", "estimates", "errors", "plots")
+RUN_OUTPUTS = ("config.json", "summary.json", "summary.md", "truth.csv", "estimates", "errors", "tum", "plots")
 
 
 def run_sim(req: SimRequest) -> dict:
@@ -95,6 +96,7 @@ def run_sim(req: SimRequest) -> dict:
         for m in req.methods:
             write_estimates(out / "estimates" / f"{m}.csv", results, m)
             write_errors(out / "errors" / f"{m}.csv", results, m)
+        write_seed_tum(out / "tum", results[0], req.methods)
     if want_plots:
         plots = out / "plots"
         plots.mkdir(exist_ok=True)
@@ -103,6 +105,21 @@ def run_sim(req: SimRequest) -> dict:
         lo, hi = next(iter(methods.values()))["anees_bounds_95"]
         plot_nees_over_time(plots / "nees_over_time.png", results, req.methods, (lo, hi))
     return summary
+
+
+def write_seed_tum(folder: Path, result, methods: Sequence[str]) -> None:
+    """One seed's trajectories in TUM format: tum/truth/<robot>.txt and tum/<method>/<robot>.txt."""
+    assert result.truth is not None
+    (folder / "truth").mkdir(parents=True, exist_ok=True)
+    for r, rid in enumerate(result.team):
+        write_tum(folder / "truth" / f"{rid}.txt", result.stamps_s, result.truth[:, r, :3])
+    for m in methods:
+        states = result.methods[m].states
+        if states is None:
+            continue
+        (folder / m).mkdir(parents=True, exist_ok=True)
+        for r, rid in enumerate(result.team):
+            write_tum(folder / m / f"{rid}.txt", result.stamps_s, states[:, r, :3])
 
 
 def _run_sweep(req: SimRequest, want_plots: bool, started: float) -> dict:

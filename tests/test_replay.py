@@ -1,0 +1,315 @@
+"""Real logs in one process: time-stamped filters, anchor policies, the replay
+of every method, the hard inputs a log can hold, and a simulated run written
+as a log and read back."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agent.anchors import Corrected, StillnessDetector, corrected_side
+from agent.ekf import Outcome, predict, update_as_target
+from agent.filter import ControlNoise, RobotFilter
+from agent.models import Pose, cov3_of, rowmajor_of
+from agent.timeline import TimedFilter, TooOld
+from simhub.config import ScenarioConfig, landmark_ids
+from simhub.mrclam import read_log
+from simhub.replay import FRAME, ODOMETRY, ReplayConfig, ReplayError, replay_inputs
+from simhub.scenario import simulate
+from swarmloc.cli import main
+from swarmloc.eval import joint
+from swarmloc.eval.logrun import truth_on_grid
+from swarmloc.eval.methods import run_method, truth_array
+from swarmloc.eval.metrics import errors, summarize
+from swarmloc.eval.replay import run_replay
+from tests.test_mrclam import DATASET6, T0, small_log, write
+
+DENSITY = ControlNoise("density", density_v_m2ps=1e-4, density_omega_rad2ps=1e-3)
+COV0 = (0.01, 0.001, 0.0, 0.02, 0.0, 0.005)
+
+
+def timed(history_s: float = 0.0) -> TimedFilter:
+    return TimedFilter(RobotFilter("a", Pose(1.0, 2.0, 0.3), COV0, DENSITY), 10.0, history_s)
+
+
+# --- one robot on its own clock ----------------------------------------------------------
+
+
+def test_a_timed_filter_holds_each_control_until_the_next_sample_and_scales_noise_with_dt():
+    tf = timed()
+    tf.odometry(10.0, 0.2, 0.1)
+    tf.odometry(10.013, 0.25, -0.2)  # irregular dt
+    tf.odometry(10.013, 0.3, 0.0)  # a duplicate stamp predicts nothing, and its control wins
+    tf.predict_to(10.5)  # a measurement's stamp, between samples
+    pose, cov = Pose(1.0, 2.0, 0.3), COV0
+    for v, w, dt in ((0.2, 0.1, 0.013), (0.3, 0.0, 0.487)):
+        m_v, m_w = DENSITY.covariance(v, w, dt)
+        pose, cov = predict(pose, cov, v, w, dt, m_v, m_w)
+    assert tf.stamp_s == 10.5
+    assert np.allclose(tf.pose, pose, atol=1e-12) and np.allclose(tf.cov, cov, atol=1e-15)
+    # Zero odometry still adds process noise: a standing robot is not known to stand.
+    before = tf.cov
+    tf.odometry(10.6, 0.0, 0.0)
+    tf.predict_to(11.6)
+    assert tf.cov[0] > before[0] and tf.cov[5] > before[5]
+    with pytest.raises(TooOld):
+        tf.predict_to(11.0)
+
+
+def test_belief_at_a_stamp_ahead_is_the_prediction_and_leaves_the_filter_alone():
+    tf = timed(history_s=1.0)
+    tf.odometry(10.0, 0.2, 0.1)
+    pose, cov = tf.belief_at(10.4)
+    assert tf.stamp_s == 10.0
+    tf.predict_to(10.4)
+    assert np.allclose(pose, tf.pose, atol=1e-12) and np.allclose(cov, tf.cov, atol=1e-15)
+
+
+def test_belief_at_a_past_stamp_comes_from_the_history_and_ends_where_the_history_does():
+    tf = timed(history_s=1.0)
+    for k in range(30):
+        tf.odometry(10.0 + 0.1 * k, 0.2, 0.05 * k)
+    # At 12.05 the filter held the control of its 12.0 sample.
+    past = tf.belief_at(12.05)
+    again = timed()
+    for k in range(21):
+        again.odometry(10.0 + 0.1 * k, 0.2, 0.05 * k)
+    again.predict_to(12.05)
+    assert np.allclose(past[0], again.pose, atol=1e-9) and np.allclose(past[1], again.cov, atol=1e-12)
+    assert tf.belief_at(11.5) is None  # 1.4 s behind the newest input: beyond a 1 s history
+    assert len(tf._history) <= 12  # bounded by the input rate times the history
+
+
+# --- the robot seen is corrected -----------------------------------------------------------
+
+
+def test_correcting_the_robot_seen_matches_the_joint_update_of_both():
+    observer, obs_cov = Pose(0.0, 0.0, 0.4), (0.02, 0.003, 0.001, 0.03, -0.002, 0.01)
+    target, tgt_cov = Pose(2.0, 1.5, -1.0), (0.05, -0.01, 0.004, 0.04, 0.002, 0.02)
+    r, b, var_r, var_b = 2.6, 0.25, 0.01, 0.0004
+    c = update_as_target(target, tgt_cov, observer, obs_cov, r, b, var_r, var_b, gate_nis=1e9)
+    assert c.outcome is Outcome.FUSED
+    x = np.array([*observer, *target])
+    p = np.zeros((6, 6))
+    p[:3, :3] = joint.cov3_to_matrix(obs_cov)
+    p[3:, 3:] = joint.cov3_to_matrix(tgt_cov)
+    assert joint.update_detection(x, p, 0, 1, r, b, var_r, var_b, 1e9) is Outcome.FUSED
+    assert np.allclose(c.pose, x[3:], atol=1e-12)
+    assert np.allclose(c.cov, cov3_of(p[3:, 3:].ravel()), atol=1e-12)
+    gated = update_as_target(target, tgt_cov, observer, obs_cov, r + 5.0, b, var_r, var_b)
+    assert gated.outcome is Outcome.GATED and gated.pose == target
+
+
+def test_the_less_certain_robot_is_corrected_and_a_standing_one_never_by_a_moving_one():
+    small, big = (0.01, 0.0, 0.0, 0.01, 0.0, 0.01), (0.2, 0.0, 0.0, 0.2, 0.0, 0.01)
+    assert corrected_side(small, big) is Corrected.TARGET
+    assert corrected_side(big, small) is Corrected.OBSERVER
+    assert corrected_side(small, small) is Corrected.OBSERVER
+    assert corrected_side(big, small, observer_still=True) is Corrected.TARGET
+    assert corrected_side(small, big, target_still=True) is Corrected.OBSERVER
+
+
+def test_zero_odometry_for_a_sample_or_two_is_no_standstill():
+    still = StillnessDetector(still_after_s=1.0)
+    t = 0.0
+    for k in range(300):  # 67 Hz, a dropout of two zero samples every 50
+        t = k * 0.015
+        zero = k % 50 in (10, 11)
+        still.odometry(t, 0.0 if zero else 0.1, 0.0)
+        assert not still.still_at(t)
+    for k in range(1, 100):
+        still.odometry(t + 0.015 * k, 0.0, 0.0)
+    assert still.still_at(t + 0.015 * 99)
+    still.odometry(t + 2.0, 0.05, 0.0)
+    assert not still.still_at(t + 2.0)
+
+
+# --- the replay's inputs --------------------------------------------------------------------
+
+
+def test_inputs_come_in_stamp_order_odometry_first_each_robot_from_its_start(tmp_path):
+    folder = small_log(tmp_path / "log")
+    # robot1 sees robot2 and the landmark at the same stamp as an odometry sample of both.
+    write(folder, "Robot1_Measurement.dat", [f"{T0 + 0.75:.3f} \t 14 \t 2.5 \t 0.3",
+                                             f"{T0 + 0.75:.3f} \t 27 \t 4.0 \t -0.1",
+                                             f"{T0 + 0.1:.3f} \t 27 \t 4.0 \t -0.1"])
+    log = read_log(folder)
+    inputs = replay_inputs(log, ReplayConfig())
+    keys = [(i.stamp_s, i.kind, i.robot_index) for i in inputs.inputs]
+    assert keys == sorted(keys)
+    at = [i for i in inputs.inputs if abs(i.stamp_s - 0.75) < 1e-9]
+    assert [i.kind for i in at] == [ODOMETRY, ODOMETRY, FRAME]
+    assert at[-1].sightings == (("robot2", 2.5, 0.3), ("lm6", 4.0, -0.1))  # one camera frame
+    # robot2's truth starts at 0 but its odometry at 0.5: it starts there, from truth.
+    assert inputs.starts["robot2"].stamp_s == 0.5 and inputs.starts["robot2"].pose.yaw_rad == 1.0
+    blind = replay_inputs(log, ReplayConfig(blind=("robot1",)))
+    assert blind.withheld == {"robot1": 2, "robot2": 0}
+    assert all(t != "lm6" for i in blind.inputs for t, _, _ in i.sightings)
+    with pytest.raises(ReplayError, match="not in the log's team"):
+        replay_inputs(log, ReplayConfig(blind=("robot9",)))
+
+
+# --- the hard inputs, end to end through the command line --------------------------------------
+
+
+def sim_log(folder: Path, out: Path, *extra: str) -> dict:
+    code = main(["sim", "--source", f"mrclam:{folder}", "--out", str(out), "--quiet", "--no-plots", *extra])
+    assert code == 0
+    return json.loads((out / "summary.json").read_text())
+
+
+def test_every_hard_input_is_counted_in_the_summary_and_nothing_crashes(tmp_path):
+    folder = small_log(tmp_path / "log")
+    write(folder, "Barcodes.dat", ["  1 \t 5", "  2 \t 14", "  3 \t 15", "  6 \t 27"])  # robot3 has no odometry
+    write(folder, "Robot3_Measurement.dat", [f"{T0 + 0.2:.3f} \t 5 \t 1.0 \t 0.0"])
+    rows = [f"{T0 + 0.015 * k:.3f} \t 0.1 \t 0.0" for k in range(100)]
+    rows[3], rows[4] = rows[4], rows[3]  # out of order
+    rows[20] = "12 broken"  # malformed
+    write(folder, "Robot1_Odometry.dat", rows)
+    write(folder, "Robot1_Measurement.dat", [f"{T0 + 0.2:.3f} \t 99 \t 2.5 \t 0.3",  # unknown barcode
+                                             f"{T0 + 0.3:.3f} \t 14 \t 2.5 \t 0.3",  # robot2 not started yet
+                                             f"{T0 + 0.6:.3f} \t 27 \t 4.0 \t -0.1"])
+    # robot1's truth: a gap of 0.5 s and more, then it ends 0.6 s before its odometry does.
+    truth = [f"{T0 - 1 + 0.01 * k:.3f} \t {0.001 * k} \t 0.0 \t 0.0" for k in range(130)]  # to 0.29 s
+    truth += [f"{T0 + 0.8 + 0.01 * k:.3f} \t 0.3 \t 0.0 \t 0.0" for k in range(10)]  # 0.8 to 0.89 s
+    write(folder, "Robot1_Groundtruth.dat", truth)
+    summary = sim_log(folder, tmp_path / "out")
+    hard = summary["hard_inputs"]
+    assert hard["unknown_barcodes"] == {"robot1": 1}
+    assert hard["malformed_lines"] == {"Robot1_Odometry.dat": 1}
+    assert hard["out_of_order_rows"] == {"Robot1_Odometry.dat": 1}
+    assert set(hard["missing_files"]) == {"Robot3_Odometry.dat", "Robot3_Groundtruth.dat"}
+    assert hard["robots_without_odometry"] == ["robot3"]
+    assert hard["truth_gaps"]["robot1"] == 1
+    assert hard["truth_ends_early_s"]["robot1"] == pytest.approx(1.485 - 0.89, abs=1e-6)
+    assert "robot2" in hard["low_rate_odometry"] and hard["odometry_rate_hz"]["robot2"] == pytest.approx(8.0)
+    assert summary["team"] == ["robot1", "robot2"]
+    de = summary["methods"]["de-ekf"]
+    assert de["n_skipped"] == 1  # the detection of robot2 before it started
+    # Samples (every 0.1 s) only where truth is known: never across the gap, never after its end.
+    assert de["per_robot"]["robot1"]["n_samples"] == 4  # 0.0, 0.1, 0.2 and 0.8 s
+    tum = np.loadtxt(tmp_path / "out" / "tum" / "truth" / "robot1.txt", ndmin=2)
+    assert len(tum) == 4 and not np.any((tum[:, 0] > 0.295) & (tum[:, 0] < 0.795))
+    assert len(np.loadtxt(tmp_path / "out" / "tum" / "de-ekf" / "robot1.txt", ndmin=2)) == 17  # 0.0 to 1.6 s
+
+
+def test_a_folder_that_is_no_log_is_one_line_and_exit_1(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    for source in (f"mrclam:{tmp_path / 'empty'}", f"mrclam:{tmp_path / 'nowhere'}", "somewhere"):
+        assert main(["sim", "--source", source, "--out", str(tmp_path / "o"), "--quiet"]) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("swarmloc sim: error:"), err
+    assert main(["sim", "--source", f"mrclam:{DATASET6}", "--until-s", "-1", "--out", str(tmp_path / "o")]) == 1
+    assert "--until-s" in capsys.readouterr().err
+
+
+# --- evo agrees with our figures -------------------------------------------------------------
+
+
+def evo_rmse(ref: Path, est: Path) -> float:
+    from evo.core import metrics, sync
+    from evo.tools import file_interface
+
+    traj_ref, traj_est = sync.associate_trajectories(file_interface.read_tum_trajectory_file(ref),
+                                                     file_interface.read_tum_trajectory_file(est))
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((traj_ref, traj_est))
+    return float(ape.get_statistic(metrics.StatisticsType.rmse))
+
+
+def test_evo_ape_on_our_tum_files_gives_our_position_rmse_on_a_replay(tmp_path):
+    pytest.importorskip("evo", reason="evo is a test dependency: pip install -e '.[dev]'")
+    summary = sim_log(DATASET6, tmp_path / "out", "--until-s", "60", "--methods", "dr,de-ekf")
+    for m in ("dr", "de-ekf"):
+        for rid in summary["team"]:
+            ours = summary["methods"][m]["per_robot"][rid]["pos_rmse_m"]
+            theirs = evo_rmse(tmp_path / "out" / "tum" / "truth" / f"{rid}.txt",
+                              tmp_path / "out" / "tum" / m / f"{rid}.txt")
+            assert abs(ours - theirs) < 1e-6, (m, rid, ours, theirs)
+
+
+def test_evo_ape_command_line_on_a_simulated_run(tmp_path):
+    import shutil
+    import subprocess
+    import sys
+
+    evo_ape = shutil.which("evo_ape") or str(Path(sys.executable).parent / "evo_ape")
+    assert Path(evo_ape).exists(), "evo_ape is installed with the dev extra"
+    out = tmp_path / "sim"
+    assert main(["sim", "--seeds", "1", "--steps", "300", "--methods", "dr,de-ekf", "--out", str(out), "--quiet",
+                 "--no-plots"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    for rid in ("r1", "r4"):
+        ours = summary["methods"]["de-ekf"]["per_robot"][rid]["pos_rmse_m"]
+        run = subprocess.run([evo_ape, "tum", str(out / "tum" / "truth" / f"{rid}.txt"),
+                              str(out / "tum" / "de-ekf" / f"{rid}.txt")], capture_output=True, text=True,
+                             timeout=120)
+        assert run.returncode == 0, run.stderr
+        line = next(ln for ln in run.stdout.splitlines() if ln.strip().startswith("rmse"))
+        assert abs(float(line.split()[-1]) - ours) < 1e-6, (rid, line, ours)
+
+
+# --- a simulated run, written as a log and replayed ---------------------------------------------
+
+
+def write_as_mrclam(scenario, folder: Path) -> None:
+    """The simulated run in MRCLAM's format: odometry stamped at the start of
+    the interval it covers, detections and truth at the end of each step."""
+    team = scenario.team
+    lms = landmark_ids(scenario.config)
+    subject = {rid: n + 1 for n, rid in enumerate(team)} | {lid: len(team) + 1 + n for n, lid in enumerate(lms)}
+    folder.mkdir(parents=True)
+    write(folder, "Barcodes.dat", [f"{s} {100 + s}" for s in subject.values()])
+    write(folder, "Landmark_Groundtruth.dat",
+          [f"{subject[lid]} {scenario.landmarks[lid][0]!r} {scenario.landmarks[lid][1]!r} 0 0" for lid in lms])
+    for rid in team:
+        n = subject[rid]
+        odo = [f"{T0 + o.stamp_s - o.dt_s!r} {o.v_mps!r} {o.omega_radps!r}"
+               for step in scenario.steps for o in step.odometry if o.sender == rid]
+        meas = [f"{T0 + d.stamp_s!r} {100 + subject[d.target]} {d.range_m!r} {d.bearing_rad!r}"
+                for step in scenario.steps for d in step.detections if d.sender == rid]
+        truth = [f"{T0!r} {t.x_m!r} {t.y_m!r} {t.yaw_rad!r}" for t in scenario.initial_truth if t.sender == rid]
+        truth += [f"{T0 + t.stamp_s!r} {t.x_m!r} {t.y_m!r} {t.yaw_rad!r}"
+                  for step in scenario.steps for t in step.truth if t.sender == rid]
+        write(folder, f"Robot{n}_Odometry.dat", odo)
+        write(folder, f"Robot{n}_Measurement.dat", meas)
+        write(folder, f"Robot{n}_Groundtruth.dat", truth)
+
+
+def test_a_simulated_run_written_as_a_log_replays_to_the_accuracy_of_the_simulation(tmp_path):
+    """The reader, the time-stamped filters and the replay know nothing of the
+    simulator, yet on its run written as a log they reach the accuracy that
+    the simulation's own methods reach, seed by seed, for DR and L-EKF."""
+    # A prior almost exactly true: the log starts each robot from its truth.
+    config = ScenarioConfig(steps=600, p=0.2, init_err_pos_std_m=1e-6, init_err_yaw_std_rad=1e-6)
+    # The simulation's noise, as densities over its constant dt; its prior's spread.
+    replay_config = ReplayConfig(
+        density_v_m2ps=config.sigma_v_mps ** 2 * config.dt_s,
+        density_omega_rad2ps=config.sigma_omega_radps ** 2 * config.dt_s,
+        range_std_m=config.range_std_m, range_std_per_m=0.0, bearing_std_rad=config.bearing_std_rad,
+        gate_nis=config.gate_nis, initial_std_m=config.init_err_pos_std_m,
+        initial_yaw_std_rad=config.init_err_yaw_std_rad, sample_period_s=config.dt_s)
+    ratios: dict[str, list[float]] = {"dr": [], "l-ekf": []}
+    for seed in range(4):
+        scenario = simulate(config, seed)
+        folder = tmp_path / f"seed{seed}"
+        write_as_mrclam(scenario, folder)
+        log = read_log(folder)
+        assert log.report.total() == 0 and set(log.landmarks) == {"lm6", "lm7", "lm8", "lm9"}
+        inputs = replay_inputs(log, replay_config)
+        truth_sim = truth_array(scenario)
+        for m in ratios:
+            run = run_replay(m, inputs, log.landmarks, replay_config)
+            replayed = summarize(errors(run.states, truth_on_grid(log, run.team, run.stamps_s)))
+            simulated = summarize(errors(run_method(m, scenario).states, truth_sim))
+            ratios[m].append(replayed["pos_mean_err_m"] / simulated["pos_mean_err_m"])
+    # Dead reckoning moves the same poses: equal up to the stamps' rounding.
+    assert all(abs(r - 1.0) < 0.01 for r in ratios["dr"]), ratios["dr"]
+    # L-EKF differs only where the standing robot predicts (with process noise) here
+    # and not there: the errors agree within a few percent.
+    assert all(abs(r - 1.0) < 0.1 for r in ratios["l-ekf"]), ratios["l-ekf"]
