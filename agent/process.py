@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from agent.node import ANCHOR, ESTIMATE, INTER_AGENT_CHANNELS, READY, REPLY, REQUEST, AgentNode, AgentSettings, Send
+from agent.timed import TimedAgentNode, TimedSettings
 from protocol.keys import Keys, Leaf
 from protocol.messages import Message, ProtocolError, decode
 from protocol.session import declare_publisher, direct
@@ -58,7 +59,7 @@ class TransportCounters:
 class ZenohAgentTransport:
     """This robot's keys on a Zenoh session."""
 
-    def __init__(self, session: Any, keys: Keys, settings: AgentSettings, sink: Any) -> None:
+    def __init__(self, session: Any, keys: Keys, settings: AgentSettings | TimedSettings, sink: Any) -> None:
         import zenoh
 
         self.counters = TransportCounters()
@@ -143,7 +144,7 @@ class AgentLoop:
     only wakes for real-time deadlines and for stop.
     """
 
-    def __init__(self, node: AgentNode, log: TextIO) -> None:
+    def __init__(self, node: AgentNode | TimedAgentNode, log: TextIO) -> None:
         self.node = node
         self.log = log
         # Re-entrant: Zenoh may call back on the declaring thread itself.
@@ -239,7 +240,7 @@ class AgentLoop:
 
 
 def run_agent(
-    settings: AgentSettings,
+    settings: AgentSettings | TimedSettings,
     session_opener: Any,
     keys: Keys,
     report_path: Path | None = None,
@@ -249,7 +250,8 @@ def run_agent(
 ) -> dict[str, Any]:
     """Run until ``stop`` is set (or SIGTERM/SIGINT, or the simhub leaves); return the counters."""
     stop = stop or threading.Event()
-    node = AgentNode(settings)
+    node: AgentNode | TimedAgentNode = (TimedAgentNode(settings) if isinstance(settings, TimedSettings)
+                                        else AgentNode(settings))
     loop = AgentLoop(node, log)
     me = settings.robot_id
     started = time.monotonic()
@@ -293,11 +295,12 @@ def run_agent(
     return report
 
 
-def agent_report(node: AgentNode, t: TransportCounters, wall_s: float, rss_samples: list) -> dict[str, Any]:
+def agent_report(node: AgentNode | TimedAgentNode, t: TransportCounters, wall_s: float,
+                 rss_samples: list) -> dict[str, Any]:
     """Everything an agent counted, for its report file and the run's summary."""
     c = node.counters
     times = os.times()
-    return {
+    report = {
         "robot": node.me,
         "done_step": node.done_step,
         **asdict(c),
@@ -315,6 +318,10 @@ def agent_report(node: AgentNode, t: TransportCounters, wall_s: float, rss_sampl
         "rss_mb": rss_mb(),
         "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3,
         "rss_samples": rss_samples,
+    }
+    if isinstance(node, TimedAgentNode):
+        return report
+    return report | {
         "latency_histogram": node.latency.counts,
         "latency_ms": node.latency.summary_ms(),
         "e2e_latency_histogram": node.e2e_latency.counts,

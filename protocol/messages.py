@@ -26,7 +26,7 @@ import msgpack
 from protocol.ids import SIMHUB, IdError, validate_robot_id
 
 SCHEMA_MAJOR = 1
-SCHEMA_MINOR = 1  # 1.1: the Sensors message
+SCHEMA_MINOR = 2  # 1.1: the Sensors message; 1.2: time-stamped inputs (Motion, Frame, Through, Seen, Answer)
 
 # Tolerances for covariance checks on decode: values come from filters that
 # keep symmetry by construction, so only rounding is forgiven.
@@ -154,6 +154,13 @@ def sightings(name: str, value: Any) -> tuple[tuple[str, float, float], ...]:
     return tuple(out)
 
 
+def flag(name: str, value: Any) -> bool:
+    """true or false."""
+    if value is True or value is False:
+        return value
+    raise ProtocolError(f"{name} must be true or false, got {type(value).__name__}")
+
+
 def one_of(*choices: str) -> Callable[[str, Any], str]:
     def rule(name: str, value: Any) -> str:
         if value not in choices:
@@ -175,6 +182,11 @@ Covariance = Annotated[tuple[float, ...], covariance]
 Sightings = Annotated[tuple[tuple[str, float, float], ...], sightings]
 REFUSAL_REASONS = ("order", "stale", "stationary")
 Reason = Annotated[str, one_of(*REFUSAL_REASONS)]
+Flag = Annotated[bool, flag]
+CORRECTS = ("observer", "target", "none")
+Corrects = Annotated[str, one_of(*CORRECTS)]
+OUTCOMES = ("fused", "gated", "degenerate", "none")
+OutcomeName = Annotated[str, one_of(*OUTCOMES)]
 
 _RULES: dict[type, tuple[tuple[str, Callable[[str, Any], Any]], ...]] = {}
 
@@ -408,9 +420,87 @@ class Refusal(Message):
     reason: Reason
 
 
+# --- time-stamped inputs: a robot's own clock, no shared step (schema 1.2) ---------
+
+
+@dataclass(frozen=True, slots=True)
+class Motion(Message):
+    """The control (v, omega) measured at ``stamp_s``, held until the next Motion."""
+
+    KIND: ClassVar[str] = "motion"
+    v_mps: Float
+    omega_radps: Float
+
+
+@dataclass(frozen=True, slots=True)
+class Frame(Message):
+    """One camera frame of ``sender``: every detection taken at ``stamp_s``."""
+
+    KIND: ClassVar[str] = "frame"
+    detections: Sightings
+
+    def check(self) -> None:
+        for target, _, _ in self.detections:
+            _not_itself(self.sender, target)
+
+
+@dataclass(frozen=True, slots=True)
+class Through(Message):
+    """A replay's promise to the agent whose inputs key it comes on: every input
+    of that agent that comes before a teammate's detection at ``stamp_s`` has
+    been sent. A lockstep replay sends it; a live robot's bridge need not."""
+
+    KIND: ClassVar[str] = "through"
+
+
+@dataclass(frozen=True, slots=True)
+class Seen(Message):
+    """``sender`` detected ``target`` at ``stamp_s``, and gives its belief at that stamp.
+
+    ``standing``: whether the sender serves as an anchor at that stamp
+    (``agent.anchors``). The target decides which of the two is corrected and
+    says so in its Answer.
+    """
+
+    KIND: ClassVar[str] = "seen"
+    target: RobotId
+    range_m: NonNegative
+    bearing_rad: Bearing
+    x_m: Float
+    y_m: Float
+    yaw_rad: Float
+    cov: Covariance
+    standing: Flag
+
+    def check(self) -> None:
+        _not_itself(self.sender, self.target)
+
+
+@dataclass(frozen=True, slots=True)
+class Answer(Message):
+    """``sender``'s answer to the Seen of ``target`` at ``stamp_s``.
+
+    ``corrects``: ``observer``, the observer fuses the belief given (the
+    sender's at the stamp); ``target``, the sender corrected itself with the
+    observer's belief (``outcome`` says how it went; the belief given is the
+    corrected one); ``none``, neither (the sender had not started at the
+    stamp, or no longer holds its belief of then).
+    """
+
+    KIND: ClassVar[str] = "answer"
+    target: RobotId
+    corrects: Corrects
+    outcome: OutcomeName
+    x_m: Float
+    y_m: Float
+    yaw_rad: Float
+    cov: Covariance
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.KIND: cls
-    for cls in (Tick, Odometry, Detection, Sensors, Truth, Estimate, Prior, Ready, Anchor, BeliefRequest, Belief, Refusal)
+    for cls in (Tick, Odometry, Detection, Sensors, Truth, Estimate, Prior, Ready, Anchor, BeliefRequest, Belief, Refusal,
+                Motion, Frame, Through, Seen, Answer)
 }
 
 

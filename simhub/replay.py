@@ -169,3 +169,36 @@ def replay_inputs(log: MrclamLog, config: ReplayConfig) -> ReplayInputs:
     inputs.sort(key=lambda i: (i.stamp_s, i.kind, i.robot_index))
     end_s = inputs[-1].stamp_s if inputs else 0.0
     return ReplayInputs(log.team, starts, inputs, end_s, before, withheld)
+
+
+class Round(NamedTuple):
+    """One round of a lockstep replay: each robot's inputs, in order, up to and
+    including a frame that sees a teammate (the meeting), or to the end."""
+
+    inputs: dict[str, list[Input]]  # per robot, those of this round
+    meeting: tuple[str, float] | None  # (observer, stamp) of the frame that ends it; None: the last round
+    seen: tuple[str, ...]  # the teammates that frame sees: they are told their inputs are complete
+
+
+def lockstep_rounds(replay: ReplayInputs) -> list[Round]:
+    """The replay cut at every frame that sees a teammate.
+
+    A round's inputs may all go out at once: nothing in it depends on another
+    robot, except the meeting frame, which comes last. The robots it sees are
+    sent a Through at its stamp, and the round ends when the observer has
+    estimated after it.
+    """
+    team = replay.team
+    members = set(team)
+    rounds: list[Round] = []
+    batch: dict[str, list[Input]] = {r: [] for r in team}
+    for item in replay.inputs:
+        rid = team[item.robot_index]
+        batch[rid].append(item)
+        if item.kind == FRAME:
+            seen = tuple(dict.fromkeys(t for t, _, _ in item.sightings if t in members and t != rid))
+            if seen:
+                rounds.append(Round(batch, (rid, item.stamp_s), seen))
+                batch = {r: [] for r in team}
+    rounds.append(Round(batch, None, tuple(team)))
+    return rounds

@@ -26,6 +26,11 @@ from protocol.messages import (
     Sensors,
     Tick,
     Truth,
+    Answer,
+    Frame,
+    Motion,
+    Seen,
+    Through,
     decode,
 )
 
@@ -43,6 +48,11 @@ EXAMPLES = [
     BeliefRequest("r1", 0.05, 0, "r2", 1.25),
     Belief("r2", 0.05, 0, "r1", 0.5, 1.5, -2.0, 0.3, COV),
     Refusal("r2", 0.05, 0, "r1", "order"),
+    Motion("robot1", 12.345, 0.2, -0.1),
+    Frame("robot1", 12.5, (("robot2", 2.5, -3.1), ("lm7", 4.0, 0.2))),
+    Through("simhub", 12.5),
+    Seen("robot1", 12.5, "robot2", 2.5, -3.1, 1.5, -2.0, 0.3, COV, False),
+    Answer("robot2", 12.5, "robot1", "target", "fused", 1.0, 0.5, -0.2, COV),
     Sensors("r1", 0.05, 0, 0.2, -0.4, 0.05, (("r3", 2.5, -3.1), ("L2", 7.0, math.pi)), 1.7e9),
     Sensors("r4", 0.05, 0, 0.2, 0.0, 0.05, (), 0.0),
 ]

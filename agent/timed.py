@@ -1,0 +1,419 @@
+"""The agent of one robot on its own clock: time-stamped inputs, no shared step.
+
+Like ``agent.node``, a state machine with no transport and no clock of its
+own: ``handle(msg, now_s)`` returns what to send. Its inputs, on the robot's
+``sensors`` key, are Motion (the control at a stamp, held until the next)
+and Frame (every detection of one camera frame), in stamp order; its
+initial belief is a Prior, stamped where the robot starts.
+
+One input at a time, in order:
+
+- Motion: predict to its stamp with the held control, then hold the new one
+  (``agent.timeline``).
+- Frame at stamp t: predict to t, then take the detections in their order.
+  A landmark of known position corrects this robot (``--anchors
+  landmarks``). A teammate j is sent a Seen: this robot's belief at t and
+  the measurement. j works out its own belief at t, decides which of the
+  two is corrected (``agent.anchors.corrected_side``), corrects itself or
+  not, and answers. If the observer is to be corrected, it fuses j's belief.
+  Only then does the next detection, or input, go. After the frame, an
+  Estimate.
+
+A Seen at stamp t is answered once this robot's inputs are complete through
+t: in lockstep (``clocked_by_through``), after a Through at t or later from
+the replay, and the answer is then exactly the in-process one; otherwise
+once its own inputs have reached t (a live robot, a replay in real time). An answer for a stamp behind the
+filter comes from its history (``history_s``); one older than that says
+``none``. A correction for a past stamp is applied to the current belief and
+counted as late.
+
+``Estimate.step`` counts the inputs processed, so a replay can wait for the
+estimate that follows a given input. Estimates go out after each frame, after
+each correction by a teammate's detection, after a Through, and on motion
+alone at most every ``estimate_every_s`` of stamp time.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Mapping, NamedTuple
+
+from agent.anchors import ANCHOR_POLICIES, Corrected, StillnessDetector, corrected_side
+from agent.ekf import CHI2_2DOF_999, Outcome
+from agent.filter import ControlNoise, MeasurementNoise, RobotFilter
+from agent.models import Pose, cov3_of, rowmajor_of
+from agent.node import ESTIMATE, READY, REPLY, REQUEST, Send
+from agent.timeline import DEFAULT_HISTORY_S, TimedFilter
+from protocol.messages import Answer, Estimate, Frame, Message, Motion, Prior, Ready, Seen, Through
+
+TIMED_POLICIES = tuple(p for p in ANCHOR_POLICIES if p != "schedule")
+
+
+class LandmarkPosition(NamedTuple):
+    x_m: float
+    y_m: float
+    x_std_m: float
+    y_std_m: float
+
+
+@dataclass(frozen=True)
+class TimedSettings:
+    robot_id: str
+    team: tuple[str, ...]
+    anchors: str = "landmarks"
+    control_noise: ControlNoise = field(default_factory=ControlNoise)
+    measurement_noise: MeasurementNoise = field(default_factory=MeasurementNoise)
+    gate_nis: float = CHI2_2DOF_999
+    landmarks: Mapping[str, LandmarkPosition] = field(default_factory=dict)
+    history_s: float = DEFAULT_HISTORY_S
+    # None: wait for every answer (lockstep). Else give a Seen up after this.
+    reply_timeout_s: float | None = None
+    estimate_every_s: float = 0.1
+    # True: only Through messages say our inputs are complete (a lockstep replay sends
+    # them). False: our own inputs do (a live robot, or a replay in real time).
+    clocked_by_through: bool = False
+    max_buffered_inputs: int = 100_000
+    observers: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.robot_id not in self.team:
+            raise ValueError(f"robot {self.robot_id!r} is not in the team {list(self.team)}")
+        if len(set(self.team)) != len(self.team):
+            raise ValueError(f"the team lists a robot twice: {list(self.team)}")
+        if self.anchors not in TIMED_POLICIES:
+            raise ValueError(f"anchors must be one of {', '.join(TIMED_POLICIES)} for time-stamped inputs, "
+                             f"got {self.anchors!r}")
+
+
+@dataclass
+class TimedCounters:
+    inputs: int = 0
+    frames: int = 0
+    fused: int = 0
+    gated: int = 0
+    degenerate: int = 0
+    corrected_target: int = 0  # our detections of a teammate that corrected it, not us
+    corrected_by_teammates: int = 0  # teammates' detections of us that corrected us
+    corrected_late: int = 0  # of those, applied after we had moved past their stamp
+    skipped_not_started: int = 0  # a teammate that had not started, or no longer held its belief of then
+    skipped_timeout: int = 0
+    skipped_lost: int = 0
+    unknown_targets: int = 0  # detections of neither a landmark we know nor a teammate
+    landmarks_unused: int = 0  # landmark detections under a policy other than landmarks
+    too_old: int = 0  # inputs stamped before the filter: dropped
+    rejected: int = 0
+    stale: int = 0  # answers to a Seen we no longer wait for
+    dropped_inputs: int = 0
+
+    @property
+    def skipped(self) -> int:
+        return self.skipped_not_started + self.skipped_timeout + self.skipped_lost
+
+
+@dataclass
+class _FrameWork:
+    frame: Frame
+    step: int
+    next_index: int = 0
+    waiting_for: str | None = None
+    deadline_s: float | None = None
+
+
+class TimedAgentNode:
+    def __init__(self, settings: TimedSettings) -> None:
+        self.settings = settings
+        self.me = settings.robot_id
+        self.team_set = frozenset(settings.team)
+        self.counters = TimedCounters()
+        self.filter: TimedFilter | None = None
+        self.still = StillnessDetector()
+        self.log: list[str] = []
+        self._inputs: deque[Motion | Frame] = deque()
+        self._work: _FrameWork | None = None
+        self._requests: list[Seen] = []  # Seen waiting for our inputs to reach their stamp
+        self._through_s = float("-inf")
+        self._last_estimate_stamp_s = float("-inf")
+        self._last_estimate_step = -1
+        self._seen: set[str] = set()
+        self._observers_seen: set[str] = set()
+        self._lost: set[str] = set()
+
+    # --- what the transport asks -------------------------------------------------------
+
+    @property
+    def done_step(self) -> int:
+        return self.counters.inputs
+
+    @property
+    def busy(self) -> bool:
+        return self._work is not None
+
+    @property
+    def ready(self) -> bool:
+        return (self.filter is not None and self._seen >= self.team_set - {self.me}
+                and self._observers_seen >= set(self.settings.observers))
+
+    def next_deadline_s(self) -> float | None:
+        return None if self._work is None else self._work.deadline_s
+
+    def estimate_sent(self, step: int, now_s: float, wall_s: float | None = None) -> None:
+        """Estimates are not timed here (their stamps are the log's, not the wall clock's)."""
+
+    def _reject(self, why: str) -> list[Send]:
+        self.counters.rejected += 1
+        self.log.append(why)
+        return []
+
+    def _ready_message(self) -> list[Send]:
+        return [Send(READY, None, Ready(self.me, 0.0))]
+
+    def observer_alive(self, name: str, now_s: float) -> list[Send]:
+        was = self.ready
+        self._observers_seen.add(name)
+        return self._ready_message() if self.ready and not was else []
+
+    def peer_alive(self, robot_id: str, now_s: float) -> list[Send]:
+        if robot_id not in self.team_set or robot_id == self.me:
+            return []
+        self._lost.discard(robot_id)
+        was = self.ready
+        self._seen.add(robot_id)
+        return self._ready_message() if self.ready and not was else []
+
+    def peer_lost(self, robot_id: str, now_s: float) -> list[Send]:
+        if robot_id not in self.team_set or robot_id == self.me:
+            return []
+        self._lost.add(robot_id)
+        self._requests = [r for r in self._requests if r.sender != robot_id]
+        w = self._work
+        if w is not None and w.waiting_for == robot_id:
+            self.counters.skipped_lost += 1
+            w.waiting_for = None
+            return self._continue(now_s)
+        return []
+
+    def tick(self, now_s: float) -> list[Send]:
+        w = self._work
+        if w is not None and w.deadline_s is not None and now_s >= w.deadline_s:
+            self.counters.skipped_timeout += 1
+            w.waiting_for = None
+            return self._continue(now_s)
+        return []
+
+    # --- inputs ----------------------------------------------------------------------------
+
+    def handle(self, msg: Message, now_s: float) -> list[Send]:
+        if isinstance(msg, Motion | Frame):
+            if msg.sender != self.me:
+                return self._reject(f"{msg.KIND} of {msg.sender!r} sent to {self.me!r}")
+            if len(self._inputs) >= self.settings.max_buffered_inputs:
+                self.counters.dropped_inputs += 1
+                return []
+            self._inputs.append(msg)
+            return self._continue(now_s)
+        if isinstance(msg, Seen):
+            return self._on_seen(msg, now_s)
+        if isinstance(msg, Answer):
+            return self._on_answer(msg, now_s)
+        if isinstance(msg, Through):
+            self._through_s = max(self._through_s, msg.stamp_s)
+            out = self._answer_waiting(now_s)
+            if self.filter is not None and self._work is None and self._last_estimate_step != self.counters.inputs:
+                out.append(self._estimate(self.filter.stamp_s))
+            return out
+        if isinstance(msg, Prior):
+            return self._on_prior(msg, now_s)
+        return self._reject(f"unexpected {msg.KIND} message from {msg.sender!r}")
+
+    def _on_prior(self, msg: Prior, now_s: float) -> list[Send]:
+        if msg.sender != self.me:
+            return self._reject(f"prior of {msg.sender!r} sent to {self.me!r}")
+        if self.filter is None:
+            s = self.settings
+            self.filter = TimedFilter(RobotFilter(self.me, Pose(msg.x_m, msg.y_m, msg.yaw_rad), cov3_of(msg.cov),
+                                                  s.control_noise, s.measurement_noise, s.gate_nis),
+                                      msg.stamp_s, s.history_s)
+        out = self._ready_message() if self.ready else []
+        return out + self._continue(now_s)
+
+    def _estimate(self, stamp_s: float) -> Send:
+        f = self.filter
+        assert f is not None
+        self._last_estimate_stamp_s = stamp_s
+        self._last_estimate_step = self.counters.inputs
+        return Send(ESTIMATE, None, Estimate(self.me, stamp_s, self.counters.inputs, f.pose.x_m, f.pose.y_m,
+                                             f.pose.yaw_rad, rowmajor_of(f.cov)))
+
+    def _complete_through_s(self) -> float:
+        if self.settings.clocked_by_through or self.filter is None:
+            return self._through_s
+        return max(self._through_s, self.filter.stamp_s)
+
+    # --- our own inputs, one at a time -----------------------------------------------------
+
+    def _continue(self, now_s: float) -> list[Send]:
+        """Finish the frame in hand if it can be, then take inputs until one must wait."""
+        out: list[Send] = []
+        if self.filter is None:
+            return out
+        if self._work is not None:
+            out += self._work_on_frame(now_s)
+        while self._work is None and self._inputs:
+            msg = self._inputs.popleft()
+            tf = self.filter
+            if msg.stamp_s < tf.stamp_s:
+                self.counters.too_old += 1
+                self.log.append(f"{msg.KIND} stamped {msg.stamp_s:.3f} s is older than the filter's "
+                                f"{tf.stamp_s:.3f} s: dropped")
+                continue
+            self.counters.inputs += 1
+            if isinstance(msg, Motion):
+                tf.odometry(msg.stamp_s, msg.v_mps, msg.omega_radps)
+                self.still.odometry(msg.stamp_s, msg.v_mps, msg.omega_radps)
+                if msg.stamp_s - self._last_estimate_stamp_s >= self.settings.estimate_every_s:
+                    out.append(self._estimate(msg.stamp_s))
+            else:
+                tf.predict_to(msg.stamp_s)
+                self.counters.frames += 1
+                self._work = _FrameWork(msg, self.counters.inputs)
+                out += self._work_on_frame(now_s)
+            out += self._answer_waiting(now_s)
+        return out
+
+    def _standing(self, stamp_s: float) -> bool:
+        return self.settings.anchors == "stationary" and self.still.still_at(stamp_s)
+
+    def _count(self, outcome: Outcome) -> None:
+        c = self.counters
+        if outcome is Outcome.FUSED:
+            c.fused += 1
+        elif outcome is Outcome.GATED:
+            c.gated += 1
+        else:
+            c.degenerate += 1
+
+    def _work_on_frame(self, now_s: float) -> list[Send]:
+        w = self._work
+        tf = self.filter
+        assert w is not None and tf is not None
+        if w.waiting_for is not None:
+            return []
+        detections = w.frame.detections
+        t = w.frame.stamp_s
+        while w.next_index < len(detections):
+            target, range_m, bearing_rad = detections[w.next_index]
+            w.next_index += 1
+            lm = self.settings.landmarks.get(target)
+            if lm is not None:
+                if self.settings.anchors == "landmarks":
+                    cov_xy = (lm.x_std_m * lm.x_std_m, 0.0, lm.y_std_m * lm.y_std_m)
+                    self._count(tf.filter.fuse_landmark(lm.x_m, lm.y_m, cov_xy, range_m, bearing_rad))
+                else:
+                    self.counters.landmarks_unused += 1
+                continue
+            if target not in self.team_set:
+                self.counters.unknown_targets += 1
+                continue
+            if target in self._lost:
+                self.counters.skipped_lost += 1
+                continue
+            w.waiting_for = target
+            timeout = self.settings.reply_timeout_s
+            w.deadline_s = None if timeout is None else now_s + timeout
+            p = tf.pose
+            seen = Seen(self.me, t, target, range_m, bearing_rad, p.x_m, p.y_m, p.yaw_rad, rowmajor_of(tf.cov),
+                        self._standing(t))
+            return [Send(REQUEST, target, seen)]
+        self._work = None
+        tf.corrected()
+        return [self._estimate(t)]
+
+    def _on_answer(self, msg: Answer, now_s: float) -> list[Send]:
+        if msg.target != self.me:
+            return self._reject(f"answer for {msg.target!r} sent to {self.me!r}")
+        w = self._work
+        if w is None or w.waiting_for != msg.sender or msg.stamp_s != w.frame.stamp_s:
+            self.counters.stale += 1
+            return []
+        tf = self.filter
+        assert tf is not None
+        if msg.corrects == "observer":
+            self._count(tf.filter.fuse_robot(Pose(msg.x_m, msg.y_m, msg.yaw_rad), cov3_of(msg.cov),
+                                             *self._measurement_of(w)))
+        elif msg.corrects == "target":
+            self.counters.corrected_target += 1
+            self._count(Outcome(msg.outcome))
+        else:
+            self.counters.skipped_not_started += 1
+        w.waiting_for = None
+        w.deadline_s = None
+        return self._continue(now_s)
+
+    @staticmethod
+    def _measurement_of(w: _FrameWork) -> tuple[float, float]:
+        _, range_m, bearing_rad = w.frame.detections[w.next_index - 1]
+        return range_m, bearing_rad
+
+    # --- teammates' detections of us -----------------------------------------------------------
+
+    def _on_seen(self, msg: Seen, now_s: float) -> list[Send]:
+        if msg.target != self.me:
+            return self._reject(f"seen of {msg.target!r} sent to {self.me!r}")
+        if msg.sender not in self.team_set:
+            return self._reject(f"seen from unknown robot {msg.sender!r}")
+        if self.filter is None or msg.stamp_s > self._complete_through_s():
+            if len(self._requests) >= len(self.settings.team) * 64:
+                self.counters.dropped_inputs += 1
+                return [self._answer_none(msg)]
+            self._requests.append(msg)
+            return []
+        return self._answer(msg)
+
+    def _answer_waiting(self, now_s: float) -> list[Send]:
+        if not self._requests or self.filter is None:
+            return []
+        through = self._complete_through_s()
+        due = [r for r in self._requests if r.stamp_s <= through]
+        if not due:
+            return []
+        self._requests = [r for r in self._requests if r.stamp_s > through]
+        out: list[Send] = []
+        for req in due:
+            out += self._answer(req)
+        return out
+
+    def _answer_none(self, req: Seen) -> Send:
+        f = self.filter
+        pose, cov = (f.pose, f.cov) if f is not None else (Pose(0.0, 0.0, 0.0), (0.0,) * 6)
+        return Send(REPLY, req.sender, Answer(self.me, req.stamp_s, req.sender, "none", "none", pose.x_m, pose.y_m,
+                                              pose.yaw_rad, rowmajor_of(cov)))
+
+    def _answer(self, req: Seen) -> list[Send]:
+        tf = self.filter
+        assert tf is not None
+        t = req.stamp_s
+        if t >= tf.stamp_s:
+            tf.predict_to(t)  # as a measurement at t would: the in-process replay does the same
+            at_t, late = (tf.pose, tf.cov), False
+        else:
+            at_t, late = tf.belief_at(t), True
+            if at_t is None:  # before we started, or older than our history: the observer counts it
+                return [self._answer_none(req)]
+        observer_pose = Pose(req.x_m, req.y_m, req.yaw_rad)
+        observer_cov = cov3_of(req.cov)
+        side = corrected_side(observer_cov, at_t[1], req.standing, self._standing(t))
+        if side is Corrected.OBSERVER:
+            pose, cov = at_t
+            return [Send(REPLY, req.sender, Answer(self.me, t, req.sender, "observer", "none", pose.x_m, pose.y_m,
+                                                   pose.yaw_rad, rowmajor_of(cov)))]
+        outcome = tf.filter.fuse_seen_by(observer_pose, observer_cov, req.range_m, req.bearing_rad)
+        tf.corrected()
+        self.counters.corrected_by_teammates += outcome is Outcome.FUSED
+        self.counters.corrected_late += late and outcome is Outcome.FUSED
+        p = tf.pose
+        out = [Send(REPLY, req.sender, Answer(self.me, t, req.sender, "target", outcome.value, p.x_m, p.y_m,
+                                              p.yaw_rad, rowmajor_of(tf.cov)))]
+        if self._work is None:
+            out.append(self._estimate(tf.stamp_s))
+        return out

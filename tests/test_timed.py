@@ -1,0 +1,172 @@
+"""Time-stamped agents over an in-memory bus: the lockstep replay's rounds give
+exactly the in-process replay; real-time answers come from the history."""
+
+from __future__ import annotations
+
+import math
+import random
+from collections import deque
+
+import numpy as np
+import pytest
+
+from agent.node import ESTIMATE, READY, REPLY, REQUEST
+from agent.timed import LandmarkPosition, TimedAgentNode, TimedSettings
+from agent.models import rowmajor_of
+from protocol.messages import Answer, Estimate, Frame, Motion, Prior, Seen, Through, decode
+from simhub.mrclam import read_log
+from simhub.replay import FRAME, ReplayConfig, lockstep_rounds, replay_inputs
+from swarmloc.eval.replay import run_replay
+from tests.test_mrclam import DATASET6, small_log
+
+
+def settings_for(rid, team, config, landmarks, **kw):
+    return TimedSettings(rid, team, config.anchors, config.control_noise(), config.measurement_noise(),
+                         config.gate_nis, {k: LandmarkPosition(*v) for k, v in landmarks.items()}, **kw)
+
+
+def as_message(rid, item):
+    return Frame(rid, item.stamp_s, item.sightings) if item.kind == FRAME else Motion(rid, item.stamp_s, item.v_mps,
+                                                                                      item.omega_radps)
+
+
+class Bus:
+    """Delivers what nodes send, through the wire format, in an order the test picks."""
+
+    def __init__(self, nodes, rng=None):
+        self.nodes = nodes
+        self.queue = deque()
+        self.rng = rng
+        self.estimates = {}  # (robot, step) -> the last Estimate
+        self.max_step = dict.fromkeys(nodes, -1)
+
+    def take(self, sender, sends):
+        for s in sends:
+            msg = decode(s.msg.encode())
+            if s.channel == ESTIMATE:
+                self.estimates[(sender, msg.step)] = msg
+                self.max_step[sender] = max(self.max_step[sender], msg.step)
+            elif s.channel in (REQUEST, REPLY):
+                self.queue.append((s.to, msg))
+            else:
+                assert s.channel == READY
+
+    def give(self, rid, msg):
+        self.take(rid, self.nodes[rid].handle(msg, 0.0))
+
+    def pump(self):
+        while self.queue:
+            k = self.rng.randrange(len(self.queue)) if self.rng else 0
+            self.queue.rotate(-k)
+            to, msg = self.queue.popleft()
+            self.queue.rotate(k)
+            self.give(to, msg)
+
+
+def start(log, config, inputs, **kw):
+    team = tuple(inputs.starts)
+    landmarks = {k: tuple(v) for k, v in log.landmarks.items()}
+    nodes = {r: TimedAgentNode(settings_for(r, team, config, landmarks, **kw)) for r in team}
+    bus = Bus(nodes)
+    for r, s in inputs.starts.items():
+        for other in team:
+            bus.take(r, nodes[r].peer_alive(other, 0.0))
+        bus.give(r, Prior(r, s.stamp_s, 0, *s.pose, rowmajor_of(config.initial_cov())))
+    return nodes, bus
+
+
+def run_lockstep(log, config, inputs, rng):
+    """What the lockstep replay does, in memory; the order of deliveries within a round is shuffled."""
+    nodes, bus = start(log, config, inputs, clocked_by_through=True)
+    bus.rng = rng
+    sent = dict.fromkeys(nodes, 0)
+    for rnd in lockstep_rounds(inputs):
+        order = [r for r in nodes if rnd.inputs[r]]
+        rng.shuffle(order)  # the observer may well go before the robots it sees
+        for r in order:
+            for item in rnd.inputs[r]:
+                bus.give(r, as_message(r, item))
+                sent[r] += 1
+                if rng.random() < 0.01:
+                    bus.pump()
+        stamp = rnd.meeting[1] if rnd.meeting else inputs.end_s
+        for r in rnd.seen:
+            bus.give(r, Through("simhub", stamp))
+        bus.pump()
+        waiting = [rnd.meeting[0]] if rnd.meeting else list(nodes)
+        for r in waiting:
+            assert bus.max_step[r] >= sent[r], (rnd.meeting, r)  # the round's barrier is reached
+    return nodes, bus
+
+
+@pytest.mark.parametrize("anchors", ["landmarks", "none", "stationary"])
+def test_the_lockstep_rounds_give_exactly_the_in_process_replay(anchors):
+    log = read_log(DATASET6)
+    config = ReplayConfig(anchors=anchors, until_s=60.0)
+    inputs = replay_inputs(log, config)
+    expected = {}
+    reference = run_replay("de-ekf", inputs, log.landmarks, config,
+                           trace=lambda r, n, pose, cov: expected.__setitem__((r, n), (pose, cov)))
+    nodes, bus = run_lockstep(log, config, inputs, random.Random(7))
+    assert len(expected) > 500
+    worst = 0.0
+    for key, (pose, cov) in expected.items():
+        est = bus.estimates[key]
+        worst = max(worst, abs(est.x_m - pose.x_m), abs(est.y_m - pose.y_m), abs(est.yaw_rad - pose.yaw_rad),
+                    max(abs(a - b) for a, b in zip(est.cov, rowmajor_of(cov))))
+    assert worst <= 1e-9
+    c = reference.counts
+    assert sum(n.counters.fused for n in nodes.values()) == sum(c.fused.values())
+    assert sum(n.counters.gated for n in nodes.values()) == sum(c.gated.values())
+    assert sum(n.counters.corrected_target for n in nodes.values()) == sum(c.corrected_target.values())
+    assert sum(n.counters.skipped for n in nodes.values()) == sum(c.skipped.values())
+    assert all(n.counters.rejected == 0 and n.counters.too_old == 0 for n in nodes.values())
+
+
+def test_a_seen_from_the_past_is_answered_from_the_history_and_beyond_it_with_none(tmp_path):
+    log = read_log(small_log(tmp_path / "log"))
+    config = ReplayConfig(anchors="none")
+    inputs = replay_inputs(log, config)
+    nodes, bus = start(log, config, inputs, history_s=0.5)
+    a = nodes["robot1"]
+    for item in inputs.inputs:
+        if inputs.team[item.robot_index] == "robot1" and item.kind != FRAME:
+            bus.give("robot1", as_message("robot1", item))
+    assert a.filter.stamp_s == pytest.approx(1.485)
+    wide = rowmajor_of((4.0, 0.0, 0.0, 4.0, 0.0, 0.1))
+    out = a.handle(Seen("robot2", 1.2, "robot1", 2.0, 0.1, 3.0, 0.0, 1.0, wide, False), 0.0)
+    answer = out[0].msg
+    assert isinstance(answer, Answer) and answer.corrects == "observer"  # robot2 is far less certain
+    past = a.filter.belief_at(1.2)
+    assert (answer.x_m, answer.y_m) == (past[0].x_m, past[0].y_m) and a.filter.stamp_s == pytest.approx(1.485)
+    out = a.handle(Seen("robot2", 0.5, "robot1", 2.0, 0.1, 3.0, 0.0, 1.0, wide, False), 0.0)
+    assert out[0].msg.corrects == "none"  # 1 s back, beyond a 0.5 s history
+    # A certain observer corrects us, late: applied to our belief now, and counted.
+    sure = rowmajor_of((1e-6, 0.0, 0.0, 1e-6, 0.0, 1e-6))
+    before = a.filter.cov
+    there = a.filter.belief_at(1.3)[0]
+    out = a.handle(Seen("robot2", 1.3, "robot1", 1.5 - there.x_m, 0.0, 1.5, there.y_m, math.pi, sure, False), 0.0)
+    assert out[0].msg.corrects == "target" and a.counters.corrected_late == 1
+    assert a.filter.cov[0] < before[0]
+    assert isinstance(out[1].msg, Estimate)
+
+
+def test_a_live_robot_answers_once_its_own_inputs_reach_the_stamp_and_times_out_on_a_silent_teammate(tmp_path):
+    log = read_log(small_log(tmp_path / "log"))
+    config = ReplayConfig(anchors="none")
+    inputs = replay_inputs(log, config)
+    nodes, bus = start(log, config, inputs, reply_timeout_s=0.2)
+    a = nodes["robot1"]
+    seen = Seen("robot2", 0.6, "robot1", 2.0, 0.1, 3.0, 0.0, 1.0, rowmajor_of((4.0, 0, 0, 4.0, 0, 0.1)), False)
+    assert a.handle(seen, 0.0) == []  # robot1 is at 0.0 s: it waits for its inputs
+    out = a.handle(Motion("robot1", 0.7, 0.1, 0.0), 0.0)
+    assert any(isinstance(s.msg, Answer) for s in out)
+    # robot1 sees robot2, which never answers: the frame is given up at its deadline.
+    out = a.handle(Frame("robot1", 0.8, (("robot2", 2.5, 0.3),)), 10.0)
+    assert isinstance(out[0].msg, Seen) and a.busy and a.next_deadline_s() == pytest.approx(10.2)
+    assert a.handle(Motion("robot1", 0.9, 0.1, 0.0), 10.1) == []  # held behind the frame
+    out = a.tick(10.25)
+    assert a.counters.skipped_timeout == 1 and not a.busy and a.filter.stamp_s == pytest.approx(0.9)
+    assert any(isinstance(s.msg, Estimate) for s in out)
+    assert a.handle(Answer("robot2", 0.8, "robot1", "observer", "none", 0, 0, 0, (1, 0, 0, 0, 1, 0, 0, 0, 1)),
+                    10.3) == [] and a.counters.stale == 1
