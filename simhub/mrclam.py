@@ -198,6 +198,12 @@ def _in_time_order(rows: list[tuple[float, ...]], name: str, report: ReadReport)
     return sorted(rows, key=lambda r: r[0])
 
 
+def read_landmarks(path: Path, report: ReadReport | None = None) -> dict[str, Landmark]:
+    """A ``Landmark_Groundtruth.dat`` file: landmark id -> position and its std."""
+    rows = _rows(Path(path), 5, report if report is not None else ReadReport())
+    return {landmark_id(int(subject)): Landmark(x, y, sx, sy) for subject, x, y, sx, sy in rows}
+
+
 def read_log(folder: Path) -> MrclamLog:
     """Read every file of an MRCLAM log folder."""
     folder = Path(folder)
@@ -215,12 +221,9 @@ def read_log(folder: Path) -> MrclamLog:
             subjects.setdefault(int(m.group(1)), set()).add(m.group(2))
     if not subjects:
         raise MrclamError(f"{folder} is not an MRCLAM log: it has no Robot<N>_*.dat file")
-    landmarks: dict[str, Landmark] = {}
     landmark_path = folder / "Landmark_Groundtruth.dat"
-    if landmark_path.is_file():
-        for subject, x, y, sx, sy in _rows(landmark_path, 5, report):
-            landmarks[landmark_id(int(subject))] = Landmark(x, y, sx, sy)
-    else:
+    landmarks = read_landmarks(landmark_path, report) if landmark_path.is_file() else {}
+    if not landmark_path.is_file():
         report.missing_files.append(landmark_path.name)
 
     odometry_rows: dict[str, list[tuple[float, ...]]] = {}

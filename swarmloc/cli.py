@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn, Sequence
 
-from protocol.ids import IdError
+from protocol.ids import IdError, validate_robot_id
 from protocol.keys import DEFAULT_TEAM
 from protocol.session import MODES, NetError, ZenohOptions
 from simhub.config import (
@@ -34,6 +34,7 @@ from swarmloc.launch import RERUN_MODES
 from swarmloc.viz.web import DEFAULT_RERUN_URL
 
 if TYPE_CHECKING:
+    from agent.timed import TimedSettings
     from simhub.replay import ReplayConfig
 
 EXIT_USAGE = 1
@@ -183,6 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
     swarm.add_argument("--tap", action="store_true",
                        help="also record every detection and inter-agent message: an independent count per step "
                             "(transport_per_step.csv) and end-to-end latency; costs some CPU")
+    _add_source_flags(swarm)
     _add_scenario_flags(swarm, overrides=SWARM_DEFAULTS)
 
     agent = sub.add_parser(
@@ -197,6 +199,16 @@ def build_parser() -> argparse.ArgumentParser:
     agent.add_argument("--reply-timeout-s", type=_finite_float, metavar="S",
                        help="skip a partner's reply after this long (real time); default: wait (lockstep)")
     agent.add_argument("--report", type=Path, metavar="FILE.json", help="write the counters here on exit")
+    timed = agent.add_argument_group(
+        "time-stamped inputs (a live robot or a replayed log; docs/protocol.md, \"Time-stamped inputs\")")
+    timed.add_argument("--anchors", choices=("landmarks", "stationary", "none"),
+                       help="take Motion and Frame inputs on the robot's own clock, with this anchor policy "
+                            "(default: the simulator's steps and the paper's schedule)")
+    timed.add_argument("--landmark-file", type=Path, metavar="FILE",
+                       help="known landmarks: an MRCLAM Landmark_Groundtruth.dat, or JSON {\"id\": [x, y, x_std, y_std]}")
+    timed.add_argument("--lockstep", action="store_true",
+                       help="answer teammates only once a lockstep replay says the inputs are complete (Through); "
+                            "without it, the agent runs in real time with --reply-timeout-s (default: 0.5 s)")
     _add_child_flags(agent)
     _add_scenario_flags(agent, only=ScenarioConfig.AGENT_SETTINGS)
     add_zenoh_args(agent)
@@ -214,6 +226,7 @@ def build_parser() -> argparse.ArgumentParser:
     simhub.add_argument("--barrier-timeout-s", type=_finite_float, default=DEFAULT_BARRIER_TIMEOUT_S, metavar="S",
                         help=f"lockstep: drop an agent that is silent for this long (default: {DEFAULT_BARRIER_TIMEOUT_S:g})")
     simhub.add_argument("--report", type=Path, metavar="FILE.json", help="write the run's statistics here")
+    _add_source_flags(simhub)
     _add_child_flags(simhub)
     _add_scenario_flags(simhub)
     add_zenoh_args(simhub)
@@ -243,6 +256,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"stream live to a Rerun viewer at URL (default: {DEFAULT_RERUN_URL}, a native `rerun`)")
     viewer.add_argument("--team", default=DEFAULT_TEAM, help=f"team name (default: {DEFAULT_TEAM})")
     viewer.add_argument("--recording-id", default=None, help="Rerun recording id (default: a new one)")
+    viewer.add_argument("--landmark-file", type=Path, metavar="FILE",
+                        help="draw these landmarks instead of the scenario's: an MRCLAM Landmark_Groundtruth.dat, "
+                             "or JSON {\"id\": [x, y, x_std, y_std]}")
     viewer.add_argument("--report", type=Path, metavar="FILE.json", help="write lag, backlog and CPU here on exit")
     _add_scenario_flags(viewer, only=("robots", "robot_ids", "landmarks", "area_width_m", "area_height_m"))
     viewer.add_argument("--exit-with-parent", action="store_true",
@@ -390,6 +406,48 @@ def _non_negative_seed(args: argparse.Namespace) -> None:
         raise CliError(f"--seed must be >= 0, got {args.seed}")
 
 
+def read_landmark_file(path: Path) -> dict[str, tuple[float, float, float, float]]:
+    """Landmarks from an MRCLAM ``.dat`` file or a JSON object; a bad file is a CliError."""
+    import json
+
+    from simhub.mrclam import ReadReport, read_landmarks
+
+    if not path.is_file():
+        raise CliError(f"--landmark-file: {path} is not a file")
+    if path.suffix == ".dat":
+        report = ReadReport()
+        found = read_landmarks(path, report)
+        if report.total() or not found:
+            raise CliError(f"--landmark-file: {path} has no valid landmark rows (subject x y x_std y_std)")
+        return {k: tuple(v) for k, v in found.items()}
+    try:
+        data = json.loads(path.read_text())
+        out = {}
+        for name, value in data.items():
+            validate_robot_id(name)
+            x, y, sx, sy = (float(v) for v in value)
+            if not all(math.isfinite(v) for v in (x, y, sx, sy)) or sx < 0 or sy < 0:
+                raise ValueError(f"{name}: positions must be finite and stds >= 0")
+            out[name] = (x, y, sx, sy)
+        return out
+    except (ValueError, TypeError, AttributeError, IdError) as exc:
+        raise CliError(f"--landmark-file: {path} is not a JSON object of id: [x, y, x_std, y_std] ({exc})") from None
+
+
+def _timed_settings(args: argparse.Namespace, config: ScenarioConfig) -> TimedSettings:
+    from agent.timed import LandmarkPosition, TimedSettings
+    from simhub.replay import ReplayConfig
+
+    log = ReplayConfig(anchors=args.anchors)
+    landmarks = read_landmark_file(args.landmark_file) if args.landmark_file is not None else {}
+    if args.anchors == "landmarks" and not landmarks:
+        raise CliError("--anchors landmarks needs --landmark-file FILE")
+    timeout = None if args.lockstep else (args.reply_timeout_s or 0.5)
+    return TimedSettings(args.id, config.team, args.anchors, log.control_noise(), log.measurement_noise(),
+                         log.gate_nis, {k: LandmarkPosition(*v) for k, v in landmarks.items()},
+                         reply_timeout_s=timeout, clocked_by_through=args.lockstep, observers=_observers(args))
+
+
 def _cmd_agent(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from agent.process import run_agent
 
@@ -399,14 +457,43 @@ def _cmd_agent(args: argparse.Namespace, argv: Sequence[str]) -> int:
         raise CliError(f"--id {args.id!r} is not in the team {', '.join(config.team)}")
     _positive(args, "reply_timeout_s")
     _non_negative_seed(args)
-    settings = config.agent_settings(args.id, args.seed, args.reply_timeout_s, _observers(args))
+    if args.anchors is not None:
+        settings = _timed_settings(args, config)
+    elif args.lockstep or args.landmark_file is not None:
+        raise CliError("--lockstep and --landmark-file go with --anchors (time-stamped inputs)")
+    else:
+        settings = config.agent_settings(args.id, args.seed, args.reply_timeout_s, _observers(args))
     run_agent(settings, _session_opener(args), keys, args.report, exit_with_parent=args.exit_with_parent)
+    return 0
+
+
+def _cmd_simhub_log(args: argparse.Namespace) -> int:
+    from simhub.logplay import LogPlayError, LogPlayOptions, run_log_player
+    from simhub.mrclam import MrclamError, read_log
+    from simhub.replay import ReplayError, parse_source, replay_inputs
+
+    keys = _keys(args)
+    _positive(args, "startup_timeout_s", "barrier_timeout_s", "speed")
+    config = _replay_config(args)
+    try:
+        log = read_log(Path(parse_source(args.source)))
+        inputs = replay_inputs(log, config)
+    except (MrclamError, ReplayError) as exc:
+        raise CliError(f"--source: {exc}") from None
+    options = LogPlayOptions(args.run_mode, args.speed, args.startup_timeout_s, args.barrier_timeout_s,
+                             args.exit_with_parent, _observers(args))
+    try:
+        run_log_player(_session_opener(args), keys, log, inputs, config, options, args.report)
+    except LogPlayError as exc:
+        raise CliError(str(exc)) from None
     return 0
 
 
 def _cmd_simhub(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from simhub.process import SimhubError, SimhubOptions, run_simhub
 
+    if args.source:
+        return _cmd_simhub_log(args)
     config = _scenario_config(args)
     keys = _keys(args)
     _positive(args, "startup_timeout_s", "barrier_timeout_s", "speed")
@@ -452,10 +539,12 @@ def _cmd_viewer(args: argparse.Namespace, argv: Sequence[str]) -> int:
         raise CliError("give --save FILE.rrd, --serve, --rerun-connect [URL], or several")
     if args.serve and args.rerun_connect:
         raise CliError("--serve and --rerun-connect are two live sinks: pick one")
+    landmarks = ({k: (v[0], v[1]) for k, v in read_landmark_file(args.landmark_file).items()}
+                 if args.landmark_file is not None else landmark_positions(config))
     try:
         run_viewer_process(_session_opener(args), keys, args.save, args.recording_id or str(uuid.uuid4()),
                            serve=args.serve, connect_url=args.rerun_connect, exit_with_parent=args.exit_with_parent,
-                           team=config.team, landmarks=landmark_positions(config), report_path=args.report)
+                           team=config.team, landmarks=landmarks, report_path=args.report)
     except ViewError as exc:
         raise CliError(str(exc)) from None
     return 0
@@ -470,9 +559,36 @@ def _cmd_view(args: argparse.Namespace, argv: Sequence[str]) -> int:
         raise CliError(str(exc)) from None
 
 
+def _cmd_swarm_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    from simhub.mrclam import MrclamError
+    from simhub.replay import ReplayError, parse_source
+    from swarmloc.launch.logswarm import LogSwarmError, LogSwarmRequest, run_log_swarm
+
+    _keys(args)
+    _positive(args, "speed", "reply_timeout_s", "startup_timeout_s", "barrier_timeout_s")
+    if args.tap:
+        raise CliError("--tap counts the simulator's steps; it does not combine with --source")
+    config = _replay_config(args)
+    try:
+        folder = Path(parse_source(args.source))
+    except ReplayError as exc:
+        raise CliError(f"--source: {exc}") from None
+    out = args.out or Path("runs") / time.strftime("swarm-log-%Y%m%d-%H%M%S")
+    _check_out(out, args.force)
+    req = LogSwarmRequest(folder, config, out, args.run_mode, args.speed, args.router, args.team, args.rerun,
+                          args.reply_timeout_s, args.startup_timeout_s, args.barrier_timeout_s, not args.quiet,
+                          ("swarmloc", *argv), DEFAULT_RERUN_URL)
+    try:
+        return run_log_swarm(req)
+    except (LogSwarmError, MrclamError, ReplayError) as exc:
+        raise CliError(f"--source: {exc}" if not isinstance(exc, LogSwarmError) else str(exc)) from None
+
+
 def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from swarmloc.launch.swarm import SwarmError, SwarmRequest, run_swarm
 
+    if args.source:
+        return _cmd_swarm_log(args, argv)
     config = _scenario_config(args)
     _keys(args)
     _positive(args, "speed", "reply_timeout_s", "startup_timeout_s", "barrier_timeout_s")

@@ -66,3 +66,45 @@ def viewer_argv(run: RunArgs, recording: Path, recording_id: str, report: Path, 
 
 def router_argv(zenoh: ZenohOptions) -> list[str]:
     return ["router", "--exit-with-parent", *zenoh_argv(zenoh)]
+
+
+@dataclass(frozen=True)
+class ReplayArgs:
+    """What the simhub and every agent of a replayed log share."""
+
+    folder: Path
+    anchors: str
+    until_s: float | None
+    blind: tuple[str, ...]
+    team_name: str
+    observers: tuple[str, ...]
+
+    def common(self) -> list[str]:
+        return ["--team", self.team_name, "--observers", ",".join(self.observers), "--exit-with-parent"]
+
+
+def log_simhub_argv(run: ReplayArgs, mode: str, speed: float, startup_timeout_s: float, barrier_timeout_s: float,
+                    report: Path, zenoh: ZenohOptions) -> list[str]:
+    argv = ["simhub", "--source", f"mrclam:{run.folder}", "--anchors", run.anchors, *run.common(), f"--{mode}",
+            "--speed", repr(speed), "--startup-timeout-s", repr(startup_timeout_s),
+            "--barrier-timeout-s", repr(barrier_timeout_s), "--report", str(report), *zenoh_argv(zenoh)]
+    if run.until_s is not None:
+        argv += ["--until-s", repr(run.until_s)]
+    if run.blind:
+        argv += ["--blind", ",".join(run.blind)]
+    return argv
+
+
+def timed_agent_argv(run: ReplayArgs, robot_id: str, team: tuple[str, ...], landmarks: Path, report: Path,
+                     zenoh: ZenohOptions, reply_timeout_s: float | None) -> list[str]:
+    """A time-stamped agent: lockstep (it waits for the replay's Through) when ``reply_timeout_s`` is None."""
+    argv = ["agent", "--id", robot_id, "--robot-ids", ",".join(team), "--anchors", run.anchors,
+            "--landmark-file", str(landmarks), *run.common(), "--report", str(report), *zenoh_argv(zenoh)]
+    return argv + (["--lockstep"] if reply_timeout_s is None else ["--reply-timeout-s", repr(reply_timeout_s)])
+
+
+def log_viewer_argv(team: tuple[str, ...], landmarks: Path, team_name: str, recording: Path, recording_id: str,
+                    report: Path, zenoh: ZenohOptions, connect_url: str | None) -> list[str]:
+    return ["viewer", "--save", str(recording), *(["--rerun-connect", connect_url] if connect_url else []),
+            "--team", team_name, "--robot-ids", ",".join(team), "--landmark-file", str(landmarks),
+            "--recording-id", recording_id, "--report", str(report), "--exit-with-parent", *zenoh_argv(zenoh)]

@@ -1,0 +1,344 @@
+"""``swarmloc swarm --source mrclam:DIR``: a real log replayed through the distributed runtime.
+
+The same processes as a simulated swarm (``swarmloc.launch.swarm``): a
+Zenoh router with --router, a viewer with --rerun, the simhub (here
+replaying the log, ``simhub.logplay``) and one time-stamped agent per robot
+(``agent.timed``), each its own process group. The launcher records every
+estimate, and writes a run folder: ``summary.json`` and ``summary.md``
+(the estimates scored against the log's truth at their stamps, and the
+log's hard inputs), ``estimates/<robot>.csv``, ``tum/de-ekf/<robot>.txt``
+and ``tum/truth/<robot>.txt``, ``agents/<robot>.json``, ``simhub.json``,
+``logs/``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from protocol.keys import DEFAULT_TEAM, Keys, Leaf
+from protocol.messages import Estimate, ProtocolError, decode
+from protocol.session import direct, open_session, wait_for_port
+from simhub.config import DEFAULT_BARRIER_TIMEOUT_S, DEFAULT_STARTUP_TIMEOUT_S, LOCKSTEP
+from simhub.mrclam import MrclamLog, read_log
+from simhub.replay import ReplayConfig, ReplayInputs, replay_inputs
+from swarmloc.eval.logrun import COLO_LS_CEN_MEAN_ERROR_M, DATASET_CITATION, hard_inputs
+from swarmloc.eval.metrics import Errors, errors, summarize
+from swarmloc.eval.progress import Progress
+from swarmloc.eval.report import clear_outputs, write_json
+from swarmloc.eval.tum import write_tum
+from swarmloc.launch import children as argv_of
+from swarmloc.launch.outputs import read_json
+from swarmloc.launch.supervisor import Child, spawn, stop_children, wait_for_token
+from swarmloc.launch.topology import plan_topology
+
+LOG_SWARM_OUTPUTS = ("run.json", "summary.json", "summary.md", "recording.rrd", "viewer.json", "estimates", "tum",
+                     "agents", "logs", "simhub.json")
+_AGENTS_LEAVE_S = 5.0
+_VIEWER_FINISH_S = 30.0
+
+
+class LogSwarmError(RuntimeError):
+    """The run could not be set up."""
+
+
+@dataclass(frozen=True)
+class LogSwarmRequest:
+    folder: Path
+    config: ReplayConfig
+    out_dir: Path
+    mode: str = LOCKSTEP
+    speed: float = 1.0
+    router: bool = False
+    team_name: str = DEFAULT_TEAM
+    rerun: str = "none"
+    reply_timeout_s: float | None = None  # real time: default 0.5 s
+    startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S
+    barrier_timeout_s: float = DEFAULT_BARRIER_TIMEOUT_S
+    progress: bool = True
+    command: tuple[str, ...] = ()
+    rerun_connect_url: str = ""
+
+
+class EstimateLog:
+    """Every estimate the launcher sees, per robot, in arrival order."""
+
+    def __init__(self, keys: Keys, team: tuple[str, ...]) -> None:
+        self.keys = keys
+        self.team = set(team)
+        self.lock = threading.Lock()
+        self.rows: dict[str, list[tuple[int, float, float, float, float, tuple[float, ...]]]] = {r: [] for r in team}
+        self.latest_stamp_s = -math.inf
+        self.rejected = 0
+
+    def subscribe(self, session: Any) -> Any:
+        return session.declare_subscriber(self.keys.all_robots(Leaf.ESTIMATE), direct(self._on_sample))
+
+    def _on_sample(self, sample: Any) -> None:
+        try:
+            msg = decode(sample.payload.to_bytes())
+        except ProtocolError:
+            with self.lock:
+                self.rejected += 1
+            return
+        if not isinstance(msg, Estimate) or msg.sender not in self.team:
+            return
+        with self.lock:
+            self.rows[msg.sender].append((msg.step, msg.stamp_s, msg.x_m, msg.y_m, msg.yaw_rad, msg.cov))
+            self.latest_stamp_s = max(self.latest_stamp_s, msg.stamp_s)
+
+
+
+def last_per_stamp(rows: list[tuple]) -> list[tuple]:
+    """A robot's estimates, the last one at each stamp, in stamp order: its trajectory."""
+    by_stamp: dict[float, tuple] = {}
+    for row in rows:
+        by_stamp[row[1]] = row
+    return [by_stamp[t] for t in sorted(by_stamp)]
+
+
+def _score(log: MrclamLog, rows: dict[str, list], team: tuple[str, ...]) -> tuple[dict, dict[str, np.ndarray]]:
+    """Each robot's trajectory (``last_per_stamp``) against truth at its stamps:
+    metrics pooled and per robot, and (stamps, x y yaw, truth x y yaw) per robot."""
+    per_robot: dict[str, Errors] = {}
+    tracks: dict[str, np.ndarray] = {}
+    for rid in team:
+        got = last_per_stamp(rows[rid])
+        states = np.array([[x, y, yaw, c[0], c[1], c[2], c[4], c[5], c[8]] for _, _, x, y, yaw, c in got]).reshape(-1, 9)
+        stamps = np.array([r[1] for r in got])
+        truth = np.full((len(got), 3), np.nan)
+        for g, t in enumerate(stamps.tolist()):
+            pose = log.truth[rid].at(t)
+            if pose is not None:
+                truth[g] = pose
+        tracks[rid] = np.column_stack([stamps, states[:, :3], truth]) if len(got) else np.empty((0, 7))
+        per_robot[rid] = errors(states[:, None, :], truth[:, None, :])
+    pooled = Errors(*(np.concatenate([getattr(e, f).ravel() for e in per_robot.values()]) for f in Errors._fields))
+    return summarize(pooled) | {"per_robot": {r: summarize(e) | {"n_estimates": int(e.pos_err_m.size)}
+                                              for r, e in per_robot.items()}}, tracks
+
+
+def write_estimates_csv(path: Path, rows: list[tuple]) -> None:
+    """Every estimate of one robot as it came, with its step (the inputs it had taken), full precision."""
+    with path.open("w") as f:
+        f.write("step,stamp_s,x_m,y_m,yaw_rad,cxx,cxy,cxt,cyy,cyt,ctt\n")
+        for step, stamp, x, y, yaw, c in rows:
+            f.write(",".join([str(step)] + [repr(v) for v in (stamp, x, y, yaw, c[0], c[1], c[2], c[4], c[5], c[8])])
+                    + "\n")
+
+
+@dataclass
+class LogSwarmRun:
+    req: LogSwarmRequest
+    log: MrclamLog
+    inputs: ReplayInputs
+    children: list[Child] = field(default_factory=list)
+    agents: dict[str, Child] = field(default_factory=dict)
+    simhub: Child | None = None
+    viewer: Child | None = None
+    live_server: subprocess.Popen | None = None
+    interrupted: list[int] = field(default_factory=list)
+    failures: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        req = self.req
+        self.team = tuple(self.inputs.starts)
+        self.keys = Keys(req.team_name)
+        self.out = req.out_dir
+        self.logs = self.out / "logs"
+        self.landmark_file = Path(req.folder) / "Landmark_Groundtruth.dat"
+        self.recording = self.out / "recording.rrd" if req.rerun != "none" else None
+        self.topology = plan_topology(self.team, req.router, viewer=self.recording is not None)
+        self.env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        self.reply_timeout_s = req.reply_timeout_s if req.reply_timeout_s is not None else (
+            None if req.mode == LOCKSTEP else 0.5)
+        self.estimates = EstimateLog(self.keys, self.team)
+        self.record: dict[str, Any] = {"command": list(req.command), "source": f"mrclam:{req.folder}",
+                                       "mode": req.mode, "speed": req.speed, "team": list(self.team),
+                                       "key_prefix": self.keys.prefix, "config": req.config.to_dict(),
+                                       "rerun": req.rerun, "processes": {},
+                                       "zenoh": {"topology": "router" if req.router else "peer-mesh",
+                                                 "multicast_scouting": False}}
+
+    def start(self, session: Any, observers: tuple[str, ...]) -> None:
+        req = self.req
+        router = self.topology.router
+        if router is not None:
+            self.children.append(spawn("router", argv_of.router_argv(router), self.logs, self.env))
+            if not wait_for_port(router.listen[0], 10.0):
+                raise LogSwarmError(f"the router did not listen on {router.listen[0]} within 10 s")
+        if self.recording is not None:
+            assert self.topology.viewer is not None
+            connect_url = None
+            if req.rerun == "serve":
+                from swarmloc.viz.web import serve_live
+
+                self.live_server, url, connect_url = serve_live()
+                self.record["processes"]["rerun-web-viewer"] = self.live_server.pid
+                self.record["rerun_web_viewer"] = url
+                print(f"swarm: live web viewer on 127.0.0.1 only: open {url}", file=sys.stderr, flush=True)
+            elif req.rerun == "connect":
+                connect_url = req.rerun_connect_url
+            argv = argv_of.log_viewer_argv(self.team, self.landmark_file, req.team_name, self.recording,
+                                           f"{self.keys.prefix}/{uuid.uuid4()}", self.out / "viewer.json",
+                                           self.topology.viewer, connect_url)
+            self.viewer = spawn("viewer", argv, self.logs, self.env)
+            self.children.append(self.viewer)
+            if not wait_for_token(session, self.keys.alive_observer("viewer"), 30.0):
+                raise LogSwarmError(f"the viewer did not come up within 30 s; see {self.viewer.log_path}")
+        replay = argv_of.ReplayArgs(Path(req.folder), req.config.anchors, req.config.until_s, req.config.blind,
+                                    req.team_name, observers)
+        self.simhub = spawn("simhub", argv_of.log_simhub_argv(replay, req.mode, req.speed, req.startup_timeout_s,
+                                                              req.barrier_timeout_s, self.out / "simhub.json",
+                                                              self.topology.simhub), self.logs, self.env)
+        self.children.append(self.simhub)
+        for rid in self.team:
+            argv = argv_of.timed_agent_argv(replay, rid, self.team, self.landmark_file,
+                                            self.out / "agents" / f"{rid}.json", self.topology.agents[rid],
+                                            self.reply_timeout_s)
+            self.agents[rid] = spawn(f"agent-{rid}", argv, self.logs, self.env)
+            self.children.append(self.agents[rid])
+        self.record["processes"].update({c.name: c.popen.pid for c in self.children})
+        write_json(self.out / "run.json", self.record)
+        print(f"swarm: replaying {self.inputs.end_s:.0f} s of {Path(req.folder).name} with "
+              f"{'a router, ' if router else ''}the simhub and {len(self.team)} agents ({req.mode}); "
+              f"logs in {self.logs}", file=sys.stderr, flush=True)
+
+    def supervise(self, bar: Progress) -> None:
+        assert self.simhub is not None
+        shown = 0
+        while not self.interrupted:
+            for rid, c in self.agents.items():
+                code = c.popen.poll()
+                if code not in (None, 0) and not any(rid in f for f in self.failures):
+                    self.failures.append(f"agent {rid} died ({c.how_it_ended()})")
+                    print(f"swarm: {self.failures[-1]}; last log lines:\n{c.tail()}", file=sys.stderr, flush=True)
+            done = int(max(0.0, self.estimates.latest_stamp_s))
+            if done > shown:
+                bar.advance(min(done, bar.total) - shown)
+                shown = min(done, bar.total)
+            if self.simhub.popen.poll() is not None:
+                self.simhub.expected_exit = True
+                if self.simhub.popen.returncode != 0:
+                    self.failures.append(f"simhub failed ({self.simhub.how_it_ended()})")
+                    print(f"swarm: {self.failures[-1]}; last log lines:\n{self.simhub.tail()}", file=sys.stderr,
+                          flush=True)
+                break
+            time.sleep(0.05)
+        bar.advance(bar.total - bar.done)
+
+    def wind_down(self) -> None:
+        alive = [c for c in self.agents.values() if c.popen.poll() is None]
+        end = time.monotonic() + _AGENTS_LEAVE_S
+        while alive and time.monotonic() < end and not self.interrupted:
+            time.sleep(0.02)
+            alive = [c for c in alive if c.popen.poll() is None]
+        for c in self.agents.values():
+            c.expected_exit = True
+        stop_children(alive)
+        if self.viewer is not None:
+            try:
+                self.viewer.popen.wait(timeout=_VIEWER_FINISH_S)
+            except subprocess.TimeoutExpired:
+                self.failures.append(f"the viewer did not finish its recording within {_VIEWER_FINISH_S:g} s")
+
+    def stop_all(self) -> None:
+        stop_children(self.children)
+        if self.live_server is not None:
+            from swarmloc.viz.web import stop
+
+            stop(self.live_server)
+
+    def finish(self) -> int:
+        rows = self.estimates.rows
+        scored, tracks = _score(self.log, rows, self.team)
+        (self.out / "estimates").mkdir(exist_ok=True)
+        (self.out / "tum" / "de-ekf").mkdir(parents=True, exist_ok=True)
+        (self.out / "tum" / "truth").mkdir(parents=True, exist_ok=True)
+        for rid, a in tracks.items():
+            write_estimates_csv(self.out / "estimates" / f"{rid}.csv", rows[rid])
+            write_tum(self.out / "tum" / "de-ekf" / f"{rid}.txt", a[:, 0], a[:, 1:4])
+            write_tum(self.out / "tum" / "truth" / f"{rid}.txt", a[:, 0], a[:, 4:7])
+        agents = {r: read_json(self.out / "agents" / f"{r}.json") for r in self.team}
+        totals = {k: sum((rep or {}).get(k, 0) for rep in agents.values())
+                  for k in ("inputs", "frames", "fused", "gated", "degenerate", "corrected_target", "corrected_late",
+                            "skipped", "skipped_timeout", "too_old", "rejected", "stale", "inter_agent_messages_out",
+                            "inter_agent_bytes_out")}
+        simhub = read_json(self.out / "simhub.json") or {}
+        summary = {
+            "source": f"mrclam:{self.req.folder}", "dataset": Path(self.req.folder).name,
+            "dataset_citation": DATASET_CITATION, "mode": self.req.mode, "speed": self.req.speed,
+            "team": list(self.team), "anchors": self.req.config.anchors, "blind": list(self.req.config.blind),
+            "until_s": self.req.config.until_s, "replayed_s": self.inputs.end_s,
+            "methods": {"de-ekf": scored | {"n_fused": totals["fused"], "n_gated": totals["gated"],
+                                            "n_corrected_target": totals["corrected_target"]}},
+            "agents": totals, "simhub": simhub, "hard_inputs": hard_inputs(self.log, self.inputs),
+            "reference": {"colo_ls_cen_mean_position_error_m_first_600_s_dataset6": COLO_LS_CEN_MEAN_ERROR_M},
+            "failures": self.failures, "interrupted": bool(self.interrupted),
+        }
+        write_json(self.out / "summary.json", summary)
+        s = scored
+        table = ("| method | mean position error [m] | position RMSE [m] | yaw RMSE [rad] | ANEES | fused | gated |\n"
+                 "|---|---|---|---|---|---|---|\n"
+                 f"| DE-EKF (distributed, {self.req.mode}) | {s['pos_mean_err_m']:.3f} | {s['pos_rmse_m']:.3f} | "
+                 f"{s['yaw_rmse_rad']:.3f} | {s['anees']:.1f} | {totals['fused']} | {totals['gated']} |\n"
+                 if s["pos_mean_err_m"] is not None else "no estimate was scored\n")
+        text = (f"{Path(self.req.folder).name}, {self.inputs.end_s:.0f} s replayed through {len(self.team)} agent "
+                f"processes, anchors: {self.req.config.anchors}. Each estimate scored against truth at its own "
+                f"stamp, where truth is known.\n\n{table}")
+        (self.out / "summary.md").write_text(text + f"\nData: {DATASET_CITATION}.\n")
+        if not self.interrupted:
+            print(text, end="")
+            if simhub.get("wall_s") is not None:
+                print(f"replay: {simhub.get('inputs', 0)} inputs in {simhub['wall_s']:.1f} s; "
+                      f"{totals['inter_agent_messages_out']} inter-agent messages")
+            print(f"run folder: {self.out}")
+        for f in self.failures:
+            print(f"swarm: {f}", file=sys.stderr, flush=True)
+        if self.interrupted:
+            return 130 if self.interrupted[0] == signal.SIGINT else 143
+        return 1 if self.failures else 0
+
+
+def run_log_swarm(req: LogSwarmRequest) -> int:
+    """Replay the log through the whole team; write the run folder; return the exit code."""
+    log = read_log(req.folder)
+    inputs = replay_inputs(log, req.config)
+    if not inputs.starts:
+        raise LogSwarmError("no robot of the log has truth at any of its odometry stamps: none can start")
+    run = LogSwarmRun(req, log, inputs)
+    run.out.mkdir(parents=True, exist_ok=True)
+    clear_outputs(run.out, LOG_SWARM_OUTPUTS)
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        run.interrupted.append(signum)
+
+    old_handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with open_session(run.topology.launcher) as session:
+            sub = run.estimates.subscribe(session)
+            token = session.liveliness().declare_token(run.keys.alive_observer("launcher"))
+            observers = ("launcher", "viewer") if run.recording is not None else ("launcher",)
+            run.start(session, observers)
+            bar = Progress(max(1, int(inputs.end_s)), "log seconds", enabled=req.progress)
+            run.supervise(bar)
+            run.wind_down()
+            sub.undeclare()
+            token.undeclare()
+    finally:
+        run.stop_all()
+        for s, h in old_handlers.items():
+            signal.signal(s, h)
+    return run.finish()
+

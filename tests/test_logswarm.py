@@ -1,0 +1,149 @@
+"""A real log through real processes, and a live robot's bridge with no simhub.
+
+Every process here is a real OS process on localhost Zenoh, and every one
+is stopped by its process group, even when a test fails.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from agent.models import rowmajor_of
+from protocol.session import free_ports, loopback
+from simhub.mrclam import read_log
+from simhub.replay import ReplayConfig, replay_inputs
+from swarmloc.eval.replay import run_replay
+from tests.conftest import SWARMLOC
+from tests.test_mrclam import DATASET6
+
+HERE = Path(__file__).resolve().parent
+
+
+def read_estimates(path: Path) -> dict[int, tuple[float, ...]]:
+    """step -> the last estimate with that step."""
+    out = {}
+    for row in csv.DictReader(path.open()):
+        out[int(row["step"])] = tuple(float(row[k]) for k in ("x_m", "y_m", "yaw_rad", "cxx", "cxy", "cxt", "cyy",
+                                                               "cyt", "ctt"))
+    return out
+
+
+def test_a_lockstep_replay_through_the_processes_equals_the_in_process_replay(runs, tmp_path):
+    out = tmp_path / "run"
+    r = runs.run(out, "--source", f"mrclam:{DATASET6}", "--anchors", "landmarks", "--until-s", "60", "--lockstep",
+                 timeout=300)
+    assert r.returncode == 0, r.stderr
+    log = read_log(DATASET6)
+    config = ReplayConfig(anchors="landmarks", until_s=60.0)
+    expected = {}
+    ref = run_replay("de-ekf", replay_inputs(log, config), log.landmarks, config,
+                     trace=lambda rid, n, pose, cov: expected.__setitem__((rid, n), (*pose, *cov)))
+    got = {(rid, step): row for rid in log.team
+           for step, row in read_estimates(out / "estimates" / f"{rid}.csv").items()}
+    assert len(expected) > 500
+    missing = [k for k in expected if k not in got]
+    assert not missing, missing[:5]
+    worst = max(abs(a - b) for k, want in expected.items() for a, b in zip(got[k], want))
+    assert worst <= 1e-9
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["agents"]["fused"] == sum(ref.counts.fused.values())
+    assert summary["agents"]["gated"] == sum(ref.counts.gated.values())
+    assert summary["agents"]["too_old"] == 0 and summary["agents"]["rejected"] == 0
+    assert summary["hard_inputs"]["unknown_barcodes"] == {"robot1": 1, "robot3": 2, "robot4": 3}  # read from the whole log
+    assert summary["methods"]["de-ekf"]["pos_mean_err_m"] < 0.2
+    for rid in log.team:
+        assert (out / "tum" / "de-ekf" / f"{rid}.txt").stat().st_size > 0
+
+
+class Group:
+    """Processes started in their own groups, all killed at the end."""
+
+    def __init__(self) -> None:
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, argv: list[str], **kw) -> subprocess.Popen:
+        p = subprocess.Popen(argv, start_new_session=True, text=True, **kw)
+        self.procs.append(p)
+        return p
+
+    def stop(self, p: subprocess.Popen, sig: int = signal.SIGTERM, timeout: float = 20) -> None:
+        if p.poll() is None:
+            os.killpg(p.pid, sig)
+        p.wait(timeout=timeout)
+
+    def cleanup(self) -> None:
+        for p in self.procs:
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+            p.wait()
+
+
+@pytest.fixture
+def group():
+    g = Group()
+    yield g
+    g.cleanup()
+
+
+def test_a_third_party_bridge_feeds_two_agents_and_gets_their_estimates(group, tmp_path):
+    """The bridge (tests/third_party_robot.py) imports only zenoh and msgpack,
+    and follows docs/protocol.md: Prior until Ready, then Motion and Frame
+    with its own stamps. Two agents localize its two robots in real time,
+    with no simhub, and the less certain one gains from seeing the other."""
+    source = (HERE / "third_party_robot.py").read_text()
+    imports = {line.split()[1].split(".")[0] for line in source.splitlines()
+               if line.startswith(("import ", "from ")) and not line.startswith("from __future__")}
+    assert imports <= {"argparse", "json", "math", "sys", "threading", "time", "msgpack", "zenoh"}, imports
+    team = "thirdparty"
+    p_bridge, p_a, p_b = (loopback(p) for p in free_ports(3))
+    agents = {}
+    for rid, mine, others in (("a", p_a, (p_b, p_bridge)), ("b", p_b, (p_a, p_bridge))):
+        argv = [*SWARMLOC, "agent", "--id", rid, "--robot-ids", "a,b", "--anchors", "none", "--team", team,
+                "--reply-timeout-s", "1.0", "--report", str(tmp_path / f"{rid}.json"), "--listen", mine]
+        for ep in others:
+            argv += ["--connect", ep]
+        agents[rid] = group.start(argv, stdout=subprocess.DEVNULL, stderr=(tmp_path / f"{rid}.log").open("w"))
+    bridge = group.start([sys.executable, str(HERE / "third_party_robot.py"), "--listen", p_bridge,
+                          "--connect", p_a, "--connect", p_b, "--team", team],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    stdout, stderr = bridge.communicate(timeout=180)
+    assert bridge.returncode == 0, stderr
+    report = json.loads(stdout.strip().splitlines()[-1])
+    for rid, p in agents.items():
+        group.stop(p)
+        assert p.returncode in (0, -signal.SIGTERM), (tmp_path / f"{rid}.log").read_text()
+    assert report["last_step"] == report["sent"], report  # every input taken, in order
+    counters = {rid: json.loads((tmp_path / f"{rid}.json").read_text()) for rid in agents}
+    assert all(c["too_old"] == 0 and c["rejected"] == 0 for c in counters.values())
+    # b started 0.3 m off and unsure; seeing a, and seen by it, it is corrected.
+    assert counters["a"]["corrected_target"] + counters["b"]["fused"] > 10
+    assert report["last_var_b"] < report["first_var_b"] / 4
+    err_b = math.dist(report["last"]["b"], report["truth"]["b"])
+    assert err_b < 0.1, report
+    assert math.dist(report["last"]["a"], report["truth"]["a"]) < 0.1, report
+
+
+def test_a_bridge_that_sends_inputs_out_of_order_loses_nothing_else(tmp_path):
+    """An agent given an input older than one it took drops it, counts it, and goes on."""
+    from agent.timed import TimedAgentNode, TimedSettings
+    from protocol.messages import Motion, Prior
+
+    node = TimedAgentNode(TimedSettings("a", ("a",), "none"))
+    node.handle(Prior("a", 0.0, 0, 0.0, 0.0, 0.0, rowmajor_of((0.01, 0, 0, 0.01, 0, 0.01))), 0.0)
+    node.handle(Motion("a", 1.0, 0.1, 0.0), 0.0)
+    node.handle(Motion("a", 0.5, 0.1, 0.0), 0.0)
+    out = node.handle(Motion("a", 1.5, 0.1, 0.0), 0.0)
+    assert node.counters.too_old == 1 and node.counters.inputs == 2 and node.filter.stamp_s == 1.5
+    assert len(node.log) == 1 and "older" in node.log[0]
+    assert out and out[-1].msg.step == 2
