@@ -5,8 +5,12 @@ A team that follows the paper's schedule has a stationary robot at every
 step (``protocol.schedule``). A real team usually does not, so an agent is
 told one of these policies:
 
-- ``schedule``: the paper's schedule. A robot that moves during its duty
-  does not serve as the anchor for that period (``StillnessDetector``).
+- ``schedule``: the paper's schedule on the robots' clock: duty d is the
+  stamps [d * DUTY_S, (d + 1) * DUTY_S), and the robot on duty is the
+  stationary robot of period d (``protocol.schedule``, one step a duty). A
+  robot on duty is an anchor (never corrected by a moving robot) unless its
+  odometry shows motion during the duty: then it is no anchor for the rest
+  of that duty, and the broken duty is counted (``DutyWatch``).
 - ``landmarks``: landmarks of known position and small covariance are the
   anchors. Between two robots, the less certain one is corrected.
 - ``stationary``: a robot that is truly standing still is an anchor; the
@@ -23,11 +27,17 @@ it happens to see.
 
 from __future__ import annotations
 
+import math
 from enum import Enum
+from typing import NamedTuple
 
 from agent.models import Cov3
+from protocol.schedule import Schedule
 
 ANCHOR_POLICIES = ("schedule", "landmarks", "stationary", "none")
+
+# The paper's schedule on a robot's own clock: each duty lasts this long.
+DUTY_S = 10.0
 
 # Standing still: odometry reads zero for at least this long, without a break.
 # One or two zero samples are dropouts of a moving robot, not a standstill
@@ -83,3 +93,67 @@ class StillnessDetector:
     def still_at(self, stamp_s: float) -> bool:
         since = self._zero_since_s
         return since is not None and stamp_s - since >= self.still_after_s
+
+
+class Duty(NamedTuple):
+    """A standing duty: ``robot`` is to stand still from ``start_s`` to ``end_s``."""
+
+    index: int
+    robot: str
+    start_s: float
+    end_s: float
+
+
+class DutyRoster:
+    """Who is on duty when, computed alone by every process from (seed, team, duty_s)."""
+
+    def __init__(self, team: tuple[str, ...], seed: int = 0, duty_s: float = DUTY_S) -> None:
+        if not duty_s > 0:
+            raise ValueError(f"duty_s must be > 0, got {duty_s}")
+        self.schedule = Schedule(seed, team, 1)
+        self.duty_s = duty_s
+
+    def duty(self, index: int) -> Duty:
+        return Duty(index, self.schedule.stationary_at(index), index * self.duty_s, (index + 1) * self.duty_s)
+
+    def at(self, stamp_s: float) -> Duty:
+        return self.duty(max(0, math.floor(stamp_s / self.duty_s)))
+
+    def next_of(self, robot: str, stamp_s: float) -> Duty | None:
+        """The robot's duty in progress at ``stamp_s``, or its next one (None: a team of others only)."""
+        if robot not in self.schedule.team:
+            return None
+        first = self.at(stamp_s).index
+        # No robot waits more than twice the team's size for its turn, in practice; look further to be sure.
+        for index in range(first, first + 64 * len(self.schedule.team)):
+            if self.schedule.stationary_at(index) == robot:
+                return self.duty(index)
+        return None
+
+
+class DutyWatch:
+    """One robot's duties, and whether its odometry broke the one in progress."""
+
+    __slots__ = ("roster", "robot", "broken", "_broken_index")
+
+    def __init__(self, roster: DutyRoster, robot: str) -> None:
+        self.roster = roster
+        self.robot = robot
+        self.broken = 0  # duties during which the robot moved
+        self._broken_index = -1
+
+    def odometry(self, stamp_s: float, v_mps: float, omega_radps: float) -> Duty | None:
+        """Note a sample; return the duty it breaks (the first motion during a duty), else None."""
+        if v_mps == 0.0 and omega_radps == 0.0:
+            return None
+        duty = self.roster.at(stamp_s)
+        if duty.robot != self.robot or duty.index == self._broken_index:
+            return None
+        self._broken_index = duty.index
+        self.broken += 1
+        return duty
+
+    def standing(self, stamp_s: float) -> bool:
+        """Whether the robot serves as an anchor at ``stamp_s``: on duty, and not moved during it."""
+        duty = self.roster.at(stamp_s)
+        return duty.robot == self.robot and duty.index != self._broken_index

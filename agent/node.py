@@ -196,6 +196,7 @@ class AgentNode:
         self._observers_seen: set[str] = set()
         self._lost: set[str] = set()
         self.log: list[str] = []  # one line per rejected input; the transport prints and clears it
+        self.warnings: list[str] = []  # one line per thing a user should know; printed and cleared likewise
         # For steps with detections of teammates: from the step's inputs being
         # complete to its estimate's publication (in-agent), and from the inputs'
         # publication to it (end to end, when the inputs carry ``sent_s``). The

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from agent.node import ANCHOR, ESTIMATE, INTER_AGENT_CHANNELS, READY, REPLY, REQUEST, AgentNode, AgentSettings, Send
-from agent.timed import TimedAgentNode, TimedSettings
+from agent.timed import DUTY, TimedAgentNode, TimedSettings
 from protocol.keys import Keys, Leaf
 from protocol.messages import Message, ProtocolError, decode
 from protocol.session import declare_publisher, direct
@@ -69,6 +69,7 @@ class ZenohAgentTransport:
         self._pubs: dict[tuple[str, str | None], Any] = {
             (ESTIMATE, None): pub(keys.estimate(me)),
             (READY, None): pub(keys.ready(me)),
+            (DUTY, None): pub(keys.duty(me)),
             # Our own anchor needs no loopback delivery.
             (ANCHOR, None): pub(keys.anchor, allowed_destination=zenoh.Locality.REMOTE),
         }
@@ -229,6 +230,9 @@ class AgentLoop:
         for line in self.node.log:
             self._say(f"rejected input: {line}")
         self.node.log.clear()
+        for line in self.node.warnings:
+            self._say(f"warning: {line}")
+        self.node.warnings.clear()
         if self.node.done_step >= self._next_rss_step:
             self.rss_samples.append((self.node.done_step, rss_mb()))
             if len(self.rss_samples) > 64:

@@ -39,15 +39,17 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Mapping, NamedTuple
 
-from agent.anchors import ANCHOR_POLICIES, Corrected, StillnessDetector, corrected_side
+from agent.anchors import ANCHOR_POLICIES, DUTY_S, Corrected, DutyRoster, DutyWatch, StillnessDetector, corrected_side
 from agent.ekf import CHI2_2DOF_999, Outcome
 from agent.filter import ControlNoise, MeasurementNoise, RobotFilter
 from agent.models import Pose, cov3_of, rowmajor_of
 from agent.node import ESTIMATE, READY, REPLY, REQUEST, Send
 from agent.timeline import DEFAULT_HISTORY_S, TimedFilter
-from protocol.messages import Answer, Estimate, Frame, Message, Motion, Prior, Ready, Seen, Through
+from protocol.keys import Leaf
+from protocol.messages import Answer, Duty, Estimate, Frame, Message, Motion, Prior, Ready, Seen, Through
 
-TIMED_POLICIES = tuple(p for p in ANCHOR_POLICIES if p != "schedule")
+TIMED_POLICIES = ANCHOR_POLICIES
+DUTY = Leaf.DUTY  # the channel of this robot's standing duties, for its controller
 
 
 class LandmarkPosition(NamedTuple):
@@ -73,6 +75,9 @@ class TimedSettings:
     # True: only Through messages say our inputs are complete (a lockstep replay sends
     # them). False: our own inputs do (a live robot, or a replay in real time).
     clocked_by_through: bool = False
+    # --anchors schedule: the seed of the duty roster and a duty's length.
+    duty_seed: int = 0
+    duty_s: float = DUTY_S
     max_buffered_inputs: int = 100_000
     observers: tuple[str, ...] = ()
 
@@ -102,6 +107,7 @@ class TimedCounters:
     unknown_targets: int = 0  # detections of neither a landmark we know nor a teammate
     landmarks_unused: int = 0  # landmark detections under a policy other than landmarks
     too_old: int = 0  # inputs stamped before the filter: dropped
+    duties_broken: int = 0  # --anchors schedule: duties during which our odometry showed motion
     rejected: int = 0
     stale: int = 0  # answers to a Seen we no longer wait for
     dropped_inputs: int = 0
@@ -129,6 +135,10 @@ class TimedAgentNode:
         self.filter: TimedFilter | None = None
         self.still = StillnessDetector()
         self.log: list[str] = []
+        self.warnings: list[str] = []
+        self.duties = (DutyWatch(DutyRoster(settings.team, settings.duty_seed, settings.duty_s), self.me)
+                       if settings.anchors == "schedule" else None)
+        self._announced: Duty | None = None
         self._inputs: deque[Motion | Frame] = deque()
         self._work: _FrameWork | None = None
         self._requests: list[Seen] = []  # Seen waiting for our inputs to reach their stamp
@@ -235,7 +245,7 @@ class TimedAgentNode:
                                                   s.control_noise, s.measurement_noise, s.gate_nis),
                                       msg.stamp_s, s.history_s)
         out = self._ready_message() if self.ready else []
-        return out + self._continue(now_s)
+        return out + self._announce_duty(self.filter.stamp_s) + self._continue(now_s)
 
     def _estimate(self, stamp_s: float) -> Send:
         f = self.filter
@@ -268,9 +278,15 @@ class TimedAgentNode:
                                 f"{tf.stamp_s:.3f} s: dropped")
                 continue
             self.counters.inputs += 1
+            out += self._announce_duty(msg.stamp_s)
             if isinstance(msg, Motion):
                 tf.odometry(msg.stamp_s, msg.v_mps, msg.omega_radps)
                 self.still.odometry(msg.stamp_s, msg.v_mps, msg.omega_radps)
+                broken = self.duties.odometry(msg.stamp_s, msg.v_mps, msg.omega_radps) if self.duties else None
+                if broken is not None:
+                    self.counters.duties_broken += 1
+                    self.warnings.append(f"robot {self.me} moved during its standing duty [{broken.start_s:g} s, "
+                                         f"{broken.end_s:g} s): it is no anchor for the rest of that duty")
                 if msg.stamp_s - self._last_estimate_stamp_s >= self.settings.estimate_every_s:
                     out.append(self._estimate(msg.stamp_s))
             else:
@@ -282,7 +298,20 @@ class TimedAgentNode:
         return out
 
     def _standing(self, stamp_s: float) -> bool:
+        if self.duties is not None:
+            return self.duties.standing(stamp_s)
         return self.settings.anchors == "stationary" and self.still.still_at(stamp_s)
+
+    def _announce_duty(self, stamp_s: float) -> list[Send]:
+        """Tell the controller its next duty once the one it was told of has begun."""
+        if self.duties is None or (self._announced is not None and stamp_s < self._announced.stamp_s):
+            return []
+        after = stamp_s if self._announced is None else self._announced.end_s
+        duty = self.duties.roster.next_of(self.me, after)
+        if duty is None:
+            return []
+        self._announced = Duty(self.me, duty.start_s, duty.end_s)
+        return [Send(DUTY, None, self._announced)]
 
     def _count(self, outcome: Outcome) -> None:
         c = self.counters

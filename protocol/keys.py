@@ -11,6 +11,7 @@
     swarmloc/<team>/robot/<id>/belief/request     BeliefRequest agent -> agent <id>
     swarmloc/<team>/robot/<id>/belief/reply       Belief, Refusal  agent -> agent <id>
     swarmloc/<team>/robot/<id>/ready              Ready         agent <id> -> simhub, before step 0
+    swarmloc/<team>/robot/<id>/duty               Duty          agent <id> -> robot <id>'s controller (--anchors schedule)
     swarmloc/<team>/alive/agent/<id>              liveliness token of agent <id>
     swarmloc/<team>/alive/simhub                  liveliness token of the simhub
     swarmloc/<team>/alive/observer/<name>         liveliness token of an observer (launcher, viewer)
@@ -41,7 +42,8 @@ class Leaf:
     BELIEF_REQUEST = "belief/request"
     BELIEF_REPLY = "belief/reply"
     READY = "ready"
-    ALL = (PRIOR, SENSORS, ODOM, DETECTION, TRUTH, ESTIMATE, BELIEF_REQUEST, BELIEF_REPLY, READY)
+    DUTY = "duty"
+    ALL = (PRIOR, SENSORS, ODOM, DETECTION, TRUTH, ESTIMATE, BELIEF_REQUEST, BELIEF_REPLY, READY, DUTY)
 
 
 @dataclass(frozen=True)
@@ -94,6 +96,9 @@ class Keys:
 
     def ready(self, robot_id: str) -> str:
         return self.robot(robot_id, Leaf.READY)
+
+    def duty(self, robot_id: str) -> str:
+        return self.robot(robot_id, Leaf.DUTY)
 
     def alive_agent(self, robot_id: str) -> str:
         return f"{self.prefix}/alive/agent/{validate_robot_id(robot_id)}"

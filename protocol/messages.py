@@ -26,7 +26,7 @@ import msgpack
 from protocol.ids import SIMHUB, IdError, validate_robot_id
 
 SCHEMA_MAJOR = 1
-SCHEMA_MINOR = 2  # 1.1: the Sensors message; 1.2: time-stamped inputs (Motion, Frame, Through, Seen, Answer)
+SCHEMA_MINOR = 2  # 1.1: the Sensors message; 1.2: time-stamped inputs (Motion, Frame, Through, Seen, Answer, Duty)
 
 # Tolerances for covariance checks on decode: values come from filters that
 # keep symmetry by construction, so only rounding is forgiven.
@@ -497,10 +497,23 @@ class Answer(Message):
     cov: Covariance
 
 
+@dataclass(frozen=True, slots=True)
+class Duty(Message):
+    """For the controller of robot ``sender``: stand still from ``stamp_s`` to
+    ``end_s`` (``--anchors schedule``). Published when the previous duty starts."""
+
+    KIND: ClassVar[str] = "duty"
+    end_s: Float
+
+    def check(self) -> None:
+        if not self.end_s > self.stamp_s:
+            raise ProtocolError(f"end_s ({self.end_s}) must be after stamp_s ({self.stamp_s})")
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.KIND: cls
     for cls in (Tick, Odometry, Detection, Sensors, Truth, Estimate, Prior, Ready, Anchor, BeliefRequest, Belief, Refusal,
-                Motion, Frame, Through, Seen, Answer)
+                Motion, Frame, Through, Seen, Answer, Duty)
 }
 
 

@@ -87,31 +87,47 @@ class ReadReport:
 
 class TruthTrack:
     """One robot's ground truth, interpolated, never across a gap longer than
-    ``max_gap_s`` and never beyond its first or last sample."""
+    ``max_gap_s`` and never beyond its first or last sample. Held as one
+    (samples, 4) array of stamp, x, y, yaw."""
 
-    def __init__(self, samples: list[TruthSample], max_gap_s: float = MAX_TRUTH_GAP_S) -> None:
-        self.samples = samples
-        self.stamps_s = [s.stamp_s for s in samples]
+    def __init__(self, table: np.ndarray, max_gap_s: float = MAX_TRUTH_GAP_S) -> None:
+        self.table = np.asarray(table, dtype=float).reshape(-1, 4)
+        self.stamps_s = self.table[:, 0].tolist()
         self.max_gap_s = max_gap_s
+
+    @property
+    def samples(self) -> list[TruthSample]:
+        return [TruthSample(*row) for row in self.table.tolist()]
 
     def at(self, stamp_s: float) -> Pose | None:
         """The true pose at ``stamp_s``, or None where truth is unknown."""
         i = bisect.bisect_left(self.stamps_s, stamp_s)
+        rows = self.table
         if i < len(self.stamps_s) and self.stamps_s[i] == stamp_s:
-            s = self.samples[i]
-            return Pose(s.x_m, s.y_m, s.yaw_rad)
+            _, x, y, yaw = rows[i].tolist()
+            return Pose(x, y, yaw)
         if i == 0 or i == len(self.stamps_s):
             return None
-        a, b = self.samples[i - 1], self.samples[i]
-        if b.stamp_s - a.stamp_s > self.max_gap_s:
+        ta, xa, ya, yawa = rows[i - 1].tolist()
+        tb, xb, yb, yawb = rows[i].tolist()
+        if tb - ta > self.max_gap_s:
             return None
-        w = (stamp_s - a.stamp_s) / (b.stamp_s - a.stamp_s)
-        yaw = a.yaw_rad + w * wrap_angle_rad(b.yaw_rad - a.yaw_rad)
-        return Pose(a.x_m + w * (b.x_m - a.x_m), a.y_m + w * (b.y_m - a.y_m), wrap_angle_rad(yaw))
+        w = (stamp_s - ta) / (tb - ta)
+        yaw = yawa + w * wrap_angle_rad(yawb - yawa)
+        return Pose(xa + w * (xb - xa), ya + w * (yb - ya), wrap_angle_rad(yaw))
+
+    def at_many(self, stamps_s: np.ndarray) -> np.ndarray:
+        """(n, 3): the true pose at each stamp, as ``at`` gives it; NaN where unknown."""
+        out = np.full((len(stamps_s), 3), np.nan)
+        for g, t in enumerate(np.asarray(stamps_s, dtype=float).tolist()):
+            pose = self.at(t)
+            if pose is not None:
+                out[g] = pose
+        return out
 
     def gaps(self) -> int:
         """How many gaps longer than ``max_gap_s`` the track has."""
-        return sum(1 for a, b in zip(self.stamps_s, self.stamps_s[1:]) if b - a > self.max_gap_s)
+        return int(np.count_nonzero(np.diff(self.table[:, 0]) > self.max_gap_s))
 
 
 @dataclass
@@ -132,7 +148,8 @@ class MrclamLog:
         return MrclamLog(self.folder, self.team, self.landmarks, self.start_unix_s,
                          {r: cut(v) for r, v in self.odometry.items()},
                          {r: cut(v) for r, v in self.detections.items()},
-                         {r: TruthTrack(cut(t.samples), t.max_gap_s) for r, t in self.truth.items()}, self.report)
+                         {r: TruthTrack(t.table[: bisect.bisect_right(t.stamps_s, end_s)], t.max_gap_s)
+                          for r, t in self.truth.items()}, self.report)
 
 
 def _within_pi(angle_rad: float) -> float:
@@ -273,9 +290,10 @@ def read_log(folder: Path) -> MrclamLog:
                     report.malformed_lines[path.name] = report.malformed_lines.get(path.name, 0) + 1
         detections[rid] = sightings
         path = folder / f"Robot{subject}_Groundtruth.dat"
-        samples = []
+        table = np.empty((0, 4))
         if path.is_file():
-            samples = [TruthSample(t - start, x, y, wrap_angle_rad(yaw))
-                       for t, x, y, yaw in _in_time_order(_rows(path, 4, report), path.name, report)]
-        truth[rid] = TruthTrack(samples)
+            table = np.array(_in_time_order(_rows(path, 4, report), path.name, report), dtype=float).reshape(-1, 4)
+            table[:, 0] -= start
+            table[:, 3] = [_within_pi(yaw) for yaw in table[:, 3].tolist()]
+        truth[rid] = TruthTrack(table)
     return MrclamLog(folder, team, landmarks, start, odometry, detections, truth, report)

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn, Sequence
 
+from agent.anchors import ANCHOR_POLICIES
 from protocol.ids import IdError, validate_robot_id
 from protocol.keys import DEFAULT_TEAM
 from protocol.session import MODES, NetError, ZenohOptions
@@ -201,7 +202,7 @@ def build_parser() -> argparse.ArgumentParser:
     agent.add_argument("--report", type=Path, metavar="FILE.json", help="write the counters here on exit")
     timed = agent.add_argument_group(
         "time-stamped inputs (a live robot or a replayed log; docs/protocol.md, \"Time-stamped inputs\")")
-    timed.add_argument("--anchors", choices=("landmarks", "stationary", "none"),
+    timed.add_argument("--anchors", choices=ANCHOR_POLICIES,
                        help="take Motion and Frame inputs on the robot's own clock, with this anchor policy "
                             "(default: the simulator's steps and the paper's schedule)")
     timed.add_argument("--landmark-file", type=Path, metavar="FILE",
@@ -302,8 +303,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _add_source_flags(parser: argparse.ArgumentParser) -> None:
     """Flags of a real log as the source, in place of the simulated scenario."""
-    from agent.anchors import ANCHOR_POLICIES
-
     g = parser.add_argument_group("real log (replaces the simulated scenario; its flags are then ignored)")
     g.add_argument("--source", metavar="mrclam:DIR",
                    help="replay an MRCLAM log folder (odometry, detections, truth at their own stamps)")

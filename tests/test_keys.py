@@ -41,5 +41,5 @@ def test_robot_of_reads_ids_back_even_for_a_team_named_robot():
 def test_every_robot_key_is_built_from_a_named_leaf():
     k = Keys("lab")
     built = {k.prior("r1"), k.sensors("r1"), k.odom("r1"), k.detection("r1"), k.truth("r1"), k.estimate("r1"),
-             k.belief_request("r1"), k.belief_reply("r1"), k.ready("r1")}
+             k.belief_request("r1"), k.belief_reply("r1"), k.ready("r1"), k.duty("r1")}
     assert built == {k.robot("r1", leaf) for leaf in Leaf.ALL}

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from agent.node import ESTIMATE, READY, REPLY, REQUEST
+from agent.timed import DUTY
 from agent.timed import LandmarkPosition, TimedAgentNode, TimedSettings
 from agent.models import rowmajor_of
 from protocol.messages import Answer, Estimate, Frame, Motion, Prior, Seen, Through, decode
@@ -49,7 +50,7 @@ class Bus:
             elif s.channel in (REQUEST, REPLY):
                 self.queue.append((s.to, msg))
             else:
-                assert s.channel == READY
+                assert s.channel in (READY, DUTY)
 
     def give(self, rid, msg):
         self.take(rid, self.nodes[rid].handle(msg, 0.0))
@@ -99,7 +100,7 @@ def run_lockstep(log, config, inputs, rng):
     return nodes, bus
 
 
-@pytest.mark.parametrize("anchors", ["landmarks", "none", "stationary"])
+@pytest.mark.parametrize("anchors", ["landmarks", "none", "stationary", "schedule"])
 def test_the_lockstep_rounds_give_exactly_the_in_process_replay(anchors):
     log = read_log(DATASET6)
     config = ReplayConfig(anchors=anchors, until_s=60.0)
@@ -170,3 +171,32 @@ def test_a_live_robot_answers_once_its_own_inputs_reach_the_stamp_and_times_out_
     assert any(isinstance(s.msg, Estimate) for s in out)
     assert a.handle(Answer("robot2", 0.8, "robot1", "observer", "none", 0, 0, 0, (1, 0, 0, 0, 1, 0, 0, 0, 1)),
                     10.3) == [] and a.counters.stale == 1
+
+
+def test_under_the_schedule_an_agent_announces_its_duties_and_warns_once_when_it_breaks_one():
+    from agent.anchors import DutyRoster
+
+    team = ("a", "b", "c")
+    roster = DutyRoster(team, seed=0, duty_s=10.0)
+    mine = roster.next_of("a", 0.0)
+    node = TimedAgentNode(TimedSettings("a", team, "schedule"))
+    out = node.handle(Prior("a", 0.0, 0, 0.0, 0.0, 0.0, rowmajor_of((0.01, 0, 0, 0.01, 0, 0.01))), 0.0)
+    duties = [s.msg for s in out if s.channel == DUTY]
+    assert [(d.stamp_s, d.end_s) for d in duties] == [(mine.start_s, mine.end_s)]
+    # Standing still through the duty: an anchor all along, and then told of the next duty.
+    t = 0.0
+    while t < mine.start_s + 5.0:
+        t += 0.1
+        out = node.handle(Motion("a", t, 0.0, 0.0), 0.0)
+        if t >= mine.start_s:
+            assert node._standing(t) == (t < mine.end_s)
+    announced = node._announced
+    assert announced is not None and announced.stamp_s > mine.start_s
+    # It moves in its next duty: no anchor from then, one warning, one count.
+    t = announced.stamp_s + 1.0
+    node.handle(Motion("a", t, 0.0, 0.0), 0.0)
+    assert node._standing(t)
+    for k in range(5):
+        node.handle(Motion("a", t + 0.1 * (k + 1), 0.2, 0.0), 0.0)
+    assert not node._standing(t + 0.6)
+    assert node.counters.duties_broken == 1 and len(node.warnings) == 1 and "moved during" in node.warnings[0]

@@ -51,14 +51,7 @@ class LogRequest:
 
 def truth_on_grid(log: MrclamLog, team: tuple[str, ...], stamps_s: np.ndarray) -> np.ndarray:
     """(samples, robots, 3): true x, y, yaw at each stamp; NaN where truth is unknown."""
-    out = np.full((len(stamps_s), len(team), 3), np.nan)
-    for r, rid in enumerate(team):
-        track = log.truth[rid]
-        for g, t in enumerate(stamps_s.tolist()):
-            pose = track.at(t)
-            if pose is not None:
-                out[g, r] = pose
-    return out
+    return np.stack([log.truth[rid].at_many(stamps_s) for rid in team], axis=1).reshape(len(stamps_s), len(team), 3)
 
 
 def _metrics(err: Errors, robot: int | None = None) -> dict:
@@ -95,7 +88,7 @@ def hard_inputs(log: MrclamLog, inputs: ReplayInputs) -> dict:
         span = samples[-1].stamp_s - samples[0].stamp_s if len(samples) > 1 else 0.0
         rates[rid] = (len(samples) - 1) / span if span > 0 else 0.0
     odometry_end = {rid: s[-1].stamp_s for rid, s in log.odometry.items() if s}
-    truth_end = {rid: (t.samples[-1].stamp_s if t.samples else None) for rid, t in log.truth.items()}
+    truth_end = {rid: (t.stamps_s[-1] if t.stamps_s else None) for rid, t in log.truth.items()}
     return {
         "malformed_lines": r.malformed_lines,
         "out_of_order_rows": r.out_of_order_rows,

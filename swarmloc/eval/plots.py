@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Sequence
 
@@ -146,6 +147,10 @@ def plot_log_run(folder: Path, runs: dict, truth: np.ndarray) -> None:
     plt = _pyplot()
     first = next(iter(runs.values()))
     team = first.team
+    # A line of more points than a figure has pixels only costs time to draw.
+    every = max(1, len(first.stamps_s) // 2000)
+    truth = truth[::every]
+    runs = {m: replace(run, stamps_s=run.stamps_s[::every], states=run.states[::every]) for m, run in runs.items()}
     cols = min(3, len(team))
     rows = (len(team) + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 4.2 * rows), squeeze=False)

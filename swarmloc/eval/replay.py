@@ -27,12 +27,11 @@ from typing import Callable
 
 import numpy as np
 
-from agent.anchors import Corrected, StillnessDetector, corrected_side
+from agent.anchors import Corrected, DutyRoster, DutyWatch, StillnessDetector, corrected_side
 from agent.ekf import Outcome
 from agent.filter import RobotFilter
 from agent.models import Cov3, Pose, cov3_of
 from agent.timeline import TimedFilter
-from protocol.schedule import Schedule
 from simhub.mrclam import Landmark
 from simhub.replay import FRAME, ReplayConfig, ReplayError, ReplayInputs
 from swarmloc.eval import joint
@@ -41,8 +40,6 @@ from swarmloc.eval.methods import STATE_COLUMNS
 LOG_METHODS = ("dr", "l-ekf", "de-ekf", "c-ekf")
 # A robot's belief after an input: (robot, inputs it has taken, pose, covariance).
 Trace = Callable[[str, int, Pose, Cov3], None]
-# The paper's schedule, on a log: each duty lasts this long.
-DUTY_S = 10.0
 
 
 @dataclass
@@ -98,36 +95,22 @@ class _PerRobot:
                              s.stamp_s)
             for rid, s in inputs.starts.items()}
         self.still = {rid: StillnessDetector() for rid in self.filters}
-        self.schedule = Schedule(0, self.team, 1) if config.anchors == "schedule" else None
-        self._duty: tuple[int, bool] = (-1, False)  # (duty, broken) of the robot on duty
+        roster = DutyRoster(self.team) if config.anchors == "schedule" else None
+        self.duties = {rid: DutyWatch(roster, rid) for rid in self.filters} if roster is not None else {}
 
     def odometry(self, robot: str, stamp_s: float, v_mps: float, omega_radps: float) -> None:
         self.n_inputs[robot] += 1
         self.filters[robot].odometry(stamp_s, v_mps, omega_radps)
         self.still[robot].odometry(stamp_s, v_mps, omega_radps)
-        if self.schedule is not None:
-            self._watch_duty(robot, stamp_s, v_mps, omega_radps)
-
-    def _on_duty(self, stamp_s: float) -> tuple[int, str]:
-        assert self.schedule is not None
-        duty = int(stamp_s // DUTY_S)
-        return duty, self.schedule.stationary_at(duty)
-
-    def _watch_duty(self, robot: str, stamp_s: float, v_mps: float, omega_radps: float) -> None:
-        duty, on_duty = self._on_duty(stamp_s)
-        if self._duty[0] != duty:
-            self._duty = (duty, False)
-        if robot == on_duty and (v_mps != 0.0 or omega_radps != 0.0) and not self._duty[1]:
-            self._duty = (duty, True)
+        if self.duties and self.duties[robot].odometry(stamp_s, v_mps, omega_radps) is not None:
             self.counts.duty_broken += 1
 
     def _standing(self, robot: str, stamp_s: float) -> bool:
         """Whether the robot serves as an anchor at the stamp, under the policy."""
         if self.config.anchors == "stationary":
             return self.still[robot].still_at(stamp_s)
-        if self.schedule is not None:
-            duty, on_duty = self._on_duty(stamp_s)
-            return robot == on_duty and not (self._duty[0] == duty and self._duty[1])
+        if self.duties:
+            return self.duties[robot].standing(stamp_s)
         return False
 
     def frame(self, robot: str, stamp_s: float, sightings: tuple[tuple[str, float, float], ...]) -> None:
