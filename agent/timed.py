@@ -28,13 +28,18 @@ filter comes from its history (``history_s``); one older than that says
 counted as late.
 
 ``Estimate.step`` counts the inputs processed, so a replay can wait for the
-estimate that follows a given input. Estimates go out after each frame, after
-each correction by a teammate's detection, after a Through, and on motion
-alone at most every ``estimate_every_s`` of stamp time.
+estimate that follows a given input. Estimates go out after each frame and
+after each correction by a teammate's detection, at their stamps; and on a
+grid of stamps, every multiple of ``sample_period_s``: the belief at that
+stamp, published once every input up to it is taken (before the first input
+after it, or on a Through past it). The grid is the evaluation's
+(``swarmloc.eval.replay``) and the truth's (``simhub.logplay``), so in
+lockstep the two runtimes give the same trajectory, sample for sample.
 """
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Mapping, NamedTuple
@@ -71,7 +76,7 @@ class TimedSettings:
     history_s: float = DEFAULT_HISTORY_S
     # None: wait for every answer (lockstep). Else give a Seen up after this.
     reply_timeout_s: float | None = None
-    estimate_every_s: float = 0.1
+    sample_period_s: float = 0.1
     # True: only Through messages say our inputs are complete (a lockstep replay sends
     # them). False: our own inputs do (a live robot, or a replay in real time).
     clocked_by_through: bool = False
@@ -143,8 +148,7 @@ class TimedAgentNode:
         self._work: _FrameWork | None = None
         self._requests: list[Seen] = []  # Seen waiting for our inputs to reach their stamp
         self._through_s = float("-inf")
-        self._last_estimate_stamp_s = float("-inf")
-        self._last_estimate_step = -1
+        self._next_sample = 0  # the index k of the next grid stamp k * sample_period_s
         self._seen: set[str] = set()
         self._observers_seen: set[str] = set()
         self._lost: set[str] = set()
@@ -228,10 +232,8 @@ class TimedAgentNode:
             return self._on_answer(msg, now_s)
         if isinstance(msg, Through):
             self._through_s = max(self._through_s, msg.stamp_s)
-            out = self._answer_waiting(now_s)
-            if self.filter is not None and self._work is None and self._last_estimate_step != self.counters.inputs:
-                out.append(self._estimate(self.filter.stamp_s))
-            return out
+            out = self._samples_before(msg.stamp_s) if self._work is None and not self._inputs else []
+            return out + self._answer_waiting(now_s)
         if isinstance(msg, Prior):
             return self._on_prior(msg, now_s)
         return self._reject(f"unexpected {msg.KIND} message from {msg.sender!r}")
@@ -244,16 +246,31 @@ class TimedAgentNode:
             self.filter = TimedFilter(RobotFilter(self.me, Pose(msg.x_m, msg.y_m, msg.yaw_rad), cov3_of(msg.cov),
                                                   s.control_noise, s.measurement_noise, s.gate_nis),
                                       msg.stamp_s, s.history_s)
+            self._next_sample = math.floor(msg.stamp_s / s.sample_period_s)
         out = self._ready_message() if self.ready else []
         return out + self._announce_duty(self.filter.stamp_s) + self._continue(now_s)
 
     def _estimate(self, stamp_s: float) -> Send:
         f = self.filter
         assert f is not None
-        self._last_estimate_stamp_s = stamp_s
-        self._last_estimate_step = self.counters.inputs
         return Send(ESTIMATE, None, Estimate(self.me, stamp_s, self.counters.inputs, f.pose.x_m, f.pose.y_m,
                                              f.pose.yaw_rad, rowmajor_of(f.cov)))
+
+    def _samples_before(self, stamp_s: float) -> list[Send]:
+        """Our belief at each grid stamp before ``stamp_s`` not yet published."""
+        tf = self.filter
+        if tf is None:
+            return []
+        period = self.settings.sample_period_s
+        out = []
+        while (t := self._next_sample * period) < stamp_s:
+            self._next_sample += 1
+            belief = tf.belief_at(t) if t >= tf.start_s else None
+            if belief is not None:
+                pose, cov = belief
+                out.append(Send(ESTIMATE, None, Estimate(self.me, t, self.counters.inputs, pose.x_m, pose.y_m,
+                                                         pose.yaw_rad, rowmajor_of(cov))))
+        return out
 
     def _complete_through_s(self) -> float:
         if self.settings.clocked_by_through or self.filter is None:
@@ -277,6 +294,7 @@ class TimedAgentNode:
                 self.log.append(f"{msg.KIND} stamped {msg.stamp_s:.3f} s is older than the filter's "
                                 f"{tf.stamp_s:.3f} s: dropped")
                 continue
+            out += self._samples_before(msg.stamp_s)
             self.counters.inputs += 1
             out += self._announce_duty(msg.stamp_s)
             if isinstance(msg, Motion):
@@ -287,8 +305,6 @@ class TimedAgentNode:
                     self.counters.duties_broken += 1
                     self.warnings.append(f"robot {self.me} moved during its standing duty [{broken.start_s:g} s, "
                                          f"{broken.end_s:g} s): it is no anchor for the rest of that duty")
-                if msg.stamp_s - self._last_estimate_stamp_s >= self.settings.estimate_every_s:
-                    out.append(self._estimate(msg.stamp_s))
             else:
                 tf.predict_to(msg.stamp_s)
                 self.counters.frames += 1
@@ -422,27 +438,30 @@ class TimedAgentNode:
         tf = self.filter
         assert tf is not None
         t = req.stamp_s
+        out: list[Send] = []
         if t >= tf.stamp_s:
+            if self._work is None:
+                out += self._samples_before(t)  # our beliefs before t are final: nothing before t can come
             tf.predict_to(t)  # as a measurement at t would: the in-process replay does the same
             at_t, late = (tf.pose, tf.cov), False
         else:
             at_t, late = tf.belief_at(t), True
             if at_t is None:  # before we started, or older than our history: the observer counts it
-                return [self._answer_none(req)]
+                return out + [self._answer_none(req)]
         observer_pose = Pose(req.x_m, req.y_m, req.yaw_rad)
         observer_cov = cov3_of(req.cov)
         side = corrected_side(observer_cov, at_t[1], req.standing, self._standing(t))
         if side is Corrected.OBSERVER:
             pose, cov = at_t
-            return [Send(REPLY, req.sender, Answer(self.me, t, req.sender, "observer", "none", pose.x_m, pose.y_m,
-                                                   pose.yaw_rad, rowmajor_of(cov)))]
+            return out + [Send(REPLY, req.sender, Answer(self.me, t, req.sender, "observer", "none", pose.x_m,
+                                                         pose.y_m, pose.yaw_rad, rowmajor_of(cov)))]
         outcome = tf.filter.fuse_seen_by(observer_pose, observer_cov, req.range_m, req.bearing_rad)
         tf.corrected()
         self.counters.corrected_by_teammates += outcome is Outcome.FUSED
         self.counters.corrected_late += late and outcome is Outcome.FUSED
         p = tf.pose
-        out = [Send(REPLY, req.sender, Answer(self.me, t, req.sender, "target", outcome.value, p.x_m, p.y_m,
-                                              p.yaw_rad, rowmajor_of(tf.cov)))]
+        out.append(Send(REPLY, req.sender, Answer(self.me, t, req.sender, "target", outcome.value, p.x_m, p.y_m,
+                                                  p.yaw_rad, rowmajor_of(tf.cov))))
         if self._work is None:
             out.append(self._estimate(tf.stamp_s))
         return out

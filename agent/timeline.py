@@ -49,11 +49,12 @@ class Snapshot(NamedTuple):
 class TimedFilter:
     """A ``RobotFilter`` with a stamp, the control it holds, and a short history."""
 
-    __slots__ = ("filter", "stamp_s", "v_mps", "omega_radps", "history_s", "_history")
+    __slots__ = ("filter", "stamp_s", "start_s", "v_mps", "omega_radps", "history_s", "_history")
 
     def __init__(self, robot_filter: RobotFilter, stamp_s: float, history_s: float = 0.0) -> None:
         self.filter = robot_filter
         self.stamp_s = stamp_s
+        self.start_s = stamp_s
         self.v_mps = 0.0
         self.omega_radps = 0.0
         self.history_s = history_s

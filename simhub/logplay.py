@@ -19,6 +19,7 @@ A dead agent (its token gone) is dropped from the barrier with one logged line.
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import threading
@@ -100,6 +101,7 @@ class LogPlayer:
         self.ready: set[str] = set()
         self.observers_seen: set[str] = set()
         self.latest_step: dict[str, int] = dict.fromkeys(self.team, -1)
+        self.latest_stamp_s: dict[str, float] = dict.fromkeys(self.team, -math.inf)
         self.sent: dict[str, int] = dict.fromkeys(self.team, 0)
         self.finished = False
         self._parent = os.getppid()
@@ -128,6 +130,7 @@ class LogPlayer:
                 self.ready.add(msg.sender)
             elif isinstance(msg, Estimate) and msg.sender in self.latest_step:
                 self.latest_step[msg.sender] = max(self.latest_step[msg.sender], msg.step)
+                self.latest_stamp_s[msg.sender] = max(self.latest_stamp_s[msg.sender], msg.stamp_s)
             else:
                 return
         self._changed.set()
@@ -217,12 +220,20 @@ class LogPlayer:
             self.pubs[(Leaf.TRUTH, t.sender)].put(t.encode())
             self._truth_next += 1
 
-    def _barrier(self, robots: list[str]) -> None:
-        """Wait until each live robot of ``robots`` has estimated after all its inputs sent."""
+    def _after_the_end_s(self) -> float:
+        """The first grid stamp after the last input: every input before it has been sent, so
+        a Through there lets each agent publish its beliefs at the grid's last stamps."""
+        period = self.config.sample_period_s
+        return (math.floor(self.inputs.end_s / period + 1e-9) + 1) * period
+
+    def _barrier(self, robots: list[str], until_s: float = -math.inf) -> None:
+        """Wait until each live robot of ``robots`` has estimated after all its inputs sent,
+        and at ``until_s`` or later."""
         deadline = time.monotonic() + self.opt.barrier_timeout_s
         while True:
             with self._lock:
-                waiting = [r for r in robots if r not in self.gone and self.latest_step[r] < self.sent[r]]
+                waiting = [r for r in robots if r not in self.gone and (
+                    self.latest_step[r] < self.sent[r] or self.latest_stamp_s[r] < until_s)]
             if not waiting:
                 return
             if time.monotonic() > deadline:
@@ -240,14 +251,17 @@ class LogPlayer:
                     if rid in members:
                         for item in items:
                             self._put(rid, item)
-                stamp = rnd.meeting[1] if rnd.meeting else self.inputs.end_s
+                stamp = rnd.meeting[1] if rnd.meeting else self._after_the_end_s()
                 self._truth_until(stamp)
                 through = Through(SIMHUB, stamp).encode()
                 for rid in rnd.seen:
                     if rid in members:
                         self.pubs[(Leaf.SENSORS, rid)].put(through)
                 self.stats["rounds"] += 1
-                self._barrier([rnd.meeting[0]] if rnd.meeting else list(self.team))
+                if rnd.meeting:
+                    self._barrier([rnd.meeting[0]])
+                else:  # the end: every robot's beliefs up to the grid's last stamp
+                    self._barrier(list(self.team), stamp - self.config.sample_period_s)
         else:
             team = self.inputs.team
             for item in self.inputs.inputs:
@@ -260,11 +274,11 @@ class LogPlayer:
                 self._truth_until(item.stamp_s)
                 self._put(rid, item)
             self._truth_until(self.inputs.end_s)
-            through = Through(SIMHUB, self.inputs.end_s).encode()
-            for rid in self.team:  # each agent estimates once more, after its last input
+            through = Through(SIMHUB, self._after_the_end_s()).encode()
+            for rid in self.team:  # each agent estimates the rest of the grid, after its last input
                 self.pubs[(Leaf.SENSORS, rid)].put(through)
             try:
-                self._barrier(list(self.team))
+                self._barrier(list(self.team), self._after_the_end_s() - self.config.sample_period_s)
             except LogPlayError as exc:
                 self._say(f"at the end: {exc}")
         self.finished = True

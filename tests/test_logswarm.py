@@ -15,6 +15,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from agent.models import rowmajor_of
@@ -28,12 +29,14 @@ from tests.test_mrclam import DATASET6
 HERE = Path(__file__).resolve().parent
 
 
-def read_estimates(path: Path) -> dict[int, tuple[float, ...]]:
-    """step -> the last estimate with that step."""
-    out = {}
+def read_grid(path: Path, stamps_s) -> list[tuple[float, ...] | None]:
+    """A robot's estimates at the grid's stamps, the last one at each (None: none came)."""
+    index = {t: g for g, t in enumerate(stamps_s.tolist())}
+    out: list[tuple[float, ...] | None] = [None] * len(stamps_s)
     for row in csv.DictReader(path.open()):
-        out[int(row["step"])] = tuple(float(row[k]) for k in ("x_m", "y_m", "yaw_rad", "cxx", "cxy", "cxt", "cyy",
-                                                               "cyt", "ctt"))
+        g = index.get(float(row["stamp_s"]))
+        if g is not None:
+            out[g] = tuple(float(row[k]) for k in ("x_m", "y_m", "yaw_rad", "cxx", "cxy", "cxt", "cyy", "cyt", "ctt"))
     return out
 
 
@@ -44,22 +47,27 @@ def test_a_lockstep_replay_through_the_processes_equals_the_in_process_replay(ru
     assert r.returncode == 0, r.stderr
     log = read_log(DATASET6)
     config = ReplayConfig(anchors="landmarks", until_s=60.0)
-    expected = {}
-    ref = run_replay("de-ekf", replay_inputs(log, config), log.landmarks, config,
-                     trace=lambda rid, n, pose, cov: expected.__setitem__((rid, n), (*pose, *cov)))
-    got = {(rid, step): row for rid in log.team
-           for step, row in read_estimates(out / "estimates" / f"{rid}.csv").items()}
-    assert len(expected) > 500
-    missing = [k for k in expected if k not in got]
-    assert not missing, missing[:5]
-    worst = max(abs(a - b) for k, want in expected.items() for a, b in zip(got[k], want))
+    ref = run_replay("de-ekf", replay_inputs(log, config), log.landmarks, config)
+    worst = 0.0
+    for i, rid in enumerate(log.team):
+        got = read_grid(out / "estimates" / f"{rid}.csv", ref.stamps_s)
+        for g, row in enumerate(got):
+            want = ref.states[g, i]
+            assert (row is None) == bool(np.isnan(want).any()), (rid, g)
+            if row is not None:
+                worst = max(worst, float(np.max(np.abs(np.array(row) - want))))
     assert worst <= 1e-9
     summary = json.loads((out / "summary.json").read_text())
     assert summary["agents"]["fused"] == sum(ref.counts.fused.values())
     assert summary["agents"]["gated"] == sum(ref.counts.gated.values())
     assert summary["agents"]["too_old"] == 0 and summary["agents"]["rejected"] == 0
-    assert summary["hard_inputs"]["unknown_barcodes"] == {"robot1": 1, "robot3": 2, "robot4": 3}  # read from the whole log
-    assert summary["methods"]["de-ekf"]["pos_mean_err_m"] < 0.2
+    assert summary["hard_inputs"]["unknown_barcodes"] == {"robot1": 1, "robot3": 2, "robot4": 3}  # the whole log's
+    # Scored on the grid, the distributed run's figures are the in-process run's.
+    from swarmloc.eval.logrun import truth_on_grid
+    from swarmloc.eval.metrics import errors, summarize
+
+    inproc = summarize(errors(ref.states, truth_on_grid(log, ref.team, ref.stamps_s)))
+    assert summary["methods"]["de-ekf"]["pos_mean_err_m"] == pytest.approx(inproc["pos_mean_err_m"], abs=1e-9)
     for rid in log.team:
         assert (out / "tum" / "de-ekf" / f"{rid}.txt").stat().st_size > 0
 
@@ -146,4 +154,5 @@ def test_a_bridge_that_sends_inputs_out_of_order_loses_nothing_else(tmp_path):
     out = node.handle(Motion("a", 1.5, 0.1, 0.0), 0.0)
     assert node.counters.too_old == 1 and node.counters.inputs == 2 and node.filter.stamp_s == 1.5
     assert len(node.log) == 1 and "older" in node.log[0]
-    assert out and out[-1].msg.step == 2
+    # The beliefs at 1.0 to 1.4 s go out before the sample at 1.5 s is taken: nothing was lost.
+    assert [round(s.msg.stamp_s, 6) for s in out] == [1.0, 1.1, 1.2, 1.3, 1.4]

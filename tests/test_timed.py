@@ -39,6 +39,7 @@ class Bus:
         self.queue = deque()
         self.rng = rng
         self.estimates = {}  # (robot, step) -> the last Estimate
+        self.grid = {}  # (robot, n-th estimate) -> an Estimate, in the order they came
         self.max_step = dict.fromkeys(nodes, -1)
 
     def take(self, sender, sends):
@@ -46,6 +47,7 @@ class Bus:
             msg = decode(s.msg.encode())
             if s.channel == ESTIMATE:
                 self.estimates[(sender, msg.step)] = msg
+                self.grid[(sender, len(self.grid))] = msg
                 self.max_step[sender] = max(self.max_step[sender], msg.step)
             elif s.channel in (REQUEST, REPLY):
                 self.queue.append((s.to, msg))
@@ -90,7 +92,8 @@ def run_lockstep(log, config, inputs, rng):
                 sent[r] += 1
                 if rng.random() < 0.01:
                     bus.pump()
-        stamp = rnd.meeting[1] if rnd.meeting else inputs.end_s
+        period = config.sample_period_s
+        stamp = rnd.meeting[1] if rnd.meeting else (math.floor(inputs.end_s / period + 1e-9) + 1) * period
         for r in rnd.seen:
             bus.give(r, Through("simhub", stamp))
         bus.pump()
@@ -100,22 +103,28 @@ def run_lockstep(log, config, inputs, rng):
     return nodes, bus
 
 
+def grid_estimates(estimates, team, stamps_s):
+    """(samples, robots, 9) of the agents' estimates at the grid's stamps; NaN where none came."""
+    index = {t: g for g, t in enumerate(stamps_s.tolist())}
+    out = np.full((len(stamps_s), len(team), 9), np.nan)
+    for (rid, _), est in sorted(estimates.items(), key=lambda kv: kv[0][1]):
+        g = index.get(est.stamp_s)
+        if g is not None:
+            c = est.cov
+            out[g, team.index(rid)] = (est.x_m, est.y_m, est.yaw_rad, c[0], c[1], c[2], c[4], c[5], c[8])
+    return out
+
+
 @pytest.mark.parametrize("anchors", ["landmarks", "none", "stationary", "schedule"])
 def test_the_lockstep_rounds_give_exactly_the_in_process_replay(anchors):
     log = read_log(DATASET6)
     config = ReplayConfig(anchors=anchors, until_s=60.0)
     inputs = replay_inputs(log, config)
-    expected = {}
-    reference = run_replay("de-ekf", inputs, log.landmarks, config,
-                           trace=lambda r, n, pose, cov: expected.__setitem__((r, n), (pose, cov)))
+    reference = run_replay("de-ekf", inputs, log.landmarks, config)
     nodes, bus = run_lockstep(log, config, inputs, random.Random(7))
-    assert len(expected) > 500
-    worst = 0.0
-    for key, (pose, cov) in expected.items():
-        est = bus.estimates[key]
-        worst = max(worst, abs(est.x_m - pose.x_m), abs(est.y_m - pose.y_m), abs(est.yaw_rad - pose.yaw_rad),
-                    max(abs(a - b) for a, b in zip(est.cov, rowmajor_of(cov))))
-    assert worst <= 1e-9
+    got = grid_estimates(bus.grid, inputs.team, reference.stamps_s)
+    assert np.array_equal(np.isnan(got), np.isnan(reference.states))  # a sample for every robot started
+    assert np.nanmax(np.abs(got - reference.states)) <= 1e-9
     c = reference.counts
     assert sum(n.counters.fused for n in nodes.values()) == sum(c.fused.values())
     assert sum(n.counters.gated for n in nodes.values()) == sum(c.gated.values())
@@ -164,7 +173,7 @@ def test_a_live_robot_answers_once_its_own_inputs_reach_the_stamp_and_times_out_
     assert any(isinstance(s.msg, Answer) for s in out)
     # robot1 sees robot2, which never answers: the frame is given up at its deadline.
     out = a.handle(Frame("robot1", 0.8, (("robot2", 2.5, 0.3),)), 10.0)
-    assert isinstance(out[0].msg, Seen) and a.busy and a.next_deadline_s() == pytest.approx(10.2)
+    assert isinstance(out[-1].msg, Seen) and a.busy and a.next_deadline_s() == pytest.approx(10.2)
     assert a.handle(Motion("robot1", 0.9, 0.1, 0.0), 10.1) == []  # held behind the frame
     out = a.tick(10.25)
     assert a.counters.skipped_timeout == 1 and not a.busy and a.filter.stamp_s == pytest.approx(0.9)

@@ -38,8 +38,6 @@ from swarmloc.eval import joint
 from swarmloc.eval.methods import STATE_COLUMNS
 
 LOG_METHODS = ("dr", "l-ekf", "de-ekf", "c-ekf")
-# A robot's belief after an input: (robot, inputs it has taken, pose, covariance).
-Trace = Callable[[str, int, Pose, Cov3], None]
 
 
 @dataclass
@@ -79,10 +77,8 @@ class _PerRobot:
     """DR, L-EKF and DE-EKF: one timed filter per robot."""
 
     def __init__(self, method: str, inputs: ReplayInputs, landmarks: dict[str, Landmark], config: ReplayConfig,
-                 counts: ReplayCounts, trace: Trace | None = None) -> None:
+                 counts: ReplayCounts) -> None:
         self.method = method
-        self.trace = trace
-        self.n_inputs = dict.fromkeys(inputs.team, 0)
         self.team = inputs.team
         self.landmarks = landmarks
         self.config = config
@@ -99,7 +95,6 @@ class _PerRobot:
         self.duties = {rid: DutyWatch(roster, rid) for rid in self.filters} if roster is not None else {}
 
     def odometry(self, robot: str, stamp_s: float, v_mps: float, omega_radps: float) -> None:
-        self.n_inputs[robot] += 1
         self.filters[robot].odometry(stamp_s, v_mps, omega_radps)
         self.still[robot].odometry(stamp_s, v_mps, omega_radps)
         if self.duties and self.duties[robot].odometry(stamp_s, v_mps, omega_radps) is not None:
@@ -114,7 +109,6 @@ class _PerRobot:
         return False
 
     def frame(self, robot: str, stamp_s: float, sightings: tuple[tuple[str, float, float], ...]) -> None:
-        self.n_inputs[robot] += 1
         tf = self.filters[robot]
         tf.predict_to(stamp_s)
         for target, range_m, bearing_rad in sightings:
@@ -137,11 +131,7 @@ class _PerRobot:
             else:
                 outcome = other.filter.fuse_seen_by(tf.pose, tf.cov, range_m, bearing_rad)
                 self.counts.corrected_target[robot] += 1
-                if self.trace is not None:
-                    self.trace(target, self.n_inputs[target], other.pose, other.cov)
             self.counts.add(robot, outcome)
-        if self.trace is not None:
-            self.trace(robot, self.n_inputs[robot], tf.pose, tf.cov)
 
     def belief_at(self, robot: str, stamp_s: float) -> tuple[Pose, Cov3] | None:
         tf = self.filters.get(robot)
@@ -256,20 +246,14 @@ def sample_stamps_s(inputs: ReplayInputs, period_s: float) -> np.ndarray:
 
 
 def run_replay(method: str, inputs: ReplayInputs, landmarks: dict[str, Landmark], config: ReplayConfig,
-               on_progress: Callable[[float], None] | None = None, trace: Trace | None = None) -> ReplayRun:
-    """Run one method over the inputs; sample every robot on the grid.
-
-    ``trace`` (DR, L-EKF, DE-EKF) sees each robot's belief after each of its
-    frames and after each correction by a teammate's detection, keyed by the
-    number of inputs the robot has taken: the points where an agent publishes
-    its estimate.
-    """
+               on_progress: Callable[[float], None] | None = None) -> ReplayRun:
+    """Run one method over the inputs; sample every robot on the grid."""
     if method not in LOG_METHODS:
         raise ReplayError(f"method {method!r} does not run on a log; choose from {', '.join(LOG_METHODS)}")
     team = inputs.team
     counts = ReplayCounts.zero(team)
     estimator = _Joint(inputs, landmarks, config, counts) if method == "c-ekf" else _PerRobot(
-        method, inputs, landmarks, config, counts, trace)
+        method, inputs, landmarks, config, counts)
     stamps = sample_stamps_s(inputs, config.sample_period_s)
     states = np.full((len(stamps), len(team), len(STATE_COLUMNS)), np.nan)
     g = 0

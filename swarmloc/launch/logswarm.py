@@ -33,9 +33,10 @@ from protocol.session import direct, open_session, wait_for_port
 from simhub.config import DEFAULT_BARRIER_TIMEOUT_S, DEFAULT_STARTUP_TIMEOUT_S, LOCKSTEP
 from simhub.mrclam import MrclamLog, read_log
 from simhub.replay import ReplayConfig, ReplayInputs, replay_inputs
-from swarmloc.eval.logrun import COLO_LS_CEN_MEAN_ERROR_M, DATASET_CITATION, hard_inputs
+from swarmloc.eval.logrun import COLO_LS_CEN_MEAN_ERROR_M, DATASET_CITATION, hard_inputs, truth_on_grid
 from swarmloc.eval.metrics import Errors, errors, summarize
 from swarmloc.eval.progress import Progress
+from swarmloc.eval.replay import sample_stamps_s
 from swarmloc.eval.report import clear_outputs, write_json
 from swarmloc.eval.tum import write_tum
 from swarmloc.launch import children as argv_of
@@ -100,33 +101,28 @@ class EstimateLog:
 
 
 
-def last_per_stamp(rows: list[tuple]) -> list[tuple]:
-    """A robot's estimates, the last one at each stamp, in stamp order: its trajectory."""
-    by_stamp: dict[float, tuple] = {}
-    for row in rows:
-        by_stamp[row[1]] = row
-    return [by_stamp[t] for t in sorted(by_stamp)]
+def on_grid(rows: list[tuple], stamps_s: np.ndarray) -> np.ndarray:
+    """(samples, 9): a robot's estimates at the grid's stamps (the last at each), NaN where none came."""
+    index = {t: g for g, t in enumerate(stamps_s.tolist())}
+    out = np.full((len(stamps_s), 9), np.nan)
+    for _, stamp, x, y, yaw, c in rows:
+        g = index.get(stamp)
+        if g is not None:
+            out[g] = (x, y, yaw, c[0], c[1], c[2], c[4], c[5], c[8])
+    return out
 
 
-def _score(log: MrclamLog, rows: dict[str, list], team: tuple[str, ...]) -> tuple[dict, dict[str, np.ndarray]]:
-    """Each robot's trajectory (``last_per_stamp``) against truth at its stamps:
-    metrics pooled and per robot, and (stamps, x y yaw, truth x y yaw) per robot."""
-    per_robot: dict[str, Errors] = {}
-    tracks: dict[str, np.ndarray] = {}
-    for rid in team:
-        got = last_per_stamp(rows[rid])
-        states = np.array([[x, y, yaw, c[0], c[1], c[2], c[4], c[5], c[8]] for _, _, x, y, yaw, c in got]).reshape(-1, 9)
-        stamps = np.array([r[1] for r in got])
-        truth = np.full((len(got), 3), np.nan)
-        for g, t in enumerate(stamps.tolist()):
-            pose = log.truth[rid].at(t)
-            if pose is not None:
-                truth[g] = pose
-        tracks[rid] = np.column_stack([stamps, states[:, :3], truth]) if len(got) else np.empty((0, 7))
-        per_robot[rid] = errors(states[:, None, :], truth[:, None, :])
-    pooled = Errors(*(np.concatenate([getattr(e, f).ravel() for e in per_robot.values()]) for f in Errors._fields))
-    return summarize(pooled) | {"per_robot": {r: summarize(e) | {"n_estimates": int(e.pos_err_m.size)}
-                                              for r, e in per_robot.items()}}, tracks
+def _score(log: MrclamLog, inputs: ReplayInputs, rows: dict[str, list], team: tuple[str, ...],
+           period_s: float) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray]:
+    """The estimates on the evaluation's grid (``swarmloc.eval.replay``), scored as
+    ``swarmloc sim --source`` scores them: metrics pooled and per robot."""
+    stamps = sample_stamps_s(inputs, period_s)
+    states = np.stack([on_grid(rows[rid], stamps) for rid in team], axis=1).reshape(len(stamps), len(team), 9)
+    truth = truth_on_grid(log, team, stamps)
+    err = errors(states, truth)
+    per_robot = {rid: summarize(Errors(*(a[:, r] for a in err))) | {"n_samples": int(np.isfinite(err.pos_err_m[:, r]).sum())}
+                 for r, rid in enumerate(team)}
+    return summarize(err) | {"per_robot": per_robot}, stamps, states, truth
 
 
 def write_estimates_csv(path: Path, rows: list[tuple]) -> None:
@@ -262,14 +258,14 @@ class LogSwarmRun:
 
     def finish(self) -> int:
         rows = self.estimates.rows
-        scored, tracks = _score(self.log, rows, self.team)
+        scored, stamps, states, truth = _score(self.log, self.inputs, rows, self.team, self.req.config.sample_period_s)
         (self.out / "estimates").mkdir(exist_ok=True)
         (self.out / "tum" / "de-ekf").mkdir(parents=True, exist_ok=True)
         (self.out / "tum" / "truth").mkdir(parents=True, exist_ok=True)
-        for rid, a in tracks.items():
+        for r, rid in enumerate(self.team):
             write_estimates_csv(self.out / "estimates" / f"{rid}.csv", rows[rid])
-            write_tum(self.out / "tum" / "de-ekf" / f"{rid}.txt", a[:, 0], a[:, 1:4])
-            write_tum(self.out / "tum" / "truth" / f"{rid}.txt", a[:, 0], a[:, 4:7])
+            write_tum(self.out / "tum" / "de-ekf" / f"{rid}.txt", stamps, states[:, r, :3])
+            write_tum(self.out / "tum" / "truth" / f"{rid}.txt", stamps, truth[:, r])
         agents = {r: read_json(self.out / "agents" / f"{r}.json") for r in self.team}
         totals = {k: sum((rep or {}).get(k, 0) for rep in agents.values())
                   for k in ("inputs", "frames", "fused", "gated", "degenerate", "corrected_target", "corrected_late",
@@ -295,8 +291,9 @@ class LogSwarmRun:
                  f"{s['yaw_rmse_rad']:.3f} | {s['anees']:.1f} | {totals['fused']} | {totals['gated']} |\n"
                  if s["pos_mean_err_m"] is not None else "no estimate was scored\n")
         text = (f"{Path(self.req.folder).name}, {self.inputs.end_s:.0f} s replayed through {len(self.team)} agent "
-                f"processes, anchors: {self.req.config.anchors}. Each estimate scored against truth at its own "
-                f"stamp, where truth is known.\n\n{table}")
+                f"processes, anchors: {self.req.config.anchors}. The estimates at every "
+                f"{self.req.config.sample_period_s:g} s scored against truth where it is known, as "
+                f"`swarmloc sim --source` scores them.\n\n{table}")
         (self.out / "summary.md").write_text(text + f"\nData: {DATASET_CITATION}.\n")
         if not self.interrupted:
             print(text, end="")

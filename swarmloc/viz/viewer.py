@@ -138,7 +138,7 @@ class Viewer:
         self.log = log
         self.n_robots = n_robots  # 0: unknown, no team mean
         self.last_xy: dict[str, tuple[float, float]] = {}
-        self.errors_of: dict[int, list[float]] = {}  # step -> position errors so far
+        self.errors_of: dict[float, list[float]] = {}  # stamp -> the team's position errors so far
         self.inter_agent_messages = 0
         self.inter_agent_bytes = 0
         self.trails: dict[tuple[str, str], deque] = {}  # (kind, robot) -> recent positions
@@ -193,20 +193,22 @@ class Viewer:
         if isinstance(msg, Anchor | BeliefRequest | Belief | Refusal):
             self._log_traffic(msg, len(raw))
             return
+        # An estimate and the truth of one robot pair up by their stamp: the same
+        # step in the simulator, the same grid stamp in a replayed log.
         if isinstance(msg, Estimate):
             self._log_estimate(msg)
-            t = self.truth.pop((msg.step, msg.sender), None)
+            t = self.truth.pop((msg.stamp_s, msg.sender), None)
             if t is not None:
                 self._log_errors(msg, t)
             else:
-                self.est[(msg.step, msg.sender)] = msg
+                self.est[(msg.stamp_s, msg.sender)] = msg
         elif isinstance(msg, Truth) and msg.stamp_s > 0:
             self._log_truth(msg)
-            e = self.est.pop((msg.step, msg.sender), None)
+            e = self.est.pop((msg.stamp_s, msg.sender), None)
             if e is not None:
                 self._log_errors(e, msg)
             else:
-                self.truth[(msg.step, msg.sender)] = msg
+                self.truth[(msg.stamp_s, msg.sender)] = msg
         # Keep only recent pairs: O(1) memory in the run's length.
         for store in (self.truth, self.est):
             if len(store) > 10_000:
@@ -290,11 +292,11 @@ class Viewer:
         n = pose_nees(t.x_m - e.x_m, t.y_m - e.y_m, yaw, cov3_of(e.cov))
         if not math.isnan(n):
             self.batch.scalar(ent.nees(e.sender), e.step, e.stamp_s, n)
-        errs = self.errors_of.setdefault(e.step, [])
+        errs = self.errors_of.setdefault(e.stamp_s, [])
         errs.append(math.hypot(t.x_m - e.x_m, t.y_m - e.y_m))
         if self.n_robots and len(errs) == self.n_robots:
             self.batch.scalar(ent.TEAM_MEAN_ERROR, e.step, e.stamp_s, sum(errs) / len(errs))
-            del self.errors_of[e.step]
+            del self.errors_of[e.stamp_s]
         if len(self.errors_of) > 1000:
             for k in sorted(self.errors_of)[:500]:
                 del self.errors_of[k]
