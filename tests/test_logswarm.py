@@ -156,3 +156,34 @@ def test_a_bridge_that_sends_inputs_out_of_order_loses_nothing_else(tmp_path):
     assert len(node.log) == 1 and "older" in node.log[0]
     # The beliefs at 1.0 to 1.4 s go out before the sample at 1.5 s is taken: nothing was lost.
     assert [round(s.msg.stamp_s, 6) for s in out] == [1.0, 1.1, 1.2, 1.3, 1.4]
+
+
+def test_a_replay_in_real_time_records_the_landmarks_and_the_logs_own_seconds(runs, tmp_path):
+    import rerun.chunk as rc
+
+    from swarmloc.viz import entities as ent
+
+    out = tmp_path / "run"
+    r = runs.run(out, "--source", f"mrclam:{DATASET6}", "--anchors", "landmarks", "--until-s", "12", "--realtime",
+                 "--speed", "4", "--rerun", "save", timeout=300)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["mode"] == "realtime" and summary["methods"]["de-ekf"]["pos_mean_err_m"] < 0.3
+    landmarks, seconds, errors_of = None, [], set()
+    for chunk in rc.RrdReader(out / "recording.rrd").stream():
+        if chunk.num_rows == 0:
+            continue
+        rb = chunk.to_record_batch()
+        if chunk.entity_path == "/" + ent.LANDMARKS and "Points2D:positions" in rb.schema.names:
+            landmarks = rb.column(rb.schema.get_field_index("Points2D:positions")).to_pylist()[0]
+        if not chunk.is_static and ent.SIM_TIME in rb.schema.names:
+            seconds += [getattr(v, "total_seconds", lambda v=v: v)() for v in
+                        rb.column(rb.schema.get_field_index(ent.SIM_TIME)).to_pylist()]
+        if chunk.entity_path.endswith("/pos_err_m"):
+            errors_of.add(chunk.entity_path.split("/")[2])
+    log = read_log(DATASET6)
+    assert landmarks is not None and len(landmarks) == len(log.landmarks) == 15
+    assert sorted(tuple(round(c, 4) for c in p) for p in landmarks) == \
+        sorted((round(lm.x_m, 4), round(lm.y_m, 4)) for lm in log.landmarks.values())
+    assert 0.0 <= min(seconds) and 11.0 < max(seconds) <= 12.1  # the log's seconds, not steps or wall time
+    assert errors_of == set(log.team)  # estimates and truth paired by their stamps
