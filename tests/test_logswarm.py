@@ -187,3 +187,13 @@ def test_a_replay_in_real_time_records_the_landmarks_and_the_logs_own_seconds(ru
         sorted((round(lm.x_m, 4), round(lm.y_m, 4)) for lm in log.landmarks.values())
     assert 0.0 <= min(seconds) and 11.0 < max(seconds) <= 12.1  # the log's seconds, not steps or wall time
     assert errors_of == set(log.team)  # estimates and truth paired by their stamps
+
+
+def test_a_replay_served_live_in_real_time_is_on_loopback(runs, tmp_path):
+    out = tmp_path / "run"
+    r = runs.run(out, "--source", f"mrclam:{DATASET6}", "--anchors", "landmarks", "--until-s", "8", "--realtime",
+                 "--rerun", "serve", timeout=300)
+    assert r.returncode == 0, r.stderr
+    url = json.loads((out / "run.json").read_text())["rerun_web_viewer"]
+    assert url.startswith("http://127.0.0.1:") and "live web viewer on 127.0.0.1 only" in r.stderr
+    assert (out / "recording.rrd").stat().st_size > 0

@@ -222,36 +222,52 @@ def evo_rmse(ref: Path, est: Path) -> float:
     return float(ape.get_statistic(metrics.StatisticsType.rmse))
 
 
-def test_evo_ape_on_our_tum_files_gives_our_position_rmse_on_a_replay(tmp_path):
-    pytest.importorskip("evo", reason="evo is a test dependency: pip install -e '.[dev]'")
-    summary = sim_log(DATASET6, tmp_path / "out", "--until-s", "60", "--methods", "dr,de-ekf")
-    for m in ("dr", "de-ekf"):
-        for rid in summary["team"]:
-            ours = summary["methods"][m]["per_robot"][rid]["pos_rmse_m"]
-            theirs = evo_rmse(tmp_path / "out" / "tum" / "truth" / f"{rid}.txt",
-                              tmp_path / "out" / "tum" / m / f"{rid}.txt")
-            assert abs(ours - theirs) < 1e-6, (m, rid, ours, theirs)
-
-
-def test_evo_ape_command_line_on_a_simulated_run(tmp_path):
+def evo_ape_rmse(ref: Path, est: Path) -> float:
+    """The RMSE that ``evo_ape tum REF EST`` prints."""
     import shutil
     import subprocess
     import sys
 
     evo_ape = shutil.which("evo_ape") or str(Path(sys.executable).parent / "evo_ape")
     assert Path(evo_ape).exists(), "evo_ape is installed with the dev extra"
+    run = subprocess.run([evo_ape, "tum", str(ref), str(est)], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    return float(next(ln for ln in run.stdout.splitlines() if ln.strip().startswith("rmse")).split()[-1])
+
+
+def test_evo_ape_on_our_tum_files_gives_our_position_rmse_on_a_replay(tmp_path):
+    summary = sim_log(DATASET6, tmp_path / "out", "--until-s", "60", "--methods", "dr,de-ekf")
+    for m in ("dr", "de-ekf"):
+        for rid in summary["team"]:
+            ours = summary["methods"][m]["per_robot"][rid]["pos_rmse_m"]
+            ref, est = tmp_path / "out" / "tum" / "truth" / f"{rid}.txt", tmp_path / "out" / "tum" / m / f"{rid}.txt"
+            assert abs(ours - evo_rmse(ref, est)) < 1e-6, (m, rid)
+            if m == "de-ekf":
+                assert abs(ours - evo_ape_rmse(ref, est)) < 1e-6, (m, rid)
+
+
+def test_the_paper_figures_command_on_dataset_6(tmp_path):
+    """The README's command, as it stands: DE-EKF with landmarks within 0.13 m
+    over the first 600 s, far below dead reckoning."""
+    out = tmp_path / "out"
+    assert main(["sim", "--source", f"mrclam:{DATASET6}", "--anchors", "landmarks", "--until-s", "600",
+                 "--methods", "dr,de-ekf,c-ekf", "--out", str(out), "--quiet", "--no-plots"]) == 0
+    m = json.loads((out / "summary.json").read_text())["methods"]
+    assert m["de-ekf"]["pos_mean_err_m"] <= 0.13
+    assert m["dr"]["pos_mean_err_m"] > 10 * m["de-ekf"]["pos_mean_err_m"]
+    assert m["c-ekf"]["pos_mean_err_m"] <= 0.13
+    assert (out / "summary.md").read_text().count("| DE-EKF |") == 2  # the methods' table and the per-robot one
+
+
+def test_evo_ape_command_line_on_a_simulated_run(tmp_path):
     out = tmp_path / "sim"
     assert main(["sim", "--seeds", "1", "--steps", "300", "--methods", "dr,de-ekf", "--out", str(out), "--quiet",
                  "--no-plots"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     for rid in ("r1", "r4"):
         ours = summary["methods"]["de-ekf"]["per_robot"][rid]["pos_rmse_m"]
-        run = subprocess.run([evo_ape, "tum", str(out / "tum" / "truth" / f"{rid}.txt"),
-                              str(out / "tum" / "de-ekf" / f"{rid}.txt")], capture_output=True, text=True,
-                             timeout=120)
-        assert run.returncode == 0, run.stderr
-        line = next(ln for ln in run.stdout.splitlines() if ln.strip().startswith("rmse"))
-        assert abs(float(line.split()[-1]) - ours) < 1e-6, (rid, line, ours)
+        theirs = evo_ape_rmse(out / "tum" / "truth" / f"{rid}.txt", out / "tum" / "de-ekf" / f"{rid}.txt")
+        assert abs(theirs - ours) < 1e-6, (rid, theirs, ours)
 
 
 # --- a simulated run, written as a log and replayed ---------------------------------------------
