@@ -29,8 +29,8 @@ counted as late.
 
 ``Estimate.step`` counts the inputs processed, so a replay can wait for the
 estimate that follows a given input. Estimates go out after each frame and
-after each correction by a teammate's detection, at their stamps; and on a
-grid of stamps, every multiple of ``sample_period_s``: the belief at that
+after each correction by a teammate's detection, at their stamps; on a
+Through, if inputs were taken since the last one; and on a grid of stamps, every multiple of ``sample_period_s``: the belief at that
 stamp, published once every input up to it is taken (before the first input
 after it, or on a Through past it). The grid is the evaluation's
 (``swarmloc.eval.replay``) and the truth's (``simhub.logplay``), so in
@@ -149,6 +149,7 @@ class TimedAgentNode:
         self._requests: list[Seen] = []  # Seen waiting for our inputs to reach their stamp
         self._through_s = float("-inf")
         self._next_sample = 0  # the index k of the next grid stamp k * sample_period_s
+        self._published_step = -1  # the step of our last estimate
         self._seen: set[str] = set()
         self._observers_seen: set[str] = set()
         self._lost: set[str] = set()
@@ -232,7 +233,11 @@ class TimedAgentNode:
             return self._on_answer(msg, now_s)
         if isinstance(msg, Through):
             self._through_s = max(self._through_s, msg.stamp_s)
-            out = self._samples_before(msg.stamp_s) if self._work is None and not self._inputs else []
+            out: list[Send] = []
+            if self._work is None and not self._inputs and self.filter is not None:
+                out += self._samples_before(msg.stamp_s)
+                if self._published_step != self.counters.inputs:  # so the replay sees every input taken
+                    out.append(self._estimate(self.filter.stamp_s))
             return out + self._answer_waiting(now_s)
         if isinstance(msg, Prior):
             return self._on_prior(msg, now_s)
@@ -253,6 +258,7 @@ class TimedAgentNode:
     def _estimate(self, stamp_s: float) -> Send:
         f = self.filter
         assert f is not None
+        self._published_step = self.counters.inputs
         return Send(ESTIMATE, None, Estimate(self.me, stamp_s, self.counters.inputs, f.pose.x_m, f.pose.y_m,
                                              f.pose.yaw_rad, rowmajor_of(f.cov)))
 
@@ -268,6 +274,7 @@ class TimedAgentNode:
             belief = tf.belief_at(t) if t >= tf.start_s else None
             if belief is not None:
                 pose, cov = belief
+                self._published_step = self.counters.inputs
                 out.append(Send(ESTIMATE, None, Estimate(self.me, t, self.counters.inputs, pose.x_m, pose.y_m,
                                                          pose.yaw_rad, rowmajor_of(cov))))
         return out

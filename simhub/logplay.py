@@ -4,8 +4,8 @@ It publishes what ``simhub.replay`` orders, as Motion and Frame messages on
 each robot's ``sensors`` key, its Prior at the robot's start, and truth (at
 the evaluation grid's stamps) on keys agents never read.
 
-- Start-up: as the simulator's simhub (``simhub.process``): wait for every
-  agent's token, hand out the priors until every agent says Ready.
+- Start-up: the simulator's (``simhub.hub``): wait for every agent's token,
+  hand out the priors until every agent says Ready.
 - ``lockstep``: round by round (``simhub.replay.lockstep_rounds``): every
   robot's inputs up to a frame that sees a teammate, a Through to the robots
   it sees, then wait for the observer's estimate after that frame. As fast
@@ -20,11 +20,8 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import sys
-import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -33,32 +30,10 @@ from protocol.keys import Keys, Leaf
 from protocol.ids import SIMHUB
 from protocol.messages import Estimate, Frame, Motion, Prior, ProtocolError, Ready, Through, Truth, decode
 from protocol.session import declare_publisher, direct
-from simhub.config import DEFAULT_BARRIER_TIMEOUT_S, DEFAULT_STARTUP_TIMEOUT_S, LOCKSTEP, REALTIME
+from simhub.config import LOCKSTEP
+from simhub.hub import Hub, SimhubError, SimhubOptions
 from simhub.mrclam import MrclamLog
 from simhub.replay import FRAME, Input, ReplayConfig, ReplayInputs, lockstep_rounds
-
-_PRIOR_RESEND_S = 0.25
-
-
-class LogPlayError(RuntimeError):
-    """The replay cannot go on (agents never came up, or all went silent)."""
-
-
-@dataclass(frozen=True)
-class LogPlayOptions:
-    mode: str = LOCKSTEP
-    speed: float = 1.0
-    startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S
-    barrier_timeout_s: float = DEFAULT_BARRIER_TIMEOUT_S
-    exit_with_parent: bool = False
-    observers: tuple[str, ...] = ()
-
-    def __post_init__(self) -> None:
-        if self.mode not in (LOCKSTEP, REALTIME):
-            raise ValueError(f"mode must be {LOCKSTEP} or {REALTIME}")
-        if not self.speed > 0:
-            raise ValueError("speed must be > 0")
-
 
 def input_message(robot: str, item: Input) -> Motion | Frame:
     if item.kind == FRAME:
@@ -80,31 +55,21 @@ def truth_messages(log: MrclamLog, team: tuple[str, ...], period_s: float, end_s
     return out
 
 
-class LogPlayer:
+class LogPlayer(Hub):
     def __init__(self, session: Any, keys: Keys, log: MrclamLog, inputs: ReplayInputs, config: ReplayConfig,
-                 options: LogPlayOptions, stderr: TextIO = sys.stderr) -> None:
-        self.keys = keys
+                 options: SimhubOptions, stderr: TextIO = sys.stderr) -> None:
+        super().__init__(keys, tuple(inputs.starts), options, stderr)  # a robot that never starts has no agent
         self.inputs = inputs
         self.config = config
-        self.opt = options
-        self.stderr = stderr
-        self.team = tuple(inputs.starts)  # a robot that never starts has no agent
         pub = lambda key: declare_publisher(session, key)  # noqa: E731
         self.pubs = {(leaf, r): pub(keys.robot(r, leaf)) for r in self.team
                      for leaf in (Leaf.PRIOR, Leaf.SENSORS, Leaf.TRUTH)}
         self.truth = truth_messages(log, self.team, config.sample_period_s, inputs.end_s)
         self._truth_next = 0
-        self._lock = threading.RLock()
-        self._changed = threading.Event()
-        self.alive: set[str] = set()
-        self.gone: set[str] = set()
-        self.ready: set[str] = set()
-        self.observers_seen: set[str] = set()
         self.latest_step: dict[str, int] = dict.fromkeys(self.team, -1)
         self.latest_stamp_s: dict[str, float] = dict.fromkeys(self.team, -math.inf)
         self.sent: dict[str, int] = dict.fromkeys(self.team, 0)
         self.finished = False
-        self._parent = os.getppid()
         self.stats: dict[str, Any] = {"mode": options.mode, "speed": options.speed, "inputs": 0, "rounds": 0,
                                       "rejected": 0, "dropped_agents": [], "truth": len(self.truth)}
         self._subs = [
@@ -155,56 +120,12 @@ class LogPlayer:
                 self.alive.add(robot)
         self._changed.set()
 
-    def _on_observer(self, sample: Any) -> None:
-        import zenoh
-
-        if sample.kind != zenoh.SampleKind.DELETE:
-            with self._lock:
-                self.observers_seen.add(str(sample.key_expr).rsplit("/", 1)[-1])
-            self._changed.set()
-
     # --- the loop --------------------------------------------------------------------------
 
-    def _say(self, text: str) -> None:
-        print(f"simhub: {text}", file=self.stderr, flush=True)
-
-    def _wait(self, timeout_s: float) -> None:
-        if timeout_s > 0:
-            self._changed.wait(timeout_s)
-        self._changed.clear()
-        if self.opt.exit_with_parent and os.getppid() != self._parent:
-            raise LogPlayError("the launcher is gone")
-
     def wait_for_agents(self) -> None:
-        deadline = time.monotonic() + self.opt.startup_timeout_s
-        team = set(self.team)
-        while True:
-            with self._lock:
-                missing = sorted(team - self.alive) + sorted(set(self.opt.observers) - self.observers_seen)
-            if not missing:
-                break
-            if time.monotonic() > deadline:
-                raise LogPlayError(f"agents {missing} did not come up within {self.opt.startup_timeout_s:g} s")
-            self._wait(0.05)
         cov = rowmajor_of(self.config.initial_cov())
         priors = {r: Prior(r, s.stamp_s, 0, *s.pose, cov).encode() for r, s in self.inputs.starts.items()}
-        next_send = 0.0
-        while True:
-            with self._lock:
-                missing = sorted(team - self.ready)
-                gone = sorted(self.gone)
-            if not missing:
-                break
-            if gone:
-                raise LogPlayError(f"agents {gone} left before the replay started")
-            now = time.monotonic()
-            if now > deadline:
-                raise LogPlayError(f"agents {missing} never became ready within {self.opt.startup_timeout_s:g} s")
-            if now >= next_send:
-                for r in missing:
-                    self.pubs[(Leaf.PRIOR, r)].put(priors[r])
-                next_send = now + _PRIOR_RESEND_S
-            self._wait(0.02)
+        self.start_up(priors, lambda robot, raw: self.pubs[(Leaf.PRIOR, robot)].put(raw))
         self._say(f"all {len(self.team)} agents ready; replaying {self.inputs.end_s:.1f} s of the log "
                   f"({len(self.inputs.inputs)} inputs, {self.opt.mode})")
 
@@ -237,9 +158,9 @@ class LogPlayer:
             if not waiting:
                 return
             if time.monotonic() > deadline:
-                raise LogPlayError(f"agents {waiting} have not estimated after their inputs for "
+                raise SimhubError(f"agents {waiting} have not estimated after their inputs for "
                                    f"{self.opt.barrier_timeout_s:g} s")
-            self._wait(0.05)
+            self._drain(0.05)
 
     def run(self) -> dict[str, Any]:
         self.wait_for_agents()
@@ -270,7 +191,7 @@ class LogPlayer:
                     continue
                 when = t0 + item.stamp_s / self.opt.speed
                 while (remaining := when - time.monotonic()) > 0:
-                    self._wait(remaining)
+                    self._drain(remaining)
                 self._truth_until(item.stamp_s)
                 self._put(rid, item)
             self._truth_until(self.inputs.end_s)
@@ -279,7 +200,7 @@ class LogPlayer:
                 self.pubs[(Leaf.SENSORS, rid)].put(through)
             try:
                 self._barrier(list(self.team), self._after_the_end_s() - self.config.sample_period_s)
-            except LogPlayError as exc:
+            except SimhubError as exc:
                 self._say(f"at the end: {exc}")
         self.finished = True
         self.stats["wall_s"] = time.monotonic() - t0
@@ -293,7 +214,7 @@ class LogPlayer:
 
 
 def run_log_player(session_opener: Any, keys: Keys, log: MrclamLog, inputs: ReplayInputs, config: ReplayConfig,
-                   options: LogPlayOptions, report_path: Path | None = None,
+                   options: SimhubOptions, report_path: Path | None = None,
                    stderr: TextIO = sys.stderr) -> dict[str, Any]:
     with session_opener() as session:
         player = LogPlayer(session, keys, log, inputs, config, options, stderr)

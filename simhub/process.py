@@ -6,9 +6,8 @@ subscribe to. Each robot's odometry and detections of a step go out as one
 ``Sensors`` message, stamped with the wall clock for end-to-end latency,
 followed by the step's clock tick and truth.
 
-- Start-up: it waits for every agent's liveliness token, then hands out the
-  priors, again every 0.25 s, until every agent has said Ready. Messages
-  published before a link is up are lost; this handshake makes sure none is.
+- Start-up (``simhub.hub``): it waits for every agent's liveliness token,
+  then hands out the priors until every agent has said Ready.
 - ``lockstep``: step k+1 starts only when every live agent has published its
   estimate of step k. Deterministic.
 - ``realtime``: steps go out on the wall clock at speed / dt Hz; an estimate
@@ -20,21 +19,18 @@ followed by the step's clock tick and truth.
 from __future__ import annotations
 
 import json
-import os
 import sys
-import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
 from protocol.keys import Keys, Leaf
 from protocol.messages import Estimate, ProtocolError, Ready, Sensors, decode, encode_map
 from protocol.session import QueuedSubscriber, declare_publisher, direct
-from simhub.config import DEFAULT_BARRIER_TIMEOUT_S, DEFAULT_STARTUP_TIMEOUT_S, LOCKSTEP, REALTIME, ScenarioConfig
+from simhub.config import LOCKSTEP, REALTIME, ScenarioConfig
+from simhub.hub import Hub, SimhubError, SimhubOptions
 from simhub.scenario import StepEvents, open_stream
 
-_PRIOR_RESEND_S = 0.25
 # A barrier nobody answers is given up after this many barrier timeouts.
 _STALL_LIMIT_FACTOR = 6
 
@@ -53,49 +49,19 @@ def sensors_in_publish_order(step: StepEvents, sent_s: float = 0.0) -> list[Sens
     return sorted(step.sensors(sent_s), key=lambda m: m.sender != still)  # stable: team order after it
 
 
-class SimhubError(RuntimeError):
-    """The run cannot go on (agents never came up)."""
-
-
-@dataclass(frozen=True)
-class SimhubOptions:
-    mode: str = LOCKSTEP
-    speed: float = 1.0
-    startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S
-    barrier_timeout_s: float = DEFAULT_BARRIER_TIMEOUT_S
-    exit_with_parent: bool = False
-    observers: tuple[str, ...] = ()  # tokens to see before step 0, so truth reaches them
-
-    def __post_init__(self) -> None:
-        if self.mode not in (LOCKSTEP, REALTIME):
-            raise ValueError(f"mode must be {LOCKSTEP} or {REALTIME}")
-        if not self.speed > 0:
-            raise ValueError("speed must be > 0")
-
-
-class Simhub:
+class Simhub(Hub):
     def __init__(self, session: Any, keys: Keys, config: ScenarioConfig, seed: int,
                  options: SimhubOptions, log: TextIO = sys.stderr) -> None:
-        self.keys = keys
+        self.header, self.steps = open_stream(config, seed)
+        super().__init__(keys, self.header.team, options, log)
         self.config = config
         self.seed = seed
-        self.opt = options
-        self.log = log
-        self.header, self.steps = open_stream(config, seed)
-        self.team = self.header.team
         pub = lambda key: declare_publisher(session, key)  # noqa: E731
         self.pub_clock = pub(keys.clock)
         self.pubs = {(leaf, r): pub(keys.robot(r, leaf)) for r in self.team
                      for leaf in (Leaf.PRIOR, Leaf.SENSORS, Leaf.TRUTH)}
-        # Callbacks update the state below under this lock (on Zenoh's thread)
-        # and wake the loop only when what it waits for may have come.
-        self._lock = threading.RLock()
-        self._changed = threading.Event()
+        # The callbacks wake the loop only when what it waits for may have come.
         self._awaited_step = -1
-        self.alive: set[str] = set()
-        self.gone: set[str] = set()  # tokens that disappeared: dead for good
-        self.observers_seen: set[str] = set()
-        self.ready: set[str] = set()
         self.dropped: set[str] = set()
         self.estimates_of: dict[int, set[str]] = {}
         self.stats: dict[str, Any] = {"late_estimates": 0, "late_steps": 0, "rejected": 0, "steps": 0,
@@ -103,7 +69,6 @@ class Simhub:
         self._published_step = -1
         self._closed_step = -1  # estimates of this step and earlier were already judged
         self.finished = False  # after the last step, agents leaving is expected
-        self._parent = os.getppid()
         # Lockstep waits on each estimate. In real time they only feed the late
         # count, so they wait in Zenoh's queue until the simhub looks, between
         # the agents' bursts (``_take_estimates``).
@@ -130,31 +95,12 @@ class Simhub:
         with self._lock:
             self._handle("msg", str(sample.key_expr), sample.payload.to_bytes())
 
-    def _on_observer(self, sample: Any) -> None:
-        import zenoh
-
-        if sample.kind != zenoh.SampleKind.DELETE:
-            with self._lock:
-                self.observers_seen.add(str(sample.key_expr).rsplit("/", 1)[-1])
-            self._changed.set()
-
     def _on_alive(self, sample: Any) -> None:
         import zenoh
 
         with self._lock:
             self._handle("lost" if sample.kind == zenoh.SampleKind.DELETE else "alive", str(sample.key_expr), b"")
         self._changed.set()
-
-    def _say(self, text: str) -> None:
-        print(f"simhub: {text}", file=self.log, flush=True)
-
-    def _drain(self, timeout_s: float) -> None:
-        """Wait up to ``timeout_s`` for news from the callbacks."""
-        if timeout_s > 0:
-            self._changed.wait(timeout_s)
-        self._changed.clear()
-        if self.opt.exit_with_parent and os.getppid() != self._parent:
-            raise SimhubError("the launcher is gone")
 
     def _handle(self, kind: str, key: str, raw: bytes) -> None:
         if kind in ("alive", "lost"):
@@ -203,35 +149,8 @@ class Simhub:
             self._say(f"dropping agent {robot} from the barrier: {why}")
 
     def wait_for_agents(self) -> None:
-        deadline = time.monotonic() + self.opt.startup_timeout_s
-        team = set(self.team)
-        while True:
-            with self._lock:
-                missing = sorted(team - self.alive) + sorted(set(self.opt.observers) - self.observers_seen)
-            if not missing:
-                break
-            if time.monotonic() > deadline:
-                raise SimhubError(f"agents {missing} did not come up within {self.opt.startup_timeout_s:g} s")
-            self._drain(0.05)
-        next_send = 0.0
-        while True:
-            with self._lock:
-                missing = sorted(team - self.ready)
-            if not missing:
-                break
-            now = time.monotonic()
-            with self._lock:
-                gone = sorted(self.gone)
-            if gone:
-                raise SimhubError(f"agents {gone} left before the run started")
-            if now > deadline:
-                raise SimhubError(f"agents {missing} never became ready within {self.opt.startup_timeout_s:g} s")
-            if now >= next_send:
-                for prior in self.header.priors:
-                    if prior.sender in missing:
-                        self.pubs[(Leaf.PRIOR, prior.sender)].put(prior.encode())
-                next_send = now + _PRIOR_RESEND_S
-            self._drain(0.02)
+        priors = {p.sender: p.encode() for p in self.header.priors}
+        self.start_up(priors, lambda robot, raw: self.pubs[(Leaf.PRIOR, robot)].put(raw))
         for t in self.header.initial_truth:
             self.pubs[(Leaf.TRUTH, t.sender)].put(t.encode())
         self._say(f"all {len(self.team)} agents ready; running {self.config.steps} steps ({self.opt.mode})")

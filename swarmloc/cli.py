@@ -467,7 +467,8 @@ def _cmd_agent(args: argparse.Namespace, argv: Sequence[str]) -> int:
 
 
 def _cmd_simhub_log(args: argparse.Namespace) -> int:
-    from simhub.logplay import LogPlayError, LogPlayOptions, run_log_player
+    from simhub.hub import SimhubError, SimhubOptions
+    from simhub.logplay import run_log_player
     from simhub.mrclam import MrclamError, read_log
     from simhub.replay import ReplayError, parse_source, replay_inputs
 
@@ -479,17 +480,18 @@ def _cmd_simhub_log(args: argparse.Namespace) -> int:
         inputs = replay_inputs(log, config)
     except (MrclamError, ReplayError) as exc:
         raise CliError(f"--source: {exc}") from None
-    options = LogPlayOptions(args.run_mode, args.speed, args.startup_timeout_s, args.barrier_timeout_s,
-                             args.exit_with_parent, _observers(args))
+    options = SimhubOptions(args.run_mode, args.speed, args.startup_timeout_s, args.barrier_timeout_s,
+                            args.exit_with_parent, _observers(args))
     try:
         run_log_player(_session_opener(args), keys, log, inputs, config, options, args.report)
-    except LogPlayError as exc:
+    except SimhubError as exc:
         raise CliError(str(exc)) from None
     return 0
 
 
 def _cmd_simhub(args: argparse.Namespace, argv: Sequence[str]) -> int:
-    from simhub.process import SimhubError, SimhubOptions, run_simhub
+    from simhub.hub import SimhubError, SimhubOptions
+    from simhub.process import run_simhub
 
     if args.source:
         return _cmd_simhub_log(args)

@@ -42,11 +42,11 @@ def read_grid(path: Path, stamps_s) -> list[tuple[float, ...] | None]:
 
 def test_a_lockstep_replay_through_the_processes_equals_the_in_process_replay(runs, tmp_path):
     out = tmp_path / "run"
-    r = runs.run(out, "--source", f"mrclam:{DATASET6}", "--anchors", "landmarks", "--until-s", "60", "--lockstep",
+    r = runs.run(out, "--source", f"mrclam:{DATASET6}", "--anchors", "landmarks", "--until-s", "60.05", "--lockstep",
                  timeout=300)
     assert r.returncode == 0, r.stderr
     log = read_log(DATASET6)
-    config = ReplayConfig(anchors="landmarks", until_s=60.0)
+    config = ReplayConfig(anchors="landmarks", until_s=60.05)  # ends between two grid stamps
     ref = run_replay("de-ekf", replay_inputs(log, config), log.landmarks, config)
     worst = 0.0
     for i, rid in enumerate(log.team):

@@ -118,7 +118,7 @@ def grid_estimates(estimates, team, stamps_s):
 @pytest.mark.parametrize("anchors", ["landmarks", "none", "stationary", "schedule"])
 def test_the_lockstep_rounds_give_exactly_the_in_process_replay(anchors):
     log = read_log(DATASET6)
-    config = ReplayConfig(anchors=anchors, until_s=60.0)
+    config = ReplayConfig(anchors=anchors, until_s=60.05)  # ends between two grid stamps
     inputs = replay_inputs(log, config)
     reference = run_replay("de-ekf", inputs, log.landmarks, config)
     nodes, bus = run_lockstep(log, config, inputs, random.Random(7))
