@@ -563,7 +563,8 @@ def _cmd_view(args: argparse.Namespace, argv: Sequence[str]) -> int:
 def _cmd_swarm_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from simhub.mrclam import MrclamError
     from simhub.replay import ReplayError, parse_source
-    from swarmloc.launch.logswarm import LogSwarmError, LogSwarmRequest, run_log_swarm
+    from swarmloc.launch.logswarm import LogSwarmRequest, run_log_swarm
+    from swarmloc.launch.team import LaunchError
 
     _keys(args)
     _positive(args, "speed", "reply_timeout_s", "startup_timeout_s", "barrier_timeout_s")
@@ -581,12 +582,15 @@ def _cmd_swarm_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
                           ("swarmloc", *argv), DEFAULT_RERUN_URL)
     try:
         return run_log_swarm(req)
-    except (LogSwarmError, MrclamError, ReplayError) as exc:
-        raise CliError(f"--source: {exc}" if not isinstance(exc, LogSwarmError) else str(exc)) from None
+    except LaunchError as exc:
+        raise CliError(str(exc)) from None
+    except (MrclamError, ReplayError) as exc:
+        raise CliError(f"--source: {exc}") from None
 
 
 def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
-    from swarmloc.launch.swarm import SwarmError, SwarmRequest, run_swarm
+    from swarmloc.launch.swarm import SwarmRequest, run_swarm
+    from swarmloc.launch.team import LaunchError
 
     if args.source:
         return _cmd_swarm_log(args, argv)
@@ -605,7 +609,7 @@ def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
     )
     try:
         return run_swarm(req)
-    except SwarmError as exc:
+    except LaunchError as exc:
         raise CliError(str(exc)) from None
 
 

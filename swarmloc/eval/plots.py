@@ -154,6 +154,7 @@ def plot_log_run(folder: Path, runs: dict, truth: np.ndarray) -> None:
     cols = min(3, len(team))
     rows = (len(team) + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 4.2 * rows), squeeze=False)
+    fig.subplots_adjust(left=0.06, right=0.98, bottom=0.07, top=0.95, wspace=0.25, hspace=0.3)
     for r, rid in enumerate(team):
         ax = axes[r // cols][r % cols]
         ax.plot(truth[:, r, 0], truth[:, r, 1], color=COLORS["truth"], lw=2.5, label="truth")
@@ -167,12 +168,12 @@ def plot_log_run(folder: Path, runs: dict, truth: np.ndarray) -> None:
         ax.grid(alpha=0.3)
     for k in range(len(team), rows * cols):
         axes[k // cols][k % cols].axis("off")
-    axes[0][0].legend(loc="best", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(folder / "trajectories.png", dpi=110)
+    axes[0][0].legend(loc="upper right", fontsize=8)
+    fig.savefig(folder / "trajectories.png", dpi=100)
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(9, 4))
+    fig.subplots_adjust(left=0.09, right=0.98, bottom=0.13, top=0.92)
     for m, run in runs.items():
         err = np.hypot(run.states[:, :, 0] - truth[:, :, 0], run.states[:, :, 1] - truth[:, :, 1])
         with np.errstate(invalid="ignore"):
@@ -184,6 +185,5 @@ def plot_log_run(folder: Path, runs: dict, truth: np.ndarray) -> None:
     ax.set_title("Position error over time")
     ax.grid(alpha=0.3, which="both")
     ax.legend(loc="upper left")
-    fig.tight_layout()
-    fig.savefig(folder / "errors_over_time.png", dpi=110)
+    fig.savefig(folder / "errors_over_time.png", dpi=100)
     plt.close(fig)

@@ -29,7 +29,7 @@ import numpy as np
 
 from protocol.keys import DEFAULT_TEAM, Keys, Leaf
 from protocol.messages import Estimate, ProtocolError, decode
-from protocol.session import direct, open_session, wait_for_port
+from protocol.session import direct, open_session
 from simhub.config import DEFAULT_BARRIER_TIMEOUT_S, DEFAULT_STARTUP_TIMEOUT_S, LOCKSTEP
 from simhub.mrclam import MrclamLog, read_log
 from simhub.replay import ReplayConfig, ReplayInputs, replay_inputs
@@ -41,17 +41,15 @@ from swarmloc.eval.report import clear_outputs, write_json
 from swarmloc.eval.tum import write_tum
 from swarmloc.launch import children as argv_of
 from swarmloc.launch.outputs import read_json
-from swarmloc.launch.supervisor import Child, spawn, stop_children, wait_for_token
+from swarmloc.launch.supervisor import Child, spawn, stop_children
+from swarmloc.launch.team import LaunchError, finish_viewer, live_sink, start_router, start_viewer, stop_live_sink
 from swarmloc.launch.topology import plan_topology
 
 LOG_SWARM_OUTPUTS = ("run.json", "summary.json", "summary.md", "recording.rrd", "viewer.json", "estimates", "tum",
                      "agents", "logs", "simhub.json")
 _AGENTS_LEAVE_S = 5.0
-_VIEWER_FINISH_S = 30.0
-
-
-class LogSwarmError(RuntimeError):
-    """The run could not be set up."""
+# A replay's recording is larger than a simulated run's: the viewer may take longer to finish it.
+VIEWER_FINISH_S = 30.0
 
 
 @dataclass(frozen=True)
@@ -169,30 +167,17 @@ class LogSwarmRun:
 
     def start(self, session: Any, observers: tuple[str, ...]) -> None:
         req = self.req
-        router = self.topology.router
+        router = start_router(self.topology, self.logs, self.env)
         if router is not None:
-            self.children.append(spawn("router", argv_of.router_argv(router), self.logs, self.env))
-            if not wait_for_port(router.listen[0], 10.0):
-                raise LogSwarmError(f"the router did not listen on {router.listen[0]} within 10 s")
+            self.children.append(router)
         if self.recording is not None:
             assert self.topology.viewer is not None
-            connect_url = None
-            if req.rerun == "serve":
-                from swarmloc.viz.web import serve_live
-
-                self.live_server, url, connect_url = serve_live()
-                self.record["processes"]["rerun-web-viewer"] = self.live_server.pid
-                self.record["rerun_web_viewer"] = url
-                print(f"swarm: live web viewer on 127.0.0.1 only: open {url}", file=sys.stderr, flush=True)
-            elif req.rerun == "connect":
-                connect_url = req.rerun_connect_url
+            self.live_server, connect_url = live_sink(req.rerun, req.rerun_connect_url, self.record)
             argv = argv_of.log_viewer_argv(self.team, self.landmark_file, req.team_name, self.recording,
                                            f"{self.keys.prefix}/{uuid.uuid4()}", self.out / "viewer.json",
                                            self.topology.viewer, connect_url)
-            self.viewer = spawn("viewer", argv, self.logs, self.env)
+            self.viewer = start_viewer(session, self.keys.alive_observer("viewer"), argv, self.logs, self.env)
             self.children.append(self.viewer)
-            if not wait_for_token(session, self.keys.alive_observer("viewer"), 30.0):
-                raise LogSwarmError(f"the viewer did not come up within 30 s; see {self.viewer.log_path}")
         replay = argv_of.ReplayArgs(Path(req.folder), req.config.anchors, req.config.until_s, req.config.blind,
                                     req.team_name, observers)
         self.simhub = spawn("simhub", argv_of.log_simhub_argv(replay, req.mode, req.speed, req.startup_timeout_s,
@@ -243,18 +228,11 @@ class LogSwarmRun:
         for c in self.agents.values():
             c.expected_exit = True
         stop_children(alive)
-        if self.viewer is not None:
-            try:
-                self.viewer.popen.wait(timeout=_VIEWER_FINISH_S)
-            except subprocess.TimeoutExpired:
-                self.failures.append(f"the viewer did not finish its recording within {_VIEWER_FINISH_S:g} s")
+        finish_viewer(self.viewer, self.failures, VIEWER_FINISH_S)
 
     def stop_all(self) -> None:
         stop_children(self.children)
-        if self.live_server is not None:
-            from swarmloc.viz.web import stop
-
-            stop(self.live_server)
+        stop_live_sink(self.live_server)
 
     def finish(self) -> int:
         rows = self.estimates.rows
@@ -313,7 +291,7 @@ def run_log_swarm(req: LogSwarmRequest) -> int:
     log = read_log(req.folder)
     inputs = replay_inputs(log, req.config)
     if not inputs.starts:
-        raise LogSwarmError("no robot of the log has truth at any of its odometry stamps: none can start")
+        raise LaunchError("no robot of the log has truth at any of its odometry stamps: none can start")
     run = LogSwarmRun(req, log, inputs)
     run.out.mkdir(parents=True, exist_ok=True)
     clear_outputs(run.out, LOG_SWARM_OUTPUTS)

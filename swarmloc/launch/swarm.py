@@ -27,7 +27,7 @@ import numpy as np
 
 from agent.histogram import MAX_S
 from protocol.keys import Keys
-from protocol.session import open_session, wait_for_port
+from protocol.session import open_session
 from protocol.keys import DEFAULT_TEAM
 from simhub.config import DEFAULT_BARRIER_TIMEOUT_S, DEFAULT_STARTUP_TIMEOUT_S, LOCKSTEP, REALTIME, ScenarioConfig
 from swarmloc.eval.progress import Progress
@@ -35,19 +35,15 @@ from swarmloc.eval.report import clear_outputs, markdown_table, write_json
 from swarmloc.launch import children as argv_of
 from swarmloc.launch.collector import Collector
 from swarmloc.launch.outputs import HEADLINE_LATENCIES, SWARM_OUTPUTS, summarize_run
-from swarmloc.launch.supervisor import Child, spawn, stop_children, wait_for_token
+from swarmloc.launch.supervisor import Child, spawn, stop_children
+from swarmloc.launch.team import finish_viewer, live_sink, start_router, start_viewer, stop_live_sink
 from swarmloc.launch.topology import plan_topology
 
 # How long the last estimates may take to arrive once the simhub is done,
 # and the agents to leave by themselves after them.
 _LAST_ESTIMATES_S = 2.0
 _AGENTS_LEAVE_S = 3.0
-_VIEWER_FINISH_S = 15.0
 _STATUS_EVERY_S = 1.0
-
-
-class SwarmError(RuntimeError):
-    """The run could not be set up."""
 
 
 @dataclass(frozen=True)
@@ -130,33 +126,20 @@ class SwarmRun:
     # --- phase 1 -----------------------------------------------------------
 
     def start_router(self) -> None:
-        router = self.topology.router
-        if router is None:
-            return
-        self.children.append(spawn("router", argv_of.router_argv(router), self.logs, self.env))
-        if not wait_for_port(router.listen[0], 10.0):
-            raise SwarmError(f"the router did not listen on {router.listen[0]} within 10 s")
+        router = start_router(self.topology, self.logs, self.env)
+        if router is not None:
+            self.children.append(router)
 
     def start_viewer(self, session: Any, run: argv_of.RunArgs) -> None:
         if self.recording is None:
             return
         assert self.topology.viewer is not None
-        connect_url = None
-        if self.req.rerun == "serve":
-            from swarmloc.viz.web import serve_live
-
-            self.live_server, url, connect_url = serve_live()
-            self.record["processes"]["rerun-web-viewer"] = self.live_server.pid  # for cleanup by others too
-            self.record["rerun_web_viewer"] = url
-            _say(f"live web viewer on 127.0.0.1 only: open {url}")
-        elif self.req.rerun == "connect":
-            connect_url = self.req.rerun_connect_url
+        self.live_server, connect_url = live_sink(self.req.rerun, self.req.rerun_connect_url, self.record)
         recording_id = f"{self.keys.prefix}/seed-{self.req.seed}/{uuid.uuid4()}"
-        self.viewer = spawn("viewer", argv_of.viewer_argv(run, self.recording, recording_id, self.out / "viewer.json",
-                                                          self.topology.viewer, connect_url), self.logs, self.env)
+        argv = argv_of.viewer_argv(run, self.recording, recording_id, self.out / "viewer.json", self.topology.viewer,
+                                   connect_url)
+        self.viewer = start_viewer(session, self.keys.alive_observer("viewer"), argv, self.logs, self.env)
         self.children.append(self.viewer)
-        if not wait_for_token(session, self.keys.alive_observer("viewer"), 30.0):
-            raise SwarmError(f"the viewer did not come up within 30 s; see {self.viewer.log_path}")
 
     def start_team(self, run: argv_of.RunArgs) -> None:
         req = self.req
@@ -250,20 +233,11 @@ class SwarmRun:
         for c in agents_alive:
             if c.popen.returncode not in (0, -signal.SIGTERM):
                 self.failures.append(f"{c.name} exited with {c.popen.returncode} when stopped")
-        if self.viewer is not None:
-            try:  # it leaves by itself a moment after the simhub
-                self.viewer.popen.wait(timeout=_VIEWER_FINISH_S)
-            except subprocess.TimeoutExpired:
-                self.failures.append(f"the viewer did not finish its recording within {_VIEWER_FINISH_S:g} s")
-            if self.viewer.popen.returncode not in (None, 0):
-                self.failures.append(f"the viewer failed ({self.viewer.how_it_ended()}); see {self.viewer.log_path}")
+        finish_viewer(self.viewer, self.failures)
 
     def stop_all(self) -> None:
         stop_children(self.children)
-        if self.live_server is not None:
-            from swarmloc.viz.web import stop
-
-            stop(self.live_server)
+        stop_live_sink(self.live_server)
 
     # --- phase 4 -----------------------------------------------------------
 

@@ -1,0 +1,75 @@
+"""Steps every launcher takes: a router, a viewer (and its live web server), the end.
+
+``swarmloc.launch.swarm`` (the simulator) and ``swarmloc.launch.logswarm`` (a
+replayed log) start the same kinds of children the same way.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+from protocol.session import wait_for_port
+from swarmloc.launch import children as argv_of
+from swarmloc.launch.supervisor import Child, spawn, wait_for_token
+from swarmloc.launch.topology import Topology
+
+VIEWER_FINISH_S = 15.0
+
+
+class LaunchError(RuntimeError):
+    """The run could not be set up."""
+
+
+def start_router(topology: Topology, logs: Path, env: dict[str, str]) -> Child | None:
+    """The Zenoh router, with --router: up and listening, or LaunchError."""
+    router = topology.router
+    if router is None:
+        return None
+    child = spawn("router", argv_of.router_argv(router), logs, env)
+    if not wait_for_port(router.listen[0], 10.0):
+        raise LaunchError(f"the router did not listen on {router.listen[0]} within 10 s")
+    return child
+
+
+def live_sink(rerun: str, connect_url: str, record: dict[str, Any]) -> tuple[subprocess.Popen | None, str | None]:
+    """Where the viewer streams live: a web viewer we serve on 127.0.0.1 (``serve``),
+    a native viewer (``connect``), or nowhere. Returns (our server, its URL for the viewer)."""
+    if rerun == "serve":
+        from swarmloc.viz.web import serve_live
+
+        server, url, grpc_url = serve_live()
+        record["processes"]["rerun-web-viewer"] = server.pid  # for cleanup by others too
+        record["rerun_web_viewer"] = url
+        print(f"swarm: live web viewer on 127.0.0.1 only: open {url}", file=sys.stderr, flush=True)
+        return server, grpc_url
+    return None, (connect_url if rerun == "connect" else None)
+
+
+def start_viewer(session: Any, prefix_token: str, argv: list[str], logs: Path, env: dict[str, str]) -> Child:
+    """The viewer process, once its token shows it subscribed; else LaunchError."""
+    viewer = spawn("viewer", argv, logs, env)
+    if not wait_for_token(session, prefix_token, 30.0):
+        raise LaunchError(f"the viewer did not come up within 30 s; see {viewer.log_path}")
+    return viewer
+
+
+def finish_viewer(viewer: Child | None, failures: list[str], timeout_s: float = VIEWER_FINISH_S) -> None:
+    """Let the viewer finish its recording (it leaves a moment after the simhub)."""
+    if viewer is None:
+        return
+    try:
+        viewer.popen.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        failures.append(f"the viewer did not finish its recording within {timeout_s:g} s")
+    if viewer.popen.returncode not in (None, 0):
+        failures.append(f"the viewer failed ({viewer.how_it_ended()}); see {viewer.log_path}")
+
+
+def stop_live_sink(server: subprocess.Popen | None) -> None:
+    if server is not None:
+        from swarmloc.viz.web import stop
+
+        stop(server)
