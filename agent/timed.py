@@ -19,10 +19,11 @@ One input at a time, in order:
   Only then does the next detection, or input, go. After the frame, an
   Estimate.
 
-A Seen at stamp t is answered once this robot's inputs are complete through
-t: in lockstep (``clocked_by_through``), after a Through at t or later from
-the replay, and the answer is then exactly the in-process one; otherwise
-once its own inputs have reached t (a live robot, a replay in real time). An answer for a stamp behind the
+A Seen at stamp t is answered once every input of this robot that comes
+before that detection is taken: in lockstep (``clocked_by_through``), once
+the replay's Through says so (detections at one stamp come in team order),
+and the answer is then exactly the in-process one; otherwise once its own
+inputs have reached t (a live robot, a replay in real time). An answer for a stamp behind the
 filter comes from its history (``history_s``); one older than that says
 ``none``. A correction for a past stamp is applied to the current belief and
 counted as late.
@@ -147,7 +148,10 @@ class TimedAgentNode:
         self._inputs: deque[Motion | Frame] = deque()
         self._work: _FrameWork | None = None
         self._requests: list[Seen] = []  # Seen waiting for our inputs to reach their stamp
-        self._through_s = float("-inf")
+        # How far a lockstep replay says our inputs are complete: the position
+        # (stamp, team index of the observer) of the detection it holds back.
+        self._through: tuple[float, int] = (float("-inf"), 0)
+        self._index = {r: i for i, r in enumerate(settings.team)}
         self._next_sample = 0  # the index k of the next grid stamp k * sample_period_s
         self._published_step = -1  # the step of our last estimate
         self._seen: set[str] = set()
@@ -232,7 +236,9 @@ class TimedAgentNode:
         if isinstance(msg, Answer):
             return self._on_answer(msg, now_s)
         if isinstance(msg, Through):
-            self._through_s = max(self._through_s, msg.stamp_s)
+            if msg.before not in self._index:
+                return self._reject(f"through before unknown robot {msg.before!r}")
+            self._through = max(self._through, (msg.stamp_s, self._index[msg.before]))
             out: list[Send] = []
             if self._work is None and not self._inputs and self.filter is not None:
                 out += self._samples_before(msg.stamp_s)
@@ -279,10 +285,17 @@ class TimedAgentNode:
                                                          pose.yaw_rad, rowmajor_of(cov))))
         return out
 
-    def _complete_through_s(self) -> float:
-        if self.settings.clocked_by_through or self.filter is None:
-            return self._through_s
-        return max(self._through_s, self.filter.stamp_s)
+    def _may_answer(self, req: Seen) -> bool:
+        """Whether every input of ours that comes before the detection ``req`` is taken.
+
+        In lockstep, a replay's Through says so: its position is the detection it
+        holds back, and detections at one stamp come in team order. Live, our own
+        inputs do: we have reached the stamp."""
+        if self.filter is None:
+            return False
+        if self.settings.clocked_by_through:
+            return (req.stamp_s, self._index[req.sender]) <= self._through
+        return req.stamp_s <= self.filter.stamp_s
 
     # --- our own inputs, one at a time -----------------------------------------------------
 
@@ -414,7 +427,7 @@ class TimedAgentNode:
             return self._reject(f"seen of {msg.target!r} sent to {self.me!r}")
         if msg.sender not in self.team_set:
             return self._reject(f"seen from unknown robot {msg.sender!r}")
-        if self.filter is None or msg.stamp_s > self._complete_through_s():
+        if not self._may_answer(msg):
             if len(self._requests) >= len(self.settings.team) * 64:
                 self.counters.dropped_inputs += 1
                 return [self._answer_none(msg)]
@@ -425,11 +438,10 @@ class TimedAgentNode:
     def _answer_waiting(self, now_s: float) -> list[Send]:
         if not self._requests or self.filter is None:
             return []
-        through = self._complete_through_s()
-        due = [r for r in self._requests if r.stamp_s <= through]
+        due = [r for r in self._requests if self._may_answer(r)]
         if not due:
             return []
-        self._requests = [r for r in self._requests if r.stamp_s > through]
+        self._requests = [r for r in self._requests if r not in due]
         out: list[Send] = []
         for req in due:
             out += self._answer(req)

@@ -447,10 +447,12 @@ class Frame(Message):
 @dataclass(frozen=True, slots=True)
 class Through(Message):
     """A replay's promise to the agent whose inputs key it comes on: every input
-    of that agent that comes before a teammate's detection at ``stamp_s`` has
-    been sent. A lockstep replay sends it; a live robot's bridge need not."""
+    of that agent that comes before the detection by ``before`` at ``stamp_s``
+    has been sent (detections at one stamp come in team order). A lockstep
+    replay sends it; a live robot's bridge need not."""
 
     KIND: ClassVar[str] = "through"
+    before: RobotId
 
 
 @dataclass(frozen=True, slots=True)

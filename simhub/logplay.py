@@ -174,7 +174,7 @@ class LogPlayer(Hub):
                             self._put(rid, item)
                 stamp = rnd.meeting[1] if rnd.meeting else self._after_the_end_s()
                 self._truth_until(stamp)
-                through = Through(SIMHUB, stamp).encode()
+                through = Through(SIMHUB, stamp, rnd.meeting[0] if rnd.meeting else self.team[0]).encode()
                 for rid in rnd.seen:
                     if rid in members:
                         self.pubs[(Leaf.SENSORS, rid)].put(through)
@@ -195,7 +195,7 @@ class LogPlayer(Hub):
                 self._truth_until(item.stamp_s)
                 self._put(rid, item)
             self._truth_until(self.inputs.end_s)
-            through = Through(SIMHUB, self._after_the_end_s()).encode()
+            through = Through(SIMHUB, self._after_the_end_s(), self.team[0]).encode()
             for rid in self.team:  # each agent estimates the rest of the grid, after its last input
                 self.pubs[(Leaf.SENSORS, rid)].put(through)
             try:

@@ -296,6 +296,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     sim.add_argument("--no-csv", action="store_true", help="skip truth.csv, estimates/ and errors/ (for runs over many seeds)")
     sim.add_argument("--quiet", action="store_true", help="no progress bar and no table on stdout")
+    sim.add_argument("--write-mrclam", type=Path, metavar="DIR",
+                     help="also write the first seed's simulated run as an MRCLAM log in DIR, for --source mrclam:DIR")
     _add_source_flags(sim)
     _add_scenario_flags(sim)
     return parser
@@ -628,8 +630,8 @@ def _cmd_sim_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from simhub.replay import ReplayError, parse_source
     from swarmloc.eval.logrun import LogRequest, print_log_summary, run_log
 
-    if args.sweep_p:
-        raise CliError("--sweep-p runs the simulated scenario; it does not combine with --source")
+    if args.sweep_p or args.write_mrclam:
+        raise CliError("--sweep-p and --write-mrclam run the simulated scenario; they do not combine with --source")
     try:
         folder = Path(parse_source(args.source))
         methods = parse_methods(args.methods)
@@ -676,6 +678,11 @@ def _cmd_sim(args: argparse.Namespace, argv: Sequence[str]) -> int:
         progress=not args.quiet,
         command=("swarmloc", *argv),
     )
+    if args.write_mrclam is not None:
+        from simhub.export import write_mrclam
+        from simhub.scenario import simulate
+
+        write_mrclam(simulate(config, req.seeds[0]), args.write_mrclam)
     summary = run_sim(req)
     if not args.quiet:
         print_summary(summary)

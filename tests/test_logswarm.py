@@ -197,3 +197,29 @@ def test_a_replay_served_live_in_real_time_is_on_loopback(runs, tmp_path):
     url = json.loads((out / "run.json").read_text())["rerun_web_viewer"]
     assert url.startswith("http://127.0.0.1:") and "live web viewer on 127.0.0.1 only" in r.stderr
     assert (out / "recording.rrd").stat().st_size > 0
+
+
+def test_a_simulated_run_exported_as_a_log_runs_through_the_agents_as_in_process(runs, tmp_path):
+    """The simulator as one source among others: its run, written as a log by
+    `swarmloc sim --write-mrclam`, read back and replayed through the agent
+    processes, gives the in-process replay of that log."""
+    from swarmloc.cli import main
+
+    folder = tmp_path / "log"
+    assert main(["sim", "--seeds", "2", "--steps", "400", "--landmarks", "corners", "--methods", "dr",
+                 "--write-mrclam", str(folder), "--out", str(tmp_path / "sim"), "--quiet", "--no-plots"]) == 0
+    out = tmp_path / "run"
+    r = runs.run(out, "--source", f"mrclam:{folder}", "--anchors", "landmarks", "--lockstep", timeout=300)
+    assert r.returncode == 0, r.stderr
+    log = read_log(folder)
+    assert log.team == ("robot1", "robot2", "robot3", "robot4", "robot5") and len(log.landmarks) == 4
+    config = ReplayConfig(anchors="landmarks")
+    ref = run_replay("de-ekf", replay_inputs(log, config), log.landmarks, config)
+    for i, rid in enumerate(log.team):
+        got = read_grid(out / "estimates" / f"{rid}.csv", ref.stamps_s)
+        rows = [g for g, row in enumerate(got) if row is not None]
+        assert len(rows) == int(np.isfinite(ref.states[:, i, 0]).sum())
+        assert max(float(np.max(np.abs(np.array(got[g]) - ref.states[g, i]))) for g in rows) <= 1e-9
+    sim = json.loads((tmp_path / "sim" / "summary.json").read_text())["methods"]["dr"]["pos_mean_err_m"]
+    swarm = json.loads((out / "summary.json").read_text())["methods"]["de-ekf"]["pos_mean_err_m"]
+    assert swarm < sim  # the landmarks and the teammates help, as they do in the simulation

@@ -51,7 +51,7 @@ EXAMPLES = [
     Refusal("r2", 0.05, 0, "r1", "order"),
     Motion("robot1", 12.345, 0.2, -0.1),
     Frame("robot1", 12.5, (("robot2", 2.5, -3.1), ("lm7", 4.0, 0.2))),
-    Through("simhub", 12.5),
+    Through("simhub", 12.5, "robot1"),
     Seen("robot1", 12.5, "robot2", 2.5, -3.1, 1.5, -2.0, 0.3, COV, False),
     Answer("robot2", 12.5, "robot1", "target", "fused", 1.0, 0.5, -0.2, COV),
     Duty("robot3", 40.0, 50.0),

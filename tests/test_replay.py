@@ -17,9 +17,10 @@ from agent.ekf import Outcome, predict, update_as_target
 from agent.filter import ControlNoise, RobotFilter
 from agent.models import Pose, cov3_of, rowmajor_of
 from agent.timeline import TimedFilter, TooOld
-from simhub.config import ScenarioConfig, landmark_ids
+from simhub.config import ScenarioConfig
 from simhub.mrclam import read_log
 from simhub.replay import FRAME, ODOMETRY, ReplayConfig, ReplayError, replay_inputs
+from simhub.export import write_mrclam
 from simhub.scenario import simulate
 from swarmloc.cli import main
 from swarmloc.eval import joint
@@ -273,30 +274,6 @@ def test_evo_ape_command_line_on_a_simulated_run(tmp_path):
 # --- a simulated run, written as a log and replayed ---------------------------------------------
 
 
-def write_as_mrclam(scenario, folder: Path) -> None:
-    """The simulated run in MRCLAM's format: odometry stamped at the start of
-    the interval it covers, detections and truth at the end of each step."""
-    team = scenario.team
-    lms = landmark_ids(scenario.config)
-    subject = {rid: n + 1 for n, rid in enumerate(team)} | {lid: len(team) + 1 + n for n, lid in enumerate(lms)}
-    folder.mkdir(parents=True)
-    write(folder, "Barcodes.dat", [f"{s} {100 + s}" for s in subject.values()])
-    write(folder, "Landmark_Groundtruth.dat",
-          [f"{subject[lid]} {scenario.landmarks[lid][0]!r} {scenario.landmarks[lid][1]!r} 0 0" for lid in lms])
-    for rid in team:
-        n = subject[rid]
-        odo = [f"{T0 + o.stamp_s - o.dt_s!r} {o.v_mps!r} {o.omega_radps!r}"
-               for step in scenario.steps for o in step.odometry if o.sender == rid]
-        meas = [f"{T0 + d.stamp_s!r} {100 + subject[d.target]} {d.range_m!r} {d.bearing_rad!r}"
-                for step in scenario.steps for d in step.detections if d.sender == rid]
-        truth = [f"{T0!r} {t.x_m!r} {t.y_m!r} {t.yaw_rad!r}" for t in scenario.initial_truth if t.sender == rid]
-        truth += [f"{T0 + t.stamp_s!r} {t.x_m!r} {t.y_m!r} {t.yaw_rad!r}"
-                  for step in scenario.steps for t in step.truth if t.sender == rid]
-        write(folder, f"Robot{n}_Odometry.dat", odo)
-        write(folder, f"Robot{n}_Measurement.dat", meas)
-        write(folder, f"Robot{n}_Groundtruth.dat", truth)
-
-
 def test_a_simulated_run_written_as_a_log_replays_to_the_accuracy_of_the_simulation(tmp_path):
     """The reader, the time-stamped filters and the replay know nothing of the
     simulator, yet on its run written as a log they reach the accuracy that
@@ -314,7 +291,7 @@ def test_a_simulated_run_written_as_a_log_replays_to_the_accuracy_of_the_simulat
     for seed in range(4):
         scenario = simulate(config, seed)
         folder = tmp_path / f"seed{seed}"
-        write_as_mrclam(scenario, folder)
+        write_mrclam(scenario, folder)
         log = read_log(folder)
         assert log.report.total() == 0 and set(log.landmarks) == {"lm6", "lm7", "lm8", "lm9"}
         inputs = replay_inputs(log, replay_config)

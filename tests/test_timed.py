@@ -90,12 +90,12 @@ def run_lockstep(log, config, inputs, rng):
             for item in rnd.inputs[r]:
                 bus.give(r, as_message(r, item))
                 sent[r] += 1
-                if rng.random() < 0.01:
+                if rng.random() < 0.3:  # teammates' messages often come before the rest of the batch
                     bus.pump()
         period = config.sample_period_s
         stamp = rnd.meeting[1] if rnd.meeting else (math.floor(inputs.end_s / period + 1e-9) + 1) * period
         for r in rnd.seen:
-            bus.give(r, Through("simhub", stamp))
+            bus.give(r, Through("simhub", stamp, rnd.meeting[0] if rnd.meeting else inputs.team[0]))
         bus.pump()
         waiting = [rnd.meeting[0]] if rnd.meeting else list(nodes)
         for r in waiting:
@@ -115,9 +115,21 @@ def grid_estimates(estimates, team, stamps_s):
     return out
 
 
-@pytest.mark.parametrize("anchors", ["landmarks", "none", "stationary", "schedule"])
-def test_the_lockstep_rounds_give_exactly_the_in_process_replay(anchors):
-    log = read_log(DATASET6)
+def simulated_log(folder):
+    """A simulated run written as a log: every robot's frames share their stamps."""
+    from simhub.config import ScenarioConfig
+    from simhub.export import write_mrclam
+    from simhub.scenario import simulate
+
+    write_mrclam(simulate(ScenarioConfig(steps=400, p=0.5), 2), folder)
+    return folder
+
+
+@pytest.mark.parametrize("anchors, source", [("landmarks", "dataset6"), ("none", "dataset6"),
+                                             ("stationary", "dataset6"), ("schedule", "dataset6"),
+                                             ("landmarks", "simulated"), ("none", "simulated")])
+def test_the_lockstep_rounds_give_exactly_the_in_process_replay(anchors, source, tmp_path):
+    log = read_log(DATASET6 if source == "dataset6" else simulated_log(tmp_path / "log"))
     config = ReplayConfig(anchors=anchors, until_s=60.05)  # ends between two grid stamps
     inputs = replay_inputs(log, config)
     reference = run_replay("de-ekf", inputs, log.landmarks, config)
