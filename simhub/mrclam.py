@@ -92,7 +92,8 @@ class TruthTrack:
 
     def __init__(self, table: np.ndarray, max_gap_s: float = MAX_TRUTH_GAP_S) -> None:
         self.table = np.asarray(table, dtype=float).reshape(-1, 4)
-        self.stamps_s = self.table[:, 0].tolist()
+        self._rows = self.table.tolist()  # plain floats: ``at`` is called once a sample
+        self.stamps_s = [row[0] for row in self._rows]
         self.max_gap_s = max_gap_s
 
     @property
@@ -102,14 +103,14 @@ class TruthTrack:
     def at(self, stamp_s: float) -> Pose | None:
         """The true pose at ``stamp_s``, or None where truth is unknown."""
         i = bisect.bisect_left(self.stamps_s, stamp_s)
-        rows = self.table
-        if i < len(self.stamps_s) and self.stamps_s[i] == stamp_s:
-            _, x, y, yaw = rows[i].tolist()
+        rows = self._rows
+        if i < len(rows) and rows[i][0] == stamp_s:
+            _, x, y, yaw = rows[i]
             return Pose(x, y, yaw)
-        if i == 0 or i == len(self.stamps_s):
+        if i == 0 or i == len(rows):
             return None
-        ta, xa, ya, yawa = rows[i - 1].tolist()
-        tb, xb, yb, yawb = rows[i].tolist()
+        ta, xa, ya, yawa = rows[i - 1]
+        tb, xb, yb, yawb = rows[i]
         if tb - ta > self.max_gap_s:
             return None
         w = (stamp_s - ta) / (tb - ta)
@@ -165,11 +166,12 @@ def landmark_id(subject: int) -> str:
     return f"lm{subject}"
 
 
-def _rows(path: Path, columns: int, report: ReadReport) -> list[tuple[float, ...]]:
-    """The numeric rows of a ``.dat`` file: comment lines skipped, a line with
-    the wrong number of fields or a value that is not a finite number counted
-    as malformed and dropped. A clean file is parsed in one numpy call; any
-    doubt sends it through the line-by-line reader, which counts what it drops."""
+def _rows(path: Path, columns: int, report: ReadReport) -> np.ndarray:
+    """The numeric rows of a ``.dat`` file, (rows, columns): comment lines
+    skipped, a line with the wrong number of fields or a value that is not a
+    finite number counted as malformed and dropped. A clean file is parsed in
+    one numpy call; any doubt sends it through the line-by-line reader, which
+    counts what it drops."""
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # an empty file: the careful reader says so
@@ -177,10 +179,10 @@ def _rows(path: Path, columns: int, report: ReadReport) -> list[tuple[float, ...
     except (ValueError, UnicodeDecodeError):
         table = None
     if table is not None and table.shape[1] == columns and np.isfinite(table).all():
-        return [tuple(row) for row in table.tolist()]
+        return table
     if table is not None and table.size == 0:
-        return []
-    return _rows_one_by_one(path, columns, report)
+        return np.empty((0, columns))
+    return np.array(_rows_one_by_one(path, columns, report), dtype=float).reshape(-1, columns)
 
 
 def _rows_one_by_one(path: Path, columns: int, report: ReadReport) -> list[tuple[float, ...]]:
@@ -206,19 +208,19 @@ def _rows_one_by_one(path: Path, columns: int, report: ReadReport) -> list[tuple
     return rows
 
 
-def _in_time_order(rows: list[tuple[float, ...]], name: str, report: ReadReport) -> list[tuple[float, ...]]:
+def _in_time_order(rows: np.ndarray, name: str, report: ReadReport) -> np.ndarray:
     """Rows sorted by their stamp, stably; the rows that came out of order are counted."""
-    late = sum(1 for a, b in zip(rows, rows[1:]) if b[0] < a[0])
+    late = int(np.count_nonzero(np.diff(rows[:, 0]) < 0)) if len(rows) > 1 else 0
     if not late:
         return rows
     report.out_of_order_rows[name] = late
-    return sorted(rows, key=lambda r: r[0])
+    return rows[np.argsort(rows[:, 0], kind="stable")]
 
 
 def read_landmarks(path: Path, report: ReadReport | None = None) -> dict[str, Landmark]:
     """A ``Landmark_Groundtruth.dat`` file: landmark id -> position and its std."""
     rows = _rows(Path(path), 5, report if report is not None else ReadReport())
-    return {landmark_id(int(subject)): Landmark(x, y, sx, sy) for subject, x, y, sx, sy in rows}
+    return {landmark_id(int(subject)): Landmark(x, y, sx, sy) for subject, x, y, sx, sy in rows.tolist()}
 
 
 def read_log(folder: Path) -> MrclamLog:
@@ -230,7 +232,7 @@ def read_log(folder: Path) -> MrclamLog:
     barcodes_path = folder / "Barcodes.dat"
     if not barcodes_path.is_file():
         raise MrclamError(f"{folder} is not an MRCLAM log: it has no Barcodes.dat")
-    subject_of_barcode = {int(b): int(s) for s, b in _rows(barcodes_path, 2, report)}
+    subject_of_barcode = {int(b): int(s) for s, b in _rows(barcodes_path, 2, report).tolist()}
     subjects: dict[int, set[str]] = {}
     for path in folder.iterdir():
         m = _ROBOT_FILE.fullmatch(path.name)
@@ -243,22 +245,22 @@ def read_log(folder: Path) -> MrclamLog:
     if not landmark_path.is_file():
         report.missing_files.append(landmark_path.name)
 
-    odometry_rows: dict[str, list[tuple[float, ...]]] = {}
+    odometry_rows: dict[str, np.ndarray] = {}
     for subject in sorted(subjects):
         rid = robot_id(subject)
         for kind in ("Odometry", "Measurement", "Groundtruth"):
             if kind not in subjects[subject]:
                 report.missing_files.append(f"Robot{subject}_{kind}.dat")
         path = folder / f"Robot{subject}_Odometry.dat"
-        rows = _in_time_order(_rows(path, 3, report), path.name, report) if path.is_file() else []
-        if rows:
+        rows = _in_time_order(_rows(path, 3, report), path.name, report) if path.is_file() else np.empty((0, 3))
+        if len(rows):
             odometry_rows[rid] = rows
         else:
             report.robots_without_odometry.append(rid)
     if not odometry_rows:
         raise MrclamError(f"{folder}: no robot has any odometry")
     team = tuple(rid for rid in (robot_id(s) for s in sorted(subjects)) if rid in odometry_rows)
-    start = min(rows[0][0] for rows in odometry_rows.values())
+    start = min(float(rows[0, 0]) for rows in odometry_rows.values())
 
     def target_of(barcode: int) -> str | None:
         subject = subject_of_barcode.get(barcode)
@@ -270,7 +272,8 @@ def read_log(folder: Path) -> MrclamLog:
         lid = landmark_id(subject)
         return lid if lid in landmarks else None
 
-    odometry = {rid: [OdometrySample(t - start, v, w) for t, v, w in rows] for rid, rows in odometry_rows.items()}
+    odometry = {rid: list(map(OdometrySample._make, (rows - (start, 0.0, 0.0)).tolist()))
+                for rid, rows in odometry_rows.items()}
     detections: dict[str, list[Sighting]] = {}
     truth: dict[str, TruthTrack] = {}
     for rid in team:
@@ -278,7 +281,7 @@ def read_log(folder: Path) -> MrclamLog:
         path = folder / f"Robot{subject}_Measurement.dat"
         sightings = []
         if path.is_file():
-            for t, barcode, range_m, bearing_rad in _in_time_order(_rows(path, 4, report), path.name, report):
+            for t, barcode, range_m, bearing_rad in _in_time_order(_rows(path, 4, report), path.name, report).tolist():
                 target = target_of(int(barcode))
                 if target is None:
                     report.unknown_barcodes[rid] = report.unknown_barcodes.get(rid, 0) + 1
@@ -292,7 +295,7 @@ def read_log(folder: Path) -> MrclamLog:
         path = folder / f"Robot{subject}_Groundtruth.dat"
         table = np.empty((0, 4))
         if path.is_file():
-            table = np.array(_in_time_order(_rows(path, 4, report), path.name, report), dtype=float).reshape(-1, 4)
+            table = _in_time_order(_rows(path, 4, report), path.name, report).copy()
             table[:, 0] -= start
             table[:, 3] = [_within_pi(yaw) for yaw in table[:, 3].tolist()]
         truth[rid] = TruthTrack(table)

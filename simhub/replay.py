@@ -12,6 +12,7 @@ out. Truth is for the evaluator and the viewer only.
 from __future__ import annotations
 
 import math
+import operator
 from dataclasses import asdict, dataclass
 from typing import Any, NamedTuple
 
@@ -88,6 +89,7 @@ def parse_source(text: str) -> str:
 
 # The kinds of input, in the order they take at one stamp.
 ODOMETRY, FRAME = 0, 1
+_ORDER = operator.itemgetter(0, 1, 2)  # an input's place: (stamp_s, kind, robot_index)
 
 
 class Start(NamedTuple):
@@ -166,7 +168,7 @@ def replay_inputs(log: MrclamLog, config: ReplayConfig) -> ReplayInputs:
             n_before = len(log.odometry[rid]) + len(log.detections[rid])
         before[rid] = n_before
         withheld[rid] = count[0]
-    inputs.sort(key=lambda i: (i.stamp_s, i.kind, i.robot_index))
+    inputs.sort(key=_ORDER)
     end_s = inputs[-1].stamp_s if inputs else 0.0
     return ReplayInputs(log.team, starts, inputs, end_s, before, withheld)
 

@@ -96,7 +96,8 @@ class _PerRobot:
 
     def odometry(self, robot: str, stamp_s: float, v_mps: float, omega_radps: float) -> None:
         self.filters[robot].odometry(stamp_s, v_mps, omega_radps)
-        self.still[robot].odometry(stamp_s, v_mps, omega_radps)
+        if self.config.anchors == "stationary":
+            self.still[robot].odometry(stamp_s, v_mps, omega_radps)
         if self.duties and self.duties[robot].odometry(stamp_s, v_mps, omega_radps) is not None:
             self.counts.duty_broken += 1
 
