@@ -306,3 +306,69 @@ def test_a_simulated_run_written_as_a_log_replays_to_the_accuracy_of_the_simulat
     # L-EKF differs only where the standing robot predicts (with process noise) here
     # and not there: the errors agree within a few percent.
     assert all(abs(r - 1.0) < 0.1 for r in ratios["l-ekf"]), ratios["l-ekf"]
+
+
+def test_the_c_ekf_on_a_log_equals_predicting_the_joint_state_at_every_sample():
+    """C-EKF defers the cross-covariances' prediction until an update needs
+    them; the result is the joint EKF predicted in full at every sample."""
+    from agent.models import motion_step
+    from simhub.replay import FRAME
+    from swarmloc.eval.replay import sample_stamps_s
+
+    log = read_log(DATASET6)
+    config = ReplayConfig(until_s=20.0)
+    inputs = replay_inputs(log, config)
+    got = run_replay("c-ekf", inputs, log.landmarks, config)
+    team = inputs.team
+    n = len(team)
+    x, p = np.zeros(3 * n), np.zeros((3 * n, 3 * n))
+    stamp, held = {}, {}
+    for i, rid in enumerate(team):
+        s = inputs.starts[rid]
+        x[3 * i: 3 * i + 3] = s.pose
+        p[3 * i: 3 * i + 3, 3 * i: 3 * i + 3] = joint.cov3_to_matrix(config.initial_cov())
+        stamp[rid], held[rid] = s.stamp_s, (0.0, 0.0)
+    control, measurement = config.control_noise(), config.measurement_noise()
+
+    def predict_to(rid, t):
+        dt = t - stamp[rid]
+        if dt > 0:
+            i = team.index(rid)
+            v, w = held[rid]
+            m_v, m_w = control.covariance(v, w, dt)
+            joint.predict_blocks(x, p, i, motion_step(joint.pose_of(x, i), v, w, dt), m_v, m_w)
+            stamp[rid] = t
+
+    grid = sample_stamps_s(inputs, config.sample_period_s).tolist()
+    want = np.full_like(got.states, np.nan)
+    g = 0
+    for item in inputs.inputs + [None]:
+        while g < len(grid) and (item is None or grid[g] < item.stamp_s):
+            for i, rid in enumerate(team):
+                if stamp[rid] <= grid[g] + 1e-12:
+                    saved = stamp[rid]
+                    x_keep, p_keep = x.copy(), p.copy()
+                    predict_to(rid, grid[g])
+                    want[g, i, :3] = x[3 * i: 3 * i + 3]
+                    want[g, i, 3:] = cov3_of(p[3 * i: 3 * i + 3, 3 * i: 3 * i + 3].ravel())
+                    x[:], p[:, :], stamp[rid] = x_keep, p_keep, saved
+            g += 1
+        if item is None:
+            break
+        rid = team[item.robot_index]
+        predict_to(rid, item.stamp_s)
+        if item.kind != FRAME:
+            held[rid] = (item.v_mps, item.omega_radps)
+            continue
+        i = team.index(rid)
+        for target, r, b in item.sightings:
+            var_r, var_b = measurement.variances(r)
+            lm = log.landmarks.get(target)
+            if lm is not None:
+                joint.update_landmark(x, p, i, lm.x_m, lm.y_m, (lm.x_std_m ** 2, 0.0, lm.y_std_m ** 2), r, b, var_r,
+                                      var_b, config.gate_nis)
+            elif stamp.get(target, math.inf) <= item.stamp_s:
+                predict_to(target, item.stamp_s)
+                joint.update_detection(x, p, i, team.index(target), r, b, var_r, var_b, config.gate_nis)
+    assert np.array_equal(np.isnan(got.states), np.isnan(want))
+    assert np.nanmax(np.abs(got.states - want)) <= 1e-9
