@@ -80,6 +80,26 @@ class ReplayConfig:
         return out
 
 
+# The settings of the time-stamped filter a --filter-config file may give.
+FILTER_SETTINGS = ("density_v_m2ps", "density_omega_rad2ps", "range_std_m", "range_std_per_m", "bearing_std_rad",
+                   "gate_nis", "initial_std_m", "initial_yaw_std_rad")
+
+
+def filter_settings(data: Any, where: str) -> dict[str, float]:
+    """A JSON object of FILTER_SETTINGS, each a number; anything else is a ReplayError naming it."""
+    if not isinstance(data, dict):
+        raise ReplayError(f"{where}: a filter config is a JSON object of settings")
+    unknown = sorted(set(data) - set(FILTER_SETTINGS))
+    if unknown:
+        raise ReplayError(f"{where}: unknown settings {unknown}; known: {', '.join(FILTER_SETTINGS)}")
+    out = {}
+    for name, value in data.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ReplayError(f"{where}: {name} must be a finite number, got {value!r}")
+        out[name] = float(value)
+    return out
+
+
 def parse_source(text: str) -> str:
     """The folder of a ``mrclam:DIR`` source."""
     if not text.startswith(SOURCE_PREFIX) or not text[len(SOURCE_PREFIX):]:

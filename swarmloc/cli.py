@@ -207,6 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
                             "(default: the simulator's steps and the paper's schedule)")
     timed.add_argument("--landmark-file", type=Path, metavar="FILE",
                        help="known landmarks: an MRCLAM Landmark_Groundtruth.dat, or JSON {\"id\": [x, y, x_std, y_std]}")
+    _add_filter_config_flag(timed)
     timed.add_argument("--lockstep", action="store_true",
                        help="answer teammates only once a lockstep replay says the inputs are complete (Through); "
                             "without it, the agent runs in real time with --reply-timeout-s (default: 0.5 s)")
@@ -315,6 +316,15 @@ def _add_source_flags(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--until-s", type=_finite_float, metavar="S", help="replay only the first S seconds of the log")
     g.add_argument("--blind", default="", metavar="ROBOT,...",
                    help="withhold landmark detections from these robots (they must be localized by teammates)")
+    _add_filter_config_flag(g)
+
+
+def _add_filter_config_flag(group: argparse._ArgumentGroup) -> None:
+    from simhub.replay import FILTER_SETTINGS
+
+    group.add_argument("--filter-config", type=Path, metavar="FILE.json",
+                       help="JSON object of the time-stamped filter's noise and prior: " + ", ".join(FILTER_SETTINGS)
+                            + " (default: the settings docs/design.md gives for MRCLAM's robots)")
 
 
 def _add_child_flags(parser: argparse.ArgumentParser) -> None:
@@ -437,9 +447,17 @@ def read_landmark_file(path: Path) -> dict[str, tuple[float, float, float, float
 
 def _timed_settings(args: argparse.Namespace, config: ScenarioConfig) -> TimedSettings:
     from agent.timed import LandmarkPosition, TimedSettings
-    from simhub.replay import ReplayConfig
+    from simhub.replay import ReplayConfig, ReplayError
 
-    log = ReplayConfig(anchors=args.anchors)
+    given = [f"--{name.replace('_', '-')}" for name in ScenarioConfig.AGENT_SETTINGS
+             if name not in ("robots", "robot_ids") and getattr(args, "cfg_" + name) is not None]
+    if given:
+        raise CliError(f"{', '.join(given)} set the simulator's agents; with --anchors, give the filter's "
+                       "settings in --filter-config FILE.json")
+    try:
+        log = ReplayConfig(anchors=args.anchors, **_filter_config(args))
+    except ReplayError as exc:
+        raise CliError(f"--filter-config: {exc}") from None
     landmarks = read_landmark_file(args.landmark_file) if args.landmark_file is not None else {}
     if args.anchors == "landmarks" and not landmarks:
         raise CliError("--anchors landmarks needs --landmark-file FILE")
@@ -460,8 +478,8 @@ def _cmd_agent(args: argparse.Namespace, argv: Sequence[str]) -> int:
     _non_negative_seed(args)
     if args.anchors is not None:
         settings = _timed_settings(args, config)
-    elif args.lockstep or args.landmark_file is not None:
-        raise CliError("--lockstep and --landmark-file go with --anchors (time-stamped inputs)")
+    elif args.lockstep or args.landmark_file is not None or args.filter_config is not None:
+        raise CliError("--lockstep, --landmark-file and --filter-config go with --anchors (time-stamped inputs)")
     else:
         settings = config.agent_settings(args.id, args.seed, args.reply_timeout_s, _observers(args))
     run_agent(settings, _session_opener(args), keys, args.report, exit_with_parent=args.exit_with_parent)
@@ -581,7 +599,8 @@ def _cmd_swarm_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
     _check_out(out, args.force)
     req = LogSwarmRequest(folder, config, out, args.run_mode, args.speed, args.router, args.team, args.rerun,
                           args.reply_timeout_s, args.startup_timeout_s, args.barrier_timeout_s, not args.quiet,
-                          ("swarmloc", *argv), DEFAULT_RERUN_URL)
+                          ("swarmloc", *argv), DEFAULT_RERUN_URL,
+                          args.filter_config.resolve() if args.filter_config else None)
     try:
         return run_log_swarm(req)
     except LaunchError as exc:
@@ -615,12 +634,29 @@ def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
         raise CliError(str(exc)) from None
 
 
+def _filter_config(args: argparse.Namespace) -> dict[str, float]:
+    """The --filter-config file's settings ({} without one); a bad file is one CliError."""
+    import json
+
+    from simhub.replay import ReplayError, filter_settings
+
+    path = args.filter_config
+    if path is None:
+        return {}
+    try:
+        return filter_settings(json.loads(path.read_text(encoding="utf-8")), str(path))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CliError(f"--filter-config: cannot read {path}: {exc}") from None
+    except ReplayError as exc:
+        raise CliError(f"--filter-config: {exc}") from None
+
+
 def _replay_config(args: argparse.Namespace) -> ReplayConfig:
     from simhub.replay import ReplayConfig, ReplayError
 
     blind = tuple(r.strip() for r in args.blind.split(",") if r.strip())
     try:
-        return ReplayConfig(anchors=args.anchors, until_s=args.until_s, blind=blind)
+        return ReplayConfig(anchors=args.anchors, until_s=args.until_s, blind=blind, **_filter_config(args))
     except ReplayError as exc:
         raise CliError(str(exc).replace("until_s", "--until-s")) from None
 

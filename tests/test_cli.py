@@ -229,7 +229,8 @@ def test_the_launchers_child_command_lines_parse_as_their_commands(tmp_path):
         ("viewer", tmp_path / "r.rrd", "id-1", "rerun+http://127.0.0.1:1/proxy", "lab")
     assert parser.parse_args(children.viewer_argv(run, tmp_path / "r.rrd", "id", tmp_path / "v.json", zenoh,
                                                   None)).rerun_connect is None
-    replay = children.ReplayArgs(tmp_path / "log", "stationary", 60.0, ("robot2",), "lab", ("launcher",))
+    replay = children.ReplayArgs(tmp_path / "log", "stationary", 60.0, ("robot2",), "lab", ("launcher",),
+                                 tmp_path / "filter.json")
     h = parser.parse_args(children.log_simhub_argv(replay, "lockstep", 1.0, 30.0, 4.0, tmp_path / "s.json", zenoh))
     assert (h.command, h.source, h.anchors, h.until_s, h.blind, h.run_mode, h.team) == \
         ("simhub", f"mrclam:{tmp_path / 'log'}", "stationary", 60.0, "robot2", "lockstep", "lab")
@@ -237,6 +238,7 @@ def test_the_launchers_child_command_lines_parse_as_their_commands(tmp_path):
                                                     tmp_path / "a.json", zenoh, None))
     assert (t.command, t.id, t.cfg_robot_ids, t.anchors, t.landmark_file, t.lockstep, t.reply_timeout_s) == \
         ("agent", "robot1", "robot1,robot2", "stationary", tmp_path / "lm.dat", True, None)
+    assert t.filter_config == h.filter_config == tmp_path / "filter.json"
     t = parser.parse_args(children.timed_agent_argv(replay, "robot1", ("robot1", "robot2"), tmp_path / "lm.dat",
                                                     tmp_path / "a.json", zenoh, 0.5))
     assert (t.lockstep, t.reply_timeout_s) == (False, 0.5)

@@ -207,6 +207,28 @@ def test_a_folder_that_is_no_log_is_one_line_and_exit_1(tmp_path, capsys):
         assert len(err) == 1 and err[0].startswith("swarmloc sim: error:"), err
     assert main(["sim", "--source", f"mrclam:{DATASET6}", "--until-s", "-1", "--out", str(tmp_path / "o")]) == 1
     assert "--until-s" in capsys.readouterr().err
+    bad = tmp_path / "filter.json"
+    for text, why in (('{"range_std_m": 0.03, "bogus": 1}', "unknown settings ['bogus']"),
+                      ('{"gate_nis": "high"}', "gate_nis must be a finite number"), ("[1", "cannot read")):
+        bad.write_text(text)
+        assert main(["sim", "--source", f"mrclam:{DATASET6}", "--filter-config", str(bad), "--out",
+                     str(tmp_path / "o"), "--quiet"]) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and why in err[0], err
+    # A simulator's agent setting is not silently ignored by a time-stamped agent.
+    assert main(["agent", "--id", "a", "--robot-ids", "a,b", "--anchors", "none", "--range-std-m", "0.05"]) == 1
+    assert "--filter-config" in capsys.readouterr().err
+
+
+def test_a_filter_config_sets_the_replays_noise(tmp_path):
+    settings = tmp_path / "filter.json"
+    settings.write_text('{"range_std_m": 0.05, "range_std_per_m": 0.0, "gate_nis": 9.21}')
+    summary = sim_log(DATASET6, tmp_path / "a", "--until-s", "30", "--methods", "de-ekf", "--filter-config",
+                      str(settings))
+    config = json.loads((tmp_path / "a" / "config.json").read_text())["config"]
+    assert (config["range_std_m"], config["range_std_per_m"], config["gate_nis"]) == (0.05, 0.0, 9.21)
+    default = sim_log(DATASET6, tmp_path / "b", "--until-s", "30", "--methods", "de-ekf")
+    assert summary["methods"]["de-ekf"]["pos_mean_err_m"] != default["methods"]["de-ekf"]["pos_mean_err_m"]
 
 
 # --- evo agrees with our figures -------------------------------------------------------------

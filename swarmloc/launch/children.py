@@ -78,9 +78,11 @@ class ReplayArgs:
     blind: tuple[str, ...]
     team_name: str
     observers: tuple[str, ...]
+    filter_config: Path | None = None  # the time-stamped filter's settings, as the user gave them
 
     def common(self) -> list[str]:
-        return ["--team", self.team_name, "--observers", ",".join(self.observers), "--exit-with-parent"]
+        return ["--team", self.team_name, "--observers", ",".join(self.observers), "--exit-with-parent",
+                *(["--filter-config", str(self.filter_config)] if self.filter_config else [])]
 
 
 def log_simhub_argv(run: ReplayArgs, mode: str, speed: float, startup_timeout_s: float, barrier_timeout_s: float,

@@ -68,6 +68,7 @@ class LogSwarmRequest:
     progress: bool = True
     command: tuple[str, ...] = ()
     rerun_connect_url: str = ""
+    filter_config: Path | None = None  # passed on to the simhub and the agents
 
 
 class EstimateLog:
@@ -179,7 +180,7 @@ class LogSwarmRun:
             self.viewer = start_viewer(session, self.keys.alive_observer("viewer"), argv, self.logs, self.env)
             self.children.append(self.viewer)
         replay = argv_of.ReplayArgs(Path(req.folder), req.config.anchors, req.config.until_s, req.config.blind,
-                                    req.team_name, observers)
+                                    req.team_name, observers, req.filter_config)
         self.simhub = spawn("simhub", argv_of.log_simhub_argv(replay, req.mode, req.speed, req.startup_timeout_s,
                                                               req.barrier_timeout_s, self.out / "simhub.json",
                                                               self.topology.simhub), self.logs, self.env)
