@@ -23,17 +23,18 @@ A Seen at stamp t is answered once every input of this robot that comes
 before that detection is taken: in lockstep (``clocked_by_through``), once
 the replay's Through says so (detections at one stamp come in team order),
 and the answer is then exactly the in-process one; otherwise once its own
-inputs have reached t (a live robot, a replay in real time). An answer for a stamp behind the
-filter comes from its history (``history_s``); one older than that says
-``none``. A correction for a past stamp is applied to the current belief and
-counted as late.
+inputs have reached t (a live robot, a replay in real time). An answer for
+a stamp behind the filter comes from its history (``history_s``); one older
+than that says ``none``. A correction for a past stamp is applied to the
+current belief and counted as late.
 
 ``Estimate.step`` counts the inputs processed, so a replay can wait for the
 estimate that follows a given input. Estimates go out after each frame and
 after each correction by a teammate's detection, at their stamps; on a
-Through, if inputs were taken since the last one; and on a grid of stamps, every multiple of ``sample_period_s``: the belief at that
-stamp, published once every input up to it is taken (before the first input
-after it, or on a Through past it). The grid is the evaluation's
+Through, if inputs were taken since the last one; and on a grid of stamps,
+every multiple of ``sample_period_s``: the belief at that stamp, published
+once every input up to it is taken (before the first input after it, or on
+a Through past it). The grid is the evaluation's
 (``swarmloc.eval.replay``) and the truth's (``simhub.logplay``), so in
 lockstep the two runtimes give the same trajectory, sample for sample.
 """
@@ -54,7 +55,6 @@ from agent.timeline import DEFAULT_HISTORY_S, TimedFilter
 from protocol.keys import Leaf
 from protocol.messages import Answer, Duty, Estimate, Frame, Message, Motion, Prior, Ready, Seen, Through
 
-TIMED_POLICIES = ANCHOR_POLICIES
 DUTY = Leaf.DUTY  # the channel of this robot's standing duties, for its controller
 
 
@@ -92,9 +92,8 @@ class TimedSettings:
             raise ValueError(f"robot {self.robot_id!r} is not in the team {list(self.team)}")
         if len(set(self.team)) != len(self.team):
             raise ValueError(f"the team lists a robot twice: {list(self.team)}")
-        if self.anchors not in TIMED_POLICIES:
-            raise ValueError(f"anchors must be one of {', '.join(TIMED_POLICIES)} for time-stamped inputs, "
-                             f"got {self.anchors!r}")
+        if self.anchors not in ANCHOR_POLICIES:
+            raise ValueError(f"anchors must be one of {', '.join(ANCHOR_POLICIES)}, got {self.anchors!r}")
 
 
 @dataclass
@@ -311,8 +310,10 @@ class TimedAgentNode:
             tf = self.filter
             if msg.stamp_s < tf.stamp_s:
                 self.counters.too_old += 1
-                self.log.append(f"{msg.KIND} stamped {msg.stamp_s:.3f} s is older than the filter's "
-                                f"{tf.stamp_s:.3f} s: dropped")
+                n = self.counters.too_old
+                if n == 10 ** int(math.log10(n)):  # the 1st, 10th, 100th...: a flood is one line per decade
+                    self.log.append(f"{msg.KIND} stamped {msg.stamp_s:.3f} s is older than the filter's "
+                                    f"{tf.stamp_s:.3f} s: dropped ({n} so far)")
                 continue
             out += self._samples_before(msg.stamp_s)
             self.counters.inputs += 1
