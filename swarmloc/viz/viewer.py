@@ -59,6 +59,8 @@ def blueprint(team: list[str]) -> Any:
             ),
             column_shares=[3, 2],
         ),
+        # Time in seconds: a step's end in the simulator, the log's own stamps in a replay.
+        rrb.TimePanel(timeline=ent.SIM_TIME, state="collapsed"),
         collapse_panels=True,
     )
 
