@@ -56,6 +56,11 @@ from protocol.keys import Leaf
 from protocol.messages import Answer, Duty, Estimate, Frame, Message, Motion, Prior, Ready, Seen, Through
 
 DUTY = Leaf.DUTY  # the channel of this robot's standing duties, for its controller
+# An input stamped further than this after the filter is refused: a clock that jumped
+# (or a forged stamp) would otherwise predict across hours and fill the grid.
+MAX_INPUT_GAP_S = 600.0
+# The most grid beliefs published at once; the older ones of a longer gap are skipped.
+MAX_SAMPLES_AT_ONCE = 100
 
 
 class LandmarkPosition(NamedTuple):
@@ -112,6 +117,7 @@ class TimedCounters:
     unknown_targets: int = 0  # detections of neither a landmark we know nor a teammate
     landmarks_unused: int = 0  # landmark detections under a policy other than landmarks
     too_old: int = 0  # inputs stamped before the filter: dropped
+    too_far: int = 0  # inputs stamped more than MAX_INPUT_GAP_S after the filter: dropped
     duties_broken: int = 0  # --anchors schedule: duties during which our odometry showed motion
     rejected: int = 0
     stale: int = 0  # answers to a Seen we no longer wait for
@@ -153,6 +159,7 @@ class TimedAgentNode:
         self._index = {r: i for i, r in enumerate(settings.team)}
         self._next_sample = 0  # the index k of the next grid stamp k * sample_period_s
         self._published_step = -1  # the step of our last estimate
+        self._through_arrived_s: float | None = None  # a Through not yet acted on
         self._seen: set[str] = set()
         self._observers_seen: set[str] = set()
         self._lost: set[str] = set()
@@ -227,6 +234,8 @@ class TimedAgentNode:
                 return self._reject(f"{msg.KIND} of {msg.sender!r} sent to {self.me!r}")
             if len(self._inputs) >= self.settings.max_buffered_inputs:
                 self.counters.dropped_inputs += 1
+                self._note_once_per_decade(self.counters.dropped_inputs, f"{msg.KIND} dropped: "
+                                           f"{self.settings.max_buffered_inputs} inputs are waiting already")
                 return []
             self._inputs.append(msg)
             return self._continue(now_s)
@@ -238,12 +247,11 @@ class TimedAgentNode:
             if msg.before not in self._index:
                 return self._reject(f"through before unknown robot {msg.before!r}")
             self._through = max(self._through, (msg.stamp_s, self._index[msg.before]))
-            out: list[Send] = []
-            if self._work is None and not self._inputs and self.filter is not None:
-                out += self._samples_before(msg.stamp_s)
-                if self._published_step != self.counters.inputs:  # so the replay sees every input taken
-                    out.append(self._estimate(self.filter.stamp_s))
-            return out + self._answer_waiting(now_s)
+            # Every input before this Through has come (one key, in order): once none is in
+            # hand, our beliefs before its stamp are final.
+            pending = self._through_arrived_s
+            self._through_arrived_s = msg.stamp_s if pending is None else max(pending, msg.stamp_s)
+            return self._when_idle() + self._answer_waiting(now_s)
         if isinstance(msg, Prior):
             return self._on_prior(msg, now_s)
         return self._reject(f"unexpected {msg.KIND} message from {msg.sender!r}")
@@ -267,12 +275,27 @@ class TimedAgentNode:
         return Send(ESTIMATE, None, Estimate(self.me, stamp_s, self.counters.inputs, f.pose.x_m, f.pose.y_m,
                                              f.pose.yaw_rad, rowmajor_of(f.cov)))
 
+    def _when_idle(self) -> list[Send]:
+        """Once no input is in hand after a Through came: the grid's beliefs before its
+        stamp, and an estimate if inputs were taken since the last one (so a replay sees
+        every input taken)."""
+        if self._through_arrived_s is None or self._work is not None or self._inputs or self.filter is None:
+            return []
+        out = self._samples_before(self._through_arrived_s)
+        self._through_arrived_s = None
+        if self._published_step != self.counters.inputs:
+            out.append(self._estimate(self.filter.stamp_s))
+        return out
+
     def _samples_before(self, stamp_s: float) -> list[Send]:
-        """Our belief at each grid stamp before ``stamp_s`` not yet published."""
+        """Our belief at each grid stamp before ``stamp_s`` not yet published (at most
+        MAX_SAMPLES_AT_ONCE: of a longer gap, the latest)."""
         tf = self.filter
         if tf is None:
             return []
         period = self.settings.sample_period_s
+        last = math.ceil(stamp_s / period) - 1  # the last k with k * period < stamp_s, give or take rounding
+        self._next_sample = max(self._next_sample, last - MAX_SAMPLES_AT_ONCE)
         out = []
         while (t := self._next_sample * period) < stamp_s:
             self._next_sample += 1
@@ -293,7 +316,8 @@ class TimedAgentNode:
         if self.filter is None:
             return False
         if self.settings.clocked_by_through:
-            return (req.stamp_s, self._index[req.sender]) <= self._through
+            idle = self._work is None and not self._inputs
+            return idle and (req.stamp_s, self._index[req.sender]) <= self._through
         return req.stamp_s <= self.filter.stamp_s
 
     # --- our own inputs, one at a time -----------------------------------------------------
@@ -310,10 +334,14 @@ class TimedAgentNode:
             tf = self.filter
             if msg.stamp_s < tf.stamp_s:
                 self.counters.too_old += 1
-                n = self.counters.too_old
-                if n == 10 ** int(math.log10(n)):  # the 1st, 10th, 100th...: a flood is one line per decade
-                    self.log.append(f"{msg.KIND} stamped {msg.stamp_s:.3f} s is older than the filter's "
-                                    f"{tf.stamp_s:.3f} s: dropped ({n} so far)")
+                self._note_once_per_decade(self.counters.too_old, f"{msg.KIND} stamped {msg.stamp_s:.3f} s is "
+                                           f"older than the filter's {tf.stamp_s:.3f} s: dropped")
+                continue
+            if msg.stamp_s > tf.stamp_s + MAX_INPUT_GAP_S:
+                self.counters.too_far += 1
+                self._note_once_per_decade(self.counters.too_far, f"{msg.KIND} stamped {msg.stamp_s:.3f} s is "
+                                           f"more than {MAX_INPUT_GAP_S:g} s after the filter's {tf.stamp_s:.3f} s: "
+                                           "dropped")
                 continue
             out += self._samples_before(msg.stamp_s)
             self.counters.inputs += 1
@@ -332,7 +360,12 @@ class TimedAgentNode:
                 self._work = _FrameWork(msg, self.counters.inputs)
                 out += self._work_on_frame(now_s)
             out += self._answer_waiting(now_s)
-        return out
+        return out + self._when_idle()  # a Through that came while we were busy
+
+    def _note_once_per_decade(self, n: int, text: str) -> None:
+        """Log the 1st, 10th, 100th... of one kind of dropped input: a flood is one line a decade."""
+        if n == 10 ** int(math.log10(n)):
+            self.log.append(f"{text} ({n} so far)")
 
     def _standing(self, stamp_s: float) -> bool:
         if self.duties is not None:

@@ -16,9 +16,11 @@ the filter predicts to it:
 stamp of its detection. Ahead of the filter's stamp it is the prediction
 with the held control (the filter itself is left alone). Behind it, it is
 the prediction from the last snapshot at or before t. Snapshots are kept for
-``history_s`` seconds behind the newest input: memory is bounded by the
-input rate times ``history_s``. A stamp older than that returns None, and
-the partner is told the belief is no longer held.
+``history_s`` seconds behind the newest input (and the one just before that
+window, which a stamp inside it may need): memory is bounded by the input
+rate times ``history_s``. An older stamp returns None, and the partner is
+told the belief is no longer held. A filter made with ``history_s`` 0 (the
+in-process replay's) keeps none.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from agent.ekf import predict
 from agent.filter import RobotFilter
 from agent.models import Cov3, MotionStep, Pose
 
-# How far back ``belief_at`` reaches by default.
+# How far back an agent's ``belief_at`` reaches (``agent.timed.TimedSettings.history_s``).
 DEFAULT_HISTORY_S = 5.0
 
 

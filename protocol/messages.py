@@ -498,6 +498,11 @@ class Answer(Message):
     yaw_rad: Float
     cov: Covariance
 
+    def check(self) -> None:
+        if (self.corrects == "target") != (self.outcome != "none"):
+            raise ProtocolError(f"outcome {self.outcome!r} does not go with corrects {self.corrects!r}: "
+                                "a target's own correction has an outcome, nothing else has")
+
 
 @dataclass(frozen=True, slots=True)
 class Duty(Message):

@@ -141,6 +141,10 @@ class LogPlayer(Hub):
             self.pubs[(Leaf.TRUTH, t.sender)].put(t.encode())
             self._truth_next += 1
 
+    def _last_sample_s(self) -> float:
+        """The grid's last stamp, computed as the grid does (``swarmloc.eval.replay.sample_stamps_s``)."""
+        return math.floor(self.inputs.end_s / self.config.sample_period_s + 1e-9) * self.config.sample_period_s
+
     def _after_the_end_s(self) -> float:
         """The first grid stamp after the last input: every input before it has been sent, so
         a Through there lets each agent publish its beliefs at the grid's last stamps."""
@@ -182,7 +186,7 @@ class LogPlayer(Hub):
                 if rnd.meeting:
                     self._barrier([rnd.meeting[0]])
                 else:  # the end: every robot's beliefs up to the grid's last stamp
-                    self._barrier(list(self.team), stamp - self.config.sample_period_s)
+                    self._barrier(list(self.team), self._last_sample_s())
         else:
             team = self.inputs.team
             for item in self.inputs.inputs:
@@ -199,7 +203,7 @@ class LogPlayer(Hub):
             for rid in self.team:  # each agent estimates the rest of the grid, after its last input
                 self.pubs[(Leaf.SENSORS, rid)].put(through)
             try:
-                self._barrier(list(self.team), self._after_the_end_s() - self.config.sample_period_s)
+                self._barrier(list(self.team), self._last_sample_s())
             except SimhubError as exc:
                 self._say(f"at the end: {exc}")
         self.finished = True

@@ -221,3 +221,43 @@ def test_under_the_schedule_an_agent_announces_its_duties_and_warns_once_when_it
         node.handle(Motion("a", t + 0.1 * (k + 1), 0.2, 0.0), 0.0)
     assert not node._standing(t + 0.6)
     assert node.counters.duties_broken == 1 and len(node.warnings) == 1 and "moved during" in node.warnings[0]
+
+
+def test_a_jump_in_the_clock_is_refused_or_bounded_not_a_flood():
+    from agent.timed import MAX_INPUT_GAP_S, MAX_SAMPLES_AT_ONCE
+
+    node = TimedAgentNode(TimedSettings("a", ("a",), "none"))
+    node.handle(Prior("a", 0.0, 0, 0.0, 0.0, 0.0, rowmajor_of((0.01, 0, 0, 0.01, 0, 0.01))), 0.0)
+    node.handle(Motion("a", 0.05, 0.1, 0.0), 0.0)
+    out = node.handle(Motion("a", 1e200, 0.1, 0.0), 0.0)  # a clock gone wrong
+    assert out == [] and node.counters.too_far == 1 and node.filter.stamp_s == 0.05 and len(node.log) == 1
+    out = node.handle(Motion("a", MAX_INPUT_GAP_S - 1.0, 0.1, 0.0), 0.0)  # a long gap, still taken
+    assert node.filter.stamp_s == MAX_INPUT_GAP_S - 1.0
+    assert 1 <= len(out) <= MAX_SAMPLES_AT_ONCE + 1  # the latest beliefs of the gap, not thousands
+
+
+def test_a_through_that_comes_while_a_frame_waits_is_acted_on_after_it():
+    from protocol.messages import Through
+
+    team = ("a", "b")
+    node = TimedAgentNode(TimedSettings("a", team, "none", reply_timeout_s=1.0))
+    cov = rowmajor_of((0.01, 0, 0, 0.01, 0, 0.01))
+    node.handle(Prior("a", 0.0, 0, 0.0, 0.0, 0.0, cov), 0.0)
+    node.peer_alive("b", 0.0)
+    node.handle(Motion("a", 0.01, 0.1, 0.0), 0.0)
+    out = node.handle(Frame("a", 0.32, (("b", 2.0, 0.1),)), 0.0)
+    assert node.busy and isinstance(out[-1].msg, Seen)
+    assert node.handle(Through("simhub", 0.55, "a"), 0.0) == []  # busy: nothing yet
+    out = node.handle(Answer("b", 0.32, "a", "none", "none", 0.0, 0.0, 0.0, cov), 0.0)
+    stamps = [round(s.msg.stamp_s, 6) for s in out if isinstance(s.msg, Estimate)]
+    assert stamps == [0.32, 0.4, 0.5]  # the frame's, then the grid's up to the Through
+
+
+def test_an_answer_whose_outcome_does_not_fit_what_it_corrects_is_refused():
+    from protocol.messages import ProtocolError
+
+    cov = rowmajor_of((0.01, 0, 0, 0.01, 0, 0.01))
+    with pytest.raises(ProtocolError, match="does not go with"):
+        Answer("b", 1.0, "a", "target", "none", 0.0, 0.0, 0.0, cov)
+    with pytest.raises(ProtocolError, match="does not go with"):
+        Answer("b", 1.0, "a", "observer", "fused", 0.0, 0.0, 0.0, cov)

@@ -91,7 +91,8 @@ class _PerRobot:
                              s.stamp_s)
             for rid, s in inputs.starts.items()}
         self.still = {rid: StillnessDetector() for rid in self.filters}
-        roster = DutyRoster(self.team) if config.anchors == "schedule" else None
+        # The agents' team: the robots that start (one that never does has no agent).
+        roster = DutyRoster(tuple(inputs.starts)) if config.anchors == "schedule" else None
         self.duties = {rid: DutyWatch(roster, rid) for rid in self.filters} if roster is not None else {}
 
     def odometry(self, robot: str, stamp_s: float, v_mps: float, omega_radps: float) -> None:
