@@ -33,6 +33,8 @@ SCHEMA_MINOR = 2  # 1.1: the Sensors message; 1.2: time-stamped inputs (Motion, 
 SYMMETRY_TOL = 1e-9
 PSD_TOL = 1e-12
 MAX_BEARING_RAD = math.pi + 1e-9
+# No message of the protocol comes near this; a larger payload is refused before it is unpacked.
+MAX_MESSAGE_BYTES = 64 * 1024
 
 
 class ProtocolError(ValueError):
@@ -555,6 +557,8 @@ def from_map(data: Mapping[str, Any]) -> Message:
 
 def decode(raw: bytes) -> Message:
     """Decode one msgpack-encoded message, or raise ProtocolError."""
+    if len(raw) > MAX_MESSAGE_BYTES:
+        raise ProtocolError(f"a message of {len(raw)} bytes is over the {MAX_MESSAGE_BYTES}-byte limit")
     try:
         data = msgpack.unpackb(raw, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated types

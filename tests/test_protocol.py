@@ -299,3 +299,13 @@ def test_the_protocol_document_lists_every_key():
         assert f"`swarmloc/<team>/robot/<id>/{leaf}`" in DOC
     for key in (k.clock, k.anchor, k.alive_simhub):
         assert f"`{key.replace('/team/', '/<team>/')}`" in DOC
+
+
+def test_a_message_over_the_size_limit_is_refused_unread():
+    from protocol.messages import MAX_MESSAGE_BYTES
+
+    big = msgpack.packb({"kind": "odom", "v": [1, 0], "pad": "x" * MAX_MESSAGE_BYTES})
+    with pytest.raises(ProtocolError, match="over the 65536-byte limit"):
+        decode(big)
+    largest = Sensors("r1", 0.05, 0, 0.2, -0.4, 0.05, tuple(("L2", 7.0, 0.5) for _ in range(1000)), 1.7e9)
+    assert len(largest.encode()) < MAX_MESSAGE_BYTES and decode(largest.encode()) == largest

@@ -252,6 +252,8 @@ def test_a_running_agent_logs_counts_and_survives_bad_messages(runs, tmp_path):
     assert p.returncode == 0, stderr
     report = json.loads((out / "agents" / "r2.json").read_text())
     assert report["rejected"] == 2 * len(bad)
+    rejections = json.loads((out / "summary.json").read_text())["transport"]["rejections"]
+    assert rejections["agents"] == 2 * len(bad) and rejections["total"] >= 2 * len(bad)
     log = (out / "logs" / "agent-r2.log").read_text()
     assert log.count("dropped a bad message") == 2 * len(bad)
     got = read_states(out / "estimates" / "de-ekf.csv", 1500, 5)

@@ -68,6 +68,13 @@ def de_ekf_result(col: Collector, reports: dict[str, dict[str, Any] | None]) -> 
                         count("skipped_by_sight"), count("degenerate"))
 
 
+def rejections(col: Collector, agents: list[dict[str, Any]], simhub_stats: dict[str, Any]) -> dict[str, int]:
+    """Inputs refused, per kind of process and in total."""
+    out = {"agents": sum(int(rep.get("rejected", 0)) for rep in agents),
+           "simhub": int(simhub_stats.get("rejected", 0)), "launcher": int(col.rejected)}
+    return out | {"total": sum(out.values())}
+
+
 def transport_summary(col: Collector, reports: dict[str, dict[str, Any] | None], result: MethodResult,
                       simhub_stats: dict[str, Any], tapped: bool) -> dict[str, Any]:
     """Messages, detections and latencies of the run. Counts only the tap takes
@@ -100,6 +107,8 @@ def transport_summary(col: Collector, reports: dict[str, dict[str, Any] | None],
         "degenerate": sum(result.degenerate.values()),
         "skipped": sum(result.skipped.values()),
         "messages_per_kind": per_kind,
+        # Every input refused, by whom: bad bytes, invalid or misaddressed messages.
+        "rejections": rejections(col, agents, simhub_stats),
         "inter_agent_messages_per_kind_tapped": tap(col.kinds),
         # Detection -> corrected estimate, end to end: the simhub publishes a robot's
         # sensors (stamped with the wall clock) -> its agent publishes the estimate,
