@@ -35,6 +35,7 @@ lags behind, and the anchor (position and belief) of the current period.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -118,6 +119,7 @@ class AgentCounters:
     rejected: int = 0  # invalid or misaddressed input
     stale: int = 0  # replies or requests for a step no longer current
     dropped_inputs: int = 0  # inputs beyond max_buffered_steps
+    too_far: int = 0  # inputs for a step beyond max_buffered_steps ahead: refused
 
     @property
     def skipped(self) -> int:
@@ -335,6 +337,15 @@ class AgentNode:
         k = msg.step
         if k <= self.done_step or (self._work is not None and k == self._work.step):
             self.counters.stale += 1
+            return None
+        if k > self.done_step + self.settings.max_buffered_steps:
+            # Kept, it would take the place of a real input: refused, so the window
+            # below always has room for every step it covers.
+            self.counters.too_far += 1
+            n = self.counters.too_far
+            if n == 10 ** int(math.log10(n)):  # a flood is one line a decade
+                self.log.append(f"{msg.KIND} for step {k} is more than {self.settings.max_buffered_steps} steps "
+                                f"ahead of step {self.done_step}: dropped ({n} so far)")
             return None
         inputs = self._inputs.get(k)
         if inputs is None:

@@ -358,3 +358,28 @@ def test_agent_loop_times_the_estimate_when_it_is_published():
     node = loop.node
     assert node.e2e_latency.n == 1 and node.latency.n == 1
     assert 0.003 <= node.e2e_latency.percentile_s(50) < 0.1
+
+
+def test_far_future_inputs_are_refused_and_cannot_crowd_out_the_real_ones():
+    """1200 forged Sensors for far steps once filled a 1000-step buffer, and the
+    robot's real inputs were then dropped. Now they are refused and counted."""
+    config = ScenarioConfig(steps=40, p=0.0)
+    scenario = simulate(config, 1)
+    node = AgentNode(config.agent_settings("r2", 1))
+    prior = next(p for p in scenario.priors if p.sender == "r2")
+    for other in scenario.team:
+        node.peer_alive(other, 0.0)
+    node.handle(prior, 0.0)
+    for k in range(1200):
+        node.handle(Sensors("r2", 0.05 * (5000 + k), 5000 + k, 0.2, 0.0, 0.05, (), 0.0), 0.0)
+    assert node.counters.too_far == 1200 and node.counters.dropped_inputs == 0
+    assert len(node.log) == 4 and "(1000 so far)" in node.log[-1]  # the 1st, 10th, 100th, 1000th
+    for step in scenario.steps:
+        for m in step.sensors():
+            if m.sender == "r2":
+                node.handle(m, 0.0)
+        for anchor in [Anchor(step.tick.stationary, step.tick.stamp_s, step.tick.step,
+                              step.tick.step // config.period_steps, 0.0, 0.0)]:
+            if anchor.sender != "r2" and step.tick.step % config.period_steps == 0:
+                node.handle(anchor, 0.0)
+    assert node.done_step == config.steps - 1  # every real step was taken
