@@ -575,7 +575,12 @@ class AgentNode:
             return self._reject(f"reply for {msg.target!r} sent to {self.me!r}")
         w = self._work
         if w is None or msg.step != w.step or msg.sender not in w.detections or msg.sender in w.answers:
+            # Late (real time), or never asked for: not fused, counted, and said once a decade.
             self.counters.stale += 1
+            n = self.counters.stale
+            if n == 10 ** int(math.log10(n)):
+                self.log.append(f"{msg.KIND} from {msg.sender!r} for step {msg.step} answers no request we "
+                                f"wait for: dropped ({n} stale so far)")
             return []
         w.answers[msg.sender] = msg
         if isinstance(msg, Belief) and msg.sender == w.anchor:

@@ -383,3 +383,14 @@ def test_far_future_inputs_are_refused_and_cannot_crowd_out_the_real_ones():
             if anchor.sender != "r2" and step.tick.step % config.period_steps == 0:
                 node.handle(anchor, 0.0)
     assert node.done_step == config.steps - 1  # every real step was taken
+
+
+def test_a_belief_nobody_asked_for_is_dropped_counted_and_said():
+    config = ScenarioConfig(steps=10, p=0.0)
+    scenario = simulate(config, 1)
+    node = AgentNode(config.agent_settings("r2", 1))
+    cov = (0.01, 0.0, 0.0, 0.0, 0.01, 0.0, 0.0, 0.0, 0.01)
+    for k in range(12):  # an outside peer answering requests nobody made
+        assert node.handle(Belief("r3", 0.05, 3, "r2", 0.5, 1.0, 2.0, 0.0, cov), 0.0) == []
+    assert node.counters.stale == 12 and node.counters.fused == 0
+    assert len(node.log) == 2 and "answers no request" in node.log[0] and "(10 stale so far)" in node.log[1]
