@@ -62,7 +62,7 @@ from protocol.schedule import Schedule
 
 # Channels of outgoing messages. The team's anchor key, or the leaf of a
 # robot's key: the destination's (``Send.to``), or this robot's own.
-ANCHOR = "anchor"
+ANCHOR = Leaf.ANCHOR
 ESTIMATE, REQUEST, REPLY, READY = Leaf.ESTIMATE, Leaf.BELIEF_REQUEST, Leaf.BELIEF_REPLY, Leaf.READY
 INTER_AGENT_CHANNELS = (ANCHOR, REQUEST, REPLY)
 

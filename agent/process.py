@@ -63,6 +63,7 @@ class ZenohAgentTransport:
         import zenoh
 
         self.counters = TransportCounters()
+        self._keys = keys
         me = settings.robot_id
         self._sink = sink  # sink(kind, key, raw), called on Zenoh's thread
         pub = lambda key, **kw: declare_publisher(session, key, **kw)  # noqa: E731
@@ -71,19 +72,20 @@ class ZenohAgentTransport:
             (READY, None): pub(keys.ready(me)),
             (DUTY, None): pub(keys.duty(me)),
             # Our own anchor needs no loopback delivery.
-            (ANCHOR, None): pub(keys.anchor, allowed_destination=zenoh.Locality.REMOTE),
+            (ANCHOR, None): pub(keys.anchor(me), allowed_destination=zenoh.Locality.REMOTE),
         }
         for other in settings.team:
             if other != me:
-                self._pubs[(REQUEST, other)] = pub(keys.belief_request(other))
-                self._pubs[(REPLY, other)] = pub(keys.belief_reply(other))
-        # One subscriber per input; each callback knows its own key, so none parses one.
-        inputs = {leaf: keys.robot(me, leaf) for leaf in (Leaf.PRIOR, Leaf.SENSORS, Leaf.ODOM, Leaf.DETECTION,
-                                                           Leaf.BELIEF_REQUEST, Leaf.BELIEF_REPLY)}
-        inputs[ANCHOR] = keys.anchor
+                self._pubs[(REQUEST, other)] = pub(keys.belief_request(other, me))
+                self._pubs[(REPLY, other)] = pub(keys.belief_reply(other, me))
+        # One subscriber per input; each callback knows its own leaf. Keys that
+        # name their sender (teammates' messages) are checked against it.
+        inputs = {leaf: keys.robot(me, leaf) for leaf in (Leaf.PRIOR, Leaf.SENSORS, Leaf.ODOM, Leaf.DETECTION)}
         self._subs = [session.declare_subscriber(key, direct(self._on_sample_of(leaf)))
                       for leaf, key in inputs.items()]
-        self._keys = keys
+        self._subs += [session.declare_subscriber(keys.to_robot(me, leaf), direct(self._on_teammate_sample_of(leaf)))
+                       for leaf in Leaf.FROM_SENDER]
+        self._subs.append(session.declare_subscriber(keys.all_anchors, direct(self._on_anchor)))
         self._alive_sub = session.liveliness().declare_subscriber(keys.all_alive_agents, direct(self._on_alive), history=True)
         self._simhub_sub = session.liveliness().declare_subscriber(keys.alive_simhub, direct(self._on_simhub), history=True)
         self._observer_sub = session.liveliness().declare_subscriber(
@@ -97,6 +99,16 @@ class ZenohAgentTransport:
         def on_sample(sample: Any) -> None:
             sink(_MSG, leaf, sample.payload.to_bytes())
         return on_sample
+
+    def _on_teammate_sample_of(self, leaf: str) -> Any:
+        sink = self._sink
+
+        def on_sample(sample: Any) -> None:
+            sink(_MSG, leaf, sample.payload.to_bytes(), str(sample.key_expr))
+        return on_sample
+
+    def _on_anchor(self, sample: Any) -> None:
+        self._sink(_MSG, ANCHOR, sample.payload.to_bytes(), str(sample.key_expr))
 
     def _on_alive(self, sample: Any) -> None:
         import zenoh
@@ -118,15 +130,22 @@ class ZenohAgentTransport:
 
         self._sink(_SIMHUB_GONE if sample.kind == zenoh.SampleKind.DELETE else _SIMHUB_UP, "", b"")
 
-    def decode(self, leaf: str, raw: bytes) -> Message:
-        """Count and decode a message that came on our input ``leaf`` (e.g. ``sensors``)."""
+    def decode(self, leaf: str, raw: bytes, key: str | None = None) -> Message:
+        """Count and decode a message that came on our input ``leaf`` (e.g. ``sensors``);
+        ``key``: a teammate's key, which names the sender the message must name too."""
         self.counters.msgs_in[leaf] += 1
         self.counters.bytes_in[leaf] += len(raw)
         try:
-            return decode(raw)
+            msg = decode(raw)
         except ProtocolError as exc:
             self.counters.undecodable += 1
             raise ProtocolError(f"on {leaf}: {exc}") from None
+        if key is not None:
+            try:
+                self._keys.check_sender(key, msg)
+            except ProtocolError as exc:
+                raise ProtocolError(f"on {leaf}: {exc}") from None
+        return msg
 
     def send(self, s: Send) -> None:
         raw = s.msg.encode()
@@ -159,13 +178,14 @@ class AgentLoop:
         self.simhub_seen = False
         self.exit_at_s: float | None = None  # set when the simhub is gone
 
-    def process(self, kind: str, key: str, raw: bytes) -> None:
-        """One event from Zenoh: ``key`` is the input leaf of a message, or the robot or observer of a token."""
+    def process(self, kind: str, key: str, raw: bytes, full_key: str | None = None) -> None:
+        """One event from Zenoh: ``key`` is the input leaf of a message, or the robot or observer of a token;
+        ``full_key`` the key of a teammate's message, which names its sender."""
         node = self.node
         with self.lock:
             transport = self.transport
             if transport is None:
-                self._early.append((kind, key, raw))
+                self._early.append((kind, key, raw, full_key))
                 return
             now = time.monotonic()
             if kind in (_SIMHUB_UP, _SIMHUB_GONE):
@@ -186,7 +206,7 @@ class AgentLoop:
                     self._say(f"teammate {key} is gone; skipping its detections")
             else:
                 try:
-                    msg = transport.decode(key, raw)
+                    msg = transport.decode(key, raw, full_key)
                 except ProtocolError as exc:
                     node.counters.rejected += 1
                     self._say(f"dropped a bad message {exc}")

@@ -96,6 +96,55 @@ def wait_for_port(endpoint: str, timeout_s: float) -> bool:
     return False
 
 
+def default_listen(mode: str | None) -> tuple[str, ...]:
+    """Where a session listens unless told: a free loopback port (a client listens nowhere)."""
+    return () if mode == "client" else (loopback(0),)
+
+
+def config_entries(opts: ZenohOptions) -> dict[str, Any]:
+    """The settings (key path -> value) swarmloc gives a session: safe defaults,
+    then the flags. Without a config file, all of them; with one, the flags only."""
+    entries: dict[str, Any] = {"scouting/multicast/enabled": False}  # whatever a file says
+    if opts.config_file is None:
+        entries |= {
+            "scouting/gossip/enabled": True,
+            "scouting/delay": 0,
+            # Retry unreachable endpoints soon: the other processes start at about the same time.
+            "connect/retry": {"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 2},
+        }
+        if not opts.listen:
+            entries["listen/endpoints"] = list(default_listen(opts.mode))
+        if opts.mode == "client":
+            entries["connect/timeout_ms"] = 10000
+    if opts.mode is not None:
+        entries["mode"] = opts.mode
+    if opts.listen:
+        entries["listen/endpoints"] = list(opts.listen)
+    if opts.connect:
+        entries["connect/endpoints"] = list(opts.connect)
+    return entries | opts.extra
+
+
+def nested(entries: dict[str, Any]) -> dict[str, Any]:
+    """Key paths as the nested objects of a config file: {"a/b": 1} -> {"a": {"b": 1}}."""
+    out: dict[str, Any] = {}
+    for path, value in entries.items():
+        *parents, last = path.split("/")
+        node = out
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[last] = value
+    return out
+
+
+def write_config_file(opts: ZenohOptions, path: Path) -> Path:
+    """Write ``opts`` (no config file of their own) as a Zenoh config file that
+    gives the same session: for processes started by hand or by compose."""
+    assert opts.config_file is None
+    path.write_text(json.dumps(nested(config_entries(opts)), indent=2) + "\n")
+    return path
+
+
 def zenoh_config(opts: ZenohOptions):
     """A zenoh.Config: the file if given, then the flags; safe defaults otherwise."""
     import zenoh
@@ -105,26 +154,9 @@ def zenoh_config(opts: ZenohOptions):
             conf = zenoh.Config.from_file(str(opts.config_file))
         except Exception as exc:  # zenoh raises ZError with the parser's text
             raise NetError(f"cannot load zenoh config {opts.config_file}: {exc}") from None
-        # swarmloc never scouts by multicast, whatever a file says.
-        conf.insert_json5("scouting/multicast/enabled", "false")
     else:
         conf = zenoh.Config()
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        conf.insert_json5("scouting/gossip/enabled", "true")
-        conf.insert_json5("scouting/delay", "0")
-        # Retry unreachable endpoints soon: the other processes start at about the same time.
-        conf.insert_json5("connect/retry", json.dumps({"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 2}))
-        if not opts.listen:
-            conf.insert_json5("listen/endpoints", json.dumps([loopback(0)] if opts.mode != "client" else []))
-        if opts.mode == "client":
-            conf.insert_json5("connect/timeout_ms", "10000")
-    if opts.mode is not None:
-        conf.insert_json5("mode", json.dumps(opts.mode))
-    if opts.listen:
-        conf.insert_json5("listen/endpoints", json.dumps(list(opts.listen)))
-    if opts.connect:
-        conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
-    for key, value in opts.extra.items():
+    for key, value in config_entries(opts).items():
         conf.insert_json5(key, json.dumps(value))
     if not opts.allow_remote:
         _check_listen_loopback(conf)

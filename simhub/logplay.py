@@ -84,7 +84,7 @@ class LogPlayer(Hub):
 
     def _on_sample(self, sample: Any) -> None:
         try:
-            msg = decode(sample.payload.to_bytes())
+            msg = self.keys.check_sender(str(sample.key_expr), decode(sample.payload.to_bytes()))
         except ProtocolError as exc:
             with self._lock:
                 self.stats["rejected"] += 1

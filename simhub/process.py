@@ -118,7 +118,7 @@ class Simhub(Hub):
                 self._drop(robot, "its liveliness token is gone (the process died or left)")
             return
         try:
-            msg = decode(raw)
+            msg = self.keys.check_sender(key, decode(raw))
         except ProtocolError as exc:
             self.stats["rejected"] += 1
             self._say(f"dropped a bad message on {key}: {exc}")

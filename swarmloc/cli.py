@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, NoReturn, Sequence
 
 from agent.anchors import ANCHOR_POLICIES
 from protocol.ids import IdError, validate_robot_id
+from protocol.security import SecurityError
 from protocol.keys import DEFAULT_TEAM
 from protocol.session import MODES, NetError, ZenohOptions
 from simhub.config import (
@@ -181,6 +182,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help=f"give up if the agents are not all up after this long (default: {DEFAULT_STARTUP_TIMEOUT_S:g})")
     swarm.add_argument("--barrier-timeout-s", type=_finite_float, default=DEFAULT_BARRIER_TIMEOUT_S, metavar="S",
                        help=f"lockstep: drop an agent that is silent for this long (default: {DEFAULT_BARRIER_TIMEOUT_S:g})")
+    swarm.add_argument("--insecure", action="store_true",
+                       help="plain TCP with no certificates and no access control (default: every link is mutual "
+                            "TLS with a CA made for this run, and each process may publish only its own keys)")
     swarm.add_argument("--quiet", action="store_true", help="no progress bar")
     swarm.add_argument("--tap", action="store_true",
                        help="also record every detection and inter-agent message: an independent count per step "
@@ -232,6 +236,26 @@ def build_parser() -> argparse.ArgumentParser:
     _add_child_flags(simhub)
     _add_scenario_flags(simhub)
     add_zenoh_args(simhub)
+
+    certs = sub.add_parser(
+        "certs",
+        help="make a team's CA, certificates and Zenoh config files, for processes started by hand or by compose",
+        description="Write a new certificate authority, one certificate per process and one Zenoh config file "
+                    "per process (router.json5, simhub.json5, viewer.json5, launcher.json5, <robot>.json5) into "
+                    "--out. Every link is mutual TLS, and each process may publish only its own keys. Start each "
+                    "process with --zenoh-config <its file>. See docs/deployment.md, also for a CA of your own.",
+    )
+    certs.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder to write (made 0700)")
+    certs.add_argument("--robot-ids", required=True, metavar="NAME,...", help="the team's robots, e.g. r1,r2,r3")
+    certs.add_argument("--router", default="tls/127.0.0.1:7447", metavar="ENDPOINT",
+                       help="where the router listens and the others connect (default: tls/127.0.0.1:7447)")
+    certs.add_argument("--host", action="append", default=[], metavar="NAME",
+                       help="another name or address the router is reached by, put in every certificate "
+                            "(repeatable; the --router host and loopback are always in)")
+    certs.add_argument("--team", default=DEFAULT_TEAM, help=f"team name (default: {DEFAULT_TEAM})")
+    certs.add_argument("--allow-remote", action="store_true",
+                       help="the router listens on every interface (as in a container), not loopback only")
+    certs.add_argument("--force", action="store_true", help="overwrite a folder that already holds a CA")
 
     router = sub.add_parser(
         "router",
@@ -528,6 +552,22 @@ def _cmd_simhub(args: argparse.Namespace, argv: Sequence[str]) -> int:
     return 0
 
 
+def _cmd_certs(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    from swarmloc.launch.secure import deployment_configs
+
+    keys = _keys(args)
+    robots = tuple(r.strip() for r in args.robot_ids.split(",") if r.strip())
+    if not robots:
+        raise CliError("--robot-ids: give at least one robot")
+    if (args.out / "ca.pem").exists() and not args.force:
+        raise CliError(f"{args.out} already holds a CA (ca.pem); pick another --out or add --force")
+    files = deployment_configs(args.out, keys, robots, args.router, tuple(args.host), args.allow_remote)
+    print(f"certs: a new CA and {len(files)} certificates and config files in {args.out}: "
+          f"{', '.join(p.name for p in files.values())}")
+    print(f"certs: start each process with --zenoh-config {args.out}/<name>.json5; private keys are 0600")
+    return 0
+
+
 def _cmd_router(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from protocol.session import DEFAULT_ROUTER_PORT, loopback
     from swarmloc.launch.router import run_router
@@ -600,7 +640,7 @@ def _cmd_swarm_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
     req = LogSwarmRequest(folder, config, out, args.run_mode, args.speed, args.router, args.team, args.rerun,
                           args.reply_timeout_s, args.startup_timeout_s, args.barrier_timeout_s, not args.quiet,
                           ("swarmloc", *argv), DEFAULT_RERUN_URL,
-                          args.filter_config.resolve() if args.filter_config else None)
+                          args.filter_config.resolve() if args.filter_config else None, args.insecure)
     try:
         return run_log_swarm(req)
     except LaunchError as exc:
@@ -626,7 +666,7 @@ def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
         speed=args.speed, router=args.router, team_name=args.team, rerun=args.rerun,
         reply_timeout_s=args.reply_timeout_s, startup_timeout_s=args.startup_timeout_s,
         barrier_timeout_s=args.barrier_timeout_s, progress=not args.quiet, tap=args.tap,
-        command=("swarmloc", *argv), rerun_connect_url=DEFAULT_RERUN_URL,
+        command=("swarmloc", *argv), rerun_connect_url=DEFAULT_RERUN_URL, insecure=args.insecure,
     )
     try:
         return run_swarm(req)
@@ -734,10 +774,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return EXIT_USAGE
     commands = {"sim": _cmd_sim, "swarm": _cmd_swarm, "agent": _cmd_agent, "simhub": _cmd_simhub,
-                "router": _cmd_router, "viewer": _cmd_viewer, "view": _cmd_view}
+                "router": _cmd_router, "certs": _cmd_certs, "viewer": _cmd_viewer, "view": _cmd_view}
     try:
         return commands[args.command](args, argv)
-    except (CliError, ConfigError, NetError, IdError) as exc:
+    except (CliError, ConfigError, NetError, IdError, SecurityError) as exc:
         print(f"swarmloc {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except OSError as exc:

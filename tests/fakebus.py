@@ -154,7 +154,7 @@ class RecordingTransport:
     def __init__(self) -> None:
         self.sent: list[Send] = []
 
-    def decode(self, leaf: str, raw: bytes) -> Message:
+    def decode(self, leaf: str, raw: bytes, key: str | None = None) -> Message:
         return decode(raw)
 
     def send(self, s: Send) -> None:

@@ -296,8 +296,9 @@ def test_the_protocol_document_lists_every_key():
 
     k = Keys("team")
     for leaf in Leaf.ALL:
-        assert f"`swarmloc/<team>/robot/<id>/{leaf}`" in DOC
-    for key in (k.clock, k.anchor, k.alive_simhub):
+        tail = "/<from>" if leaf in Leaf.FROM_SENDER else ""
+        assert f"`swarmloc/<team>/robot/<id>/{leaf}{tail}`" in DOC
+    for key in (k.clock, k.alive_simhub):
         assert f"`{key.replace('/team/', '/<team>/')}`" in DOC
 
 

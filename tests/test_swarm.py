@@ -216,13 +216,13 @@ def test_bad_runtime_arguments_print_one_line_and_exit_1(args):
 
 
 def test_a_running_agent_logs_counts_and_survives_bad_messages(runs, tmp_path):
-    """A stranger joins the mesh and sends garbage to r2's keys mid-run."""
+    """A stranger joins an insecure mesh (`--insecure`) and sends garbage to r2's keys mid-run."""
     import msgpack
 
     from protocol.session import ZenohOptions, open_session
 
     out = tmp_path / "run"
-    p = runs.start(out, "--robots", "5", "--steps", "1500", "--seed", "6", "--p", "0.5")
+    p = runs.start(out, "--robots", "5", "--steps", "1500", "--seed", "6", "--p", "0.5", "--insecure")
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
         try:
@@ -239,7 +239,7 @@ def test_a_running_agent_logs_counts_and_survives_bad_messages(runs, tmp_path):
         msgpack.packb({"kind": "belief", "v": [9, 0]}),
     ]
     with open_session(ZenohOptions("peer", (), tuple(endpoints))) as s:
-        pubs = [s.declare_publisher(f"swarmloc/team/robot/r2/{leaf}") for leaf in ("odom", "belief/reply")]
+        pubs = [s.declare_publisher(f"swarmloc/team/robot/r2/{leaf}") for leaf in ("odom", "belief/reply/r1")]
         until = time.monotonic() + 20
         while not all(p.matching_status.matching for p in pubs) and time.monotonic() < until:
             time.sleep(0.02)  # the links to r2 are up once its subscribers match

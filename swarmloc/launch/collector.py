@@ -65,7 +65,7 @@ class Collector:
                 session.declare_subscriber(k.clock, direct(self._on_clock)),
                 session.declare_subscriber(k.all_robots(Leaf.SENSORS), direct(self._on_sensors)),
                 session.declare_subscriber(k.all_belief_traffic, direct(self._on_inter_agent)),
-                session.declare_subscriber(k.anchor, direct(self._on_inter_agent))]
+                session.declare_subscriber(k.all_anchors, direct(self._on_inter_agent))]
 
     def drain(self) -> None:
         """Handle what the queued subscribers hold (none with the tap)."""
@@ -74,7 +74,7 @@ class Collector:
 
     def _decode(self, sample: Any) -> Any:
         try:
-            return decode(sample.payload.to_bytes())
+            return self.keys.check_sender(str(sample.key_expr), decode(sample.payload.to_bytes()))
         except ProtocolError:
             with self.lock:
                 self.rejected += 1

@@ -43,10 +43,10 @@ from swarmloc.launch import children as argv_of
 from swarmloc.launch.outputs import read_json
 from swarmloc.launch.supervisor import Child, spawn, stop_children
 from swarmloc.launch.team import LaunchError, finish_viewer, live_sink, start_router, start_viewer, stop_live_sink
-from swarmloc.launch.topology import plan_topology
+from swarmloc.launch.secure import plan_network
 
 LOG_SWARM_OUTPUTS = ("run.json", "summary.json", "summary.md", "recording.rrd", "viewer.json", "estimates", "tum",
-                     "agents", "logs", "simhub.json")
+                     "agents", "logs", "simhub.json", "security")
 _AGENTS_LEAVE_S = 5.0
 # A replay's recording is larger than a simulated run's: the viewer may take longer to finish it.
 VIEWER_FINISH_S = 30.0
@@ -69,6 +69,7 @@ class LogSwarmRequest:
     command: tuple[str, ...] = ()
     rerun_connect_url: str = ""
     filter_config: Path | None = None  # passed on to the simhub and the agents
+    insecure: bool = False  # plain TCP, no certificates, no access control
 
 
 class EstimateLog:
@@ -87,7 +88,7 @@ class EstimateLog:
 
     def _on_sample(self, sample: Any) -> None:
         try:
-            msg = decode(sample.payload.to_bytes())
+            msg = self.keys.check_sender(str(sample.key_expr), decode(sample.payload.to_bytes()))
         except ProtocolError:
             with self.lock:
                 self.rejected += 1
@@ -154,7 +155,8 @@ class LogSwarmRun:
         self.logs = self.out / "logs"
         self.landmark_file = Path(req.folder) / "Landmark_Groundtruth.dat"
         self.recording = self.out / "recording.rrd" if req.rerun != "none" else None
-        self.topology = plan_topology(self.team, req.router, viewer=self.recording is not None)
+        self.topology, security = plan_network(self.team, req.router, self.recording is not None, self.out,
+                                               self.keys, req.insecure)
         self.env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         self.reply_timeout_s = req.reply_timeout_s if req.reply_timeout_s is not None else (
             None if req.mode == LOCKSTEP else 0.5)
@@ -162,7 +164,7 @@ class LogSwarmRun:
         self.record: dict[str, Any] = {"command": list(req.command), "source": f"mrclam:{req.folder}",
                                        "mode": req.mode, "speed": req.speed, "team": list(self.team),
                                        "key_prefix": self.keys.prefix, "config": req.config.to_dict(),
-                                       "rerun": req.rerun, "processes": {},
+                                       "rerun": req.rerun, "processes": {}, "security": security,
                                        "zenoh": {"topology": "router" if req.router else "peer-mesh",
                                                  "multicast_scouting": False}}
 
@@ -293,9 +295,9 @@ def run_log_swarm(req: LogSwarmRequest) -> int:
     inputs = replay_inputs(log, req.config)
     if not inputs.starts:
         raise LaunchError("no robot of the log has truth at any of its odometry stamps: none can start")
+    req.out_dir.mkdir(parents=True, exist_ok=True)
+    clear_outputs(req.out_dir, LOG_SWARM_OUTPUTS)
     run = LogSwarmRun(req, log, inputs)
-    run.out.mkdir(parents=True, exist_ok=True)
-    clear_outputs(run.out, LOG_SWARM_OUTPUTS)
 
     def on_signal(signum: int, _frame: Any) -> None:
         run.interrupted.append(signum)

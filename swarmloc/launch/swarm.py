@@ -37,7 +37,7 @@ from swarmloc.launch.collector import Collector
 from swarmloc.launch.outputs import HEADLINE_LATENCIES, SWARM_OUTPUTS, summarize_run
 from swarmloc.launch.supervisor import Child, spawn, stop_children
 from swarmloc.launch.team import finish_viewer, live_sink, start_router, start_viewer, stop_live_sink
-from swarmloc.launch.topology import plan_topology
+from swarmloc.launch.secure import plan_network
 
 # How long the last estimates may take to arrive once the simhub is done,
 # and the agents to leave by themselves after them.
@@ -64,6 +64,7 @@ class SwarmRequest:
     tap: bool = False
     command: tuple[str, ...] = ()
     rerun_connect_url: str = ""  # --rerun connect: the native viewer's gRPC URL
+    insecure: bool = False  # plain TCP, no certificates, no access control
 
 
 def _ms(value: float | None) -> str:
@@ -98,7 +99,8 @@ class SwarmRun:
         self.logs = self.out / "logs"
         self.scenario_path = self.out / "scenario.json"
         self.recording = self.out / "recording.rrd" if req.rerun != "none" else None
-        self.topology = plan_topology(self.team, req.router, viewer=self.recording is not None)
+        self.topology, security = plan_network(self.team, req.router, self.recording is not None, self.out,
+                                               self.keys, req.insecure)
         self.env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         self.reply_timeout_s = req.reply_timeout_s
         if req.mode == REALTIME and self.reply_timeout_s is None:
@@ -118,6 +120,7 @@ class SwarmRun:
                 "multicast_scouting": False,
             },
             "config": cfg.to_dict(),
+            "security": security,
             "rerun": req.rerun,
             "recording": str(self.recording) if self.recording else None,
             "processes": {},
@@ -269,9 +272,9 @@ class SwarmRun:
 
 def run_swarm(req: SwarmRequest) -> int:
     """Run the whole team; write the run folder; return the exit code."""
+    req.out_dir.mkdir(parents=True, exist_ok=True)
+    clear_outputs(req.out_dir, SWARM_OUTPUTS)
     run = SwarmRun(req)
-    run.out.mkdir(parents=True, exist_ok=True)
-    clear_outputs(run.out, SWARM_OUTPUTS)
     write_json(run.scenario_path, req.config.to_dict())
 
     def on_signal(signum: int, _frame: Any) -> None:

@@ -29,8 +29,9 @@ def start_router(topology: Topology, logs: Path, env: dict[str, str]) -> Child |
     if router is None:
         return None
     child = spawn("router", argv_of.router_argv(router), logs, env)
-    if not wait_for_port(router.listen[0], 10.0):
-        raise LaunchError(f"the router did not listen on {router.listen[0]} within 10 s")
+    endpoint = topology.router_listen[0]
+    if not wait_for_port(endpoint, 10.0):
+        raise LaunchError(f"the router did not listen on {endpoint} within 10 s")
     return child
 
 

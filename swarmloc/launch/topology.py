@@ -20,6 +20,7 @@ class Topology:
     viewer: ZenohOptions | None  # None: no viewer runs
     agents: dict[str, ZenohOptions]
     client_endpoints: list[str] = field(default_factory=list)
+    router_listen: tuple[str, ...] = ()  # where the router listens, if one runs
 
 
 def plan_topology(team: tuple[str, ...], router: bool, viewer: bool = True) -> Topology:
@@ -31,7 +32,7 @@ def plan_topology(team: tuple[str, ...], router: bool, viewer: bool = True) -> T
         ep = loopback(port)
         client = ZenohOptions("client", (), (ep,))
         return Topology(client, ZenohOptions("router", (ep,), ()), client, client if viewer else None,
-                        {r: client for r in team}, [ep])
+                        {r: client for r in team}, [ep], (ep,))
     names = ["launcher", "simhub", *(["viewer"] if viewer else []), *team]
     eps = dict(zip(names, (loopback(p) for p in free_ports(len(names))), strict=True))
 

@@ -156,14 +156,14 @@ class Viewer:
         self.simhub_gone_at: float | None = None
 
     def on_sample(self, sample: Any) -> None:
-        self.q.put(("msg", sample.payload.to_bytes(), time.monotonic()))
+        self.q.put(("msg", sample.payload.to_bytes(), time.monotonic(), str(sample.key_expr)))
 
     def on_simhub(self, sample: Any) -> None:
         import zenoh
 
-        self.q.put(("gone" if sample.kind == zenoh.SampleKind.DELETE else "up", b"", time.monotonic()))
+        self.q.put(("gone" if sample.kind == zenoh.SampleKind.DELETE else "up", b"", time.monotonic(), ""))
 
-    def handle(self, kind: str, raw: bytes) -> None:
+    def handle(self, kind: str, raw: bytes, key: str) -> None:
         if kind == "up":
             self.simhub_seen = True
             return
@@ -172,7 +172,7 @@ class Viewer:
                 self.simhub_gone_at = time.monotonic()
             return
         try:
-            msg = decode(raw)
+            msg = self.keys.check_sender(key, decode(raw))
         except ProtocolError as exc:
             self.rejected += 1
             print(f"viewer: dropped a bad message: {exc}", file=self.log, flush=True)
@@ -349,7 +349,7 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
             session.declare_subscriber(keys.clock, direct(viewer.on_sample)),
             # Replies only (one per request): half the traffic, and the granted beliefs are among them.
             session.declare_subscriber(keys.all_robots(Leaf.BELIEF_REPLY), direct(viewer.on_sample)),
-            session.declare_subscriber(keys.anchor, direct(viewer.on_sample)),
+            session.declare_subscriber(keys.all_anchors, direct(viewer.on_sample)),
             session.liveliness().declare_subscriber(keys.alive_simhub, direct(viewer.on_simhub), history=True),
         ]
         token = session.liveliness().declare_token(keys.alive_observer("viewer"))
@@ -361,14 +361,14 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
         window_end = time.monotonic() + 10.0
         while not stop.is_set():
             try:
-                kind, raw, arrived = viewer.q.get(timeout=0.2)
+                kind, raw, arrived, key = viewer.q.get(timeout=0.2)
             except queue.Empty:
                 if viewer.simhub_gone_at is not None and time.monotonic() - viewer.simhub_gone_at > _LINGER_S:
                     break
                 if exit_with_parent and os.getppid() != parent:
                     break
                 continue
-            viewer.handle(kind, raw)
+            viewer.handle(kind, raw, key)
             now = time.monotonic()
             lag.add(now - arrived)  # from arrival to logged: the viewer's lag
             backlog = viewer.q.qsize()

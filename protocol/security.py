@@ -1,0 +1,125 @@
+"""Who may publish what: Zenoh's TLS and access-control settings for one team.
+
+Every process of a secure team holds a certificate signed by the team's
+certificate authority; its common name is its role: a robot's id, or one of
+``SERVICE_NAMES``. Every link is TLS with mutual authentication, so a process
+without such a certificate cannot join at all. Each Zenoh node then applies
+the same access-control policy to what it receives (ingress), keyed by the
+certificate of the process it receives it from:
+
+- robot ``<id>`` publishes only its own keys (``robot/<id>/estimate``,
+  ``ready``, ``duty``, ``anchor``), belief traffic that names it as sender
+  (``robot/*/belief/request/<id>``, ``robot/*/belief/reply/<id>``), and its
+  own liveliness token;
+- the simhub (or a sensor bridge holding its certificate) publishes the clock
+  and every robot's inputs and truth, and its token;
+- an observer (``launcher``, ``viewer``) publishes nothing but its token;
+- the router forwards what the others sent it, checked by the router itself
+  on the way in.
+
+Everyone may subscribe and query anywhere under the team's prefix. A default
+of deny covers the rest, declarations included, which is why the policy
+allows them explicitly. These are plain settings (``dict``); the keys and
+certificates come from ``swarmloc.launch.pki``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from protocol.ids import validate_robot_id
+from protocol.keys import Keys, Leaf
+
+SIMHUB, ROUTER = "simhub", "router"
+OBSERVER_NAMES = ("launcher", "viewer")
+SERVICE_NAMES = (SIMHUB, ROUTER, *OBSERVER_NAMES)
+# What the simhub publishes for each robot.
+SIMHUB_LEAVES = (Leaf.PRIOR, Leaf.SENSORS, Leaf.ODOM, Leaf.DETECTION, Leaf.TRUTH)
+# What a robot's agent publishes on its own keys.
+AGENT_LEAVES = (Leaf.ESTIMATE, Leaf.READY, Leaf.DUTY, Leaf.ANCHOR)
+_DECLARATIONS = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "query", "reply",
+                 "declare_queryable"]
+
+
+class SecurityError(ValueError):
+    """A team that cannot be secured as asked (e.g. a robot named like a service)."""
+
+
+@dataclass(frozen=True)
+class Credentials:
+    """One process's files: the team's CA certificate, its own certificate and private key (PEM)."""
+
+    ca: Path
+    cert: Path
+    key: Path
+
+
+def check_names(robots: Iterable[str]) -> tuple[str, ...]:
+    """The robot ids, valid and distinct from the services' names (a certificate's name is its role)."""
+    robots = tuple(validate_robot_id(r) for r in robots)
+    clash = sorted(set(robots) & set(SERVICE_NAMES))
+    if clash:
+        raise SecurityError(f"robot id {clash[0]!r} is the name of a service ({', '.join(SERVICE_NAMES)}): "
+                            "rename the robot")
+    return robots
+
+
+def tls_link(creds: Credentials) -> dict[str, Any]:
+    """Zenoh's ``transport/link/tls``: mutual TLS, the name on the peer's certificate checked."""
+    return {
+        "root_ca_certificate": str(creds.ca),
+        "enable_mtls": True,
+        "listen_certificate": str(creds.cert),
+        "listen_private_key": str(creds.key),
+        "connect_certificate": str(creds.cert),
+        "connect_private_key": str(creds.key),
+        "verify_name_on_connect": True,
+    }
+
+
+def _rule(rule_id: str, messages: list[str], key_exprs: list[str], flows: tuple[str, ...] = ("ingress",)) -> dict:
+    return {"id": rule_id, "messages": messages, "flows": list(flows), "permission": "allow", "key_exprs": key_exprs}
+
+
+def access_control(keys: Keys, robots: Iterable[str]) -> dict[str, Any]:
+    """Zenoh's ``access_control`` for a team of ``robots``: the policy above."""
+    robots = check_names(robots)
+    p = keys.prefix
+    rules = [
+        _rule("declarations", _DECLARATIONS, [f"{p}/**"], ("ingress", "egress")),
+        _rule("sending", ["put", "delete", "liveliness_token"], [f"{p}/**"], ("egress",)),
+        _rule("simhub", ["put"], [keys.clock, *(keys.all_robots(leaf) for leaf in SIMHUB_LEAVES)]),
+        _rule("simhub-token", ["liveliness_token"], [keys.alive_simhub]),
+        _rule("router", ["put", "delete", "liveliness_token"], [f"{p}/**"]),
+    ]
+    subjects = [{"id": "members", "cert_common_names": [*robots, *SERVICE_NAMES]},
+                {"id": SIMHUB, "cert_common_names": [SIMHUB]}, {"id": ROUTER, "cert_common_names": [ROUTER]}]
+    policies = [{"id": "members", "rules": ["declarations", "sending"], "subjects": ["members"]},
+                {"id": SIMHUB, "rules": ["simhub", "simhub-token"], "subjects": [SIMHUB]},
+                {"id": ROUTER, "rules": ["router"], "subjects": [ROUTER]}]
+    for name in OBSERVER_NAMES:
+        rules.append(_rule(f"{name}-token", ["liveliness_token"], [keys.alive_observer(name)]))
+        subjects.append({"id": name, "cert_common_names": [name]})
+        policies.append({"id": name, "rules": [f"{name}-token"], "subjects": [name]})
+    for r in robots:
+        rules.append(_rule(f"robot-{r}", ["put"], [*(keys.robot(r, leaf) for leaf in AGENT_LEAVES),
+                                                   *(f"{p}/robot/*/{leaf}/{r}" for leaf in Leaf.FROM_SENDER)]))
+        rules.append(_rule(f"robot-{r}-token", ["liveliness_token"], [keys.alive_agent(r)]))
+        subjects.append({"id": f"robot-{r}", "cert_common_names": [r]})
+        policies.append({"id": f"robot-{r}", "rules": [f"robot-{r}", f"robot-{r}-token"], "subjects": [f"robot-{r}"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def secure_entries(creds: Credentials, keys: Keys, robots: Iterable[str]) -> dict[str, Any]:
+    """The Zenoh settings (key path -> value) that make a session part of a secure team."""
+    return {"transport/link/tls": tls_link(creds), "transport/link/protocols": ["tls"],
+            "access_control": access_control(keys, robots)}
+
+
+def tls_endpoint(endpoint: str) -> str:
+    """``tcp/host:port`` as ``tls/host:port``; other endpoints as they are."""
+    proto, sep, rest = endpoint.partition("/")
+    return f"tls/{rest}" if sep and proto == "tcp" else endpoint
