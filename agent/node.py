@@ -44,6 +44,7 @@ from agent.filter import ControlNoise, MeasurementNoise, RobotFilter
 from agent.histogram import LatencyHistogram
 from agent.models import Cov3, Pose, cov3_of, rowmajor_of
 from agent.ordering import DEFAULT_SIGHT_MARGIN_SIGMA, RankKey, may_fuse, rank_key, sight_gaps_sigma, unasked_by_sight
+from protocol import rejections as rj
 from protocol.keys import Leaf
 from protocol.messages import (
     Anchor,
@@ -197,7 +198,7 @@ class AgentNode:
         self._seen: set[str] = set()
         self._observers_seen: set[str] = set()
         self._lost: set[str] = set()
-        self.log: list[str] = []  # one line per rejected input; the transport prints and clears it
+        self.log: list[tuple[str, str]] = []  # (kind, text) per refused input; the transport says and clears it
         self.warnings: list[str] = []  # one line per thing a user should know; printed and cleared likewise
         # For steps with detections of teammates: from the step's inputs being
         # complete to its estimate's publication (in-agent), and from the inputs'
@@ -222,9 +223,9 @@ class AgentNode:
     def period_of(self, step: int) -> int:
         return self.settings.schedule.period_of(step)
 
-    def _reject(self, why: str) -> list[Send]:
+    def _reject(self, kind: str, why: str) -> list[Send]:
         self.counters.rejected += 1
-        self.log.append(why)
+        self.log.append((kind, why))
         return []
 
     def _estimate(self, step: int, stamp_s: float) -> Estimate:
@@ -280,7 +281,7 @@ class AgentNode:
             return self._on_anchor(msg, now_s)
         if isinstance(msg, Prior):
             return self._on_prior(msg, now_s)
-        return self._reject(f"unexpected {msg.KIND} message from {msg.sender!r}")
+        return self._reject(rj.UNEXPECTED, f"unexpected {msg.KIND} message from {msg.sender!r}")
 
     def peer_alive(self, robot_id: str, now_s: float) -> list[Send]:
         if robot_id not in self.team_set or robot_id == self.me:
@@ -323,7 +324,7 @@ class AgentNode:
 
     def _on_prior(self, msg: Prior, now_s: float) -> list[Send]:
         if msg.sender != self.me:
-            return self._reject(f"prior of {msg.sender!r} sent to {self.me!r}")
+            return self._reject(rj.MISADDRESSED, f"prior of {msg.sender!r} sent to {self.me!r}")
         if self.filter is None:
             s = self.settings
             self.filter = RobotFilter(self.me, Pose(msg.x_m, msg.y_m, msg.yaw_rad), cov3_of(msg.cov),
@@ -342,54 +343,53 @@ class AgentNode:
             # Kept, it would take the place of a real input: refused, so the window
             # below always has room for every step it covers.
             self.counters.too_far += 1
-            n = self.counters.too_far
-            if n == 10 ** int(math.log10(n)):  # a flood is one line a decade
-                self.log.append(f"{msg.KIND} for step {k} is more than {self.settings.max_buffered_steps} steps "
-                                f"ahead of step {self.done_step}: dropped ({n} so far)")
+            self.log.append((rj.TOO_FAR, f"{msg.KIND} for step {k} is more than {self.settings.max_buffered_steps} "
+                                         f"steps ahead of step {self.done_step}"))
             return None
         inputs = self._inputs.get(k)
         if inputs is None:
             if len(self._inputs) >= self.settings.max_buffered_steps:
                 self.counters.dropped_inputs += 1
+                self.log.append((rj.BUFFER_FULL, f"{msg.KIND} for step {k}: {len(self._inputs)} steps wait already"))
                 return None
             inputs = self._inputs[k] = _StepInputs()
         return inputs
 
     def _on_sensors(self, msg: Sensors, now_s: float) -> list[Send]:
         if msg.sender != self.me:
-            return self._reject(f"{msg.KIND} of {msg.sender!r} sent to {self.me!r}")
+            return self._reject(rj.MISADDRESSED, f"{msg.KIND} of {msg.sender!r} sent to {self.me!r}")
         inputs = self._inputs_of(msg)
         if inputs is None:
             return []
         if inputs.odom is not None or inputs.detections:
-            return self._reject(f"second set of inputs for step {msg.step}")
+            return self._reject(rj.DUPLICATE, f"second set of inputs for step {msg.step}")
         inputs.odom = msg
         inputs.detections = list(msg.detections)
         return self._advance(now_s)
 
     def _on_sensor(self, msg: Odometry | Detection, now_s: float) -> list[Send]:
         if msg.sender != self.me:
-            return self._reject(f"{msg.KIND} of {msg.sender!r} sent to {self.me!r}")
+            return self._reject(rj.MISADDRESSED, f"{msg.KIND} of {msg.sender!r} sent to {self.me!r}")
         inputs = self._inputs_of(msg)
         if inputs is None:
             return []
         k = msg.step
         if isinstance(msg, Odometry):
             if inputs.odom is not None:
-                return self._reject(f"second odometry for step {k}")
+                return self._reject(rj.DUPLICATE, f"second odometry for step {k}")
             if len(inputs.detections) > msg.n_detections:
-                return self._reject(f"odometry for step {k} announces {msg.n_detections} detections, "
+                return self._reject(rj.INCONSISTENT, f"odometry for step {k} announces {msg.n_detections} detections, "
                                     f"{len(inputs.detections)} came")
             inputs.odom = msg
         else:
             if inputs.odom is not None and len(inputs.detections) >= inputs.expected:
-                return self._reject(f"more detections for step {k} than its odometry announced")
+                return self._reject(rj.INCONSISTENT, f"more detections for step {k} than its odometry announced")
             inputs.detections.append((msg.target, msg.range_m, msg.bearing_rad))
         return self._advance(now_s)
 
     def _on_anchor(self, msg: Anchor, now_s: float) -> list[Send]:
         if msg.sender != self.stationary_at(msg.step) or msg.period != self.period_of(msg.step):
-            return self._reject(f"anchor from {msg.sender!r} for step {msg.step} does not match the schedule")
+            return self._reject(rj.OFF_SCHEDULE, f"anchor from {msg.sender!r} for step {msg.step} does not match the schedule")
         self._anchors[msg.period] = (msg.x_m, msg.y_m)
         current = self.period_of(self.done_step + 1)
         for period in [p for p in self._anchors if p < current]:
@@ -550,9 +550,9 @@ class AgentNode:
 
     def _on_request(self, req: BeliefRequest, now_s: float) -> list[Send]:
         if req.target != self.me:
-            return self._reject(f"request for {req.target!r} sent to {self.me!r}")
+            return self._reject(rj.MISADDRESSED, f"request for {req.target!r} sent to {self.me!r}")
         if req.sender not in self.team_set or req.sender == self.me:
-            return self._reject(f"request from unknown robot {req.sender!r}")
+            return self._reject(rj.UNKNOWN_SENDER, f"request from unknown robot {req.sender!r}")
         k = req.step
         if k < self.done_step or (k == self.done_step and self._final_key is None):
             self.counters.stale += 1
@@ -572,15 +572,13 @@ class AgentNode:
 
     def _on_reply(self, msg: Belief | Refusal, now_s: float) -> list[Send]:
         if msg.target != self.me:
-            return self._reject(f"reply for {msg.target!r} sent to {self.me!r}")
+            return self._reject(rj.MISADDRESSED, f"reply for {msg.target!r} sent to {self.me!r}")
         w = self._work
         if w is None or msg.step != w.step or msg.sender not in w.detections or msg.sender in w.answers:
-            # Late (real time), or never asked for: not fused, counted, and said once a decade.
+            # Late (real time), or never asked for: not fused, counted, and said.
             self.counters.stale += 1
-            n = self.counters.stale
-            if n == 10 ** int(math.log10(n)):
-                self.log.append(f"{msg.KIND} from {msg.sender!r} for step {msg.step} answers no request we "
-                                f"wait for: dropped ({n} stale so far)")
+            self.log.append((rj.UNSOLICITED, f"{msg.KIND} from {msg.sender!r} for step {msg.step} answers no "
+                                             "request we wait for"))
             return []
         w.answers[msg.sender] = msg
         if isinstance(msg, Belief) and msg.sender == w.anchor:

@@ -27,6 +27,7 @@ from agent.node import ANCHOR, ESTIMATE, INTER_AGENT_CHANNELS, READY, REPLY, REQ
 from agent.timed import DUTY, TimedAgentNode, TimedSettings
 from protocol.keys import Keys, Leaf
 from protocol.messages import Message, ProtocolError, decode
+from protocol.rejections import Rejections
 from protocol.session import declare_publisher, direct
 
 # Subscriber kinds the agent accepts on each of its keys.
@@ -177,6 +178,7 @@ class AgentLoop:
         self.sleeping_until_s = float("inf")  # when the main thread wakes next
         self.simhub_seen = False
         self.exit_at_s: float | None = None  # set when the simhub is gone
+        self.rejections = Rejections(self._say)
 
     def process(self, kind: str, key: str, raw: bytes, full_key: str | None = None) -> None:
         """One event from Zenoh: ``key`` is the input leaf of a message, or the robot or observer of a token;
@@ -209,7 +211,7 @@ class AgentLoop:
                     msg = transport.decode(key, raw, full_key)
                 except ProtocolError as exc:
                     node.counters.rejected += 1
-                    self._say(f"dropped a bad message {exc}")
+                    self.rejections.note(exc.kind, f"a message {exc}", now)
                     return
                 out = node.handle(msg, now)
             self._send(out)
@@ -247,9 +249,11 @@ class AgentLoop:
             self.transport.send(s)
             if s.channel == ESTIMATE:
                 self.node.estimate_sent(s.msg.step, time.monotonic(), time.time())
-        for line in self.node.log:
-            self._say(f"rejected input: {line}")
-        self.node.log.clear()
+        if self.node.log:
+            now = time.monotonic()
+            for kind, text in self.node.log:
+                self.rejections.note(kind, text, now)
+            self.node.log.clear()
         for line in self.node.warnings:
             self._say(f"warning: {line}")
         self.node.warnings.clear()
@@ -307,7 +311,10 @@ def run_agent(
                 loop.transport = None
         assert transport is not None
         transport.close()
-    report = agent_report(node, transport.counters, time.monotonic() - started, loop.rss_samples)
+    if loop.rejections.total:
+        loop._say(f"refused in all: {loop.rejections.summary()}")
+    report = agent_report(node, transport.counters, time.monotonic() - started, loop.rss_samples,
+                          dict(loop.rejections.counts))
     text = (f"agent {me}: done at step {node.done_step}: fused {report['fused']}, gated {report['gated']}, "
             f"skipped {report['skipped']}, rejected {report['rejected']}; inter-agent messages out "
             f"{report['inter_agent_messages_out']} ({report['inter_agent_bytes_out']} B), in "
@@ -320,7 +327,7 @@ def run_agent(
 
 
 def agent_report(node: AgentNode | TimedAgentNode, t: TransportCounters, wall_s: float,
-                 rss_samples: list) -> dict[str, Any]:
+                 rss_samples: list, refused: dict[str, int] | None = None) -> dict[str, Any]:
     """Everything an agent counted, for its report file and the run's summary."""
     c = node.counters
     times = os.times()
@@ -330,6 +337,7 @@ def agent_report(node: AgentNode | TimedAgentNode, t: TransportCounters, wall_s:
         **asdict(c),
         "skipped": c.skipped,
         "undecodable": t.undecodable,
+        "refused_by_kind": refused or {},
         "msgs_out": dict(t.msgs_out),
         "bytes_out": dict(t.bytes_out),
         "msgs_in": dict(t.msgs_in),

@@ -52,6 +52,7 @@ from agent.filter import ControlNoise, MeasurementNoise, RobotFilter
 from agent.models import Pose, cov3_of, rowmajor_of
 from agent.node import ESTIMATE, READY, REPLY, REQUEST, Send
 from agent.timeline import DEFAULT_HISTORY_S, TimedFilter
+from protocol import rejections as rj
 from protocol.keys import Leaf
 from protocol.messages import Answer, Duty, Estimate, Frame, Message, Motion, Prior, Ready, Seen, Through
 
@@ -145,7 +146,7 @@ class TimedAgentNode:
         self.counters = TimedCounters()
         self.filter: TimedFilter | None = None
         self.still = StillnessDetector()
-        self.log: list[str] = []
+        self.log: list[tuple[str, str]] = []  # (kind, text) per refused input; the transport says and clears it
         self.warnings: list[str] = []
         self.duties = (DutyWatch(DutyRoster(settings.team, settings.duty_seed, settings.duty_s), self.me)
                        if settings.anchors == "schedule" else None)
@@ -185,10 +186,21 @@ class TimedAgentNode:
     def estimate_sent(self, step: int, now_s: float, wall_s: float | None = None) -> None:
         """Estimates are not timed here (their stamps are the log's, not the wall clock's)."""
 
-    def _reject(self, why: str) -> list[Send]:
+    def _reject(self, kind: str, why: str) -> list[Send]:
         self.counters.rejected += 1
-        self.log.append(why)
+        self.log.append((kind, why))
         return []
+
+    def _too_far(self, msg: Message) -> bool:
+        """An input stamped too far after the filter: counted, said, and to be dropped,
+        so that no forged stamp can hold a place in the buffer."""
+        tf = self.filter
+        if tf is None or msg.stamp_s <= tf.stamp_s + MAX_INPUT_GAP_S:
+            return False
+        self.counters.too_far += 1
+        self.log.append((rj.TOO_FAR, f"{msg.KIND} stamped {msg.stamp_s:.3f} s is more than {MAX_INPUT_GAP_S:g} s "
+                                     f"after the filter's {tf.stamp_s:.3f} s"))
+        return True
 
     def _ready_message(self) -> list[Send]:
         return [Send(READY, None, Ready(self.me, 0.0))]
@@ -231,11 +243,13 @@ class TimedAgentNode:
     def handle(self, msg: Message, now_s: float) -> list[Send]:
         if isinstance(msg, Motion | Frame):
             if msg.sender != self.me:
-                return self._reject(f"{msg.KIND} of {msg.sender!r} sent to {self.me!r}")
+                return self._reject(rj.MISADDRESSED, f"{msg.KIND} of {msg.sender!r} sent to {self.me!r}")
+            if self._too_far(msg):
+                return []
             if len(self._inputs) >= self.settings.max_buffered_inputs:
                 self.counters.dropped_inputs += 1
-                self._note_once_per_decade(self.counters.dropped_inputs, f"{msg.KIND} dropped: "
-                                           f"{self.settings.max_buffered_inputs} inputs are waiting already")
+                self.log.append((rj.BUFFER_FULL, f"{msg.KIND}: {self.settings.max_buffered_inputs} inputs are "
+                                                 "waiting already"))
                 return []
             self._inputs.append(msg)
             return self._continue(now_s)
@@ -245,7 +259,7 @@ class TimedAgentNode:
             return self._on_answer(msg, now_s)
         if isinstance(msg, Through):
             if msg.before not in self._index:
-                return self._reject(f"through before unknown robot {msg.before!r}")
+                return self._reject(rj.UNKNOWN_SENDER, f"through before unknown robot {msg.before!r}")
             self._through = max(self._through, (msg.stamp_s, self._index[msg.before]))
             # Every input before this Through has come (one key, in order): once none is in
             # hand, our beliefs before its stamp are final.
@@ -254,11 +268,11 @@ class TimedAgentNode:
             return self._when_idle() + self._answer_waiting(now_s)
         if isinstance(msg, Prior):
             return self._on_prior(msg, now_s)
-        return self._reject(f"unexpected {msg.KIND} message from {msg.sender!r}")
+        return self._reject(rj.UNEXPECTED, f"unexpected {msg.KIND} message from {msg.sender!r}")
 
     def _on_prior(self, msg: Prior, now_s: float) -> list[Send]:
         if msg.sender != self.me:
-            return self._reject(f"prior of {msg.sender!r} sent to {self.me!r}")
+            return self._reject(rj.MISADDRESSED, f"prior of {msg.sender!r} sent to {self.me!r}")
         if self.filter is None:
             s = self.settings
             self.filter = TimedFilter(RobotFilter(self.me, Pose(msg.x_m, msg.y_m, msg.yaw_rad), cov3_of(msg.cov),
@@ -334,14 +348,10 @@ class TimedAgentNode:
             tf = self.filter
             if msg.stamp_s < tf.stamp_s:
                 self.counters.too_old += 1
-                self._note_once_per_decade(self.counters.too_old, f"{msg.KIND} stamped {msg.stamp_s:.3f} s is "
-                                           f"older than the filter's {tf.stamp_s:.3f} s: dropped")
+                self.log.append((rj.TOO_OLD, f"{msg.KIND} stamped {msg.stamp_s:.3f} s is older than the filter's "
+                                             f"{tf.stamp_s:.3f} s"))
                 continue
-            if msg.stamp_s > tf.stamp_s + MAX_INPUT_GAP_S:
-                self.counters.too_far += 1
-                self._note_once_per_decade(self.counters.too_far, f"{msg.KIND} stamped {msg.stamp_s:.3f} s is "
-                                           f"more than {MAX_INPUT_GAP_S:g} s after the filter's {tf.stamp_s:.3f} s: "
-                                           "dropped")
+            if self._too_far(msg):  # came before the Prior, or after a gap in the log
                 continue
             out += self._samples_before(msg.stamp_s)
             self.counters.inputs += 1
@@ -361,11 +371,6 @@ class TimedAgentNode:
                 out += self._work_on_frame(now_s)
             out += self._answer_waiting(now_s)
         return out + self._when_idle()  # a Through that came while we were busy
-
-    def _note_once_per_decade(self, n: int, text: str) -> None:
-        """Log the 1st, 10th, 100th... of one kind of dropped input: a flood is one line a decade."""
-        if n == 10 ** int(math.log10(n)):
-            self.log.append(f"{text} ({n} so far)")
 
     def _standing(self, stamp_s: float) -> bool:
         if self.duties is not None:
@@ -430,10 +435,12 @@ class TimedAgentNode:
 
     def _on_answer(self, msg: Answer, now_s: float) -> list[Send]:
         if msg.target != self.me:
-            return self._reject(f"answer for {msg.target!r} sent to {self.me!r}")
+            return self._reject(rj.MISADDRESSED, f"answer for {msg.target!r} sent to {self.me!r}")
         w = self._work
         if w is None or w.waiting_for != msg.sender or msg.stamp_s != w.frame.stamp_s:
             self.counters.stale += 1
+            self.log.append((rj.UNSOLICITED, f"answer from {msg.sender!r} for {msg.stamp_s:.3f} s answers no "
+                                             "detection we wait for"))
             return []
         tf = self.filter
         assert tf is not None
@@ -458,9 +465,11 @@ class TimedAgentNode:
 
     def _on_seen(self, msg: Seen, now_s: float) -> list[Send]:
         if msg.target != self.me:
-            return self._reject(f"seen of {msg.target!r} sent to {self.me!r}")
+            return self._reject(rj.MISADDRESSED, f"seen of {msg.target!r} sent to {self.me!r}")
         if msg.sender not in self.team_set:
-            return self._reject(f"seen from unknown robot {msg.sender!r}")
+            return self._reject(rj.UNKNOWN_SENDER, f"seen from unknown robot {msg.sender!r}")
+        if self._too_far(msg):
+            return []
         if not self._may_answer(msg):
             if len(self._requests) >= len(self.settings.team) * 64:
                 self.counters.dropped_inputs += 1

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from protocol.ids import validate_robot_id
-from protocol.messages import ProtocolError
+from protocol.messages import WrongSender
 
 ROOT = "swarmloc"
 DEFAULT_TEAM = "team"
@@ -167,9 +167,9 @@ class Keys:
         try:
             owner = self.sender_of(key)
         except ValueError as exc:
-            raise ProtocolError(str(exc)) from None
+            raise WrongSender(str(exc)) from None
         if msg.sender != owner:
-            raise ProtocolError(f"a {msg.KIND} from {msg.sender!r} on a key of {owner!r}")
+            raise WrongSender(f"a {msg.KIND} from {msg.sender!r} on a key of {owner!r}")
         return msg
 
     def robot_of(self, key: str) -> str:

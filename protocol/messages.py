@@ -40,6 +40,20 @@ MAX_MESSAGE_BYTES = 64 * 1024
 class ProtocolError(ValueError):
     """A message that cannot be decoded or is not valid."""
 
+    kind = "undecodable"  # its kind of refusal (protocol.rejections)
+
+
+class TooLarge(ProtocolError):
+    """A message over MAX_MESSAGE_BYTES, refused unread."""
+
+    kind = "too-large"
+
+
+class WrongSender(ProtocolError):
+    """A message that names another sender than its key does."""
+
+    kind = "wrong-sender"
+
 
 def encode_map(body: Mapping[str, Any]) -> bytes:
     """The wire form of a message's ``to_map()``. A sender that builds a
@@ -558,7 +572,7 @@ def from_map(data: Mapping[str, Any]) -> Message:
 def decode(raw: bytes) -> Message:
     """Decode one msgpack-encoded message, or raise ProtocolError."""
     if len(raw) > MAX_MESSAGE_BYTES:
-        raise ProtocolError(f"a message of {len(raw)} bytes is over the {MAX_MESSAGE_BYTES}-byte limit")
+        raise TooLarge(f"a message of {len(raw)} bytes is over the {MAX_MESSAGE_BYTES}-byte limit")
     try:
         data = msgpack.unpackb(raw, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated types

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 from typing import Any, Callable, Mapping, TextIO
 
 from protocol.keys import Keys
+from protocol.messages import ProtocolError
+from protocol.rejections import Rejections
 from simhub.config import DEFAULT_BARRIER_TIMEOUT_S, DEFAULT_STARTUP_TIMEOUT_S, LOCKSTEP, REALTIME
 
 PRIOR_RESEND_S = 0.25
@@ -61,9 +63,14 @@ class Hub:
         self.observers_seen: set[str] = set()
         self.ready: set[str] = set()
         self._parent = os.getppid()
+        self.rejections = Rejections(self._say)
 
     def _say(self, text: str) -> None:
         print(f"simhub: {text}", file=self.log, flush=True)
+
+    def refuse(self, exc: ProtocolError, key: str) -> None:
+        """A bad message on ``key``: counted by kind, said at most once per kind per interval."""
+        self.rejections.note(exc.kind, f"a message on {key}: {exc}", time.monotonic())
 
     def _on_observer(self, sample: Any) -> None:
         import zenoh

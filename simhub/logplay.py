@@ -88,7 +88,7 @@ class LogPlayer(Hub):
         except ProtocolError as exc:
             with self._lock:
                 self.stats["rejected"] += 1
-            self._say(f"dropped a bad message on {sample.key_expr}: {exc}")
+                self.refuse(exc, str(sample.key_expr))
             return
         with self._lock:
             if isinstance(msg, Ready) and msg.sender in self.latest_step:
@@ -226,6 +226,7 @@ def run_log_player(session_opener: Any, keys: Keys, log: MrclamLog, inputs: Repl
             stats = player.run()
         finally:
             player.close()
+    stats["refused_by_kind"] = dict(player.rejections.counts)
     if report_path is not None:
         report_path.parent.mkdir(parents=True, exist_ok=True)
         report_path.write_text(json.dumps(stats, indent=2) + "\n")

@@ -121,7 +121,7 @@ class Simhub(Hub):
             msg = self.keys.check_sender(key, decode(raw))
         except ProtocolError as exc:
             self.stats["rejected"] += 1
-            self._say(f"dropped a bad message on {key}: {exc}")
+            self.refuse(exc, key)
             return
         if isinstance(msg, Ready) and msg.sender in self.team:
             self.ready.add(msg.sender)
@@ -251,6 +251,7 @@ def run_simhub(session_opener: Any, keys: Keys, config: ScenarioConfig, seed: in
             stats = hub.run()
         finally:
             hub.close()
+    stats["refused_by_kind"] = dict(hub.rejections.counts)
     if report_path is not None:
         report_path.parent.mkdir(parents=True, exist_ok=True)
         report_path.write_text(json.dumps(stats, indent=2) + "\n")

@@ -153,10 +153,10 @@ def test_a_bridge_that_sends_inputs_out_of_order_loses_nothing_else(tmp_path):
     node.handle(Motion("a", 0.5, 0.1, 0.0), 0.0)
     out = node.handle(Motion("a", 1.5, 0.1, 0.0), 0.0)
     assert node.counters.too_old == 1 and node.counters.inputs == 2 and node.filter.stamp_s == 1.5
-    assert len(node.log) == 1 and "older" in node.log[0]
-    for k in range(30):  # a flood of them is logged once per decade, and every one counted
+    assert len(node.log) == 1 and node.log[0][0] == "too-old" and "older" in node.log[0][1]
+    for k in range(30):  # every one counted; the transport says them at most once per interval
         node.handle(Motion("a", 1.0, 0.1, 0.0), 0.0)
-    assert node.counters.too_old == 31 and len(node.log) == 2 and "(10 so far)" in node.log[1]
+    assert node.counters.too_old == 31 and len(node.log) == 31
     # The beliefs at 1.0 to 1.4 s go out before the sample at 1.5 s is taken: nothing was lost.
     assert [round(s.msg.stamp_s, 6) for s in out] == [1.0, 1.1, 1.2, 1.3, 1.4]
 

@@ -373,7 +373,7 @@ def test_far_future_inputs_are_refused_and_cannot_crowd_out_the_real_ones():
     for k in range(1200):
         node.handle(Sensors("r2", 0.05 * (5000 + k), 5000 + k, 0.2, 0.0, 0.05, (), 0.0), 0.0)
     assert node.counters.too_far == 1200 and node.counters.dropped_inputs == 0
-    assert len(node.log) == 4 and "(1000 so far)" in node.log[-1]  # the 1st, 10th, 100th, 1000th
+    assert len(node.log) == 1200 and {kind for kind, _ in node.log} == {"too-far"}  # said by the transport, rate-limited
     for step in scenario.steps:
         for m in step.sensors():
             if m.sender == "r2":
@@ -393,4 +393,4 @@ def test_a_belief_nobody_asked_for_is_dropped_counted_and_said():
     for k in range(12):  # an outside peer answering requests nobody made
         assert node.handle(Belief("r3", 0.05, 3, "r2", 0.5, 1.0, 2.0, 0.0, cov), 0.0) == []
     assert node.counters.stale == 12 and node.counters.fused == 0
-    assert len(node.log) == 2 and "answers no request" in node.log[0] and "(10 stale so far)" in node.log[1]
+    assert len(node.log) == 12 and node.log[0][0] == "unsolicited" and "answers no request" in node.log[0][1]

@@ -251,11 +251,13 @@ def test_a_running_agent_logs_counts_and_survives_bad_messages(runs, tmp_path):
     _, stderr = p.communicate(timeout=120)
     assert p.returncode == 0, stderr
     report = json.loads((out / "agents" / "r2.json").read_text())
-    assert report["rejected"] == 2 * len(bad)
+    assert report["rejected"] == 2 * len(bad) and report["refused_by_kind"] == {"undecodable": 2 * len(bad)}
     rejections = json.loads((out / "summary.json").read_text())["transport"]["rejections"]
     assert rejections["agents"] == 2 * len(bad) and rejections["total"] >= 2 * len(bad)
+    assert rejections["per_agent"]["r2"] == 2 * len(bad) and rejections["by_kind"]["undecodable"] == 2 * len(bad)
     log = (out / "logs" / "agent-r2.log").read_text()
-    assert log.count("dropped a bad message") == 2 * len(bad)
+    assert log.count("refused (undecodable)") == 1  # one line per kind per interval
+    assert f"refused in all: undecodable {2 * len(bad)}" in log
     got = read_states(out / "estimates" / "de-ekf.csv", 1500, 5)
     ref = run_de_ekf(simulate(ScenarioConfig(steps=1500, p=0.5), 6))
     assert np.max(np.abs(got - ref.states)) <= 1e-9

@@ -40,7 +40,7 @@ from swarmloc.eval.replay import sample_stamps_s
 from swarmloc.eval.report import clear_outputs, write_json
 from swarmloc.eval.tum import write_tum
 from swarmloc.launch import children as argv_of
-from swarmloc.launch.outputs import read_json
+from swarmloc.launch.outputs import read_json, rejections
 from swarmloc.launch.supervisor import Child, spawn, stop_children
 from swarmloc.launch.team import LaunchError, finish_viewer, live_sink, start_router, start_viewer, stop_live_sink
 from swarmloc.launch.secure import plan_network
@@ -261,6 +261,7 @@ class LogSwarmRun:
             "methods": {"de-ekf": scored | {"n_fused": totals["fused"], "n_gated": totals["gated"],
                                             "n_corrected_target": totals["corrected_target"]}},
             "agents": totals, "simhub": simhub, "hard_inputs": hard_inputs(self.log, self.inputs),
+            "rejections": rejections(self.estimates.rejected, agents, simhub),
             "reference": {"colo_ls_cen_mean_position_error_m_first_600_s_dataset6": COLO_LS_CEN_MEAN_ERROR_M},
             "failures": self.failures, "interrupted": bool(self.interrupted),
         }

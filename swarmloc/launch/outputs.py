@@ -8,6 +8,7 @@ write the files.
 from __future__ import annotations
 
 import json
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -68,11 +69,14 @@ def de_ekf_result(col: Collector, reports: dict[str, dict[str, Any] | None]) -> 
                         count("skipped_by_sight"), count("degenerate"))
 
 
-def rejections(col: Collector, agents: list[dict[str, Any]], simhub_stats: dict[str, Any]) -> dict[str, int]:
-    """Inputs refused, per kind of process and in total."""
-    out = {"agents": sum(int(rep.get("rejected", 0)) for rep in agents),
-           "simhub": int(simhub_stats.get("rejected", 0)), "launcher": int(col.rejected)}
-    return out | {"total": sum(out.values())}
+def rejections(launcher: int, agents: dict[str, dict[str, Any] | None], simhub_stats: dict[str, Any]) -> dict[str, Any]:
+    """Messages refused: per process, per kind of refusal (``protocol.rejections``) and in total."""
+    per_agent = {r: sum((rep or {}).get("refused_by_kind", {}).values()) for r, rep in agents.items()}
+    by_kind: Counter[str] = Counter()
+    for rep in [*agents.values(), simhub_stats]:
+        by_kind.update((rep or {}).get("refused_by_kind", {}))
+    out = {"agents": sum(per_agent.values()), "simhub": int(simhub_stats.get("rejected", 0)), "launcher": launcher}
+    return out | {"total": sum(out.values()), "per_agent": per_agent, "by_kind": dict(sorted(by_kind.items()))}
 
 
 def transport_summary(col: Collector, reports: dict[str, dict[str, Any] | None], result: MethodResult,
@@ -108,7 +112,7 @@ def transport_summary(col: Collector, reports: dict[str, dict[str, Any] | None],
         "skipped": sum(result.skipped.values()),
         "messages_per_kind": per_kind,
         # Every input refused, by whom: bad bytes, invalid or misaddressed messages.
-        "rejections": rejections(col, agents, simhub_stats),
+        "rejections": rejections(int(col.rejected), reports, simhub_stats),
         "inter_agent_messages_per_kind_tapped": tap(col.kinds),
         # Detection -> corrected estimate, end to end: the simhub publishes a robot's
         # sensors (stamped with the wall clock) -> its agent publishes the estimate,

@@ -26,6 +26,7 @@ from typing import Any, TextIO
 from agent.histogram import LatencyHistogram
 from agent.models import cov3_of, wrap_angle_rad
 from protocol.keys import Keys, Leaf
+from protocol.rejections import Rejections
 from protocol.messages import Anchor, Belief, BeliefRequest, Estimate, ProtocolError, Refusal, Tick, Truth, decode
 from protocol.session import direct, wait_for_port
 from swarmloc.eval.metrics import pose_nees
@@ -152,6 +153,7 @@ class Viewer:
         self.est: dict[tuple[int, str], Estimate] = {}
         self.logged_estimates = 0
         self.rejected = 0
+        self.rejections = Rejections(lambda text: print(f"viewer: {text}", file=self.log, flush=True))
         self.simhub_seen = False
         self.simhub_gone_at: float | None = None
 
@@ -175,7 +177,7 @@ class Viewer:
             msg = self.keys.check_sender(key, decode(raw))
         except ProtocolError as exc:
             self.rejected += 1
-            print(f"viewer: dropped a bad message: {exc}", file=self.log, flush=True)
+            self.rejections.note(exc.kind, f"a message on {key}: {exc}", time.monotonic())
             return
         if isinstance(msg, Tick):
             import rerun as rr

@@ -1,0 +1,91 @@
+"""Refusals: counted per kind, said once per kind per interval; a nonsense
+belief is skipped and counted, never raised."""
+
+from __future__ import annotations
+
+import io
+
+from agent.node import AgentNode
+from agent.process import AgentLoop
+from protocol.messages import Belief, BeliefRequest
+from protocol.rejections import Rejections
+from simhub.config import ScenarioConfig
+from simhub.scenario import simulate
+from tests.fakebus import FakeBus, RecordingTransport, settings_for
+
+
+def test_one_line_per_kind_per_interval_and_every_refusal_counted():
+    said: list[str] = []
+    r = Rejections(said.append, interval_s=10.0)
+    for i in range(1000):  # a flood over 5 s
+        r.note("undecodable", f"bad bytes #{i}", 100.0 + i * 0.005)
+    r.note("wrong-sender", "a belief from 'r3' on a key of 'r2'", 101.0)
+    assert said == ["refused (undecodable): bad bytes #0", "refused (wrong-sender): a belief from 'r3' on a key of 'r2'"]
+    r.note("undecodable", "bad bytes #1000", 110.5)  # the next interval: said, with what went unsaid
+    assert said[-1] == "refused (undecodable): bad bytes #1000 (and 999 more of this kind unsaid; 1001 in all)"
+    assert r.counts == {"undecodable": 1001, "wrong-sender": 1} and r.total == 1002
+    assert r.summary() == "undecodable 1001, wrong-sender 1"
+
+
+def test_a_flood_of_bad_messages_is_one_log_line_and_every_one_counted():
+    """0.15 MB of log per agent per second under a flood, before: now one line."""
+    sc = simulate(ScenarioConfig(steps=3, p=0.0), seed=4)
+    log = io.StringIO()
+    loop = AgentLoop(AgentNode(ScenarioConfig(steps=3, p=0.0).agent_settings("r2", 4)), log)
+    loop.attach(RecordingTransport())
+    for _ in range(5000):
+        loop.process("msg", "odom", b"\xc1 not msgpack")
+    for _ in range(5000):  # valid, misaddressed
+        loop.process("msg", "belief/request", BeliefRequest("r1", 0.05, 0, "r3", 1.0).encode())
+    lines = log.getvalue().splitlines()
+    assert len(lines) == 2 and "refused (undecodable)" in lines[0] and "refused (misaddressed)" in lines[1]
+    assert loop.rejections.counts == {"undecodable": 5000, "misaddressed": 5000}
+    assert loop.node.counters.rejected == 10000
+    assert sc.team  # the scenario the settings came from
+
+
+def test_a_belief_at_the_largest_float_is_degenerate_counted_and_the_agent_goes_on():
+    """A valid-looking Belief whose variances are 1.797e308 once raised in the
+    agent's callback and silenced the team. Every belief of this run is such
+    a one: each update is skipped and counted, and every step is finished."""
+    import dataclasses
+
+    import numpy as np
+
+    from agent.node import Send
+
+    huge = (1.797e308, 0.0, 0.0, 0.0, 1.797e308, 0.0, 0.0, 0.0, 1.797e308)
+
+    class Tampering(FakeBus):
+        def _route(self, sender, out, now_s=0.0):
+            out = [Send(s.channel, s.to, dataclasses.replace(s.msg, cov=huge)) if isinstance(s.msg, Belief) else s
+                   for s in out]
+            super()._route(sender, out, now_s)
+
+    sc = simulate(ScenarioConfig(steps=300, p=1.0), seed=3)
+    bus = Tampering({r: AgentNode(settings_for(sc, r)) for r in sc.team})
+    bus.start(sc)
+    for k in range(len(sc.steps)):
+        bus.step(sc, k)
+    counters = [n.counters for n in bus.nodes.values()]
+    assert sum(c.degenerate for c in counters) > 0 and sum(c.fused for c in counters) == 0
+    assert all(n.done_step == len(sc.steps) - 1 for n in bus.nodes.values())
+    assert all(np.isfinite([e.x_m, e.y_m, *e.cov]).all() for e in bus.estimates.values())
+
+
+def test_far_future_stamps_never_take_a_place_in_a_timed_agents_buffer():
+    from agent.models import rowmajor_of
+    from agent.timed import TimedAgentNode, TimedSettings
+    from protocol.messages import Motion, Prior, Seen
+
+    node = TimedAgentNode(TimedSettings("a", ("a", "b"), "none"))
+    node.peer_alive("b", 0.0)
+    node.handle(Prior("a", 0.0, 0, 0.0, 0.0, 0.0, rowmajor_of((0.01, 0, 0, 0.01, 0, 0.01))), 0.0)
+    cov = rowmajor_of((0.01, 0, 0, 0.01, 0, 0.01))
+    for k in range(node.settings.max_buffered_inputs + 10):
+        node.handle(Motion("a", 1e6 + k, 0.1, 0.0), 0.0)
+        node.handle(Seen("b", 1e6 + k, "a", 1.0, 0.0, 1.0, 0.0, 0.0, cov, False), 0.0)
+    assert node.counters.too_far == 2 * (node.settings.max_buffered_inputs + 10)
+    assert node.counters.dropped_inputs == 0 and {kind for kind, _ in node.log} == {"too-far"}
+    node.handle(Motion("a", 0.5, 0.1, 0.0), 0.0)  # the real input still has its place
+    assert node.counters.inputs == 1 and node.filter.stamp_s == 0.5
