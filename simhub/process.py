@@ -33,6 +33,10 @@ from simhub.scenario import StepEvents, open_stream
 
 # A barrier nobody answers is given up after this many barrier timeouts.
 _STALL_LIMIT_FACTOR = 6
+# Real time: after the last step's period, how long the simhub still waits for
+# agents that fell behind to publish their last estimates before it leaves
+# (its leaving tells them to finish). Cut short once every one has.
+_LAST_ESTIMATES_S = 10.0
 
 
 def sensors_in_publish_order(step: StepEvents, sent_s: float = 0.0) -> list[Sensors]:
@@ -64,6 +68,7 @@ class Simhub(Hub):
         self._awaited_step = -1
         self.dropped: set[str] = set()
         self.estimates_of: dict[int, set[str]] = {}
+        self.last_step_of: dict[str, int] = {}  # each agent's newest estimate, late ones too
         self.stats: dict[str, Any] = {"late_estimates": 0, "late_steps": 0, "rejected": 0, "steps": 0,
                                       "dropped_agents": [], "dropped_for_silence": [], "readmitted": 0, "mode": options.mode, "speed": options.speed}
         self._published_step = -1
@@ -127,6 +132,7 @@ class Simhub(Hub):
             self.ready.add(msg.sender)
             self._changed.set()
         elif isinstance(msg, Estimate) and msg.sender in self.team:
+            self.last_step_of[msg.sender] = max(self.last_step_of.get(msg.sender, -1), msg.step)
             if msg.sender in self.dropped and msg.sender not in self.gone:
                 # It was only slow: take it back into the barrier.
                 self.dropped.discard(msg.sender)
@@ -203,6 +209,19 @@ class Simhub(Hub):
             self.estimates_of.pop(k, None)
             self._closed_step = k
 
+    def _wait_for_stragglers(self, last: int) -> None:
+        """Real time, at the end: wait (bounded) until every live agent has published
+        its estimate of step ``last``, so that leaving loses none of them."""
+        deadline = time.monotonic() + _LAST_ESTIMATES_S
+        while time.monotonic() < deadline:
+            self._take_estimates()
+            with self._lock:
+                behind = [r for r in self.team if r not in self.gone and self.last_step_of.get(r, -1) < last]
+            if not behind:
+                return
+            self._drain(0.02)
+        self._say(f"leaving with {len(behind)} agents still behind step {last}: {', '.join(behind[:5])}")
+
     def run(self) -> dict[str, Any]:
         self.wait_for_agents()
         period_s = self.config.dt_s / self.opt.speed
@@ -231,6 +250,7 @@ class Simhub(Hub):
                 got = self.estimates_of.pop(self._published_step, set())
             if (set(self.team) - self.dropped) - got:
                 self.stats["late_steps"] += 1
+            self._wait_for_stragglers(self._published_step)
         self.finished = True
         if self._queued_estimates is not None:
             self.stats["rejected"] += self._queued_estimates.errors

@@ -42,7 +42,8 @@ from swarmloc.eval.tum import write_tum
 from swarmloc.launch import children as argv_of
 from swarmloc.launch.outputs import read_json, rejections
 from swarmloc.launch.supervisor import Child, spawn, stop_children
-from swarmloc.launch.team import LaunchError, finish_viewer, live_sink, start_router, start_viewer, stop_live_sink
+from swarmloc.launch.team import (LaunchError, finish_viewer, live_sink, start_router, start_viewer, stop_at_once,
+                                  stop_live_sink)
 from swarmloc.launch.secure import plan_network
 
 LOG_SWARM_OUTPUTS = ("run.json", "summary.json", "summary.md", "recording.rrd", "viewer.json", "estimates", "tum",
@@ -223,6 +224,9 @@ class LogSwarmRun:
         bar.advance(bar.total - bar.done)
 
     def wind_down(self) -> None:
+        if self.interrupted:
+            stop_at_once(self.children)
+            return
         alive = [c for c in self.agents.values() if c.popen.poll() is None]
         end = time.monotonic() + _AGENTS_LEAVE_S
         while alive and time.monotonic() < end and not self.interrupted:
@@ -231,7 +235,7 @@ class LogSwarmRun:
         for c in self.agents.values():
             c.expected_exit = True
         stop_children(alive)
-        finish_viewer(self.viewer, self.failures, VIEWER_FINISH_S)
+        finish_viewer(self.viewer, self.failures, VIEWER_FINISH_S, lambda: bool(self.interrupted))
 
     def stop_all(self) -> None:
         stop_children(self.children)

@@ -36,7 +36,7 @@ from swarmloc.launch import children as argv_of
 from swarmloc.launch.collector import Collector
 from swarmloc.launch.outputs import HEADLINE_LATENCIES, SWARM_OUTPUTS, summarize_run
 from swarmloc.launch.supervisor import Child, spawn, stop_children
-from swarmloc.launch.team import finish_viewer, live_sink, start_router, start_viewer, stop_live_sink
+from swarmloc.launch.team import finish_viewer, live_sink, start_router, start_viewer, stop_at_once, stop_live_sink
 from swarmloc.launch.secure import plan_network
 
 # How long the last estimates may take to arrive once the simhub is done,
@@ -213,7 +213,10 @@ class SwarmRun:
 
     def wind_down(self, bar: Progress, shown: int) -> None:
         """Let the last estimates arrive, let the agents leave (stop those that
-        do not), and let the viewer finish its recording."""
+        do not), and let the viewer finish its recording. Interrupted: stop them all at once."""
+        if self.interrupted:
+            stop_at_once(self.children)
+            return
         live = set(self.team) - self.dead
         end = time.monotonic() + _LAST_ESTIMATES_S
         while (time.monotonic() < end and self.collector.progress_step(live) < self.req.config.steps - 1
@@ -236,7 +239,7 @@ class SwarmRun:
         for c in agents_alive:
             if c.popen.returncode not in (0, -signal.SIGTERM):
                 self.failures.append(f"{c.name} exited with {c.popen.returncode} when stopped")
-        finish_viewer(self.viewer, self.failures)
+        finish_viewer(self.viewer, self.failures, interrupted=lambda: bool(self.interrupted))
 
     def stop_all(self) -> None:
         stop_children(self.children)

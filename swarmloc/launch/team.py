@@ -8,15 +8,20 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from protocol.session import wait_for_port
 from swarmloc.launch import children as argv_of
-from swarmloc.launch.supervisor import Child, spawn, wait_for_token
+from swarmloc.launch.supervisor import Child, spawn, stop_children, wait_for_token
 from swarmloc.launch.topology import Topology
 
 VIEWER_FINISH_S = 15.0
+# After Ctrl-C or SIGTERM: how long the children have to finish (the viewer
+# its recording) before SIGKILL, so the launcher is gone within 3 s.
+INTERRUPT_GRACE_S = 2.0
 
 
 class LaunchError(RuntimeError):
@@ -57,16 +62,28 @@ def start_viewer(session: Any, prefix_token: str, argv: list[str], logs: Path, e
     return viewer
 
 
-def finish_viewer(viewer: Child | None, failures: list[str], timeout_s: float = VIEWER_FINISH_S) -> None:
-    """Let the viewer finish its recording (it leaves a moment after the simhub)."""
+def finish_viewer(viewer: Child | None, failures: list[str], timeout_s: float = VIEWER_FINISH_S,
+                  interrupted: Callable[[], bool] = lambda: False) -> None:
+    """Let the viewer finish its recording (it leaves a moment after the simhub);
+    if we are interrupted meanwhile, stop it at once, which is no failure."""
     if viewer is None:
         return
-    try:
-        viewer.popen.wait(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        failures.append(f"the viewer did not finish its recording within {timeout_s:g} s")
-    if viewer.popen.returncode not in (None, 0):
+    deadline = time.monotonic() + timeout_s
+    while viewer.popen.poll() is None:
+        if interrupted():
+            stop_at_once([viewer])
+            return
+        if time.monotonic() > deadline:
+            failures.append(f"the viewer did not finish its recording within {timeout_s:g} s")
+            return
+        time.sleep(0.05)
+    if viewer.popen.returncode != 0:
         failures.append(f"the viewer failed ({viewer.how_it_ended()}); see {viewer.log_path}")
+
+
+def stop_at_once(children: list[Child]) -> None:
+    """Interrupted: every child is told to stop together, and killed after the grace."""
+    stop_children(children, grace_s=INTERRUPT_GRACE_S)
 
 
 def stop_live_sink(server: subprocess.Popen | None) -> None:

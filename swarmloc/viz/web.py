@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 from typing import TextIO
 
+from protocol.lifetime import die_with_parent
 from protocol.session import free_ports, wait_for_port
 
 
@@ -36,6 +37,15 @@ def recording_of(run_dir: Path) -> Path:
 
 
 def rerun_executable() -> str:
+    """The Rerun viewer's own binary, as shipped in rerun-sdk, if it is there (one
+    process, which dies with us); else the ``rerun`` command, a wrapper around it."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("rerun_cli")  # finds, without importing rerun
+    if spec is not None and spec.origin is not None:
+        binary = Path(spec.origin).with_name("rerun")
+        if binary.is_file() and os.access(binary, os.X_OK):
+            return str(binary)
     exe = Path(sys.executable).with_name("rerun")
     if exe.exists():
         return str(exe)
@@ -60,7 +70,7 @@ def _start_server(rrd: Path | None, web_port: int = 0,
         [rerun_executable(), "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web_port),
          "--port", str(grpc_port), *([str(rrd)] if rrd is not None else [])],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
-        start_new_session=True, env=env,
+        start_new_session=True, env=env, preexec_fn=die_with_parent(),
     )
     for port in (web_port, grpc_port):
         if not wait_for_port(f"tcp/127.0.0.1:{port}", ready_timeout_s):
