@@ -278,6 +278,8 @@ def build_parser() -> argparse.ArgumentParser:
     viewer.add_argument("--save", type=Path, metavar="FILE.rrd", help="write the recording here")
     viewer.add_argument("--serve", action="store_true",
                         help="also serve the stream live in a web viewer on 127.0.0.1, and print its URL")
+    viewer.add_argument("--serve-info", type=Path, metavar="FILE.json",
+                        help="with --serve: write the web viewer's URL and pid here, once it is up (set by swarm)")
     viewer.add_argument("--rerun-connect", dest="rerun_connect", metavar="URL", nargs="?", const=DEFAULT_RERUN_URL,
                         help=f"stream live to a Rerun viewer at URL (default: {DEFAULT_RERUN_URL}, a native `rerun`)")
     viewer.add_argument("--team", default=DEFAULT_TEAM, help=f"team name (default: {DEFAULT_TEAM})")
@@ -605,7 +607,7 @@ def _cmd_viewer(args: argparse.Namespace, argv: Sequence[str]) -> int:
     try:
         run_viewer_process(_session_opener(args), keys, args.save, args.recording_id or str(uuid.uuid4()),
                            serve=args.serve, connect_url=args.rerun_connect, exit_with_parent=args.exit_with_parent,
-                           team=config.team, landmarks=landmarks, report_path=args.report)
+                           team=config.team, landmarks=landmarks, report_path=args.report, serve_info=args.serve_info)
     except ViewError as exc:
         raise CliError(str(exc)) from None
     return 0

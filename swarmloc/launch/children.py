@@ -56,10 +56,15 @@ def simhub_argv(run: RunArgs, mode: str, speed: float, startup_timeout_s: float,
             "--report", str(report), *zenoh_argv(zenoh)]
 
 
+def live_argv(connect_url: str | None, serve_info: Path | None) -> list[str]:
+    """Also stream live: to this Rerun gRPC URL, or to a web viewer of the viewer's own (its URL in ``serve_info``)."""
+    return ([*(["--rerun-connect", connect_url] if connect_url else []),
+             *(["--serve", "--serve-info", str(serve_info)] if serve_info else [])])
+
+
 def viewer_argv(run: RunArgs, recording: Path, recording_id: str, report: Path, zenoh: ZenohOptions,
-                connect_url: str | None) -> list[str]:
-    """``connect_url``: also stream live to this Rerun gRPC URL."""
-    return ["viewer", "--save", str(recording), *(["--rerun-connect", connect_url] if connect_url else []),
+                connect_url: str | None, serve_info: Path | None = None) -> list[str]:
+    return ["viewer", "--save", str(recording), *live_argv(connect_url, serve_info),
             "--team", run.team_name, "--config", str(run.scenario_path), "--recording-id", recording_id,
             "--report", str(report), "--exit-with-parent", *zenoh_argv(zenoh)]
 
@@ -106,7 +111,8 @@ def timed_agent_argv(run: ReplayArgs, robot_id: str, team: tuple[str, ...], land
 
 
 def log_viewer_argv(team: tuple[str, ...], landmarks: Path, team_name: str, recording: Path, recording_id: str,
-                    report: Path, zenoh: ZenohOptions, connect_url: str | None) -> list[str]:
-    return ["viewer", "--save", str(recording), *(["--rerun-connect", connect_url] if connect_url else []),
+                    report: Path, zenoh: ZenohOptions, connect_url: str | None,
+                    serve_info: Path | None = None) -> list[str]:
+    return ["viewer", "--save", str(recording), *live_argv(connect_url, serve_info),
             "--team", team_name, "--robot-ids", ",".join(team), "--landmark-file", str(landmarks),
             "--recording-id", recording_id, "--report", str(report), "--exit-with-parent", *zenoh_argv(zenoh)]

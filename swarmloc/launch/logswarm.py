@@ -42,12 +42,12 @@ from swarmloc.eval.tum import write_tum
 from swarmloc.launch import children as argv_of
 from swarmloc.launch.outputs import read_json, rejections
 from swarmloc.launch.supervisor import Child, spawn, stop_children
-from swarmloc.launch.team import (LaunchError, finish_viewer, live_sink, start_router, start_viewer, stop_at_once,
-                                  stop_live_sink)
+from swarmloc.launch.team import (SERVE_INFO, LaunchError, finish_viewer, live_sink, note_live_server, start_router,
+                                  start_viewer, stop_at_once, stop_live_sink)
 from swarmloc.launch.secure import plan_network
 
 LOG_SWARM_OUTPUTS = ("run.json", "summary.json", "summary.md", "recording.rrd", "viewer.json", "estimates", "tum",
-                     "agents", "logs", "simhub.json", "security")
+                     "agents", "logs", "simhub.json", "security", "live-viewer.json")
 _AGENTS_LEAVE_S = 5.0
 # A replay's recording is larger than a simulated run's: the viewer may take longer to finish it.
 VIEWER_FINISH_S = 30.0
@@ -144,7 +144,7 @@ class LogSwarmRun:
     agents: dict[str, Child] = field(default_factory=dict)
     simhub: Child | None = None
     viewer: Child | None = None
-    live_server: subprocess.Popen | None = None
+    live_server: int | None = None  # pid of the live web viewer (--rerun serve)
     interrupted: list[int] = field(default_factory=list)
     failures: list[str] = field(default_factory=list)
 
@@ -176,12 +176,15 @@ class LogSwarmRun:
             self.children.append(router)
         if self.recording is not None:
             assert self.topology.viewer is not None
-            self.live_server, connect_url = live_sink(req.rerun, req.rerun_connect_url, self.record)
+            connect_url = live_sink(req.rerun, req.rerun_connect_url)
+            serve_info = self.out / SERVE_INFO if req.rerun == "serve" else None
             argv = argv_of.log_viewer_argv(self.team, self.landmark_file, req.team_name, self.recording,
                                            f"{self.keys.prefix}/{uuid.uuid4()}", self.out / "viewer.json",
-                                           self.topology.viewer, connect_url)
+                                           self.topology.viewer, connect_url, serve_info)
             self.viewer = start_viewer(session, self.keys.alive_observer("viewer"), argv, self.logs, self.env)
             self.children.append(self.viewer)
+            if serve_info is not None:
+                self.live_server = note_live_server(serve_info, self.record)
         replay = argv_of.ReplayArgs(Path(req.folder), req.config.anchors, req.config.until_s, req.config.blind,
                                     req.team_name, observers, req.filter_config)
         self.simhub = spawn("simhub", argv_of.log_simhub_argv(replay, req.mode, req.speed, req.startup_timeout_s,

@@ -11,8 +11,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from protocol.lifetime import die_with_parent
-
 
 @dataclass
 class Child:
@@ -50,7 +48,7 @@ def spawn(name: str, argv: list[str], logs: Path, env: dict[str, str]) -> Child:
         popen = subprocess.Popen(
             [sys.executable, "-m", "swarmloc.cli", *argv],
             stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            start_new_session=True, env=env, preexec_fn=die_with_parent(),
+            start_new_session=True, env=env,
         )
     return Child(name, popen, log_path)
 

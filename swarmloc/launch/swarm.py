@@ -36,7 +36,8 @@ from swarmloc.launch import children as argv_of
 from swarmloc.launch.collector import Collector
 from swarmloc.launch.outputs import HEADLINE_LATENCIES, SWARM_OUTPUTS, summarize_run
 from swarmloc.launch.supervisor import Child, spawn, stop_children
-from swarmloc.launch.team import finish_viewer, live_sink, start_router, start_viewer, stop_at_once, stop_live_sink
+from swarmloc.launch.team import (SERVE_INFO, finish_viewer, live_sink, note_live_server, start_router, start_viewer,
+                                  stop_at_once, stop_live_sink)
 from swarmloc.launch.secure import plan_network
 
 # How long the last estimates may take to arrive once the simhub is done,
@@ -85,7 +86,7 @@ class SwarmRun:
     agents: dict[str, Child] = field(default_factory=dict)
     simhub: Child | None = None
     viewer: Child | None = None
-    live_server: subprocess.Popen | None = None
+    live_server: int | None = None  # pid of the live web viewer (--rerun serve)
     interrupted: list[int] = field(default_factory=list)
     failures: list[str] = field(default_factory=list)
     dead: set[str] = field(default_factory=set)
@@ -137,12 +138,15 @@ class SwarmRun:
         if self.recording is None:
             return
         assert self.topology.viewer is not None
-        self.live_server, connect_url = live_sink(self.req.rerun, self.req.rerun_connect_url, self.record)
+        connect_url = live_sink(self.req.rerun, self.req.rerun_connect_url)
+        serve_info = self.out / SERVE_INFO if self.req.rerun == "serve" else None
         recording_id = f"{self.keys.prefix}/seed-{self.req.seed}/{uuid.uuid4()}"
         argv = argv_of.viewer_argv(run, self.recording, recording_id, self.out / "viewer.json", self.topology.viewer,
-                                   connect_url)
+                                   connect_url, serve_info)
         self.viewer = start_viewer(session, self.keys.alive_observer("viewer"), argv, self.logs, self.env)
         self.children.append(self.viewer)
+        if serve_info is not None:
+            self.live_server = note_live_server(serve_info, self.record)
 
     def start_team(self, run: argv_of.RunArgs) -> None:
         req = self.req

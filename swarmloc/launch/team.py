@@ -6,6 +6,9 @@ replayed log) start the same kinds of children the same way.
 
 from __future__ import annotations
 
+import json
+import os
+import signal
 import subprocess
 import sys
 import time
@@ -19,6 +22,7 @@ from swarmloc.launch.supervisor import Child, spawn, stop_children, wait_for_tok
 from swarmloc.launch.topology import Topology
 
 VIEWER_FINISH_S = 15.0
+SERVE_INFO = "live-viewer.json"  # in the run folder: the URL and pid of the live web viewer
 # After Ctrl-C or SIGTERM: how long the children have to finish (the viewer
 # its recording) before SIGKILL, so the launcher is gone within 3 s.
 INTERRUPT_GRACE_S = 2.0
@@ -40,18 +44,24 @@ def start_router(topology: Topology, logs: Path, env: dict[str, str]) -> Child |
     return child
 
 
-def live_sink(rerun: str, connect_url: str, record: dict[str, Any]) -> tuple[subprocess.Popen | None, str | None]:
-    """Where the viewer streams live: a web viewer we serve on 127.0.0.1 (``serve``),
-    a native viewer (``connect``), or nowhere. Returns (our server, its URL for the viewer)."""
-    if rerun == "serve":
-        from swarmloc.viz.web import serve_live
+def live_sink(rerun: str, connect_url: str) -> str | None:
+    """Where the viewer streams live besides its recording: a native viewer's
+    URL (``connect``); with ``serve`` the viewer serves its own web viewer, so
+    that it stops it when it goes, even when the launcher dies first."""
+    return connect_url if rerun == "connect" else None
 
-        server, url, grpc_url = serve_live()
-        record["processes"]["rerun-web-viewer"] = server.pid  # for cleanup by others too
-        record["rerun_web_viewer"] = url
-        print(f"swarm: live web viewer on 127.0.0.1 only: open {url}", file=sys.stderr, flush=True)
-        return server, grpc_url
-    return None, (connect_url if rerun == "connect" else None)
+
+def note_live_server(info: Path, record: dict[str, Any]) -> int | None:
+    """``--rerun serve``: the web viewer the viewer process started (its info file),
+    printed and recorded in ``run.json``. Returns its pid, or None if it wrote none."""
+    try:
+        data = json.loads(info.read_text())
+    except (OSError, ValueError):
+        return None
+    record["processes"]["rerun-web-viewer"] = data["pid"]
+    record["rerun_web_viewer"] = data["url"]
+    print(f"swarm: live web viewer on 127.0.0.1 only: open {data['url']}", file=sys.stderr, flush=True)
+    return int(data["pid"])
 
 
 def start_viewer(session: Any, prefix_token: str, argv: list[str], logs: Path, env: dict[str, str]) -> Child:
@@ -86,8 +96,10 @@ def stop_at_once(children: list[Child]) -> None:
     stop_children(children, grace_s=INTERRUPT_GRACE_S)
 
 
-def stop_live_sink(server: subprocess.Popen | None) -> None:
-    if server is not None:
-        from swarmloc.viz.web import stop
-
-        stop(server)
+def stop_live_sink(pid: int | None) -> None:
+    """The web viewer's process group, if the viewer did not stop it itself."""
+    if pid is not None:
+        try:
+            os.killpg(pid, signal.SIGTERM)
+        except (ProcessLookupError, PermissionError):
+            pass

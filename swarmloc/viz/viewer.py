@@ -403,7 +403,7 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
 def run_viewer_process(session_opener: Any, keys: Keys, save: Path | None, recording_id: str, serve: bool,
                        connect_url: str | None, exit_with_parent: bool, team: tuple[str, ...],
                        landmarks: dict[str, tuple[float, float]], report_path: Path | None,
-                       log: TextIO = sys.stderr) -> dict[str, Any]:
+                       log: TextIO = sys.stderr, serve_info: Path | None = None) -> dict[str, Any]:
     """``swarmloc viewer``: ``run_viewer`` until SIGTERM or SIGINT, with a web
     viewer of its own on 127.0.0.1 if ``serve`` (stopped on the way out)."""
     from swarmloc.viz.web import serve_live, stop
@@ -416,6 +416,8 @@ def run_viewer_process(session_opener: Any, keys: Keys, save: Path | None, recor
     if serve:
         server, url, connect_url = serve_live()
         print(f"viewer: live web viewer on 127.0.0.1 only: open {url}", file=log, flush=True)
+        if serve_info is not None:  # before our token: whoever sees it finds the file
+            serve_info.write_text(json.dumps({"url": url, "pid": server.pid}) + "\n")
     try:
         return run_viewer(session_opener, keys, save, recording_id, stop=stop_event, log=log,
                           exit_with_parent=exit_with_parent, team=team, landmarks=landmarks,

@@ -17,7 +17,6 @@ import time
 from pathlib import Path
 from typing import TextIO
 
-from protocol.lifetime import die_with_parent
 from protocol.session import free_ports, wait_for_port
 
 
@@ -70,7 +69,7 @@ def _start_server(rrd: Path | None, web_port: int = 0,
         [rerun_executable(), "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web_port),
          "--port", str(grpc_port), *([str(rrd)] if rrd is not None else [])],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
-        start_new_session=True, env=env, preexec_fn=die_with_parent(),
+        start_new_session=True, env=env,
     )
     for port in (web_port, grpc_port):
         if not wait_for_port(f"tcp/127.0.0.1:{port}", ready_timeout_s):
