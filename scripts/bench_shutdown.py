@@ -35,7 +35,7 @@ def running(pid: int) -> bool:
 
 
 def one(out: Path, sig: int) -> tuple[float, bool]:
-    p = subprocess.Popen([SWARMLOC, "swarm", "--out", str(out), "--force", "--robots", "5", "--steps", "100000",
+    p = subprocess.Popen([SWARMLOC, "swarm", "--out", str(out), "--robots", "5", "--steps", "100000",
                           "--realtime", "--rerun", "save", "--quiet"], stdout=subprocess.DEVNULL,
                          stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
@@ -69,7 +69,7 @@ def main() -> int:
     figures = {}
     with tempfile.TemporaryDirectory() as tmp:
         for sig in (signal.SIGTERM, signal.SIGINT):
-            runs = [one(Path(tmp) / "run", sig) for _ in range(args.repeat)]
+            runs = [one(Path(tmp) / f"{sig.name}-{i}", sig) for i in range(args.repeat)]
             times = [t for t, _ in runs]
             figures[sig.name] = {"median_s": round(statistics.median(times), 3), "max_s": round(max(times), 3),
                                  "runs_with_a_failure": sum(f for _, f in runs)}

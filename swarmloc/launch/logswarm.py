@@ -181,7 +181,8 @@ class LogSwarmRun:
             argv = argv_of.log_viewer_argv(self.team, self.landmark_file, req.team_name, self.recording,
                                            f"{self.keys.prefix}/{uuid.uuid4()}", self.out / "viewer.json",
                                            self.topology.viewer, connect_url, serve_info)
-            self.viewer = start_viewer(session, self.keys.alive_observer("viewer"), argv, self.logs, self.env)
+            self.viewer = start_viewer(session, self.keys.alive_observer("viewer"), argv, self.logs, self.env,
+                                   lambda: bool(self.interrupted))
             self.children.append(self.viewer)
             if serve_info is not None:
                 self.live_server = note_live_server(serve_info, self.record)

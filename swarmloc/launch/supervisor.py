@@ -53,10 +53,10 @@ def spawn(name: str, argv: list[str], logs: Path, env: dict[str, str]) -> Child:
     return Child(name, popen, log_path)
 
 
-def wait_for_token(session: Any, key: str, timeout_s: float) -> bool:
-    """Wait until a liveliness token on ``key`` is seen."""
+def wait_for_token(session: Any, key: str, timeout_s: float, stop: Any = lambda: False) -> bool:
+    """Wait until a liveliness token on ``key`` is seen (False: not within ``timeout_s``, or ``stop()``)."""
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+    while time.monotonic() < deadline and not stop():
         if any(r.ok is not None for r in session.liveliness().get(key, timeout=0.5)):
             return True
         time.sleep(0.05)

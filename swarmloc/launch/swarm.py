@@ -143,7 +143,8 @@ class SwarmRun:
         recording_id = f"{self.keys.prefix}/seed-{self.req.seed}/{uuid.uuid4()}"
         argv = argv_of.viewer_argv(run, self.recording, recording_id, self.out / "viewer.json", self.topology.viewer,
                                    connect_url, serve_info)
-        self.viewer = start_viewer(session, self.keys.alive_observer("viewer"), argv, self.logs, self.env)
+        self.viewer = start_viewer(session, self.keys.alive_observer("viewer"), argv, self.logs, self.env,
+                                   lambda: bool(self.interrupted))
         self.children.append(self.viewer)
         if serve_info is not None:
             self.live_server = note_live_server(serve_info, self.record)
@@ -297,10 +298,11 @@ def run_swarm(req: SwarmRequest) -> int:
             observers = ("launcher", "viewer") if run.recording is not None else ("launcher",)
             args = argv_of.RunArgs(run.scenario_path, req.seed, req.team_name, observers)
             run.start_viewer(session, args)
-            run.start_team(args)
-            bar = Progress(req.config.steps, "steps", enabled=req.progress)
-            shown = run.supervise(bar)
-            run.wind_down(bar, shown)
+            if not run.interrupted:  # a signal during the viewer's start: start no more
+                run.start_team(args)
+                bar = Progress(req.config.steps, "steps", enabled=req.progress)
+                shown = run.supervise(bar)
+                run.wind_down(bar, shown)
             for s in subs:
                 s.undeclare()
             token.undeclare()

@@ -64,10 +64,11 @@ def note_live_server(info: Path, record: dict[str, Any]) -> int | None:
     return int(data["pid"])
 
 
-def start_viewer(session: Any, prefix_token: str, argv: list[str], logs: Path, env: dict[str, str]) -> Child:
-    """The viewer process, once its token shows it subscribed; else LaunchError."""
+def start_viewer(session: Any, prefix_token: str, argv: list[str], logs: Path, env: dict[str, str],
+                 interrupted: Callable[[], bool] = lambda: False) -> Child:
+    """The viewer process, once its token shows it subscribed (or we are interrupted); else LaunchError."""
     viewer = spawn("viewer", argv, logs, env)
-    if not wait_for_token(session, prefix_token, 30.0):
+    if not wait_for_token(session, prefix_token, 30.0, interrupted) and not interrupted():
         raise LaunchError(f"the viewer did not come up within 30 s; see {viewer.log_path}")
     return viewer
 
