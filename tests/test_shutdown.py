@@ -86,3 +86,18 @@ def test_fifty_agents_in_real_time_lose_no_estimate_at_the_end(runs, tmp_path):
     assert summary["failures"] == []
     for rid in (f"r{i}" for i in range(1, 51)):
         assert json.loads((out / "agents" / f"{rid}.json").read_text())["done_step"] == 199
+
+
+def test_a_dead_router_is_said_at_once_and_the_run_exits_1(runs, tmp_path):
+    """Before, the simhub dropped every agent and 'finished' alone, exit 0."""
+    out = tmp_path / "run"
+    p = runs.start(out, "--robots", "3", "--steps", "100000", "--realtime", "--router")
+    run = _wait_started(out)
+    pids = list(run["processes"].values())
+    os.kill(run["processes"]["router"], signal.SIGKILL)
+    _, stderr = p.communicate(timeout=60)
+    assert p.returncode == 1, stderr
+    assert "the router died (SIGKILL); stopping the run" in stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert any("the router died" in f for f in summary["failures"])
+    assert _gone(pids) == []

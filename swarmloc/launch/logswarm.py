@@ -43,7 +43,7 @@ from swarmloc.launch import children as argv_of
 from swarmloc.launch.outputs import read_json, rejections
 from swarmloc.launch.supervisor import Child, spawn, stop_children
 from swarmloc.launch.team import (SERVE_INFO, LaunchError, finish_viewer, live_sink, note_live_server, start_router,
-                                  start_viewer, stop_at_once, stop_live_sink)
+                                  router_failure, start_viewer, stop_at_once, stop_live_sink)
 from swarmloc.launch.secure import plan_network
 
 LOG_SWARM_OUTPUTS = ("run.json", "summary.json", "summary.md", "recording.rrd", "viewer.json", "estimates", "tum",
@@ -147,6 +147,8 @@ class LogSwarmRun:
     live_server: int | None = None  # pid of the live web viewer (--rerun serve)
     interrupted: list[int] = field(default_factory=list)
     failures: list[str] = field(default_factory=list)
+    router: Child | None = None
+    aborted: bool = False  # the router died: everything is stopped at once
 
     def __post_init__(self) -> None:
         req = self.req
@@ -171,7 +173,7 @@ class LogSwarmRun:
 
     def start(self, session: Any, observers: tuple[str, ...]) -> None:
         req = self.req
-        router = start_router(self.topology, self.logs, self.env)
+        router = self.router = start_router(self.topology, self.logs, self.env)
         if router is not None:
             self.children.append(router)
         if self.recording is not None:
@@ -208,6 +210,11 @@ class LogSwarmRun:
         assert self.simhub is not None
         shown = 0
         while not self.interrupted:
+            if (why := router_failure(self.router)) is not None:
+                self.failures.append(why.split(";")[0])
+                print(f"swarm: {why}", file=sys.stderr, flush=True)
+                self.aborted = True
+                break
             for rid, c in self.agents.items():
                 code = c.popen.poll()
                 if code not in (None, 0) and not any(rid in f for f in self.failures):
@@ -228,7 +235,7 @@ class LogSwarmRun:
         bar.advance(bar.total - bar.done)
 
     def wind_down(self) -> None:
-        if self.interrupted:
+        if self.interrupted or self.aborted:
             stop_at_once(self.children)
             return
         alive = [c for c in self.agents.values() if c.popen.poll() is None]

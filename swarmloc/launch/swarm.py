@@ -36,8 +36,8 @@ from swarmloc.launch import children as argv_of
 from swarmloc.launch.collector import Collector
 from swarmloc.launch.outputs import HEADLINE_LATENCIES, SWARM_OUTPUTS, summarize_run
 from swarmloc.launch.supervisor import Child, spawn, stop_children
-from swarmloc.launch.team import (SERVE_INFO, finish_viewer, live_sink, note_live_server, start_router, start_viewer,
-                                  stop_at_once, stop_live_sink)
+from swarmloc.launch.team import (SERVE_INFO, finish_viewer, live_sink, note_live_server, router_failure, start_router,
+                                  start_viewer, stop_at_once, stop_live_sink)
 from swarmloc.launch.secure import plan_network
 
 # How long the last estimates may take to arrive once the simhub is done,
@@ -90,6 +90,8 @@ class SwarmRun:
     interrupted: list[int] = field(default_factory=list)
     failures: list[str] = field(default_factory=list)
     dead: set[str] = field(default_factory=set)
+    router: Child | None = None
+    aborted: bool = False  # the router died: everything is stopped at once
 
     def __post_init__(self) -> None:
         req = self.req
@@ -130,9 +132,9 @@ class SwarmRun:
     # --- phase 1 -----------------------------------------------------------
 
     def start_router(self) -> None:
-        router = start_router(self.topology, self.logs, self.env)
-        if router is not None:
-            self.children.append(router)
+        self.router = start_router(self.topology, self.logs, self.env)
+        if self.router is not None:
+            self.children.append(self.router)
 
     def start_viewer(self, session: Any, run: argv_of.RunArgs) -> None:
         if self.recording is None:
@@ -190,6 +192,11 @@ class SwarmRun:
         last_status = 0.0
         team = set(self.team)
         while not self.interrupted:
+            if (why := router_failure(self.router)) is not None:
+                self.failures.append(why.split(";")[0])
+                _say(why)
+                self.aborted = True
+                break
             self._note_dead_agents()
             if self.dead and (self.collector.progress_step(team) < 0 and not self.collector.any_estimate()
                               or self.dead == team):
@@ -219,7 +226,7 @@ class SwarmRun:
     def wind_down(self, bar: Progress, shown: int) -> None:
         """Let the last estimates arrive, let the agents leave (stop those that
         do not), and let the viewer finish its recording. Interrupted: stop them all at once."""
-        if self.interrupted:
+        if self.interrupted or self.aborted:
             stop_at_once(self.children)
             return
         live = set(self.team) - self.dead
@@ -256,7 +263,7 @@ class SwarmRun:
         """Write the run folder, print the summary, return the exit code."""
         cfg = self.req.config
         self.collector.finalize(cfg.schedule(self.req.seed))
-        if not self.interrupted:
+        if not self.interrupted and not self.aborted:
             for r, n in self.collector.missing_of_survivors(self.dead).items():
                 self.failures.append(f"agent {r} is missing {n} of {cfg.steps} estimates")
         stamps_s = (np.arange(cfg.steps) + 1) * cfg.dt_s

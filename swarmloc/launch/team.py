@@ -44,6 +44,14 @@ def start_router(topology: Topology, logs: Path, env: dict[str, str]) -> Child |
     return child
 
 
+def router_failure(router: Child | None) -> str | None:
+    """What to say if the router has died: without it nobody hears anybody, so the run stops."""
+    if router is None or router.popen.poll() is None:
+        return None
+    router.expected_exit = True
+    return f"the router died ({router.how_it_ended()}); stopping the run. Last log lines:\n{router.tail()}"
+
+
 def live_sink(rerun: str, connect_url: str) -> str | None:
     """Where the viewer streams live besides its recording: a native viewer's
     URL (``connect``); with ``serve`` the viewer serves its own web viewer, so
