@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from agent.node import ANCHOR, ESTIMATE, INTER_AGENT_CHANNELS, READY, REPLY, REQUEST, AgentNode, AgentSettings, Send
+from agent.faults import FaultSettings, FaultyLink
 from agent.timed import DUTY, TimedAgentNode, TimedSettings
 from protocol.keys import Keys, Leaf
 from protocol.messages import Message, ProtocolError, decode
@@ -60,10 +61,13 @@ class TransportCounters:
 class ZenohAgentTransport:
     """This robot's keys on a Zenoh session."""
 
-    def __init__(self, session: Any, keys: Keys, settings: AgentSettings | TimedSettings, sink: Any) -> None:
+    def __init__(self, session: Any, keys: Keys, settings: AgentSettings | TimedSettings, sink: Any,
+                 faults: FaultSettings | None = None) -> None:
         import zenoh
 
         self.counters = TransportCounters()
+        # Faults injected on what we send teammates (``agent.faults``), if asked for.
+        self.link: FaultyLink[Send] | None = FaultyLink(faults) if faults is not None and faults.active else None
         self._keys = keys
         me = settings.robot_id
         self._sink = sink  # sink(kind, key, raw), called on Zenoh's thread
@@ -148,7 +152,24 @@ class ZenohAgentTransport:
                 raise ProtocolError(f"on {leaf}: {exc}") from None
         return msg
 
-    def send(self, s: Send) -> None:
+    def send(self, s: Send, now_s: float = 0.0) -> None:
+        """Publish ``s``; a message to teammates goes through the injected faults, if any."""
+        if self.link is not None and s.channel in INTER_AGENT_CHANNELS:
+            for m in self.link.offer(s, now_s):
+                self._publish(m)
+            return
+        self._publish(s)
+
+    def send_due(self, now_s: float) -> None:
+        """The held messages whose time has come (injected delays)."""
+        if self.link is not None:
+            for m in self.link.due(now_s):
+                self._publish(m)
+
+    def next_due_s(self) -> float | None:
+        return None if self.link is None else self.link.next_due_s()
+
+    def _publish(self, s: Send) -> None:
         raw = s.msg.encode()
         self._pubs[(s.channel, s.to)].put(raw)
         self.counters.msgs_out[s.channel] += 1
@@ -216,6 +237,9 @@ class AgentLoop:
                 out = node.handle(msg, now)
             self._send(out)
             deadline = node.next_deadline_s()
+            due = transport.next_due_s()
+            if due is not None:
+                deadline = due if deadline is None else min(deadline, due)
             if deadline is not None and deadline < self.sleeping_until_s:
                 self.wake.set()  # only when the main thread would sleep past it
 
@@ -236,7 +260,11 @@ class AgentLoop:
             now = time.monotonic() if now_s is None else now_s
             if self.transport is not None:
                 self._send(self.node.tick(now))
+                self.transport.send_due(now)
             deadline = self.node.next_deadline_s()
+            due = self.transport.next_due_s() if self.transport is not None else None
+            if due is not None:
+                deadline = due if deadline is None else min(deadline, due)
             if exit_at_s is not None:
                 deadline = exit_at_s if deadline is None else min(deadline, exit_at_s)
             timeout = _MAX_SLEEP_S if deadline is None else max(0.0, min(_MAX_SLEEP_S, deadline - now))
@@ -245,8 +273,9 @@ class AgentLoop:
 
     def _send(self, out: list[Send]) -> None:
         assert self.transport is not None
+        now = time.monotonic()
         for s in out:
-            self.transport.send(s)
+            self.transport.send(s, now)
             if s.channel == ESTIMATE:
                 self.node.estimate_sent(s.msg.step, time.monotonic(), time.time())
         if self.node.log:
@@ -275,8 +304,10 @@ def run_agent(
     stop: threading.Event | None = None,
     log: TextIO = sys.stderr,
     exit_with_parent: bool = False,
+    faults: FaultSettings | None = None,
 ) -> dict[str, Any]:
-    """Run until ``stop`` is set (or SIGTERM/SIGINT, or the simhub leaves); return the counters."""
+    """Run until ``stop`` is set (or SIGTERM/SIGINT, or the simhub leaves); return the counters.
+    ``faults``: injected on what the agent sends its teammates (``agent.faults``)."""
     stop = stop or threading.Event()
     node: AgentNode | TimedAgentNode = (TimedAgentNode(settings) if isinstance(settings, TimedSettings)
                                         else AgentNode(settings))
@@ -293,7 +324,7 @@ def run_agent(
         signal.signal(signal.SIGINT, on_signal)
 
     with session_opener() as session:
-        loop.attach(ZenohAgentTransport(session, keys, settings, loop.process))
+        loop.attach(ZenohAgentTransport(session, keys, settings, loop.process, faults))
         loop._say(f"up, waiting for {len(settings.team) - 1} teammates and the simhub")
         parent = os.getppid()
         try:
@@ -315,6 +346,8 @@ def run_agent(
         loop._say(f"refused in all: {loop.rejections.summary()}")
     report = agent_report(node, transport.counters, time.monotonic() - started, loop.rss_samples,
                           dict(loop.rejections.counts))
+    if transport.link is not None:
+        report["injected_faults"] = asdict(transport.link.counters)
     text = (f"agent {me}: done at step {node.done_step}: fused {report['fused']}, gated {report['gated']}, "
             f"skipped {report['skipped']}, rejected {report['rejected']}; inter-agent messages out "
             f"{report['inter_agent_messages_out']} ({report['inter_agent_bytes_out']} B), in "

@@ -133,6 +133,30 @@ def _add_scenario_flags(parser: argparse.ArgumentParser, only: Sequence[str] | N
         )
 
 
+def _add_fault_flags(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("fault injection on inter-agent messages (real time only; default: none)")
+    g.add_argument("--inject-loss", type=_finite_float, default=0.0, metavar="FRACTION",
+                   help="drop this fraction of the belief requests, replies and anchors an agent sends")
+    g.add_argument("--inject-delay-ms", type=_finite_float, default=0.0, metavar="MS",
+                   help="delay every one kept by this much")
+    g.add_argument("--inject-reorder", type=_finite_float, default=0.0, metavar="FRACTION",
+                   help="hold this fraction back 10 ms, so that later ones overtake them")
+
+
+def _faults(args: argparse.Namespace, realtime: bool, seed: int):
+    """The --inject-* settings, or None; real time only (lockstep would wait for a lost message)."""
+    from agent.faults import FaultError, FaultSettings
+
+    try:
+        faults = FaultSettings(args.inject_loss, args.inject_delay_ms / 1000.0, args.inject_reorder, seed)
+    except FaultError as exc:
+        raise CliError(f"--inject-*: {exc}") from None
+    if faults.active and not realtime:
+        raise CliError("fault injection needs real time (--realtime, or an agent with --reply-timeout-s): "
+                       "in lockstep a lost message would be waited for")
+    return faults if faults.active else None
+
+
 def add_zenoh_args(parser: argparse.ArgumentParser, default_mode: str = "peer") -> None:
     """The Zenoh flags every process takes (the zenoh-python examples' set)."""
     g = parser.add_argument_group("zenoh (defaults: loopback only, multicast scouting off)")
@@ -182,6 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help=f"give up if the agents are not all up after this long (default: {DEFAULT_STARTUP_TIMEOUT_S:g})")
     swarm.add_argument("--barrier-timeout-s", type=_finite_float, default=DEFAULT_BARRIER_TIMEOUT_S, metavar="S",
                        help=f"lockstep: drop an agent that is silent for this long (default: {DEFAULT_BARRIER_TIMEOUT_S:g})")
+    _add_fault_flags(swarm)
     swarm.add_argument("--insecure", action="store_true",
                        help="plain TCP with no certificates and no access control (default: every link is mutual "
                             "TLS with a CA made for this run, and each process may publish only its own keys)")
@@ -215,6 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
     timed.add_argument("--lockstep", action="store_true",
                        help="answer teammates only once a lockstep replay says the inputs are complete (Through); "
                             "without it, the agent runs in real time with --reply-timeout-s (default: 0.5 s)")
+    _add_fault_flags(agent)
     _add_child_flags(agent)
     _add_scenario_flags(agent, only=ScenarioConfig.AGENT_SETTINGS)
     add_zenoh_args(agent)
@@ -508,7 +534,10 @@ def _cmd_agent(args: argparse.Namespace, argv: Sequence[str]) -> int:
         raise CliError("--lockstep, --landmark-file and --filter-config go with --anchors (time-stamped inputs)")
     else:
         settings = config.agent_settings(args.id, args.seed, args.reply_timeout_s, _observers(args))
-    run_agent(settings, _session_opener(args), keys, args.report, exit_with_parent=args.exit_with_parent)
+    realtime = settings.reply_timeout_s is not None
+    faults = _faults(args, realtime, args.seed * 1000 + config.team.index(args.id))
+    run_agent(settings, _session_opener(args), keys, args.report, exit_with_parent=args.exit_with_parent,
+              faults=faults)
     return 0
 
 
@@ -632,6 +661,8 @@ def _cmd_swarm_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
     _positive(args, "speed", "reply_timeout_s", "startup_timeout_s", "barrier_timeout_s")
     if args.tap:
         raise CliError("--tap counts the simulator's steps; it does not combine with --source")
+    if args.inject_loss or args.inject_delay_ms or args.inject_reorder:
+        raise CliError("--inject-* go with the simulated swarm, not with --source")
     config = _replay_config(args)
     try:
         folder = Path(parse_source(args.source))
@@ -669,6 +700,7 @@ def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
         reply_timeout_s=args.reply_timeout_s, startup_timeout_s=args.startup_timeout_s,
         barrier_timeout_s=args.barrier_timeout_s, progress=not args.quiet, tap=args.tap,
         command=("swarmloc", *argv), rerun_connect_url=DEFAULT_RERUN_URL, insecure=args.insecure,
+        faults=_faults(args, args.run_mode == "realtime", args.seed),
     )
     try:
         return run_swarm(req)

@@ -157,5 +157,11 @@ class RecordingTransport:
     def decode(self, leaf: str, raw: bytes, key: str | None = None) -> Message:
         return decode(raw)
 
-    def send(self, s: Send) -> None:
+    def send_due(self, now_s: float) -> None:
+        pass
+
+    def next_due_s(self) -> float | None:
+        return None
+
+    def send(self, s: Send, now_s: float = 0.0) -> None:
         self.sent.append(s)

@@ -126,10 +126,12 @@ def aggregate(results: list[SeedResult], methods: Sequence[str]) -> dict[str, di
     for m in methods:
         per_seed = {str(r.seed): r.methods[m].metrics for r in results}
         errs = [r.methods[m].errors for r in results]
-        nees_steps = np.nanmean([e.nees for e in errs], axis=(0, 2))
+        nees = np.asarray([e.nees for e in errs])
+        seen = np.isfinite(nees).any(axis=(0, 2))  # steps with a NEES (a stopped run's last may have none)
+        nees_steps = np.nanmean(nees[:, seen], axis=(0, 2))
         out[m] = _pooled(errs) | _mean_counts(list(per_seed.values())) | {
             "anees_bounds_95": [lo, hi],
-            "anees_steps_in_bounds_frac": float(np.mean((nees_steps >= lo) & (nees_steps <= hi))),
+            "anees_steps_in_bounds_frac": float(np.mean((nees_steps >= lo) & (nees_steps <= hi))) if seen.any() else None,
             "per_robot": {rid: _pooled(errs, i) | _mean_counts([r.methods[m].per_robot[rid] for r in results])
                           for i, rid in enumerate(team)},
             "per_seed": per_seed,

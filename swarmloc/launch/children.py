@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from agent.faults import FaultSettings
 from protocol.session import ZenohOptions
 
 
@@ -42,10 +43,13 @@ class RunArgs:
 
 
 def agent_argv(run: RunArgs, robot_id: str, report: Path, zenoh: ZenohOptions,
-               reply_timeout_s: float | None) -> list[str]:
+               reply_timeout_s: float | None, faults: FaultSettings | None = None) -> list[str]:
     argv = ["agent", "--id", robot_id, *run.argv(), "--report", str(report), *zenoh_argv(zenoh)]
     if reply_timeout_s is not None:
         argv += ["--reply-timeout-s", repr(reply_timeout_s)]
+    if faults is not None:  # each agent seeds its own from --seed and its place in the team
+        argv += ["--inject-loss", repr(faults.loss), "--inject-delay-ms", repr(faults.delay_s * 1000.0),
+                 "--inject-reorder", repr(faults.reorder)]
     return argv
 
 

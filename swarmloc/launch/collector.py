@@ -46,6 +46,16 @@ class Collector:
         self._detections_seen: list[tuple[int, str, int]] = []  # (step, observer, detections of teammates)
         self._queued: list[QueuedSubscriber] = []
 
+    def truncate(self) -> int:
+        """Keep only the steps some estimate reached (an interrupted run): their count."""
+        with self.lock:
+            n = int(self._last_per_robot.max()) + 1
+            for name in ("states", "truth", "est_arrival_s", "det_arrival_s", "robot_detections",
+                         "inter_agent_per_step", "stationary"):
+                setattr(self, name, getattr(self, name)[:n])
+            self._detections_seen = [d for d in self._detections_seen if d[0] < n]
+        return n
+
     def subscribe(self, session: Any, tap: bool) -> list[Any]:
         """Estimates and truth; with ``tap``, also the clock, every detection and
         inter-agent message (an independent count, and latency as an observer sees it).

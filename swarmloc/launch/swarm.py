@@ -19,12 +19,13 @@ import subprocess
 import sys
 import time
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from agent.faults import FaultSettings
 from agent.histogram import MAX_S
 from protocol.keys import Keys
 from protocol.session import open_session
@@ -66,6 +67,7 @@ class SwarmRequest:
     command: tuple[str, ...] = ()
     rerun_connect_url: str = ""  # --rerun connect: the native viewer's gRPC URL
     insecure: bool = False  # plain TCP, no certificates, no access control
+    faults: FaultSettings | None = None  # injected on inter-agent messages (real time)
 
 
 def _ms(value: float | None) -> str:
@@ -124,6 +126,7 @@ class SwarmRun:
             },
             "config": cfg.to_dict(),
             "security": security,
+            "injected_faults": asdict(req.faults) if req.faults else None,
             "rerun": req.rerun,
             "recording": str(self.recording) if self.recording else None,
             "processes": {},
@@ -159,7 +162,7 @@ class SwarmRun:
         self.children.append(self.simhub)
         for rid in self.team:
             argv = argv_of.agent_argv(run, rid, self.out / "agents" / f"{rid}.json", self.topology.agents[rid],
-                                      self.reply_timeout_s)
+                                      self.reply_timeout_s, req.faults)
             self.agents[rid] = spawn(f"agent-{rid}", argv, self.logs, self.env)
             self.children.append(self.agents[rid])
         self.record["processes"].update({c.name: c.popen.pid for c in self.children})
@@ -262,11 +265,13 @@ class SwarmRun:
     def finish(self) -> int:
         """Write the run folder, print the summary, return the exit code."""
         cfg = self.req.config
+        # Stopped early: the run folder holds the steps that were run, not the ones planned.
+        steps = self.collector.truncate() if self.interrupted or self.aborted else cfg.steps
         self.collector.finalize(cfg.schedule(self.req.seed))
         if not self.interrupted and not self.aborted:
             for r, n in self.collector.missing_of_survivors(self.dead).items():
                 self.failures.append(f"agent {r} is missing {n} of {cfg.steps} estimates")
-        stamps_s = (np.arange(cfg.steps) + 1) * cfg.dt_s
+        stamps_s = (np.arange(steps) + 1) * cfg.dt_s
         summary = summarize_run(self.out, self.collector, stamps_s, self.req.seed, self.record, self.failures,
                                 bool(self.interrupted), self.req.tap)
         if not self.interrupted:
