@@ -243,6 +243,10 @@ class AgentNode:
     def _refusal(self, req: BeliefRequest, reason: str) -> Send:
         return Send(REPLY, req.sender, Refusal(self.me, req.stamp_s, req.step, req.sender, reason))
 
+    def queue_lengths(self) -> dict[str, int]:
+        """What waits in the agent's buffers: steps of inputs, and teammates' early requests."""
+        return {"inputs": len(self._inputs), "requests": len(self._early_requests)}
+
     @property
     def busy(self) -> bool:
         """Whether a step is in hand (waiting for replies or the anchor)."""

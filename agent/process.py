@@ -37,6 +37,8 @@ _MSG, _ALIVE, _LOST, _SIMHUB_UP, _SIMHUB_GONE, _OBSERVER = "msg", "alive", "lost
 _LINGER_S = 0.5
 # The main thread's longest sleep: how soon it sees a stop or a lost launcher.
 _MAX_SLEEP_S = 0.5
+# How often an agent with a status file rewrites it.
+STATUS_EVERY_S = 2.0
 
 
 def rss_mb() -> float:
@@ -200,6 +202,9 @@ class AgentLoop:
         self.simhub_seen = False
         self.exit_at_s: float | None = None  # set when the simhub is gone
         self.rejections = Rejections(self._say)
+        self.status_path: Path | None = None  # rewritten every STATUS_EVERY_S while running
+        self._next_status_s = 0.0
+        self._started_s = time.monotonic()
 
     def process(self, kind: str, key: str, raw: bytes, full_key: str | None = None) -> None:
         """One event from Zenoh: ``key`` is the input leaf of a message, or the robot or observer of a token;
@@ -261,6 +266,9 @@ class AgentLoop:
             if self.transport is not None:
                 self._send(self.node.tick(now))
                 self.transport.send_due(now)
+                if self.status_path is not None and now >= self._next_status_s:
+                    self._next_status_s = now + STATUS_EVERY_S
+                    self._write_status(now)
             deadline = self.node.next_deadline_s()
             due = self.transport.next_due_s() if self.transport is not None else None
             if due is not None:
@@ -295,6 +303,17 @@ class AgentLoop:
     def _say(self, text: str) -> None:
         print(f"agent {self.node.me}: {text}", file=self.log, flush=True)
 
+    def _write_status(self, now_s: float) -> None:
+        """This agent's state for whoever watches it (``scripts/soak.py``): replaced whole, never half-written."""
+        assert self.status_path is not None
+        times = os.times()
+        status = {"robot": self.node.me, "wall_s": now_s - self._started_s, "cpu_s": times.user + times.system,
+                  "rss_mb": rss_mb(), "done_step": self.node.done_step, "queues": self.node.queue_lengths(),
+                  "refused": self.rejections.total}
+        tmp = self.status_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(status) + "\n")
+        os.replace(tmp, self.status_path)
+
 
 def run_agent(
     settings: AgentSettings | TimedSettings,
@@ -305,6 +324,7 @@ def run_agent(
     log: TextIO = sys.stderr,
     exit_with_parent: bool = False,
     faults: FaultSettings | None = None,
+    status_path: Path | None = None,
 ) -> dict[str, Any]:
     """Run until ``stop`` is set (or SIGTERM/SIGINT, or the simhub leaves); return the counters.
     ``faults``: injected on what the agent sends its teammates (``agent.faults``)."""
@@ -312,6 +332,9 @@ def run_agent(
     node: AgentNode | TimedAgentNode = (TimedAgentNode(settings) if isinstance(settings, TimedSettings)
                                         else AgentNode(settings))
     loop = AgentLoop(node, log)
+    if status_path is not None:
+        status_path.parent.mkdir(parents=True, exist_ok=True)
+        loop.status_path = status_path
     me = settings.robot_id
     started = time.monotonic()
 

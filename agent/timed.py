@@ -171,6 +171,10 @@ class TimedAgentNode:
     def done_step(self) -> int:
         return self.counters.inputs
 
+    def queue_lengths(self) -> dict[str, int]:
+        """What waits in the agent's buffers: inputs, and teammates' detections not yet answerable."""
+        return {"inputs": len(self._inputs), "requests": len(self._requests)}
+
     @property
     def busy(self) -> bool:
         return self._work is not None

@@ -31,7 +31,8 @@ def one(out: Path, loss: float, seed: int) -> dict:
                        capture_output=True, text=True)
     summary = json.loads((out / "summary.json").read_text())
     m = summary["methods"]["de-ekf"]
-    agents = [json.loads(p.read_text()) for p in sorted((out / "agents").glob("*.json"))]
+    agents = [json.loads(p.read_text()) for p in sorted((out / "agents").glob("*.json"))
+              if not p.name.endswith(".status.json")]
     return {"exit": r.returncode, "error_m": m["pos_mean_err_m"], "anees": m["anees"],
             "fused": sum(a["fused"] for a in agents), "skipped_timeout": sum(a["skipped_timeout"] for a in agents),
             "dropped": sum(a.get("injected_faults", {}).get("dropped", 0) for a in agents)}

@@ -229,6 +229,8 @@ def build_parser() -> argparse.ArgumentParser:
     agent.add_argument("--reply-timeout-s", type=_finite_float, metavar="S",
                        help="skip a partner's reply after this long (real time); default: wait (lockstep)")
     agent.add_argument("--report", type=Path, metavar="FILE.json", help="write the counters here on exit")
+    agent.add_argument("--status", type=Path, metavar="FILE.json",
+                       help="rewrite CPU, memory and queue lengths here every 2 s while running")
     timed = agent.add_argument_group(
         "time-stamped inputs (a live robot or a replayed log; docs/protocol.md, \"Time-stamped inputs\")")
     timed.add_argument("--anchors", choices=ANCHOR_POLICIES,
@@ -537,7 +539,7 @@ def _cmd_agent(args: argparse.Namespace, argv: Sequence[str]) -> int:
     realtime = settings.reply_timeout_s is not None
     faults = _faults(args, realtime, args.seed * 1000 + config.team.index(args.id))
     run_agent(settings, _session_opener(args), keys, args.report, exit_with_parent=args.exit_with_parent,
-              faults=faults)
+              faults=faults, status_path=args.status)
     return 0
 
 

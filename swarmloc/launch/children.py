@@ -44,7 +44,8 @@ class RunArgs:
 
 def agent_argv(run: RunArgs, robot_id: str, report: Path, zenoh: ZenohOptions,
                reply_timeout_s: float | None, faults: FaultSettings | None = None) -> list[str]:
-    argv = ["agent", "--id", robot_id, *run.argv(), "--report", str(report), *zenoh_argv(zenoh)]
+    argv = ["agent", "--id", robot_id, *run.argv(), "--report", str(report),
+            "--status", str(report.with_suffix(".status.json")), *zenoh_argv(zenoh)]
     if reply_timeout_s is not None:
         argv += ["--reply-timeout-s", repr(reply_timeout_s)]
     if faults is not None:  # each agent seeds its own from --seed and its place in the team
