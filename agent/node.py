@@ -121,6 +121,7 @@ class AgentCounters:
     stale: int = 0  # replies or requests for a step no longer current
     dropped_inputs: int = 0  # inputs beyond max_buffered_steps
     too_far: int = 0  # inputs for a step beyond max_buffered_steps ahead: refused
+    lost_steps: int = 0  # steps whose inputs never came (paused, cut off): dead-reckoned, no estimate
 
     @property
     def skipped(self) -> int:
@@ -183,6 +184,10 @@ class AgentNode:
         self.counters = AgentCounters()
         self.done_step = -1
         self._final_key: RankKey | None = None
+        self._held_control: tuple[float, float, float] | None = None  # (v, ω, dt) of the last step we moved in
+        # Cut off and back: the team may be far ahead, so the next inputs are taken
+        # however far beyond the buffer's window they are (once, by the jump).
+        self._rejoining = False
         self._final_is_anchor = False
         self._final_belief: tuple[Pose, Cov3] | None = None
         self._inputs: dict[int, _StepInputs] = {}
@@ -192,6 +197,7 @@ class AgentNode:
         # belief at every step of the period: later detections of it need no message.
         self._anchor_belief: tuple[int, Belief] | None = None
         self._announced_period = -1
+        self._anchor_sent: Anchor | None = None  # our last anchor announcement, said again to a teammate back
         self._anchor_wait_since_s: float | None = None
         self._work: _StepWork | None = None
         self._early_requests: list[BeliefRequest] = []
@@ -287,13 +293,24 @@ class AgentNode:
             return self._on_prior(msg, now_s)
         return self._reject(rj.UNEXPECTED, f"unexpected {msg.KIND} message from {msg.sender!r}")
 
+    def rejoin(self) -> None:
+        """We were cut off from the team (paused, or the network) and are back."""
+        self._rejoining = True
+
     def peer_alive(self, robot_id: str, now_s: float) -> list[Send]:
         if robot_id not in self.team_set or robot_id == self.me:
             return []
+        came_back = robot_id in self._lost
         self._lost.discard(robot_id)
         was_ready = self.ready
         self._seen.add(robot_id)
-        return self._ready_message() if self.ready and not was_ready else []
+        out = self._ready_message() if self.ready and not was_ready else []
+        # A teammate back from a pause or a cut missed this period's anchor, and
+        # in lockstep would wait for it: the anchor says it again.
+        anchor = self._anchor_sent
+        if came_back and anchor is not None and anchor.period == self.period_of(self.done_step + 1):
+            out.append(Send(ANCHOR, None, anchor))
+        return out
 
     def peer_lost(self, robot_id: str, now_s: float) -> list[Send]:
         """A teammate's agent is gone: skip what we wait for from it."""
@@ -343,7 +360,7 @@ class AgentNode:
         if k <= self.done_step or (self._work is not None and k == self._work.step):
             self.counters.stale += 1
             return None
-        if k > self.done_step + self.settings.max_buffered_steps:
+        if k > self.done_step + self.settings.max_buffered_steps and not self._rejoining:
             # Kept, it would take the place of a real input: refused, so the window
             # below always has room for every step it covers.
             self.counters.too_far += 1
@@ -408,6 +425,9 @@ class AgentNode:
         while self._work is None and self.filter is not None:
             k = self.done_step + 1
             inputs = self._inputs.get(k)
+            if inputs is None and self._rejoining and (later := self._first_complete_after(k)) is not None:
+                self._skip_lost_steps(k, later)
+                continue
             if inputs is None or not inputs.complete():
                 break
             still = self.stationary_at(k)
@@ -424,6 +444,36 @@ class AgentNode:
             anchor_timed_out = False
         return out
 
+    def _first_complete_after(self, k: int) -> int | None:
+        """The first step after ``k`` whose inputs are all here, if ``k`` has none at all.
+
+        Asked only after a cut (``rejoin``): a robot's inputs come in step
+        order on one key, so when a later step's are here and none of ``k``'s,
+        those of ``k`` went out while we were cut off, and will never come."""
+        later = [j for j, inputs in self._inputs.items() if j > k and inputs.complete()]
+        return min(later) if later else None
+
+    def _skip_lost_steps(self, k: int, later: int) -> None:
+        """Dead-reckon through steps ``k`` .. ``later - 1``, whose inputs were lost,
+        with the last control we moved by (none while we stood still); no estimate
+        is published for them, and no teammate's request for them is answered."""
+        f = self.filter
+        assert f is not None
+        # As a time-stamped agent does across a gap: the last control held, its
+        # noise each step. Widening the belief further was tried: a wide prior
+        # makes the first range-bearing fix collapse onto a wrong heading.
+        for j in range(k, later):
+            if self.stationary_at(j) != self.me and self._held_control is not None:
+                f.predict(*self._held_control)
+        self.counters.lost_steps += later - k
+        self.done_step = later - 1
+        self._final_key = None
+        self._rejoining = False
+        for j in [j for j in self._inputs if j < later]:
+            del self._inputs[j]
+        self.warnings.append(f"the inputs of steps {k} to {later - 1} never came (a pause, or the network): "
+                             "dead-reckoned through them with the last control")
+
     def _start_step(self, k: int, inputs: _StepInputs, still: str, period: int, now_s: float) -> list[Send]:
         f = self.filter
         assert f is not None and inputs.odom is not None
@@ -434,13 +484,15 @@ class AgentNode:
         if still == self.me:
             if self._announced_period != period:
                 self._announced_period = period
-                out.append(Send(ANCHOR, None, Anchor(self.me, stamp, k, period, f.pose.x_m, f.pose.y_m)))
+                self._anchor_sent = Anchor(self.me, stamp, k, period, f.pose.x_m, f.pose.y_m)
+                out.append(Send(ANCHOR, None, self._anchor_sent))
             self.counters.skipped_order += len(robot_detections)
             self._work = _StepWork(k, stamp, RankKey(0.0, self.me), still, True, None, now_s,
                                    bool(robot_detections), inputs.sent_s)
         else:
             odo = inputs.odom
             f.predict(odo.v_mps, odo.omega_radps, odo.dt_s)
+            self._held_control = (odo.v_mps, odo.omega_radps, odo.dt_s)
             anchor = self._anchors.get(period)
             timeout = self.settings.reply_timeout_s
             if anchor is None:

@@ -27,14 +27,17 @@ from agent.node import ANCHOR, ESTIMATE, INTER_AGENT_CHANNELS, READY, REPLY, REQ
 from agent.faults import FaultSettings, FaultyLink
 from agent.timed import DUTY, TimedAgentNode, TimedSettings
 from protocol.keys import Keys, Leaf
-from protocol.messages import Message, ProtocolError, decode
+from protocol.messages import End, Message, ProtocolError, decode
 from protocol.rejections import Rejections
 from protocol.session import declare_publisher, direct
 
 # Subscriber kinds the agent accepts on each of its keys.
 _MSG, _ALIVE, _LOST, _SIMHUB_UP, _SIMHUB_GONE, _OBSERVER = "msg", "alive", "lost", "simhub-up", "simhub-gone", "observer"
-# After the simhub leaves, finish the step in hand, then exit.
+# After the simhub ends the run, finish the step in hand, then exit.
 _LINGER_S = 0.5
+# A simhub that vanished without ending the run (we were paused, or the
+# network failed) is waited for this long before the agent gives up.
+REJOIN_S = 60.0
 # The main thread's longest sleep: how soon it sees a stop or a lost launcher.
 _MAX_SLEEP_S = 0.5
 # How often an agent with a status file rewrites it.
@@ -200,7 +203,8 @@ class AgentLoop:
         self._next_rss_step = 0
         self.sleeping_until_s = float("inf")  # when the main thread wakes next
         self.simhub_seen = False
-        self.exit_at_s: float | None = None  # set when the simhub is gone
+        self.exit_at_s: float | None = None  # set when the run ends, or the simhub is lost
+        self.waiting_for_simhub = False  # lost without an End: it may come back
         self.rejections = Rejections(self._say)
         self.status_path: Path | None = None  # rewritten every STATUS_EVERY_S while running
         self._next_status_s = 0.0
@@ -219,9 +223,16 @@ class AgentLoop:
             if kind in (_SIMHUB_UP, _SIMHUB_GONE):
                 if kind == _SIMHUB_UP:
                     self.simhub_seen = True
+                    if self.waiting_for_simhub:
+                        self.waiting_for_simhub = False
+                        self.exit_at_s = None
+                        node.rejoin()
+                        self._say("the simhub is back: rejoining")
                 elif self.simhub_seen and self.exit_at_s is None:
-                    self._say("the simhub is gone: finishing and exiting")
-                    self.exit_at_s = now + (_LINGER_S if node.busy else 0.0)
+                    self._say(f"the simhub is gone without ending the run (a pause, or the network): "
+                              f"waiting up to {REJOIN_S:g} s for it")
+                    self.waiting_for_simhub = True
+                    self.exit_at_s = now + REJOIN_S
                     self.wake.set()
                 return
             if kind == _OBSERVER:
@@ -238,6 +249,12 @@ class AgentLoop:
                 except ProtocolError as exc:
                     node.counters.rejected += 1
                     self.rejections.note(exc.kind, f"a message {exc}", now)
+                    return
+                if isinstance(msg, End) and msg.sender == "simhub":
+                    self._say(f"the simhub ended the run after {msg.inputs} inputs: finishing and exiting")
+                    self.waiting_for_simhub = False
+                    self.exit_at_s = now + (_LINGER_S if node.busy else 0.0)
+                    self.wake.set()
                     return
                 out = node.handle(msg, now)
             self._send(out)

@@ -171,6 +171,9 @@ class TimedAgentNode:
     def done_step(self) -> int:
         return self.counters.inputs
 
+    def rejoin(self) -> None:
+        """Back from a cut: stamped inputs need nothing (the filter predicts across any gap)."""
+
     def queue_lengths(self) -> dict[str, int]:
         """What waits in the agent's buffers: inputs, and teammates' detections not yet answerable."""
         return {"inputs": len(self._inputs), "requests": len(self._requests)}

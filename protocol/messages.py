@@ -26,7 +26,7 @@ import msgpack
 from protocol.ids import SIMHUB, IdError, validate_robot_id
 
 SCHEMA_MAJOR = 1
-SCHEMA_MINOR = 2  # 1.1: the Sensors message; 1.2: time-stamped inputs (Motion, Frame, Through, Seen, Answer, Duty)
+SCHEMA_MINOR = 3  # 1.1: Sensors; 1.2: time-stamped inputs (Motion, Frame, Through, Seen, Answer, Duty); 1.3: End
 
 # Tolerances for covariance checks on decode: values come from filters that
 # keep symmetry by construction, so only rounding is forgiven.
@@ -533,10 +533,21 @@ class Duty(Message):
             raise ProtocolError(f"end_s ({self.end_s}) must be after stamp_s ({self.stamp_s})")
 
 
+@dataclass(frozen=True, slots=True)
+class End(Message):
+    """The source's last word to the agent whose inputs key it comes on: the
+    run is over, after ``inputs`` inputs in all. An agent that loses its
+    source without an End was cut off (a pause, a network fault): it waits
+    for the source to come back instead of leaving."""
+
+    KIND: ClassVar[str] = "end"
+    inputs: Count
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.KIND: cls
     for cls in (Tick, Odometry, Detection, Sensors, Truth, Estimate, Prior, Ready, Anchor, BeliefRequest, Belief, Refusal,
-                Motion, Frame, Through, Seen, Answer, Duty)
+                Motion, Frame, Through, Seen, Answer, Duty, End)
 }
 
 

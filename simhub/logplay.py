@@ -28,7 +28,7 @@ from typing import Any, TextIO
 from agent.models import rowmajor_of
 from protocol.keys import Keys, Leaf
 from protocol.ids import SIMHUB
-from protocol.messages import Estimate, Frame, Motion, Prior, ProtocolError, Ready, Through, Truth, decode
+from protocol.messages import End, Estimate, Frame, Motion, Prior, ProtocolError, Ready, Through, Truth, decode
 from protocol.session import declare_publisher, direct
 from simhub.config import LOCKSTEP
 from simhub.hub import Hub, SimhubError, SimhubOptions
@@ -206,6 +206,8 @@ class LogPlayer(Hub):
                 self._barrier(list(self.team), self._last_sample_s())
             except SimhubError as exc:
                 self._say(f"at the end: {exc}")
+        for rid in self.team:  # the run is over: an agent that loses us now may leave
+            self.pubs[(Leaf.SENSORS, rid)].put(End(SIMHUB, self.inputs.end_s, self.sent[rid]).encode())
         self.finished = True
         self.stats["wall_s"] = time.monotonic() - t0
         self.stats["sent"] = dict(self.sent)

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from protocol.keys import Keys, Leaf
-from protocol.messages import Estimate, ProtocolError, Ready, Sensors, decode, encode_map
+from protocol.messages import End, Estimate, ProtocolError, Ready, Sensors, decode, encode_map
 from protocol.session import QueuedSubscriber, declare_publisher, direct
 from simhub.config import LOCKSTEP, REALTIME, ScenarioConfig
 from simhub.hub import Hub, SimhubError, SimhubOptions
@@ -70,7 +70,7 @@ class Simhub(Hub):
         self.estimates_of: dict[int, set[str]] = {}
         self.last_step_of: dict[str, int] = {}  # each agent's newest estimate, late ones too
         self.stats: dict[str, Any] = {"late_estimates": 0, "late_steps": 0, "rejected": 0, "steps": 0,
-                                      "dropped_agents": [], "dropped_for_silence": [], "readmitted": 0, "mode": options.mode, "speed": options.speed}
+                                      "dropped_agents": [], "dropped_for_silence": [], "readmitted": 0, "rejoined": [], "mode": options.mode, "speed": options.speed}
         self._published_step = -1
         self._closed_step = -1  # estimates of this step and earlier were already judged
         self.finished = False  # after the last step, agents leaving is expected
@@ -117,6 +117,10 @@ class Simhub(Hub):
                 return
             if kind == "alive":
                 self.alive.add(robot)
+                if robot in self.gone:  # back from a pause or a cut: it rejoins with its next estimate
+                    self.gone.discard(robot)
+                    self.stats["rejoined"].append(robot)
+                    self._say(f"agent {robot} is back (its liveliness token returned)")
             elif robot in self.alive and not self.finished:
                 self.alive.discard(robot)
                 self.gone.add(robot)
@@ -251,6 +255,9 @@ class Simhub(Hub):
             if (set(self.team) - self.dropped) - got:
                 self.stats["late_steps"] += 1
             self._wait_for_stragglers(self._published_step)
+        for rid in self.team:  # the run is over: an agent that loses us now may leave
+            self.pubs[(Leaf.SENSORS, rid)].put(End("simhub", (self._published_step + 1) * self.config.dt_s,
+                                                   self.stats["steps"]).encode())
         self.finished = True
         if self._queued_estimates is not None:
             self.stats["rejected"] += self._queued_estimates.errors

@@ -28,6 +28,7 @@ from protocol.messages import (
     Truth,
     Answer,
     Duty,
+    End,
     Frame,
     Motion,
     Seen,
@@ -55,6 +56,7 @@ EXAMPLES = [
     Seen("robot1", 12.5, "robot2", 2.5, -3.1, 1.5, -2.0, 0.3, COV, False),
     Answer("robot2", 12.5, "robot1", "target", "fused", 1.0, 0.5, -0.2, COV),
     Duty("robot3", 40.0, 50.0),
+    End("simhub", 50.0, 1000),
     Sensors("r1", 0.05, 0, 0.2, -0.4, 0.05, (("r3", 2.5, -3.1), ("L2", 7.0, math.pi)), 1.7e9),
     Sensors("r4", 0.05, 0, 0.2, 0.0, 0.05, (), 0.0),
 ]

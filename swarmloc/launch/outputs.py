@@ -79,6 +79,13 @@ def rejections(launcher: int, agents: dict[str, dict[str, Any] | None], simhub_s
     return out | {"total": sum(out.values()), "per_agent": per_agent, "by_kind": dict(sorted(by_kind.items()))}
 
 
+def gaps_of(col: Collector, simhub_stats: dict[str, Any]) -> dict[str, int]:
+    """Missing estimates of the agents the simhub saw come back: a gap in their
+    track, not a failure of the run."""
+    rejoined = set(simhub_stats.get("rejoined", []))
+    return {r: n for r, n in col.missing_of_survivors(set()).items() if r in rejoined}
+
+
 def transport_summary(col: Collector, reports: dict[str, dict[str, Any] | None], result: MethodResult,
                       simhub_stats: dict[str, Any], tapped: bool) -> dict[str, Any]:
     """Messages, detections and latencies of the run. Counts only the tap takes
@@ -184,7 +191,11 @@ def summarize_run(out: Path, col: Collector, stamps_s: np.ndarray, seed: int, ru
         "viewer": read_json(out / "viewer.json"),
         "failures": failures,
         "warnings": [f"agent {r} was dropped from the lockstep barrier for silence: the run is no longer "
-                     "deterministic" for r in simhub_stats.get("dropped_for_silence", [])],
+                     "deterministic" for r in simhub_stats.get("dropped_for_silence", [])]
+                    + [f"agent {r} was cut off and rejoined: {n} of its estimates are missing (a gap)"
+                       for r, n in gaps_of(col, simhub_stats).items()],
+        # Estimates missing from agents that were cut off (paused, a network fault) and came back.
+        "gaps": gaps_of(col, simhub_stats),
         "interrupted": interrupted,
     }
     write_run_folder(out, summary, seed_result, col, tapped)

@@ -35,7 +35,7 @@ from swarmloc.eval.progress import Progress
 from swarmloc.eval.report import clear_outputs, markdown_table, write_json
 from swarmloc.launch import children as argv_of
 from swarmloc.launch.collector import Collector
-from swarmloc.launch.outputs import HEADLINE_LATENCIES, SWARM_OUTPUTS, summarize_run
+from swarmloc.launch.outputs import HEADLINE_LATENCIES, SWARM_OUTPUTS, read_json, summarize_run
 from swarmloc.launch.supervisor import Child, spawn, stop_children
 from swarmloc.launch.team import (SERVE_INFO, finish_viewer, live_sink, note_live_server, router_failure, start_router,
                                   start_viewer, stop_at_once, stop_live_sink)
@@ -269,7 +269,8 @@ class SwarmRun:
         steps = self.collector.truncate() if self.interrupted or self.aborted else cfg.steps
         self.collector.finalize(cfg.schedule(self.req.seed))
         if not self.interrupted and not self.aborted:
-            for r, n in self.collector.missing_of_survivors(self.dead).items():
+            rejoined = set((read_json(self.out / "simhub.json") or {}).get("rejoined", []))
+            for r, n in self.collector.missing_of_survivors(self.dead | rejoined).items():
                 self.failures.append(f"agent {r} is missing {n} of {cfg.steps} estimates")
         stamps_s = (np.arange(steps) + 1) * cfg.dt_s
         summary = summarize_run(self.out, self.collector, stamps_s, self.req.seed, self.record, self.failures,

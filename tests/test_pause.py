@@ -1,0 +1,78 @@
+"""A paused agent (SIGSTOP for 15 s, as in a radio blackout, then SIGCONT) rejoins.
+
+Zenoh's 10 s lease ends its links meanwhile: the others go on without it.
+On SIGCONT it finds the simhub gone without an End, so it waits for it
+instead of leaving; its links come back, it dead-reckons through the steps
+whose inputs it lost, and takes the next ones. Its track has a gap, counted
+in summary.json, and no failure.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from simhub.config import ScenarioConfig
+from simhub.scenario import simulate
+from swarmloc.eval.methods import run_de_ekf
+from tests.test_swarm import read_states
+
+ROBOTS, SEED, P = 3, 4, 0.5
+
+
+def _wait_for_step(out: Path, step: int, timeout_s: float = 90.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            if json.loads((out / "status.json").read_text())["step"] > step:
+                return
+        except (OSError, ValueError, KeyError):
+            pass
+        time.sleep(0.05)
+    raise AssertionError(f"the run did not reach step {step}")
+
+
+# Lockstep outruns the wall clock once the paused agent is dropped: its run is
+# made long enough to still be going when the agent comes back. By then the
+# team is some 100 s of its time ahead, and the EKF does not re-localize from
+# that far (docs/benchmarks.md): only real time is held to an accuracy here.
+@pytest.mark.parametrize("mode, steps", [("--realtime", 1200), ("--lockstep", 5000)])
+def test_an_agent_paused_for_15_s_rejoins_and_recovers(runs, tmp_path, mode, steps):
+    out = tmp_path / "run"
+    p = runs.start(out, "--robots", str(ROBOTS), "--steps", str(steps), "--seed", str(SEED), "--p", str(P), mode)
+    _wait_for_step(out, 200)
+    pid = json.loads((out / "run.json").read_text())["processes"]["agent-r2"]
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        time.sleep(15.0)
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    _, stderr = p.communicate(timeout=300)
+    assert p.returncode == 0, stderr
+    log = (out / "logs" / "agent-r2.log").read_text()
+    assert "the simhub is gone without ending the run" in log and "the simhub is back: rejoining" in log
+    assert "never came (a pause, or the network): dead-reckoned" in log
+    report = json.loads((out / "agents" / "r2.json").read_text())
+    assert report["done_step"] == steps - 1 and report["lost_steps"] > 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["failures"] == [] and 0 < summary["gaps"]["r2"] < steps - 200
+    assert "r2" in json.loads((out / "simhub.json").read_text())["rejoined"]
+
+    got = read_states(out / "estimates" / "de-ekf.csv", steps, ROBOTS)
+    sc = simulate(ScenarioConfig(steps=steps, robots=ROBOTS, p=P), SEED)
+    ref = run_de_ekf(sc).states
+    truth = np.array([[[t.x_m, t.y_m] for t in step.truth] for step in sc.steps])
+    tail = slice(steps - 200, steps)  # well after it came back
+    err = np.linalg.norm(got[tail, 1, :2] - truth[tail, 1], axis=1)
+    err_ref = np.linalg.norm(ref[tail, 1, :2] - truth[tail, 1], axis=1)
+    assert np.isfinite(err).all()
+    print(f"{mode}: r2's mean error over the last 200 steps {np.mean(err):.3f} m, uninterrupted {np.mean(err_ref):.3f} m")
+    if mode == "--realtime":
+        # Close to an uninterrupted run's: within a few centimetres (both are a few cm off truth).
+        assert np.mean(err) < np.mean(err_ref) + 0.05, (np.mean(err), np.mean(err_ref))
