@@ -73,3 +73,18 @@ def runs():
     r = Runs()
     yield r
     r.cleanup()
+
+
+def wait_for_step(out: Path, step: int, timeout_s: float = 90.0) -> None:
+    """Wait until a running swarm's status.json says it is past ``step``."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            if json.loads((out / "status.json").read_text())["step"] > step:
+                return
+        except (OSError, ValueError, KeyError):
+            pass
+        time.sleep(0.05)
+    raise AssertionError(f"the run did not reach step {step} within {timeout_s:g} s")

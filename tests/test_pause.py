@@ -13,7 +13,6 @@ import json
 import os
 import signal
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,21 +20,10 @@ import pytest
 from simhub.config import ScenarioConfig
 from simhub.scenario import simulate
 from swarmloc.eval.methods import run_de_ekf
+from tests.conftest import wait_for_step
 from tests.test_swarm import read_states
 
 ROBOTS, SEED, P = 3, 4, 0.5
-
-
-def _wait_for_step(out: Path, step: int, timeout_s: float = 90.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            if json.loads((out / "status.json").read_text())["step"] > step:
-                return
-        except (OSError, ValueError, KeyError):
-            pass
-        time.sleep(0.05)
-    raise AssertionError(f"the run did not reach step {step}")
 
 
 # Lockstep outruns the wall clock once the paused agent is dropped: its run is
@@ -46,7 +34,7 @@ def _wait_for_step(out: Path, step: int, timeout_s: float = 90.0) -> None:
 def test_an_agent_paused_for_15_s_rejoins_and_recovers(runs, tmp_path, mode, steps):
     out = tmp_path / "run"
     p = runs.start(out, "--robots", str(ROBOTS), "--steps", str(steps), "--seed", str(SEED), "--p", str(P), mode)
-    _wait_for_step(out, 200)
+    wait_for_step(out, 200)
     pid = json.loads((out / "run.json").read_text())["processes"]["agent-r2"]
     os.kill(pid, signal.SIGSTOP)
     try:

@@ -26,24 +26,12 @@ from simhub.config import ScenarioConfig
 from simhub.scenario import simulate
 from swarmloc.eval.methods import run_de_ekf
 from swarmloc.launch.secure import secure_options
-from tests.conftest import SWARMLOC
+from tests.conftest import SWARMLOC, wait_for_step
 from tests.test_swarm import read_states
 
 STEPS, ROBOTS, SEED, P = 1500, 5, 6, 0.5
 TEAM = tuple(f"r{i}" for i in range(1, ROBOTS + 1))
 EYE = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
-
-
-def wait_for_step(out: Path, step: int, timeout_s: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            if json.loads((out / "status.json").read_text())["step"] > step:
-                return
-        except (OSError, ValueError, KeyError):
-            pass
-        time.sleep(0.05)
-    raise AssertionError(f"the run did not reach step {step} within {timeout_s} s")
 
 
 def member(out: Path, name: str) -> ZenohOptions:

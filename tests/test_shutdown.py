@@ -14,17 +14,13 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import wait_for_step
 
-def _wait_started(out: Path, timeout_s: float = 90.0) -> dict:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            if json.loads((out / "status.json").read_text())["step"] > 40:
-                return json.loads((out / "run.json").read_text())
-        except (OSError, ValueError, KeyError):
-            pass
-        time.sleep(0.05)
-    raise AssertionError("the run did not start")
+
+def _wait_started(out: Path) -> dict:
+    """The run's record, once it is past step 40."""
+    wait_for_step(out, 40)
+    return json.loads((out / "run.json").read_text())
 
 
 def _gone(pids: list[int], timeout_s: float = 20.0) -> list[int]:
