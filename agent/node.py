@@ -297,6 +297,37 @@ class AgentNode:
         """We were cut off from the team (paused, or the network) and are back."""
         self._rejoining = True
 
+    def snapshot(self) -> dict | None:
+        """What a restarted agent resumes from: the belief after the last step
+        taken. None while a step is in hand (its prediction is not final)."""
+        f = self.filter
+        if f is None or self._work is not None:
+            return None
+        return {"robot": self.me, "done_step": self.done_step, "pose": [f.pose.x_m, f.pose.y_m, f.pose.yaw_rad],
+                "cov": list(f.cov), "held_control": list(self._held_control) if self._held_control else None}
+
+    def resume(self, snap: dict) -> None:
+        """Start from a snapshot of this robot's belief (a restart), as if just
+        back from a cut: the next inputs may be far ahead. ValueError if it is
+        not a usable snapshot of ours."""
+        try:
+            pose = Pose(*(float(v) for v in snap["pose"]))
+            cov = tuple(float(v) for v in snap["cov"])
+            done_step = int(snap["done_step"])
+            held = snap["held_control"]
+            held_control = None if held is None else tuple(float(v) for v in held)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"not a belief snapshot: {exc}") from None
+        if snap.get("robot") != self.me or len(cov) != 6 or (held_control is not None and len(held_control) != 3):
+            raise ValueError(f"not a belief snapshot of {self.me!r}")
+        if not all(math.isfinite(v) for v in (*pose, *cov)) or done_step < -1:
+            raise ValueError("the snapshot holds a value that is not finite")
+        s = self.settings
+        self.filter = RobotFilter(self.me, pose, cov, s.control_noise, s.measurement_noise, s.gate_nis)  # type: ignore[arg-type]
+        self.done_step = done_step
+        self._held_control = held_control  # type: ignore[assignment]
+        self._rejoining = True
+
     def peer_alive(self, robot_id: str, now_s: float) -> list[Send]:
         if robot_id not in self.team_set or robot_id == self.me:
             return []

@@ -42,6 +42,19 @@ REJOIN_S = 60.0
 _MAX_SLEEP_S = 0.5
 # How often an agent with a status file rewrites it.
 STATUS_EVERY_S = 2.0
+# How often an agent that persists its belief writes it (one small file, fsynced).
+PERSIST_EVERY_S = 1.0
+
+
+def write_durably(path: Path, text: str) -> None:
+    """Replace ``path`` with ``text`` so that a crash at any moment leaves the old
+    file or the new one, never a part: a temporary file, fsync, rename."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
 
 
 def rss_mb() -> float:
@@ -208,6 +221,8 @@ class AgentLoop:
         self.rejections = Rejections(self._say)
         self.status_path: Path | None = None  # rewritten every STATUS_EVERY_S while running
         self._next_status_s = 0.0
+        self.persist_path: Path | None = None  # the belief, for a restart, every PERSIST_EVERY_S
+        self._next_persist_s = 0.0
         self._started_s = time.monotonic()
 
     def process(self, kind: str, key: str, raw: bytes, full_key: str | None = None) -> None:
@@ -286,6 +301,11 @@ class AgentLoop:
                 if self.status_path is not None and now >= self._next_status_s:
                     self._next_status_s = now + STATUS_EVERY_S
                     self._write_status(now)
+                if self.persist_path is not None and now >= self._next_persist_s:
+                    snap = self.node.snapshot() if isinstance(self.node, AgentNode) else None
+                    if snap is not None:  # else: a step in hand, try again at the next wake-up
+                        write_durably(self.persist_path, json.dumps(snap) + "\n")
+                        self._next_persist_s = now + PERSIST_EVERY_S
             deadline = self.node.next_deadline_s()
             due = self.transport.next_due_s() if self.transport is not None else None
             if due is not None:
@@ -342,6 +362,8 @@ def run_agent(
     exit_with_parent: bool = False,
     faults: FaultSettings | None = None,
     status_path: Path | None = None,
+    persist_path: Path | None = None,
+    resume_path: Path | None = None,
 ) -> dict[str, Any]:
     """Run until ``stop`` is set (or SIGTERM/SIGINT, or the simhub leaves); return the counters.
     ``faults``: injected on what the agent sends its teammates (``agent.faults``)."""
@@ -349,6 +371,13 @@ def run_agent(
     node: AgentNode | TimedAgentNode = (TimedAgentNode(settings) if isinstance(settings, TimedSettings)
                                         else AgentNode(settings))
     loop = AgentLoop(node, log)
+    if resume_path is not None and isinstance(node, AgentNode):
+        try:
+            node.resume(json.loads(resume_path.read_text()))
+            loop._say(f"resumed from its belief after step {node.done_step} ({resume_path})")
+        except (OSError, ValueError) as exc:
+            loop._say(f"cannot resume from {resume_path} ({exc}): waiting for a prior instead")
+    loop.persist_path = persist_path
     if status_path is not None:
         status_path.parent.mkdir(parents=True, exist_ok=True)
         loop.status_path = status_path

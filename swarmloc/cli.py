@@ -207,6 +207,9 @@ def build_parser() -> argparse.ArgumentParser:
     swarm.add_argument("--barrier-timeout-s", type=_finite_float, default=DEFAULT_BARRIER_TIMEOUT_S, metavar="S",
                        help=f"lockstep: drop an agent that is silent for this long (default: {DEFAULT_BARRIER_TIMEOUT_S:g})")
     _add_fault_flags(swarm)
+    swarm.add_argument("--restart", action="store_true",
+                       help="start an agent that dies again (up to 3 times), from the belief it persists once a "
+                            "second; it rejoins the running team, and its track has a gap")
     swarm.add_argument("--insecure", action="store_true",
                        help="plain TCP with no certificates and no access control (default: every link is mutual "
                             "TLS with a CA made for this run, and each process may publish only its own keys)")
@@ -231,6 +234,10 @@ def build_parser() -> argparse.ArgumentParser:
     agent.add_argument("--report", type=Path, metavar="FILE.json", help="write the counters here on exit")
     agent.add_argument("--status", type=Path, metavar="FILE.json",
                        help="rewrite CPU, memory and queue lengths here every 2 s while running")
+    agent.add_argument("--persist", type=Path, metavar="FILE.json",
+                       help="write the belief here (durably, once a second), for --resume after a crash")
+    agent.add_argument("--resume", type=Path, metavar="FILE.json",
+                       help="start from the belief a --persist file holds, and rejoin the running team")
     timed = agent.add_argument_group(
         "time-stamped inputs (a live robot or a replayed log; docs/protocol.md, \"Time-stamped inputs\")")
     timed.add_argument("--anchors", choices=ANCHOR_POLICIES,
@@ -539,7 +546,7 @@ def _cmd_agent(args: argparse.Namespace, argv: Sequence[str]) -> int:
     realtime = settings.reply_timeout_s is not None
     faults = _faults(args, realtime, args.seed * 1000 + config.team.index(args.id))
     run_agent(settings, _session_opener(args), keys, args.report, exit_with_parent=args.exit_with_parent,
-              faults=faults, status_path=args.status)
+              faults=faults, status_path=args.status, persist_path=args.persist, resume_path=args.resume)
     return 0
 
 
@@ -663,8 +670,8 @@ def _cmd_swarm_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
     _positive(args, "speed", "reply_timeout_s", "startup_timeout_s", "barrier_timeout_s")
     if args.tap:
         raise CliError("--tap counts the simulator's steps; it does not combine with --source")
-    if args.inject_loss or args.inject_delay_ms or args.inject_reorder:
-        raise CliError("--inject-* go with the simulated swarm, not with --source")
+    if args.inject_loss or args.inject_delay_ms or args.inject_reorder or args.restart:
+        raise CliError("--inject-* and --restart go with the simulated swarm, not with --source")
     config = _replay_config(args)
     try:
         folder = Path(parse_source(args.source))
@@ -702,7 +709,7 @@ def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
         reply_timeout_s=args.reply_timeout_s, startup_timeout_s=args.startup_timeout_s,
         barrier_timeout_s=args.barrier_timeout_s, progress=not args.quiet, tap=args.tap,
         command=("swarmloc", *argv), rerun_connect_url=DEFAULT_RERUN_URL, insecure=args.insecure,
-        faults=_faults(args, args.run_mode == "realtime", args.seed),
+        faults=_faults(args, args.run_mode == "realtime", args.seed), restart=args.restart,
     )
     try:
         return run_swarm(req)

@@ -46,6 +46,8 @@ from swarmloc.launch.secure import plan_network
 _LAST_ESTIMATES_S = 2.0
 _AGENTS_LEAVE_S = 3.0
 _STATUS_EVERY_S = 1.0
+# --restart: how many times one agent is started again before it counts as dead.
+MAX_RESTARTS = 3
 
 
 @dataclass(frozen=True)
@@ -68,6 +70,7 @@ class SwarmRequest:
     rerun_connect_url: str = ""  # --rerun connect: the native viewer's gRPC URL
     insecure: bool = False  # plain TCP, no certificates, no access control
     faults: FaultSettings | None = None  # injected on inter-agent messages (real time)
+    restart: bool = False  # an agent that dies is started again from its persisted belief
 
 
 def _ms(value: float | None) -> str:
@@ -94,6 +97,8 @@ class SwarmRun:
     dead: set[str] = field(default_factory=set)
     router: Child | None = None
     aborted: bool = False  # the router died: everything is stopped at once
+    agent_argv: dict[str, list[str]] = field(default_factory=dict)
+    restarts: dict[str, int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         req = self.req
@@ -127,6 +132,7 @@ class SwarmRun:
             "config": cfg.to_dict(),
             "security": security,
             "injected_faults": asdict(req.faults) if req.faults else None,
+            "restart": req.restart,
             "rerun": req.rerun,
             "recording": str(self.recording) if self.recording else None,
             "processes": {},
@@ -163,6 +169,9 @@ class SwarmRun:
         for rid in self.team:
             argv = argv_of.agent_argv(run, rid, self.out / "agents" / f"{rid}.json", self.topology.agents[rid],
                                       self.reply_timeout_s, req.faults)
+            if req.restart:
+                argv += ["--persist", str(self._belief_file(rid))]
+            self.agent_argv[rid] = argv
             self.agents[rid] = spawn(f"agent-{rid}", argv, self.logs, self.env)
             self.children.append(self.agents[rid])
         self.record["processes"].update({c.name: c.popen.pid for c in self.children})
@@ -172,9 +181,43 @@ class SwarmRun:
 
     # --- phase 2 -----------------------------------------------------------
 
+    def _belief_file(self, rid: str) -> Path:
+        return self.out / "agents" / f"{rid}.belief.json"
+
+    def _restart(self, rid: str, c: Child) -> None:
+        """``--restart``: the dead agent again, from its last persisted belief; it rejoins."""
+        n = self.restarts[rid] = self.restarts.get(rid, 0) + 1
+        step = self.collector.progress_step({rid}) + 1
+        _say(f"agent {rid} died ({c.how_it_ended()}) near step {step}; restarting it from its last belief ({n})")
+        c.expected_exit = c.reaped = True
+        self.children.remove(c)
+        argv = self.agent_argv[rid] + (["--resume", str(self._belief_file(rid))]
+                                       if self._belief_file(rid).exists() else [])
+        self.agents[rid] = spawn(f"agent-{rid}.restart{n}", argv, self.logs, self.env)
+        self.children.append(self.agents[rid])
+        self.record["processes"][f"agent-{rid}"] = self.agents[rid].popen.pid
+        write_json(self.out / "run.json", self.record)
+
+    def _restart_router(self) -> None:
+        """``--restart``: the router again, on its endpoint; everyone reconnects and rejoins."""
+        assert self.router is not None
+        n = self.restarts["router"] = self.restarts.get("router", 0) + 1
+        _say(f"the router died ({self.router.how_it_ended()}); restarting it ({n})")
+        self.router.reaped = True
+        self.children.remove(self.router)
+        self.router = start_router(self.topology, self.logs, self.env, name=f"router.restart{n}")
+        assert self.router is not None
+        self.children.append(self.router)
+        self.record["processes"]["router"] = self.router.popen.pid
+        write_json(self.out / "run.json", self.record)
+
     def _note_dead_agents(self) -> None:
-        for rid, c in self.agents.items():
+        for rid, c in list(self.agents.items()):
             code = c.popen.poll()
+            if (code not in (None, 0) and self.req.restart and rid not in self.dead
+                    and self.restarts.get(rid, 0) < MAX_RESTARTS):
+                self._restart(rid, c)
+                continue
             # Exit code 0 is an agent leaving after the simhub: not a death.
             if code not in (None, 0) and rid not in self.dead:
                 self.dead.add(rid)
@@ -196,6 +239,9 @@ class SwarmRun:
         team = set(self.team)
         while not self.interrupted:
             if (why := router_failure(self.router)) is not None:
+                if self.req.restart and self.restarts.get("router", 0) < MAX_RESTARTS:
+                    self._restart_router()
+                    continue
                 self.failures.append(why.split(";")[0])
                 _say(why)
                 self.aborted = True
@@ -273,6 +319,7 @@ class SwarmRun:
             for r, n in self.collector.missing_of_survivors(self.dead | rejoined).items():
                 self.failures.append(f"agent {r} is missing {n} of {cfg.steps} estimates")
         stamps_s = (np.arange(steps) + 1) * cfg.dt_s
+        self.record["restarts"] = dict(self.restarts)
         summary = summarize_run(self.out, self.collector, stamps_s, self.req.seed, self.record, self.failures,
                                 bool(self.interrupted), self.req.tap)
         if not self.interrupted:

@@ -32,12 +32,12 @@ class LaunchError(RuntimeError):
     """The run could not be set up."""
 
 
-def start_router(topology: Topology, logs: Path, env: dict[str, str]) -> Child | None:
+def start_router(topology: Topology, logs: Path, env: dict[str, str], name: str = "router") -> Child | None:
     """The Zenoh router, with --router: up and listening, or LaunchError."""
     router = topology.router
     if router is None:
         return None
-    child = spawn("router", argv_of.router_argv(router), logs, env)
+    child = spawn(name, argv_of.router_argv(router), logs, env)
     endpoint = topology.router_listen[0]
     if not wait_for_port(endpoint, 10.0):
         raise LaunchError(f"the router did not listen on {endpoint} within 10 s")
