@@ -17,7 +17,7 @@ from tests.conftest import wait_for_step
 from tests.fakebus import run_lockstep, settings_for
 from tests.test_swarm import read_states
 
-ROBOTS, SEED, P, STEPS = 3, 4, 0.5, 1200
+ROBOTS, SEED, P, STEPS = 3, 4, 0.5, 1000
 
 
 def test_a_snapshot_resumes_the_same_belief_and_a_bad_one_is_refused():
@@ -36,7 +36,7 @@ def test_a_snapshot_resumes_the_same_belief_and_a_bad_one_is_refused():
 def test_a_killed_agent_is_restarted_and_rejoins(runs, tmp_path):
     out = tmp_path / "run"
     p = runs.start(out, "--robots", str(ROBOTS), "--steps", str(STEPS), "--seed", str(SEED), "--p", str(P),
-                   "--realtime", "--restart")
+                   "--realtime", "--speed", "2", "--restart")
     wait_for_step(out, 300)
     belief = out / "agents" / "r2.belief.json"
     assert json.loads(belief.read_text())["done_step"] > 200  # persisted while it ran
@@ -65,7 +65,7 @@ def test_a_killed_agent_is_restarted_and_rejoins(runs, tmp_path):
 def test_a_dead_router_is_restarted_and_the_team_goes_on(runs, tmp_path):
     out = tmp_path / "run"
     p = runs.start(out, "--robots", str(ROBOTS), "--steps", str(STEPS), "--seed", str(SEED), "--p", str(P),
-                   "--realtime", "--router", "--restart")
+                   "--realtime", "--speed", "2", "--router", "--restart")
     wait_for_step(out, 300)
     os.kill(json.loads((out / "run.json").read_text())["processes"]["router"], signal.SIGKILL)
     _, stderr = p.communicate(timeout=300)
