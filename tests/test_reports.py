@@ -146,5 +146,5 @@ def test_robot_names_set_the_team_size_over_a_config_file(tmp_path):
 def test_the_readme_is_a_users_guide_of_at_most_15000_characters():
     from pathlib import Path
 
-    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    assert len(text) <= 15_000
+    raw = (Path(__file__).resolve().parents[1] / "README.md").read_bytes()
+    assert len(raw) <= 15_000  # bytes, so characters too
