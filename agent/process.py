@@ -26,8 +26,9 @@ from typing import Any, TextIO
 from agent.node import ANCHOR, ESTIMATE, INTER_AGENT_CHANNELS, READY, REPLY, REQUEST, AgentNode, AgentSettings, Send
 from agent.faults import FaultSettings, FaultyLink
 from agent.timed import DUTY, TimedAgentNode, TimedSettings
+from protocol.ids import SIMHUB
 from protocol.keys import Keys, Leaf
-from protocol.messages import End, Message, ProtocolError, decode
+from protocol.messages import End, Message, ProtocolError, WrongSender, decode
 from protocol.rejections import Rejections
 from protocol.session import declare_publisher, direct
 
@@ -46,14 +47,15 @@ STATUS_EVERY_S = 2.0
 PERSIST_EVERY_S = 1.0
 
 
-def write_durably(path: Path, text: str) -> None:
-    """Replace ``path`` with ``text`` so that a crash at any moment leaves the old
-    file or the new one, never a part: a temporary file, fsync, rename."""
+def replace_file(path: Path, text: str, durable: bool = False) -> None:
+    """Replace ``path`` with ``text`` whole, never half-written (a temporary file,
+    renamed); ``durable``: fsynced first, so that a crash leaves the old file or the new."""
     tmp = path.with_suffix(path.suffix + ".tmp")
     with open(tmp, "w") as f:
         f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
+        if durable:
+            f.flush()
+            os.fsync(f.fileno())
     os.replace(tmp, path)
 
 
@@ -160,14 +162,12 @@ class ZenohAgentTransport:
         self.counters.bytes_in[leaf] += len(raw)
         try:
             msg = decode(raw)
-        except ProtocolError as exc:
-            self.counters.undecodable += 1
-            raise ProtocolError(f"on {leaf}: {exc}") from None
-        if key is not None:
-            try:
+            if key is not None:
                 self._keys.check_sender(key, msg)
-            except ProtocolError as exc:
-                raise ProtocolError(f"on {leaf}: {exc}") from None
+        except ProtocolError as exc:  # the same class again: it carries the kind of refusal
+            if not isinstance(exc, WrongSender):
+                self.counters.undecodable += 1
+            raise type(exc)(f"on {leaf}: {exc}") from None
         return msg
 
     def send(self, s: Send, now_s: float = 0.0) -> None:
@@ -265,7 +265,7 @@ class AgentLoop:
                     node.counters.rejected += 1
                     self.rejections.note(exc.kind, f"a message {exc}", now)
                     return
-                if isinstance(msg, End) and msg.sender == "simhub":
+                if isinstance(msg, End) and msg.sender == SIMHUB:
                     self._say(f"the simhub ended the run after {msg.inputs} inputs: finishing and exiting")
                     self.waiting_for_simhub = False
                     self.exit_at_s = now + (_LINGER_S if node.busy else 0.0)
@@ -273,10 +273,7 @@ class AgentLoop:
                     return
                 out = node.handle(msg, now)
             self._send(out)
-            deadline = node.next_deadline_s()
-            due = transport.next_due_s()
-            if due is not None:
-                deadline = due if deadline is None else min(deadline, due)
+            deadline = self._next_wake_s()
             if deadline is not None and deadline < self.sleeping_until_s:
                 self.wake.set()  # only when the main thread would sleep past it
 
@@ -304,17 +301,20 @@ class AgentLoop:
                 if self.persist_path is not None and now >= self._next_persist_s:
                     snap = self.node.snapshot() if isinstance(self.node, AgentNode) else None
                     if snap is not None:  # else: a step in hand, try again at the next wake-up
-                        write_durably(self.persist_path, json.dumps(snap) + "\n")
+                        replace_file(self.persist_path, json.dumps(snap) + "\n", durable=True)
                         self._next_persist_s = now + PERSIST_EVERY_S
-            deadline = self.node.next_deadline_s()
-            due = self.transport.next_due_s() if self.transport is not None else None
-            if due is not None:
-                deadline = due if deadline is None else min(deadline, due)
+            deadline = self._next_wake_s()
             if exit_at_s is not None:
                 deadline = exit_at_s if deadline is None else min(deadline, exit_at_s)
             timeout = _MAX_SLEEP_S if deadline is None else max(0.0, min(_MAX_SLEEP_S, deadline - now))
             self.sleeping_until_s = now + timeout
         return timeout
+
+    def _next_wake_s(self) -> float | None:
+        """The earliest of the node's deadline and the next held message's release."""
+        times = [t for t in (self.node.next_deadline_s(),
+                             self.transport.next_due_s() if self.transport is not None else None) if t is not None]
+        return min(times) if times else None
 
     def _send(self, out: list[Send]) -> None:
         assert self.transport is not None
@@ -324,7 +324,6 @@ class AgentLoop:
             if s.channel == ESTIMATE:
                 self.node.estimate_sent(s.msg.step, time.monotonic(), time.time())
         if self.node.log:
-            now = time.monotonic()
             for kind, text in self.node.log:
                 self.rejections.note(kind, text, now)
             self.node.log.clear()
@@ -347,9 +346,7 @@ class AgentLoop:
         status = {"robot": self.node.me, "wall_s": now_s - self._started_s, "cpu_s": times.user + times.system,
                   "rss_mb": rss_mb(), "done_step": self.node.done_step, "queues": self.node.queue_lengths(),
                   "refused": self.rejections.total}
-        tmp = self.status_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(status) + "\n")
-        os.replace(tmp, self.status_path)
+        replace_file(self.status_path, json.dumps(status) + "\n")
 
 
 def run_agent(

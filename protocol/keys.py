@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 from typing import Any
 
-from protocol.ids import validate_robot_id
+from protocol.ids import SIMHUB, validate_robot_id
 from protocol.messages import WrongSender
 
 ROOT = "swarmloc"
@@ -152,13 +152,14 @@ class Keys:
         ``<from>`` on a ``Leaf.FROM_SENDER`` key, else the key's robot (a
         robot's inputs name the robot they are for)."""
         if key == self.clock:
-            return "simhub"
+            return SIMHUB
         head = self.prefix + "/robot/"
         rest = key[len(head):].split("/") if key.startswith(head) else []
-        if len(rest) == 4 and "/".join(rest[1:3]) in Leaf.FROM_SENDER:
-            return validate_robot_id(rest[3])
+        # Not validated: a message's own sender is, and must equal this.
+        if len(rest) == 4 and f"{rest[1]}/{rest[2]}" in Leaf.FROM_SENDER:
+            return rest[3]
         if len(rest) >= 2:
-            return validate_robot_id(rest[0])
+            return rest[0]
         raise ValueError(f"no sender of team {self.team!r} in key {key!r}")
 
     def check_sender(self, key: str, msg: Any) -> Any:

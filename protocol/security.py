@@ -30,10 +30,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from protocol.ids import validate_robot_id
+from protocol.ids import SIMHUB, validate_robot_id
 from protocol.keys import Keys, Leaf
 
-SIMHUB, ROUTER = "simhub", "router"
+ROUTER = "router"
 OBSERVER_NAMES = ("launcher", "viewer")
 SERVICE_NAMES = (SIMHUB, ROUTER, *OBSERVER_NAMES)
 # What the simhub publishes for each robot.

@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 from typing import Any, TextIO
 
+from protocol.ids import SIMHUB
 from protocol.keys import Keys, Leaf
 from protocol.messages import End, Estimate, ProtocolError, Ready, Sensors, decode, encode_map
 from protocol.session import QueuedSubscriber, declare_publisher, direct
@@ -256,7 +257,7 @@ class Simhub(Hub):
                 self.stats["late_steps"] += 1
             self._wait_for_stragglers(self._published_step)
         for rid in self.team:  # the run is over: an agent that loses us now may leave
-            self.pubs[(Leaf.SENSORS, rid)].put(End("simhub", (self._published_step + 1) * self.config.dt_s,
+            self.pubs[(Leaf.SENSORS, rid)].put(End(SIMHUB, (self._published_step + 1) * self.config.dt_s,
                                                    self.stats["steps"]).encode())
         self.finished = True
         if self._queued_estimates is not None:

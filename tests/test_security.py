@@ -183,7 +183,9 @@ def test_a_holder_of_r2s_certificate_cannot_speak_for_another_robot(runs, tmp_pa
     assert np.max(np.abs(got - reference())) <= 1e-9
     r1 = json.loads((out / "agents" / "r1.json").read_text())
     assert r1["rejected"] == 3  # the control messages; none of the forgeries arrived
-    assert "a belief from 'r3' on a key of 'r2'" in (out / "logs" / "agent-r1.log").read_text()
+    log = (out / "logs" / "agent-r1.log").read_text()
+    assert "refused (wrong-sender)" in log and "a belief from 'r3' on a key of 'r2'" in log
+    assert r1["refused_by_kind"] == {"wrong-sender": 3} and r1["undecodable"] == 0
     for r in TEAM[1:]:
         assert json.loads((out / "agents" / f"{r}.json").read_text())["rejected"] == 0
 

@@ -15,7 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from protocol.keys import Keys
-from protocol.security import ROUTER, SIMHUB, Credentials, check_names, secure_entries, tls_endpoint
+from protocol.ids import SIMHUB
+from protocol.security import ROUTER, Credentials, check_names, secure_entries, tls_endpoint
 from protocol.session import ZenohOptions, default_listen, endpoint_host_port, write_config_file
 from swarmloc.launch.pki import LOOPBACK_NAMES, make_team_credentials
 from swarmloc.launch.topology import Topology, plan_topology
