@@ -53,6 +53,7 @@ from protocol.messages import (
     Detection,
     Estimate,
     Message,
+    Missed,
     Odometry,
     Prior,
     Ready,
@@ -122,6 +123,7 @@ class AgentCounters:
     dropped_inputs: int = 0  # inputs beyond max_buffered_steps
     too_far: int = 0  # inputs for a step beyond max_buffered_steps ahead: refused
     lost_steps: int = 0  # steps whose inputs never came (paused, cut off): dead-reckoned, no estimate
+    missed_steps: int = 0  # missed while cut off, dead-reckoned from their odometry sent afterwards: no estimate
 
     @property
     def skipped(self) -> int:
@@ -191,6 +193,7 @@ class AgentNode:
         self._final_is_anchor = False
         self._final_belief: tuple[Pose, Cov3] | None = None
         self._inputs: dict[int, _StepInputs] = {}
+        self._missed: dict[int, tuple[float, float, float, float]] = {}  # step -> (stamp_s, v, omega, dt), from Missed
         self._anchors: dict[int, tuple[float, float]] = {}
         # The anchor's belief, as it answered our first request of its period.
         # It neither predicts nor fuses while it stands still, so this is its
@@ -251,7 +254,7 @@ class AgentNode:
 
     def queue_lengths(self) -> dict[str, int]:
         """What waits in the agent's buffers: steps of inputs, and teammates' early requests."""
-        return {"inputs": len(self._inputs), "requests": len(self._early_requests)}
+        return {"inputs": len(self._inputs) + len(self._missed), "requests": len(self._early_requests)}
 
     @property
     def busy(self) -> bool:
@@ -291,6 +294,8 @@ class AgentNode:
             return self._on_anchor(msg, now_s)
         if isinstance(msg, Prior):
             return self._on_prior(msg, now_s)
+        if isinstance(msg, Missed):
+            return self._on_missed(msg, now_s)
         return self._reject(rj.UNEXPECTED, f"unexpected {msg.KIND} message from {msg.sender!r}")
 
     def rejoin(self) -> None:
@@ -439,6 +444,18 @@ class AgentNode:
             inputs.detections.append((msg.target, msg.range_m, msg.bearing_rad))
         return self._advance(now_s)
 
+    def _on_missed(self, msg: Missed, now_s: float) -> list[Send]:
+        """The odometry of the steps we missed while cut off. Inputs that did reach
+        us for those steps are kept; the others are dead-reckoned in turn."""
+        if msg.sender != self.me:
+            return self._reject(rj.MISADDRESSED, f"{msg.KIND} of {msg.sender!r} sent to {self.me!r}")
+        self._rejoining = True  # the steps after these may be far ahead of ours
+        busy = self._work.step if self._work is not None else -1
+        for j, control in enumerate(msg.controls, start=msg.first_step):
+            if j > self.done_step and j != busy and j not in self._inputs:
+                self._missed[j] = control
+        return self._advance(now_s)
+
     def _on_anchor(self, msg: Anchor, now_s: float) -> list[Send]:
         if msg.sender != self.stationary_at(msg.step) or msg.period != self.period_of(msg.step):
             return self._reject(rj.OFF_SCHEDULE, f"anchor from {msg.sender!r} for step {msg.step} does not match the schedule")
@@ -456,8 +473,11 @@ class AgentNode:
         while self._work is None and self.filter is not None:
             k = self.done_step + 1
             inputs = self._inputs.get(k)
+            if inputs is None and k in self._missed:
+                out += self._dead_reckon_missed(k)
+                continue
             if inputs is None and self._rejoining and (later := self._first_complete_after(k)) is not None:
-                self._skip_lost_steps(k, later)
+                out += self._skip_lost_steps(k, later)
                 continue
             if inputs is None or not inputs.complete():
                 break
@@ -482,9 +502,10 @@ class AgentNode:
         order on one key, so when a later step's are here and none of ``k``'s,
         those of ``k`` went out while we were cut off, and will never come."""
         later = [j for j, inputs in self._inputs.items() if j > k and inputs.complete()]
+        later += [j for j in self._missed if j > k]
         return min(later) if later else None
 
-    def _skip_lost_steps(self, k: int, later: int) -> None:
+    def _skip_lost_steps(self, k: int, later: int) -> list[Send]:
         """Dead-reckon through steps ``k`` .. ``later - 1``, whose inputs were lost,
         with the last control we moved by (none while we stood still); no estimate
         is published for them, and no teammate's request for them is answered."""
@@ -502,8 +523,45 @@ class AgentNode:
         self._rejoining = False
         for j in [j for j in self._inputs if j < later]:
             del self._inputs[j]
+        for j in [j for j in self._missed if j < later]:
+            del self._missed[j]
         self.warnings.append(f"the inputs of steps {k} to {later - 1} never came (a pause, or the network): "
                              "dead-reckoned through them with the last control")
+        return self._refuse_passed_requests()
+
+    def _dead_reckon_missed(self, k: int) -> list[Send]:
+        """Step ``k``, missed while cut off, from its odometry alone. The team has
+        passed it, so nothing is asked or answered, and no estimate is published:
+        a burst of late ones would only crowd the links as we rejoin."""
+        f = self.filter
+        assert f is not None
+        stamp_s, v_mps, omega_radps, dt_s = self._missed.pop(k)
+        out: list[Send] = []
+        period = self.period_of(k)
+        if self.stationary_at(k) != self.me:
+            f.predict(v_mps, omega_radps, dt_s)
+            self._held_control = (v_mps, omega_radps, dt_s)
+        elif k + 1 not in self._missed and self._announced_period != period:
+            # We stand still this period, and teammates may wait for where: said as we reach the present.
+            self._announced_period = period
+            self._anchor_sent = Anchor(self.me, stamp_s, k, period, f.pose.x_m, f.pose.y_m)
+            out.append(Send(ANCHOR, None, self._anchor_sent))
+        self.counters.steps += 1
+        self.counters.missed_steps += 1
+        self.done_step = k
+        self._final_key = None  # a request for it is stale
+        self._final_belief = (f.pose, f.cov)
+        self._rejoining = False  # what follows these steps comes in order, within the window
+        return out + self._refuse_passed_requests()
+
+    def _refuse_passed_requests(self) -> list[Send]:
+        """Teammates' requests for steps we passed without taking them (missed or
+        lost): refused as stale, so that nobody waits for them."""
+        passed = [r for r in self._early_requests if r.step <= self.done_step]
+        if passed:
+            self._early_requests = [r for r in self._early_requests if r.step > self.done_step]
+            self.counters.stale += len(passed)
+        return [self._refusal(r, "stale") for r in passed]
 
     def _start_step(self, k: int, inputs: _StepInputs, still: str, period: int, now_s: float) -> list[Send]:
         f = self.filter

@@ -26,7 +26,8 @@ import msgpack
 from protocol.ids import SIMHUB, IdError, validate_robot_id
 
 SCHEMA_MAJOR = 1
-SCHEMA_MINOR = 3  # 1.1: Sensors; 1.2: time-stamped inputs (Motion, Frame, Through, Seen, Answer, Duty); 1.3: End
+SCHEMA_MINOR = 4  # 1.1: Sensors; 1.2: time-stamped inputs (Motion, Frame, Through, Seen, Answer, Duty); 1.3: End;
+# 1.4: Missed
 
 # Tolerances for covariance checks on decode: values come from filters that
 # keep symmetry by construction, so only rounding is forgiven.
@@ -170,6 +171,27 @@ def sightings(name: str, value: Any) -> tuple[tuple[str, float, float], ...]:
     return tuple(out)
 
 
+# A Missed message holds at most this many steps: 1000 of them is some 40 kB,
+# well within MAX_MESSAGE_BYTES.
+MAX_MISSED_STEPS = 1000
+
+
+def controls(name: str, value: Any) -> tuple[tuple[float, float, float, float], ...]:
+    """Odometry of consecutive steps as [stamp_s, v_mps, omega_radps, dt_s] quadruples, 1 to MAX_MISSED_STEPS."""
+    if not isinstance(value, (list, tuple)) or not 1 <= len(value) <= MAX_MISSED_STEPS:
+        raise ProtocolError(f"{name} must be a list of 1 to {MAX_MISSED_STEPS} [stamp_s, v_mps, omega_radps, dt_s]")
+    out = []
+    for n, c in enumerate(value):
+        if not isinstance(c, (list, tuple)) or len(c) != 4:
+            raise ProtocolError(f"{name}[{n}] must be [stamp_s, v_mps, omega_radps, dt_s]")
+        try:
+            out.append((finite("stamp_s", c[0]), finite("v_mps", c[1]), finite("omega_radps", c[2]),
+                        non_negative("dt_s", c[3])))
+        except ProtocolError as exc:
+            raise ProtocolError(f"{name}[{n}].{exc}") from None
+    return tuple(out)
+
+
 def flag(name: str, value: Any) -> bool:
     """true or false."""
     if value is True or value is False:
@@ -196,6 +218,7 @@ RobotId = Annotated[str, robot_id]
 SenderId = Annotated[str, sender_id]
 Covariance = Annotated[tuple[float, ...], covariance]
 Sightings = Annotated[tuple[tuple[str, float, float], ...], sightings]
+Controls = Annotated[tuple[tuple[float, float, float, float], ...], controls]
 REFUSAL_REASONS = ("order", "stale", "stationary")
 Reason = Annotated[str, one_of(*REFUSAL_REASONS)]
 Flag = Annotated[bool, flag]
@@ -544,10 +567,23 @@ class End(Message):
     inputs: Count
 
 
+@dataclass(frozen=True, slots=True)
+class Missed(Message):
+    """The odometry of steps ``first_step`` onwards that a robot's agent missed
+    while it was cut off (paused, or a network fault), sent to it once it is
+    back, before any newer input. The team has passed those steps: the agent
+    dead-reckons through them, with no exchange. ``sender`` is the robot, as
+    in Sensors; ``stamp_s`` the last step's."""
+
+    KIND: ClassVar[str] = "missed"
+    first_step: Count
+    controls: Controls
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.KIND: cls
     for cls in (Tick, Odometry, Detection, Sensors, Truth, Estimate, Prior, Ready, Anchor, BeliefRequest, Belief, Refusal,
-                Motion, Frame, Through, Seen, Answer, Duty, End)
+                Motion, Frame, Through, Seen, Answer, Duty, End, Missed)
 }
 
 

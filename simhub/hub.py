@@ -36,12 +36,17 @@ class SimhubOptions:
     barrier_timeout_s: float = DEFAULT_BARRIER_TIMEOUT_S
     exit_with_parent: bool = False
     observers: tuple[str, ...] = ()  # tokens to see before the first input, so truth reaches them
+    # A simhub started again (``swarm --restart``): steps up to this one went out
+    # before the last one died, and the agents, still running, keep their state.
+    resume_after_step: int | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in (LOCKSTEP, REALTIME):
             raise ValueError(f"mode must be {LOCKSTEP} or {REALTIME}")
         if not self.speed > 0:
             raise ValueError("speed must be > 0")
+        if self.resume_after_step is not None and self.resume_after_step < 0:
+            raise ValueError("resume_after_step must be >= 0")
 
 
 class Hub:
@@ -88,18 +93,23 @@ class Hub:
         if self.opt.exit_with_parent and os.getppid() != self._parent:
             raise SimhubError("the launcher is gone")
 
-    def start_up(self, priors: Mapping[str, bytes], publish_prior: Callable[[str, bytes], None]) -> None:
-        """Wait for every agent and observer, then hand out the priors until every agent is Ready."""
+    def wait_for_tokens(self) -> float:
+        """Wait for every agent's and observer's token; return the start-up's deadline."""
         deadline = time.monotonic() + self.opt.startup_timeout_s
         team = set(self.team)
         while True:
             with self._lock:
                 missing = sorted(team - self.alive) + sorted(set(self.opt.observers) - self.observers_seen)
             if not missing:
-                break
+                return deadline
             if time.monotonic() > deadline:
                 raise SimhubError(f"agents {missing} did not come up within {self.opt.startup_timeout_s:g} s")
             self._drain(0.05)
+
+    def start_up(self, priors: Mapping[str, bytes], publish_prior: Callable[[str, bytes], None]) -> None:
+        """Wait for every agent and observer, then hand out the priors until every agent is Ready."""
+        deadline = self.wait_for_tokens()
+        team = set(self.team)
         next_send = 0.0
         while True:
             with self._lock:

@@ -14,6 +14,10 @@ followed by the step's clock tick and truth.
   that arrives after the next step went out is late, and counted.
 - A dead agent (its token disappears) is dropped from the barrier with one
   logged line; so is one that stays silent past ``barrier_timeout_s``.
+- An agent whose token returns (it was paused, or cut off) gets, before any
+  newer input, the odometry of the steps it missed (``simhub.history``): it
+  dead-reckons through them, as the robot's own odometry would have carried
+  it, and rejoins the barrier with its next estimate.
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ from protocol.keys import Keys, Leaf
 from protocol.messages import End, Estimate, ProtocolError, Ready, Sensors, decode, encode_map
 from protocol.session import QueuedSubscriber, declare_publisher, direct
 from simhub.config import LOCKSTEP, REALTIME, ScenarioConfig
+from simhub.history import OdometryHistory
 from simhub.hub import Hub, SimhubError, SimhubOptions
 from simhub.scenario import StepEvents, open_stream
 
@@ -38,6 +43,9 @@ _STALL_LIMIT_FACTOR = 6
 # agents that fell behind to publish their last estimates before it leaves
 # (its leaving tells them to finish). Cut short once every one has.
 _LAST_ESTIMATES_S = 10.0
+# A resumed simhub does not know how far each agent got: it sends each the
+# odometry of this many steps before the resumption, and each keeps what it has.
+RESUME_MISSED_STEPS = 100
 
 
 def sensors_in_publish_order(step: StepEvents, sent_s: float = 0.0) -> list[Sensors]:
@@ -71,8 +79,12 @@ class Simhub(Hub):
         self.estimates_of: dict[int, set[str]] = {}
         self.last_step_of: dict[str, int] = {}  # each agent's newest estimate, late ones too
         self.stats: dict[str, Any] = {"late_estimates": 0, "late_steps": 0, "rejected": 0, "steps": 0,
-                                      "dropped_agents": [], "dropped_for_silence": [], "readmitted": 0, "rejoined": [], "mode": options.mode, "speed": options.speed}
+                                      "dropped_agents": [], "dropped_for_silence": [], "readmitted": 0, "rejoined": [],
+                                      "missed_steps_sent": 0, "mode": options.mode, "speed": options.speed}
         self._published_step = -1
+        # What a returning agent missed, and who came back since the last step went out.
+        self._history = OdometryHistory(self.team)
+        self._returned: set[str] = set()
         self._closed_step = -1  # estimates of this step and earlier were already judged
         self.finished = False  # after the last step, agents leaving is expected
         # Lockstep waits on each estimate. In real time they only feed the late
@@ -118,8 +130,9 @@ class Simhub(Hub):
                 return
             if kind == "alive":
                 self.alive.add(robot)
-                if robot in self.gone:  # back from a pause or a cut: it rejoins with its next estimate
+                if robot in self.gone:  # back from a pause or a cut: what it missed goes out first
                     self.gone.discard(robot)
+                    self._returned.add(robot)
                     self.stats["rejoined"].append(robot)
                     self._say(f"agent {robot} is back (its liveliness token returned)")
             elif robot in self.alive and not self.finished:
@@ -160,21 +173,70 @@ class Simhub(Hub):
             self._say(f"dropping agent {robot} from the barrier: {why}")
 
     def wait_for_agents(self) -> None:
+        if self.opt.resume_after_step is not None:
+            self._resume(self.opt.resume_after_step)
+            return
         priors = {p.sender: p.encode() for p in self.header.priors}
         self.start_up(priors, lambda robot, raw: self.pubs[(Leaf.PRIOR, robot)].put(raw))
         for t in self.header.initial_truth:
             self.pubs[(Leaf.TRUTH, t.sender)].put(t.encode())
         self._say(f"all {len(self.team)} agents ready; running {self.config.steps} steps ({self.opt.mode})")
 
+    def _resume(self, last: int) -> None:
+        """Take over a run whose simhub died after publishing step ``last``: the
+        world is computed again up to it, unpublished; the agents, still running,
+        get the odometry of its last RESUME_MISSED_STEPS steps (each keeps what it
+        has) and then the steps after it."""
+        for step in self.steps:
+            self._history.record(step.tick.step, step.odometry)
+            if step.tick.step == last:
+                break
+        else:
+            raise SimhubError(f"cannot resume after step {last}: the run has {self.config.steps} steps")
+        self._published_step = self._closed_step = last
+        self.stats["steps"] = last + 1
+        self.stats["resumed_after_step"] = last
+        self.stats["rejoined"] = list(self.team)  # every agent was cut off from its source, and comes back
+        self.wait_for_tokens()
+        with self._lock:
+            for robot in self.team:
+                self.last_step_of.setdefault(robot, last - RESUME_MISSED_STEPS)
+            self._returned = set(self.team)
+        self._send_missed()
+        self._say(f"resumed after step {last}, with all {len(self.team)} agents; "
+                  f"running to step {self.config.steps - 1} ({self.opt.mode})")
+
     def _outbox(self, step: StepEvents) -> list[tuple[Any, dict[str, Any]]]:
         """Step k's inputs for the agents, built and checked before their time comes."""
         return [(self.pubs[(Leaf.SENSORS, m.sender)], m.to_map()) for m in sensors_in_publish_order(step)]
 
+    def _send_missed(self) -> None:
+        """To each agent back since the last step: what it missed, before anything newer."""
+        with self._lock:
+            returned, self._returned = sorted(self._returned), set()
+        for robot in returned:
+            # After the last step it estimated: inputs that reached it later it keeps.
+            missed = self._history.missed(robot, self.last_step_of.get(robot, -1))
+            for m in missed:
+                self.pubs[(Leaf.SENSORS, robot)].put(m.encode())
+            if missed:
+                n = sum(len(m.controls) for m in missed)
+                self.stats["missed_steps_sent"] += n
+                self._say(f"sent agent {robot} the odometry of the {n} steps it missed "
+                          f"({missed[0].first_step} to {missed[0].first_step + n - 1})")
+
     def _publish(self, step: StepEvents, outbox: list[tuple[Any, dict[str, Any]]]) -> None:
+        self._send_missed()
+        with self._lock:  # back since: withheld until what it missed has gone out
+            away = self.gone | self._returned
         # The agents' inputs first: they are on the critical path of the step.
+        # An agent that is away gets them with the step after it is back.
         for pub, body in outbox:
+            if body["sender"] in away:
+                continue
             body["sent_s"] = time.time()  # the wall clock as it goes out, for end-to-end latency
             pub.put(encode_map(body))
+        self._history.record(step.tick.step, step.odometry)
         self.pub_clock.put(step.tick.encode())
         for t in step.truth:
             self.pubs[(Leaf.TRUTH, t.sender)].put(t.encode())
@@ -183,6 +245,7 @@ class Simhub(Hub):
     def _sleep_until(self, when_s: float) -> None:
         while (remaining_s := when_s - time.monotonic()) > 0:
             self._drain(remaining_s)
+            self._send_missed()
 
     def _barrier(self, k: int) -> None:
         start = time.monotonic()
@@ -210,6 +273,8 @@ class Simhub(Hub):
                             self._drop(robot, f"no estimate of step {k} within {self.opt.barrier_timeout_s:g} s", silent=True)
                     break
             self._drain(0.05)
+            # Teammates may wait for one that is back: what it missed goes out now.
+            self._send_missed()
         with self._lock:
             self.estimates_of.pop(k, None)
             self._closed_step = k
@@ -230,14 +295,16 @@ class Simhub(Hub):
     def run(self) -> dict[str, Any]:
         self.wait_for_agents()
         period_s = self.config.dt_s / self.opt.speed
-        t0 = time.monotonic()
+        started_s = time.monotonic()
+        first = self._published_step + 1  # 0, or the step a resumed run goes on from, at once
+        t0 = started_s - first * period_s
         for step in self.steps:
             k = step.tick.step
             outbox = self._outbox(step)
             if self.opt.mode == REALTIME:
                 self._sleep_until(t0 + k * period_s)
                 self._take_estimates()  # the ones published before step k goes out are on time
-                if k > 0:
+                if k > first:
                     with self._lock:
                         got = self.estimates_of.pop(k - 1, set())
                         self._closed_step = k - 1
@@ -262,7 +329,7 @@ class Simhub(Hub):
         self.finished = True
         if self._queued_estimates is not None:
             self.stats["rejected"] += self._queued_estimates.errors
-        self.stats["wall_s"] = time.monotonic() - t0
+        self.stats["wall_s"] = time.monotonic() - started_s
         self._say(f"done: {self.stats['steps']} steps in {self.stats['wall_s']:.2f} s"
                   + (f", {self.stats['late_steps']} late" if self.opt.mode == REALTIME else ""))
         return self.stats

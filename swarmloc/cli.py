@@ -208,8 +208,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help=f"lockstep: drop an agent that is silent for this long (default: {DEFAULT_BARRIER_TIMEOUT_S:g})")
     _add_fault_flags(swarm)
     swarm.add_argument("--restart", action="store_true",
-                       help="start an agent that dies again (up to 3 times), from the belief it persists once a "
-                            "second; it rejoins the running team, and its track has a gap")
+                       help="start a process that dies again (up to 3 times each): an agent from the belief it "
+                            "persists once a second (it rejoins the running team, and its track has a gap); the "
+                            "router on its endpoint; a simhub killed by a signal from the newest step estimated")
     swarm.add_argument("--insecure", action="store_true",
                        help="plain TCP with no certificates and no access control (default: every link is mutual "
                             "TLS with a CA made for this run, and each process may publish only its own keys)")
@@ -267,6 +268,10 @@ def build_parser() -> argparse.ArgumentParser:
     simhub.add_argument("--barrier-timeout-s", type=_finite_float, default=DEFAULT_BARRIER_TIMEOUT_S, metavar="S",
                         help=f"lockstep: drop an agent that is silent for this long (default: {DEFAULT_BARRIER_TIMEOUT_S:g})")
     simhub.add_argument("--report", type=Path, metavar="FILE.json", help="write the run's statistics here")
+    simhub.add_argument("--resume-after-step", type=int, metavar="K",
+                        help="take over a running team whose simhub died after publishing step K: no start-up; "
+                             "each agent gets the odometry of the steps it missed, then step K+1 on "
+                             "(swarm --restart uses this)")
     _add_source_flags(simhub)
     _add_child_flags(simhub)
     _add_scenario_flags(simhub)
@@ -578,13 +583,17 @@ def _cmd_simhub(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from simhub.process import run_simhub
 
     if args.source:
+        if args.resume_after_step is not None:
+            raise CliError("--resume-after-step goes with the simulated world, not with --source")
         return _cmd_simhub_log(args)
     config = _scenario_config(args)
     keys = _keys(args)
     _positive(args, "startup_timeout_s", "barrier_timeout_s", "speed")
     _non_negative_seed(args)
+    if args.resume_after_step is not None and not 0 <= args.resume_after_step < config.steps:
+        raise CliError(f"--resume-after-step must be in 0..{config.steps - 1} (the run has {config.steps} steps)")
     options = SimhubOptions(args.run_mode, args.speed, args.startup_timeout_s, args.barrier_timeout_s,
-                            args.exit_with_parent, _observers(args))
+                            args.exit_with_parent, _observers(args), args.resume_after_step)
     try:
         run_simhub(_session_opener(args), keys, config, args.seed, options, args.report)
     except SimhubError as exc:

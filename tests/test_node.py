@@ -13,7 +13,7 @@ import pytest
 from agent.histogram import BIN_WIDTH
 from agent.node import REPLY, REQUEST, ANCHOR, AgentNode
 from agent.ordering import may_fuse
-from protocol.messages import Anchor, Belief, BeliefRequest, Detection, Odometry, Refusal, Sensors
+from protocol.messages import Anchor, Belief, BeliefRequest, Detection, Missed, Odometry, Refusal, Sensors
 from simhub.config import ScenarioConfig
 from simhub.scenario import simulate
 from swarmloc.eval.methods import run_de_ekf
@@ -394,3 +394,63 @@ def test_a_belief_nobody_asked_for_is_dropped_counted_and_said():
         assert node.handle(Belief("r3", 0.05, 3, "r2", 0.5, 1.0, 2.0, 0.0, cov), 0.0) == []
     assert node.counters.stale == 12 and node.counters.fused == 0
     assert len(node.log) == 12 and node.log[0][0] == "unsolicited" and "answers no request" in node.log[0][1]
+
+
+def _lone_node(config: ScenarioConfig, scenario, robot: str) -> AgentNode:
+    node = AgentNode(config.agent_settings(robot, 1))
+    for other in scenario.team:
+        node.peer_alive(other, 0.0)
+    node.handle(next(p for p in scenario.priors if p.sender == robot), 0.0)
+    return node
+
+
+def _feed(node: AgentNode, config: ScenarioConfig, steps) -> list:
+    """Each step's Sensors of the node's robot, and its period's anchor; the estimates published."""
+    out = []
+    for step in steps:
+        k = step.tick.step
+        if k % config.period_steps == 0 and step.tick.stationary != node.me:
+            out += node.handle(Anchor(step.tick.stationary, step.tick.stamp_s, k, k // config.period_steps, 0.0, 0.0), 0.0)
+        out += node.handle(next(m for m in step.sensors() if m.sender == node.me), 0.0)
+    return out
+
+
+def _missed(scenario, robot: str, first: int, last: int) -> Missed:
+    odo = [next(o for o in scenario.steps[k].odometry if o.sender == robot) for k in range(first, last + 1)]
+    return Missed(robot, odo[-1].stamp_s, first, tuple((o.stamp_s, o.v_mps, o.omega_radps, o.dt_s) for o in odo))
+
+
+@pytest.mark.parametrize("held, first_missed", [(0, 100), (15, 100), (0, 150)])
+def test_steps_missed_while_cut_off_are_dead_reckoned_from_their_odometry(held, first_missed):
+    """Back from a cut, an agent gets the odometry of the steps it missed
+    (Missed) before any newer input. It keeps the inputs that did reach it
+    (``held``) and dead-reckons the others from it, publishing no estimate
+    for them; steps older than the Missed's first are lost, with the last
+    control held. With no detections at all, the result is the uncut run's."""
+    config = ScenarioConfig(steps=400, p=0.0)
+    scenario = simulate(config, 1)
+    still = {scenario.steps[k].tick.stationary for k in range(0, 400, config.period_steps)}
+    robot = next(r for r in scenario.team if r not in still)  # it moves all along
+    uncut = _lone_node(config, scenario, robot)
+    _feed(uncut, config, scenario.steps)
+    node = _lone_node(config, scenario, robot)
+    _feed(node, config, scenario.steps[:100 + held])
+    out = node.handle(_missed(scenario, robot, first_missed, 299), 0.0)
+    assert out == [] and node.done_step == 299  # the team passed those steps: nothing to say of them
+    _feed(node, config, scenario.steps[300:])
+    assert node.done_step == config.steps - 1
+    assert node.counters.missed_steps == 300 - max(100 + held, first_missed)
+    assert node.counters.lost_steps == first_missed - 100 - held if first_missed > 100 + held else node.counters.lost_steps == 0
+    pose, ref = node.filter.pose, uncut.filter.pose
+    if first_missed == 100:
+        assert np.allclose(tuple(pose), tuple(ref), atol=1e-12) and np.allclose(node.filter.cov, uncut.filter.cov, atol=1e-12)
+    else:  # 50 steps on the last control held: off, but only so far
+        assert 0.0 < math.dist(pose[:2], ref[:2]) < 1.0
+
+
+def test_a_missed_for_another_robot_is_refused():
+    config = ScenarioConfig(steps=20, p=0.0)
+    scenario = simulate(config, 1)
+    node = _lone_node(config, scenario, "r2")
+    assert node.handle(_missed(scenario, "r3", 0, 9), 0.0) == []
+    assert node.done_step == -1 and node.log[-1][0] == "misaddressed"

@@ -2,9 +2,10 @@
 
 Zenoh's 10 s lease ends its links meanwhile: the others go on without it.
 On SIGCONT it finds the simhub gone without an End, so it waits for it
-instead of leaving; its links come back, it dead-reckons through the steps
-whose inputs it lost, and takes the next ones. Its track has a gap, counted
-in summary.json, and no failure.
+instead of leaving; its links come back, the simhub sends it the odometry of
+the steps it missed, it dead-reckons through them and takes the next ones.
+Its track has a gap (no estimate for those steps), counted in summary.json,
+and no failure.
 """
 
 from __future__ import annotations
@@ -27,9 +28,8 @@ ROBOTS, SEED, P = 3, 4, 0.5
 
 
 # Lockstep outruns the wall clock once the paused agent is dropped: its run is
-# made long enough to still be going when the agent comes back. By then the
-# team is some 100 s of its time ahead, and the EKF does not re-localize from
-# that far (docs/benchmarks.md): only real time is held to an accuracy here.
+# made long enough to still be going when the agent comes back, some 100 s of
+# the team's time later.
 @pytest.mark.parametrize("mode, steps", [("--realtime", 1200), ("--lockstep", 5000)])
 def test_an_agent_paused_for_15_s_rejoins_and_recovers(runs, tmp_path, mode, steps):
     out = tmp_path / "run"
@@ -45,12 +45,14 @@ def test_an_agent_paused_for_15_s_rejoins_and_recovers(runs, tmp_path, mode, ste
     assert p.returncode == 0, stderr
     log = (out / "logs" / "agent-r2.log").read_text()
     assert "the simhub is gone without ending the run" in log and "the simhub is back: rejoining" in log
-    assert "never came (a pause, or the network): dead-reckoned" in log
     report = json.loads((out / "agents" / "r2.json").read_text())
-    assert report["done_step"] == steps - 1 and report["lost_steps"] > 0
+    simhub = json.loads((out / "simhub.json").read_text())
+    assert "r2" in simhub["rejoined"] and simhub["missed_steps_sent"] >= report["missed_steps"] > 0
+    assert report["done_step"] == steps - 1
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["failures"] == [] and 0 < summary["gaps"]["r2"] < steps - 200
-    assert "r2" in json.loads((out / "simhub.json").read_text())["rejoined"]
+    # The gap: the steps it dead-reckoned from the odometry sent to it, any it lost outright,
+    # and the estimates it published as it woke, before its links were back.
+    assert summary["failures"] == [] and report["missed_steps"] + report["lost_steps"] <= summary["gaps"]["r2"] < steps - 200
 
     got = read_states(out / "estimates" / "de-ekf.csv", steps, ROBOTS)
     sc = simulate(ScenarioConfig(steps=steps, robots=ROBOTS, p=P), SEED)
@@ -60,7 +62,7 @@ def test_an_agent_paused_for_15_s_rejoins_and_recovers(runs, tmp_path, mode, ste
     err = np.linalg.norm(got[tail, 1, :2] - truth[tail, 1], axis=1)
     err_ref = np.linalg.norm(ref[tail, 1, :2] - truth[tail, 1], axis=1)
     assert np.isfinite(err).all()
-    print(f"{mode}: r2's mean error over the last 200 steps {np.mean(err):.3f} m, uninterrupted {np.mean(err_ref):.3f} m")
-    if mode == "--realtime":
-        # Close to an uninterrupted run's: within a few centimetres (both are a few cm off truth).
-        assert np.mean(err) < np.mean(err_ref) + 0.05, (np.mean(err), np.mean(err_ref))
+    print(f"{mode}: gap {summary['gaps']['r2']} steps; r2's mean error over the last 200 steps "
+          f"{np.mean(err):.3f} m, uninterrupted {np.mean(err_ref):.3f} m")
+    # Close to an uninterrupted run's: within a few centimetres (both are a few cm off truth).
+    assert np.mean(err) < np.mean(err_ref) + 0.05, (np.mean(err), np.mean(err_ref))

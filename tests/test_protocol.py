@@ -10,6 +10,7 @@ import pytest
 
 from protocol.ids import IdError, validate_robot_id
 from protocol.messages import (
+    MAX_MISSED_STEPS,
     MESSAGE_TYPES,
     SCHEMA_MAJOR,
     SCHEMA_MINOR,
@@ -30,6 +31,7 @@ from protocol.messages import (
     Duty,
     End,
     Frame,
+    Missed,
     Motion,
     Seen,
     Through,
@@ -57,6 +59,7 @@ EXAMPLES = [
     Answer("robot2", 12.5, "robot1", "target", "fused", 1.0, 0.5, -0.2, COV),
     Duty("robot3", 40.0, 50.0),
     End("simhub", 50.0, 1000),
+    Missed("r2", 0.15, 1, ((0.1, 0.2, -0.4, 0.05), (0.15, 0.2, -0.3, 0.05))),
     Sensors("r1", 0.05, 0, 0.2, -0.4, 0.05, (("r3", 2.5, -3.1), ("L2", 7.0, math.pi)), 1.7e9),
     Sensors("r4", 0.05, 0, 0.2, 0.0, 0.05, (), 0.0),
 ]
@@ -228,6 +231,19 @@ def test_sensors_reject_a_bad_detection(entry, why):
     data = _map(EXAMPLES[-2])
     with pytest.raises(ProtocolError, match=why):
         decode(_bad({**data, "detections": [entry]}))
+
+
+@pytest.mark.parametrize("controls, why", [
+    ([], "a list of 1 to 1000"),
+    ([[0.1, 0.2, 0.0, 0.05]] * (MAX_MISSED_STEPS + 1), "a list of 1 to 1000"),
+    ([[0.1, 0.2, 0.0]], r"controls\[0\] must be \[stamp_s, v_mps, omega_radps, dt_s\]"),
+    ([[0.1, 0.2, math.nan, 0.05]], r"controls\[0\].omega_radps must be finite"),
+    ([[0.1, 0.2, 0.0, -0.05]], r"controls\[0\].dt_s must be >= 0"),
+])
+def test_missed_rejects_bad_controls(controls, why):
+    data = _map(next(m for m in EXAMPLES if isinstance(m, Missed)))
+    with pytest.raises(ProtocolError, match=why):
+        decode(_bad({**data, "controls": controls}))
 
 
 def test_integers_are_accepted_for_floats_and_kept_as_floats():

@@ -75,3 +75,37 @@ def test_a_dead_router_is_restarted_and_the_team_goes_on(runs, tmp_path):
     for rid in ("r1", "r2", "r3"):
         assert json.loads((out / "agents" / f"{rid}.json").read_text())["done_step"] == STEPS - 1
     assert json.loads((out / "summary.json").read_text())["failures"] == []
+
+
+@pytest.mark.parametrize("mode", ["--lockstep", "--realtime"])
+def test_a_killed_simhub_is_restarted_and_the_team_goes_on(runs, tmp_path, mode):
+    """The new simhub computes the world again up to the newest step estimated,
+    sends each agent the odometry it missed (each keeps what it has), and goes
+    on. The agents never stop: at most the step in flight is lost to each."""
+    out = tmp_path / "run"
+    p = runs.start(out, "--robots", str(ROBOTS), "--steps", str(STEPS), "--seed", str(SEED), "--p", str(P),
+                   mode, "--speed", "2", "--restart")
+    wait_for_step(out, 300)
+    os.kill(json.loads((out / "run.json").read_text())["processes"]["simhub"], signal.SIGKILL)
+    _, stderr = p.communicate(timeout=300)
+    assert p.returncode == 0, stderr
+    assert "the simhub died (SIGKILL) after step" in stderr and "restarting it (1)" in stderr
+    assert json.loads((out / "run.json").read_text())["restarts"] == {"simhub": 1}
+    simhub = json.loads((out / "simhub.json").read_text())
+    assert simhub["resumed_after_step"] >= 300 and simhub["steps"] == STEPS
+    assert "resumed after step" in (out / "logs" / "simhub.restart1.log").read_text()
+    reports = [json.loads((out / "agents" / f"r{i}.json").read_text()) for i in (1, 2, 3)]
+    assert all(r["done_step"] == STEPS - 1 for r in reports)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["failures"] == []
+    assert sum(r["missed_steps"] + r["lost_steps"] for r in reports) <= sum(summary["gaps"].values()) <= 30
+    got = read_states(out / "estimates" / "de-ekf.csv", STEPS, ROBOTS)
+    sc = simulate(ScenarioConfig(steps=STEPS, robots=ROBOTS, p=P), SEED)
+    ref = run_de_ekf(sc).states
+    truth = np.array([[[t.x_m, t.y_m] for t in step.truth] for step in sc.steps])
+    tail = slice(STEPS - 200, STEPS)
+    err = np.mean(np.linalg.norm(got[tail, :, :2] - truth[tail], axis=2))
+    err_ref = np.mean(np.linalg.norm(ref[tail, :, :2] - truth[tail], axis=2))
+    print(f"{mode}: after a simhub restart, mean error over the last 200 steps {err:.3f} m, "
+          f"uninterrupted {err_ref:.3f} m; gaps {summary['gaps']}")
+    assert err < err_ref + 0.05

@@ -145,6 +145,12 @@ class Collector:
         with self.lock:
             return bool((self._last_per_robot >= 0).any())
 
+    def newest_step(self) -> int:
+        """The newest step any agent has estimated (-1 before the first)."""
+        self.drain()
+        with self.lock:
+            return int(self._last_per_robot.max()) if len(self._last_per_robot) else -1
+
     def progress_step(self, alive: set[str]) -> int:
         self.drain()
         with self.lock:

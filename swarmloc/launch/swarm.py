@@ -98,6 +98,7 @@ class SwarmRun:
     router: Child | None = None
     aborted: bool = False  # the router died: everything is stopped at once
     agent_argv: dict[str, list[str]] = field(default_factory=dict)
+    simhub_argv: list[str] = field(default_factory=list)
     restarts: dict[str, int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -162,9 +163,9 @@ class SwarmRun:
 
     def start_team(self, run: argv_of.RunArgs) -> None:
         req = self.req
-        self.simhub = spawn("simhub", argv_of.simhub_argv(run, req.mode, req.speed, req.startup_timeout_s,
-                                                          req.barrier_timeout_s, self.out / "simhub.json",
-                                                          self.topology.simhub), self.logs, self.env)
+        self.simhub_argv = argv_of.simhub_argv(run, req.mode, req.speed, req.startup_timeout_s, req.barrier_timeout_s,
+                                               self.out / "simhub.json", self.topology.simhub)
+        self.simhub = spawn("simhub", self.simhub_argv, self.logs, self.env)
         self.children.append(self.simhub)
         for rid in self.team:
             argv = argv_of.agent_argv(run, rid, self.out / "agents" / f"{rid}.json", self.topology.agents[rid],
@@ -209,6 +210,22 @@ class SwarmRun:
         assert self.router is not None
         self.children.append(self.router)
         self.record["processes"]["router"] = self.router.popen.pid
+        write_json(self.out / "run.json", self.record)
+
+    def _restart_simhub(self) -> None:
+        """``--restart``: the simhub again, on its endpoint. It computes the world
+        again up to the newest step an agent estimated, sends each agent the
+        odometry it missed, and goes on from the next step."""
+        assert self.simhub is not None
+        n = self.restarts["simhub"] = self.restarts.get("simhub", 0) + 1
+        last = self.collector.newest_step()
+        _say(f"the simhub died ({self.simhub.how_it_ended()}) after step {last}; restarting it ({n})")
+        self.simhub.reaped = True
+        self.children.remove(self.simhub)
+        argv = self.simhub_argv + (["--resume-after-step", str(last)] if last >= 0 else [])
+        self.simhub = spawn(f"simhub.restart{n}", argv, self.logs, self.env)
+        self.children.append(self.simhub)
+        self.record["processes"]["simhub"] = self.simhub.popen.pid
         write_json(self.out / "run.json", self.record)
 
     def _note_dead_agents(self) -> None:
@@ -260,6 +277,12 @@ class SwarmRun:
                 self._write_status(step)
                 last_status = now
             if self.simhub.popen.poll() is not None:
+                # Killed (a signal): started again. An exit code is its own verdict (the
+                # team never came up, or went silent), which a new simhub would only repeat.
+                if (self.req.restart and self.simhub.popen.returncode < 0
+                        and self.restarts.get("simhub", 0) < MAX_RESTARTS):
+                    self._restart_simhub()
+                    continue
                 self.simhub.expected_exit = True
                 if self.simhub.popen.returncode != 0:
                     self.failures.append(f"simhub failed ({self.simhub.how_it_ended()})")
