@@ -254,19 +254,20 @@ class QueuedSubscriber:
     the launcher and the simhub together).
     """
 
-    def __init__(self, session: Any, key: str, fn: Any) -> None:
+    def __init__(self, session: Any, key: str, fn: Any, capacity: int = QUEUE_CAPACITY) -> None:
         import zenoh
 
-        self._sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(QUEUE_CAPACITY))
+        self._sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
         self._fn = fn
         self._closed = False
         self.errors = 0  # samples ``fn`` raised on: counted and skipped, as Zenoh does for callbacks
         self.last_error = ""
 
-    def drain(self) -> int:
-        """Hand every waiting sample to ``fn``; return how many. Nothing once undeclared."""
+    def drain(self, limit: int | None = None) -> int:
+        """Hand every waiting sample (at most ``limit``) to ``fn``; return how many.
+        Nothing once undeclared."""
         n = 0
-        while not self._closed and (sample := self._sub.try_recv()) is not None:
+        while not self._closed and (limit is None or n < limit) and (sample := self._sub.try_recv()) is not None:
             try:
                 self._fn(sample)
             except Exception as exc:  # one bad sample must not stop the reader's loop

@@ -199,6 +199,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="save: the viewer writes recording.rrd into the run folder; serve: also serve it live "
                             "in a web viewer on 127.0.0.1 (the URL is printed); connect: also stream to a native "
                             f"viewer at {DEFAULT_RERUN_URL} (default: none)")
+    swarm.add_argument("--rerun-keep-chunks", action="store_true",
+                       help="leave recording.rrd as the viewer wrote it, thousands of small chunks, instead of "
+                            "compacting it at the end (it then loads many times slower; for comparisons)")
     swarm.add_argument("--team", default=DEFAULT_TEAM, help=f"team name, the second level of every key (default: {DEFAULT_TEAM})")
     swarm.add_argument("--reply-timeout-s", type=_finite_float, metavar="S",
                        help="real time: skip a partner's reply after this long (default: half a step)")
@@ -297,6 +300,37 @@ def build_parser() -> argparse.ArgumentParser:
                        help="the router listens on every interface (as in a container), not loopback only")
     certs.add_argument("--force", action="store_true", help="overwrite a folder that already holds a CA")
 
+    collect = sub.add_parser(
+        "collect",
+        help="record a team started elsewhere (compose, other hosts) and write its run folder",
+        description="Join a running team as its launcher would (role launcher), record every estimate and truth "
+                    "from the first step (start the simhub with --observers launcher), and when the simhub has "
+                    "ended the run, write the run folder of `swarmloc swarm`: summary.json, summary.md, the "
+                    "CSVs; the agents' and the viewer's reports are read from it if they write there. Give it "
+                    "the scenario flags and seed the simhub has. Exit code 0, or 1 if the run failed.",
+    )
+    collect.add_argument("--out", type=Path, required=True, metavar="DIR", help="the run folder")
+    collect.add_argument("--seed", type=int, default=0, help="the simhub's seed (default: 0)")
+    collect.add_argument("--team", default=DEFAULT_TEAM, help=f"team name (default: {DEFAULT_TEAM})")
+    collect.add_argument("--startup-timeout-s", type=_finite_float, default=120.0, metavar="S",
+                         help="fail if no simhub comes within this long (default: 120)")
+    collect.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_run_mode_flags(collect)
+    _add_scenario_flags(collect)
+    add_zenoh_args(collect)
+
+    health = sub.add_parser(
+        "health",
+        help="exit 0 if a robot's agent is up: its liveliness token is seen (a container's health check)",
+        description="Open a Zenoh session, look for the agent's liveliness token (alive/agent/<id>), and exit 0 "
+                    "if it is there, 1 if not within --timeout-s.",
+    )
+    health.add_argument("--id", required=True, help="the robot whose agent to look for")
+    health.add_argument("--team", default=DEFAULT_TEAM, help=f"team name (default: {DEFAULT_TEAM})")
+    health.add_argument("--timeout-s", type=_finite_float, default=3.0, metavar="S",
+                        help="how long to look (default: 3)")
+    add_zenoh_args(health)
+
     router = sub.add_parser(
         "router",
         help="run a Zenoh router (a Python session in router mode)",
@@ -318,10 +352,17 @@ def build_parser() -> argparse.ArgumentParser:
     viewer.add_argument("--save", type=Path, metavar="FILE.rrd", help="write the recording here")
     viewer.add_argument("--serve", action="store_true",
                         help="also serve the stream live in a web viewer on 127.0.0.1, and print its URL")
+    viewer.add_argument("--serve-ports", metavar="WEB,GRPC",
+                        help="with --serve: the web viewer's port and its stream's (default: free ones); with "
+                             "--allow-remote it listens on every interface, as in a container")
     viewer.add_argument("--serve-info", type=Path, metavar="FILE.json",
                         help="with --serve: write the web viewer's URL and pid here, once it is up (set by swarm)")
     viewer.add_argument("--rerun-connect", dest="rerun_connect", metavar="URL", nargs="?", const=DEFAULT_RERUN_URL,
                         help=f"stream live to a Rerun viewer at URL (default: {DEFAULT_RERUN_URL}, a native `rerun`)")
+    viewer.add_argument("--status", type=Path, metavar="FILE.json",
+                        help="rewrite this file every second with what has been logged (the launcher watches it)")
+    viewer.add_argument("--keep-chunks", action="store_true",
+                        help="leave the --save file as written instead of compacting its chunks at the end")
     viewer.add_argument("--team", default=DEFAULT_TEAM, help=f"team name (default: {DEFAULT_TEAM})")
     viewer.add_argument("--recording-id", default=None, help="Rerun recording id (default: a new one)")
     viewer.add_argument("--landmark-file", type=Path, metavar="FILE",
@@ -471,6 +512,28 @@ def _observers(args: argparse.Namespace) -> tuple[str, ...]:
     return tuple(o for o in args.observers.split(",") if o)
 
 
+def _serve_ports(args: argparse.Namespace) -> tuple[int, int] | None:
+    if args.serve_ports is None:
+        return None
+    if not args.serve:
+        raise CliError("--serve-ports goes with --serve")
+    try:
+        web, grpc = (int(p) for p in args.serve_ports.split(","))
+    except ValueError:
+        raise CliError(f"--serve-ports must be two port numbers, WEB,GRPC; got {args.serve_ports!r}") from None
+    if not (0 < web < 65536 and 0 < grpc < 65536) or web == grpc:
+        raise CliError(f"--serve-ports must be two different ports in 1..65535; got {args.serve_ports!r}")
+    return web, grpc
+
+
+def _need_rerun(what: str) -> None:
+    """Rerun comes with the ``viewer`` extra, which agents and the simhub do without."""
+    import importlib.util
+
+    if importlib.util.find_spec("rerun") is None:
+        raise CliError(f"{what} needs Rerun, which is not installed: pip install 'swarmloc[viewer]'")
+
+
 def _positive(args: argparse.Namespace, *names: str) -> None:
     for name in names:
         value = getattr(args, name)
@@ -601,6 +664,35 @@ def _cmd_simhub(args: argparse.Namespace, argv: Sequence[str]) -> int:
     return 0
 
 
+def _cmd_collect(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    from swarmloc.launch.attach import CollectRequest, run_collect
+
+    config = _scenario_config(args)
+    keys = _keys(args)
+    _positive(args, "startup_timeout_s", "speed")
+    _non_negative_seed(args)
+    req = CollectRequest(config, args.seed, args.out, _zenoh_options(args), keys.team, args.run_mode, args.speed,
+                         args.scenario, args.startup_timeout_s, not args.quiet, ("swarmloc", *argv))
+    return run_collect(req)
+
+
+def _cmd_health(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    from swarmloc.launch.supervisor import wait_for_token
+
+    keys = _keys(args)
+    _positive(args, "timeout_s")
+    try:
+        robot = validate_robot_id(args.id)
+    except IdError as exc:
+        raise CliError(f"--id: {exc}") from None
+    with _session_opener(args, default_mode="client")() as session:
+        if wait_for_token(session, keys.alive_agent(robot), args.timeout_s):
+            return 0
+    print(f"swarmloc health: agent {robot} of team {keys.team} is not up (no liveliness token within "
+          f"{args.timeout_s:g} s)", file=sys.stderr)
+    return 1
+
+
 def _cmd_certs(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from swarmloc.launch.secure import deployment_configs
 
@@ -643,6 +735,7 @@ def _cmd_viewer(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from swarmloc.viz.viewer import run_viewer_process
     from swarmloc.viz.web import ViewError
 
+    _need_rerun("the viewer")
     keys = _keys(args)
     config = _scenario_config(args)
     if args.save is None and args.rerun_connect is None and not args.serve:
@@ -654,7 +747,9 @@ def _cmd_viewer(args: argparse.Namespace, argv: Sequence[str]) -> int:
     try:
         run_viewer_process(_session_opener(args), keys, args.save, args.recording_id or str(uuid.uuid4()),
                            serve=args.serve, connect_url=args.rerun_connect, exit_with_parent=args.exit_with_parent,
-                           team=config.team, landmarks=landmarks, report_path=args.report, serve_info=args.serve_info)
+                           team=config.team, landmarks=landmarks, report_path=args.report, serve_info=args.serve_info,
+                           optimize=not args.keep_chunks, status_path=args.status,
+                           serve_ports=_serve_ports(args), allow_remote=args.allow_remote)
     except ViewError as exc:
         raise CliError(str(exc)) from None
     return 0
@@ -663,6 +758,7 @@ def _cmd_viewer(args: argparse.Namespace, argv: Sequence[str]) -> int:
 def _cmd_view(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from swarmloc.viz.web import ViewError, run_view
 
+    _need_rerun("swarmloc view")
     try:
         return run_view(args.run_dir, args.web_port)
     except ViewError as exc:
@@ -681,6 +777,8 @@ def _cmd_swarm_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
         raise CliError("--tap counts the simulator's steps; it does not combine with --source")
     if args.inject_loss or args.inject_delay_ms or args.inject_reorder or args.restart:
         raise CliError("--inject-* and --restart go with the simulated swarm, not with --source")
+    if args.rerun_keep_chunks:
+        raise CliError("--rerun-keep-chunks goes with the simulated swarm, not with --source")
     config = _replay_config(args)
     try:
         folder = Path(parse_source(args.source))
@@ -704,6 +802,8 @@ def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from swarmloc.launch.swarm import SwarmRequest, run_swarm
     from swarmloc.launch.team import LaunchError
 
+    if args.rerun != "none":
+        _need_rerun(f"--rerun {args.rerun}")
     if args.source:
         return _cmd_swarm_log(args, argv)
     config = _scenario_config(args)
@@ -719,6 +819,7 @@ def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
         barrier_timeout_s=args.barrier_timeout_s, progress=not args.quiet, tap=args.tap,
         command=("swarmloc", *argv), rerun_connect_url=DEFAULT_RERUN_URL, insecure=args.insecure,
         faults=_faults(args, args.run_mode == "realtime", args.seed), restart=args.restart,
+        rerun_keep_chunks=args.rerun_keep_chunks,
     )
     try:
         return run_swarm(req)
@@ -826,7 +927,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return EXIT_USAGE
     commands = {"sim": _cmd_sim, "swarm": _cmd_swarm, "agent": _cmd_agent, "simhub": _cmd_simhub,
-                "router": _cmd_router, "certs": _cmd_certs, "viewer": _cmd_viewer, "view": _cmd_view}
+                "router": _cmd_router, "certs": _cmd_certs, "collect": _cmd_collect, "health": _cmd_health, "viewer": _cmd_viewer, "view": _cmd_view}
     try:
         return commands[args.command](args, argv)
     except (CliError, ConfigError, NetError, IdError, SecurityError) as exc:

@@ -75,6 +75,24 @@ def runs():
     r.cleanup()
 
 
+# The viewer under load: 20 robots in lockstep with a recording, 1500 steps.
+# One run, read back by tests/test_viewer.py and shown by tests/test_browser.py.
+LARGE_RECORDING = ("--robots", "20", "--steps", "1500", "--seed", "3", "--p", "0.2", "--lockstep",
+                   "--rerun", "save")
+
+
+@pytest.fixture(scope="session")
+def large_recording(tmp_path_factory):
+    """The run folder of LARGE_RECORDING, and the launcher's exit code and stderr."""
+    r = Runs()
+    out = tmp_path_factory.mktemp("large") / "run"
+    try:
+        done = r.run(out, *LARGE_RECORDING, timeout=900)
+    finally:
+        r.cleanup()
+    return out, done
+
+
 def wait_for_step(out: Path, step: int, timeout_s: float = 90.0) -> None:
     """Wait until a running swarm's status.json says it is past ``step``."""
     import time

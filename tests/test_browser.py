@@ -1,69 +1,66 @@
 """The Rerun web viewer, in a real headless Chromium, showing a finished run.
 
 Debian's chromium is installed by scripts/test; playwright drives it with
-that executable and --use-angle=swiftshader. The screenshot is kept in
-test-artifacts/viewer.png.
+that executable and --use-angle=swiftshader (``swarmloc.viz.browser``). The
+run's recording is compacted as the run ends and served as a file
+(``swarmloc view``). The screenshots, taken once the page shows the last
+step, are kept in test-artifacts/ (the README shows them).
 """
 
 from __future__ import annotations
 
+import json
 import shutil
-import time
 from pathlib import Path
 
 import numpy as np
 
-from swarmloc.viz.web import serve, stop
+from swarmloc.viz import entities as ent
+from swarmloc.viz.browser import CHROMIUM, WORLD_COLUMNS, WORLD_ROWS, chromium, time_until_shown
+from swarmloc.viz.web import serve
 
-CHROMIUM = "/usr/bin/chromium"
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts"
-ANCHOR_RGB = np.array([230, 60, 60])
-LINK_RGB = np.array([60, 160, 60])
+# The page must show the last step within this long of being opened (with a
+# software renderer, each screenshot takes seconds).
+SHOWN_WITHIN_S = 120.0
 
 
-def _count_near(img: np.ndarray, rgb: np.ndarray, tol: int = 40) -> int:
-    return int((np.abs(img[..., :3].astype(int) - rgb).max(axis=-1) <= tol).sum())
+def _count_near(img: np.ndarray, rgb, tol: int = 30) -> int:
+    return int((np.abs(img[..., :3].astype(int) - np.array(rgb)).max(axis=-1) <= tol).sum())
 
 
-def test_web_viewer_renders_the_robots(runs, tmp_path):
+def _shown(out: Path, robots: int, tag: str) -> None:
+    """The run in ``out``, served as ``swarmloc view`` does, until its last step is shown."""
     assert shutil.which("chromium") or Path(CHROMIUM).exists(), "chromium is missing: run scripts/test, which installs it"
-    from matplotlib.image import imread
-    from playwright.sync_api import sync_playwright
+    written = json.loads((out / "viewer.json").read_text())["recording_bytes"]
+    assert written["optimized"] < written["written"]  # compacted as the run ended
+    ARTIFACTS.mkdir(exist_ok=True)
+    served = serve(out)
+    try:
+        assert served.url.startswith("http://127.0.0.1:") and "url=http%3A%2F%2F127.0.0.1" in served.url
+        with chromium() as browser:
+            shown = time_until_shown(browser, served.url, ARTIFACTS / f"viewer-{tag}.png", SHOWN_WITHIN_S)
+    finally:
+        served.stop()
+    print(f"{tag}: the last step shown {shown.seconds:.1f} s after the page was opened "
+          f"({written['optimized'] / 1e6:.1f} MB)")
+    world = shown.pixels[WORLD_ROWS, WORLD_COLUMNS]
+    assert len(np.unique(world.reshape(-1, world.shape[-1])[:, :3], axis=0)) > 100  # not a blank or loading page
+    assert _count_near(world, ent.ANCHOR_COLOR) > 100  # the stationary robot's highlight
+    assert _count_near(world, ent.LINK_KINDS["fused"]) > 20  # this period's fused exchanges
+    # Every robot in its own colour (markers, trails, ellipses), the same one its plots use.
+    seen = [r for r in (f"r{i}" for i in range(1, robots + 1)) if _count_near(world, ent.robot_color(r), 12) > 20]
+    assert len(seen) >= robots - 1, seen  # one may hide under the anchor's disk
 
+
+def test_web_viewer_shows_a_5_robot_run_to_its_last_step(runs, tmp_path):
     out = tmp_path / "run"
     r = runs.run(out, "--robots", "5", "--steps", "300", "--seed", "3", "--p", "0.5", "--rerun", "save")
     assert r.returncode == 0, r.stderr
-    proc, url = serve(out)
-    ARTIFACTS.mkdir(exist_ok=True)
-    shot = ARTIFACTS / "viewer.png"
-    try:
-        assert url.startswith("http://127.0.0.1:")
-        with sync_playwright() as p:
-            browser = p.chromium.launch(
-                executable_path=CHROMIUM, headless=True,
-                args=["--use-angle=swiftshader", "--no-sandbox", "--no-first-run",
-                      "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                      "--host-resolver-rules=MAP * ~NOTFOUND , EXCLUDE 127.0.0.1"],
-            )
-            try:
-                page = browser.new_page(viewport={"width": 1400, "height": 800})
-                page.goto(url)
-                # The wasm viewer needs a real wait to load, render and play to the end.
-                time.sleep(15)
-                deadline = time.monotonic() + 120
-                while True:
-                    page.screenshot(path=str(shot))
-                    img = (imread(str(shot)) * 255).astype(np.uint8)
-                    world = img[60:760, :800]  # the world view: left part of the default layout
-                    if _count_near(world, ANCHOR_RGB) > 200 and _count_near(world, LINK_RGB) > 200:
-                        break
-                    assert time.monotonic() < deadline, "the world view never showed the robots"
-                    time.sleep(3)
-            finally:
-                browser.close()
-    finally:
-        stop(proc)
-    # Not a blank or loading page: many colours, and the robots' markers in the world view.
-    assert len(np.unique(world.reshape(-1, world.shape[-1])[:, :3], axis=0)) > 100
-    assert _count_near(world, ANCHOR_RGB) > 200  # the stationary robot's highlight
-    assert _count_near(world, LINK_RGB) > 200  # fused-detection links between robots
+    _shown(out, 5, "n5")
+
+
+def test_web_viewer_shows_a_20_robot_run_to_its_last_step(large_recording):
+    out, done = large_recording
+    assert done.returncode == 0, done.stderr
+    _shown(out, 20, "n20")

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -25,6 +24,7 @@ import pytest
 
 from protocol.session import free_port
 from tests.conftest import SWARMLOC
+from tests.netns import ip, namespaces_possible, run_in
 
 ROOT = Path(__file__).resolve().parent.parent
 ROBOTS = ("r1", "r2", "r3")
@@ -33,27 +33,9 @@ CUT = "r2"
 CUT_AT_S, CUT_FOR_S = 8.0, 5.0
 
 
-def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
-    return subprocess.run(["ip", *args], capture_output=True, text=True, check=check)
-
-
-def _namespaces_possible() -> str | None:
-    """Why namespaces cannot be made here, or None."""
-    if shutil.which("ip") is None:
-        return "iproute2 is not installed (scripts/test installs it when run as root)"
-    if os.geteuid() != 0:
-        return "network namespaces need root"
-    probe = f"swl-probe-{os.getpid()}"
-    r = _ip("netns", "add", probe, check=False)
-    if r.returncode != 0:
-        return f"ip netns add failed: {r.stderr.strip()}"
-    _ip("netns", "del", probe, check=False)
-    return None
-
-
 @pytest.fixture
 def hosts():
-    why = _namespaces_possible()
+    why = namespaces_possible()
     if why is not None:
         pytest.skip(why)
     tag = f"swl{os.getpid() % 100000}"
@@ -61,30 +43,24 @@ def hosts():
     names = {r: f"{tag}-{r}" for r in ROBOTS}
     made: list[str] = []
     try:
-        _ip("netns", "add", router)
+        ip("netns", "add", router)
         made.append(router)
-        _ip("-n", router, "link", "set", "lo", "up")
+        ip("-n", router, "link", "set", "lo", "up")
         for i, r in enumerate(ROBOTS, start=1):
             ns = names[r]
-            _ip("netns", "add", ns)
+            ip("netns", "add", ns)
             made.append(ns)
-            _ip("-n", ns, "link", "set", "lo", "up")
+            ip("-n", ns, "link", "set", "lo", "up")
             # One veth pair per agent: "<tag>r<i>" in the router's namespace, "eth0" in the agent's.
-            _ip("link", "add", f"{tag}v{i}", "netns", router, "type", "veth", "peer", "name", "eth0", "netns", ns)
-            _ip("-n", router, "addr", "add", f"10.77.{i}.1/24", "dev", f"{tag}v{i}")
-            _ip("-n", ns, "addr", "add", f"10.77.{i}.2/24", "dev", "eth0")
-            _ip("-n", router, "link", "set", f"{tag}v{i}", "up")
-            _ip("-n", ns, "link", "set", "eth0", "up")
+            ip("link", "add", f"{tag}v{i}", "netns", router, "type", "veth", "peer", "name", "eth0", "netns", ns)
+            ip("-n", router, "addr", "add", f"10.77.{i}.1/24", "dev", f"{tag}v{i}")
+            ip("-n", ns, "addr", "add", f"10.77.{i}.2/24", "dev", "eth0")
+            ip("-n", router, "link", "set", f"{tag}v{i}", "up")
+            ip("-n", ns, "link", "set", "eth0", "up")
         yield {"tag": tag, "router": router, "agents": names}
     finally:
         for ns in made:
-            _ip("netns", "del", ns, check=False)
-
-
-def _in(ns: str, argv: list[str], log: Path) -> subprocess.Popen:
-    with log.open("w") as f:
-        return subprocess.Popen(["ip", "netns", "exec", ns, *argv], stdout=f, stderr=subprocess.STDOUT,
-                                start_new_session=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+            ip("netns", "del", ns, check=False)
 
 
 def test_a_real_time_team_across_namespaces_survives_a_five_second_cut(hosts, tmp_path):
@@ -98,19 +74,19 @@ def test_a_real_time_team_across_namespaces_survives_a_five_second_cut(hosts, tm
     procs: list[subprocess.Popen] = []
     common = ["--robots", str(len(ROBOTS)), "--seed", "3"]
     try:
-        procs.append(_in(hosts["router"], [*SWARMLOC, "router", "--allow-remote", "--zenoh-config",
+        procs.append(run_in(hosts["router"], [*SWARMLOC, "router", "--allow-remote", "--zenoh-config",
                                            str(sec / "router.json5")], tmp_path / "router.log"))
         times = tmp_path / "times.json"
-        procs.append(_in(hosts["router"], [sys.executable, str(ROOT / "tests" / "estimate_times.py"),
+        procs.append(run_in(hosts["router"], [sys.executable, str(ROOT / "tests" / "estimate_times.py"),
                                            str(sec / "launcher.json5"), str(times), "75"], tmp_path / "times.log"))
         agents = {}
         for i, rid in enumerate(ROBOTS, start=1):
-            agents[rid] = _in(hosts["agents"][rid], [
+            agents[rid] = run_in(hosts["agents"][rid], [
                 *SWARMLOC, "agent", "--id", rid, *common, "--reply-timeout-s", "0.025",
                 "--zenoh-config", str(sec / f"{rid}.json5"), "--connect", f"tls/10.77.{i}.1:{port}",
                 "--report", str(tmp_path / f"{rid}.json")], tmp_path / f"agent-{rid}.log")
         procs += agents.values()
-        simhub = _in(hosts["router"], [*SWARMLOC, "simhub", *common, "--steps", str(STEPS), "--realtime",
+        simhub = run_in(hosts["router"], [*SWARMLOC, "simhub", *common, "--steps", str(STEPS), "--realtime",
                                        "--observers", "launcher",
                                        "--startup-timeout-s", "120", "--zenoh-config", str(sec / "simhub.json5"),
                                        "--report", str(tmp_path / "simhub.json")], tmp_path / "simhub.log")
@@ -122,10 +98,10 @@ def test_a_real_time_team_across_namespaces_survives_a_five_second_cut(hosts, tm
         started = time.time()
         time.sleep(CUT_AT_S)
         link = f"{hosts['tag']}v{ROBOTS.index(CUT) + 1}"
-        _ip("-n", hosts["router"], "link", "set", link, "down")
+        ip("-n", hosts["router"], "link", "set", link, "down")
         cut_s = time.time()
         time.sleep(CUT_FOR_S)
-        _ip("-n", hosts["router"], "link", "set", link, "up")
+        ip("-n", hosts["router"], "link", "set", link, "up")
         restored_s = time.time()
         simhub.wait(timeout=120)
         assert simhub.returncode == 0, (tmp_path / "simhub.log").read_text()

@@ -92,7 +92,7 @@ def test_a_bad_setting_in_a_config_file_names_the_file(tmp_path):
 
 
 def test_the_rerun_sdk_floor_has_the_scalars_archetype():
-    deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]["viewer"]
     (rerun,) = [d for d in deps if d.startswith("rerun-sdk")]
     floor = tuple(int(x) for x in rerun.split(">=")[1].split(",")[0].split("."))
     assert floor >= (0, 23)  # rr.Scalars came in 0.23

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 from collections import defaultdict
 
 import numpy as np
@@ -60,6 +61,35 @@ def test_recording_equals_the_estimates_csv(runs, tmp_path):
         assert y == pytest.approx(float(row["y_m"]), rel=1e-6, abs=1e-6)
         assert traces[robot][k] == pytest.approx(float(row["cov_xx"]) + float(row["cov_yy"]) + float(row["cov_tt"]), rel=1e-12)
     assert all(len(positions[r]) == STEPS for r in team)
+
+
+def _estimate_steps(rrd) -> dict[str, set[int]]:
+    """The steps at which each robot's estimated position is in a recording."""
+    import rerun.chunk as rc
+
+    steps: dict[str, set[int]] = defaultdict(set)
+    for chunk in rc.RrdReader(rrd).stream():
+        if chunk.is_static or chunk.num_rows == 0 or not chunk.entity_path.endswith("/estimate"):
+            continue
+        rb = chunk.to_record_batch()
+        if "Points2D:positions" in rb.schema.names:
+            steps[chunk.entity_path.split("/")[3]].update(_column(rb, ent.STEP))
+    return steps
+
+
+def test_at_20_robots_in_lockstep_the_viewer_fails_no_run_and_records_every_estimate(large_recording):
+    """The viewer may fall behind a lockstep team of 20 (it draws on a share of
+    two cores); the launcher waits for it while it gets on, so the run exits 0,
+    and the recording holds every estimate of every step."""
+    out, done = large_recording
+    assert done.returncode == 0, done.stderr
+    report = json.loads((out / "viewer.json").read_text())
+    print(f"viewer at N = 20, lockstep: at most {report['max_steps_behind']} steps behind, "
+          f"CPU {report['cpu_s']:.0f} s in {report['wall_s']:.0f} s")
+    steps = _estimate_steps(out / "recording.rrd")
+    assert sorted(steps) == sorted(f"r{i}" for i in range(1, 21))
+    assert all(steps[r] == set(range(1500)) for r in steps), {r: 1500 - len(v) for r, v in steps.items()}
+    assert report["logged_estimates"] == 20 * 1500
 
 
 def test_ellipse_is_the_95_percent_contour():

@@ -68,8 +68,9 @@ def live_argv(connect_url: str | None, serve_info: Path | None) -> list[str]:
 
 
 def viewer_argv(run: RunArgs, recording: Path, recording_id: str, report: Path, zenoh: ZenohOptions,
-                connect_url: str | None, serve_info: Path | None = None) -> list[str]:
+                connect_url: str | None, serve_info: Path | None = None, keep_chunks: bool = False) -> list[str]:
     return ["viewer", "--save", str(recording), *live_argv(connect_url, serve_info),
+            *(["--keep-chunks"] if keep_chunks else []),
             "--team", run.team_name, "--config", str(run.scenario_path), "--recording-id", recording_id,
             "--report", str(report), "--exit-with-parent", *zenoh_argv(zenoh)]
 

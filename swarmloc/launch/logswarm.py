@@ -50,7 +50,6 @@ LOG_SWARM_OUTPUTS = ("run.json", "summary.json", "summary.md", "recording.rrd", 
                      "agents", "logs", "simhub.json", "security", "live-viewer.json")
 _AGENTS_LEAVE_S = 5.0
 # A replay's recording is larger than a simulated run's: the viewer may take longer to finish it.
-VIEWER_FINISH_S = 30.0
 
 
 @dataclass(frozen=True)
@@ -246,7 +245,7 @@ class LogSwarmRun:
         for c in self.agents.values():
             c.expected_exit = True
         stop_children(alive)
-        finish_viewer(self.viewer, self.failures, VIEWER_FINISH_S, lambda: bool(self.interrupted))
+        finish_viewer(self.viewer, self.failures, interrupted=lambda: bool(self.interrupted))
 
     def stop_all(self) -> None:
         stop_children(self.children)

@@ -23,7 +23,7 @@ from swarmloc.launch.collector import Collector
 # What a run folder of `swarmloc swarm` holds; cleared first, so a reused folder holds one run only.
 SWARM_OUTPUTS = ("run.json", "status.json", "scenario.json", "summary.json", "summary.md", "truth.csv",
                  "recording.rrd", "viewer.json", "estimates", "agents", "logs", "simhub.json",
-                 "transport_per_step.csv", "security", "live-viewer.json")
+                 "transport_per_step.csv", "security", "live-viewer.json", "viewer-status.json")
 
 # The latency figures the launcher prints, best first: a run without fused
 # detections has none of the first.

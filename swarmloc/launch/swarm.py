@@ -68,6 +68,7 @@ class SwarmRequest:
     tap: bool = False
     command: tuple[str, ...] = ()
     rerun_connect_url: str = ""  # --rerun connect: the native viewer's gRPC URL
+    rerun_keep_chunks: bool = False  # leave the recording unoptimized, as written
     insecure: bool = False  # plain TCP, no certificates, no access control
     faults: FaultSettings | None = None  # injected on inter-agent messages (real time)
     restart: bool = False  # an agent that dies is started again from its persisted belief
@@ -154,7 +155,7 @@ class SwarmRun:
         serve_info = self.out / SERVE_INFO if self.req.rerun == "serve" else None
         recording_id = f"{self.keys.prefix}/seed-{self.req.seed}/{uuid.uuid4()}"
         argv = argv_of.viewer_argv(run, self.recording, recording_id, self.out / "viewer.json", self.topology.viewer,
-                                   connect_url, serve_info)
+                                   connect_url, serve_info, self.req.rerun_keep_chunks)
         self.viewer = start_viewer(session, self.keys.alive_observer("viewer"), argv, self.logs, self.env,
                                    lambda: bool(self.interrupted))
         self.children.append(self.viewer)

@@ -21,8 +21,11 @@ from swarmloc.launch import children as argv_of
 from swarmloc.launch.supervisor import Child, spawn, stop_children, wait_for_token
 from swarmloc.launch.topology import Topology
 
-VIEWER_FINISH_S = 15.0
+# The viewer may take as long as it needs to finish its recording, as long as it
+# gets on: it fails only when its status file shows no progress for this long.
+VIEWER_STALL_S = 15.0
 SERVE_INFO = "live-viewer.json"  # in the run folder: the URL and pid of the live web viewer
+VIEWER_STATUS = "viewer-status.json"  # in the run folder: what the viewer has logged, rewritten every second
 # After Ctrl-C or SIGTERM: how long the children have to finish (the viewer
 # its recording) before SIGKILL, so the launcher is gone within 3 s.
 INTERRUPT_GRACE_S = 2.0
@@ -74,28 +77,57 @@ def note_live_server(info: Path, record: dict[str, Any]) -> int | None:
 
 def start_viewer(session: Any, prefix_token: str, argv: list[str], logs: Path, env: dict[str, str],
                  interrupted: Callable[[], bool] = lambda: False) -> Child:
-    """The viewer process, once its token shows it subscribed (or we are interrupted); else LaunchError."""
-    viewer = spawn("viewer", argv, logs, env)
+    """The viewer process, once its token shows it subscribed (or we are interrupted); else LaunchError.
+    It keeps ``logs/../VIEWER_STATUS`` up to date, which ``finish_viewer`` watches."""
+    viewer = spawn("viewer", [*argv, "--status", str(logs.parent / VIEWER_STATUS)], logs, env)
     if not wait_for_token(session, prefix_token, 30.0, interrupted) and not interrupted():
         raise LaunchError(f"the viewer did not come up within 30 s; see {viewer.log_path}")
     return viewer
 
 
-def finish_viewer(viewer: Child | None, failures: list[str], timeout_s: float = VIEWER_FINISH_S,
+def _viewer_progress(status: Path) -> tuple[str, float]:
+    """What the viewer's status file says (its whole text, to tell progress), and
+    how long its current phase may take without news (0: the usual stall limit)."""
+    try:
+        text = status.read_text()
+        return text, float(json.loads(text).get("phase_limit_s", 0.0))
+    except (OSError, ValueError, AttributeError):
+        return "", 0.0
+
+
+def wait_while_progressing(status: Path, finished: Callable[[], bool], stall_s: float = VIEWER_STALL_S,
+                           interrupted: Callable[[], bool] = lambda: False) -> bool:
+    """Wait until ``finished()``, however long, as long as the viewer's status file
+    keeps changing: False once it has not for ``stall_s`` (or longer, in a phase
+    that says it may), or on ``interrupted()``."""
+    seen, limit_s = _viewer_progress(status)
+    deadline = time.monotonic() + max(stall_s, limit_s)
+    while not finished():
+        now = time.monotonic()
+        if interrupted() or now > deadline:
+            return False
+        text, limit_s = _viewer_progress(status)
+        if text != seen:
+            seen, deadline = text, now + max(stall_s, limit_s)
+        time.sleep(0.05)
+    return True
+
+
+def finish_viewer(viewer: Child | None, failures: list[str], stall_s: float = VIEWER_STALL_S,
                   interrupted: Callable[[], bool] = lambda: False) -> None:
-    """Let the viewer finish its recording (it leaves a moment after the simhub);
-    if we are interrupted meanwhile, stop it at once, which is no failure."""
+    """Let the viewer finish its recording (it leaves a moment after the simhub),
+    however long that takes while it gets on (``wait_while_progressing``). If
+    we are interrupted meanwhile, stop it at once, which is no failure."""
     if viewer is None:
         return
-    deadline = time.monotonic() + timeout_s
-    while viewer.popen.poll() is None:
+    status = viewer.log_path.parent.parent / VIEWER_STATUS
+    if not wait_while_progressing(status, lambda: viewer.popen.poll() is not None, stall_s, interrupted):
         if interrupted():
             stop_at_once([viewer])
             return
-        if time.monotonic() > deadline:
-            failures.append(f"the viewer did not finish its recording within {timeout_s:g} s")
-            return
-        time.sleep(0.05)
+        failures.append(f"the viewer made no progress with its recording for {stall_s:g} s or more")
+        stop_children([viewer])
+        return
     if viewer.popen.returncode != 0:
         failures.append(f"the viewer failed ({viewer.how_it_ended()}); see {viewer.log_path}")
 

@@ -2,8 +2,13 @@
 
 The only process that imports rerun. Zenoh callbacks decode and queue; one
 thread logs. Every estimate is logged at its own step: the position as a
-point, the heading as an arrow, the 95 % covariance ellipse, and the trace
-of the covariance; truth, when it comes, gives the errors.
+point, the heading as an arrow, the 95 % covariance ellipse at its true size
+and the 3-sigma one magnified ten times, and the trace of the covariance;
+truth, when it comes, gives the errors. Each robot has one colour, from its
+id (``entities.robot_color``), in the world view and in every plot. The
+lines between robots are this anchor period's exchanges, one per pair, by
+outcome; the events (anchor changes, refusals, gating, agents lost and
+back) go to a text log.
 
 Rerun's usage analytics are switched off by the project's set-up (and by
 CI=true); servers bind 127.0.0.1 only.
@@ -27,36 +32,60 @@ from agent.histogram import LatencyHistogram
 from agent.models import cov3_of, wrap_angle_rad
 from protocol.keys import Keys, Leaf
 from protocol.rejections import Rejections
-from protocol.messages import Anchor, Belief, BeliefRequest, Estimate, ProtocolError, Refusal, Tick, Truth, decode
-from protocol.session import direct, wait_for_port
+from protocol.messages import (Anchor, Answer, Belief, BeliefRequest, Estimate, ProtocolError, Refusal, Seen, Tick,
+                               Truth, decode)
+from protocol.session import QueuedSubscriber, direct, wait_for_port
 from swarmloc.eval.metrics import pose_nees
 from swarmloc.viz import entities as ent
 
-# Robots' colours: blues, purples and oranges, far from the anchor's red and the links' green.
-ROBOT_COLORS = ([40, 90, 200], [140, 70, 190], [230, 140, 20], [20, 150, 190], [110, 110, 230], [190, 90, 150])
-
-# chi-square(2) 95 %: the radius scale of a 95 % position ellipse.
+# chi-square(2) 95 %: the squared radius, in sigmas, of a 95 % position ellipse.
 _CHI2_2DOF_95 = 5.991464547107979
 _ELLIPSE_POINTS = 33
 _LINGER_S = 1.0
+# Each data queue holds this many samples before Zenoh waits for the viewer: minutes
+# of a large team's traffic. The loop takes at most _DRAIN_BATCH from each in turn.
+_DATA_QUEUE_CAPACITY = 1 << 18
+_DRAIN_BATCH = 256
+_IDLE_S = 0.01
+# Markers are sized on the screen, not in metres, so that zoomed in they never hide an ellipse.
+_ESTIMATE_RADIUS_UI = 4.0
+_TRUTH_RADIUS_UI = 2.5
+_LINE_UI = 1.0
+_MAGNIFIED_ALPHA = 110
+TEAM_MEAN_COLOR = (0, 0, 0)
+WORLD_VIEW_NAME = (f"world: 95 % ellipses at true size, faint ones {ent.MAGNIFIED_SIGMA:g} sigma "
+                   f"x{ent.MAGNIFICATION:g}; links this anchor period: green fused, grey asked, brown refused, "
+                   "pink gated")
 
 
 def blueprint(team: list[str]) -> Any:
-    """The default layout: the world view large, the error plots beside it."""
+    """The default layout: the world view large, the plots beside it, the events below.
+
+    The plots have no legend, which would cover their data at any size of
+    team: each series is named after its robot (hover shows it) and drawn in
+    the robot's colour, which the world view labels.
+    """
     import rerun.blueprint as rrb
 
     def series(name: str, paths: list[str]) -> Any:
-        return rrb.TimeSeriesView(origin="/", contents=["/" + p for p in paths], name=name)
+        return rrb.TimeSeriesView(origin="/", contents=["/" + p for p in paths], name=name,
+                                  plot_legend=rrb.PlotLegend(visible=False))
 
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial2DView(origin=ent.WORLD, name="world"),
             rrb.Vertical(
-                series("position error [m]", [ent.position_error(r) for r in team] + [ent.TEAM_MEAN_ERROR]),
+                rrb.Spatial2DView(origin=ent.WORLD, name=WORLD_VIEW_NAME),
+                rrb.TextLogView(origin=ent.EVENTS, name="events"),
+                row_shares=[4, 1],
+            ),
+            rrb.Vertical(
+                series("position error [m] (black: team mean)", [ent.position_error(r) for r in team]
+                       + [ent.TEAM_MEAN_ERROR]),
                 series("yaw error [rad]", [ent.yaw_error(r) for r in team]),
                 series("NEES (3 = consistent)", [ent.nees(r) for r in team]),
                 series("trace of the covariance", [ent.trace_cov(r) for r in team]),
-                series("inter-agent traffic", [ent.INTER_AGENT_MESSAGES, ent.INTER_AGENT_BYTES]),
+                series("inter-agent messages (count)", [ent.INTER_AGENT_MESSAGES]),
+                series("belief replies [bytes]", [ent.INTER_AGENT_BYTES]),
             ),
             column_shares=[3, 2],
         ),
@@ -74,21 +103,29 @@ def log_landmarks(rec: Any, landmarks: dict[str, tuple[float, float]]) -> None:
                                            colors=[[120, 120, 120]]), static=True)
 
 
-def ellipse_points(x_m: float, y_m: float, cxx: float, cxy: float, cyy: float) -> list[tuple[float, float]]:
-    """The 95 % ellipse of a 2-D Gaussian, as a closed polyline."""
+_UNIT_CIRCLE = None  # (cos t, sin t) at _ELLIPSE_POINTS angles, closed; made on first use
+
+
+def ellipse_points(x_m: float, y_m: float, cxx: float, cxy: float, cyy: float,
+                   radius_sigma: float = math.sqrt(_CHI2_2DOF_95)) -> Any:
+    """The contour ``radius_sigma`` standard deviations out of a 2-D Gaussian (by
+    default the 95 % one), as a closed polyline: an array of (x, y) rows."""
+    import numpy as np
+
+    global _UNIT_CIRCLE
+    if _UNIT_CIRCLE is None:
+        t = np.linspace(0.0, 2 * math.pi, _ELLIPSE_POINTS)
+        _UNIT_CIRCLE = np.stack([np.cos(t), np.sin(t)], axis=1)
     tr = cxx + cyy
     det = cxx * cyy - cxy * cxy
     disc = math.sqrt(max(0.0, tr * tr / 4 - det))
     l1, l2 = max(0.0, tr / 2 + disc), max(0.0, tr / 2 - disc)
     angle = 0.5 * math.atan2(2 * cxy, cxx - cyy)
-    a, b = math.sqrt(_CHI2_2DOF_95 * l1), math.sqrt(_CHI2_2DOF_95 * l2)
+    a, b = radius_sigma * math.sqrt(l1), radius_sigma * math.sqrt(l2)
     ca, sa = math.cos(angle), math.sin(angle)
-    pts = []
-    for k in range(_ELLIPSE_POINTS):
-        t = 2 * math.pi * k / (_ELLIPSE_POINTS - 1)
-        u, v = a * math.cos(t), b * math.sin(t)
-        pts.append((x_m + ca * u - sa * v, y_m + sa * u + ca * v))
-    return pts
+    # Rotate the axis-aligned ellipse (a cos t, b sin t) by the angle, about the centre.
+    transform = np.array([[a * ca, a * sa], [-b * sa, b * ca]])
+    return _UNIT_CIRCLE @ transform + (x_m, y_m)
 
 
 class ColumnBatcher:
@@ -96,42 +133,74 @@ class ColumnBatcher:
 
     One `rr.log` per value costs tens of microseconds; a column of ten rows
     costs about as much as one. The viewer flushes every BATCH_STEPS steps,
-    and at the end.
+    or once the oldest row has waited HOLD_S (a live view at the robots'
+    pace would otherwise lag by ten steps), and at the end. ``hold`` times
+    how long the oldest row of each flush waited.
     """
 
-    BATCH_STEPS = 10
+    BATCH_STEPS = 50
+    HOLD_S = 0.1
 
     def __init__(self, rec: Any) -> None:
         self.rec = rec
         self.scalars: dict[str, list[tuple[int, float, float]]] = {}
         self.points: dict[str, list[tuple[int, float, float, float]]] = {}
         self.arrows: dict[str, list[tuple[int, float, float, float, float, float]]] = {}
+        self.strips: dict[str, list[tuple[int, float, Any]]] = {}
+        self.oldest_s: float | None = None  # when the oldest row not yet sent was added
+        self.hold = LatencyHistogram()
+
+    def _added(self) -> None:
+        if self.oldest_s is None:
+            self.oldest_s = time.monotonic()
 
     def scalar(self, path: str, step: int, stamp_s: float, value: float) -> None:
+        self._added()
         self.scalars.setdefault(path, []).append((step, stamp_s, value))
 
     def point(self, path: str, step: int, stamp_s: float, x_m: float, y_m: float) -> None:
+        self._added()
         self.points.setdefault(path, []).append((step, stamp_s, x_m, y_m))
 
     def arrow(self, path: str, step: int, stamp_s: float, x_m: float, y_m: float, yaw_rad: float,
               length_m: float = 0.3) -> None:
+        self._added()
         self.arrows.setdefault(path, []).append(
             (step, stamp_s, x_m, y_m, length_m * math.cos(yaw_rad), length_m * math.sin(yaw_rad)))
+
+    def strip(self, path: str, step: int, stamp_s: float, points: Any) -> None:
+        """One line strip (an array of (x, y) rows) as the entity's value at this step."""
+        self._added()
+        self.strips.setdefault(path, []).append((step, stamp_s, points))
+
+    def due(self, now_s: float) -> bool:
+        """Whether the oldest row has waited HOLD_S."""
+        return self.oldest_s is not None and now_s - self.oldest_s >= self.HOLD_S
 
     def flush(self, force: bool = False) -> None:
         import numpy as np
         import rerun as rr
 
+        if self.oldest_s is None:
+            return
+        force = force or self.due(time.monotonic())
+        waiting = False
+
         for store, make in ((self.scalars, lambda r: rr.Scalars.columns(scalars=np.array([v for *_, v in r]))),
                             (self.points, lambda r: rr.Points2D.columns(positions=np.array([(x, y) for _, _, x, y in r]))),
                             (self.arrows, lambda r: rr.Arrows2D.columns(origins=np.array([a[2:4] for a in r]),
-                                                                        vectors=np.array([a[4:6] for a in r])))):
+                                                                        vectors=np.array([a[4:6] for a in r]))),
+                            (self.strips, lambda r: rr.LineStrips2D.columns(strips=[pts for _, _, pts in r]))):
             for path, rows in store.items():
                 if rows and (force or len(rows) >= self.BATCH_STEPS):
                     indexes = [rr.TimeColumn(ent.STEP, sequence=[r[0] for r in rows]),
                                rr.TimeColumn(ent.SIM_TIME, duration=[r[1] for r in rows])]
                     self.rec.send_columns(path, indexes=indexes, columns=make(rows))
                     rows.clear()
+                waiting = waiting or bool(rows)
+        now = time.monotonic()
+        self.hold.add(now - self.oldest_s)
+        self.oldest_s = now if waiting else None  # what is left waits from now on: a bound, not exact
 
 
 class Viewer:
@@ -147,7 +216,19 @@ class Viewer:
         self.trails: dict[tuple[str, str], deque] = {}  # (kind, robot) -> recent positions
         self.batch = ColumnBatcher(rec)
         self.styled: set[str] = set()  # robots whose static point styles are logged
-        self.color_of: dict[str, list[int]] = {}
+        # This anchor period's exchanges: (observer, target) -> the latest one's kind (entities.LINK_KINDS).
+        self.links: dict[tuple[str, str], str] = {}
+        self.drawn_kinds: set[str] = set()
+        self.stationary: str | None = None
+        self.refusals: list[str] = []  # this step's, said in one line of the events log
+        self.agents_seen: set[str] = set()
+        self.agents_lost: set[str] = set()
+        # Lag: from the arrival of a step's tick to the logging of each of its estimates.
+        self.arrivals_lock = threading.Lock()
+        self.tick_arrived_s: dict[int, float] = {}
+        self.newest_tick = -1
+        self.steps_behind = 0  # newest tick arrived, less the step of the estimate last logged
+        self.lag = LatencyHistogram()
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self.truth: dict[tuple[int, str], Truth] = {}
         self.est: dict[tuple[int, str], Estimate] = {}
@@ -157,13 +238,54 @@ class Viewer:
         self.simhub_seen = False
         self.simhub_gone_at: float | None = None
 
-    def on_sample(self, sample: Any) -> None:
-        self.q.put(("msg", sample.payload.to_bytes(), time.monotonic(), str(sample.key_expr)))
+    def on_queued(self, sample: Any) -> None:
+        """A data sample, taken from its queue by the logging loop."""
+        self.handle("msg", sample.payload.to_bytes(), str(sample.key_expr))
+
+    def on_tick_arrival(self, sample: Any) -> None:
+        """When each step's tick arrived (Zenoh's thread): where lags are measured from."""
+        try:
+            tick = decode(sample.payload.to_bytes())
+        except ProtocolError:
+            return  # refused, and counted, when the loop logs it
+        if isinstance(tick, Tick):
+            with self.arrivals_lock:
+                self.tick_arrived_s[tick.step] = time.monotonic()
+                self.newest_tick = max(self.newest_tick, tick.step)
+                if len(self.tick_arrived_s) > 4096:
+                    for k in sorted(self.tick_arrived_s)[:2048]:
+                        del self.tick_arrived_s[k]
 
     def on_simhub(self, sample: Any) -> None:
         import zenoh
 
         self.q.put(("gone" if sample.kind == zenoh.SampleKind.DELETE else "up", b"", time.monotonic(), ""))
+
+    def on_agent(self, sample: Any) -> None:
+        import zenoh
+
+        kind = "agent-lost" if sample.kind == zenoh.SampleKind.DELETE else "agent-up"
+        self.q.put((kind, b"", time.monotonic(), str(sample.key_expr)))
+
+    def event(self, text: str, level: str = "INFO") -> None:
+        import rerun as rr
+
+        self.rec.log(ent.EVENTS, rr.TextLog(text, level=level))
+
+    def _on_agent_token(self, kind: str, key: str) -> None:
+        try:
+            robot = self.keys.robot_of(key)
+        except ValueError:
+            return
+        if kind == "agent-lost":
+            if self.simhub_gone_at is not None:
+                return  # the run is over: agents leave
+            self.agents_lost.add(robot)
+            self.event(f"agent {robot} is gone", "WARN")
+        elif robot in self.agents_lost:
+            self.agents_lost.discard(robot)
+            self.event(f"agent {robot} is back")
+        self.agents_seen.add(robot)
 
     def handle(self, kind: str, raw: bytes, key: str) -> None:
         if kind == "up":
@@ -173,6 +295,9 @@ class Viewer:
             if self.simhub_seen:
                 self.simhub_gone_at = time.monotonic()
             return
+        if kind in ("agent-up", "agent-lost"):
+            self._on_agent_token(kind, key)
+            return
         try:
             msg = self.keys.check_sender(key, decode(raw))
         except ProtocolError as exc:
@@ -180,27 +305,20 @@ class Viewer:
             self.rejections.note(exc.kind, f"a message on {key}: {exc}", time.monotonic())
             return
         if isinstance(msg, Tick):
-            import rerun as rr
-
-            # The traffic counters, once per step.
-            self._time(msg.step, msg.stamp_s)
-            self.batch.scalar(ent.INTER_AGENT_MESSAGES, msg.step, msg.stamp_s, self.inter_agent_messages)
-            self.batch.scalar(ent.INTER_AGENT_BYTES, msg.step, msg.stamp_s, self.inter_agent_bytes)
-            if msg.step % ColumnBatcher.BATCH_STEPS == 0:
-                self.batch.flush()
-            xy = self.last_xy.get(msg.stationary)
-            if xy is not None:
-                # A red disk under the robot, with no label of its own: the robot's
-                # label names it, and a second one would be drawn over it.
-                self.rec.log(ent.ANCHOR, rr.Points2D([xy], radii=[0.15], colors=[[230, 60, 60]]))
+            self._on_tick(msg)
             return
-        if isinstance(msg, Anchor | BeliefRequest | Belief | Refusal):
+        if isinstance(msg, Anchor | BeliefRequest | Belief | Refusal | Seen | Answer):
             self._log_traffic(msg, len(raw))
             return
         # An estimate and the truth of one robot pair up by their stamp: the same
         # step in the simulator, the same grid stamp in a replayed log.
         if isinstance(msg, Estimate):
             self._log_estimate(msg)
+            with self.arrivals_lock:
+                arrived = self.tick_arrived_s.get(msg.step)
+                self.steps_behind = max(0, self.newest_tick - msg.step)
+            if arrived is not None:
+                self.lag.add(time.monotonic() - arrived)
             t = self.truth.pop((msg.stamp_s, msg.sender), None)
             if t is not None:
                 self._log_errors(msg, t)
@@ -219,37 +337,91 @@ class Viewer:
                 for key in sorted(store)[: len(store) - 5_000]:
                     del store[key]
 
+    def _on_tick(self, msg: Tick) -> None:
+        import rerun as rr
+
+        self._time(msg.step, msg.stamp_s)
+        if self.refusals:  # the previous step's, in one line
+            self.event(f"{len(self.refusals)} refused: {', '.join(self.refusals[:8])}"
+                       + (" ..." if len(self.refusals) > 8 else ""), "DEBUG")
+            self.refusals = []
+        if msg.stationary != self.stationary:  # a new anchor period: its links start afresh
+            if self.stationary is not None:
+                self.event(f"step {msg.step}: {msg.stationary} stands still (the anchor), {self.stationary} moves on")
+            self.stationary = msg.stationary
+            self.links.clear()
+            self._draw_links()
+        elif msg.step % ent.TRAIL_EVERY_STEPS == 0:
+            self._draw_links()
+        # The traffic counters, once per step.
+        self.batch.scalar(ent.INTER_AGENT_MESSAGES, msg.step, msg.stamp_s, self.inter_agent_messages)
+        self.batch.scalar(ent.INTER_AGENT_BYTES, msg.step, msg.stamp_s, self.inter_agent_bytes)
+        if msg.step % ColumnBatcher.BATCH_STEPS == 0:
+            self.batch.flush()
+        xy = self.last_xy.get(msg.stationary)
+        if xy is not None:
+            # A red disk under the robot, with no label of its own: the robot's
+            # label names it, and a second one would be drawn over it.
+            self.rec.log(ent.ANCHOR, rr.Points2D([xy], radii=[0.15], colors=[ent.ANCHOR_COLOR]))
+
+    def _draw_links(self) -> None:
+        """This period's links between the robots' newest estimates, one entity per kind."""
+        import rerun as rr
+
+        by_kind: dict[str, list[list[tuple[float, float]]]] = {}
+        for (observer, target), kind in self.links.items():
+            a, b = self.last_xy.get(observer), self.last_xy.get(target)
+            if a is not None and b is not None:
+                by_kind.setdefault(kind, []).append([a, b])
+        for kind, color in ent.LINK_KINDS.items():
+            strips = by_kind.get(kind)
+            if strips:
+                self.rec.log(ent.links(kind), rr.LineStrips2D(strips, colors=[color],
+                                                              radii=[rr.Radius.ui_points(1.5)]))
+                self.drawn_kinds.add(kind)
+            elif kind in self.drawn_kinds:
+                self.rec.log(ent.links(kind), rr.Clear(recursive=False))
+                self.drawn_kinds.discard(kind)
+
     def _time(self, step: int, stamp_s: float) -> None:
         self.rec.set_time(ent.STEP, sequence=step)
         self.rec.set_time(ent.SIM_TIME, duration=stamp_s)
 
     def _log_estimate(self, m: Estimate) -> None:
-        import rerun as rr
-
-        self._time(m.step, m.stamp_s)
         c = m.cov
         self._style(m.sender)
         self.batch.point(ent.estimate(m.sender), m.step, m.stamp_s, m.x_m, m.y_m)
         self.batch.arrow(ent.estimate_heading(m.sender), m.step, m.stamp_s, m.x_m, m.y_m, m.yaw_rad)
-        self.rec.log(ent.estimate_ellipse(m.sender), rr.LineStrips2D([ellipse_points(m.x_m, m.y_m, c[0], c[1], c[4])],
-                                                                  colors=[self.color_of[m.sender]]))
+        self.batch.strip(ent.estimate_ellipse(m.sender), m.step, m.stamp_s,
+                         ellipse_points(m.x_m, m.y_m, c[0], c[1], c[4]))
+        self.batch.strip(ent.estimate_ellipse_magnified(m.sender), m.step, m.stamp_s,
+                         ellipse_points(m.x_m, m.y_m, c[0], c[1], c[4], ent.MAGNIFIED_SIGMA * ent.MAGNIFICATION))
         self.batch.scalar(ent.trace_cov(m.sender), m.step, m.stamp_s, c[0] + c[4] + c[8])
         self.last_xy[m.sender] = (m.x_m, m.y_m)
-        self._trail("estimate", m.sender, m.step, m.x_m, m.y_m)
+        self._trail("estimate", m.sender, m.step, m.stamp_s, m.x_m, m.y_m)
         self.logged_estimates += 1
 
     def _log_traffic(self, m: Any, n_bytes: int) -> None:
-        import rerun as rr
-
+        """Count the message, and note the exchange it belongs to: a request (or a
+        Seen) is a detection asked about; its reply says what came of it."""
+        if isinstance(m, BeliefRequest | Seen):
+            self.links[(m.sender, m.target)] = "detected"
+            return
         # Each reply answers one request: count both (the request's size is about a fifth).
         self.inter_agent_messages += 1 if isinstance(m, Anchor) else 2
-        self.inter_agent_bytes += n_bytes
+        if isinstance(m, Belief | Refusal):
+            self.inter_agent_bytes += n_bytes
+        pair = (m.target, m.sender) if not isinstance(m, Anchor) else None
         if isinstance(m, Belief):
-            self._time(m.step, m.stamp_s)
-            # A granted belief: draw the partner -> observer link at the observer's last position.
-            to = self.last_xy.get(m.target)
-            if to is not None:
-                self.rec.log(ent.fused_link(m.target), rr.LineStrips2D([[(m.x_m, m.y_m), to]], colors=[[60, 160, 60]]))
+            self.links[pair] = "fused"
+        elif isinstance(m, Refusal):
+            self.links[pair] = "refused"
+            self.refusals.append(f"{m.sender} to {m.target} ({m.reason})")
+        elif isinstance(m, Answer):
+            self.inter_agent_bytes += n_bytes
+            self.links[pair] = "gated" if m.outcome == "gated" else "fused" if m.corrects != "none" else "refused"
+            if m.outcome == "gated":
+                self.event(f"{m.sender} gated {m.target}'s measurement of it", "WARN")
 
     def _style(self, robot_id: str) -> None:
         """Labels, sizes and colours of a robot's points: static, logged once."""
@@ -258,38 +430,42 @@ class Viewer:
         if robot_id in self.styled:
             return
         self.styled.add(robot_id)
-        color = [ROBOT_COLORS[len(self.styled) % len(ROBOT_COLORS)]]
-        self.color_of[robot_id] = color[0]
-        self.rec.log(ent.estimate(robot_id), rr.Points2D.from_fields(labels=[robot_id], radii=[0.05], colors=color),
-                     static=True)
-        self.rec.log(ent.estimate_heading(robot_id), rr.Arrows2D.from_fields(colors=color), static=True)
-        self.rec.log(ent.truth(robot_id), rr.Points2D.from_fields(radii=[0.03], colors=[[0, 0, 0]]), static=True)
-        self.rec.log(ent.truth_heading(robot_id), rr.Arrows2D.from_fields(colors=[[0, 0, 0]]), static=True)
+        rgb = ent.robot_color(robot_id)
+        color = [rgb]
+        line = [rr.Radius.ui_points(_LINE_UI)]
+        self.rec.log(ent.estimate(robot_id), rr.Points2D.from_fields(
+            labels=[robot_id], radii=[rr.Radius.ui_points(_ESTIMATE_RADIUS_UI)], colors=color), static=True)
+        self.rec.log(ent.estimate_heading(robot_id), rr.Arrows2D.from_fields(colors=color, radii=line), static=True)
+        self.rec.log(ent.estimate_ellipse(robot_id), rr.LineStrips2D.from_fields(colors=color, radii=line), static=True)
+        self.rec.log(ent.estimate_ellipse_magnified(robot_id), rr.LineStrips2D.from_fields(
+            colors=[(*rgb, _MAGNIFIED_ALPHA)], radii=line), static=True)
+        self.rec.log(ent.truth(robot_id), rr.Points2D.from_fields(
+            radii=[rr.Radius.ui_points(_TRUTH_RADIUS_UI)], colors=[[0, 0, 0]]), static=True)
+        self.rec.log(ent.truth_heading(robot_id), rr.Arrows2D.from_fields(colors=[[0, 0, 0]], radii=line), static=True)
+        for path in (ent.position_error(robot_id), ent.yaw_error(robot_id), ent.nees(robot_id), ent.trace_cov(robot_id)):
+            self.rec.log(path, rr.SeriesLines(colors=color, names=[robot_id]), static=True)
 
     def _log_truth(self, t: Truth) -> None:
-        import rerun as rr
-
-        self._time(t.step, t.stamp_s)
         self._style(t.sender)
         self.batch.point(ent.truth(t.sender), t.step, t.stamp_s, t.x_m, t.y_m)
         self.batch.arrow(ent.truth_heading(t.sender), t.step, t.stamp_s, t.x_m, t.y_m, t.yaw_rad, 0.2)
-        self._trail("truth", t.sender, t.step, t.x_m, t.y_m)
+        self._trail("truth", t.sender, t.step, t.stamp_s, t.x_m, t.y_m)
 
-    def _trail(self, kind: str, robot_id: str, step: int, x_m: float, y_m: float) -> None:
+    def _trail(self, kind: str, robot_id: str, step: int, stamp_s: float, x_m: float, y_m: float) -> None:
         """The last TRAIL_S seconds of a path, re-logged every few steps."""
         import rerun as rr
+
+        import numpy as np
 
         trail = self.trails.setdefault((kind, robot_id), deque(maxlen=int(ent.TRAIL_S / 0.05)))
         trail.append((x_m, y_m))
         if step % ent.TRAIL_EVERY_STEPS == 0 and len(trail) > 1:
             path = ent.estimate_trail(robot_id) if kind == "estimate" else ent.truth_trail(robot_id)
-            color = [[0, 0, 0]] if kind == "truth" else [self.color_of.get(robot_id, ROBOT_COLORS[0])]
-            self.rec.log(path, rr.LineStrips2D([list(trail)], colors=color, radii=[0.01 if kind == "truth" else 0.015]))
+            color = [[0, 0, 0]] if kind == "truth" else [ent.robot_color(robot_id)]
+            self._time(step, stamp_s)
+            self.rec.log(path, rr.LineStrips2D([np.array(trail)], colors=color, radii=[rr.Radius.ui_points(_LINE_UI)]))
 
     def _log_errors(self, e: Estimate, t: Truth) -> None:
-        import rerun as rr
-
-        self._time(e.step, e.stamp_s)
         self.batch.scalar(ent.position_error(e.sender), e.step, e.stamp_s, math.hypot(t.x_m - e.x_m, t.y_m - e.y_m))
         yaw = wrap_angle_rad(t.yaw_rad - e.yaw_rad)
         self.batch.scalar(ent.yaw_error(e.sender), e.step, e.stamp_s, yaw)
@@ -306,6 +482,18 @@ class Viewer:
                 del self.errors_of[k]
 
 
+STATUS_EVERY_S = 1.0
+
+
+def _write_status(path: Path, phase: str, logged_estimates: int, steps_behind: int, phase_limit_s: float = 0.0) -> None:
+    """Where the viewer is, for the launcher: it waits while this changes (``phase_limit_s``:
+    how long the phase may go without news)."""
+    from agent.process import replace_file
+
+    replace_file(path, json.dumps({"phase": phase, "logged_estimates": logged_estimates, "steps_behind": steps_behind,
+                                   "phase_limit_s": phase_limit_s}) + "\n")
+
+
 def _reachable(url: str) -> bool:
     """Whether something accepts TCP connections at a rerun+http://host:port/... URL."""
     import re
@@ -318,7 +506,8 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
                stop: threading.Event | None = None, log: TextIO = sys.stderr,
                exit_with_parent: bool = False, team: tuple[str, ...] = (),
                landmarks: dict[str, tuple[float, float]] | None = None,
-               connect_url: str | None = None, report_path: Path | None = None) -> dict[str, Any]:
+               connect_url: str | None = None, report_path: Path | None = None,
+               optimize: bool = True, status_path: Path | None = None) -> dict[str, Any]:
     os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
     import rerun as rr
 
@@ -342,59 +531,87 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
         raise ValueError("the viewer needs --save or --connect")
     rec.set_sinks(*sinks, default_blueprint=blueprint(list(team)))
     log_landmarks(rec, landmarks or {})
+    rec.log(ent.TEAM_MEAN_ERROR, rr.SeriesLines(colors=[TEAM_MEAN_COLOR], names=["team mean"]), static=True)
+    rec.log(ent.INTER_AGENT_MESSAGES, rr.SeriesLines(colors=[(90, 90, 90)], names=["messages"]), static=True)
+    rec.log(ent.INTER_AGENT_BYTES, rr.SeriesLines(colors=[(90, 90, 90)], names=["bytes"]), static=True)
     viewer = Viewer(rec, keys, log, len(team))
     parent = os.getppid()
     with session_opener() as session:
+        # The data waits in queues Zenoh keeps in Rust: a sample costs no Python on
+        # arrival, so a viewer busy logging never holds back the links to the agents
+        # (whose unsent messages would be lost as they exit). The clock also comes to
+        # a callback, which notes when each step's tick arrived: the lag of an
+        # estimate is from then until it is logged.
+        data = [QueuedSubscriber(session, key, viewer.on_queued, _DATA_QUEUE_CAPACITY) for key in (
+            keys.all_robots(Leaf.ESTIMATE), keys.all_robots(Leaf.TRUTH), keys.clock,
+            # Requests are the detections asked about; replies what came of them.
+            keys.all_robots(Leaf.BELIEF_REQUEST), keys.all_robots(Leaf.BELIEF_REPLY), keys.all_anchors)]
         subs = [
-            session.declare_subscriber(keys.all_robots(Leaf.ESTIMATE), direct(viewer.on_sample)),
-            session.declare_subscriber(keys.all_robots(Leaf.TRUTH), direct(viewer.on_sample)),
-            session.declare_subscriber(keys.clock, direct(viewer.on_sample)),
-            # Replies only (one per request): half the traffic, and the granted beliefs are among them.
-            session.declare_subscriber(keys.all_robots(Leaf.BELIEF_REPLY), direct(viewer.on_sample)),
-            session.declare_subscriber(keys.all_anchors, direct(viewer.on_sample)),
+            session.declare_subscriber(keys.clock, direct(viewer.on_tick_arrival)),
             session.liveliness().declare_subscriber(keys.alive_simhub, direct(viewer.on_simhub), history=True),
+            session.liveliness().declare_subscriber(keys.all_alive_agents, direct(viewer.on_agent), history=True),
         ]
         token = session.liveliness().declare_token(keys.alive_observer("viewer"))
         print(f"viewer: up{f', recording to {save}' if save else ''}{f', streaming to {connect_url}' if connect_url else ''}",
               file=log, flush=True)
-        lag = LatencyHistogram()
-        max_backlog = 0
-        backlog_windows: list[int] = []  # the largest backlog of each 10 s of wall time, to see a trend
+        behind_windows: list[int] = []  # the most steps behind in each 10 s of wall time, to see a trend
         window_end = time.monotonic() + 10.0
+        next_status_s = 0.0
         while not stop.is_set():
-            try:
-                kind, raw, arrived, key = viewer.q.get(timeout=0.2)
-            except queue.Empty:
-                if viewer.simhub_gone_at is not None and time.monotonic() - viewer.simhub_gone_at > _LINGER_S:
-                    break
-                if exit_with_parent and os.getppid() != parent:
-                    break
-                continue
-            viewer.handle(kind, raw, key)
             now = time.monotonic()
-            lag.add(now - arrived)  # from arrival to logged: the viewer's lag
-            backlog = viewer.q.qsize()
-            max_backlog = max(max_backlog, backlog)
-            if now > window_end:
-                backlog_windows.append(0)
+            if status_path is not None and now >= next_status_s:
+                next_status_s = now + STATUS_EVERY_S
+                _write_status(status_path, "recording", viewer.logged_estimates, viewer.steps_behind)
+            while True:  # presence news, few
+                try:
+                    kind, raw, _, key = viewer.q.get_nowait()
+                except queue.Empty:
+                    break
+                viewer.handle(kind, raw, key)
+            taken = sum(d.drain(_DRAIN_BATCH) for d in data)
+            now = time.monotonic()
+            if viewer.batch.due(now):
+                viewer.batch.flush()
+            if now > window_end or not behind_windows:
+                behind_windows = (behind_windows + [0])[-64:]
                 window_end = now + 10.0
-            if not backlog_windows:
-                backlog_windows.append(0)
-            backlog_windows[-1] = max(backlog_windows[-1], backlog)
-            if len(backlog_windows) > 64:
-                backlog_windows = backlog_windows[-64:]
+            behind_windows[-1] = max(behind_windows[-1], viewer.steps_behind)
+            if taken:
+                continue
+            if viewer.simhub_gone_at is not None and now - viewer.simhub_gone_at > _LINGER_S:
+                break
+            if exit_with_parent and os.getppid() != parent:
+                break
+            time.sleep(_IDLE_S)
         token.undeclare()
         for s in subs:
             s.undeclare()
+        for d in data:
+            d.undeclare()  # what is left is logged first
+        rejected_in_queues = sum(d.errors for d in data)
     viewer.batch.flush(force=True)
     rec.flush()
     rec.disconnect()
+    optimized = None
+    if save is not None and optimize:
+        # Thousands of small chunks load slowly in a viewer: compacted, a few hundred.
+        from swarmloc.viz.web import OPTIMIZE_TIMEOUT_S, ViewError, optimize_recording
+
+        if status_path is not None:
+            _write_status(status_path, "compacting", viewer.logged_estimates, 0, OPTIMIZE_TIMEOUT_S)
+        try:
+            optimized = optimize_recording(save)
+        except ViewError as exc:
+            print(f"viewer: warning: {exc}", file=log, flush=True)
     times = os.times()
-    report = {"logged_estimates": viewer.logged_estimates, "rejected": viewer.rejected,
-              "lag_ms": lag.summary_ms(), "max_backlog": max_backlog, "max_backlog_per_10s": backlog_windows,
-              "cpu_s": times.user + times.system, "wall_s": time.monotonic() - started}
+    report = {"logged_estimates": viewer.logged_estimates, "rejected": viewer.rejected + rejected_in_queues,
+              "lag_ms": viewer.lag.summary_ms(), "hold_ms": viewer.batch.hold.summary_ms(),
+              "max_steps_behind": max(behind_windows, default=0), "max_steps_behind_per_10s": behind_windows,
+              "cpu_s": times.user + times.system, "wall_s": time.monotonic() - started,
+              "recording_bytes": {"written": optimized[0], "optimized": optimized[1]} if optimized else None}
     print(f"viewer: done, {viewer.logged_estimates} estimates logged, {viewer.rejected} rejected, "
-          f"lag p99 {report['lag_ms']['p99']} ms, max backlog {max_backlog}", file=log, flush=True)
+          f"lag p99 {report['lag_ms']['p99']} ms (arrival to logged) + {report['hold_ms']['p99']} ms (logged to "
+          f"sent), at most {report['max_steps_behind']} steps behind", file=log, flush=True)
     if report_path is not None:
         report_path.write_text(json.dumps(report, indent=2) + "\n")
     return report
@@ -403,7 +620,9 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
 def run_viewer_process(session_opener: Any, keys: Keys, save: Path | None, recording_id: str, serve: bool,
                        connect_url: str | None, exit_with_parent: bool, team: tuple[str, ...],
                        landmarks: dict[str, tuple[float, float]], report_path: Path | None,
-                       log: TextIO = sys.stderr, serve_info: Path | None = None) -> dict[str, Any]:
+                       log: TextIO = sys.stderr, serve_info: Path | None = None,
+                       optimize: bool = True, status_path: Path | None = None,
+                       serve_ports: tuple[int, int] | None = None, allow_remote: bool = False) -> dict[str, Any]:
     """``swarmloc viewer``: ``run_viewer`` until SIGTERM or SIGINT, with a web
     viewer of its own on 127.0.0.1 if ``serve`` (stopped on the way out)."""
     from swarmloc.viz.web import serve_live, stop
@@ -414,14 +633,16 @@ def run_viewer_process(session_opener: Any, keys: Keys, save: Path | None, recor
         signal.signal(sig, lambda *_: stop_event.set())
     server = None
     if serve:
-        server, url, connect_url = serve_live()
-        print(f"viewer: live web viewer on 127.0.0.1 only: open {url}", file=log, flush=True)
+        server, url, connect_url = serve_live(serve_ports, allow_remote)
+        where = "every interface (--allow-remote)" if allow_remote else "127.0.0.1 only"
+        print(f"viewer: live web viewer on {where}: open {url}", file=log, flush=True)
         if serve_info is not None:  # before our token: whoever sees it finds the file
             serve_info.write_text(json.dumps({"url": url, "pid": server.pid}) + "\n")
     try:
         return run_viewer(session_opener, keys, save, recording_id, stop=stop_event, log=log,
                           exit_with_parent=exit_with_parent, team=team, landmarks=landmarks,
-                          connect_url=connect_url, report_path=report_path)
+                          connect_url=connect_url, report_path=report_path, optimize=optimize,
+                          status_path=status_path)
     finally:
         if server is not None:
             stop(server)

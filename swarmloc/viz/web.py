@@ -1,21 +1,33 @@
 """``swarmloc view RUN_DIR``: serve a finished run's recording to a browser.
 
-It runs the Rerun CLI (`rerun --serve-web`) as a child in its own process
-group, bound to 127.0.0.1 only, prints the URL, and stops the group on
-Ctrl-C or SIGTERM. (The `rerun` script is a wrapper: signalling only its
+The recording is served as a file, over HTTP from this process, so the
+browser downloads it whole and loads it at once (served by the Rerun
+server instead, it would come as a live stream, message by message). The
+Rerun CLI (`rerun --serve-web URL`) hosts the web viewer that opens it, as
+a child in its own process group. Both bind 127.0.0.1 only; Ctrl-C or
+SIGTERM stops them. (The `rerun` script is a wrapper: signalling only its
 PID would leave the viewer running.)
+
+``optimize_recording`` compacts a finished recording's chunks, as the
+viewer does when a run ends: a file of thousands of small chunks loads
+slowly.
 """
 
 from __future__ import annotations
 
+import functools
+import http.server
 import os
 import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
+import urllib.parse
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TextIO
+from typing import Any, TextIO
 
 from protocol.session import free_ports, wait_for_port
 
@@ -54,40 +66,104 @@ def rerun_executable() -> str:
     return found
 
 
-def _start_server(rrd: Path | None, web_port: int = 0,
-                  ready_timeout_s: float = 30.0) -> tuple[subprocess.Popen, str, str]:
-    """`rerun --serve-web` on 127.0.0.1, with the recording ``rrd`` or none (live).
+_RERUN_ENV = {"RERUN_TELEMETRY_ENABLED": "false"}
 
-    Returns the process, the URL to open in a browser, and the gRPC URL a
-    viewer process streams to.
-    """
-    grpc_port = free_ports(1)[0] if web_port else 0
-    if not web_port:
-        web_port, grpc_port = free_ports(2)
-    env = {**os.environ, "RERUN_TELEMETRY_ENABLED": "false"}
+
+def start_web_viewer(args: list[str], ports: list[int], ready_timeout_s: float = 30.0,
+                     bind: str = "127.0.0.1") -> subprocess.Popen:
+    """``rerun --serve-web ARGS`` on ``bind`` (loopback unless told), in its own
+    process group, once it listens on ``ports``."""
     proc = subprocess.Popen(
-        [rerun_executable(), "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web_port),
-         "--port", str(grpc_port), *([str(rrd)] if rrd is not None else [])],
+        [rerun_executable(), "--serve-web", "--bind", bind, *args],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
-        start_new_session=True, env=env,
+        start_new_session=True, env={**os.environ, **_RERUN_ENV},
     )
-    for port in (web_port, grpc_port):
+    for port in ports:
         if not wait_for_port(f"tcp/127.0.0.1:{port}", ready_timeout_s):
             stop(proc)
             raise ViewError(f"the web viewer did not start on 127.0.0.1:{port}")
+    return proc
+
+
+def viewer_url(web_port: int, data_url: str) -> str:
+    """The page of the web viewer on ``web_port`` that opens ``data_url``."""
+    return f"http://127.0.0.1:{web_port}/?url={urllib.parse.quote(data_url, safe='')}"
+
+
+def serve_live(ports: tuple[int, int] | None = None, allow_remote: bool = False) -> tuple[subprocess.Popen, str, str]:
+    """A web viewer with a gRPC proxy for a live stream: process, browser URL, stream URL.
+    ``ports``: (web, gRPC), else free ones; ``allow_remote``: on every interface (in a
+    container whose ports are published), not loopback only."""
+    web_port, grpc_port = ports or free_ports(2)
+    proc = start_web_viewer(["--web-viewer-port", str(web_port), "--port", str(grpc_port)], [web_port, grpc_port],
+                            bind="0.0.0.0" if allow_remote else "127.0.0.1")
     grpc_url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
-    return proc, f"http://127.0.0.1:{web_port}/?url={grpc_url.replace('+', '%2B')}", grpc_url
+    return proc, viewer_url(web_port, grpc_url), grpc_url
 
 
-def serve(run_dir: Path, web_port: int = 0) -> tuple[subprocess.Popen, str]:
-    """Serve a finished run's recording; return the process and the URL to open."""
-    proc, url, _ = _start_server(recording_of(run_dir), web_port)
-    return proc, url
+class _FileHandler(http.server.SimpleHTTPRequestHandler):
+    """One folder's files, readable by the web viewer's page (another port: another origin)."""
+
+    def end_headers(self) -> None:
+        self.send_header("Access-Control-Allow-Origin", "*")
+        super().end_headers()
+
+    def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - the base class's name
+        pass
 
 
-def serve_live() -> tuple[subprocess.Popen, str, str]:
-    """A web viewer with a gRPC proxy for a live stream: process, browser URL, stream URL."""
-    return _start_server(None)
+@dataclass
+class Served:
+    """A finished recording on show: the URL to open, and what serves it."""
+
+    url: str
+    viewer: subprocess.Popen  # the Rerun web viewer's process group
+    files: http.server.ThreadingHTTPServer  # the recording, as a file
+
+    def stop(self) -> None:
+        stop(self.viewer)
+        self.files.shutdown()
+        self.files.server_close()
+
+
+def serve(run_dir: Path, web_port: int = 0) -> Served:
+    """Serve a finished run's recording as a file, with a web viewer that opens it."""
+    rrd = recording_of(run_dir).resolve()
+    handler = functools.partial(_FileHandler, directory=str(rrd.parent))
+    files = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    threading.Thread(target=files.serve_forever, name="recording-file", daemon=True).start()
+    file_url = f"http://127.0.0.1:{files.server_address[1]}/{rrd.name}"
+    web_port = web_port or free_ports(1)[0]
+    try:
+        proc = start_web_viewer(["--web-viewer-port", str(web_port), file_url], [web_port])
+    except BaseException:
+        files.shutdown()
+        files.server_close()
+        raise
+    return Served(viewer_url(web_port, file_url), proc, files)
+
+
+OPTIMIZE_TIMEOUT_S = 300.0
+
+
+def optimize_recording(rrd: Path, timeout_s: float = OPTIMIZE_TIMEOUT_S) -> tuple[int, int]:
+    """Compact ``rrd``'s chunks in place (``rerun rrd optimize``); return its size
+    in bytes before and after. ViewError if Rerun fails; the file is then kept as it was."""
+    tmp = rrd.with_name(rrd.name + ".optimizing")
+    before = rrd.stat().st_size
+    try:
+        done = subprocess.run([rerun_executable(), "rrd", "optimize", str(rrd), "-o", str(tmp)],
+                              capture_output=True, text=True, timeout=timeout_s, env={**os.environ, **_RERUN_ENV},
+                              stdin=subprocess.DEVNULL)
+    except subprocess.TimeoutExpired:
+        tmp.unlink(missing_ok=True)
+        raise ViewError(f"rerun rrd optimize took over {timeout_s:g} s; {rrd} kept as it was") from None
+    if done.returncode != 0 or not tmp.is_file():
+        tmp.unlink(missing_ok=True)
+        last = (done.stderr.strip().splitlines() or ["no output"])[-1]
+        raise ViewError(f"rerun rrd optimize failed ({last}); {rrd} kept as it was")
+    os.replace(tmp, rrd)
+    return before, rrd.stat().st_size
 
 
 def stop(proc: subprocess.Popen) -> None:
@@ -104,8 +180,10 @@ def stop(proc: subprocess.Popen) -> None:
 
 
 def run_view(run_dir: Path, web_port: int = 0, log: TextIO = sys.stderr) -> int:
-    proc, url = serve(run_dir, web_port)
-    print(f"view: serving {recording_of(run_dir)} on 127.0.0.1 only; open {url}  (Ctrl-C to stop)", file=log, flush=True)
+    served = serve(run_dir, web_port)
+    proc = served.viewer
+    print(f"view: serving {recording_of(run_dir)} on 127.0.0.1 only; open {served.url}  (Ctrl-C to stop)",
+          file=log, flush=True)
     stopping: list[int] = []
     handler = lambda signum, _f: stopping.append(signum)  # noqa: E731
     signal.signal(signal.SIGINT, handler)
@@ -114,5 +192,5 @@ def run_view(run_dir: Path, web_port: int = 0, log: TextIO = sys.stderr) -> int:
         while not stopping and proc.poll() is None:
             time.sleep(0.2)
     finally:
-        stop(proc)
+        served.stop()
     return 0 if stopping or proc.returncode == 0 else 1
