@@ -4,6 +4,7 @@ N = 5 and N = 20, in lockstep and in real time.
 
     python scripts/bench_viewer.py                      # --rerun save, the four cases
     python scripts/bench_viewer.py --rerun serve --modes realtime
+    python scripts/bench_viewer.py --rerun connect --modes realtime   # to a Rerun gRPC server on 9876
 
 Each case is one ``swarmloc swarm --rerun MODE`` run (lockstep: 1500 steps;
 real time: ``--realtime-steps``, at the robots' own pace). From the
@@ -11,7 +12,8 @@ viewer's report: the lag from the arrival of a step's clock tick to the
 logging of each of its estimates (p50, p99), the time a logged row then
 waits to be sent to Rerun (p99), the most steps the viewer fell behind the
 newest tick, its CPU seconds against the run's wall time, and whether the
-recording got every estimate. A JSON line per case.
+recording got every estimate. A JSON line per case. With ``--rerun connect``
+a Rerun server stands where a native viewer would listen (127.0.0.1:9876).
 """
 
 from __future__ import annotations
@@ -24,7 +26,16 @@ import tempfile
 import time
 from pathlib import Path
 
+from agent.histogram import MAX_S
+from protocol.session import free_ports
+from swarmloc.viz.web import DEFAULT_RERUN_URL, start_web_viewer, stop
+
 SWARMLOC = str(Path(sys.executable).with_name("swarmloc"))
+
+
+def ms(value: float | None) -> str:
+    """A latency percentile: None lies beyond the histogram's last edge."""
+    return f"{value:.0f}" if value is not None else f"over {MAX_S * 1e3:.0f}"
 
 
 def one(out: Path, robots: int, mode: str, steps: int, rerun: str) -> dict:
@@ -53,6 +64,22 @@ def main() -> int:
           "| most steps behind | viewer CPU [s] |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     rows = []
+    receiver = None
+    if args.rerun == "connect":  # what a native `rerun` listens with: a gRPC server on 9876
+        port = int(DEFAULT_RERUN_URL.rsplit(":", 1)[1].split("/")[0])
+        receiver = start_web_viewer(["--port", str(port), "--web-viewer-port", str(free_ports(1)[0])], [port])
+    try:
+        rows = cases(args)
+    finally:
+        if receiver is not None:
+            stop(receiver)
+    for row in rows:
+        print(json.dumps(row))
+    return 0 if all(r["exit"] == 0 and r["estimates"] == r["expected"] for r in rows) else 1
+
+
+def cases(args: argparse.Namespace) -> list[dict]:
+    rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for robots in (int(n) for n in args.robots.split(",")):
             for mode in args.modes.split(","):
@@ -60,11 +87,9 @@ def main() -> int:
                 row = one(Path(tmp) / f"{robots}-{mode}", robots, mode, steps, args.rerun)
                 rows.append(row)
                 print(f"| {robots} | {mode} | {steps} | {row['exit']} | {row['wall_s']} | {row['estimates']} of "
-                      f"{row['expected']} | {row['lag_p50_ms']} / {row['lag_p99_ms']} | {row['hold_p99_ms']} | "
+                      f"{row['expected']} | {ms(row['lag_p50_ms'])} / {ms(row['lag_p99_ms'])} | {ms(row['hold_p99_ms'])} | "
                       f"{row['max_steps_behind']} | {row['viewer_cpu_s']} |", flush=True)
-    for row in rows:
-        print(json.dumps(row))
-    return 0 if all(r["exit"] == 0 and r["estimates"] == r["expected"] for r in rows) else 1
+    return rows
 
 
 if __name__ == "__main__":

@@ -33,9 +33,10 @@ SWARMLOC = str(Path(sys.executable).with_name("swarmloc"))
 
 
 def chunks(rrd: Path) -> int:
-    out = subprocess.run([rerun_executable(), "rrd", "stats", str(rrd)], capture_output=True, text=True).stdout
-    m = re.search(r"num_chunks = ([\d ]+)", out)
-    return int(m.group(1).replace(" ", "")) if m else -1
+    done = subprocess.run([rerun_executable(), "rrd", "stats", str(rrd)], capture_output=True, text=True)
+    out, err = done.stdout, done.stderr
+    found = re.findall(r"^num_chunks = (\d[\d ]*)", out + err, flags=re.M)
+    return max((int(n.replace(" ", "")) for n in found), default=-1)
 
 
 def as_stream(browser, rrd: Path, shot: Path, timeout_s: float) -> float:

@@ -178,3 +178,80 @@ def test_viewer_serve_prints_a_loopback_url_and_cleans_up():
             except subprocess.TimeoutExpired:
                 os.killpg(p.pid, signal.SIGKILL)
                 p.wait()
+
+
+def test_the_magnified_ellipse_is_the_3_sigma_contour_ten_times_over():
+    pts = np.array(ellipse_points(1.0, 2.0, 4.0, 1.0, 2.0, ent.MAGNIFIED_SIGMA * ent.MAGNIFICATION))
+    d = pts - [1.0, 2.0]
+    inv = np.linalg.inv([[4.0, 1.0], [1.0, 2.0]])
+    m2 = np.einsum("ij,jk,ik->i", d, inv, d)  # squared Mahalanobis distance of each point
+    assert np.allclose(m2, (3.0 * 10.0) ** 2)
+
+
+def test_each_robot_has_one_colour_from_its_id_far_from_the_anchor_and_the_links():
+    team = [f"r{i}" for i in range(1, 21)]
+    colors = [ent.robot_color(r) for r in team]
+    assert colors == [ent.robot_color(r) for r in team]  # the same, run after run
+    assert len(set(colors)) == len(team)
+    others = [ent.ANCHOR_COLOR, *ent.LINK_KINDS.values(), (0, 0, 0)]
+    for c in colors + [ent.robot_color("alpha"), ent.robot_color("robot3")]:
+        assert min(max(abs(a - b) for a, b in zip(c, o)) for o in others) > 40, c
+
+
+class _Rec:
+    """What the viewer logs, kept: (path, archetype) per log call."""
+
+    def __init__(self) -> None:
+        self.logged: list[tuple[str, object]] = []
+
+    def log(self, path, value, static=False) -> None:
+        self.logged.append((path, value))
+
+    def set_time(self, *args, **kwargs) -> None:
+        pass
+
+    def send_columns(self, path, indexes, columns) -> None:
+        self.logged.append((path, columns))
+
+
+def test_links_are_this_periods_latest_exchange_per_pair_and_events_are_logged():
+    import io
+
+    from protocol.keys import Keys, Leaf
+    from protocol.messages import Belief, BeliefRequest, Estimate, Refusal, Tick
+    from swarmloc.viz.viewer import Viewer
+
+    keys = Keys()
+    rec = _Rec()
+    viewer = Viewer(rec, keys, io.StringIO(), 3)
+    cov = (1e-4, 0.0, 0.0, 0.0, 1e-4, 0.0, 0.0, 0.0, 1e-4)
+
+    def feed(leaf_robot, msg):
+        leaf, robot = leaf_robot
+        viewer.handle("msg", msg.encode(), keys.robot(robot, leaf) if leaf != "clock" else keys.clock)
+
+    for k in range(3):
+        feed(("clock", ""), Tick("simhub", 0.05 * (k + 1), k, 0.05, "r1"))
+        for i, r in enumerate(("r1", "r2", "r3")):
+            feed((Leaf.ESTIMATE, r), Estimate(r, 0.05 * (k + 1), k, float(i), 0.0, 0.0, cov))
+    # A reply that comes before its request (two queues) still wins: an outcome over the asking.
+    viewer.handle("msg", Belief("r1", 0.15, 2, "r2", 0.5, 0.0, 0.0, 0.0, cov).encode(),
+                  keys.to_robot("r2", Leaf.BELIEF_REPLY).replace("*", "r1"))
+    viewer.handle("msg", BeliefRequest("r2", 0.15, 2, "r1", 0.5).encode(),
+                  keys.to_robot("r1", Leaf.BELIEF_REQUEST).replace("*", "r2"))
+    viewer.handle("msg", BeliefRequest("r3", 0.15, 2, "r2", 0.9).encode(),
+                  keys.to_robot("r2", Leaf.BELIEF_REQUEST).replace("*", "r3"))
+    viewer.handle("msg", Refusal("r2", 0.15, 2, "r3", "order").encode(),
+                  keys.to_robot("r3", Leaf.BELIEF_REPLY).replace("*", "r2"))
+    assert {p: kind for p, (_, kind) in viewer.links.items()} == {("r2", "r1"): "fused", ("r3", "r2"): "refused"}
+    feed(("clock", ""), Tick("simhub", 0.2, 3, 0.05, "r1"))  # the refusals of step 2, in one line
+    feed(("clock", ""), Tick("simhub", 0.55, 10, 0.05, "r1"))  # the links are drawn every 10 steps
+    drawn = {p for p, v in rec.logged if p.startswith("world/links/") and type(v).__name__ == "LineStrips2D"}
+    assert drawn == {ent.links("fused"), ent.links("refused")}
+    # A new anchor period: its links start afresh (the drawn ones are cleared), and the change is an event.
+    feed(("clock", ""), Tick("simhub", 0.6, 11, 0.05, "r2"))
+    assert viewer.links == {}
+    events = [p for p, v in rec.logged if p == ent.EVENTS and type(v).__name__ == "TextLog"]
+    assert len(events) == 2  # "1 refused: r2 to r3 (order)", then "step 11: r2 stands still ..."
+    cleared = [p for p, v in rec.logged if type(v).__name__ == "Clear"]
+    assert ent.links("fused") in cleared and ent.links("refused") in cleared

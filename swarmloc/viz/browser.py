@@ -69,11 +69,11 @@ def _screenshot(page: Any, path: Path) -> Any:
 
 
 def time_until_shown(browser: Any, url: str, shot: Path, timeout_s: float = 300.0,
-                     settle_s: float = 2.0, every_s: float = 1.0) -> Shown:
+                     settle_s: float = 8.0, every_s: float = 1.0) -> Shown:
     """Open ``url``; once the world view shows something (more than 100 colours),
     put the time cursor at the end of the timeline, as a person would with a
     click, and return when the view has stayed the same for ``settle_s`` (two
-    screenshots at least). The time is from opening the page to the first of
+    screenshots at least: a stream may pause a moment). The time is from opening the page to the first of
     those screenshots. BrowserError after ``timeout_s``."""
     import numpy as np
 

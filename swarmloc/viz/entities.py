@@ -74,13 +74,14 @@ def nees(robot_id: str) -> str:
     return f"metrics/{robot_id}/nees"
 
 
-# Lines between robots that exchanged this anchor period, one per pair, by
-# what came of the pair's latest detection, and drawn in this colour.
+# Lines between robots that exchanged in the last LINK_WINDOW_S of this anchor
+# period, one per pair, by what came of the pair's latest detection, in this colour.
+LINK_WINDOW_S = 2.0
 LINK_KINDS = {
-    "detected": (120, 120, 120),  # the observer asked for the target's belief: no answer yet
-    "fused": (60, 160, 60),  # the belief was granted
-    "refused": (150, 110, 60),  # refused: the target ranks after the observer, or the step was stale
-    "gated": (200, 40, 160),  # granted, and rejected by the observer's gate (seen in replays only)
+    "detected": (175, 175, 175),  # light grey: the observer asked for the target's belief, no answer yet
+    "fused": (60, 160, 60),  # green: the belief was granted
+    "refused": (90, 90, 90),  # dark grey: the target ranks after the observer, or the step was stale
+    "gated": (160, 200, 0),  # lime: granted, and rejected by the observer's gate (seen in replays only)
 }
 
 
@@ -110,7 +111,7 @@ TRAIL_EVERY_STEPS = 10  # trails (and this period's links) are re-logged this of
 
 
 # Robots' hues: oranges and yellows, then cyans, blues, purples and pinks;
-# never the anchor's red or the links' green and grey.
+# never the anchor's red, nor the links' greens and greys.
 _HUE_BANDS = ((0.07, 0.17), (0.47, 0.93))
 _GOLDEN = 0.6180339887498949
 

@@ -6,8 +6,8 @@ point, the heading as an arrow, the 95 % covariance ellipse at its true size
 and the 3-sigma one magnified ten times, and the trace of the covariance;
 truth, when it comes, gives the errors. Each robot has one colour, from its
 id (``entities.robot_color``), in the world view and in every plot. The
-lines between robots are this anchor period's exchanges, one per pair, by
-outcome; the events (anchor changes, refusals, gating, agents lost and
+lines between robots are the exchanges of the last two seconds of this
+anchor period, one per pair, by outcome; the events (anchor changes, refusals, gating, agents lost and
 back) go to a text log.
 
 Rerun's usage analytics are switched off by the project's set-up (and by
@@ -47,6 +47,9 @@ _LINGER_S = 1.0
 _DATA_QUEUE_CAPACITY = 1 << 18
 _DRAIN_BATCH = 256
 _IDLE_S = 0.01
+# More than this many steps behind the newest tick, the viewer draws ellipses only every few steps.
+_BEHIND_STEPS = 20
+_DRAW_EVERY_BEHIND = 10
 # Markers are sized on the screen, not in metres, so that zoomed in they never hide an ellipse.
 _ESTIMATE_RADIUS_UI = 4.0
 _TRUTH_RADIUS_UI = 2.5
@@ -54,8 +57,8 @@ _LINE_UI = 1.0
 _MAGNIFIED_ALPHA = 110
 TEAM_MEAN_COLOR = (0, 0, 0)
 WORLD_VIEW_NAME = (f"world: 95 % ellipses at true size, faint ones {ent.MAGNIFIED_SIGMA:g} sigma "
-                   f"x{ent.MAGNIFICATION:g}; links this anchor period: green fused, grey asked, brown refused, "
-                   "pink gated")
+                   f"x{ent.MAGNIFICATION:g}; links of the last {ent.LINK_WINDOW_S:g} s: green fused, light grey asked, "
+                   "dark grey refused, lime gated")
 
 
 def blueprint(team: list[str]) -> Any:
@@ -216,8 +219,9 @@ class Viewer:
         self.trails: dict[tuple[str, str], deque] = {}  # (kind, robot) -> recent positions
         self.batch = ColumnBatcher(rec)
         self.styled: set[str] = set()  # robots whose static point styles are logged
-        # This anchor period's exchanges: (observer, target) -> the latest one's kind (entities.LINK_KINDS).
-        self.links: dict[tuple[str, str], str] = {}
+        # This anchor period's exchanges: (observer, target) -> the latest one's stamp and
+        # kind (entities.LINK_KINDS). Queues may hand over a reply before its request.
+        self.links: dict[tuple[str, str], tuple[float, str]] = {}
         self.drawn_kinds: set[str] = set()
         self.stationary: str | None = None
         self.refusals: list[str] = []  # this step's, said in one line of the events log
@@ -350,9 +354,9 @@ class Viewer:
                 self.event(f"step {msg.step}: {msg.stationary} stands still (the anchor), {self.stationary} moves on")
             self.stationary = msg.stationary
             self.links.clear()
-            self._draw_links()
+            self._draw_links(msg.stamp_s)
         elif msg.step % ent.TRAIL_EVERY_STEPS == 0:
-            self._draw_links()
+            self._draw_links(msg.stamp_s)
         # The traffic counters, once per step.
         self.batch.scalar(ent.INTER_AGENT_MESSAGES, msg.step, msg.stamp_s, self.inter_agent_messages)
         self.batch.scalar(ent.INTER_AGENT_BYTES, msg.step, msg.stamp_s, self.inter_agent_bytes)
@@ -364,14 +368,21 @@ class Viewer:
             # label names it, and a second one would be drawn over it.
             self.rec.log(ent.ANCHOR, rr.Points2D([xy], radii=[0.15], colors=[ent.ANCHOR_COLOR]))
 
-    def _draw_links(self) -> None:
-        """This period's links between the robots' newest estimates, one entity per kind."""
+    def _note_link(self, pair: tuple[str, str], stamp_s: float, kind: str) -> None:
+        """The pair's latest exchange; at one stamp, an outcome wins over the asking."""
+        old = self.links.get(pair)
+        if old is None or stamp_s > old[0] or (stamp_s == old[0] and kind != "detected"):
+            self.links[pair] = (stamp_s, kind)
+
+    def _draw_links(self, now_s: float) -> None:
+        """The links of the last LINK_WINDOW_S of this period, between the robots'
+        newest estimates, one entity per kind."""
         import rerun as rr
 
         by_kind: dict[str, list[list[tuple[float, float]]]] = {}
-        for (observer, target), kind in self.links.items():
+        for (observer, target), (stamp_s, kind) in self.links.items():
             a, b = self.last_xy.get(observer), self.last_xy.get(target)
-            if a is not None and b is not None:
+            if a is not None and b is not None and stamp_s >= now_s - ent.LINK_WINDOW_S:
                 by_kind.setdefault(kind, []).append([a, b])
         for kind, color in ent.LINK_KINDS.items():
             strips = by_kind.get(kind)
@@ -392,12 +403,14 @@ class Viewer:
         self._style(m.sender)
         self.batch.point(ent.estimate(m.sender), m.step, m.stamp_s, m.x_m, m.y_m)
         self.batch.arrow(ent.estimate_heading(m.sender), m.step, m.stamp_s, m.x_m, m.y_m, m.yaw_rad)
-        self.batch.strip(ent.estimate_ellipse(m.sender), m.step, m.stamp_s,
-                         ellipse_points(m.x_m, m.y_m, c[0], c[1], c[4]))
-        self.batch.strip(ent.estimate_ellipse_magnified(m.sender), m.step, m.stamp_s,
-                         ellipse_points(m.x_m, m.y_m, c[0], c[1], c[4], ent.MAGNIFIED_SIGMA * ent.MAGNIFICATION))
         self.batch.scalar(ent.trace_cov(m.sender), m.step, m.stamp_s, c[0] + c[4] + c[8])
         self.last_xy[m.sender] = (m.x_m, m.y_m)
+        # Behind the team, what is only drawn (ellipses, trails) is drawn every few steps; the data never skips.
+        if self.steps_behind <= _BEHIND_STEPS or m.step % _DRAW_EVERY_BEHIND == 0:
+            self.batch.strip(ent.estimate_ellipse(m.sender), m.step, m.stamp_s,
+                             ellipse_points(m.x_m, m.y_m, c[0], c[1], c[4]))
+            self.batch.strip(ent.estimate_ellipse_magnified(m.sender), m.step, m.stamp_s,
+                             ellipse_points(m.x_m, m.y_m, c[0], c[1], c[4], ent.MAGNIFIED_SIGMA * ent.MAGNIFICATION))
         self._trail("estimate", m.sender, m.step, m.stamp_s, m.x_m, m.y_m)
         self.logged_estimates += 1
 
@@ -405,7 +418,7 @@ class Viewer:
         """Count the message, and note the exchange it belongs to: a request (or a
         Seen) is a detection asked about; its reply says what came of it."""
         if isinstance(m, BeliefRequest | Seen):
-            self.links[(m.sender, m.target)] = "detected"
+            self._note_link((m.sender, m.target), m.stamp_s, "detected")
             return
         # Each reply answers one request: count both (the request's size is about a fifth).
         self.inter_agent_messages += 1 if isinstance(m, Anchor) else 2
@@ -413,13 +426,14 @@ class Viewer:
             self.inter_agent_bytes += n_bytes
         pair = (m.target, m.sender) if not isinstance(m, Anchor) else None
         if isinstance(m, Belief):
-            self.links[pair] = "fused"
+            self._note_link(pair, m.stamp_s, "fused")
         elif isinstance(m, Refusal):
-            self.links[pair] = "refused"
+            self._note_link(pair, m.stamp_s, "refused")
             self.refusals.append(f"{m.sender} to {m.target} ({m.reason})")
         elif isinstance(m, Answer):
             self.inter_agent_bytes += n_bytes
-            self.links[pair] = "gated" if m.outcome == "gated" else "fused" if m.corrects != "none" else "refused"
+            self._note_link(pair, m.stamp_s,
+                            "gated" if m.outcome == "gated" else "fused" if m.corrects != "none" else "refused")
             if m.outcome == "gated":
                 self.event(f"{m.sender} gated {m.target}'s measurement of it", "WARN")
 
