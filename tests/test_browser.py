@@ -20,9 +20,10 @@ from swarmloc.viz.browser import CHROMIUM, WORLD_COLUMNS, WORLD_ROWS, chromium, 
 from swarmloc.viz.web import serve
 
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts"
-# The page must show the last step within this long of being opened (with a
-# software renderer, each screenshot takes seconds).
-SHOWN_WITHIN_S = 120.0
+# The page must show the last step within this long of being opened: a bound
+# for a stuck page, not a speed target (the figures are in docs/benchmarks.md;
+# with a software renderer on a loaded machine one screenshot takes up to 15 s).
+SHOWN_WITHIN_S = 300.0
 
 
 def _count_near(img: np.ndarray, rgb, tol: int = 30) -> int:
