@@ -203,6 +203,7 @@ class AgentNode:
         self._anchor_sent: Anchor | None = None  # our last anchor announcement, said again to a teammate back
         self._anchor_wait_since_s: float | None = None
         self._work: _StepWork | None = None
+        self._last_estimate: Estimate | None = None  # the newest one published
         self._early_requests: list[BeliefRequest] = []
         self._seen: set[str] = set()
         self._observers_seen: set[str] = set()
@@ -298,9 +299,12 @@ class AgentNode:
             return self._on_missed(msg, now_s)
         return self._reject(rj.UNEXPECTED, f"unexpected {msg.KIND} message from {msg.sender!r}")
 
-    def rejoin(self) -> None:
-        """We were cut off from the team (paused, or the network) and are back."""
+    def rejoin(self) -> list[Send]:
+        """We were cut off from the team (paused, or the network) and are back.
+        Our newest estimate is said again: a simhub started anew meanwhile has
+        not heard it, and would wait for it at its barrier."""
         self._rejoining = True
+        return [Send(ESTIMATE, None, self._last_estimate)] if self._last_estimate is not None else []
 
     def snapshot(self) -> dict | None:
         """What a restarted agent resumes from: the belief after the last step
@@ -666,7 +670,8 @@ class AgentNode:
             c.late_steps += 1
         # Replies first: farther robots wait on them; the estimate waits on no one.
         out = [Send(REPLY, req.sender, self._belief_for(req, w.key)) for req in w.waiting_for_me]
-        out.append(Send(ESTIMATE, None, self._estimate(w.step, w.stamp_s)))
+        self._last_estimate = self._estimate(w.step, w.stamp_s)
+        out.append(Send(ESTIMATE, None, self._last_estimate))
         return out + self._advance(now_s)
 
     def estimate_sent(self, step: int, now_s: float, wall_s: float | None = None) -> None:

@@ -241,8 +241,8 @@ class AgentLoop:
                     if self.waiting_for_simhub:
                         self.waiting_for_simhub = False
                         self.exit_at_s = None
-                        node.rejoin()
                         self._say("the simhub is back: rejoining")
+                        self._send(node.rejoin())
                 elif self.simhub_seen and self.exit_at_s is None:
                     self._say(f"the simhub is gone without ending the run (a pause, or the network): "
                               f"waiting up to {REJOIN_S:g} s for it")

@@ -171,8 +171,9 @@ class TimedAgentNode:
     def done_step(self) -> int:
         return self.counters.inputs
 
-    def rejoin(self) -> None:
+    def rejoin(self) -> list[Send]:
         """Back from a cut: stamped inputs need nothing (the filter predicts across any gap)."""
+        return []
 
     def queue_lengths(self) -> dict[str, int]:
         """What waits in the agent's buffers: inputs, and teammates' detections not yet answerable."""

@@ -276,9 +276,10 @@ class QueuedSubscriber:
             n += 1
         return n
 
-    def undeclare(self) -> None:
-        """Drain what is left, then stop the subscription."""
-        self.drain()
+    def undeclare(self, drain: bool = True) -> None:
+        """Drain what is left (unless told not to, in a hurry), then stop the subscription."""
+        if drain:
+            self.drain()
         self._closed = True
         self._sub.undeclare()
 

@@ -93,13 +93,15 @@ class Hub:
         if self.opt.exit_with_parent and os.getppid() != self._parent:
             raise SimhubError("the launcher is gone")
 
-    def wait_for_tokens(self) -> float:
-        """Wait for every agent's and observer's token; return the start-up's deadline."""
+    def wait_for_tokens(self, observers: bool = True) -> float:
+        """Wait for every agent's token, and every observer's unless told not to;
+        return the start-up's deadline."""
         deadline = time.monotonic() + self.opt.startup_timeout_s
         team = set(self.team)
         while True:
             with self._lock:
-                missing = sorted(team - self.alive) + sorted(set(self.opt.observers) - self.observers_seen)
+                missing = sorted(team - self.alive) + (sorted(set(self.opt.observers) - self.observers_seen)
+                                                       if observers else [])
             if not missing:
                 return deadline
             if time.monotonic() > deadline:

@@ -197,7 +197,8 @@ class Simhub(Hub):
         self.stats["steps"] = last + 1
         self.stats["resumed_after_step"] = last
         self.stats["rejoined"] = list(self.team)  # every agent was cut off from its source, and comes back
-        self.wait_for_tokens()
+        # The agents only: an observer that left with the last simhub would keep us waiting for nothing.
+        self.wait_for_tokens(observers=False)
         with self._lock:
             for robot in self.team:
                 self.last_step_of.setdefault(robot, last - RESUME_MISSED_STEPS)
@@ -290,6 +291,7 @@ class Simhub(Hub):
             if not behind:
                 return
             self._drain(0.02)
+            self._send_missed()  # one back in these last seconds still catches up
         self._say(f"leaving with {len(behind)} agents still behind step {last}: {', '.join(behind[:5])}")
 
     def run(self) -> dict[str, Any]:

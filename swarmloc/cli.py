@@ -329,7 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
     health.add_argument("--team", default=DEFAULT_TEAM, help=f"team name (default: {DEFAULT_TEAM})")
     health.add_argument("--timeout-s", type=_finite_float, default=3.0, metavar="S",
                         help="how long to look (default: 3)")
-    add_zenoh_args(health)
+    add_zenoh_args(health, default_mode="client")
 
     router = sub.add_parser(
         "router",
@@ -749,7 +749,8 @@ def _cmd_viewer(args: argparse.Namespace, argv: Sequence[str]) -> int:
                            serve=args.serve, connect_url=args.rerun_connect, exit_with_parent=args.exit_with_parent,
                            team=config.team, landmarks=landmarks, report_path=args.report, serve_info=args.serve_info,
                            optimize=not args.keep_chunks, status_path=args.status,
-                           serve_ports=_serve_ports(args), allow_remote=args.allow_remote)
+                           serve_ports=_serve_ports(args), allow_remote=args.allow_remote,
+                           last_step=config.steps - 1 if args.config is not None else None)
     except ViewError as exc:
         raise CliError(str(exc)) from None
     return 0

@@ -35,6 +35,7 @@ from swarmloc.launch.team import VIEWER_STALL_S, VIEWER_STATUS, wait_while_progr
 # agents' report files to appear in a shared folder.
 _LAST_ESTIMATES_S = 2.0
 _REPORTS_S = 10.0
+_REPORTS = ("simhub.json", "viewer.json", VIEWER_STATUS, "summary.json", "summary.md")
 
 
 def _say(text: str) -> None:
@@ -83,6 +84,10 @@ def run_collect(req: CollectRequest) -> int:
     keys = Keys(req.team_name)
     out = req.out_dir
     out.mkdir(parents=True, exist_ok=True)
+    # Reports of an earlier run in the same folder would pass for this one's: the
+    # processes write theirs only at the end, so they go now.
+    for stale in [*(out / "agents").glob("*.json"), *(out / name for name in _REPORTS)]:
+        stale.unlink(missing_ok=True)
     write_json(out / "scenario.json", cfg.to_dict())
     seen = _Presence()
     handlers = {s: signal.signal(s, lambda signum, _f: seen.interrupted.append(signum))

@@ -47,9 +47,8 @@ from swarmloc.launch.team import (SERVE_INFO, LaunchError, finish_viewer, live_s
 from swarmloc.launch.secure import plan_network
 
 LOG_SWARM_OUTPUTS = ("run.json", "summary.json", "summary.md", "recording.rrd", "viewer.json", "estimates", "tum",
-                     "agents", "logs", "simhub.json", "security", "live-viewer.json")
+                     "agents", "logs", "simhub.json", "security", "live-viewer.json", "viewer-status.json")
 _AGENTS_LEAVE_S = 5.0
-# A replay's recording is larger than a simulated run's: the viewer may take longer to finish it.
 
 
 @dataclass(frozen=True)

@@ -30,6 +30,7 @@ from typing import Any, TextIO
 
 from agent.histogram import LatencyHistogram
 from agent.models import cov3_of, wrap_angle_rad
+from agent.process import REJOIN_S
 from protocol.keys import Keys, Leaf
 from protocol.rejections import Rejections
 from protocol.messages import (Anchor, Answer, Belief, BeliefRequest, Estimate, ProtocolError, Refusal, Seen, Tick,
@@ -42,6 +43,8 @@ from swarmloc.viz import entities as ent
 _CHI2_2DOF_95 = 5.991464547107979
 _ELLIPSE_POINTS = 33
 _LINGER_S = 1.0
+# A simhub gone before the run's last step may be started again (swarm --restart):
+# the viewer waits for it as long as an agent does (REJOIN_S).
 # Each data queue holds this many samples before Zenoh waits for the viewer: minutes
 # of a large team's traffic. The loop takes at most _DRAIN_BATCH from each in turn.
 _DATA_QUEUE_CAPACITY = 1 << 18
@@ -187,7 +190,7 @@ class ColumnBatcher:
         if self.oldest_s is None:
             return
         force = force or self.due(time.monotonic())
-        waiting = False
+        waiting = sent = False
 
         for store, make in ((self.scalars, lambda r: rr.Scalars.columns(scalars=np.array([v for *_, v in r]))),
                             (self.points, lambda r: rr.Points2D.columns(positions=np.array([(x, y) for _, _, x, y in r]))),
@@ -200,10 +203,12 @@ class ColumnBatcher:
                                rr.TimeColumn(ent.SIM_TIME, duration=[r[1] for r in rows])]
                     self.rec.send_columns(path, indexes=indexes, columns=make(rows))
                     rows.clear()
+                    sent = True
                 waiting = waiting or bool(rows)
         now = time.monotonic()
-        self.hold.add(now - self.oldest_s)
-        self.oldest_s = now if waiting else None  # what is left waits from now on: a bound, not exact
+        if sent:
+            self.hold.add(now - self.oldest_s)
+            self.oldest_s = now if waiting else None  # what is left waits from now on: a bound, not exact
 
 
 class Viewer:
@@ -233,6 +238,8 @@ class Viewer:
         self.newest_tick = -1
         self.steps_behind = 0  # newest tick arrived, less the step of the estimate last logged
         self.lag = LatencyHistogram()
+        self.ticks_waiting: deque[tuple[bytes, str]] = deque()
+        self.newest_estimate_step = -1
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self.truth: dict[tuple[int, str], Truth] = {}
         self.est: dict[tuple[int, str], Estimate] = {}
@@ -245,6 +252,26 @@ class Viewer:
     def on_queued(self, sample: Any) -> None:
         """A data sample, taken from its queue by the logging loop."""
         self.handle("msg", sample.payload.to_bytes(), str(sample.key_expr))
+
+    def on_queued_tick(self, sample: Any) -> None:
+        """A clock tick from its queue: held until the estimates have caught up with it
+        (``release_ticks``), since the queues are drained side by side."""
+        self.ticks_waiting.append((sample.payload.to_bytes(), str(sample.key_expr)))
+
+    def release_ticks(self, all_of_them: bool = False) -> None:
+        """Handle the waiting ticks no more than a step ahead of the newest estimate
+        logged (or all of them), so that what a tick draws is of its own step."""
+        while self.ticks_waiting:
+            raw, key = self.ticks_waiting[0]
+            if not all_of_them:
+                try:
+                    step = decode(raw).step  # type: ignore[attr-defined]
+                except (ProtocolError, AttributeError):
+                    step = -1  # refused, and counted, by handle
+                if step > self.newest_estimate_step + 1:
+                    return
+            self.ticks_waiting.popleft()
+            self.handle("msg", raw, key)
 
     def on_tick_arrival(self, sample: Any) -> None:
         """When each step's tick arrived (Zenoh's thread): where lags are measured from."""
@@ -293,7 +320,10 @@ class Viewer:
 
     def handle(self, kind: str, raw: bytes, key: str) -> None:
         if kind == "up":
+            if self.simhub_gone_at is not None:
+                self.event("the simhub is back", "WARN")
             self.simhub_seen = True
+            self.simhub_gone_at = None
             return
         if kind == "gone":
             if self.simhub_seen:
@@ -317,6 +347,7 @@ class Viewer:
         # An estimate and the truth of one robot pair up by their stamp: the same
         # step in the simulator, the same grid stamp in a replayed log.
         if isinstance(msg, Estimate):
+            self.newest_estimate_step = max(self.newest_estimate_step, msg.step)
             self._log_estimate(msg)
             with self.arrivals_lock:
                 arrived = self.tick_arrived_s.get(msg.step)
@@ -521,7 +552,10 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
                exit_with_parent: bool = False, team: tuple[str, ...] = (),
                landmarks: dict[str, tuple[float, float]] | None = None,
                connect_url: str | None = None, report_path: Path | None = None,
-               optimize: bool = True, status_path: Path | None = None) -> dict[str, Any]:
+               optimize: bool = True, status_path: Path | None = None,
+               last_step: int | None = None) -> dict[str, Any]:
+    """Log the team to Rerun until the simhub has gone (``last_step``: the run's
+    last step, if known, before which a gone simhub may come back)."""
     os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "false")
     import rerun as rr
 
@@ -557,9 +591,10 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
         # a callback, which notes when each step's tick arrived: the lag of an
         # estimate is from then until it is logged.
         data = [QueuedSubscriber(session, key, viewer.on_queued, _DATA_QUEUE_CAPACITY) for key in (
-            keys.all_robots(Leaf.ESTIMATE), keys.all_robots(Leaf.TRUTH), keys.clock,
+            keys.all_robots(Leaf.ESTIMATE), keys.all_robots(Leaf.TRUTH),
             # Requests are the detections asked about; replies what came of them.
             keys.all_robots(Leaf.BELIEF_REQUEST), keys.all_robots(Leaf.BELIEF_REPLY), keys.all_anchors)]
+        data.append(QueuedSubscriber(session, keys.clock, viewer.on_queued_tick, _DATA_QUEUE_CAPACITY))
         subs = [
             session.declare_subscriber(keys.clock, direct(viewer.on_tick_arrival)),
             session.liveliness().declare_subscriber(keys.alive_simhub, direct(viewer.on_simhub), history=True),
@@ -582,7 +617,9 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
                 except queue.Empty:
                     break
                 viewer.handle(kind, raw, key)
-            taken = sum(d.drain(_DRAIN_BATCH) for d in data)
+            taken = sum(d.drain(_DRAIN_BATCH) for d in data[:-1])
+            data[-1].drain()  # ticks only wait in a list: one a step
+            viewer.release_ticks(all_of_them=not taken)  # nothing else came: nothing to wait for
             now = time.monotonic()
             if viewer.batch.due(now):
                 viewer.batch.flush()
@@ -592,8 +629,11 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
             behind_windows[-1] = max(behind_windows[-1], viewer.steps_behind)
             if taken:
                 continue
-            if viewer.simhub_gone_at is not None and now - viewer.simhub_gone_at > _LINGER_S:
-                break
+            if viewer.simhub_gone_at is not None:
+                # Gone after the last step: the run is over. Before it: it may come back (a restart).
+                over = last_step is None or viewer.newest_tick >= last_step
+                if now - viewer.simhub_gone_at > (_LINGER_S if over else REJOIN_S):
+                    break
             if exit_with_parent and os.getppid() != parent:
                 break
             time.sleep(_IDLE_S)
@@ -601,8 +641,12 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
         for s in subs:
             s.undeclare()
         for d in data:
-            d.undeclare()  # what is left is logged first
+            d.undeclare(drain=not stop.is_set())  # what is left is logged first, unless we are told to stop
+        viewer.release_ticks(all_of_them=True)
         rejected_in_queues = sum(d.errors for d in data)
+        if rejected_in_queues:  # the viewer's own faults: said, not only counted
+            errors = "; ".join(sorted({d.last_error for d in data if d.errors}))
+            print(f"viewer: warning: {rejected_in_queues} samples could not be logged: {errors}", file=log, flush=True)
     viewer.batch.flush(force=True)
     rec.flush()
     rec.disconnect()
@@ -636,7 +680,8 @@ def run_viewer_process(session_opener: Any, keys: Keys, save: Path | None, recor
                        landmarks: dict[str, tuple[float, float]], report_path: Path | None,
                        log: TextIO = sys.stderr, serve_info: Path | None = None,
                        optimize: bool = True, status_path: Path | None = None,
-                       serve_ports: tuple[int, int] | None = None, allow_remote: bool = False) -> dict[str, Any]:
+                       serve_ports: tuple[int, int] | None = None, allow_remote: bool = False,
+                       last_step: int | None = None) -> dict[str, Any]:
     """``swarmloc viewer``: ``run_viewer`` until SIGTERM or SIGINT, with a web
     viewer of its own on 127.0.0.1 if ``serve`` (stopped on the way out)."""
     from swarmloc.viz.web import serve_live, stop
@@ -656,7 +701,7 @@ def run_viewer_process(session_opener: Any, keys: Keys, save: Path | None, recor
         return run_viewer(session_opener, keys, save, recording_id, stop=stop_event, log=log,
                           exit_with_parent=exit_with_parent, team=team, landmarks=landmarks,
                           connect_url=connect_url, report_path=report_path, optimize=optimize,
-                          status_path=status_path)
+                          status_path=status_path, last_step=last_step)
     finally:
         if server is not None:
             stop(server)

@@ -102,7 +102,16 @@ def serve_live(ports: tuple[int, int] | None = None, allow_remote: bool = False)
 
 
 class _FileHandler(http.server.SimpleHTTPRequestHandler):
-    """One folder's files, readable by the web viewer's page (another port: another origin)."""
+    """One file of a folder, readable by the web viewer's page (another port: another
+    origin); every other path is 404, for the run folder holds private keys too."""
+
+    served_name = ""
+
+    def send_head(self) -> Any:
+        if self.path.split("?", 1)[0] != "/" + self.served_name:
+            self.send_error(404)
+            return None
+        return super().send_head()
 
     def end_headers(self) -> None:
         self.send_header("Access-Control-Allow-Origin", "*")
@@ -129,7 +138,8 @@ class Served:
 def serve(run_dir: Path, web_port: int = 0) -> Served:
     """Serve a finished run's recording as a file, with a web viewer that opens it."""
     rrd = recording_of(run_dir).resolve()
-    handler = functools.partial(_FileHandler, directory=str(rrd.parent))
+    handler = functools.partial(type("_RecordingHandler", (_FileHandler,), {"served_name": rrd.name}),
+                                directory=str(rrd.parent))
     files = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
     threading.Thread(target=files.serve_forever, name="recording-file", daemon=True).start()
     file_url = f"http://127.0.0.1:{files.server_address[1]}/{rrd.name}"
@@ -158,6 +168,9 @@ def optimize_recording(rrd: Path, timeout_s: float = OPTIMIZE_TIMEOUT_S) -> tupl
     except subprocess.TimeoutExpired:
         tmp.unlink(missing_ok=True)
         raise ViewError(f"rerun rrd optimize took over {timeout_s:g} s; {rrd} kept as it was") from None
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise ViewError(f"rerun rrd optimize could not run ({exc}); {rrd} kept as it was") from None
     if done.returncode != 0 or not tmp.is_file():
         tmp.unlink(missing_ok=True)
         last = (done.stderr.strip().splitlines() or ["no output"])[-1]
