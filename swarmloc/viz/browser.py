@@ -68,9 +68,19 @@ def _screenshot(page: Any, path: Path) -> Any:
     return (imread(str(path)) * 255).astype(np.uint8)
 
 
+# The world view shows data when this share of its pixels is off the background;
+# "No data available", or a loading page, draws far less.
+_DRAWN_MIN = 0.005
+
+
+def _drawn_fraction(world: Any) -> float:
+    """The share of the view's pixels that are not its white background."""
+    return float(((255 - world.astype(int)).max(axis=-1) > 30).mean())
+
+
 def time_until_shown(browser: Any, url: str, shot: Path, timeout_s: float = 300.0,
                      settle_s: float = 8.0, every_s: float = 1.0) -> Shown:
-    """Open ``url``; once the world view shows something (more than 100 colours),
+    """Open ``url``; once the world view shows data (``_DRAWN_MIN`` of it drawn),
     put the time cursor at the end of the timeline, as a person would with a
     click, and return when the view has stayed the same for ``settle_s`` (two
     screenshots at least: a stream may pause a moment). The time is from opening the page to the first of
@@ -87,7 +97,7 @@ def time_until_shown(browser: Any, url: str, shot: Path, timeout_s: float = 300.
             taken = time.monotonic()
             img = _screenshot(page, shot)
             world = img[WORLD_ROWS, WORLD_COLUMNS, :3]
-            busy = len(np.unique(world.reshape(-1, 3), axis=0)) > 100
+            busy = _drawn_fraction(world) > _DRAWN_MIN
             if busy and last is not None and np.array_equal(world, last):
                 same_since = same_since if same_since is not None else last_taken
                 if time.monotonic() - same_since >= settle_s:
