@@ -254,7 +254,7 @@ class QueuedSubscriber:
     the launcher and the simhub together).
     """
 
-    def __init__(self, session: Any, key: str, fn: Any, capacity: int = QUEUE_CAPACITY) -> None:
+    def __init__(self, session: Any, key: str, fn: Any = None, capacity: int = QUEUE_CAPACITY) -> None:
         import zenoh
 
         self._sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
@@ -262,6 +262,10 @@ class QueuedSubscriber:
         self._closed = False
         self.errors = 0  # samples ``fn`` raised on: counted and skipped, as Zenoh does for callbacks
         self.last_error = ""
+
+    def take(self) -> Any | None:
+        """The next waiting sample, or None; None once undeclared."""
+        return None if self._closed else self._sub.try_recv()
 
     def drain(self, limit: int | None = None) -> int:
         """Hand every waiting sample (at most ``limit``) to ``fn``; return how many.

@@ -48,8 +48,9 @@ def _shown(out: Path, robots: int, tag: str) -> None:
     world = shown.pixels[WORLD_ROWS, WORLD_COLUMNS]
     assert len(np.unique(world.reshape(-1, world.shape[-1])[:, :3], axis=0)) > 100  # not a blank or loading page
     assert _count_near(world, ent.ANCHOR_COLOR) > 100  # the stationary robot's highlight
-    if robots <= 5:  # a viewer that keeps up draws this period's fused exchanges at the last step
-        assert _count_near(world, ent.LINK_KINDS["fused"]) > 20
+    # This period's fused exchanges at the last step, drawn from the queues read in stamp order
+    # even by a viewer far behind the team.
+    assert _count_near(world, ent.LINK_KINDS["fused"]) > 20
     # Every robot in its own colour (markers, trails, ellipses), the same one its plots use.
     seen = [r for r in (f"r{i}" for i in range(1, robots + 1)) if _count_near(world, ent.robot_color(r), 12) > 20]
     assert len(seen) >= robots - 1, seen  # one may hide under the anchor's disk

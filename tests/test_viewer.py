@@ -90,6 +90,22 @@ def test_at_20_robots_in_lockstep_the_viewer_fails_no_run_and_records_every_esti
     assert sorted(steps) == sorted(f"r{i}" for i in range(1, 21))
     assert all(steps[r] == set(range(1500)) for r in steps), {r: 1500 - len(v) for r, v in steps.items()}
     assert report["logged_estimates"] == 20 * 1500
+    # The viewer was far behind, yet the links drawn by the last ticks are of their own steps.
+    assert _link_steps(out / "recording.rrd", ent.links("fused")) & set(range(1400, 1500))
+
+
+def _link_steps(rrd, path: str) -> set[int]:
+    """The steps at which lines are logged at ``path`` in a recording."""
+    import rerun.chunk as rc
+
+    steps: set[int] = set()
+    for chunk in rc.RrdReader(rrd).stream():
+        if chunk.is_static or chunk.num_rows == 0 or chunk.entity_path != "/" + path:
+            continue
+        rb = chunk.to_record_batch()
+        if "LineStrips2D:strips" in rb.schema.names:
+            steps.update(k for k, v in zip(_column(rb, ent.STEP), _column(rb, "LineStrips2D:strips")) if v)
+    return steps
 
 
 def test_ellipse_is_the_95_percent_contour():
@@ -214,7 +230,7 @@ class _Rec:
         self.logged.append((path, columns))
 
 
-def test_links_are_this_periods_latest_exchange_per_pair_and_events_are_logged():
+def test_links_are_each_steps_outcome_per_pair_drawn_at_that_step_and_events_are_logged():
     import io
 
     from protocol.keys import Keys, Leaf
@@ -223,6 +239,10 @@ def test_links_are_this_periods_latest_exchange_per_pair_and_events_are_logged()
 
     keys = Keys()
     rec = _Rec()
+    now = {"step": -1}
+    rec.set_time = lambda name, **kw: now.update(step=kw["sequence"]) if name == ent.STEP else None
+    logged_at: list[tuple[int, str, str]] = []
+    rec.log = lambda path, value, static=False: logged_at.append((now["step"], path, type(value).__name__))
     viewer = Viewer(rec, keys, io.StringIO(), 3)
     cov = (1e-4, 0.0, 0.0, 0.0, 1e-4, 0.0, 0.0, 0.0, 1e-4)
 
@@ -230,28 +250,97 @@ def test_links_are_this_periods_latest_exchange_per_pair_and_events_are_logged()
         leaf, robot = leaf_robot
         viewer.handle("msg", msg.encode(), keys.robot(robot, leaf) if leaf != "clock" else keys.clock)
 
-    for k in range(3):
-        feed(("clock", ""), Tick("simhub", 0.05 * (k + 1), k, 0.05, "r1"))
+    def step(k, still="r1"):
+        feed(("clock", ""), Tick("simhub", 0.05 * k, k, 0.05, still))
         for i, r in enumerate(("r1", "r2", "r3")):
-            feed((Leaf.ESTIMATE, r), Estimate(r, 0.05 * (k + 1), k, float(i), 0.0, 0.0, cov))
+            feed((Leaf.ESTIMATE, r), Estimate(r, 0.05 * k, k, float(i), 0.0, 0.0, cov))
+
+    for k in range(3):
+        step(k)
     # A reply that comes before its request (two queues) still wins: an outcome over the asking.
-    viewer.handle("msg", Belief("r1", 0.15, 2, "r2", 0.5, 0.0, 0.0, 0.0, cov).encode(),
+    viewer.handle("msg", Belief("r1", 0.1, 2, "r2", 0.5, 0.0, 0.0, 0.0, cov).encode(),
                   keys.to_robot("r2", Leaf.BELIEF_REPLY).replace("*", "r1"))
-    viewer.handle("msg", BeliefRequest("r2", 0.15, 2, "r1", 0.5).encode(),
+    viewer.handle("msg", BeliefRequest("r2", 0.1, 2, "r1", 0.5).encode(),
                   keys.to_robot("r1", Leaf.BELIEF_REQUEST).replace("*", "r2"))
-    viewer.handle("msg", BeliefRequest("r3", 0.15, 2, "r2", 0.9).encode(),
+    viewer.handle("msg", BeliefRequest("r3", 0.1, 2, "r2", 0.9).encode(),
                   keys.to_robot("r2", Leaf.BELIEF_REQUEST).replace("*", "r3"))
-    viewer.handle("msg", Refusal("r2", 0.15, 2, "r3", "order").encode(),
+    viewer.handle("msg", Refusal("r2", 0.1, 2, "r3", "order").encode(),
                   keys.to_robot("r3", Leaf.BELIEF_REPLY).replace("*", "r2"))
-    assert {p: kind for p, (_, kind) in viewer.links.items()} == {("r2", "r1"): "fused", ("r3", "r2"): "refused"}
-    feed(("clock", ""), Tick("simhub", 0.2, 3, 0.05, "r1"))  # the refusals of step 2, in one line
-    feed(("clock", ""), Tick("simhub", 0.55, 10, 0.05, "r1"))  # the links are drawn every 10 steps
-    drawn = {p for p, v in rec.logged if p.startswith("world/links/") and type(v).__name__ == "LineStrips2D"}
-    assert drawn == {ent.links("fused"), ent.links("refused")}
-    # A new anchor period: its links start afresh (the drawn ones are cleared), and the change is an event.
-    feed(("clock", ""), Tick("simhub", 0.6, 11, 0.05, "r2"))
+    assert viewer.links == {("r2", "r1"): "fused", ("r3", "r2"): "refused"}
+    step(3)  # step 2 is over: drawn at step 2, its refusals in one line
+    assert {(p, t) for k, p, t in logged_at if k == 2 and p != ent.ANCHOR} == {
+        (ent.links("fused"), "LineStrips2D"), (ent.links("refused"), "LineStrips2D"), (ent.EVENTS, "TextLog")}
     assert viewer.links == {}
-    events = [p for p, v in rec.logged if p == ent.EVENTS and type(v).__name__ == "TextLog"]
-    assert len(events) == 2  # "1 refused: r2 to r3 (order)", then "step 11: r2 stands still ..."
-    cleared = [p for p, v in rec.logged if type(v).__name__ == "Clear"]
-    assert ent.links("fused") in cleared and ent.links("refused") in cleared
+    step(4, still="r2")  # step 3 had no exchange: its links are cleared; a new anchor is an event
+    assert {(p, t) for k, p, t in logged_at if k == 3 and p != ent.ANCHOR} == {
+        (ent.links("fused"), "Clear"), (ent.links("refused"), "Clear")}
+    assert [t for k, p, t in logged_at if k == 4 and p == ent.EVENTS] == ["TextLog"]
+
+
+def test_queues_are_read_in_the_order_of_their_stamps_whatever_their_volume():
+    from collections import deque
+
+    from swarmloc.viz.merge import StampMerge
+
+    ticks = deque(((0.1 * k, 0), f"tick{k}") for k in range(5))
+    busy = deque(((0.1 * (k // 4), 1), f"belief{k}") for k in range(20))  # four a step
+    empty: deque = deque()
+    merged = StampMerge([lambda q=q: q.popleft() if q else None for q in (busy, empty, ticks)])
+    handled: list[str] = []
+    assert merged.drain(handled.append, limit=7) == 7
+    assert handled == ["tick0", "belief0", "belief1", "belief2", "belief3", "tick1", "belief4"]
+    late = [((0.05, 1), "late")]  # an empty queue is not waited for, and what comes later is taken
+    merged.sources[1] = lambda: late.pop() if late else None
+
+    def fussy(item: str) -> None:
+        if item == "belief9":
+            raise ValueError("a bad item")
+        handled.append(item)
+
+    assert merged.drain(fussy) == 19
+    assert handled[7] == "late" and handled.count("late") == 1
+    assert handled[-5:] == ["tick4", "belief16", "belief17", "belief18", "belief19"]
+    assert merged.errors == 1 and "a bad item" in merged.last_error and merged.take() is None
+
+
+def test_a_tick_draws_the_exchanges_of_its_steps_however_deep_the_traffic_queue():
+    """A viewer far behind holds hundreds of steps in each queue; the links drawn at a
+    step are those of its own exchanges, as when it keeps up."""
+    import io
+    from collections import deque
+    from types import SimpleNamespace
+
+    from protocol.keys import Keys, Leaf
+    from protocol.messages import Belief, Estimate, Tick
+    from swarmloc.viz.merge import StampMerge
+    from swarmloc.viz.viewer import Viewer
+
+    keys = Keys()
+    rec = _Rec()
+    viewer = Viewer(rec, keys, io.StringIO(), 2)
+    cov = (1e-4, 0.0, 0.0, 0.0, 1e-4, 0.0, 0.0, 0.0, 1e-4)
+
+    def sample(msg, key):
+        return SimpleNamespace(payload=SimpleNamespace(to_bytes=msg.encode), key_expr=key)
+
+    steps = range(200)
+    clock = deque(sample(Tick("simhub", 0.05 * k, k, 0.05, "r1"), keys.clock) for k in steps)
+    estimates = deque(sample(Estimate(r, 0.05 * k, k, float(i), 0.0, 0.0, cov), keys.robot(r, Leaf.ESTIMATE))
+                      for k in steps for i, r in enumerate(("r1", "r2")))
+    # r2 fuses r1's belief at steps 85 and 185 only, among much other traffic of the same pair.
+    reply_key = keys.to_robot("r2", Leaf.BELIEF_REPLY).replace("*", "r1")
+    replies = deque(sample(Belief("r1", 0.05 * k, k, "r2", 0.5, 0.0, 0.0, 0.0, cov), reply_key)
+                    for k in steps if k % 100 == 85)
+    merged = StampMerge([lambda q=q: viewer.decoded(q.popleft()) if q else None
+                         for q in (replies, estimates, clock)])  # the replies' queue drained first
+    drawn_at: list[int] = []
+    step = {"now": -1}
+    rec.set_time = lambda name, **kw: step.update(now=kw["sequence"]) if name == ent.STEP else None
+
+    def log(path, value, static=False):
+        if path == ent.links("fused") and type(value).__name__ == "LineStrips2D":
+            drawn_at.append(step["now"])
+    rec.log = log
+    assert merged.drain(viewer.handle_message) == len(steps) * 3 + 2
+    # Drawn at the step of the exchange, once that step is over, and then cleared.
+    assert drawn_at == [85, 185]

@@ -74,9 +74,8 @@ def nees(robot_id: str) -> str:
     return f"metrics/{robot_id}/nees"
 
 
-# Lines between robots that exchanged in the last LINK_WINDOW_S of this anchor
-# period, one per pair, by what came of the pair's latest detection, in this colour.
-LINK_WINDOW_S = 2.0
+# Lines between the robots that exchanged in a step, one per pair, in the colour
+# of what came of the detection.
 LINK_KINDS = {
     "detected": (175, 175, 175),  # light grey: the observer asked for the target's belief, no answer yet
     "fused": (60, 160, 60),  # green: the belief was granted
@@ -107,7 +106,7 @@ def truth_trail(robot_id: str) -> str:
     return f"{robot(robot_id)}/truth_trail"
 
 
-TRAIL_EVERY_STEPS = 10  # trails (and this period's links) are re-logged this often
+TRAIL_EVERY_STEPS = 10  # trails are re-logged this often
 
 
 # Robots' hues: oranges and yellows, then cyans, blues, purples and pinks;

@@ -38,6 +38,7 @@ from protocol.messages import (Anchor, Answer, Belief, BeliefRequest, Estimate, 
 from protocol.session import QueuedSubscriber, direct, wait_for_port
 from swarmloc.eval.metrics import pose_nees
 from swarmloc.viz import entities as ent
+from swarmloc.viz.merge import Order, StampMerge
 
 # chi-square(2) 95 %: the squared radius, in sigmas, of a 95 % position ellipse.
 _CHI2_2DOF_95 = 5.991464547107979
@@ -46,9 +47,9 @@ _LINGER_S = 1.0
 # A simhub gone before the run's last step may be started again (swarm --restart):
 # the viewer waits for it as long as an agent does (REJOIN_S).
 # Each data queue holds this many samples before Zenoh waits for the viewer: minutes
-# of a large team's traffic. The loop takes at most _DRAIN_BATCH from each in turn.
+# of a large team's traffic. The loop takes at most _DRAIN_BATCH of them at a time.
 _DATA_QUEUE_CAPACITY = 1 << 18
-_DRAIN_BATCH = 256
+_DRAIN_BATCH = 1024
 _IDLE_S = 0.01
 # More than this many steps behind the newest tick, the viewer draws ellipses only every few steps.
 _BEHIND_STEPS = 20
@@ -60,7 +61,7 @@ _LINE_UI = 1.0
 _MAGNIFIED_ALPHA = 110
 TEAM_MEAN_COLOR = (0, 0, 0)
 WORLD_VIEW_NAME = (f"world: 95 % ellipses at true size, faint ones {ent.MAGNIFIED_SIGMA:g} sigma "
-                   f"x{ent.MAGNIFICATION:g}; links of the last {ent.LINK_WINDOW_S:g} s: green fused, light grey asked, "
+                   f"x{ent.MAGNIFICATION:g}; links of the step: green fused, light grey asked, "
                    "dark grey refused, lime gated")
 
 
@@ -224,13 +225,13 @@ class Viewer:
         self.trails: dict[tuple[str, str], deque] = {}  # (kind, robot) -> recent positions
         self.batch = ColumnBatcher(rec)
         self.styled: set[str] = set()  # robots whose static point styles are logged
-        # This anchor period's exchanges: (observer, target) -> the latest one's stamp and
-        # kind (entities.LINK_KINDS). Queues may hand over a reply before its request.
-        self.links: dict[tuple[str, str], tuple[float, str]] = {}
+        # The open step's exchanges: (observer, target) -> what came of the detection
+        # (entities.LINK_KINDS); the step and its stamp.
+        self.links: dict[tuple[str, str], str] = {}
+        self.step_open: tuple[int, float] | None = None
         self.drawn_kinds: set[str] = set()
         self.stationary: str | None = None
         self.refusals: list[str] = []  # this step's, said in one line of the events log
-        self.agents_seen: set[str] = set()
         self.agents_lost: set[str] = set()
         # Lag: from the arrival of a step's tick to the logging of each of its estimates.
         self.arrivals_lock = threading.Lock()
@@ -238,8 +239,6 @@ class Viewer:
         self.newest_tick = -1
         self.steps_behind = 0  # newest tick arrived, less the step of the estimate last logged
         self.lag = LatencyHistogram()
-        self.ticks_waiting: deque[tuple[bytes, str]] = deque()
-        self.newest_estimate_step = -1
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self.truth: dict[tuple[int, str], Truth] = {}
         self.est: dict[tuple[int, str], Estimate] = {}
@@ -249,29 +248,22 @@ class Viewer:
         self.simhub_seen = False
         self.simhub_gone_at: float | None = None
 
-    def on_queued(self, sample: Any) -> None:
-        """A data sample, taken from its queue by the logging loop."""
-        self.handle("msg", sample.payload.to_bytes(), str(sample.key_expr))
+    def decoded(self, sample: Any) -> tuple[Order, tuple[Any, int]] | None:
+        """A queued sample's message and size, with its place in the merge of the
+        queues (a tick before the data of its stamp); None if refused (counted)."""
+        raw = sample.payload.to_bytes()
+        msg = self._checked(raw, str(sample.key_expr))
+        if msg is None:
+            return None
+        return (msg.stamp_s, 0 if isinstance(msg, Tick) else 1), (msg, len(raw))
 
-    def on_queued_tick(self, sample: Any) -> None:
-        """A clock tick from its queue: held until the estimates have caught up with it
-        (``release_ticks``), since the queues are drained side by side."""
-        self.ticks_waiting.append((sample.payload.to_bytes(), str(sample.key_expr)))
-
-    def release_ticks(self, all_of_them: bool = False) -> None:
-        """Handle the waiting ticks no more than a step ahead of the newest estimate
-        logged (or all of them), so that what a tick draws is of its own step."""
-        while self.ticks_waiting:
-            raw, key = self.ticks_waiting[0]
-            if not all_of_them:
-                try:
-                    step = decode(raw).step  # type: ignore[attr-defined]
-                except (ProtocolError, AttributeError):
-                    step = -1  # refused, and counted, by handle
-                if step > self.newest_estimate_step + 1:
-                    return
-            self.ticks_waiting.popleft()
-            self.handle("msg", raw, key)
+    def _checked(self, raw: bytes, key: str) -> Any | None:
+        try:
+            return self.keys.check_sender(key, decode(raw))
+        except ProtocolError as exc:
+            self.rejected += 1
+            self.rejections.note(exc.kind, f"a message on {key}: {exc}", time.monotonic())
+            return None
 
     def on_tick_arrival(self, sample: Any) -> None:
         """When each step's tick arrived (Zenoh's thread): where lags are measured from."""
@@ -316,7 +308,6 @@ class Viewer:
         elif robot in self.agents_lost:
             self.agents_lost.discard(robot)
             self.event(f"agent {robot} is back")
-        self.agents_seen.add(robot)
 
     def handle(self, kind: str, raw: bytes, key: str) -> None:
         if kind == "up":
@@ -332,22 +323,23 @@ class Viewer:
         if kind in ("agent-up", "agent-lost"):
             self._on_agent_token(kind, key)
             return
-        try:
-            msg = self.keys.check_sender(key, decode(raw))
-        except ProtocolError as exc:
-            self.rejected += 1
-            self.rejections.note(exc.kind, f"a message on {key}: {exc}", time.monotonic())
-            return
+        msg = self._checked(raw, key)
+        if msg is not None:
+            self.handle_message((msg, len(raw)))
+
+    def handle_message(self, item: tuple[Any, int]) -> None:
+        """A message checked and decoded, with its size in bytes."""
+        msg, n_bytes = item
         if isinstance(msg, Tick):
             self._on_tick(msg)
             return
         if isinstance(msg, Anchor | BeliefRequest | Belief | Refusal | Seen | Answer):
-            self._log_traffic(msg, len(raw))
+            self._log_traffic(msg, n_bytes)
             return
         # An estimate and the truth of one robot pair up by their stamp: the same
         # step in the simulator, the same grid stamp in a replayed log.
         if isinstance(msg, Estimate):
-            self.newest_estimate_step = max(self.newest_estimate_step, msg.step)
+            self._advance(msg.step, msg.stamp_s)
             self._log_estimate(msg)
             with self.arrivals_lock:
                 arrived = self.tick_arrived_s.get(msg.step)
@@ -375,22 +367,11 @@ class Viewer:
     def _on_tick(self, msg: Tick) -> None:
         import rerun as rr
 
-        self._time(msg.step, msg.stamp_s)
-        if self.refusals:  # the previous step's, in one line
-            self.event(f"{len(self.refusals)} refused: {', '.join(self.refusals[:8])}"
-                       + (" ..." if len(self.refusals) > 8 else ""), "DEBUG")
-            self.refusals = []
-        if msg.stationary != self.stationary:  # a new anchor period: its links start afresh
+        self._advance(msg.step, msg.stamp_s)
+        if msg.stationary != self.stationary:
             if self.stationary is not None:
                 self.event(f"step {msg.step}: {msg.stationary} stands still (the anchor), {self.stationary} moves on")
             self.stationary = msg.stationary
-            self.links.clear()
-            self._draw_links(msg.stamp_s)
-        elif msg.step % ent.TRAIL_EVERY_STEPS == 0:
-            self._draw_links(msg.stamp_s)
-        # The traffic counters, once per step.
-        self.batch.scalar(ent.INTER_AGENT_MESSAGES, msg.step, msg.stamp_s, self.inter_agent_messages)
-        self.batch.scalar(ent.INTER_AGENT_BYTES, msg.step, msg.stamp_s, self.inter_agent_bytes)
         if msg.step % ColumnBatcher.BATCH_STEPS == 0:
             self.batch.flush()
         xy = self.last_xy.get(msg.stationary)
@@ -399,22 +380,47 @@ class Viewer:
             # label names it, and a second one would be drawn over it.
             self.rec.log(ent.ANCHOR, rr.Points2D([xy], radii=[0.15], colors=[ent.ANCHOR_COLOR]))
 
-    def _note_link(self, pair: tuple[str, str], stamp_s: float, kind: str) -> None:
-        """The pair's latest exchange; at one stamp, an outcome wins over the asking."""
-        old = self.links.get(pair)
-        if old is None or stamp_s > old[0] or (stamp_s == old[0] and kind != "detected"):
-            self.links[pair] = (stamp_s, kind)
+    def _advance(self, step: int, stamp_s: float) -> None:
+        """A tick or an estimate of ``step``: once the stamps move past a step (the
+        queues are read in stamp order), that step is over, and it is drawn."""
+        if self.step_open is not None and stamp_s <= self.step_open[1]:
+            return
+        if self.step_open is not None:
+            self.end_step()
+        self.step_open = (step, stamp_s)
+        self._time(step, stamp_s)
 
-    def _draw_links(self, now_s: float) -> None:
-        """The links of the last LINK_WINDOW_S of this period, between the robots'
-        newest estimates, one entity per kind."""
+    def end_step(self) -> None:
+        """Draw what the open step's exchanges were, at its own time: the links, the
+        refusals in one line of the events log, and the traffic counters."""
+        if self.step_open is None:
+            return
+        step, stamp_s = self.step_open
+        self._time(step, stamp_s)
+        self._draw_links()
+        if self.refusals:
+            self.event(f"{len(self.refusals)} refused: {', '.join(self.refusals[:8])}"
+                       + (" ..." if len(self.refusals) > 8 else ""), "DEBUG")
+            self.refusals = []
+        self.batch.scalar(ent.INTER_AGENT_MESSAGES, step, stamp_s, self.inter_agent_messages)
+        self.batch.scalar(ent.INTER_AGENT_BYTES, step, stamp_s, self.inter_agent_bytes)
+
+    def _note_link(self, pair: tuple[str, str], kind: str) -> None:
+        """What came of the pair's detection in this step: an outcome wins over the asking
+        (the queues may hand over a reply before its request)."""
+        if kind != "detected" or pair not in self.links:
+            self.links[pair] = kind
+
+    def _draw_links(self) -> None:
+        """The step's links, between the robots' newest estimates, one entity per kind."""
         import rerun as rr
 
         by_kind: dict[str, list[list[tuple[float, float]]]] = {}
-        for (observer, target), (stamp_s, kind) in self.links.items():
+        for (observer, target), kind in self.links.items():
             a, b = self.last_xy.get(observer), self.last_xy.get(target)
-            if a is not None and b is not None and stamp_s >= now_s - ent.LINK_WINDOW_S:
+            if a is not None and b is not None:
                 by_kind.setdefault(kind, []).append([a, b])
+        self.links.clear()
         for kind, color in ent.LINK_KINDS.items():
             strips = by_kind.get(kind)
             if strips:
@@ -449,7 +455,7 @@ class Viewer:
         """Count the message, and note the exchange it belongs to: a request (or a
         Seen) is a detection asked about; its reply says what came of it."""
         if isinstance(m, BeliefRequest | Seen):
-            self._note_link((m.sender, m.target), m.stamp_s, "detected")
+            self._note_link((m.sender, m.target), "detected")
             return
         # Each reply answers one request: count both (the request's size is about a fifth).
         self.inter_agent_messages += 1 if isinstance(m, Anchor) else 2
@@ -457,13 +463,13 @@ class Viewer:
             self.inter_agent_bytes += n_bytes
         pair = (m.target, m.sender) if not isinstance(m, Anchor) else None
         if isinstance(m, Belief):
-            self._note_link(pair, m.stamp_s, "fused")
+            self._note_link(pair, "fused")
         elif isinstance(m, Refusal):
-            self._note_link(pair, m.stamp_s, "refused")
+            self._note_link(pair, "refused")
             self.refusals.append(f"{m.sender} to {m.target} ({m.reason})")
         elif isinstance(m, Answer):
             self.inter_agent_bytes += n_bytes
-            self._note_link(pair, m.stamp_s,
+            self._note_link(pair,
                             "gated" if m.outcome == "gated" else "fused" if m.corrects != "none" else "refused")
             if m.outcome == "gated":
                 self.event(f"{m.sender} gated {m.target}'s measurement of it", "WARN")
@@ -539,6 +545,17 @@ def _write_status(path: Path, phase: str, logged_estimates: int, steps_behind: i
                                    "phase_limit_s": phase_limit_s}) + "\n")
 
 
+def _source(q: QueuedSubscriber, decoded: Any) -> Any:
+    """``q``'s next sample that decodes, as an item of the merge; None when it is empty."""
+    def take() -> Any:
+        while (sample := q.take()) is not None:
+            item = decoded(sample)
+            if item is not None:
+                return item
+        return None
+    return take
+
+
 def _reachable(url: str) -> bool:
     """Whether something accepts TCP connections at a rerun+http://host:port/... URL."""
     import re
@@ -590,11 +607,13 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
         # (whose unsent messages would be lost as they exit). The clock also comes to
         # a callback, which notes when each step's tick arrived: the lag of an
         # estimate is from then until it is logged.
-        data = [QueuedSubscriber(session, key, viewer.on_queued, _DATA_QUEUE_CAPACITY) for key in (
+        queues = [QueuedSubscriber(session, key, capacity=_DATA_QUEUE_CAPACITY) for key in (
             keys.all_robots(Leaf.ESTIMATE), keys.all_robots(Leaf.TRUTH),
             # Requests are the detections asked about; replies what came of them.
-            keys.all_robots(Leaf.BELIEF_REQUEST), keys.all_robots(Leaf.BELIEF_REPLY), keys.all_anchors)]
-        data.append(QueuedSubscriber(session, keys.clock, viewer.on_queued_tick, _DATA_QUEUE_CAPACITY))
+            keys.all_robots(Leaf.BELIEF_REQUEST), keys.all_robots(Leaf.BELIEF_REPLY), keys.all_anchors,
+            keys.clock)]
+        # Read side by side, in the order of their stamps: a busy queue is not left behind.
+        merged = StampMerge([_source(q, viewer.decoded) for q in queues])
         subs = [
             session.declare_subscriber(keys.clock, direct(viewer.on_tick_arrival)),
             session.liveliness().declare_subscriber(keys.alive_simhub, direct(viewer.on_simhub), history=True),
@@ -617,9 +636,7 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
                 except queue.Empty:
                     break
                 viewer.handle(kind, raw, key)
-            taken = sum(d.drain(_DRAIN_BATCH) for d in data[:-1])
-            data[-1].drain()  # ticks only wait in a list: one a step
-            viewer.release_ticks(all_of_them=not taken)  # nothing else came: nothing to wait for
+            taken = merged.drain(viewer.handle_message, _DRAIN_BATCH)
             now = time.monotonic()
             if viewer.batch.due(now):
                 viewer.batch.flush()
@@ -640,13 +657,15 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
         token.undeclare()
         for s in subs:
             s.undeclare()
-        for d in data:
-            d.undeclare(drain=not stop.is_set())  # what is left is logged first, unless we are told to stop
-        viewer.release_ticks(all_of_them=True)
-        rejected_in_queues = sum(d.errors for d in data)
+        if not stop.is_set():  # what is left is logged first, unless we are told to stop
+            merged.drain(viewer.handle_message)
+        for q in queues:
+            q.undeclare(drain=False)
+        rejected_in_queues = merged.errors
         if rejected_in_queues:  # the viewer's own faults: said, not only counted
-            errors = "; ".join(sorted({d.last_error for d in data if d.errors}))
-            print(f"viewer: warning: {rejected_in_queues} samples could not be logged: {errors}", file=log, flush=True)
+            print(f"viewer: warning: {rejected_in_queues} samples could not be logged: {merged.last_error}",
+                  file=log, flush=True)
+    viewer.end_step()  # the last step's links and counters
     viewer.batch.flush(force=True)
     rec.flush()
     rec.disconnect()
