@@ -40,12 +40,18 @@ class Outcome(str, Enum):
 
 
 class Correction(NamedTuple):
-    """Result of one measurement update. Unless FUSED, pose and cov are the prior."""
+    """Result of one measurement update. Unless FUSED, pose and cov are the prior.
+
+    ``transition``: A = I - K H of the corrected state, row-major, when FUSED
+    (the new covariance is A Sigma A^T + K R K^T): a fusion rule that splits
+    the covariance into parts carries each part through it.
+    """
 
     pose: Pose
     cov: Cov3
     outcome: Outcome
     nis: float
+    transition: tuple[float, ...] | None = None
 
 
 def predict(
@@ -170,7 +176,7 @@ def update_range_bearing(
     # NaN and infinity carry through a sum: one test for all nine numbers.
     if not (math.isfinite(sum(new_pose) + sum(new_cov)) and is_psd3(*new_cov)):
         return Correction(pose, cov, Outcome.DEGENERATE, nis)
-    return Correction(new_pose, new_cov, Outcome.FUSED, nis)
+    return Correction(new_pose, new_cov, Outcome.FUSED, nis, (a00, a01, a02, a10, a11, a12, a20, a21, a22))
 
 
 def update_as_target(
@@ -272,4 +278,4 @@ def update_as_target(
     )
     if not (math.isfinite(sum(new_pose) + sum(new_cov)) and is_psd3(*new_cov)):
         return Correction(pose, cov, Outcome.DEGENERATE, nis)
-    return Correction(new_pose, new_cov, Outcome.FUSED, nis)
+    return Correction(new_pose, new_cov, Outcome.FUSED, nis, (a00, a01, 0.0, a10, a11, 0.0, a20, a21, 1.0))

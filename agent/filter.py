@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from agent.ekf import CHI2_2DOF_99, Outcome, update_as_target, update_range_bearing
+from agent.ekf import CHI2_2DOF_99, Correction, Outcome, update_as_target, update_range_bearing
 from agent.fusion import FusionRule, IndependentEkf
 from agent.models import (
     Cov2,
@@ -93,6 +93,7 @@ class RobotFilter:
         m_v, m_w = self.control_noise.covariance(v_mps, omega_radps, dt_s)
         step = motion_step(self.pose, v_mps, omega_radps, dt_s)
         self.pose, self.cov = step.pose, propagate_cov(self.cov, step, m_v, m_w)
+        self.fusion.predicted(step, m_v, m_w)
         self.counters.predicted += 1
         return step
 
@@ -106,13 +107,14 @@ class RobotFilter:
         return outcome
 
     def fuse_robot(
-        self, partner_pose: Pose, partner_cov: Cov3, range_m: float, bearing_rad: float
+        self, partner_pose: Pose, partner_cov: Cov3, range_m: float, bearing_rad: float,
+        partner_shared: tuple[float, ...] = (),
     ) -> Outcome:
-        """Correct with a detection of a partner robot whose belief is given."""
+        """Correct with a detection of a partner robot whose belief is given, with
+        what the partner's fusion rule shares (``FusionRule.shared``)."""
         var_r, var_b = self.measurement_noise.variances(range_m)
-        c = self.fusion.fuse(
-            self.pose, self.cov, partner_pose, partner_cov, range_m, bearing_rad, var_r, var_b, self.gate_nis
-        )
+        c = self.fusion.fuse(self.pose, self.cov, partner_pose, partner_cov, partner_shared, range_m, bearing_rad,
+                             var_r, var_b, self.gate_nis)
         self.pose, self.cov = c.pose, c.cov
         return self._count(c.outcome)
 
@@ -123,8 +125,7 @@ class RobotFilter:
         var_r, var_b = self.measurement_noise.variances(range_m)
         c = update_as_target(self.pose, self.cov, observer_pose, observer_cov, range_m, bearing_rad,
                              var_r, var_b, self.gate_nis)
-        self.pose, self.cov = c.pose, c.cov
-        return self._count(c.outcome)
+        return self._corrected(c)
 
     def fuse_landmark(
         self, x_m: float, y_m: float, cov_xy: Cov2, range_m: float, bearing_rad: float
@@ -134,6 +135,12 @@ class RobotFilter:
         c = update_range_bearing(
             self.pose, self.cov, x_m, y_m, cov_xy, range_m, bearing_rad, var_r, var_b, self.gate_nis
         )
+        return self._corrected(c)
+
+    def _corrected(self, c: Correction) -> Outcome:
+        """A correction by something else than the fusion rule: the rule is told."""
+        if c.outcome is Outcome.FUSED:
+            self.fusion.corrected(c)
         self.pose, self.cov = c.pose, c.cov
         return self._count(c.outcome)
 

@@ -1,22 +1,64 @@
-"""How an observer folds a partner's belief into its own: one small interface.
+"""How an observer folds a partner's belief into its own: one small interface, several rules.
 
-The paper treats the partner's belief as independent of the observer's and
-uses it as an uncertain landmark. That ignores cross-correlations, so the
-team grows overconfident when information cycles between robots. A
-consistent rule (covariance intersection and its relatives) implements the
-same ``FusionRule`` and plugs in without touching the agent.
+A detection of robot j by robot i gives z = h(X_i, X_j) + v. Every rule
+corrects the observer i, with j's belief (X_j, Sigma_j) as an uncertain
+landmark, in the range-bearing kernel of ``agent.ekf``; they differ in what
+they assume of the correlation between the two beliefs.
+
+- ``ekf``, the paper's rule: none. R = H_j Sigma_j H_j^T + Q. Once beliefs
+  have passed through several robots they share information, so the team
+  grows overconfident.
+- ``ci``, covariance intersection: any correlation at all. The prior is
+  inflated to Sigma_i / w and the measurement-derived part (the partner's
+  uncertainty and the sensor noise) to R / (1 - w); w minimises the trace
+  of the result (see ``_cost``).
+- ``split-ci``, split covariance intersection: each robot keeps its
+  covariance as an independent part and a possibly-correlated part. Its own
+  odometry noise adds to the independent part; only the correlated parts
+  are inflated (by 1 / w and 1 / (1 - w)), the sensor noise is independent.
+  What a fusion brings in is marked correlated: the robot passes its belief
+  on, so that information can come back to it through any teammate. (Kept
+  independent, it never leaves the independent parts, which start as the
+  priors, and the rule is the paper's to rounding.)
+
+A rule is one object per robot: it may keep a state of its own beside the
+pose and covariance (``shared``: what the robot sends with its belief).
 """
 
 from __future__ import annotations
 
+import math
 from typing import Protocol
 
-from agent.ekf import Correction, position_block, update_range_bearing
-from agent.models import Cov3, Pose
+from agent.ekf import Correction, Outcome, position_block, update_range_bearing
+from agent.models import Cov2, Cov3, MotionStep, Pose, propagate_cov
+
+# Golden-section search of w in [W_MIN, 1 - W_MIN]: 24 steps narrow it to 1e-5.
+W_MIN = 1e-4
+_W_STEPS = 24
+_GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 
 
 class FusionRule(Protocol):
     name: str
+    shared_size: int  # how many numbers ``shared`` gives
+
+    def shared(self) -> tuple[float, ...]:
+        """What this robot sends with its belief, beyond the pose and covariance."""
+        ...
+
+    def restore(self, shared: tuple[float, ...]) -> None:
+        """Take up the state that ``shared`` gave (a restarted agent's snapshot)."""
+        ...
+
+    def predicted(self, step: MotionStep, m_v: float, m_w: float) -> None:
+        """This robot moved by ``step`` with control noise diag(m_v, m_w)."""
+        ...
+
+    def corrected(self, c: Correction) -> None:
+        """This robot was corrected by something else than ``fuse`` (a landmark, or
+        as the target of a teammate's detection), with ``c`` FUSED."""
+        ...
 
     def fuse(
         self,
@@ -24,6 +66,7 @@ class FusionRule(Protocol):
         own_cov: Cov3,
         partner_pose: Pose,
         partner_cov: Cov3,
+        partner_shared: tuple[float, ...],
         range_m: float,
         bearing_rad: float,
         var_range_m2: float,
@@ -34,10 +77,73 @@ class FusionRule(Protocol):
         ...
 
 
+def det3(c: Cov3) -> float:
+    """The determinant of a symmetric 3x3 matrix given by its upper triangle."""
+    a, b, cc, d, e, f = c
+    return a * (d * f - e * e) - b * (b * f - e * cc) + cc * (b * e - d * cc)
+
+
+def congruence(t: tuple[float, ...], c: Cov3) -> Cov3:
+    """A C A^T, with A row-major and C symmetric (upper triangle)."""
+    a00, a01, a02, a10, a11, a12, a20, a21, a22 = t
+    a, b, cc, d, e, f = c
+    r00, r01, r02 = a00 * a + a01 * b + a02 * cc, a00 * b + a01 * d + a02 * e, a00 * cc + a01 * e + a02 * f
+    r10, r11, r12 = a10 * a + a11 * b + a12 * cc, a10 * b + a11 * d + a12 * e, a10 * cc + a11 * e + a12 * f
+    r20, r21, r22 = a20 * a + a21 * b + a22 * cc, a20 * b + a21 * d + a22 * e, a20 * cc + a21 * e + a22 * f
+    return (
+        r00 * a00 + r01 * a01 + r02 * a02,
+        r00 * a10 + r01 * a11 + r02 * a12,
+        r00 * a20 + r01 * a21 + r02 * a22,
+        r10 * a10 + r11 * a11 + r12 * a12,
+        r10 * a20 + r11 * a21 + r12 * a22,
+        r20 * a20 + r21 * a21 + r22 * a22,
+    )
+
+
+def _mix3(dependent: Cov3, scale: float, independent: Cov3) -> Cov3:
+    return tuple(scale * p + q for p, q in zip(dependent, independent))  # type: ignore[return-value]
+
+
+def _mix2(dependent: Cov2, scale: float, independent: Cov2) -> Cov2:
+    return tuple(scale * p + q for p, q in zip(dependent, independent))  # type: ignore[return-value]
+
+
+def _minimising_w(cost) -> float:  # type: ignore[no-untyped-def]
+    """The w in [W_MIN, 1 - W_MIN] where ``cost(w)`` is least, by golden section
+    (the determinant of a CI result is unimodal in w)."""
+    lo, hi = W_MIN, 1.0 - W_MIN
+    x1, x2 = hi - _GOLDEN * (hi - lo), lo + _GOLDEN * (hi - lo)
+    f1, f2 = cost(x1), cost(x2)
+    for _ in range(_W_STEPS):
+        if f1 <= f2:
+            hi, x2, f2 = x2, x1, f1
+            x1 = hi - _GOLDEN * (hi - lo)
+            f1 = cost(x1)
+        else:
+            lo, x1, f1 = x1, x2, f2
+            x2 = lo + _GOLDEN * (hi - lo)
+            f2 = cost(x2)
+    return x1 if f1 <= f2 else x2
+
+
 class IndependentEkf:
     """The paper's rule: an EKF update that treats the partner as independent."""
 
-    name = "independent-ekf"
+    name = "ekf"
+    shared_size = 0
+
+    def shared(self) -> tuple[float, ...]:
+        return ()
+
+    def restore(self, shared: tuple[float, ...]) -> None:
+        if shared:
+            raise ValueError(f"rule {self.name} keeps no state, got {len(shared)} numbers")
+
+    def predicted(self, step: MotionStep, m_v: float, m_w: float) -> None:
+        pass
+
+    def corrected(self, c: Correction) -> None:
+        pass
 
     def fuse(
         self,
@@ -45,24 +151,125 @@ class IndependentEkf:
         own_cov: Cov3,
         partner_pose: Pose,
         partner_cov: Cov3,
+        partner_shared: tuple[float, ...],
         range_m: float,
         bearing_rad: float,
         var_range_m2: float,
         var_bearing_rad2: float,
         gate_nis: float,
     ) -> Correction:
-        return update_range_bearing(
-            own_pose,
-            own_cov,
-            partner_pose.x_m,
-            partner_pose.y_m,
-            position_block(partner_cov),
-            range_m,
-            bearing_rad,
-            var_range_m2,
-            var_bearing_rad2,
-            gate_nis,
-        )
+        return update_range_bearing(own_pose, own_cov, partner_pose.x_m, partner_pose.y_m,
+                                    position_block(partner_cov), range_m, bearing_rad,
+                                    var_range_m2, var_bearing_rad2, gate_nis)
 
 
-FUSION_RULES: dict[str, type] = {IndependentEkf.name: IndependentEkf}
+class CovarianceIntersection(IndependentEkf):
+    """Covariance intersection of our belief with what the detection says of us."""
+
+    name = "ci"
+
+    def fuse(
+        self,
+        own_pose: Pose,
+        own_cov: Cov3,
+        partner_pose: Pose,
+        partner_cov: Cov3,
+        partner_shared: tuple[float, ...],
+        range_m: float,
+        bearing_rad: float,
+        var_range_m2: float,
+        var_bearing_rad2: float,
+        gate_nis: float,
+    ) -> Correction:
+        partner_xy = position_block(partner_cov)
+
+        def update(w: float, gate: float) -> Correction:
+            u = 1.0 / (1.0 - w)
+            return update_range_bearing(own_pose, _mix3(own_cov, 1.0 / w, (0.0,) * 6), partner_pose.x_m,
+                                        partner_pose.y_m, _mix2(partner_xy, u, (0.0,) * 3), range_m, bearing_rad,
+                                        var_range_m2 * u, var_bearing_rad2 * u, gate)
+
+        w = _minimising_w(lambda w: _cost(update(w, math.inf)))
+        return update(w, gate_nis)
+
+
+class SplitCovarianceIntersection:
+    """Split covariance intersection; ``independent`` is this robot's independent part."""
+
+    name = "split-ci"
+    shared_size = 6
+
+    def __init__(self, prior_cov: Cov3) -> None:
+        self.independent: Cov3 = prior_cov  # robots start with independent priors
+
+    def shared(self) -> tuple[float, ...]:
+        return self.independent
+
+    def restore(self, shared: tuple[float, ...]) -> None:
+        if len(shared) != 6:
+            raise ValueError(f"rule {self.name} keeps 6 numbers, got {len(shared)}")
+        self.independent = shared  # type: ignore[assignment]
+
+    def predicted(self, step: MotionStep, m_v: float, m_w: float) -> None:
+        self.independent = propagate_cov(self.independent, step, m_v, m_w)
+
+    def corrected(self, c: Correction) -> None:
+        if c.transition is not None:
+            self.independent = congruence(c.transition, self.independent)
+
+    def fuse(
+        self,
+        own_pose: Pose,
+        own_cov: Cov3,
+        partner_pose: Pose,
+        partner_cov: Cov3,
+        partner_shared: tuple[float, ...],
+        range_m: float,
+        bearing_rad: float,
+        var_range_m2: float,
+        var_bearing_rad2: float,
+        gate_nis: float,
+    ) -> Correction:
+        if len(partner_shared) != 6:
+            raise ValueError(f"split-ci needs the partner's independent covariance (6 numbers), got {len(partner_shared)}")
+        own_ind = self.independent
+        own_dep = tuple(p - q for p, q in zip(own_cov, own_ind))
+        partner_ind = position_block(partner_shared)  # type: ignore[arg-type]
+        partner_dep = tuple(p - q for p, q in zip(position_block(partner_cov), partner_ind))
+
+        def update(w: float, gate: float) -> Correction:
+            return update_range_bearing(own_pose, _mix3(own_dep, 1.0 / w, own_ind), partner_pose.x_m,  # type: ignore[arg-type]
+                                        partner_pose.y_m, _mix2(partner_dep, 1.0 / (1.0 - w), partner_ind),  # type: ignore[arg-type]
+                                        range_m, bearing_rad, var_range_m2, var_bearing_rad2, gate)
+
+        w = _minimising_w(lambda w: _cost(update(w, math.inf)))
+        c = update(w, gate_nis)
+        self.corrected(c)  # what came in is marked correlated
+        return c
+
+
+def _cost(c: Correction) -> float:
+    """What w minimises: the trace of the fused covariance (m^2 and rad^2 added as
+    numbers; over the paper's scenario it fuses more accurately than the
+    determinant, which lets the yaw's inflation weigh as much as the position's)."""
+    if c.outcome is not Outcome.FUSED:
+        return math.inf
+    return c.cov[0] + c.cov[3] + c.cov[5]
+
+
+FUSION_RULES: dict[str, str] = {
+    IndependentEkf.name: "the paper's EKF update, the partner taken as independent",
+    CovarianceIntersection.name: "covariance intersection, w minimising the trace",
+    SplitCovarianceIntersection.name: "split covariance intersection: own odometry noise independent, fused information correlated",
+}
+
+
+def make_rule(name: str, prior_cov: Cov3) -> FusionRule:
+    """The rule called ``name`` for one robot whose prior covariance is ``prior_cov``."""
+    if name == IndependentEkf.name:
+        return IndependentEkf()
+    if name == CovarianceIntersection.name:
+        return CovarianceIntersection()
+    if name == SplitCovarianceIntersection.name:
+        return SplitCovarianceIntersection(prior_cov)
+    raise ValueError(f"unknown fusion rule {name!r}; choose from {', '.join(FUSION_RULES)}")

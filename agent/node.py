@@ -41,6 +41,7 @@ from typing import NamedTuple
 
 from agent.ekf import CHI2_2DOF_99, Outcome
 from agent.filter import ControlNoise, MeasurementNoise, RobotFilter
+from agent.fusion import FUSION_RULES, make_rule
 from agent.histogram import LatencyHistogram
 from agent.models import Cov3, Pose, cov3_of, rowmajor_of
 from agent.ordering import DEFAULT_SIGHT_MARGIN_SIGMA, RankKey, may_fuse, rank_key, sight_gaps_sigma, unasked_by_sight
@@ -92,6 +93,9 @@ class AgentSettings:
     # Observers (launcher, viewer) whose tokens must be seen before Ready: then our
     # estimates reach them from the first step.
     observers: tuple[str, ...] = ()
+    # How an observer folds a teammate's belief into its own (agent.fusion.FUSION_RULES).
+    # The whole team must run the same rule.
+    fusion: str = "ekf"
 
     @property
     def team(self) -> tuple[str, ...]:
@@ -102,6 +106,15 @@ class AgentSettings:
             raise ValueError(f"robot {self.robot_id!r} is not in the team {list(self.team)}")
         if len(set(self.team)) != len(self.team):
             raise ValueError(f"the team lists a robot twice: {list(self.team)}")
+        if self.fusion not in FUSION_RULES:
+            raise ValueError(f"unknown fusion rule {self.fusion!r}; choose from {', '.join(FUSION_RULES)}")
+
+    def make_filter(self, pose: Pose, cov: Cov3, shared: tuple[float, ...] = ()) -> RobotFilter:
+        """This robot's filter, from a prior (or a snapshot, with its rule's ``shared`` state)."""
+        rule = make_rule(self.fusion, cov)
+        if shared:
+            rule.restore(shared)
+        return RobotFilter(self.robot_id, pose, cov, self.control_noise, self.measurement_noise, self.gate_nis, rule)
 
 
 @dataclass
@@ -191,7 +204,7 @@ class AgentNode:
         # however far beyond the buffer's window they are (once, by the jump).
         self._rejoining = False
         self._final_is_anchor = False
-        self._final_belief: tuple[Pose, Cov3] | None = None
+        self._final_belief: tuple[Pose, Cov3, tuple[float, ...]] | None = None
         self._inputs: dict[int, _StepInputs] = {}
         self._missed: dict[int, tuple[float, float, float, float]] = {}  # step -> (stamp_s, v, omega, dt), from Missed
         self._anchors: dict[int, tuple[float, float]] = {}
@@ -246,9 +259,9 @@ class AgentNode:
     def _belief_for(self, req: BeliefRequest, key: RankKey) -> Belief:
         """Our final belief at ``req.step`` (the step just finalized)."""
         assert self._final_belief is not None and self.done_step == req.step
-        pose, cov = self._final_belief
+        pose, cov, shared = self._final_belief
         return Belief(self.me, req.stamp_s, req.step, req.sender, key.distance_m,
-                      pose.x_m, pose.y_m, pose.yaw_rad, rowmajor_of(cov))
+                      pose.x_m, pose.y_m, pose.yaw_rad, rowmajor_of(cov), shared)
 
     def _refusal(self, req: BeliefRequest, reason: str) -> Send:
         return Send(REPLY, req.sender, Refusal(self.me, req.stamp_s, req.step, req.sender, reason))
@@ -313,7 +326,8 @@ class AgentNode:
         if f is None or self._work is not None:
             return None
         return {"robot": self.me, "done_step": self.done_step, "pose": [f.pose.x_m, f.pose.y_m, f.pose.yaw_rad],
-                "cov": list(f.cov), "held_control": list(self._held_control) if self._held_control else None}
+                "cov": list(f.cov), "held_control": list(self._held_control) if self._held_control else None,
+                "fusion": f.fusion.name, "shared": list(f.fusion.shared())}
 
     def resume(self, snap: dict) -> None:
         """Start from a snapshot of this robot's belief (a restart), as if just
@@ -325,14 +339,17 @@ class AgentNode:
             done_step = int(snap["done_step"])
             held = snap["held_control"]
             held_control = None if held is None else tuple(float(v) for v in held)
+            fusion = snap.get("fusion", "ekf")
+            shared = tuple(float(v) for v in snap.get("shared", ()))
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"not a belief snapshot: {exc}") from None
         if snap.get("robot") != self.me or len(cov) != 6 or (held_control is not None and len(held_control) != 3):
             raise ValueError(f"not a belief snapshot of {self.me!r}")
-        if not all(math.isfinite(v) for v in (*pose, *cov)) or done_step < -1:
+        if not all(math.isfinite(v) for v in (*pose, *cov, *shared)) or done_step < -1:
             raise ValueError("the snapshot holds a value that is not finite")
-        s = self.settings
-        self.filter = RobotFilter(self.me, pose, cov, s.control_noise, s.measurement_noise, s.gate_nis)  # type: ignore[arg-type]
+        if fusion != self.settings.fusion:
+            raise ValueError(f"the snapshot was taken with fusion rule {fusion!r}, this agent runs {self.settings.fusion!r}")
+        self.filter = self.settings.make_filter(pose, cov, shared)  # type: ignore[arg-type]
         self.done_step = done_step
         self._held_control = held_control  # type: ignore[assignment]
         self._rejoining = True
@@ -387,9 +404,7 @@ class AgentNode:
         if msg.sender != self.me:
             return self._reject(rj.MISADDRESSED, f"prior of {msg.sender!r} sent to {self.me!r}")
         if self.filter is None:
-            s = self.settings
-            self.filter = RobotFilter(self.me, Pose(msg.x_m, msg.y_m, msg.yaw_rad), cov3_of(msg.cov),
-                                      s.control_noise, s.measurement_noise, s.gate_nis)
+            self.filter = self.settings.make_filter(Pose(msg.x_m, msg.y_m, msg.yaw_rad), cov3_of(msg.cov))
         # A repeated prior means our Ready was lost: say it again.
         out = self._ready_message() if self.ready else []
         return out + self._advance(now_s)
@@ -554,7 +569,7 @@ class AgentNode:
         self.counters.missed_steps += 1
         self.done_step = k
         self._final_key = None  # a request for it is stale
-        self._final_belief = (f.pose, f.cov)
+        self._final_belief = (f.pose, f.cov, f.fusion.shared())
         self._rejoining = False  # what follows these steps comes in order, within the window
         return out + self._refuse_passed_requests()
 
@@ -642,13 +657,15 @@ class AgentNode:
                         c.skipped_order += 1
                     elif answer == "lost":
                         c.skipped_lost += 1
+                    elif answer == "mismatched":  # counted as rejected when it came
+                        pass
                     else:  # no reply by the deadline, or "stale": the partner had moved on
                         c.skipped_timeout += 1
                         due = True
                     order += 1
             due = due or bool(granted)
             for _, _, (range_m, bearing_rad), b in sorted(granted, key=lambda g: (g[0], g[1])):
-                outcome = f.fuse_robot(Pose(b.x_m, b.y_m, b.yaw_rad), cov3_of(b.cov), range_m, bearing_rad)
+                outcome = f.fuse_robot(Pose(b.x_m, b.y_m, b.yaw_rad), cov3_of(b.cov), range_m, bearing_rad, b.shared)
                 if outcome is Outcome.FUSED:
                     c.fused += 1
                 elif outcome is Outcome.GATED:
@@ -664,7 +681,7 @@ class AgentNode:
         self._final_key = w.key
         self._final_is_anchor = w.is_anchor
         # What we answer for this step later, even once the next step has predicted.
-        self._final_belief = (f.pose, f.cov)
+        self._final_belief = (f.pose, f.cov, f.fusion.shared())
         self._work = None
         if self.done_step + 1 in self._inputs and self._inputs[self.done_step + 1].complete():
             c.late_steps += 1
@@ -730,6 +747,14 @@ class AgentNode:
             self.log.append((rj.UNSOLICITED, f"{msg.KIND} from {msg.sender!r} for step {msg.step} answers no "
                                              "request we wait for"))
             return []
+        if isinstance(msg, Belief) and len(msg.shared) != self.filter.fusion.shared_size:  # type: ignore[union-attr]
+            # A teammate running another rule: answered, but not fused.
+            self.counters.rejected += 1
+            self.log.append((rj.INCONSISTENT, f"belief from {msg.sender!r} carries {len(msg.shared)} shared numbers; "
+                                              f"fusion rule {self.settings.fusion} needs "
+                                              f"{self.filter.fusion.shared_size}: the team runs different rules"))  # type: ignore[union-attr]
+            w.answers[msg.sender] = "mismatched"
+            return self._finalize(now_s) if w.answered() else []
         w.answers[msg.sender] = msg
         if isinstance(msg, Belief) and msg.sender == w.anchor:
             self._anchor_belief = (self.period_of(w.step), msg)

@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 import operator
 import typing
-from dataclasses import dataclass, fields
+from dataclasses import MISSING, dataclass, fields
 from typing import Annotated, Any, Callable, ClassVar, Mapping, NamedTuple
 
 import msgpack
@@ -26,8 +26,8 @@ import msgpack
 from protocol.ids import SIMHUB, IdError, validate_robot_id
 
 SCHEMA_MAJOR = 1
-SCHEMA_MINOR = 4  # 1.1: Sensors; 1.2: time-stamped inputs (Motion, Frame, Through, Seen, Answer, Duty); 1.3: End;
-# 1.4: Missed
+SCHEMA_MINOR = 5  # 1.1: Sensors; 1.2: time-stamped inputs (Motion, Frame, Through, Seen, Answer, Duty); 1.3: End;
+# 1.4: Missed; 1.5: Belief.shared (optional: a field with a default may be left out)
 
 # Tolerances for covariance checks on decode: values come from filters that
 # keep symmetry by construction, so only rounding is forgiven.
@@ -192,6 +192,17 @@ def controls(name: str, value: Any) -> tuple[tuple[float, float, float, float], 
     return tuple(out)
 
 
+# What a fusion rule sends beside a belief (agent.fusion.FusionRule.shared) is at most this many numbers.
+MAX_SHARED_NUMBERS = 64
+
+
+def numbers(name: str, value: Any) -> tuple[float, ...]:
+    """A list of 0 to MAX_SHARED_NUMBERS finite numbers."""
+    if not isinstance(value, (list, tuple)) or len(value) > MAX_SHARED_NUMBERS:
+        raise ProtocolError(f"{name} must be a list of at most {MAX_SHARED_NUMBERS} numbers")
+    return tuple(finite(f"{name}[{k}]", v) for k, v in enumerate(value))
+
+
 def flag(name: str, value: Any) -> bool:
     """true or false."""
     if value is True or value is False:
@@ -219,6 +230,7 @@ SenderId = Annotated[str, sender_id]
 Covariance = Annotated[tuple[float, ...], covariance]
 Sightings = Annotated[tuple[tuple[str, float, float], ...], sightings]
 Controls = Annotated[tuple[tuple[float, float, float, float], ...], controls]
+Numbers = Annotated[tuple[float, ...], numbers]
 REFUSAL_REASONS = ("order", "stale", "stationary")
 Reason = Annotated[str, one_of(*REFUSAL_REASONS)]
 Flag = Annotated[bool, flag]
@@ -241,6 +253,7 @@ def field_rules(cls: type) -> tuple[tuple[str, Callable[[str, Any], Any]], ...]:
 
 class _Layout(NamedTuple):
     names: tuple[str, ...]  # the fields, in order
+    optional: frozenset[str]  # the fields with a default, which a map may leave out
     keys: frozenset[str]  # the keys of its map: the fields, ``kind`` and ``v``
     values: Callable[[Mapping[str, Any]], tuple[Any, ...]]  # a map's values, in field order
 
@@ -255,7 +268,8 @@ def layout(cls: type) -> _Layout:
         names = tuple(name for name, _ in field_rules(cls))
         take = operator.itemgetter(*names)
         values = take if len(names) > 1 else (lambda data: (take(data),))
-        found = _LAYOUTS[cls] = _Layout(names, frozenset(names) | {"kind", "v"}, values)
+        optional = frozenset(f.name for f in fields(cls) if f.default is not MISSING)
+        found = _LAYOUTS[cls] = _Layout(names, optional, frozenset(names) | {"kind", "v"}, values)
     return found
 
 
@@ -433,7 +447,12 @@ class BeliefRequest(Message):
 
 @dataclass(frozen=True, slots=True)
 class Belief(Message):
-    """``sender``'s final belief at ``step``, for ``target`` that asked for it."""
+    """``sender``'s final belief at ``step``, for ``target`` that asked for it.
+
+    ``shared``: what the sender's fusion rule sends beside it (empty for the
+    paper's rule; split-ci: the independent part of ``cov``, its upper
+    triangle). Since 1.5; a 1.4 sender leaves it out.
+    """
 
     KIND: ClassVar[str] = "belief"
     step: Count
@@ -443,6 +462,7 @@ class Belief(Message):
     y_m: Float
     yaw_rad: Float
     cov: Covariance
+    shared: Numbers = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -608,8 +628,13 @@ def from_map(data: Mapping[str, Any]) -> Message:
         if unknown and minor <= SCHEMA_MINOR:  # keys may be str or bytes: sorted by their text
             raise ProtocolError(f"{kind}: unknown fields {sorted(unknown, key=repr)}")
         missing = [name for name in fields_of.names if name not in data]
+        if [name for name in missing if name not in fields_of.optional]:
+            raise ProtocolError(f"{kind}: missing fields {[n for n in missing if n not in fields_of.optional]}")
         if missing:
-            raise ProtocolError(f"{kind}: missing fields {missing}")
+            try:
+                return cls(**{name: data[name] for name in fields_of.names if name in data})
+            except ProtocolError as exc:
+                raise ProtocolError(f"{kind}: {exc}") from None
     try:
         return cls(*fields_of.values(data))
     except ProtocolError as exc:

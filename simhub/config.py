@@ -16,6 +16,7 @@ from typing import Any
 from agent.ekf import CHI2_2DOF_99
 from agent.filter import ControlNoise, MeasurementNoise
 from agent.node import AgentSettings
+from agent.fusion import FUSION_RULES
 from agent.ordering import DEFAULT_SIGHT_MARGIN_SIGMA
 from protocol.ids import IdError, team_ids, validate_team
 from protocol.schedule import Schedule
@@ -91,6 +92,8 @@ class ScenarioConfig:
     max_range_m: float = _f(0.0, "sensor range limit; 0 means unlimited", "m")
     fov_deg: float = _f(360.0, "sensor field of view, centred on the heading", "deg")
     gate_nis: float = _f(CHI2_2DOF_99, "chi-square(2) gate on the innovation; 9.21 is 99 %")
+    fusion: str = _f("ekf", "how an observer fuses a teammate's belief: " + "; ".join(
+        f"{name}: {text}" for name, text in FUSION_RULES.items()), choices=tuple(FUSION_RULES))
     sight_margin_sigma: float = _f(
         DEFAULT_SIGHT_MARGIN_SIGMA, "DE-EKF asks no belief of a teammate that the observer's own detection places farther from the "
         "anchor than itself by more than this many standard deviations (it would refuse); 0 always asks", "std")
@@ -163,14 +166,15 @@ class ScenarioConfig:
 
     # The settings ``agent_settings`` reads: all an agent needs of a scenario.
     AGENT_SETTINGS = ("robots", "robot_ids", "period_steps", "sigma_v_mps", "sigma_omega_radps", "range_std_m",
-                      "bearing_std_rad", "gate_nis", "sight_margin_sigma")
+                      "bearing_std_rad", "gate_nis", "sight_margin_sigma", "fusion")
 
     def agent_settings(self, robot_id: str, seed: int, reply_timeout_s: float | None = None,
                        observers: tuple[str, ...] = ()) -> AgentSettings:
         """What the agent of ``robot_id`` needs to know of this scenario: the
         team and its schedule, the noise models, the gate and the sight rule."""
         return AgentSettings(robot_id, self.schedule(seed), self.control_noise(), self.measurement_noise(),
-                             self.gate_nis, self.sight_margin_sigma, reply_timeout_s, observers=observers)
+                             self.gate_nis, self.sight_margin_sigma, reply_timeout_s, observers=observers,
+                             fusion=self.fusion)
 
     @property
     def effective_landmark_p(self) -> float:

@@ -185,8 +185,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="run a whole team: simhub and one agent process per robot over Zenoh, with a run folder",
         description=(
             "Start the simhub and N agent processes (and a Zenoh router with --router), supervise them, "
-            "and write a run folder: run.json, summary.json (methods.de-ekf and a transport section), "
-            "estimates/de-ekf.csv, truth.csv, transport_per_step.csv, agents/<id>.json and logs/."
+            "and write a run folder: run.json, summary.json (methods.de-ekf, or de-<rule> with --fusion, and a "
+            "transport section), estimates/de-ekf.csv, truth.csv, transport_per_step.csv, agents/<id>.json and logs/."
         ),
     )
     _add_run_mode_flags(swarm)
@@ -888,7 +888,7 @@ def _cmd_sim(args: argparse.Namespace, argv: Sequence[str]) -> int:
         return _cmd_sim_log(args, argv)
     config = _scenario_config(args)
     try:
-        methods = parse_methods(args.methods)
+        methods = parse_methods(args.methods, config.fusion)
     except ValueError as exc:
         raise CliError(f"--methods: {exc}") from None
     if args.jobs < 0:

@@ -46,17 +46,18 @@ def test_acceptance_invocation_all_methods(tmp_path):
     r = swarmloc("sim", "--scenario", "paper", "--seeds", "0:10", "--p", "0.2", "--out", str(out))
     assert r.returncode == 0, r.stderr
     summary = json.loads((out / "summary.json").read_text())
-    assert set(summary["methods"]) == set(METHODS)
-    for m in METHODS:
+    methods = ("dr", "l-ekf", "de-ekf", "c-ekf")  # 'all': the references and the paper's rule
+    assert tuple(summary["methods"]) == methods
+    for m in methods:
         s = summary["methods"][m]
         assert all(np.isfinite(s[k]) for k in SUMMARY_KEYS)
         assert set(s["per_seed"]) == {str(i) for i in range(10)}
         assert s["pos_mean_err_m"] == pytest.approx(np.mean([v["pos_mean_err_m"] for v in s["per_seed"].values()]))
-    errs = {m: summary["methods"][m]["pos_mean_err_m"] for m in METHODS}
+    errs = {m: summary["methods"][m]["pos_mean_err_m"] for m in methods}
     assert errs["dr"] == max(errs.values())
     for name in ("config.json", "summary.md", "truth.csv", "plots/trajectory.png", "plots/errors_over_time.png", "plots/nees_over_time.png"):
         assert (out / name).stat().st_size > 0, name
-    for m in METHODS:
+    for m in methods:
         with (out / "estimates" / f"{m}.csv").open() as f:
             header = next(csv.reader(f))
         assert header[:4] == ["seed", "step", "stamp_s", "robot"]
@@ -82,11 +83,12 @@ def test_acceptance_invocation_one_method_and_csv_matches_the_library(tmp_path):
 
 def test_sweep_writes_error_against_p(tmp_path):
     out = tmp_path / "sweep"
-    r = swarmloc("sim", "--seeds", "0:2", "--steps", "100", "--sweep-p", "0.2:0.6:0.2", "--out", str(out), "--jobs", "2")
+    r = swarmloc("sim", "--seeds", "0:2", "--steps", "100", "--sweep-p", "0.2:0.6:0.2", "--out", str(out), "--jobs", "2",
+                 "--fusion", "split-ci")
     assert r.returncode == 0, r.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert [row["p"] for row in summary["sweep"]] == [0.2, 0.4, 0.6]
-    assert set(summary["sweep"][0]["methods"]) == set(METHODS)
+    assert tuple(summary["sweep"][0]["methods"]) == ("dr", "l-ekf", "de-split-ci", "c-ekf")
     assert (out / "plots" / "error_vs_p.png").stat().st_size > 0
 
 

@@ -52,7 +52,7 @@ def test_the_partners_covariance_enters_a_de_ekf_update_in_every_layer():
     want_x, want_p = _joint_update_of_the_observer(z_r, z_b)
     kernel = update_range_bearing(OBSERVER, OBSERVER_COV, PARTNER.x_m, PARTNER.y_m,
                                   (PARTNER_COV[0], PARTNER_COV[1], PARTNER_COV[3]), z_r, z_b, VAR_R, VAR_B, 1e300)
-    rule = IndependentEkf().fuse(OBSERVER, OBSERVER_COV, PARTNER, PARTNER_COV, z_r, z_b, VAR_R, VAR_B, 1e300)
+    rule = IndependentEkf().fuse(OBSERVER, OBSERVER_COV, PARTNER, PARTNER_COV, (), z_r, z_b, VAR_R, VAR_B, 1e300)
     robot = RobotFilter("r1", OBSERVER, OBSERVER_COV, measurement_noise=MeasurementNoise(0.01, 0.01), gate_nis=1e300)
     assert robot.fuse_robot(PARTNER, PARTNER_COV, z_r, z_b) is Outcome.FUSED
     for pose, cov in ((kernel.pose, kernel.cov), (rule.pose, rule.cov), (robot.pose, robot.cov)):

@@ -36,6 +36,36 @@ def test_equals_the_in_process_reference(scenario):
         assert node.counters.skipped == ref.skipped[rid]
 
 
+@pytest.mark.parametrize("fusion", ["ci", "split-ci"])
+def test_each_fusion_rule_equals_the_in_process_reference(scenario, fusion):
+    """The rule's state crosses the wire (Belief.shared) and comes out as in process."""
+    sc = dataclasses.replace(scenario, config=dataclasses.replace(scenario.config, fusion=fusion))
+    bus, states = run_lockstep(sc)
+    ref = run_de_ekf(sc, fusion=fusion)
+    assert np.max(np.abs(states - ref.states)) <= 1e-9
+    assert np.max(np.abs(states - run_de_ekf(sc).states)) > 1e-4  # the rule is not the paper's
+    for rid, node in bus.nodes.items():
+        assert node.counters.fused == ref.fused[rid] > 0
+        assert node.counters.rejected == 0
+        assert node.filter.fusion.name == fusion
+
+
+def test_a_teammate_on_another_rule_is_answered_counted_and_not_fused(scenario):
+    """r1 runs split-ci in a team on ekf: the beliefs it gets lack the shared part.
+    It says so, counts each, fuses none of them and keeps stepping."""
+    nodes = {rid: AgentNode(dataclasses.replace(settings_for(scenario, rid), fusion="split-ci" if rid == "r1" else "ekf"))
+             for rid in scenario.team}
+    bus = FakeBus(nodes)
+    bus.start(scenario)
+    for k in range(len(scenario.steps)):
+        bus.step(scenario, k)
+    odd = nodes["r1"]
+    assert odd.done_step == len(scenario.steps) - 1
+    assert odd.counters.rejected > 0 and odd.counters.fused == 0
+    assert any("the team runs different rules" in text for _, text in odd.log)
+    assert all(nodes[r].counters.fused > 0 for r in scenario.team if r != "r1")
+
+
 @pytest.mark.parametrize("shuffle_seed", [1, 2, 3])
 def test_any_delivery_order_gives_the_same_result(scenario, shuffle_seed):
     _, fifo = run_lockstep(scenario)

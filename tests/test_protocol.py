@@ -11,6 +11,7 @@ import pytest
 from protocol.ids import IdError, validate_robot_id
 from protocol.messages import (
     MAX_MISSED_STEPS,
+    MAX_SHARED_NUMBERS,
     MESSAGE_TYPES,
     SCHEMA_MAJOR,
     SCHEMA_MINOR,
@@ -36,6 +37,7 @@ from protocol.messages import (
     Seen,
     Through,
     decode,
+    layout,
 )
 
 COV = (0.01, 0.001, 0.0, 0.001, 0.02, 0.0, 0.0, 0.0, 0.005)
@@ -101,11 +103,24 @@ def test_nan_and_inf_are_rejected_in_every_float_field(msg):
 def test_missing_fields_are_rejected(msg):
     data = _map(msg)
     for key in data:
-        if key in ("kind",):
+        if key in ("kind",) or key in layout(type(msg)).optional:
             continue
         broken = {k: v for k, v in data.items() if k != key}
         with pytest.raises(ProtocolError):
             decode(_bad(broken))
+
+
+def test_a_belief_of_an_older_minor_version_without_shared_numbers_decodes_with_none():
+    """1.5 added Belief.shared; a 1.4 sender leaves it out, and a wrong one is refused."""
+    data = _map(Belief("r2", 0.05, 0, "r1", 0.5, 1.5, -2.0, 0.3, COV, (0.1, 0.0, 0.0, 0.1, 0.0, 0.01)))
+    assert decode(_bad(data)).shared == (0.1, 0.0, 0.0, 0.1, 0.0, 0.01)
+    old = {k: v for k, v in data.items() if k != "shared"} | {"v": [1, 4]}
+    assert decode(_bad(old)).shared == ()
+    assert layout(Belief).optional == {"shared"}
+    for bad, why in (([0.1, math.nan], "shared\\[1\\] must be finite"), ("abc", "shared must be a list"),
+                     ([0.0] * (MAX_SHARED_NUMBERS + 1), "at most")):
+        with pytest.raises(ProtocolError, match=why):
+            decode(_bad({**data, "shared": bad}))
 
 
 @pytest.mark.parametrize("msg", EXAMPLES, ids=lambda m: m.KIND)

@@ -105,7 +105,8 @@ def test_an_agents_settings_come_from_the_scenario_settings_it_names_and_no_othe
 
     base = ScenarioConfig()
     probe = {"robots": 6, "robot_ids": "a,b,c,d,e", "period_steps": 7, "sigma_v_mps": 0.3, "sigma_omega_radps": 0.2,
-             "range_std_m": 0.05, "bearing_std_rad": 0.02, "gate_nis": 13.8, "sight_margin_sigma": 2.0}
+             "range_std_m": 0.05, "bearing_std_rad": 0.02, "gate_nis": 13.8, "sight_margin_sigma": 2.0,
+                 "fusion": "ci"}
     assert set(probe) == set(ScenarioConfig.AGENT_SETTINGS)
     names_robots = {"robots": 5}
     for f in dataclasses.fields(ScenarioConfig):

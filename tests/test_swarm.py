@@ -104,6 +104,26 @@ def test_messages_only_on_detections(runs, tmp_path):
     assert t["inter_agent_messages"] <= 2 * t["detections"] + 3
 
 
+@pytest.mark.parametrize("fusion", ["ci", "split-ci"])
+def test_a_lockstep_swarm_on_each_fusion_rule_equals_the_in_process_reference(runs, tmp_path, fusion):
+    """Real processes over Zenoh: the rule's shared part crosses the wire, and
+    still two messages at most per detection."""
+    out = tmp_path / "run"
+    r = runs.run(out, "--robots", "4", "--steps", "300", "--seed", "2", "--p", "0.5", "--lockstep", "--rerun", "none",
+                 "--fusion", fusion)
+    assert r.returncode == 0, r.stderr
+    got = read_states(out / "estimates" / f"de-{fusion}.csv", 300, 4)
+    sc = simulate(ScenarioConfig(robots=4, steps=300, p=0.5, fusion=fusion), 2)
+    ref = run_de_ekf(sc, fusion=fusion)
+    assert np.max(np.abs(got - ref.states)) <= 1e-9
+    assert np.max(np.abs(got - run_de_ekf(sc).states)) > 1e-4
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["methods"][f"de-{fusion}"]["n_fused"] == sum(ref.fused.values()) > 0
+    t = summary["transport"]
+    assert t["inter_agent_messages"] <= 2 * t["detections"] + 300 // 100
+    assert t["rejections"]["agents"] == 0  # every belief carried what the rule needs
+
+
 def test_router_mode_gives_the_same_estimates(runs, tmp_path):
     out = tmp_path / "run"
     r = runs.run(out, "--robots", "4", "--steps", "200", "--seed", "8", "--p", "0.5", "--router")

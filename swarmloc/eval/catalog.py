@@ -11,24 +11,43 @@ class Method(NamedTuple):
     label: str  # in tables and plots
     summary: str  # in --help
     runner: str  # its function in swarmloc.eval.methods
+    fusion: str = ""  # a decentralized method: its fusion rule (agent.fusion.FUSION_RULES)
+    ordered: bool = True  # a decentralized method: with the near-to-far order
+
+
+# The fusion rules (agent.fusion.FUSION_RULES), each with its label.
+RULE_LABELS = {"ekf": "EKF", "ci": "CI", "split-ci": "SCI"}
+
+
+def decentralized(fusion: str, ordered: bool = True) -> str:
+    """The name of the decentralized method fusing by rule ``fusion``."""
+    return f"de-{fusion}" + ("" if ordered else "-unordered")
 
 
 METHODS: dict[str, Method] = {
     "dr": Method("DR", "dead reckoning, odometry only", "run_dr"),
     "l-ekf": Method("L-EKF", "each robot alone, with the known landmarks", "run_l_ekf"),
-    "de-ekf": Method("DE-EKF", "the paper's decentralized EKF", "run_de_ekf"),
+    **{decentralized(rule, ordered): Method(
+        f"DE-{label}" + ("" if ordered else " unordered"),
+        ("the paper's decentralized EKF" if rule == "ekf" else f"the decentralized scheme, fusing by rule {rule}")
+        + ("" if ordered else ", every detection fused with the target's predicted belief, no order"),
+        "run_de_ekf", rule, ordered)
+       for ordered in (True, False) for rule, label in RULE_LABELS.items()},
     "c-ekf": Method("C-EKF", "a centralized joint EKF, the accuracy reference", "run_c_ekf"),
 }
+# What 'all' runs: these, and the decentralized method of the chosen rule.
+_ALL = ("dr", "l-ekf", "c-ekf")
 
 
 def label_of(method: str) -> str:
     return METHODS[method].label if method in METHODS else method
 
 
-def parse_methods(text: str) -> tuple[str, ...]:
-    """'all' or a comma-separated list of method names, each once."""
+def parse_methods(text: str, fusion: str = "ekf") -> tuple[str, ...]:
+    """'all' (the references and the decentralized method of rule ``fusion``) or a
+    comma-separated list of method names, each once."""
     if text == "all":
-        return tuple(METHODS)
+        return _ALL[:2] + (decentralized(fusion),) + _ALL[2:]
     names = tuple(n.strip() for n in text.split(",") if n.strip())
     bad = [n for n in names if n not in METHODS]
     if bad or not names:

@@ -27,12 +27,13 @@ import numpy as np
 
 from agent.ekf import Outcome
 from agent.filter import RobotFilter
+from agent.fusion import make_rule
 from agent.models import COV3_FIELDS, Pose, cov3_of, motion_step
 from agent.ordering import RankKey, correction_order, may_fuse, rank_key, sight_gaps_sigma, unasked_by_sight
 from protocol.messages import Detection
 from simhub.scenario import Scenario
 from swarmloc.eval import joint
-from swarmloc.eval.catalog import METHODS
+from swarmloc.eval.catalog import METHODS, decentralized
 
 # Per robot and step: x, y, yaw, then the upper triangle of the covariance.
 STATE_COLUMNS = ("x_m", "y_m", "yaw_rad", *COV3_FIELDS)
@@ -68,11 +69,11 @@ class MethodResult:
     degenerate: dict[str, int] = field(default_factory=dict)
 
 
-def _filters(scenario: Scenario) -> dict[str, RobotFilter]:
+def _filters(scenario: Scenario, fusion: str = "ekf") -> dict[str, RobotFilter]:
     config = scenario.config
     control, measurement = config.control_noise(), config.measurement_noise()
     return {prior.sender: RobotFilter(prior.sender, Pose(prior.x_m, prior.y_m, prior.yaw_rad), cov3_of(prior.cov),
-                                      control, measurement, config.gate_nis)
+                                      control, measurement, config.gate_nis, make_rule(fusion, cov3_of(prior.cov)))
             for prior in scenario.priors}
 
 
@@ -142,8 +143,18 @@ def _smallest(gaps_sigma: list[float]) -> float:
     return min((g for g in gaps_sigma if not math.isnan(g)), default=math.nan)
 
 
-def run_de_ekf(scenario: Scenario, trace: Callable[[FusionEvent], None] | None = None) -> MethodResult:
-    filters = _filters(scenario)
+def run_de_ekf(scenario: Scenario, trace: Callable[[FusionEvent], None] | None = None,
+               fusion: str = "ekf", ordered: bool = True) -> MethodResult:
+    """The decentralized scheme, each observer fusing by the rule ``fusion``.
+
+    ``ordered``: the paper's near-to-far order, each target giving its final
+    belief of the step. Otherwise every moving observer fuses every detection
+    with the target's predicted belief of the step (nothing waits for
+    anything, so no order is needed to avoid a deadlock).
+    """
+    if not ordered:
+        return _run_unordered(scenario, fusion)
+    filters = _filters(scenario, fusion)
     margin = scenario.config.sight_margin_sigma
     states = np.empty((len(scenario.steps), len(scenario.team), len(STATE_COLUMNS)))
     by_sight = dict.fromkeys(scenario.team, 0)
@@ -168,7 +179,8 @@ def run_de_ekf(scenario: Scenario, trace: Callable[[FusionEvent], None] | None =
                 not_asked = det.target in unasked
                 if rid != still and not not_asked and may_fuse(keys[rid], keys[det.target], det.target == still):
                     partner = filters[det.target]
-                    outcome = f.fuse_robot(partner.pose, partner.cov, det.range_m, det.bearing_rad).value
+                    outcome = f.fuse_robot(partner.pose, partner.cov, det.range_m, det.bearing_rad,
+                                           partner.fusion.shared()).value
                 else:
                     f.skip()
                     outcome = "skipped"
@@ -177,7 +189,25 @@ def run_de_ekf(scenario: Scenario, trace: Callable[[FusionEvent], None] | None =
                     trace(FusionEvent(k, rid, det.target, keys[rid], keys[det.target], outcome,
                                       not_asked, _smallest(gaps.get(det.target, []))))
         _record(states, k, scenario.team, filters)
-    return _result("de-ekf", states, filters, by_sight)
+    return _result(decentralized(fusion), states, filters, by_sight)
+
+
+def _run_unordered(scenario: Scenario, fusion: str) -> MethodResult:
+    filters = _filters(scenario, fusion)
+    states = np.empty((len(scenario.steps), len(scenario.team), len(STATE_COLUMNS)))
+    for k, step in enumerate(scenario.steps):
+        still = step.tick.stationary
+        _predict_moving(filters, step, still)
+        predicted = {r: (f.pose, f.cov, f.fusion.shared()) for r, f in filters.items()}
+        for rid, dets in robot_detections_by_observer(step.detections, scenario.team).items():
+            if rid == still:
+                continue
+            f = filters[rid]
+            for det in dets:
+                pose, cov, shared = predicted[det.target]
+                f.fuse_robot(pose, cov, det.range_m, det.bearing_rad, shared)
+        _record(states, k, scenario.team, filters)
+    return _result(decentralized(fusion, ordered=False), states, filters, dict.fromkeys(scenario.team, 0))
 
 
 def run_c_ekf(scenario: Scenario) -> MethodResult:
@@ -220,7 +250,9 @@ def run_c_ekf(scenario: Scenario) -> MethodResult:
 
 def run_method(name: str, scenario: Scenario) -> MethodResult:
     """Run the method called ``name`` in ``swarmloc.eval.catalog``."""
-    return globals()[METHODS[name].runner](scenario)
+    method = METHODS[name]
+    runner = globals()[method.runner]
+    return runner(scenario, fusion=method.fusion, ordered=method.ordered) if method.fusion else runner(scenario)
 
 
 def truth_array(scenario: Scenario) -> np.ndarray:

@@ -12,7 +12,13 @@ from swarmloc.eval.evaluate import SeedResult
 from swarmloc.eval.catalog import label_of
 from swarmloc.eval.report import mean_over_seeds
 
-COLORS = {"truth": "black", "dr": "tab:red", "l-ekf": "tab:green", "de-ekf": "tab:blue", "c-ekf": "tab:purple"}
+COLORS = {"truth": "black", "dr": "tab:red", "l-ekf": "tab:green", "de-ekf": "tab:blue", "c-ekf": "tab:purple",
+          "de-ci": "tab:orange", "de-split-ci": "tab:brown", "de-ekf-unordered": "tab:cyan",
+          "de-ci-unordered": "tab:olive", "de-split-ci-unordered": "tab:pink"}
+
+
+def color_of(method: str) -> str:
+    return COLORS.get(method, "tab:gray")
 
 
 def matplotlib_available() -> bool:
@@ -48,11 +54,11 @@ def plot_trajectory(path: Path, result: SeedResult, robot_index: int | None = No
     assert result.truth is not None
     t = result.truth[:, robot_index]
     ax.plot(t[:, 0], t[:, 1], color=COLORS["truth"], lw=3, label="truth")
-    for m in ("dr", "l-ekf", "c-ekf", "de-ekf"):
+    for m in result.methods:
         if m in result.methods and result.methods[m].states is not None:
             s = result.methods[m].states[:, robot_index]
-            ax.plot(s[:, 0], s[:, 1], color=COLORS[m], lw=1.2, ls="--" if m == "dr" else "-", label=label_of(m))
-            ax_e.plot(result.stamps_s, result.methods[m].errors.pos_err_m[:, robot_index], color=COLORS[m], label=label_of(m))
+            ax.plot(s[:, 0], s[:, 1], color=color_of(m), lw=1.2, ls="--" if m == "dr" else "-", label=label_of(m))
+            ax_e.plot(result.stamps_s, result.methods[m].errors.pos_err_m[:, robot_index], color=color_of(m), label=label_of(m))
     ax.plot(t[0, 0], t[0, 1], "ko", ms=6, label="start")
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x [m]")
@@ -76,8 +82,8 @@ def plot_errors_over_time(path: Path, results: Sequence[SeedResult], methods: Se
     fig, (ax_p, ax_y) = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True)
     stamps = results[0].stamps_s
     for m in methods:
-        ax_p.plot(stamps, mean_over_seeds(results, m, "pos_err_m"), color=COLORS[m], label=label_of(m))
-        ax_y.plot(stamps, mean_over_seeds(results, m, "yaw_err_rad"), color=COLORS[m], label=label_of(m))
+        ax_p.plot(stamps, mean_over_seeds(results, m, "pos_err_m"), color=color_of(m), label=label_of(m))
+        ax_y.plot(stamps, mean_over_seeds(results, m, "yaw_err_rad"), color=color_of(m), label=label_of(m))
     ax_p.set_ylabel("mean position error [m]")
     ax_y.set_ylabel("yaw RMS error [rad]")
     ax_y.set_xlabel("time [s]")
@@ -98,7 +104,7 @@ def plot_nees_over_time(
     fig, ax = plt.subplots(figsize=(8, 4))
     stamps = results[0].stamps_s
     for m in methods:
-        ax.plot(stamps, mean_over_seeds(results, m, "nees"), color=COLORS[m], label=label_of(m))
+        ax.plot(stamps, mean_over_seeds(results, m, "nees"), color=color_of(m), label=label_of(m))
     ax.axhspan(bounds[0], bounds[1], color="0.8", alpha=0.6, label="95 % band, consistent")
     ax.axhline(3.0, color="0.4", lw=0.8)
     ax.set_yscale("log")
@@ -123,8 +129,8 @@ def plot_error_vs_p(path: Path, rows: list[dict], n_seeds: int) -> None:
             np.std([s["pos_mean_err_m"] for s in row["methods"][m]["per_seed"].values()]) / np.sqrt(n_seeds)
             for row in rows
         ]
-        ax_e.errorbar(ps, mean, yerr=sem, color=COLORS[m], marker="o", capsize=3, label=label_of(m))
-        ax_n.plot(ps, [row["methods"][m]["anees"] for row in rows], color=COLORS[m], marker="o", label=label_of(m))
+        ax_e.errorbar(ps, mean, yerr=sem, color=color_of(m), marker="o", capsize=3, label=label_of(m))
+        ax_n.plot(ps, [row["methods"][m]["anees"] for row in rows], color=color_of(m), marker="o", label=label_of(m))
     ax_e.set_xlabel("detection probability p")
     ax_e.set_ylabel("mean position error [m]")
     ax_e.set_title(f"Error against p ({n_seeds} seeds, bars: std. error)")

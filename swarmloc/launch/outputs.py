@@ -1,8 +1,8 @@
 """The run folder of a distributed run, in the same formats as ``swarmloc sim``.
 
 Built in phases: read what the children reported, score the estimates the
-collector saw as the method ``de-ekf``, sum the transport figures, then
-write the files.
+collector saw as the decentralized method of the run's fusion rule
+(``de-ekf`` for the paper's), sum the transport figures, then write the files.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from agent.histogram import LatencyHistogram
+from swarmloc.eval.catalog import decentralized
 from swarmloc.eval.evaluate import SeedResult, aggregate, method_seed_result
 from swarmloc.eval.methods import MethodResult
 from swarmloc.eval.report import markdown_table, write_estimates, write_json, write_truth
@@ -61,11 +62,11 @@ def merged_latency(reports: list[dict[str, Any]], key: str) -> dict[str, Any]:
     return total.summary_ms()
 
 
-def de_ekf_result(col: Collector, reports: dict[str, dict[str, Any] | None]) -> MethodResult:
+def decentralized_result(col: Collector, reports: dict[str, dict[str, Any] | None], method: str) -> MethodResult:
     """The estimates the collector saw, with the agents' own counts, as one method's result."""
     def count(key: str) -> dict[str, int]:
         return {r: int((rep or {}).get(key, 0)) for r, rep in reports.items()}
-    return MethodResult("de-ekf", col.states, count("fused"), count("gated"), count("skipped"),
+    return MethodResult(method, col.states, count("fused"), count("gated"), count("skipped"),
                         count("skipped_by_sight"), count("degenerate"))
 
 
@@ -156,7 +157,8 @@ def write_run_folder(out: Path, summary: dict[str, Any], seed_result: SeedResult
     write_json(out / "summary.json", summary)
     (out / "summary.md").write_text(markdown_table(summary["methods"], 1))
     (out / "estimates").mkdir(exist_ok=True)
-    write_estimates(out / "estimates" / "de-ekf.csv", [seed_result], "de-ekf")
+    for method in seed_result.methods:
+        write_estimates(out / "estimates" / f"{method}.csv", [seed_result], method)
     write_truth(out / "truth.csv", [seed_result])
     write_transport_per_step(out / "transport_per_step.csv", col, tapped)
 
@@ -171,11 +173,12 @@ def summarize_run(out: Path, col: Collector, stamps_s: np.ndarray, seed: int, ru
     team = col.team
     reports = read_reports(out, team)
     simhub_stats = read_json(out / "simhub.json") or {}
-    result = de_ekf_result(col, reports)
-    seed_result = SeedResult(seed, team, stamps_s, col.truth,
-                             {"de-ekf": method_seed_result(result, col.truth, team, keep_states=True)})
-    methods = aggregate([seed_result], ["de-ekf"])
     config = run_record["config"]
+    method = decentralized(config.get("fusion", "ekf"))
+    result = decentralized_result(col, reports, method)
+    seed_result = SeedResult(seed, team, stamps_s, col.truth,
+                             {method: method_seed_result(result, col.truth, team, keep_states=True)})
+    methods = aggregate([seed_result], [method])
     summary = {
         "scenario": run_record["scenario"],
         "seeds": [seed],
