@@ -6,7 +6,7 @@ the two beliefs are independent, the partner's uncertainty is measurement
 noise for the observer, R = Hj Sigma_j Hj^T + Q.
 
 Plain floats are used on purpose: for 3x3 maths they are several times
-faster than numpy (see scripts/bench_core.py). ``swarmloc.eval.joint`` holds
+faster than numpy (see scripts/bench_core.py). ``agent.joint`` holds
 the same steps in numpy matrix form; the tests prove the two agree.
 """
 

@@ -20,7 +20,7 @@ import timeit
 import numpy as np
 
 from agent.ekf import predict, update_range_bearing
-from swarmloc.eval.joint import cov3_to_matrix, joseph_update, motion_jacobians, observer_jacobian, target_jacobian
+from agent.joint import cov3_to_matrix, joseph_update, motion_jacobians, observer_jacobian, target_jacobian
 from agent.models import Pose, motion_step, range_bearing, wrap_angle_rad
 
 TARGET_PREDICT_US = 3.0

@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from agent.ekf import CHI2_2DOF_99, Outcome, predict, update_range_bearing
-from swarmloc.eval.joint import (
+from agent.joint import (
     cov3_to_matrix,
     joseph_update,
     motion_jacobians,

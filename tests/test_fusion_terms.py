@@ -19,7 +19,7 @@ from agent.models import Pose, range_bearing
 from protocol.messages import Belief, Detection, Odometry, Prior
 from simhub.config import ScenarioConfig
 from simhub.scenario import simulate
-from swarmloc.eval import joint
+from agent import joint
 from swarmloc.eval.catalog import METHODS
 from swarmloc.eval.methods import run_method
 from tests.fakebus import run_lockstep

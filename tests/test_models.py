@@ -18,7 +18,7 @@ from agent.models import (
     range_bearing,
     wrap_angle_rad,
 )
-from swarmloc.eval.joint import motion_jacobians, observer_jacobian, target_jacobian
+from agent.joint import motion_jacobians, observer_jacobian, target_jacobian
 
 coord = st.floats(-20.0, 20.0)
 yaw = st.floats(-math.pi, math.pi)

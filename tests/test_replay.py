@@ -23,7 +23,7 @@ from simhub.replay import FRAME, ODOMETRY, ReplayConfig, ReplayError, replay_inp
 from simhub.export import write_mrclam
 from simhub.scenario import simulate
 from swarmloc.cli import main
-from swarmloc.eval import joint
+from agent import joint
 from swarmloc.eval.logrun import truth_on_grid
 from swarmloc.eval.methods import run_method, truth_array
 from swarmloc.eval.metrics import errors, summarize

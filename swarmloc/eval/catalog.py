@@ -33,6 +33,8 @@ METHODS: dict[str, Method] = {
         + ("" if ordered else ", every detection fused with the target's predicted belief, no order"),
         "run_de_ekf", rule, ordered)
        for ordered in (True, False) for rule, label in RULE_LABELS.items()},
+    "de-pairwise": Method("DE-PW", "each detection fused into both robots, with pairwise cross-covariance factors "
+                          "(Luft et al. 2018; in process only)", "run_de_pairwise"),
     "c-ekf": Method("C-EKF", "a centralized joint EKF, the accuracy reference", "run_c_ekf"),
 }
 # What 'all' runs: these, and the decentralized method of the chosen rule.

@@ -28,11 +28,12 @@ import numpy as np
 from agent.ekf import Outcome
 from agent.filter import RobotFilter
 from agent.fusion import make_rule
+from agent.pairwise import PairwiseBelief, pair_update
 from agent.models import COV3_FIELDS, Pose, cov3_of, motion_step
 from agent.ordering import RankKey, correction_order, may_fuse, rank_key, sight_gaps_sigma, unasked_by_sight
 from protocol.messages import Detection
 from simhub.scenario import Scenario
-from swarmloc.eval import joint
+from agent import joint
 from swarmloc.eval.catalog import METHODS, decentralized
 
 # Per robot and step: x, y, yaw, then the upper triangle of the covariance.
@@ -208,6 +209,39 @@ def _run_unordered(scenario: Scenario, fusion: str) -> MethodResult:
                 f.fuse_robot(pose, cov, det.range_m, det.bearing_rad, shared)
         _record(states, k, scenario.team, filters)
     return _result(decentralized(fusion, ordered=False), states, filters, dict.fromkeys(scenario.team, 0))
+
+
+def run_de_pairwise(scenario: Scenario) -> MethodResult:
+    """Every detection fused into both robots of the pair, with the pair's
+    cross-covariance rebuilt from the factors they keep (``agent.pairwise``),
+    in the order the detections come, as C-EKF takes them."""
+    config = scenario.config
+    control, measurement = config.control_noise(), config.measurement_noise()
+    team = scenario.team
+    beliefs = {prior.sender: PairwiseBelief.start(prior.sender, Pose(prior.x_m, prior.y_m, prior.yaw_rad),
+                                                  np.array(prior.cov).reshape(3, 3), team)
+               for prior in scenario.priors}
+    counts = {o: dict.fromkeys(team, 0) for o in Outcome}
+    states = np.empty((len(scenario.steps), len(team), len(STATE_COLUMNS)))
+    for k, step in enumerate(scenario.steps):
+        still = step.tick.stationary
+        for odo in step.odometry:
+            if odo.sender != still:
+                b = beliefs[odo.sender]
+                m_v, m_w = control.covariance(odo.v_mps, odo.omega_radps, odo.dt_s)
+                b.predict(motion_step(b.pose, odo.v_mps, odo.omega_radps, odo.dt_s), m_v, m_w)
+        for det in step.detections:
+            if det.target in beliefs:
+                var_r, var_b = measurement.variances(det.range_m)
+                outcome = pair_update(beliefs[det.sender], beliefs[det.target], det.range_m, det.bearing_rad,
+                                      var_r, var_b, config.gate_nis)
+                counts[outcome][det.sender] += 1
+        for i, rid in enumerate(team):
+            states[k, i, :3] = beliefs[rid].x
+            states[k, i, 3:] = cov3_of(beliefs[rid].p.ravel())
+    zeros = dict.fromkeys(team, 0)
+    return MethodResult("de-pairwise", states, counts[Outcome.FUSED], counts[Outcome.GATED], dict(zeros), dict(zeros),
+                        counts[Outcome.DEGENERATE])
 
 
 def run_c_ekf(scenario: Scenario) -> MethodResult:

@@ -14,11 +14,11 @@ from swarmloc.eval.report import mean_over_seeds
 
 COLORS = {"truth": "black", "dr": "tab:red", "l-ekf": "tab:green", "de-ekf": "tab:blue", "c-ekf": "tab:purple",
           "de-ci": "tab:orange", "de-split-ci": "tab:brown", "de-ekf-unordered": "tab:cyan",
-          "de-ci-unordered": "tab:olive", "de-split-ci-unordered": "tab:pink"}
+          "de-ci-unordered": "tab:olive", "de-split-ci-unordered": "tab:pink", "de-pairwise": "tab:gray"}
 
 
 def color_of(method: str) -> str:
-    return COLORS.get(method, "tab:gray")
+    return COLORS.get(method, "gold")
 
 
 def matplotlib_available() -> bool:

@@ -34,7 +34,7 @@ from agent.models import Cov3, Pose, cov3_of
 from agent.timeline import TimedFilter
 from simhub.mrclam import Landmark
 from simhub.replay import FRAME, ReplayConfig, ReplayError, ReplayInputs
-from swarmloc.eval import joint
+from agent import joint
 from swarmloc.eval.methods import STATE_COLUMNS
 
 LOG_METHODS = ("dr", "l-ekf", "de-ekf", "c-ekf")

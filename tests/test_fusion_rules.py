@@ -1,0 +1,251 @@
+"""The fusion rules beyond the paper's (agent.fusion, agent.pairwise): each
+against a two-robot case computed here in numpy from the textbook formulas,
+each keeping its covariance symmetric positive definite on any input, and
+the properties that tell them apart from the paper's rule."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from agent import joint
+from agent.ekf import Outcome
+from agent.fusion import CovarianceIntersection, IndependentEkf, SplitCovarianceIntersection, make_rule
+from agent.models import Pose, cov3_of, motion_step, range_bearing
+from agent.pairwise import PairwiseBelief, pair_update
+from simhub.config import ScenarioConfig
+from simhub.scenario import simulate
+from swarmloc.eval.methods import run_method
+
+OBSERVER = Pose(0.3, -0.2, 0.4)
+OBSERVER_COV = (0.04, 0.01, 0.002, 0.05, -0.003, 0.01)
+PARTNER = Pose(2.5, 1.1, -1.0)
+PARTNER_COV = (0.03, -0.005, 0.0, 0.02, 0.0, 0.02)
+VAR_R, VAR_B = 1e-3, 1e-3
+NO_GATE = 1e300
+
+
+def _z() -> tuple[float, float]:
+    rb = range_bearing(OBSERVER, PARTNER.x_m, PARTNER.y_m)
+    return rb.range_m + 0.03, rb.bearing_rad - 0.02
+
+
+def _m(c: tuple[float, ...]) -> np.ndarray:
+    return joint.cov3_to_matrix(c)
+
+
+def _textbook_update(p_obs: np.ndarray, p_partner_xy: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The observer's EKF update with the partner as an uncertain landmark: new
+    pose, new covariance, and A = I - K H."""
+    z_r, z_b = _z()
+    rb = range_bearing(OBSERVER, PARTNER.x_m, PARTNER.y_m)
+    h = joint.observer_jacobian(rb)
+    ht = joint.target_jacobian(rb)[:, :2]
+    s = h @ p_obs @ h.T + ht @ p_partner_xy @ ht.T + r
+    k = p_obs @ h.T @ np.linalg.inv(s)
+    nu = np.array([z_r - rb.range_m, math.remainder(z_b - rb.bearing_rad, 2 * math.pi)])
+    a = np.eye(3) - k @ h
+    return np.array(OBSERVER) + k @ nu, a @ p_obs @ a.T + k @ (ht @ p_partner_xy @ ht.T + r) @ k.T, a
+
+
+def _best_w(cost) -> float:  # type: ignore[no-untyped-def]
+    """A grid search, refined twice: independent of the rule's golden section."""
+    lo, hi = 1e-4, 1.0 - 1e-4
+    for _ in range(3):
+        ws = np.linspace(lo, hi, 401)
+        best = ws[int(np.argmin([cost(w) for w in ws]))]
+        step = ws[1] - ws[0]
+        lo, hi = max(1e-4, best - step), min(1.0 - 1e-4, best + step)
+    return float(best)
+
+
+def test_ci_is_the_textbook_intersection_at_the_w_of_least_trace():
+    q = np.diag([VAR_R, VAR_B])
+    p_i, p_j = _m(OBSERVER_COV), _m(PARTNER_COV)[:2, :2]
+
+    def at(w: float):  # type: ignore[no-untyped-def]
+        return _textbook_update(p_i / w, p_j / (1.0 - w), q / (1.0 - w))
+
+    w = _best_w(lambda w: np.trace(at(w)[1]))
+    want_x, want_p, _ = at(w)
+    got = CovarianceIntersection().fuse(OBSERVER, OBSERVER_COV, PARTNER, PARTNER_COV, (), *_z(), VAR_R, VAR_B, NO_GATE)
+    assert got.outcome is Outcome.FUSED
+    np.testing.assert_allclose(got.pose, want_x, atol=1e-6)
+    np.testing.assert_allclose(_m(got.cov), want_p, atol=1e-7)
+    # It is not the paper's update: CI trusts the partner less.
+    ekf = IndependentEkf().fuse(OBSERVER, OBSERVER_COV, PARTNER, PARTNER_COV, (), *_z(), VAR_R, VAR_B, NO_GATE)
+    assert np.trace(_m(got.cov)) > np.trace(_m(ekf.cov)) + 1e-4
+
+
+def test_split_ci_is_the_textbook_split_intersection_and_marks_what_it_fused_correlated():
+    own_ind = (0.01, 0.0, 0.0, 0.02, 0.0, 0.004)  # parts of OBSERVER_COV and PARTNER_COV
+    partner_ind = (0.02, 0.0, 0.0, 0.01, 0.0, 0.01)
+    q = np.diag([VAR_R, VAR_B])
+    p_i, d_i = _m(own_ind), _m(OBSERVER_COV) - _m(own_ind)
+    p_j, d_j = _m(partner_ind)[:2, :2], (_m(PARTNER_COV) - _m(partner_ind))[:2, :2]
+
+    def at(w: float):  # type: ignore[no-untyped-def]
+        return _textbook_update(d_i / w + p_i, d_j / (1.0 - w) + p_j, q)
+
+    w = _best_w(lambda w: np.trace(at(w)[1]))
+    want_x, want_p, a = at(w)
+    rule = SplitCovarianceIntersection(own_ind)
+    got = rule.fuse(OBSERVER, OBSERVER_COV, PARTNER, PARTNER_COV, partner_ind, *_z(), VAR_R, VAR_B, NO_GATE)
+    assert got.outcome is Outcome.FUSED
+    np.testing.assert_allclose(got.pose, want_x, atol=1e-6)
+    np.testing.assert_allclose(_m(got.cov), want_p, atol=1e-7)
+    # The independent part only shrinks through A: all that came in is correlated.
+    np.testing.assert_allclose(_m(rule.independent), a @ p_i @ a.T, atol=1e-7)
+    assert np.all(np.linalg.eigvalsh(_m(got.cov) - _m(rule.independent)) > 0)
+
+
+def test_split_ci_refuses_a_partner_that_shares_no_independent_part():
+    rule = SplitCovarianceIntersection(OBSERVER_COV)
+    try:
+        rule.fuse(OBSERVER, OBSERVER_COV, PARTNER, PARTNER_COV, (), *_z(), VAR_R, VAR_B, NO_GATE)
+    except ValueError as exc:
+        assert "6 numbers" in str(exc)
+    else:
+        raise AssertionError("split-ci fused without the partner's independent part")
+
+
+def test_the_pairwise_rule_is_the_joint_update_of_the_pair_and_keeps_the_factors():
+    """Three robots; r1 detects r2. The pair's update is the joint EKF's on the
+    6x6 covariance rebuilt from the factors; the pair's factors become (S12+, I);
+    the third robot's cross-covariances are carried by S_ii+ S_ii^-1."""
+    team = ("r1", "r2", "r3")
+    b = {r: PairwiseBelief.start(r, pose, _m(cov), team)
+         for r, pose, cov in (("r1", OBSERVER, OBSERVER_COV), ("r2", PARTNER, PARTNER_COV),
+                              ("r3", Pose(-1.0, 2.0, 0.3), (0.02, 0.0, 0.0, 0.02, 0.0, 0.01)))}
+    # Some history: r1-r3 and r2-r3 correlated by earlier exchanges (made up, rank 3).
+    b["r1"].factors["r3"] = np.array([[0.004, 0.001, 0.0], [0.0, 0.003, 0.001], [0.0, 0.0, 0.002]])
+    b["r3"].factors["r1"] = np.eye(3)
+    b["r1"].factors["r2"] = np.array([[0.002, 0.0, 0.0], [0.001, 0.002, 0.0], [0.0, 0.0, 0.001]])
+    b["r2"].factors["r1"] = np.eye(3)
+    s12 = b["r1"].factors["r2"].copy()
+    x = np.array([*OBSERVER, *PARTNER])
+    p = np.block([[_m(OBSERVER_COV), s12], [s12.T, _m(PARTNER_COV)]])
+    assert joint.update_detection(x, p, 0, 1, *_z(), VAR_R, VAR_B, NO_GATE) is Outcome.FUSED
+    s13_before, p11_before = b["r1"].factors["r3"].copy(), b["r1"].p.copy()
+    assert pair_update(b["r1"], b["r2"], *_z(), VAR_R, VAR_B, NO_GATE) is Outcome.FUSED
+    np.testing.assert_allclose(np.concatenate([b["r1"].x, b["r2"].x]), x, atol=1e-12)
+    np.testing.assert_allclose(b["r1"].p, p[:3, :3], atol=1e-12)
+    np.testing.assert_allclose(b["r2"].p, p[3:, 3:], atol=1e-12)
+    np.testing.assert_allclose(b["r1"].factors["r2"] @ b["r2"].factors["r1"].T, p[:3, 3:], atol=1e-12)
+    np.testing.assert_allclose(b["r2"].factors["r1"], np.eye(3))
+    np.testing.assert_allclose(b["r1"].factors["r3"], p[:3, :3] @ np.linalg.inv(p11_before) @ s13_before, atol=1e-12)
+
+
+def test_in_a_two_robot_team_the_pairwise_rule_is_the_centralized_filter():
+    """No third robot can bring a correlation the factors miss: equal to C-EKF,
+    detection for detection, over many seeds and steps."""
+    for seed in range(3):
+        sc = simulate(ScenarioConfig(robots=2, steps=600, p=0.5), seed)
+        pw, c = run_method("de-pairwise", sc), run_method("c-ekf", sc)
+        assert np.max(np.abs(pw.states - c.states)) <= 1e-9
+        assert pw.fused == c.fused and sum(pw.fused.values()) > 100
+    # With three, it is not: the factors approximate what a third robot brings.
+    sc = simulate(ScenarioConfig(robots=3, steps=600, p=0.5), 0)
+    assert np.max(np.abs(run_method("de-pairwise", sc).states - run_method("c-ekf", sc).states)) > 1e-6
+
+
+def test_split_ci_differs_from_the_paper_rule_on_a_three_robot_chain():
+    """r3 anchors; r1 and r2 each fuse r3, then r1 fuses r2. Both now hold r3's
+    information: the paper's rule counts it twice; split CI holds it as
+    correlated in both and inflates it, so r1 ends less certain. (Kept
+    independent, the rule would give the paper's answer to rounding.)"""
+    priors = {"r1": (0.05, 0.0, 0.0, 0.05, 0.0, 0.01), "r2": (0.5, 0.0, 0.0, 0.5, 0.0, 0.01),
+              "r3": (0.001, 0.0, 0.0, 0.001, 0.0, 0.001)}
+    r1, r2, r3 = Pose(0.0, 0.0, 0.0), Pose(1.5, 0.5, 0.2), Pose(3.0, 1.0, -0.4)
+    answers = {}
+    for name in ("ekf", "split-ci"):
+        rules = {r: make_rule(name, prior) for r, prior in priors.items()}
+        z = range_bearing(r1, r3.x_m, r3.y_m)
+        c0 = rules["r1"].fuse(r1, priors["r1"], r3, priors["r3"], rules["r3"].shared(), z.range_m - 0.01,
+                              z.bearing_rad, 1e-4, 1e-4, NO_GATE)
+        # r2, uncertain, fuses r3's belief: what it then knows is mostly r3's.
+        z = range_bearing(r2, r3.x_m, r3.y_m)
+        c2 = rules["r2"].fuse(r2, priors["r2"], r3, priors["r3"], rules["r3"].shared(), z.range_m + 0.01,
+                              z.bearing_rad, 1e-4, 1e-4, NO_GATE)
+        # r1 fuses r2's corrected belief.
+        z = range_bearing(c0.pose, c2.pose.x_m, c2.pose.y_m)
+        c1 = rules["r1"].fuse(c0.pose, c0.cov, c2.pose, c2.cov, rules["r2"].shared(), z.range_m, z.bearing_rad,
+                              1e-4, 1e-4, NO_GATE)
+        answers[name] = c1.cov
+    assert np.linalg.det(_m(answers["split-ci"])) > 1.2 * np.linalg.det(_m(answers["ekf"]))
+    # And in a simulated team of three, the whole run differs.
+    sc = simulate(ScenarioConfig(robots=3, steps=400, p=0.5), 1)
+    assert np.max(np.abs(run_method("de-split-ci", sc).states - run_method("de-ekf", sc).states)) > 1e-4
+
+
+# --- any input: the fused covariance stays symmetric positive definite -------
+
+
+def _spd(draw, scale: float) -> np.ndarray:  # type: ignore[no-untyped-def]
+    """A random SPD 3x3 matrix, eigenvalues in [1e-6, 1] * scale."""
+    a = np.array(draw(st.lists(st.floats(-1, 1), min_size=9, max_size=9))).reshape(3, 3)
+    q, _ = np.linalg.qr(a + 3 * np.eye(3))
+    ev = np.array(draw(st.lists(st.floats(1e-6, 1.0), min_size=3, max_size=3))) * scale
+    return q @ np.diag(ev) @ q.T
+
+
+@st.composite
+def _case(draw):  # type: ignore[no-untyped-def]
+    obs = Pose(draw(st.floats(-5, 5)), draw(st.floats(-5, 5)), draw(st.floats(-3, 3)))
+    ang, dist = draw(st.floats(-3.1, 3.1)), draw(st.floats(0.2, 8.0))
+    partner = Pose(obs.x_m + dist * math.cos(ang), obs.y_m + dist * math.sin(ang), draw(st.floats(-3, 3)))
+    own, part = _spd(draw, 0.5), _spd(draw, 0.5)
+    own_ind = own * draw(st.floats(0.0, 1.0))
+    part_ind = part * draw(st.floats(0.0, 1.0))
+    noise = draw(st.floats(-0.2, 0.2)), draw(st.floats(-0.2, 0.2))
+    var = draw(st.floats(1e-6, 1e-1)), draw(st.floats(1e-6, 1e-1))
+    return obs, partner, own, part, own_ind, part_ind, noise, var
+
+
+def _is_spd(c: tuple[float, ...]) -> bool:
+    m = _m(c)
+    return bool(np.allclose(m, m.T) and np.min(np.linalg.eigvalsh(m)) > 0.0)
+
+
+def _c(m: np.ndarray) -> tuple[float, ...]:
+    return cov3_of(list((0.5 * (m + m.T)).ravel()))
+
+
+@settings(max_examples=150, deadline=None)
+@given(_case())
+def test_every_rules_fused_covariance_stays_symmetric_positive_definite(case):
+    obs, partner, own, part, own_ind, part_ind, (nr, nb), (var_r, var_b) = case
+    z = range_bearing(obs, partner.x_m, partner.y_m)
+    z_r, z_b = max(0.0, z.range_m + nr), math.remainder(z.bearing_rad + nb, 2 * math.pi)
+    for name in ("ekf", "ci", "split-ci"):
+        rule = make_rule(name, _c(own_ind))
+        c = rule.fuse(obs, _c(own), partner, _c(part), _c(part_ind) if name == "split-ci" else (), z_r, z_b,
+                      var_r, var_b, NO_GATE)
+        assert c.outcome is Outcome.FUSED
+        assert _is_spd(c.cov), name
+        if name == "split-ci":  # its independent part stays a covariance within the whole
+            ind = _m(rule.independent)  # type: ignore[attr-defined]
+            assert np.min(np.linalg.eigvalsh(ind)) >= -1e-12
+            assert np.min(np.linalg.eigvalsh(_m(c.cov) - ind)) >= -1e-9 * np.max(np.abs(_m(c.cov)))
+    team = ("a", "b")
+    a = PairwiseBelief.start("a", obs, own, team)
+    b = PairwiseBelief.start("b", partner, part, team)
+    a.factors["b"] = 0.3 * np.linalg.cholesky(own) @ np.linalg.cholesky(part).T  # a valid cross-covariance
+    b.factors["a"] = np.eye(3)
+    assert pair_update(a, b, z_r, z_b, var_r, var_b, NO_GATE) is Outcome.FUSED
+    for p in (a.p, b.p, np.block([[a.p, a.factors["b"]], [a.factors["b"].T, b.p]])):
+        assert np.allclose(p, p.T) and np.min(np.linalg.eigvalsh(p)) > 0.0
+
+
+def test_a_prediction_moves_the_pairwise_factors_with_the_pose():
+    team = ("a", "b")
+    a = PairwiseBelief.start("a", OBSERVER, _m(OBSERVER_COV), team)
+    a.factors["b"] = np.eye(3) * 0.01
+    step = motion_step(OBSERVER, 0.2, 0.3, 0.05)
+    g, _ = joint.motion_jacobians(step)
+    a.predict(step, 1e-4, 1e-4)
+    np.testing.assert_allclose(a.factors["b"], g @ (np.eye(3) * 0.01))
+    assert a.pose == step.pose
