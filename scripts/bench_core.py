@@ -1,9 +1,13 @@
 #!/usr/bin/env python3
-"""Benchmark of the estimation core: one EKF predict and one update.
+"""Benchmark of the estimation core: one EKF predict and one update, and
+one fusion of a teammate's belief by each fusion rule.
 
 Prints the median time per call over many repeats, for the unrolled
 plain-float kernels and, side by side in the same run, for the same maths in
-numpy, with their ratio. The last line is JSON for scripts.
+numpy, with their ratio. Then each rule's fusion (``agent.fusion``; the
+pairwise rule's pair update, ``agent.pairwise``, is numpy) and the bytes on
+the wire per detection: a BeliefRequest and its Belief, as the rule fills
+it. The last line is JSON for scripts.
 
 Targets: predict <= 3 us, update <= 8 us.
 """
@@ -20,6 +24,9 @@ import timeit
 import numpy as np
 
 from agent.ekf import predict, update_range_bearing
+from agent.fusion import make_rule
+from agent.pairwise import PairwiseBelief, pair_update
+from protocol.messages import Belief, BeliefRequest, encode_map
 from agent.joint import cov3_to_matrix, joseph_update, motion_jacobians, observer_jacobian, target_jacobian
 from agent.models import Pose, motion_step, range_bearing, wrap_angle_rad
 
@@ -62,6 +69,40 @@ def numpy_update() -> None:
     joseph_update(x, p, observer_jacobian(rb), nu, hj @ PJ_NP @ hj.T + Q_NP, 1e9, [2])
 
 
+PARTNER_COV = (PARTNER_XY[0], PARTNER_XY[1], 0.0, PARTNER_XY[2], 0.0, 0.003)
+INDEPENDENT = tuple(0.5 * c for c in COV)
+RULES = {name: make_rule(name, INDEPENDENT) for name in ("ekf", "ci", "split-ci")}
+
+
+def rule_fuse(name: str):  # type: ignore[no-untyped-def]
+    rule, shared = RULES[name], RULES[name].shared()
+
+    def fuse() -> None:
+        rule.fuse(POSE, COV, PARTNER, PARTNER_COV, shared, Z[0], Z[1], 1e-4, 1e-4, 1e9)
+        if name == "split-ci":
+            rule.restore(INDEPENDENT)  # the same input every call
+    return fuse
+
+
+def pairwise_fuse() -> None:
+    a = PairwiseBelief.start("r1", POSE, cov3_to_matrix(COV), ("r1", "r2", "r3", "r4", "r5"))
+    b = PairwiseBelief.start("r2", PARTNER, cov3_to_matrix(PARTNER_COV), ("r1", "r2", "r3", "r4", "r5"))
+    pair_update(a, b, Z[0], Z[1], 1e-4, 1e-4, 1e9)
+
+
+def bytes_per_detection(reply_numbers: int, request_numbers: int = 0) -> int:
+    """A BeliefRequest and its Belief, the Belief's ``shared`` carrying
+    ``reply_numbers`` numbers and the request as many as ``request_numbers``."""
+    cov = (0.01, 0.001, 0.0005, 0.001, 0.012, -0.0003, 0.0005, -0.0003, 0.004)
+    numbers = [0.001 * (k + 1) for k in range(max(reply_numbers, request_numbers))]
+    request = BeliefRequest("robot3", 12.35, 247, "robot2", 1.234567).to_map()
+    if request_numbers:
+        request["shared"] = numbers[:request_numbers]
+    reply = Belief("robot2", 12.35, 247, "robot3", 0.987654, 1.234567, -2.345678, 0.456789, cov,
+                   tuple(numbers[:reply_numbers]))
+    return len(encode_map(request)) + len(reply.encode())
+
+
 def median_us(fn, number: int, repeat: int) -> float:
     fn()
     times = timeit.repeat(fn, number=number, repeat=repeat)
@@ -87,7 +128,23 @@ def main() -> int:
     for r in rows:
         print(f"{r['kernel']:<8} {r['plain_us']:>11.2f} {r['numpy_us']:>11.2f} {r['numpy_over_plain']:>12.1f} "
               f"{r['target_us']:>12.1f}  {'yes' if r['meets_target'] else 'NO'}")
-    print(json.dumps({"bench": "core", "results": rows}))
+    # The pairwise rule's exchange, sized with the same encoding: the request
+    # carries the observer's pose, covariance and factor and the measurement
+    # (3 + 6 + 9 + 2 numbers), the reply the observer's corrected belief and
+    # the pair's new cross-covariance (9 numbers beyond a Belief). Not on the
+    # wire yet: the runtime does not run that rule.
+    shared = {"ekf": 0, "ci": 0, "split-ci": 6}
+    fusion = [{"rule": name, "fuse_us": median_us(rule_fuse(name), max(1, args.number // (1 if name == "ekf" else 20)),
+                                                  args.repeat),
+               "bytes_per_detection": bytes_per_detection(n), "on_the_wire": True} for name, n in shared.items()]
+    pairwise_bytes = bytes_per_detection(9, 20)
+    fusion.append({"rule": "pairwise", "fuse_us": median_us(pairwise_fuse, max(1, args.number // 50), args.repeat),
+                   "bytes_per_detection": pairwise_bytes, "on_the_wire": False})
+    print(f"{'rule':<9} {'fuse [us]':>10} {'bytes per detection':>20}")
+    for r in fusion:
+        note = "" if r["on_the_wire"] else "  (sized; in process only)"
+        print(f"{r['rule']:<9} {r['fuse_us']:>10.1f} {r['bytes_per_detection']:>20}{note}")
+    print(json.dumps({"bench": "core", "results": rows, "fusion": fusion}))
     return 0 if all(r["meets_target"] for r in rows) else 1
 
 

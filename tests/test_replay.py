@@ -394,3 +394,14 @@ def test_the_c_ekf_on_a_log_equals_predicting_the_joint_state_at_every_sample():
                 joint.update_detection(x, p, i, team.index(target), r, b, var_r, var_b, config.gate_nis)
     assert np.array_equal(np.isnan(got.states), np.isnan(want))
     assert np.nanmax(np.abs(got.states - want)) <= 1e-9
+
+
+def test_the_consistent_fusion_rules_run_on_a_log_and_differ_from_the_papers(tmp_path):
+    summary = sim_log(DATASET6, tmp_path / "out", "--until-s", "60", "--anchors", "landmarks",
+                      "--methods", "de-ekf,de-ci,de-split-ci")
+    m = summary["methods"]
+    for name in ("de-ekf", "de-ci", "de-split-ci"):
+        assert np.isfinite(m[name]["pos_mean_err_m"]) and np.isfinite(m[name]["anees"]), name
+        assert m[name]["n_fused"] > 0, name
+    assert m["de-ci"]["anees"] != m["de-ekf"]["anees"] and m["de-split-ci"]["anees"] != m["de-ci"]["anees"]
+    assert (tmp_path / "out" / "tum" / "de-split-ci" / "robot1.txt").stat().st_size > 0

@@ -211,10 +211,11 @@ def _run_unordered(scenario: Scenario, fusion: str) -> MethodResult:
     return _result(decentralized(fusion, ordered=False), states, filters, dict.fromkeys(scenario.team, 0))
 
 
-def run_de_pairwise(scenario: Scenario) -> MethodResult:
+def run_de_pairwise(scenario: Scenario, ordered: bool = False) -> MethodResult:
     """Every detection fused into both robots of the pair, with the pair's
     cross-covariance rebuilt from the factors they keep (``agent.pairwise``),
-    in the order the detections come, as C-EKF takes them."""
+    in the order the detections come, as C-EKF takes them. ``ordered``: only
+    the detections the near-to-far order lets a moving observer fuse."""
     config = scenario.config
     control, measurement = config.control_noise(), config.measurement_noise()
     team = scenario.team
@@ -230,18 +231,27 @@ def run_de_pairwise(scenario: Scenario) -> MethodResult:
                 b = beliefs[odo.sender]
                 m_v, m_w = control.covariance(odo.v_mps, odo.omega_radps, odo.dt_s)
                 b.predict(motion_step(b.pose, odo.v_mps, odo.omega_radps, odo.dt_s), m_v, m_w)
+        if ordered:
+            anchor = beliefs[still].pose
+            keys = {r: rank_key(r, b.pose.x_m, b.pose.y_m, anchor.x_m, anchor.y_m) for r, b in beliefs.items()}
         for det in step.detections:
-            if det.target in beliefs:
-                var_r, var_b = measurement.variances(det.range_m)
-                outcome = pair_update(beliefs[det.sender], beliefs[det.target], det.range_m, det.bearing_rad,
-                                      var_r, var_b, config.gate_nis)
-                counts[outcome][det.sender] += 1
+            if det.target not in beliefs or (ordered and (
+                    det.sender == still or not may_fuse(keys[det.sender], keys[det.target], det.target == still))):
+                continue
+            var_r, var_b = measurement.variances(det.range_m)
+            outcome = pair_update(beliefs[det.sender], beliefs[det.target], det.range_m, det.bearing_rad,
+                                  var_r, var_b, config.gate_nis)
+            counts[outcome][det.sender] += 1
         for i, rid in enumerate(team):
             states[k, i, :3] = beliefs[rid].x
             states[k, i, 3:] = cov3_of(beliefs[rid].p.ravel())
     zeros = dict.fromkeys(team, 0)
-    return MethodResult("de-pairwise", states, counts[Outcome.FUSED], counts[Outcome.GATED], dict(zeros), dict(zeros),
-                        counts[Outcome.DEGENERATE])
+    return MethodResult("de-pairwise" + ("-ordered" if ordered else ""), states, counts[Outcome.FUSED],
+                        counts[Outcome.GATED], dict(zeros), dict(zeros), counts[Outcome.DEGENERATE])
+
+
+def run_de_pairwise_ordered(scenario: Scenario) -> MethodResult:
+    return run_de_pairwise(scenario, ordered=True)
 
 
 def run_c_ekf(scenario: Scenario) -> MethodResult:

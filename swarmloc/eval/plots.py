@@ -11,6 +11,7 @@ import numpy as np
 from swarmloc.eval.evaluate import SeedResult
 from swarmloc.eval.catalog import label_of
 from swarmloc.eval.report import mean_over_seeds
+from swarmloc.eval.metrics import anees_bounds
 
 COLORS = {"truth": "black", "dr": "tab:red", "l-ekf": "tab:green", "de-ekf": "tab:blue", "c-ekf": "tab:purple",
           "de-ci": "tab:orange", "de-split-ci": "tab:brown", "de-ekf-unordered": "tab:cyan",
@@ -134,6 +135,8 @@ def plot_error_vs_p(path: Path, rows: list[dict], n_seeds: int) -> None:
     ax_e.set_xlabel("detection probability p")
     ax_e.set_ylabel("mean position error [m]")
     ax_e.set_title(f"Error against p ({n_seeds} seeds, bars: std. error)")
+    lo, hi = anees_bounds(n_seeds)
+    ax_n.axhspan(lo, hi, color="0.8", alpha=0.6, label="95 % band, consistent")
     ax_n.axhline(3.0, color="0.4", lw=0.8)
     ax_n.set_yscale("log")
     ax_n.set_xlabel("detection probability p")

@@ -30,14 +30,16 @@ import numpy as np
 from agent.anchors import Corrected, DutyRoster, DutyWatch, StillnessDetector, corrected_side
 from agent.ekf import Outcome
 from agent.filter import RobotFilter
+from agent.fusion import make_rule
 from agent.models import Cov3, Pose, cov3_of
 from agent.timeline import TimedFilter
 from simhub.mrclam import Landmark
 from simhub.replay import FRAME, ReplayConfig, ReplayError, ReplayInputs
 from agent import joint
+from swarmloc.eval.catalog import METHODS
 from swarmloc.eval.methods import STATE_COLUMNS
 
-LOG_METHODS = ("dr", "l-ekf", "de-ekf", "c-ekf")
+LOG_METHODS = ("dr", "l-ekf", "de-ekf", "de-ci", "de-split-ci", "c-ekf")
 
 
 @dataclass
@@ -83,12 +85,15 @@ class _PerRobot:
         self.landmarks = landmarks
         self.config = config
         self.counts = counts
-        self.use_landmarks = method == "l-ekf" or (method == "de-ekf" and config.anchors == "landmarks")
-        self.use_robots = method == "de-ekf"
+        # A decentralized method's fusion rule; only the paper's also corrects the
+        # robot seen (agent.anchors.corrected_side), an EKF update of the target.
+        self.fusion = METHODS[method].fusion
+        self.use_robots = bool(self.fusion)
+        self.use_landmarks = method == "l-ekf" or (self.use_robots and config.anchors == "landmarks")
         control, measurement = config.control_noise(), config.measurement_noise()
         self.filters: dict[str, TimedFilter] = {
-            rid: TimedFilter(RobotFilter(rid, s.pose, config.initial_cov(), control, measurement, config.gate_nis),
-                             s.stamp_s)
+            rid: TimedFilter(RobotFilter(rid, s.pose, config.initial_cov(), control, measurement, config.gate_nis,
+                                         make_rule(self.fusion or "ekf", config.initial_cov())), s.stamp_s)
             for rid, s in inputs.starts.items()}
         self.still = {rid: StillnessDetector() for rid in self.filters}
         # The agents' team: the robots that start (one that never does has no agent).
@@ -128,8 +133,8 @@ class _PerRobot:
                 continue
             other.predict_to(stamp_s)
             side = corrected_side(tf.cov, other.cov, self._standing(robot, stamp_s), self._standing(target, stamp_s))
-            if side is Corrected.OBSERVER:
-                outcome = tf.filter.fuse_robot(other.pose, other.cov, range_m, bearing_rad)
+            if side is Corrected.OBSERVER or self.fusion != "ekf":
+                outcome = tf.filter.fuse_robot(other.pose, other.cov, range_m, bearing_rad, other.filter.fusion.shared())
             else:
                 outcome = other.filter.fuse_seen_by(tf.pose, tf.cov, range_m, bearing_rad)
                 self.counts.corrected_target[robot] += 1
