@@ -578,8 +578,10 @@ def _timed_settings(args: argparse.Namespace, config: ScenarioConfig) -> TimedSe
     from agent.timed import LandmarkPosition, TimedSettings
     from simhub.replay import ReplayConfig, ReplayError
 
+    if args.cfg_fusion not in (None, "ekf"):
+        raise CliError("--fusion: time-stamped agents (--anchors) fuse by the paper's rule, ekf, only")
     given = [f"--{name.replace('_', '-')}" for name in ScenarioConfig.AGENT_SETTINGS
-             if name not in ("robots", "robot_ids") and getattr(args, "cfg_" + name) is not None]
+             if name not in ("robots", "robot_ids", "fusion") and getattr(args, "cfg_" + name) is not None]
     if given:
         raise CliError(f"{', '.join(given)} set the simulator's agents; with --anchors, give the filter's "
                        "settings in --filter-config FILE.json")
@@ -780,6 +782,8 @@ def _cmd_swarm_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
         raise CliError("--inject-* and --restart go with the simulated swarm, not with --source")
     if args.rerun_keep_chunks:
         raise CliError("--rerun-keep-chunks goes with the simulated swarm, not with --source")
+    if getattr(args, "cfg_fusion", None) not in (None, "ekf"):
+        raise CliError("--fusion: the agents of a log (--source) fuse by the paper's rule, ekf, only")
     config = _replay_config(args)
     try:
         folder = Path(parse_source(args.source))
