@@ -19,54 +19,71 @@ meets can rebuild its own 6x6 joint covariance from what the two hold.
   the rule then equals the centralized filter. With three or more it is an
   approximation, and nothing bounds it: the team may grow overconfident.
 
+A landmark update of i alone (A = I - K H) moves its cross-covariances
+exactly: s_il <- A s_il. So does a prediction (A = G).
+
 Messages: the pair's exchange only. The observer needs the target's X_j,
 S_jj and s_ji (3 + 6 + 9 numbers); the target needs its own corrected X_j,
 S_jj (9 numbers), so a request that carries the observer's side and the
 measurement, answered by the result, is two messages per detection. This
-module is the maths of it, in numpy; the runtime does not run it yet.
+module is the maths of it (the pair update in numpy); the runtime does not
+run it yet.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
 
-from agent.ekf import Outcome
-from agent.joint import Mat, Vec, joseph_update, motion_jacobians, observer_jacobian, target_jacobian
-from agent.models import MotionStep, Pose, range_bearing, wrap_angle_rad
+from agent.ekf import Correction, Outcome
+from agent.filter import RobotFilter
+from agent.joint import Mat, cov3_to_matrix, joseph_update, observer_jacobian, target_jacobian
+from agent.models import MotionStep, Pose, cov3_of, range_bearing, wrap_angle_rad
 
 
-@dataclass
-class PairwiseBelief:
-    """One robot's state under the pairwise rule."""
+class PairwiseFactors:
+    """The pairwise rule's state of one robot, beside its pose and covariance:
+    a 3x3 factor per teammate. A ``agent.fusion.FusionRule`` for what moves
+    one robot alone (predictions, landmarks); a detection goes through
+    ``pair_fuse``, which corrects both robots."""
 
-    robot_id: str
-    x: Vec  # pose (x, y, yaw)
-    p: Mat  # own 3x3 covariance S_ii
-    factors: dict[str, Mat] = field(default_factory=dict)  # s_ij per teammate j
+    name = "pairwise"
+    shared_size = 0
 
-    @classmethod
-    def start(cls, robot_id: str, pose: Pose, cov: Mat, team: tuple[str, ...]) -> PairwiseBelief:
-        """Independent priors: every cross-covariance is zero."""
-        return cls(robot_id, np.array(pose, dtype=float), np.array(cov, dtype=float),
-                   {j: np.zeros((3, 3)) for j in team if j != robot_id})
+    def __init__(self, robot_id: str, team: tuple[str, ...]) -> None:
+        self.factors: dict[str, Mat] = {j: np.zeros((3, 3)) for j in team if j != robot_id}  # independent priors
 
-    @property
-    def pose(self) -> Pose:
-        return Pose(float(self.x[0]), float(self.x[1]), float(self.x[2]))
+    def shared(self) -> tuple[float, ...]:
+        return ()
 
-    def predict(self, step: MotionStep, m_v: float, m_w: float) -> None:
-        g, v = motion_jacobians(step)
-        self.x = np.array(step.pose, dtype=float)
-        self.p = g @ self.p @ g.T + v @ np.diag([m_v, m_w]) @ v.T
-        for j, s in self.factors.items():
-            self.factors[j] = g @ s
+    def restore(self, shared: tuple[float, ...]) -> None:
+        raise ValueError("the pairwise rule's factors are not restored from a snapshot")
+
+    def predicted(self, step: MotionStep, m_v: float, m_w: float) -> None:
+        # G is the identity but for its yaw column (g_xt, g_yt, 1): two rows move.
+        for s in self.factors.values():
+            s[0] += step.g_xt * s[2]
+            s[1] += step.g_yt * s[2]
+
+    def corrected(self, c: Correction) -> None:
+        if c.transition is not None:
+            a = np.array(c.transition).reshape(3, 3)
+            for j, s in self.factors.items():
+                self.factors[j] = a @ s
+
+    def fuse(self, *args: object) -> Correction:
+        raise TypeError("the pairwise rule corrects both robots: use agent.pairwise.pair_fuse")
 
 
-def pair_update(
-    observer: PairwiseBelief,
-    target: PairwiseBelief,
+def factors_of(f: RobotFilter) -> dict[str, Mat]:
+    rule = f.fusion
+    if not isinstance(rule, PairwiseFactors):
+        raise TypeError(f"robot {f.robot_id} does not run the pairwise rule")
+    return rule.factors
+
+
+def pair_fuse(
+    observer: RobotFilter,
+    target: RobotFilter,
     range_m: float,
     bearing_rad: float,
     var_range_m2: float,
@@ -75,25 +92,28 @@ def pair_update(
 ) -> Outcome:
     """The observer's detection of the target, fused into both, in place."""
     i, j = observer.robot_id, target.robot_id
+    fi, fj = factors_of(observer), factors_of(target)
     try:
-        rb = range_bearing(observer.pose, float(target.x[0]), float(target.x[1]))
+        rb = range_bearing(observer.pose, target.pose.x_m, target.pose.y_m)
     except ValueError:
         return Outcome.DEGENERATE
-    x = np.concatenate([observer.x, target.x])
-    cross = observer.factors[j] @ target.factors[i].T
-    p = np.block([[observer.p, cross], [cross.T, target.p]])
+    x = np.array([*observer.pose, *target.pose])
+    p_i, p_j = cov3_to_matrix(observer.cov), cov3_to_matrix(target.cov)
+    cross = fi[j] @ fj[i].T
+    p = np.block([[p_i, cross], [cross.T, p_j]])
     h = np.hstack([observer_jacobian(rb), target_jacobian(rb)])
     innovation = np.array([range_m - rb.range_m, wrap_angle_rad(bearing_rad - rb.bearing_rad)])
     outcome, _ = joseph_update(x, p, h, innovation, np.diag([var_range_m2, var_bearing_rad2]), gate_nis, [2, 5])
     if outcome is not Outcome.FUSED:
         return outcome
-    for belief, new_x, new_p, other in ((observer, x[:3], p[:3, :3], j), (target, x[3:], p[3:, 3:], i)):
-        carry = np.linalg.solve(belief.p.T, new_p.T).T  # S_ii+ S_ii^-1
-        for l, s in belief.factors.items():
+    for f, factors, old, k, other in ((observer, fi, p_i, 0, j), (target, fj, p_j, 3, i)):
+        new = p[k : k + 3, k : k + 3]
+        carry = np.linalg.solve(old.T, new.T).T  # S_ii+ S_ii^-1
+        for l, s in factors.items():
             if l != other:
-                belief.factors[l] = carry @ s
-        belief.x, belief.p = new_x.copy(), new_p.copy()
-    observer.factors[j] = p[:3, 3:].copy()
-    target.factors[i] = np.eye(3)
+                factors[l] = carry @ s
+        f.pose = Pose(float(x[k]), float(x[k + 1]), float(x[k + 2]))
+        f.cov = cov3_of(list(new.ravel()))
+    fi[j] = p[:3, 3:].copy()
+    fj[i] = np.eye(3)
     return outcome
-

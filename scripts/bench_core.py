@@ -25,7 +25,8 @@ import numpy as np
 
 from agent.ekf import predict, update_range_bearing
 from agent.fusion import make_rule
-from agent.pairwise import PairwiseBelief, pair_update
+from agent.filter import RobotFilter
+from agent.pairwise import PairwiseFactors, pair_fuse
 from protocol.messages import Belief, BeliefRequest, encode_map
 from agent.joint import cov3_to_matrix, joseph_update, motion_jacobians, observer_jacobian, target_jacobian
 from agent.models import Pose, motion_step, range_bearing, wrap_angle_rad
@@ -84,10 +85,13 @@ def rule_fuse(name: str):  # type: ignore[no-untyped-def]
     return fuse
 
 
+TEAM = ("r1", "r2", "r3", "r4", "r5")
+
+
 def pairwise_fuse() -> None:
-    a = PairwiseBelief.start("r1", POSE, cov3_to_matrix(COV), ("r1", "r2", "r3", "r4", "r5"))
-    b = PairwiseBelief.start("r2", PARTNER, cov3_to_matrix(PARTNER_COV), ("r1", "r2", "r3", "r4", "r5"))
-    pair_update(a, b, Z[0], Z[1], 1e-4, 1e-4, 1e9)
+    a = RobotFilter("r1", POSE, COV, fusion=PairwiseFactors("r1", TEAM))
+    b = RobotFilter("r2", PARTNER, PARTNER_COV, fusion=PairwiseFactors("r2", TEAM))
+    pair_fuse(a, b, Z[0], Z[1], 1e-4, 1e-4, 1e9)
 
 
 def bytes_per_detection(reply_numbers: int, request_numbers: int = 0) -> int:

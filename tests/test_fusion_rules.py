@@ -14,8 +14,9 @@ from hypothesis import strategies as st
 from agent import joint
 from agent.ekf import Outcome
 from agent.fusion import CovarianceIntersection, IndependentEkf, SplitCovarianceIntersection, make_rule
-from agent.models import Pose, cov3_of, motion_step, range_bearing
-from agent.pairwise import PairwiseBelief, pair_update
+from agent.models import Pose, cov3_of, range_bearing
+from agent.filter import RobotFilter
+from agent.pairwise import PairwiseFactors, factors_of, pair_fuse
 from simhub.config import ScenarioConfig
 from simhub.scenario import simulate
 from swarmloc.eval.methods import run_method
@@ -112,31 +113,52 @@ def test_split_ci_refuses_a_partner_that_shares_no_independent_part():
         raise AssertionError("split-ci fused without the partner's independent part")
 
 
+def _pairwise(robot_id: str, pose: Pose, cov: tuple[float, ...], team: tuple[str, ...]) -> RobotFilter:
+    return RobotFilter(robot_id, pose, cov, gate_nis=NO_GATE, fusion=PairwiseFactors(robot_id, team))
+
+
 def test_the_pairwise_rule_is_the_joint_update_of_the_pair_and_keeps_the_factors():
     """Three robots; r1 detects r2. The pair's update is the joint EKF's on the
     6x6 covariance rebuilt from the factors; the pair's factors become (S12+, I);
     the third robot's cross-covariances are carried by S_ii+ S_ii^-1."""
     team = ("r1", "r2", "r3")
-    b = {r: PairwiseBelief.start(r, pose, _m(cov), team)
+    f = {r: _pairwise(r, pose, cov, team)
          for r, pose, cov in (("r1", OBSERVER, OBSERVER_COV), ("r2", PARTNER, PARTNER_COV),
                               ("r3", Pose(-1.0, 2.0, 0.3), (0.02, 0.0, 0.0, 0.02, 0.0, 0.01)))}
-    # Some history: r1-r3 and r2-r3 correlated by earlier exchanges (made up, rank 3).
-    b["r1"].factors["r3"] = np.array([[0.004, 0.001, 0.0], [0.0, 0.003, 0.001], [0.0, 0.0, 0.002]])
-    b["r3"].factors["r1"] = np.eye(3)
-    b["r1"].factors["r2"] = np.array([[0.002, 0.0, 0.0], [0.001, 0.002, 0.0], [0.0, 0.0, 0.001]])
-    b["r2"].factors["r1"] = np.eye(3)
-    s12 = b["r1"].factors["r2"].copy()
+    s = {r: factors_of(f[r]) for r in team}
+    # Some history: r1-r3 and r1-r2 correlated by earlier exchanges (made up).
+    s["r1"]["r3"] = np.array([[0.004, 0.001, 0.0], [0.0, 0.003, 0.001], [0.0, 0.0, 0.002]])
+    s["r3"]["r1"] = np.eye(3)
+    s["r1"]["r2"] = np.array([[0.002, 0.0, 0.0], [0.001, 0.002, 0.0], [0.0, 0.0, 0.001]])
+    s["r2"]["r1"] = np.eye(3)
+    s12 = s["r1"]["r2"].copy()
     x = np.array([*OBSERVER, *PARTNER])
     p = np.block([[_m(OBSERVER_COV), s12], [s12.T, _m(PARTNER_COV)]])
     assert joint.update_detection(x, p, 0, 1, *_z(), VAR_R, VAR_B, NO_GATE) is Outcome.FUSED
-    s13_before, p11_before = b["r1"].factors["r3"].copy(), b["r1"].p.copy()
-    assert pair_update(b["r1"], b["r2"], *_z(), VAR_R, VAR_B, NO_GATE) is Outcome.FUSED
-    np.testing.assert_allclose(np.concatenate([b["r1"].x, b["r2"].x]), x, atol=1e-12)
-    np.testing.assert_allclose(b["r1"].p, p[:3, :3], atol=1e-12)
-    np.testing.assert_allclose(b["r2"].p, p[3:, 3:], atol=1e-12)
-    np.testing.assert_allclose(b["r1"].factors["r2"] @ b["r2"].factors["r1"].T, p[:3, 3:], atol=1e-12)
-    np.testing.assert_allclose(b["r2"].factors["r1"], np.eye(3))
-    np.testing.assert_allclose(b["r1"].factors["r3"], p[:3, :3] @ np.linalg.inv(p11_before) @ s13_before, atol=1e-12)
+    s13_before = s["r1"]["r3"].copy()
+    assert pair_fuse(f["r1"], f["r2"], *_z(), VAR_R, VAR_B, NO_GATE) is Outcome.FUSED
+    np.testing.assert_allclose([*f["r1"].pose, *f["r2"].pose], x, atol=1e-12)
+    np.testing.assert_allclose(_m(f["r1"].cov), p[:3, :3], atol=1e-12)
+    np.testing.assert_allclose(_m(f["r2"].cov), p[3:, 3:], atol=1e-12)
+    np.testing.assert_allclose(s["r1"]["r2"] @ s["r2"]["r1"].T, p[:3, 3:], atol=1e-12)
+    np.testing.assert_allclose(s["r2"]["r1"], np.eye(3))
+    np.testing.assert_allclose(s["r1"]["r3"], p[:3, :3] @ np.linalg.inv(_m(OBSERVER_COV)) @ s13_before, atol=1e-12)
+
+
+def test_a_landmark_or_a_prediction_moves_the_pairwise_factors_exactly():
+    """Both touch one robot alone: S_ab+ = A S_ab, with A = G, or I - K H."""
+    f = _pairwise("a", OBSERVER, OBSERVER_COV, ("a", "b"))
+    factors_of(f)["b"] = np.eye(3) * 0.01
+    step = f.predict(0.2, 0.3, 0.05)
+    g, _ = joint.motion_jacobians(step)
+    np.testing.assert_allclose(factors_of(f)["b"], g @ (np.eye(3) * 0.01), atol=1e-15)
+    before, p = factors_of(f)["b"].copy(), _m(f.cov)
+    lm, lm_cov = (3.0, 1.0), np.diag([1e-4, 1e-4])
+    rb = range_bearing(f.pose, *lm)
+    h, ht = joint.observer_jacobian(rb), joint.target_jacobian(rb)[:, :2]
+    k = p @ h.T @ np.linalg.inv(h @ p @ h.T + ht @ lm_cov @ ht.T + np.diag([1e-4, 1e-4]))
+    assert f.fuse_landmark(*lm, (1e-4, 0.0, 1e-4), rb.range_m + 0.01, rb.bearing_rad) is Outcome.FUSED
+    np.testing.assert_allclose(factors_of(f)["b"], (np.eye(3) - k @ h) @ before, atol=1e-12)
 
 
 def test_in_a_two_robot_team_the_pairwise_rule_is_the_centralized_filter():
@@ -230,22 +252,10 @@ def test_every_rules_fused_covariance_stays_symmetric_positive_definite(case):
             ind = _m(rule.independent)  # type: ignore[attr-defined]
             assert np.min(np.linalg.eigvalsh(ind)) >= -1e-12
             assert np.min(np.linalg.eigvalsh(_m(c.cov) - ind)) >= -1e-9 * np.max(np.abs(_m(c.cov)))
-    team = ("a", "b")
-    a = PairwiseBelief.start("a", obs, own, team)
-    b = PairwiseBelief.start("b", partner, part, team)
-    a.factors["b"] = 0.3 * np.linalg.cholesky(own) @ np.linalg.cholesky(part).T  # a valid cross-covariance
-    b.factors["a"] = np.eye(3)
-    assert pair_update(a, b, z_r, z_b, var_r, var_b, NO_GATE) is Outcome.FUSED
-    for p in (a.p, b.p, np.block([[a.p, a.factors["b"]], [a.factors["b"].T, b.p]])):
+    a, b = _pairwise("a", obs, _c(own), ("a", "b")), _pairwise("b", partner, _c(part), ("a", "b"))
+    factors_of(a)["b"] = 0.3 * np.linalg.cholesky(own) @ np.linalg.cholesky(part).T  # a valid cross-covariance
+    factors_of(b)["a"] = np.eye(3)
+    assert pair_fuse(a, b, z_r, z_b, var_r, var_b, NO_GATE) is Outcome.FUSED
+    cross = factors_of(a)["b"] @ factors_of(b)["a"].T
+    for p in (_m(a.cov), _m(b.cov), np.block([[_m(a.cov), cross], [cross.T, _m(b.cov)]])):
         assert np.allclose(p, p.T) and np.min(np.linalg.eigvalsh(p)) > 0.0
-
-
-def test_a_prediction_moves_the_pairwise_factors_with_the_pose():
-    team = ("a", "b")
-    a = PairwiseBelief.start("a", OBSERVER, _m(OBSERVER_COV), team)
-    a.factors["b"] = np.eye(3) * 0.01
-    step = motion_step(OBSERVER, 0.2, 0.3, 0.05)
-    g, _ = joint.motion_jacobians(step)
-    a.predict(step, 1e-4, 1e-4)
-    np.testing.assert_allclose(a.factors["b"], g @ (np.eye(3) * 0.01))
-    assert a.pose == step.pose

@@ -396,12 +396,13 @@ def test_the_c_ekf_on_a_log_equals_predicting_the_joint_state_at_every_sample():
     assert np.nanmax(np.abs(got.states - want)) <= 1e-9
 
 
-def test_the_consistent_fusion_rules_run_on_a_log_and_differ_from_the_papers(tmp_path):
+def test_the_fusion_rules_run_on_a_log_and_differ_from_the_papers(tmp_path):
     summary = sim_log(DATASET6, tmp_path / "out", "--until-s", "60", "--anchors", "landmarks",
-                      "--methods", "de-ekf,de-ci,de-split-ci")
+                      "--methods", "de-ekf,de-ci,de-split-ci,de-pairwise")
     m = summary["methods"]
-    for name in ("de-ekf", "de-ci", "de-split-ci"):
+    for name in ("de-ekf", "de-ci", "de-split-ci", "de-pairwise"):
         assert np.isfinite(m[name]["pos_mean_err_m"]) and np.isfinite(m[name]["anees"]), name
         assert m[name]["n_fused"] > 0, name
-    assert m["de-ci"]["anees"] != m["de-ekf"]["anees"] and m["de-split-ci"]["anees"] != m["de-ci"]["anees"]
+    anees = [m[name]["anees"] for name in ("de-ekf", "de-ci", "de-split-ci", "de-pairwise")]
+    assert len(set(anees)) == 4
     assert (tmp_path / "out" / "tum" / "de-split-ci" / "robot1.txt").stat().st_size > 0

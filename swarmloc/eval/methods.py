@@ -28,7 +28,7 @@ import numpy as np
 from agent.ekf import Outcome
 from agent.filter import RobotFilter
 from agent.fusion import make_rule
-from agent.pairwise import PairwiseBelief, pair_update
+from agent.pairwise import PairwiseFactors, pair_fuse
 from agent.models import COV3_FIELDS, Pose, cov3_of, motion_step
 from agent.ordering import RankKey, correction_order, may_fuse, rank_key, sight_gaps_sigma, unasked_by_sight
 from protocol.messages import Detection
@@ -219,32 +219,26 @@ def run_de_pairwise(scenario: Scenario, ordered: bool = False) -> MethodResult:
     config = scenario.config
     control, measurement = config.control_noise(), config.measurement_noise()
     team = scenario.team
-    beliefs = {prior.sender: PairwiseBelief.start(prior.sender, Pose(prior.x_m, prior.y_m, prior.yaw_rad),
-                                                  np.array(prior.cov).reshape(3, 3), team)
+    filters = {prior.sender: RobotFilter(prior.sender, Pose(prior.x_m, prior.y_m, prior.yaw_rad), cov3_of(prior.cov),
+                                         control, measurement, config.gate_nis, PairwiseFactors(prior.sender, team))
                for prior in scenario.priors}
     counts = {o: dict.fromkeys(team, 0) for o in Outcome}
     states = np.empty((len(scenario.steps), len(team), len(STATE_COLUMNS)))
     for k, step in enumerate(scenario.steps):
         still = step.tick.stationary
-        for odo in step.odometry:
-            if odo.sender != still:
-                b = beliefs[odo.sender]
-                m_v, m_w = control.covariance(odo.v_mps, odo.omega_radps, odo.dt_s)
-                b.predict(motion_step(b.pose, odo.v_mps, odo.omega_radps, odo.dt_s), m_v, m_w)
+        _predict_moving(filters, step, still)
         if ordered:
-            anchor = beliefs[still].pose
-            keys = {r: rank_key(r, b.pose.x_m, b.pose.y_m, anchor.x_m, anchor.y_m) for r, b in beliefs.items()}
+            anchor = filters[still].pose
+            keys = {r: rank_key(r, f.pose.x_m, f.pose.y_m, anchor.x_m, anchor.y_m) for r, f in filters.items()}
         for det in step.detections:
-            if det.target not in beliefs or (ordered and (
+            if det.target not in filters or (ordered and (
                     det.sender == still or not may_fuse(keys[det.sender], keys[det.target], det.target == still))):
                 continue
             var_r, var_b = measurement.variances(det.range_m)
-            outcome = pair_update(beliefs[det.sender], beliefs[det.target], det.range_m, det.bearing_rad,
-                                  var_r, var_b, config.gate_nis)
+            outcome = pair_fuse(filters[det.sender], filters[det.target], det.range_m, det.bearing_rad,
+                                var_r, var_b, config.gate_nis)
             counts[outcome][det.sender] += 1
-        for i, rid in enumerate(team):
-            states[k, i, :3] = beliefs[rid].x
-            states[k, i, 3:] = cov3_of(beliefs[rid].p.ravel())
+        _record(states, k, team, filters)
     zeros = dict.fromkeys(team, 0)
     return MethodResult("de-pairwise" + ("-ordered" if ordered else ""), states, counts[Outcome.FUSED],
                         counts[Outcome.GATED], dict(zeros), dict(zeros), counts[Outcome.DEGENERATE])

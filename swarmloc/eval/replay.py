@@ -30,7 +30,8 @@ import numpy as np
 from agent.anchors import Corrected, DutyRoster, DutyWatch, StillnessDetector, corrected_side
 from agent.ekf import Outcome
 from agent.filter import RobotFilter
-from agent.fusion import make_rule
+from agent.fusion import FusionRule, make_rule
+from agent.pairwise import PairwiseFactors, pair_fuse
 from agent.models import Cov3, Pose, cov3_of
 from agent.timeline import TimedFilter
 from simhub.mrclam import Landmark
@@ -39,7 +40,7 @@ from agent import joint
 from swarmloc.eval.catalog import METHODS
 from swarmloc.eval.methods import STATE_COLUMNS
 
-LOG_METHODS = ("dr", "l-ekf", "de-ekf", "de-ci", "de-split-ci", "c-ekf")
+LOG_METHODS = ("dr", "l-ekf", "de-ekf", "de-ci", "de-split-ci", "de-pairwise", "c-ekf")
 
 
 @dataclass
@@ -87,13 +88,19 @@ class _PerRobot:
         self.counts = counts
         # A decentralized method's fusion rule; only the paper's also corrects the
         # robot seen (agent.anchors.corrected_side), an EKF update of the target.
-        self.fusion = METHODS[method].fusion
+        # de-pairwise: each detection corrects both robots (agent.pairwise).
+        self.fusion = "pairwise" if method == "de-pairwise" else METHODS[method].fusion
         self.use_robots = bool(self.fusion)
         self.use_landmarks = method == "l-ekf" or (self.use_robots and config.anchors == "landmarks")
         control, measurement = config.control_noise(), config.measurement_noise()
+
+        def rule(rid: str) -> FusionRule:
+            if self.fusion == "pairwise":
+                return PairwiseFactors(rid, inputs.team)
+            return make_rule(self.fusion or "ekf", config.initial_cov())
         self.filters: dict[str, TimedFilter] = {
             rid: TimedFilter(RobotFilter(rid, s.pose, config.initial_cov(), control, measurement, config.gate_nis,
-                                         make_rule(self.fusion or "ekf", config.initial_cov())), s.stamp_s)
+                                         rule(rid)), s.stamp_s)
             for rid, s in inputs.starts.items()}
         self.still = {rid: StillnessDetector() for rid in self.filters}
         # The agents' team: the robots that start (one that never does has no agent).
@@ -132,6 +139,12 @@ class _PerRobot:
                 self.counts.skipped[robot] += 1
                 continue
             other.predict_to(stamp_s)
+            if self.fusion == "pairwise":
+                var_r, var_b = tf.filter.measurement_noise.variances(range_m)
+                self.counts.add(robot, pair_fuse(tf.filter, other.filter, range_m, bearing_rad, var_r, var_b,
+                                                 self.config.gate_nis))
+                other.corrected()
+                continue
             side = corrected_side(tf.cov, other.cov, self._standing(robot, stamp_s), self._standing(target, stamp_s))
             if side is Corrected.OBSERVER or self.fusion != "ekf":
                 outcome = tf.filter.fuse_robot(other.pose, other.cov, range_m, bearing_rad, other.filter.fusion.shared())
