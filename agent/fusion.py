@@ -19,7 +19,9 @@ they assume of the correlation between the two beliefs.
   What a fusion brings in is marked correlated: the robot passes its belief
   on, so that information can come back to it through any teammate. (Kept
   independent, it never leaves the independent parts, which start as the
-  priors, and the rule is the paper's to rounding.)
+  priors, and the rule is the paper's to rounding.) And a robot whose belief
+  a teammate took holds no independent part any more from the next step:
+  the teammate holds its error now.
 
 A rule is one object per robot: it may keep a state of its own beside the
 pose and covariance (``shared``: what the robot sends with its belief).
@@ -31,6 +33,7 @@ import math
 from typing import Protocol
 
 from agent.ekf import Correction, Outcome, position_block, update_range_bearing
+from protocol.messages import is_psd3
 from agent.models import Cov2, Cov3, MotionStep, Pose, propagate_cov
 
 # Golden-section search of w in [W_MIN, 1 - W_MIN]: 24 steps narrow it to 1e-5.
@@ -47,12 +50,22 @@ class FusionRule(Protocol):
         """What this robot sends with its belief, beyond the pose and covariance."""
         ...
 
-    def restore(self, shared: tuple[float, ...]) -> None:
-        """Take up the state that ``shared`` gave (a restarted agent's snapshot)."""
+    def restore(self, shared: tuple[float, ...], cov: Cov3) -> None:
+        """Take up the state that ``shared`` gave, beside the covariance ``cov``
+        (a restarted agent's snapshot); ValueError if it is not one."""
         ...
 
     def predicted(self, step: MotionStep, m_v: float, m_w: float) -> None:
         """This robot moved by ``step`` with control noise diag(m_v, m_w)."""
+        ...
+
+    def given(self) -> None:
+        """This robot's belief was given to a teammate (it took effect at
+        ``step_started``: every teammate asking within one step gets the same)."""
+        ...
+
+    def step_started(self) -> None:
+        """A new step (or, on a log, the next input) begins."""
         ...
 
     def corrected(self, c: Correction) -> None:
@@ -110,7 +123,7 @@ def _mix2(dependent: Cov2, scale: float, independent: Cov2) -> Cov2:
 
 def _minimising_w(cost) -> float:  # type: ignore[no-untyped-def]
     """The w in [W_MIN, 1 - W_MIN] where ``cost(w)`` is least, by golden section
-    (the determinant of a CI result is unimodal in w)."""
+    (the trace of a CI result is convex in w, so unimodal)."""
     lo, hi = W_MIN, 1.0 - W_MIN
     x1, x2 = hi - _GOLDEN * (hi - lo), lo + _GOLDEN * (hi - lo)
     f1, f2 = cost(x1), cost(x2)
@@ -135,11 +148,17 @@ class IndependentEkf:
     def shared(self) -> tuple[float, ...]:
         return ()
 
-    def restore(self, shared: tuple[float, ...]) -> None:
+    def restore(self, shared: tuple[float, ...], cov: Cov3) -> None:
         if shared:
             raise ValueError(f"rule {self.name} keeps no state, got {len(shared)} numbers")
 
     def predicted(self, step: MotionStep, m_v: float, m_w: float) -> None:
+        pass
+
+    def given(self) -> None:
+        pass
+
+    def step_started(self) -> None:
         pass
 
     def corrected(self, c: Correction) -> None:
@@ -201,17 +220,32 @@ class SplitCovarianceIntersection:
 
     def __init__(self, prior_cov: Cov3) -> None:
         self.independent: Cov3 = prior_cov  # robots start with independent priors
+        self._given = False
 
     def shared(self) -> tuple[float, ...]:
         return self.independent
 
-    def restore(self, shared: tuple[float, ...]) -> None:
+    def restore(self, shared: tuple[float, ...], cov: Cov3) -> None:
         if len(shared) != 6:
             raise ValueError(f"rule {self.name} keeps 6 numbers, got {len(shared)}")
+        dependent = tuple(p - q for p, q in zip(cov, shared))
+        if not (is_psd3(*shared) and is_psd3(*dependent)):
+            raise ValueError(f"rule {self.name}: the independent part is not a covariance within the whole")
         self.independent = shared  # type: ignore[assignment]
 
     def predicted(self, step: MotionStep, m_v: float, m_w: float) -> None:
         self.independent = propagate_cov(self.independent, step, m_v, m_w)
+
+    def given(self) -> None:
+        self._given = True
+
+    def step_started(self) -> None:
+        # A teammate now holds our error: none of it is independent of the team
+        # any more (fused again later, it would be counted twice). What we
+        # gather from here on, our own odometry noise, is.
+        if self._given:
+            self.independent = (0.0,) * 6
+            self._given = False
 
     def corrected(self, c: Correction) -> None:
         if c.transition is not None:
@@ -255,6 +289,12 @@ def _cost(c: Correction) -> float:
     if c.outcome is not Outcome.FUSED:
         return math.inf
     return c.cov[0] + c.cov[3] + c.cov[5]
+
+
+def given_away(shared: tuple[float, ...]) -> tuple[float, ...]:
+    """What a belief's ``shared`` part says once its holder has given it (a
+    belief kept and fused again): split-ci's independent part is all zero."""
+    return (0.0,) * len(shared)
 
 
 FUSION_RULES: dict[str, str] = {

@@ -35,13 +35,14 @@ lags behind, and the anchor (position and belief) of the current period.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
 from agent.ekf import CHI2_2DOF_99, Outcome
 from agent.filter import ControlNoise, MeasurementNoise, RobotFilter
-from agent.fusion import FUSION_RULES, make_rule
+from agent.fusion import FUSION_RULES, given_away, make_rule
 from agent.histogram import LatencyHistogram
 from agent.models import Cov3, Pose, cov3_of, rowmajor_of
 from agent.ordering import DEFAULT_SIGHT_MARGIN_SIGMA, RankKey, may_fuse, rank_key, sight_gaps_sigma, unasked_by_sight
@@ -109,11 +110,11 @@ class AgentSettings:
         if self.fusion not in FUSION_RULES:
             raise ValueError(f"unknown fusion rule {self.fusion!r}; choose from {', '.join(FUSION_RULES)}")
 
-    def make_filter(self, pose: Pose, cov: Cov3, shared: tuple[float, ...] = ()) -> RobotFilter:
+    def make_filter(self, pose: Pose, cov: Cov3, shared: tuple[float, ...] | None = None) -> RobotFilter:
         """This robot's filter, from a prior (or a snapshot, with its rule's ``shared`` state)."""
         rule = make_rule(self.fusion, cov)
-        if shared:
-            rule.restore(shared)
+        if shared is not None:
+            rule.restore(shared, cov)
         return RobotFilter(self.robot_id, pose, cov, self.control_noise, self.measurement_noise, self.gate_nis, rule)
 
 
@@ -128,6 +129,7 @@ class AgentCounters:
     skipped_timeout: int = 0  # no reply before the deadline
     skipped_lost: int = 0  # the target's agent is gone
     skipped_no_anchor: int = 0  # the anchor's position never came
+    skipped_rule: int = 0  # the target's belief was of another fusion rule than ours (counted rejected too)
     anchor_reused: int = 0  # detections of the anchor answered by its belief kept for the period (then fused or gated)
     late_steps: int = 0  # the next step's inputs were already waiting
     robot_detections: int = 0  # detections of teammates received
@@ -141,7 +143,7 @@ class AgentCounters:
     @property
     def skipped(self) -> int:
         return (self.skipped_order + self.skipped_by_sight + self.skipped_timeout + self.skipped_lost
-                + self.skipped_no_anchor)
+                + self.skipped_no_anchor + self.skipped_rule)
 
 
 # One detection as the agent keeps it: (target, range_m, bearing_rad), the
@@ -260,6 +262,7 @@ class AgentNode:
         """Our final belief at ``req.step`` (the step just finalized)."""
         assert self._final_belief is not None and self.done_step == req.step
         pose, cov, shared = self._final_belief
+        self.filter.fusion.given()  # type: ignore[union-attr]
         return Belief(self.me, req.stamp_s, req.step, req.sender, key.distance_m,
                       pose.x_m, pose.y_m, pose.yaw_rad, rowmajor_of(cov), shared)
 
@@ -340,7 +343,7 @@ class AgentNode:
             held = snap["held_control"]
             held_control = None if held is None else tuple(float(v) for v in held)
             fusion = snap.get("fusion", "ekf")
-            shared = tuple(float(v) for v in snap.get("shared", ()))
+            shared = tuple(float(v) for v in snap.get("shared", ()))  # what the rule keeps; ekf and ci: nothing
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"not a belief snapshot: {exc}") from None
         if snap.get("robot") != self.me or len(cov) != 6 or (held_control is not None and len(held_control) != 3):
@@ -533,6 +536,7 @@ class AgentNode:
         # As a time-stamped agent does across a gap: the last control held, its
         # noise each step. Widening the belief further was tried: a wide prior
         # makes the first range-bearing fix collapse onto a wrong heading.
+        f.fusion.step_started()
         for j in range(k, later):
             if self.stationary_at(j) != self.me and self._held_control is not None:
                 f.predict(*self._held_control)
@@ -555,6 +559,7 @@ class AgentNode:
         f = self.filter
         assert f is not None
         stamp_s, v_mps, omega_radps, dt_s = self._missed.pop(k)
+        f.fusion.step_started()
         out: list[Send] = []
         period = self.period_of(k)
         if self.stationary_at(k) != self.me:
@@ -585,6 +590,7 @@ class AgentNode:
     def _start_step(self, k: int, inputs: _StepInputs, still: str, period: int, now_s: float) -> list[Send]:
         f = self.filter
         assert f is not None and inputs.odom is not None
+        f.fusion.step_started()
         out: list[Send] = []
         robot_detections = [d for d in inputs.detections if d[0] in self.team_set]
         self.counters.robot_detections += len(robot_detections)
@@ -625,7 +631,8 @@ class AgentNode:
             kept = self._anchor_belief
             for target, dets in self._work.detections.items():
                 if target == still and kept is not None and kept[0] == period:
-                    self._work.answers[target] = kept[1]
+                    # The anchor gave it, so no part of it is independent any more (agent.fusion, given).
+                    self._work.answers[target] = dataclasses.replace(kept[1], shared=given_away(kept[1].shared))
                     self.counters.anchor_reused += len(dets)
                 else:
                     out.append(Send(REQUEST, target, BeliefRequest(self.me, stamp, k, target, key.distance_m)))
@@ -657,8 +664,8 @@ class AgentNode:
                         c.skipped_order += 1
                     elif answer == "lost":
                         c.skipped_lost += 1
-                    elif answer == "mismatched":  # counted as rejected when it came
-                        pass
+                    elif answer == "mismatched":  # the reply was counted as rejected when it came
+                        c.skipped_rule += 1
                     else:  # no reply by the deadline, or "stale": the partner had moved on
                         c.skipped_timeout += 1
                         due = True

@@ -37,7 +37,7 @@ import numpy as np
 from agent.ekf import Correction, Outcome
 from agent.filter import RobotFilter
 from agent.joint import Mat, cov3_to_matrix, joseph_update, observer_jacobian, target_jacobian
-from agent.models import MotionStep, Pose, cov3_of, range_bearing, wrap_angle_rad
+from agent.models import Cov3, MotionStep, Pose, cov3_of, range_bearing, wrap_angle_rad
 
 
 class PairwiseFactors:
@@ -55,7 +55,7 @@ class PairwiseFactors:
     def shared(self) -> tuple[float, ...]:
         return ()
 
-    def restore(self, shared: tuple[float, ...]) -> None:
+    def restore(self, shared: tuple[float, ...], cov: Cov3) -> None:
         raise ValueError("the pairwise rule's factors are not restored from a snapshot")
 
     def predicted(self, step: MotionStep, m_v: float, m_w: float) -> None:
@@ -63,6 +63,12 @@ class PairwiseFactors:
         for s in self.factors.values():
             s[0] += step.g_xt * s[2]
             s[1] += step.g_yt * s[2]
+
+    def given(self) -> None:
+        pass
+
+    def step_started(self) -> None:
+        pass
 
     def corrected(self, c: Correction) -> None:
         if c.transition is not None:

@@ -81,7 +81,7 @@ def rule_fuse(name: str):  # type: ignore[no-untyped-def]
     def fuse() -> None:
         rule.fuse(POSE, COV, PARTNER, PARTNER_COV, shared, Z[0], Z[1], 1e-4, 1e-4, 1e9)
         if name == "split-ci":
-            rule.restore(INDEPENDENT)  # the same input every call
+            rule.restore(INDEPENDENT, COV)  # the same input every call
     return fuse
 
 

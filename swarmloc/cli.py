@@ -186,7 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
         description=(
             "Start the simhub and N agent processes (and a Zenoh router with --router), supervise them, "
             "and write a run folder: run.json, summary.json (methods.de-ekf, or de-<rule> with --fusion, and a "
-            "transport section), estimates/de-ekf.csv, truth.csv, transport_per_step.csv, agents/<id>.json and logs/."
+            "transport section), estimates/de-<rule>.csv, truth.csv, transport_per_step.csv, agents/<id>.json and logs/."
         ),
     )
     _add_run_mode_flags(swarm)
@@ -868,7 +868,7 @@ def _cmd_sim_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
         raise CliError("--sweep-p and --write-mrclam run the simulated scenario; they do not combine with --source")
     try:
         folder = Path(parse_source(args.source))
-        methods = parse_methods(args.methods)
+        methods = parse_methods(args.methods, args.cfg_fusion or "ekf")
     except (ReplayError, ValueError) as exc:
         raise CliError(f"--source/--methods: {exc}") from None
     out = args.out or Path("runs") / time.strftime("log-%Y%m%d-%H%M%S")

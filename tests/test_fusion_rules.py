@@ -74,8 +74,9 @@ def test_ci_is_the_textbook_intersection_at_the_w_of_least_trace():
     want_x, want_p, _ = at(w)
     got = CovarianceIntersection().fuse(OBSERVER, OBSERVER_COV, PARTNER, PARTNER_COV, (), *_z(), VAR_R, VAR_B, NO_GATE)
     assert got.outcome is Outcome.FUSED
-    np.testing.assert_allclose(got.pose, want_x, atol=1e-6)
-    np.testing.assert_allclose(_m(got.cov), want_p, atol=1e-7)
+    # Both searches find w within about 1e-5: the covariances agree to about 1e-7.
+    np.testing.assert_allclose(got.pose, want_x, atol=1e-5)
+    np.testing.assert_allclose(_m(got.cov), want_p, atol=1e-6 * np.max(np.abs(want_p)))
     # It is not the paper's update: CI trusts the partner less.
     ekf = IndependentEkf().fuse(OBSERVER, OBSERVER_COV, PARTNER, PARTNER_COV, (), *_z(), VAR_R, VAR_B, NO_GATE)
     assert np.trace(_m(got.cov)) > np.trace(_m(ekf.cov)) + 1e-4
@@ -96,10 +97,10 @@ def test_split_ci_is_the_textbook_split_intersection_and_marks_what_it_fused_cor
     rule = SplitCovarianceIntersection(own_ind)
     got = rule.fuse(OBSERVER, OBSERVER_COV, PARTNER, PARTNER_COV, partner_ind, *_z(), VAR_R, VAR_B, NO_GATE)
     assert got.outcome is Outcome.FUSED
-    np.testing.assert_allclose(got.pose, want_x, atol=1e-6)
-    np.testing.assert_allclose(_m(got.cov), want_p, atol=1e-7)
+    np.testing.assert_allclose(got.pose, want_x, atol=1e-5)
+    np.testing.assert_allclose(_m(got.cov), want_p, atol=1e-6 * np.max(np.abs(want_p)))
     # The independent part only shrinks through A: all that came in is correlated.
-    np.testing.assert_allclose(_m(rule.independent), a @ p_i @ a.T, atol=1e-7)
+    np.testing.assert_allclose(_m(rule.independent), a @ p_i @ a.T, atol=1e-6 * np.max(np.abs(p_i)))
     assert np.all(np.linalg.eigvalsh(_m(got.cov) - _m(rule.independent)) > 0)
 
 
@@ -201,6 +202,36 @@ def test_split_ci_differs_from_the_paper_rule_on_a_three_robot_chain():
     # And in a simulated team of three, the whole run differs.
     sc = simulate(ScenarioConfig(robots=3, steps=400, p=0.5), 1)
     assert np.max(np.abs(run_method("de-split-ci", sc).states - run_method("de-ekf", sc).states)) > 1e-4
+
+
+def test_a_belief_fused_again_and_again_is_counted_once_by_ci_and_split_ci():
+    """r1 stands and fuses the same standing anchor 200 times, with fresh
+    measurement noise each time. The anchor's own error is common to every
+    fusion, so r1 cannot become more certain than its own prior and the
+    anchor's, combined once: the paper's rule does, the two intersections do
+    not. (Split CI: the anchor gave its belief, so from the next step none of
+    it is independent.)"""
+    anchor_pose, anchor_cov = Pose(2.0, 0.0, 0.0), (0.01, 0.0, 0.0, 0.01, 0.0, 0.01)
+    r1_pose, r1_prior = Pose(0.0, 0.0, 0.0), (0.05, 0.0, 0.0, 0.05, 0.0, 0.01)
+    z = range_bearing(r1_pose, anchor_pose.x_m, anchor_pose.y_m)
+    rng = np.random.default_rng(1)
+    final = {}
+    for name in ("ekf", "ci", "split-ci"):
+        anchor, r1 = make_rule(name, anchor_cov), make_rule(name, r1_prior)
+        pose, cov = r1_pose, r1_prior
+        for _ in range(200):
+            anchor.step_started()
+            r1.step_started()
+            c = r1.fuse(pose, cov, anchor_pose, anchor_cov, anchor.shared(), z.range_m + rng.normal(0, 0.01),
+                        z.bearing_rad + rng.normal(0, 0.01), 1e-4, 1e-4, NO_GATE)
+            anchor.given()
+            assert c.outcome is Outcome.FUSED
+            pose, cov = c.pose, c.cov
+        final[name] = cov[0]  # x: along the line of sight, where the range tells
+    once_m2 = 1.0 / (1.0 / r1_prior[0] + 1.0 / anchor_cov[0])  # the measurement noise averages out
+    assert final["ekf"] < 0.3 * once_m2  # overconfident
+    assert final["ci"] >= once_m2
+    assert final["split-ci"] >= once_m2
 
 
 # --- any input: the fused covariance stays symmetric positive definite -------

@@ -59,11 +59,14 @@ def test_a_teammate_on_another_rule_is_answered_counted_and_not_fused(scenario):
     bus.start(scenario)
     for k in range(len(scenario.steps)):
         bus.step(scenario, k)
-    odd = nodes["r1"]
+    odd, c = nodes["r1"], nodes["r1"].counters
     assert odd.done_step == len(scenario.steps) - 1
-    assert odd.counters.rejected > 0 and odd.counters.fused == 0
+    assert c.rejected > 0 and c.fused == 0 and c.skipped_rule == c.rejected
+    assert c.robot_detections == c.fused + c.gated + c.degenerate + c.skipped  # every detection accounted for
     assert any("the team runs different rules" in text for _, text in odd.log)
-    assert all(nodes[r].counters.fused > 0 for r in scenario.team if r != "r1")
+    others = [nodes[r] for r in scenario.team if r != "r1"]
+    assert all(n.counters.fused > 0 for n in others)
+    assert sum(n.counters.skipped_rule for n in others) > 0  # r1's beliefs carry numbers theirs do not
 
 
 @pytest.mark.parametrize("shuffle_seed", [1, 2, 3])

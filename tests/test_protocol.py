@@ -110,7 +110,7 @@ def test_missing_fields_are_rejected(msg):
             decode(_bad(broken))
 
 
-def test_a_belief_of_an_older_minor_version_without_shared_numbers_decodes_with_none():
+def test_a_belief_of_an_older_minor_version_without_shared_numbers_decodes_with_none_shared():
     """1.5 added Belief.shared; a 1.4 sender leaves it out, and a wrong one is refused."""
     data = _map(Belief("r2", 0.05, 0, "r1", 0.5, 1.5, -2.0, 0.3, COV, (0.1, 0.0, 0.0, 0.1, 0.0, 0.01)))
     assert decode(_bad(data)).shared == (0.1, 0.0, 0.0, 0.1, 0.0, 0.01)

@@ -33,6 +33,21 @@ def test_a_snapshot_resumes_the_same_belief_and_a_bad_one_is_refused():
             AgentNode(settings_for(sc, "r2")).resume(bad)
 
 
+def test_a_split_ci_snapshot_keeps_the_independent_part_and_a_broken_one_is_refused():
+    sc = simulate(ScenarioConfig(steps=50, robots=ROBOTS, p=P, fusion="split-ci"), SEED)
+    bus, _ = run_lockstep(sc)
+    snap = bus.nodes["r2"].snapshot()
+    assert snap["fusion"] == "split-ci" and len(snap["shared"]) == 6
+    fresh = AgentNode(settings_for(sc, "r2"))
+    fresh.resume(json.loads(json.dumps(snap)))
+    assert fresh.snapshot() == snap and fresh.filter.fusion.shared() == tuple(snap["shared"])
+    too_big = [10 * v for v in snap["cov"]]  # an independent part larger than the whole
+    for bad in ({k: v for k, v in snap.items() if k != "shared"}, {**snap, "shared": too_big},
+                {**snap, "fusion": "ekf"}):
+        with pytest.raises(ValueError):
+            AgentNode(settings_for(sc, "r2")).resume(bad)
+
+
 def test_a_killed_agent_is_restarted_and_rejoins(runs, tmp_path):
     out = tmp_path / "run"
     p = runs.start(out, "--robots", str(ROBOTS), "--steps", str(STEPS), "--seed", str(SEED), "--p", str(P),

@@ -98,6 +98,11 @@ def _result(method: str, states: np.ndarray, filters: dict[str, RobotFilter],
     )
 
 
+def _start_step(filters: dict[str, RobotFilter]) -> None:
+    for f in filters.values():
+        f.fusion.step_started()
+
+
 def _predict_moving(filters: dict[str, RobotFilter], scenario_step, stationary: str) -> None:
     for odo in scenario_step.odometry:
         if odo.sender != stationary:
@@ -161,6 +166,7 @@ def run_de_ekf(scenario: Scenario, trace: Callable[[FusionEvent], None] | None =
     by_sight = dict.fromkeys(scenario.team, 0)
     for k, step in enumerate(scenario.steps):
         still = step.tick.stationary
+        _start_step(filters)
         _predict_moving(filters, step, still)
         anchor = filters[still].pose
         keys = {r: rank_key(r, f.pose.x_m, f.pose.y_m, anchor.x_m, anchor.y_m) for r, f in filters.items()}
@@ -182,6 +188,7 @@ def run_de_ekf(scenario: Scenario, trace: Callable[[FusionEvent], None] | None =
                     partner = filters[det.target]
                     outcome = f.fuse_robot(partner.pose, partner.cov, det.range_m, det.bearing_rad,
                                            partner.fusion.shared()).value
+                    partner.fusion.given()
                 else:
                     f.skip()
                     outcome = "skipped"
@@ -198,6 +205,7 @@ def _run_unordered(scenario: Scenario, fusion: str) -> MethodResult:
     states = np.empty((len(scenario.steps), len(scenario.team), len(STATE_COLUMNS)))
     for k, step in enumerate(scenario.steps):
         still = step.tick.stationary
+        _start_step(filters)
         _predict_moving(filters, step, still)
         predicted = {r: (f.pose, f.cov, f.fusion.shared()) for r, f in filters.items()}
         for rid, dets in robot_detections_by_observer(step.detections, scenario.team).items():
@@ -207,6 +215,7 @@ def _run_unordered(scenario: Scenario, fusion: str) -> MethodResult:
             for det in dets:
                 pose, cov, shared = predicted[det.target]
                 f.fuse_robot(pose, cov, det.range_m, det.bearing_rad, shared)
+                filters[det.target].fusion.given()
         _record(states, k, scenario.team, filters)
     return _result(decentralized(fusion, ordered=False), states, filters, dict.fromkeys(scenario.team, 0))
 

@@ -145,9 +145,14 @@ class _PerRobot:
                                                  self.config.gate_nis))
                 other.corrected()
                 continue
+            if self.fusion != "ekf" and self._standing(robot, stamp_s):
+                self.counts.skipped[robot] += 1  # the other rules correct the observer only, and an anchor stays
+                continue
             side = corrected_side(tf.cov, other.cov, self._standing(robot, stamp_s), self._standing(target, stamp_s))
             if side is Corrected.OBSERVER or self.fusion != "ekf":
                 outcome = tf.filter.fuse_robot(other.pose, other.cov, range_m, bearing_rad, other.filter.fusion.shared())
+                other.filter.fusion.given()  # no steps on a log: from the next input on
+                other.filter.fusion.step_started()
             else:
                 outcome = other.filter.fuse_seen_by(tf.pose, tf.cov, range_m, bearing_rad)
                 self.counts.corrected_target[robot] += 1
