@@ -254,6 +254,7 @@ def field_rules(cls: type) -> tuple[tuple[str, Callable[[str, Any], Any]], ...]:
 class _Layout(NamedTuple):
     names: tuple[str, ...]  # the fields, in order
     optional: frozenset[str]  # the fields with a default, which a map may leave out
+    defaults: tuple[tuple[str, Any], ...]  # (field, default) of those: left out of the map when at their default
     keys: frozenset[str]  # the keys of its map: the fields, ``kind`` and ``v``
     values: Callable[[Mapping[str, Any]], tuple[Any, ...]]  # a map's values, in field order
 
@@ -268,8 +269,9 @@ def layout(cls: type) -> _Layout:
         names = tuple(name for name, _ in field_rules(cls))
         take = operator.itemgetter(*names)
         values = take if len(names) > 1 else (lambda data: (take(data),))
-        optional = frozenset(f.name for f in fields(cls) if f.default is not MISSING)
-        found = _LAYOUTS[cls] = _Layout(names, optional, frozenset(names) | {"kind", "v"}, values)
+        defaults = tuple((f.name, f.default) for f in fields(cls) if f.default is not MISSING)
+        found = _LAYOUTS[cls] = _Layout(names, frozenset(n for n, _ in defaults), defaults,
+                                        frozenset(names) | {"kind", "v"}, values)
     return found
 
 
@@ -297,6 +299,9 @@ class Message:
         body: dict[str, Any] = {"kind": self.KIND, "v": [SCHEMA_MAJOR, SCHEMA_MINOR]}
         for name, _ in field_rules(type(self)):
             body[name] = getattr(self, name)
+        for name, default in layout(type(self)).defaults:
+            if body[name] == default:
+                del body[name]  # the receiver takes the default: no bytes for it
         return body
 
     def encode(self) -> bytes:

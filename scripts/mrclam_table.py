@@ -27,7 +27,8 @@ from swarmloc.eval.replay import run_replay  # noqa: E402
 
 DEFAULT_LOG = ROOT.parent / "shared" / "data" / "mrclam" / "MRCLAM_Dataset6"
 ROWS = (("dr", "landmarks"), ("l-ekf", "landmarks"), ("de-ekf", "landmarks"), ("de-ekf", "stationary"),
-        ("de-ekf", "schedule"), ("de-ekf", "none"), ("c-ekf", "landmarks"))
+        ("de-ekf", "schedule"), ("de-ekf", "none"), ("de-ci", "landmarks"), ("de-split-ci", "landmarks"),
+        ("de-pairwise", "landmarks"), ("c-ekf", "landmarks"))
 
 
 def main() -> int:
@@ -52,7 +53,7 @@ def main() -> int:
             err = errors(run.states, truth_on_grid(log, run.team, run.stamps_s))
             s = summarize(err)
             where = f"first {span:g} s" if span else f"all {inputs.end_s:.0f} s"
-            policy = anchors if method in ("de-ekf",) else ("landmarks" if method != "dr" else "-")
+            policy = anchors if method.startswith("de-") else ("landmarks" if method != "dr" else "-")
             line = (f"| {label_of(method)} | {policy} | {where} | {s['pos_mean_err_m']:.3f} | {s['pos_rmse_m']:.3f} | "
                     f"{s['yaw_rmse_rad']:.3f} | {s['anees']:.1f} | {sum(run.counts.gated.values())} |")
             if blind:

@@ -117,6 +117,9 @@ def test_a_belief_of_an_older_minor_version_without_shared_numbers_decodes_with_
     old = {k: v for k, v in data.items() if k != "shared"} | {"v": [1, 4]}
     assert decode(_bad(old)).shared == ()
     assert layout(Belief).optional == {"shared"}
+    # At its default it is left out: the paper's rule sends the bytes of 1.4.
+    plain = Belief("r2", 0.05, 0, "r1", 0.5, 1.5, -2.0, 0.3, COV)
+    assert "shared" not in plain.to_map() and decode(plain.encode()) == plain
     for bad, why in (([0.1, math.nan], "shared\\[1\\] must be finite"), ("abc", "shared must be a list"),
                      ([0.0] * (MAX_SHARED_NUMBERS + 1), "at most")):
         with pytest.raises(ProtocolError, match=why):
