@@ -39,7 +39,7 @@ from swarmloc.eval.plots import plot_error_vs_p, plot_nees_over_time  # noqa: E4
 SWEEP_P = (0.1, 0.2, 0.5, 1.0)
 SWEEP_METHODS = ("de-ekf", "de-ci-unordered", "de-split-ci-unordered", "de-pairwise", "c-ekf")
 ORDER_METHODS = ("de-ekf", "de-ekf-unordered", "de-ci", "de-ci-unordered", "de-split-ci", "de-split-ci-unordered",
-                 "de-pairwise", "c-ekf")
+                 "de-pairwise", "de-pairwise-ordered", "c-ekf")
 VARIANTS = {
     "N = 10": {"robots": 10},
     "N = 20": {"robots": 20},
