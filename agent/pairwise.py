@@ -36,8 +36,9 @@ import numpy as np
 
 from agent.ekf import Correction, Outcome
 from agent.filter import RobotFilter
-from agent.joint import Mat, cov3_to_matrix, joseph_update, observer_jacobian, target_jacobian
-from agent.models import Cov3, MotionStep, Pose, cov3_of, range_bearing, wrap_angle_rad
+from agent.joint import Mat, cov3_to_matrix, update_detection
+from agent.models import Cov3, MotionStep, Pose, cov3_of
+from protocol.messages import is_psd3
 
 
 class PairwiseFactors:
@@ -99,19 +100,15 @@ def pair_fuse(
     """The observer's detection of the target, fused into both, in place."""
     i, j = observer.robot_id, target.robot_id
     fi, fj = factors_of(observer), factors_of(target)
-    try:
-        rb = range_bearing(observer.pose, target.pose.x_m, target.pose.y_m)
-    except ValueError:
-        return Outcome.DEGENERATE
     x = np.array([*observer.pose, *target.pose])
     p_i, p_j = cov3_to_matrix(observer.cov), cov3_to_matrix(target.cov)
     cross = fi[j] @ fj[i].T
     p = np.block([[p_i, cross], [cross.T, p_j]])
-    h = np.hstack([observer_jacobian(rb), target_jacobian(rb)])
-    innovation = np.array([range_m - rb.range_m, wrap_angle_rad(bearing_rad - rb.bearing_rad)])
-    outcome, _ = joseph_update(x, p, h, innovation, np.diag([var_range_m2, var_bearing_rad2]), gate_nis, [2, 5])
+    outcome = update_detection(x, p, 0, 1, range_m, bearing_rad, var_range_m2, var_bearing_rad2, gate_nis)
     if outcome is not Outcome.FUSED:
         return outcome
+    if not (is_psd3(*cov3_of(list(p[:3, :3].ravel()))) and is_psd3(*cov3_of(list(p[3:, 3:].ravel())))):
+        return Outcome.DEGENERATE  # rounding broke a covariance: keep the priors
     for f, factors, old, k, other in ((observer, fi, p_i, 0, j), (target, fj, p_j, 3, i)):
         new = p[k : k + 3, k : k + 3]
         carry = np.linalg.solve(old.T, new.T).T  # S_ii+ S_ii^-1
