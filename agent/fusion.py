@@ -33,8 +33,8 @@ import math
 from typing import Protocol
 
 from agent.ekf import Correction, Outcome, position_block, update_range_bearing
-from protocol.messages import is_psd3
 from agent.models import Cov2, Cov3, MotionStep, Pose, propagate_cov
+from protocol.messages import is_psd3
 
 # Golden-section search of w in [W_MIN, 1 - W_MIN]: 24 steps narrow it to 1e-5.
 W_MIN = 1e-4
@@ -90,12 +90,6 @@ class FusionRule(Protocol):
         ...
 
 
-def det3(c: Cov3) -> float:
-    """The determinant of a symmetric 3x3 matrix given by its upper triangle."""
-    a, b, cc, d, e, f = c
-    return a * (d * f - e * e) - b * (b * f - e * cc) + cc * (b * e - d * cc)
-
-
 def congruence(t: tuple[float, ...], c: Cov3) -> Cov3:
     """A C A^T, with A row-major and C symmetric (upper triangle)."""
     a00, a01, a02, a10, a11, a12, a20, a21, a22 = t
@@ -113,12 +107,37 @@ def congruence(t: tuple[float, ...], c: Cov3) -> Cov3:
     )
 
 
-def _mix3(dependent: Cov3, scale: float, independent: Cov3) -> Cov3:
-    return tuple(scale * p + q for p, q in zip(dependent, independent))  # type: ignore[return-value]
+def _mix(dependent: tuple[float, ...], scale: float, independent: tuple[float, ...]) -> tuple[float, ...]:
+    """scale * dependent + independent, term by term (upper triangles)."""
+    return tuple(scale * p + q for p, q in zip(dependent, independent))
 
 
-def _mix2(dependent: Cov2, scale: float, independent: Cov2) -> Cov2:
-    return tuple(scale * p + q for p, q in zip(dependent, independent))  # type: ignore[return-value]
+def _intersect(
+    own_pose: Pose,
+    own_dependent: Cov3,
+    own_independent: Cov3,
+    partner_pose: Pose,
+    partner_dependent_xy: Cov2,
+    partner_independent_xy: Cov2,
+    range_m: float,
+    bearing_rad: float,
+    var_range_m2: float,
+    var_bearing_rad2: float,
+    noise_dependent: bool,
+    gate_nis: float,
+) -> Correction:
+    """The observer's update with the dependent parts inflated, ours by 1 / w and
+    the partner's (with the sensor noise if ``noise_dependent``) by 1 / (1 - w),
+    at the w of least trace; gated only at that w."""
+    def update(w: float, gate: float) -> Correction:
+        u = 1.0 / (1.0 - w)
+        q = u if noise_dependent else 1.0
+        return update_range_bearing(own_pose, _mix(own_dependent, 1.0 / w, own_independent),  # type: ignore[arg-type]
+                                    partner_pose.x_m, partner_pose.y_m,
+                                    _mix(partner_dependent_xy, u, partner_independent_xy),  # type: ignore[arg-type]
+                                    range_m, bearing_rad, var_range_m2 * q, var_bearing_rad2 * q, gate)
+
+    return update(_minimising_w(lambda w: _cost(update(w, math.inf))), gate_nis)
 
 
 def _minimising_w(cost) -> float:  # type: ignore[no-untyped-def]
@@ -200,16 +219,9 @@ class CovarianceIntersection(IndependentEkf):
         var_bearing_rad2: float,
         gate_nis: float,
     ) -> Correction:
-        partner_xy = position_block(partner_cov)
-
-        def update(w: float, gate: float) -> Correction:
-            u = 1.0 / (1.0 - w)
-            return update_range_bearing(own_pose, _mix3(own_cov, 1.0 / w, (0.0,) * 6), partner_pose.x_m,
-                                        partner_pose.y_m, _mix2(partner_xy, u, (0.0,) * 3), range_m, bearing_rad,
-                                        var_range_m2 * u, var_bearing_rad2 * u, gate)
-
-        w = _minimising_w(lambda w: _cost(update(w, math.inf)))
-        return update(w, gate_nis)
+        # Nothing is known independent: all of both, and the sensor noise with the partner's part.
+        return _intersect(own_pose, own_cov, (0.0,) * 6, partner_pose, position_block(partner_cov), (0.0,) * 3,
+                          range_m, bearing_rad, var_range_m2, var_bearing_rad2, True, gate_nis)
 
 
 class SplitCovarianceIntersection:
@@ -228,8 +240,7 @@ class SplitCovarianceIntersection:
     def restore(self, shared: tuple[float, ...], cov: Cov3) -> None:
         if len(shared) != 6:
             raise ValueError(f"rule {self.name} keeps 6 numbers, got {len(shared)}")
-        dependent = tuple(p - q for p, q in zip(cov, shared))
-        if not (is_psd3(*shared) and is_psd3(*dependent)):
+        if not (is_psd3(*shared) and is_psd3(*_mix(shared, -1.0, cov))):
             raise ValueError(f"rule {self.name}: the independent part is not a covariance within the whole")
         self.independent = shared  # type: ignore[assignment]
 
@@ -267,17 +278,10 @@ class SplitCovarianceIntersection:
         if len(partner_shared) != 6:
             raise ValueError(f"split-ci needs the partner's independent covariance (6 numbers), got {len(partner_shared)}")
         own_ind = self.independent
-        own_dep = tuple(p - q for p, q in zip(own_cov, own_ind))
         partner_ind = position_block(partner_shared)  # type: ignore[arg-type]
-        partner_dep = tuple(p - q for p, q in zip(position_block(partner_cov), partner_ind))
-
-        def update(w: float, gate: float) -> Correction:
-            return update_range_bearing(own_pose, _mix3(own_dep, 1.0 / w, own_ind), partner_pose.x_m,  # type: ignore[arg-type]
-                                        partner_pose.y_m, _mix2(partner_dep, 1.0 / (1.0 - w), partner_ind),  # type: ignore[arg-type]
-                                        range_m, bearing_rad, var_range_m2, var_bearing_rad2, gate)
-
-        w = _minimising_w(lambda w: _cost(update(w, math.inf)))
-        c = update(w, gate_nis)
+        c = _intersect(own_pose, _mix(own_ind, -1.0, own_cov), own_ind, partner_pose,  # type: ignore[arg-type]
+                       _mix(partner_ind, -1.0, position_block(partner_cov)), partner_ind,  # type: ignore[arg-type]
+                       range_m, bearing_rad, var_range_m2, var_bearing_rad2, False, gate_nis)
         self.corrected(c)  # what came in is marked correlated
         return c
 

@@ -631,8 +631,7 @@ class AgentNode:
             kept = self._anchor_belief
             for target, dets in self._work.detections.items():
                 if target == still and kept is not None and kept[0] == period:
-                    # The anchor gave it, so no part of it is independent any more (agent.fusion, given).
-                    self._work.answers[target] = dataclasses.replace(kept[1], shared=given_away(kept[1].shared))
+                    self._work.answers[target] = kept[1]
                     self.counters.anchor_reused += len(dets)
                 else:
                     out.append(Send(REQUEST, target, BeliefRequest(self.me, stamp, k, target, key.distance_m)))
@@ -764,5 +763,8 @@ class AgentNode:
             return self._finalize(now_s) if w.answered() else []
         w.answers[msg.sender] = msg
         if isinstance(msg, Belief) and msg.sender == w.anchor:
-            self._anchor_belief = (self.period_of(w.step), msg)
+            # Kept for the period, fused again: the anchor gave it, so no part of
+            # it is independent any more (agent.fusion.given_away).
+            kept = dataclasses.replace(msg, shared=given_away(msg.shared)) if msg.shared else msg
+            self._anchor_belief = (self.period_of(w.step), kept)
         return self._finalize(now_s) if w.answered() else []

@@ -66,6 +66,8 @@ def test_lockstep_swarm_equals_the_in_process_reference(runs, tmp_path, p):
     assert t["inter_agent_messages"] <= 2 * t["detections"] + 1000 // 100
     run = json.loads((out / "run.json").read_text())
     assert run["key_prefix"] == "swarmloc/team" and run["zenoh"]["connect_endpoints_for_clients"]
+    for plot in ("trajectory", "errors_over_time", "nees_over_time"):
+        assert (out / "plots" / f"{plot}.png").stat().st_size > 0, plot
     # No tap, so no clock seen: the stationary robot of each step comes from the schedule.
     rows = list(csv.DictReader((out / "transport_per_step.csv").open()))
     stood = [step.tick.stationary for step in simulate(ScenarioConfig(p=p), 3).steps]

@@ -27,9 +27,9 @@ import numpy as np
 
 from agent.ekf import Outcome
 from agent.filter import RobotFilter
-from agent.fusion import make_rule
+from agent.fusion import FusionRule, make_rule
 from agent.pairwise import PairwiseFactors, pair_fuse
-from agent.models import COV3_FIELDS, Pose, cov3_of, motion_step
+from agent.models import COV3_FIELDS, Cov3, Pose, cov3_of, motion_step
 from agent.ordering import RankKey, correction_order, may_fuse, rank_key, sight_gaps_sigma, unasked_by_sight
 from protocol.messages import Detection
 from simhub.scenario import Scenario
@@ -70,11 +70,17 @@ class MethodResult:
     degenerate: dict[str, int] = field(default_factory=dict)
 
 
+def rule_for(fusion: str, robot_id: str, team: tuple[str, ...], prior_cov: Cov3) -> FusionRule:
+    """One robot's fusion rule: one of ``agent.fusion.FUSION_RULES``, or ``pairwise``."""
+    return PairwiseFactors(robot_id, team) if fusion == "pairwise" else make_rule(fusion, prior_cov)
+
+
 def _filters(scenario: Scenario, fusion: str = "ekf") -> dict[str, RobotFilter]:
     config = scenario.config
     control, measurement = config.control_noise(), config.measurement_noise()
     return {prior.sender: RobotFilter(prior.sender, Pose(prior.x_m, prior.y_m, prior.yaw_rad), cov3_of(prior.cov),
-                                      control, measurement, config.gate_nis, make_rule(fusion, cov3_of(prior.cov)))
+                                      control, measurement, config.gate_nis,
+                                      rule_for(fusion, prior.sender, scenario.team, cov3_of(prior.cov)))
             for prior in scenario.priors}
 
 
@@ -226,11 +232,9 @@ def run_de_pairwise(scenario: Scenario, ordered: bool = False) -> MethodResult:
     in the order the detections come, as C-EKF takes them. ``ordered``: only
     the detections the near-to-far order lets a moving observer fuse."""
     config = scenario.config
-    control, measurement = config.control_noise(), config.measurement_noise()
+    measurement = config.measurement_noise()
     team = scenario.team
-    filters = {prior.sender: RobotFilter(prior.sender, Pose(prior.x_m, prior.y_m, prior.yaw_rad), cov3_of(prior.cov),
-                                         control, measurement, config.gate_nis, PairwiseFactors(prior.sender, team))
-               for prior in scenario.priors}
+    filters = _filters(scenario, "pairwise")
     counts = {o: dict.fromkeys(team, 0) for o in Outcome}
     states = np.empty((len(scenario.steps), len(team), len(STATE_COLUMNS)))
     for k, step in enumerate(scenario.steps):

@@ -119,6 +119,14 @@ def plot_nees_over_time(
     plt.close(fig)
 
 
+def write_plots(folder: Path, results: Sequence[SeedResult], methods: Sequence[str], bounds: tuple[float, float]) -> None:
+    """A run folder's plots: the first seed's trajectory, errors and NEES over time."""
+    folder.mkdir(parents=True, exist_ok=True)
+    plot_trajectory(folder / "trajectory.png", results[0])
+    plot_errors_over_time(folder / "errors_over_time.png", results, methods)
+    plot_nees_over_time(folder / "nees_over_time.png", results, methods, bounds)
+
+
 def plot_error_vs_p(path: Path, rows: list[dict], n_seeds: int) -> None:
     """Mean position error against detection probability p (paper, Fig. 6)."""
     plt = _pyplot()

@@ -30,15 +30,14 @@ import numpy as np
 from agent.anchors import Corrected, DutyRoster, DutyWatch, StillnessDetector, corrected_side
 from agent.ekf import Outcome
 from agent.filter import RobotFilter
-from agent.fusion import FusionRule, make_rule
-from agent.pairwise import PairwiseFactors, pair_fuse
+from agent.pairwise import pair_fuse
 from agent.models import Cov3, Pose, cov3_of
 from agent.timeline import TimedFilter
 from simhub.mrclam import Landmark
 from simhub.replay import FRAME, ReplayConfig, ReplayError, ReplayInputs
 from agent import joint
 from swarmloc.eval.catalog import METHODS
-from swarmloc.eval.methods import STATE_COLUMNS
+from swarmloc.eval.methods import STATE_COLUMNS, rule_for
 
 LOG_METHODS = ("dr", "l-ekf", "de-ekf", "de-ci", "de-split-ci", "de-pairwise", "c-ekf")
 
@@ -93,14 +92,10 @@ class _PerRobot:
         self.use_robots = bool(self.fusion)
         self.use_landmarks = method == "l-ekf" or (self.use_robots and config.anchors == "landmarks")
         control, measurement = config.control_noise(), config.measurement_noise()
-
-        def rule(rid: str) -> FusionRule:
-            if self.fusion == "pairwise":
-                return PairwiseFactors(rid, inputs.team)
-            return make_rule(self.fusion or "ekf", config.initial_cov())
         self.filters: dict[str, TimedFilter] = {
             rid: TimedFilter(RobotFilter(rid, s.pose, config.initial_cov(), control, measurement, config.gate_nis,
-                                         rule(rid)), s.stamp_s)
+                                         rule_for(self.fusion or "ekf", rid, inputs.team, config.initial_cov())),
+                             s.stamp_s)
             for rid, s in inputs.starts.items()}
         self.still = {rid: StillnessDetector() for rid in self.filters}
         # The agents' team: the robots that start (one that never does has no agent).

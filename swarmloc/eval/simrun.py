@@ -11,13 +11,7 @@ from typing import Sequence
 from simhub.config import ScenarioConfig
 from swarmloc import __version__
 from swarmloc.eval.evaluate import aggregate, run_seeds, sweep_p
-from swarmloc.eval.plots import (
-    matplotlib_available,
-    plot_error_vs_p,
-    plot_errors_over_time,
-    plot_nees_over_time,
-    plot_trajectory,
-)
+from swarmloc.eval.plots import matplotlib_available, plot_error_vs_p, write_plots
 from swarmloc.eval.progress import Progress
 from swarmloc.eval.tum import write_tum
 from swarmloc.eval.report import (
@@ -98,12 +92,8 @@ def run_sim(req: SimRequest) -> dict:
             write_errors(out / "errors" / f"{m}.csv", results, m)
         write_seed_tum(out / "tum", results[0], req.methods)
     if want_plots:
-        plots = out / "plots"
-        plots.mkdir(exist_ok=True)
-        plot_trajectory(plots / "trajectory.png", results[0])
-        plot_errors_over_time(plots / "errors_over_time.png", results, req.methods)
         lo, hi = next(iter(methods.values()))["anees_bounds_95"]
-        plot_nees_over_time(plots / "nees_over_time.png", results, req.methods, (lo, hi))
+        write_plots(out / "plots", results, req.methods, (lo, hi))
     return summary
 
 

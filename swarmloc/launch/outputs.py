@@ -18,6 +18,7 @@ from agent.histogram import LatencyHistogram
 from swarmloc.eval.catalog import decentralized
 from swarmloc.eval.evaluate import SeedResult, aggregate, method_seed_result
 from swarmloc.eval.methods import MethodResult
+from swarmloc.eval.plots import matplotlib_available, write_plots
 from swarmloc.eval.report import markdown_table, write_estimates, write_json, write_truth
 from swarmloc.launch.collector import Collector
 
@@ -159,6 +160,9 @@ def write_run_folder(out: Path, summary: dict[str, Any], seed_result: SeedResult
     (out / "estimates").mkdir(exist_ok=True)
     for method in seed_result.methods:
         write_estimates(out / "estimates" / f"{method}.csv", [seed_result], method)
+    if matplotlib_available():  # the [plot] extra, which scripts/run installs
+        write_plots(out / "plots", [seed_result], list(seed_result.methods),
+                    next(iter(summary["methods"].values()))["anees_bounds_95"])
     write_truth(out / "truth.csv", [seed_result])
     write_transport_per_step(out / "transport_per_step.csv", col, tapped)
 
