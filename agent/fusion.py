@@ -308,6 +308,17 @@ FUSION_RULES: dict[str, str] = {
 }
 
 
+# The pairwise rule (agent.pairwise) corrects both robots of a detection with one joint
+# update: not a rule of the observer alone, so not in FUSION_RULES. Time-stamped agents
+# (agent.timed) and the in-process methods run it.
+PAIRWISE = "pairwise"
+ALL_FUSION_RULES: dict[str, str] = {
+    **FUSION_RULES,
+    PAIRWISE: "pairwise cross-covariance factors, both robots corrected by one joint update (Luft et al. 2018; "
+              "time-stamped agents and in process)",
+}
+
+
 def make_rule(name: str, prior_cov: Cov3) -> FusionRule:
     """The rule called ``name`` for one robot whose prior covariance is ``prior_cov``."""
     if name == IndependentEkf.name:

@@ -22,20 +22,23 @@ meets can rebuild its own 6x6 joint covariance from what the two hold.
 A landmark update of i alone (A = I - K H) moves its cross-covariances
 exactly: s_il <- A s_il. So does a prediction (A = G).
 
-Messages: the pair's exchange only. The observer needs the target's X_j,
-S_jj and s_ji (3 + 6 + 9 numbers); the target needs its own corrected X_j,
-S_jj (9 numbers), so a request that carries the observer's side and the
-measurement, answered by the result, is two messages per detection. This
-module is the maths of it (the pair update in numpy); the runtime does not
-run it yet.
+Messages: the pair's exchange only. ``pair_update`` is pure, so each robot
+of the pair computes the same update from the same numbers: the observer
+sends its side (X_i, S_ii, s_ij) with the measurement, the target computes
+the update, applies its half and answers with its side as it was (X_j, S_jj,
+s_ji), and the observer computes it again and applies its own half: two
+messages per detection (Seen and Answer, ``agent.timed``).
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 
 from agent.ekf import Correction, Outcome
 from agent.filter import RobotFilter
+from agent.fusion import PAIRWISE
 from agent.joint import Mat, cov3_to_matrix, update_detection
 from agent.models import Cov3, MotionStep, Pose, cov3_of
 from protocol.messages import is_psd3
@@ -47,7 +50,7 @@ class PairwiseFactors:
     one robot alone (predictions, landmarks); a detection goes through
     ``pair_fuse``, which corrects both robots."""
 
-    name = "pairwise"
+    name = PAIRWISE
     shared_size = 0
 
     def __init__(self, robot_id: str, team: tuple[str, ...]) -> None:
@@ -81,11 +84,72 @@ class PairwiseFactors:
         raise TypeError("the pairwise rule corrects both robots: use agent.pairwise.pair_fuse")
 
 
+def factor_matrix(numbers: tuple[float, ...]) -> Mat:
+    """A factor as a message carries it (row-major, 9 numbers) as a matrix."""
+    return np.array(numbers, dtype=float).reshape(3, 3)
+
+
 def factors_of(f: RobotFilter) -> dict[str, Mat]:
     rule = f.fusion
     if not isinstance(rule, PairwiseFactors):
         raise TypeError(f"robot {f.robot_id} does not run the pairwise rule")
     return rule.factors
+
+
+class PairUpdate(NamedTuple):
+    """One detection's update of a pair: both robots' new beliefs and the
+    pair's new cross-covariance S_ij+ (rows the observer's), when FUSED;
+    otherwise the outcome alone matters (nothing is to be applied)."""
+
+    outcome: Outcome
+    observer: tuple[Pose, Cov3]
+    target: tuple[Pose, Cov3]
+    cross: Mat
+
+
+def pair_update(
+    observer_pose: Pose,
+    observer_cov: Cov3,
+    observer_factor: Mat,
+    target_pose: Pose,
+    target_cov: Cov3,
+    target_factor: Mat,
+    range_m: float,
+    bearing_rad: float,
+    var_range_m2: float,
+    var_bearing_rad2: float,
+    gate_nis: float,
+) -> PairUpdate:
+    """The joint EKF update of the pair for the observer's detection of the
+    target, with S_ij = s_ij s_ji^T (``observer_factor`` is s_ij, ``target_factor``
+    s_ji). Pure: either robot, given the other's side, computes the same."""
+    x = np.array([*observer_pose, *target_pose])
+    cross = observer_factor @ target_factor.T
+    p = np.block([[cov3_to_matrix(observer_cov), cross], [cross.T, cov3_to_matrix(target_cov)]])
+    outcome = update_detection(x, p, 0, 1, range_m, bearing_rad, var_range_m2, var_bearing_rad2, gate_nis)
+    if outcome is Outcome.FUSED:
+        new_i, new_j = cov3_of(list(p[:3, :3].ravel())), cov3_of(list(p[3:, 3:].ravel()))
+        if not (is_psd3(*new_i) and is_psd3(*new_j)):
+            outcome = Outcome.DEGENERATE  # rounding broke a covariance: keep the priors
+        else:
+            return PairUpdate(outcome, (Pose(float(x[0]), float(x[1]), float(x[2])), new_i),
+                              (Pose(float(x[3]), float(x[4]), float(x[5])), new_j), p[:3, 3:].copy())
+    return PairUpdate(outcome, (observer_pose, observer_cov), (target_pose, target_cov), cross)
+
+
+def apply_pair_update(f: RobotFilter, update: PairUpdate, partner: str, observer: bool) -> None:
+    """Apply a FUSED pair update to one of its two robots (``observer``: the
+    one that detected): its new belief, the factor with the partner (s_ij =
+    S_ij+ for the observer, s_ji = I for the target), and every other factor
+    carried by S_ii+ S_ii^-1."""
+    factors = factors_of(f)
+    pose, cov = update.observer if observer else update.target
+    carry = np.linalg.solve(cov3_to_matrix(f.cov).T, cov3_to_matrix(cov).T).T  # S_ii+ S_ii^-1
+    for l, s in factors.items():
+        if l != partner:
+            factors[l] = carry @ s
+    factors[partner] = update.cross.copy() if observer else np.eye(3)
+    f.pose, f.cov = pose, cov
 
 
 def pair_fuse(
@@ -99,24 +163,9 @@ def pair_fuse(
 ) -> Outcome:
     """The observer's detection of the target, fused into both, in place."""
     i, j = observer.robot_id, target.robot_id
-    fi, fj = factors_of(observer), factors_of(target)
-    x = np.array([*observer.pose, *target.pose])
-    p_i, p_j = cov3_to_matrix(observer.cov), cov3_to_matrix(target.cov)
-    cross = fi[j] @ fj[i].T
-    p = np.block([[p_i, cross], [cross.T, p_j]])
-    outcome = update_detection(x, p, 0, 1, range_m, bearing_rad, var_range_m2, var_bearing_rad2, gate_nis)
-    if outcome is not Outcome.FUSED:
-        return outcome
-    if not (is_psd3(*cov3_of(list(p[:3, :3].ravel()))) and is_psd3(*cov3_of(list(p[3:, 3:].ravel())))):
-        return Outcome.DEGENERATE  # rounding broke a covariance: keep the priors
-    for f, factors, old, k, other in ((observer, fi, p_i, 0, j), (target, fj, p_j, 3, i)):
-        new = p[k : k + 3, k : k + 3]
-        carry = np.linalg.solve(old.T, new.T).T  # S_ii+ S_ii^-1
-        for l, s in factors.items():
-            if l != other:
-                factors[l] = carry @ s
-        f.pose = Pose(float(x[k]), float(x[k + 1]), float(x[k + 2]))
-        f.cov = cov3_of(list(new.ravel()))
-    fi[j] = p[:3, 3:].copy()
-    fj[i] = np.eye(3)
-    return outcome
+    u = pair_update(observer.pose, observer.cov, factors_of(observer)[j], target.pose, target.cov,
+                    factors_of(target)[i], range_m, bearing_rad, var_range_m2, var_bearing_rad2, gate_nis)
+    if u.outcome is Outcome.FUSED:
+        apply_pair_update(observer, u, j, observer=True)
+        apply_pair_update(target, u, i, observer=False)
+    return u.outcome

@@ -49,7 +49,9 @@ from typing import Mapping, NamedTuple
 from agent.anchors import ANCHOR_POLICIES, DUTY_S, Corrected, DutyRoster, DutyWatch, StillnessDetector, corrected_side
 from agent.ekf import CHI2_2DOF_999, Outcome
 from agent.filter import ControlNoise, MeasurementNoise, RobotFilter
-from agent.models import Pose, cov3_of, rowmajor_of
+from agent.fusion import PAIRWISE, IndependentEkf
+from agent.models import Cov3, Pose, cov3_of, rowmajor_of
+from agent.pairwise import PairwiseFactors, apply_pair_update, factor_matrix, factors_of, pair_update
 from agent.node import ESTIMATE, READY, REPLY, REQUEST, Send
 from agent.timeline import DEFAULT_HISTORY_S, TimedFilter
 from protocol import rejections as rj
@@ -62,6 +64,9 @@ DUTY = Leaf.DUTY  # the channel of this robot's standing duties, for its control
 MAX_INPUT_GAP_S = 600.0
 # The most grid beliefs published at once; the older ones of a longer gap are skipped.
 MAX_SAMPLES_AT_ONCE = 100
+# The fusion rules of time-stamped agents: the paper's, and the pairwise rule, whose one
+# joint update per detection the target computes from the Seen and the observer from the Answer.
+TIMED_FUSION_RULES = (IndependentEkf.name, PAIRWISE)
 
 
 class LandmarkPosition(NamedTuple):
@@ -92,6 +97,9 @@ class TimedSettings:
     duty_s: float = DUTY_S
     max_buffered_inputs: int = 100_000
     observers: tuple[str, ...] = ()
+    # TIMED_FUSION_RULES: "ekf", the paper's update of one robot of the two; "pairwise",
+    # both robots corrected by one joint update (agent.pairwise).
+    fusion: str = "ekf"
 
     def __post_init__(self) -> None:
         if self.robot_id not in self.team:
@@ -100,6 +108,8 @@ class TimedSettings:
             raise ValueError(f"the team lists a robot twice: {list(self.team)}")
         if self.anchors not in ANCHOR_POLICIES:
             raise ValueError(f"anchors must be one of {', '.join(ANCHOR_POLICIES)}, got {self.anchors!r}")
+        if self.fusion not in TIMED_FUSION_RULES:
+            raise ValueError(f"time-stamped agents fuse by {' or '.join(TIMED_FUSION_RULES)}, got {self.fusion!r}")
 
 
 @dataclass
@@ -115,6 +125,7 @@ class TimedCounters:
     skipped_not_started: int = 0  # a teammate that had not started, or no longer held its belief of then
     skipped_timeout: int = 0
     skipped_lost: int = 0
+    skipped_rule: int = 0  # the teammate runs another fusion rule: neither robot corrected (also logged)
     unknown_targets: int = 0  # detections of neither a landmark we know nor a teammate
     landmarks_unused: int = 0  # landmark detections under a policy other than landmarks
     too_old: int = 0  # inputs stamped before the filter: dropped
@@ -126,7 +137,7 @@ class TimedCounters:
 
     @property
     def skipped(self) -> int:
-        return self.skipped_not_started + self.skipped_timeout + self.skipped_lost
+        return self.skipped_not_started + self.skipped_timeout + self.skipped_lost + self.skipped_rule
 
 
 @dataclass
@@ -164,6 +175,7 @@ class TimedAgentNode:
         self._seen: set[str] = set()
         self._observers_seen: set[str] = set()
         self._lost: set[str] = set()
+        self._pairwise = settings.fusion == PAIRWISE
 
     # --- what the transport asks -------------------------------------------------------
 
@@ -283,8 +295,9 @@ class TimedAgentNode:
             return self._reject(rj.MISADDRESSED, f"prior of {msg.sender!r} sent to {self.me!r}")
         if self.filter is None:
             s = self.settings
+            rule = PairwiseFactors(self.me, s.team) if self._pairwise else IndependentEkf()
             self.filter = TimedFilter(RobotFilter(self.me, Pose(msg.x_m, msg.y_m, msg.yaw_rad), cov3_of(msg.cov),
-                                                  s.control_noise, s.measurement_noise, s.gate_nis),
+                                                  s.control_noise, s.measurement_noise, s.gate_nis, rule),
                                       msg.stamp_s, s.history_s)
             self._next_sample = math.floor(msg.stamp_s / s.sample_period_s)
         out = self._ready_message() if self.ready else []
@@ -434,8 +447,9 @@ class TimedAgentNode:
             timeout = self.settings.reply_timeout_s
             w.deadline_s = None if timeout is None else now_s + timeout
             p = tf.pose
+            factor = tuple(factors_of(tf.filter)[target].ravel().tolist()) if self._pairwise else ()
             seen = Seen(self.me, t, target, range_m, bearing_rad, p.x_m, p.y_m, p.yaw_rad, rowmajor_of(tf.cov),
-                        self._standing(t))
+                        self._standing(t), factor)
             return [Send(REQUEST, target, seen)]
         self._work = None
         tf.corrected()
@@ -452,7 +466,11 @@ class TimedAgentNode:
             return []
         tf = self.filter
         assert tf is not None
-        if msg.corrects == "observer":
+        if msg.corrects != "none" and (msg.corrects == "both") != self._pairwise:
+            self._other_rule(msg.sender)
+        elif msg.corrects == "both":
+            self._count(self._take_pair_half(msg, *self._measurement_of(w)))
+        elif msg.corrects == "observer":
             self._count(tf.filter.fuse_robot(Pose(msg.x_m, msg.y_m, msg.yaw_rad), cov3_of(msg.cov),
                                              *self._measurement_of(w)))
         elif msg.corrects == "target":
@@ -463,6 +481,28 @@ class TimedAgentNode:
         w.waiting_for = None
         w.deadline_s = None
         return self._continue(now_s)
+
+    def _other_rule(self, teammate: str, observer: bool = True) -> None:
+        """A teammate on another fusion rule: as the observer, the detection is
+        skipped; as the target, its Seen is rejected (and answered ``none``)."""
+        if observer:
+            self.counters.skipped_rule += 1
+        else:
+            self.counters.rejected += 1
+        self.log.append((rj.INCONSISTENT, f"{teammate!r} runs another fusion rule than ours "
+                                          f"({self.settings.fusion}): the detection corrects neither robot"))
+
+    def _take_pair_half(self, msg: Answer, range_m: float, bearing_rad: float) -> Outcome:
+        """The observer's half of the pair update the target computed and applied:
+        the same update, from the same numbers (ours as we sent them, the target's
+        as it gave them)."""
+        f = self.filter.filter  # type: ignore[union-attr]
+        var_r, var_b = f.measurement_noise.variances(range_m)
+        u = pair_update(f.pose, f.cov, factors_of(f)[msg.sender], Pose(msg.x_m, msg.y_m, msg.yaw_rad),
+                        cov3_of(msg.cov), factor_matrix(msg.factor), range_m, bearing_rad, var_r, var_b, f.gate_nis)
+        if u.outcome is Outcome.FUSED:
+            apply_pair_update(f, u, msg.sender, observer=True)
+        return u.outcome
 
     @staticmethod
     def _measurement_of(w: _FrameWork) -> tuple[float, float]:
@@ -498,6 +538,32 @@ class TimedAgentNode:
             out += self._answer(req)
         return out
 
+    def _answer_pair(self, req: Seen, observer_pose: Pose, observer_cov: Cov3, late: bool) -> list[Send]:
+        """The pairwise rule's joint update, computed here from the Seen and our
+        belief (the current one if the Seen is late, as ``fuse_seen_by`` takes it),
+        applied to us; the Answer gives our side as it was, for the observer's half."""
+        tf = self.filter
+        assert tf is not None
+        if not (self._pairwise and req.factor):
+            self._other_rule(req.sender, observer=False)
+            return [self._answer_none(req)]
+        f = tf.filter
+        pose, cov, factor = f.pose, f.cov, factors_of(f)[req.sender]
+        var_r, var_b = f.measurement_noise.variances(req.range_m)
+        u = pair_update(observer_pose, observer_cov, factor_matrix(req.factor), pose, cov, factor, req.range_m,
+                        req.bearing_rad, var_r, var_b, f.gate_nis)
+        given = tuple(factor.ravel().tolist())
+        if u.outcome is Outcome.FUSED:
+            apply_pair_update(f, u, req.sender, observer=False)
+            tf.corrected()
+            self.counters.corrected_by_teammates += 1
+            self.counters.corrected_late += late
+        out = [Send(REPLY, req.sender, Answer(self.me, req.stamp_s, req.sender, "both", u.outcome.value, pose.x_m,
+                                              pose.y_m, pose.yaw_rad, rowmajor_of(cov), given))]
+        if self._work is None and u.outcome is Outcome.FUSED:
+            out.append(self._estimate(tf.stamp_s))
+        return out
+
     def _answer_none(self, req: Seen) -> Send:
         f = self.filter
         pose, cov = (f.pose, f.cov) if f is not None else (Pose(0.0, 0.0, 0.0), (0.0,) * 6)
@@ -520,6 +586,8 @@ class TimedAgentNode:
                 return out + [self._answer_none(req)]
         observer_pose = Pose(req.x_m, req.y_m, req.yaw_rad)
         observer_cov = cov3_of(req.cov)
+        if self._pairwise or req.factor:
+            return out + self._answer_pair(req, observer_pose, observer_cov, late)
         side = corrected_side(observer_cov, at_t[1], req.standing, self._standing(t))
         if side is Corrected.OBSERVER:
             pose, cov = at_t

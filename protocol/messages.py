@@ -26,8 +26,9 @@ import msgpack
 from protocol.ids import SIMHUB, IdError, validate_robot_id
 
 SCHEMA_MAJOR = 1
-SCHEMA_MINOR = 5  # 1.1: Sensors; 1.2: time-stamped inputs (Motion, Frame, Through, Seen, Answer, Duty); 1.3: End;
-# 1.4: Missed; 1.5: Belief.shared (optional: a field with a default may be left out)
+SCHEMA_MINOR = 6  # 1.1: Sensors; 1.2: time-stamped inputs (Motion, Frame, Through, Seen, Answer, Duty); 1.3: End;
+# 1.4: Missed; 1.5: Belief.shared (optional: a field with a default may be left out);
+# 1.6: Seen.factor, Answer.factor and corrects "both" (the pairwise rule)
 
 # Tolerances for covariance checks on decode: values come from filters that
 # keep symmetry by construction, so only rounding is forgiven.
@@ -234,7 +235,7 @@ Numbers = Annotated[tuple[float, ...], numbers]
 REFUSAL_REASONS = ("order", "stale", "stationary")
 Reason = Annotated[str, one_of(*REFUSAL_REASONS)]
 Flag = Annotated[bool, flag]
-CORRECTS = ("observer", "target", "none")
+CORRECTS = ("observer", "target", "both", "none")
 Corrects = Annotated[str, one_of(*CORRECTS)]
 OUTCOMES = ("fused", "gated", "degenerate", "none")
 OutcomeName = Annotated[str, one_of(*OUTCOMES)]
@@ -333,6 +334,16 @@ class Odometry(Message):
     omega_radps: Float
     dt_s: NonNegative
     n_detections: Count
+
+
+# A cross-covariance factor of the pairwise rule: a 3x3 matrix, row-major.
+FACTOR_NUMBERS = 9
+
+
+def _a_factor_or_none(factor: tuple[float, ...]) -> None:
+    if len(factor) not in (0, FACTOR_NUMBERS):
+        raise ProtocolError(f"factor must be {FACTOR_NUMBERS} numbers (a 3x3 matrix, row-major) or none, "
+                            f"got {len(factor)}")
 
 
 def _not_itself(sender: str, target: str) -> None:
@@ -526,6 +537,10 @@ class Seen(Message):
     ``standing``: whether the sender serves as an anchor at that stamp
     (``agent.anchors``). The target decides which of the two is corrected and
     says so in its Answer.
+
+    ``factor``: under the pairwise rule (``agent.pairwise``), the sender's
+    3x3 cross-covariance factor for the target, row-major; empty otherwise.
+    Since 1.6.
     """
 
     KIND: ClassVar[str] = "seen"
@@ -537,9 +552,11 @@ class Seen(Message):
     yaw_rad: Float
     cov: Covariance
     standing: Flag
+    factor: Numbers = ()
 
     def check(self) -> None:
         _not_itself(self.sender, self.target)
+        _a_factor_or_none(self.factor)
 
 
 @dataclass(frozen=True, slots=True)
@@ -550,7 +567,11 @@ class Answer(Message):
     sender's at the stamp); ``target``, the sender corrected itself with the
     observer's belief (``outcome`` says how it went; the belief given is the
     corrected one); ``none``, neither (the sender had not started at the
-    stamp, or no longer holds its belief of then).
+    stamp, or no longer holds its belief of then); ``both``, the pairwise
+    rule's joint update of the two (since 1.6): the belief given is the
+    sender's *before* it, with ``factor``, the sender's cross-covariance
+    factor for the observer, so that the observer computes the same update
+    and takes its own half; ``outcome`` says how it went.
     """
 
     KIND: ClassVar[str] = "answer"
@@ -561,11 +582,16 @@ class Answer(Message):
     y_m: Float
     yaw_rad: Float
     cov: Covariance
+    factor: Numbers = ()
 
     def check(self) -> None:
-        if (self.corrects == "target") != (self.outcome != "none"):
+        if (self.corrects in ("target", "both")) != (self.outcome != "none"):
             raise ProtocolError(f"outcome {self.outcome!r} does not go with corrects {self.corrects!r}: "
-                                "a target's own correction has an outcome, nothing else has")
+                                "a correction of the sender has an outcome, nothing else has")
+        if (self.corrects == "both") != bool(self.factor):
+            raise ProtocolError(f"corrects {self.corrects!r} with {len(self.factor)} factor numbers: "
+                                f"a joint update carries the {FACTOR_NUMBERS} of a factor, nothing else any")
+        _a_factor_or_none(self.factor)
 
 
 @dataclass(frozen=True, slots=True)

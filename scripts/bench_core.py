@@ -7,7 +7,8 @@ plain-float kernels and, side by side in the same run, for the same maths in
 numpy, with their ratio. Then each rule's fusion (``agent.fusion``; the
 pairwise rule's pair update, ``agent.pairwise``, is numpy) and the bytes on
 the wire per detection: a BeliefRequest and its Belief, as the rule fills
-it. The last line is JSON for scripts.
+it, between the simulated swarm's agents; a Seen and its Answer between
+time-stamped agents. The last line is JSON for scripts.
 
 Targets: predict <= 3 us, update <= 8 us.
 """
@@ -27,7 +28,7 @@ from agent.ekf import predict, update_range_bearing
 from agent.fusion import make_rule
 from agent.filter import RobotFilter
 from agent.pairwise import PairwiseFactors, pair_fuse
-from protocol.messages import Belief, BeliefRequest, encode_map
+from protocol.messages import Answer, Belief, BeliefRequest, Seen
 from agent.joint import cov3_to_matrix, joseph_update, motion_jacobians, observer_jacobian, target_jacobian
 from agent.models import Pose, motion_step, range_bearing, wrap_angle_rad
 
@@ -94,17 +95,24 @@ def pairwise_fuse() -> None:
     pair_fuse(a, b, Z[0], Z[1], 1e-4, 1e-4, 1e9)
 
 
-def bytes_per_detection(reply_numbers: int, request_numbers: int = 0) -> int:
-    """A BeliefRequest and its Belief, the Belief's ``shared`` carrying
-    ``reply_numbers`` numbers and the request as many as ``request_numbers``."""
+def bytes_per_detection(reply_numbers: int) -> int:
+    """A BeliefRequest and its Belief, the Belief's ``shared`` carrying ``reply_numbers`` numbers."""
     cov = (0.01, 0.001, 0.0005, 0.001, 0.012, -0.0003, 0.0005, -0.0003, 0.004)
-    numbers = [0.001 * (k + 1) for k in range(max(reply_numbers, request_numbers))]
-    request = BeliefRequest("robot3", 12.35, 247, "robot2", 1.234567).to_map()
-    if request_numbers:
-        request["shared"] = numbers[:request_numbers]
+    request = BeliefRequest("robot3", 12.35, 247, "robot2", 1.234567)
     reply = Belief("robot2", 12.35, 247, "robot3", 0.987654, 1.234567, -2.345678, 0.456789, cov,
-                   tuple(numbers[:reply_numbers]))
-    return len(encode_map(request)) + len(reply.encode())
+                   tuple(0.001 * (k + 1) for k in range(reply_numbers)))
+    return len(request.encode()) + len(reply.encode())
+
+
+def seen_answer_bytes(pairwise: bool) -> int:
+    """A time-stamped detection's Seen and Answer, encoded (the target corrected, or both robots)."""
+    cov = (0.01, 0.001, 0.0005, 0.001, 0.012, -0.0003, 0.0005, -0.0003, 0.004)
+    factor = tuple(0.001 * (k + 1) for k in range(9)) if pairwise else ()
+    seen = Seen("robot3", 1288631420.123, "robot2", 2.345678, 0.345678, 0.987654, 1.234567, -2.345678, cov, False,
+                factor)
+    answer = Answer("robot2", 1288631420.123, "robot3", "both" if pairwise else "target", "fused", 1.5, -0.5,
+                    0.25, cov, factor)
+    return len(seen.encode()) + len(answer.encode())
 
 
 def median_us(fn, number: int, repeat: int) -> float:
@@ -132,22 +140,20 @@ def main() -> int:
     for r in rows:
         print(f"{r['kernel']:<8} {r['plain_us']:>11.2f} {r['numpy_us']:>11.2f} {r['numpy_over_plain']:>12.1f} "
               f"{r['target_us']:>12.1f}  {'yes' if r['meets_target'] else 'NO'}")
-    # The pairwise rule's exchange, sized with the same encoding: the request
-    # carries the observer's pose, covariance and factor and the measurement
-    # (3 + 6 + 9 + 2 numbers), the reply the observer's corrected belief and
-    # the pair's new cross-covariance (9 numbers beyond a Belief). Not on the
-    # wire yet: the runtime does not run that rule.
+    # Bytes per detection: the simulated swarm's BeliefRequest and Belief; the
+    # time-stamped agents' Seen and Answer (the pairwise rule's carry a factor each).
     shared = {"ekf": 0, "ci": 0, "split-ci": 6}
-    fusion = [{"rule": name, "fuse_us": median_us(rule_fuse(name), max(1, args.number // (1 if name == "ekf" else 20)),
-                                                  args.repeat),
-               "bytes_per_detection": bytes_per_detection(n), "on_the_wire": True} for name, n in shared.items()]
-    pairwise_bytes = bytes_per_detection(9, 20)
-    fusion.append({"rule": "pairwise", "fuse_us": median_us(pairwise_fuse, max(1, args.number // 50), args.repeat),
-                   "bytes_per_detection": pairwise_bytes, "on_the_wire": False})
-    print(f"{'rule':<9} {'fuse [us]':>10} {'bytes per detection':>20}")
+    fusion = [{"rule": name, "path": "stepped", "fuse_us": median_us(
+                   rule_fuse(name), max(1, args.number // (1 if name == "ekf" else 20)), args.repeat),
+               "bytes_per_detection": bytes_per_detection(n)} for name, n in shared.items()]
+    fusion.append({"rule": "ekf", "path": "time-stamped", "fuse_us": fusion[0]["fuse_us"],
+                   "bytes_per_detection": seen_answer_bytes(pairwise=False)})
+    fusion.append({"rule": "pairwise", "path": "time-stamped",
+                   "fuse_us": median_us(pairwise_fuse, max(1, args.number // 50), args.repeat),
+                   "bytes_per_detection": seen_answer_bytes(pairwise=True)})
+    print(f"{'rule':<9} {'agents':<13} {'fuse [us]':>10} {'bytes per detection':>20}")
     for r in fusion:
-        note = "" if r["on_the_wire"] else "  (sized; in process only)"
-        print(f"{r['rule']:<9} {r['fuse_us']:>10.1f} {r['bytes_per_detection']:>20}{note}")
+        print(f"{r['rule']:<9} {r['path']:<13} {r['fuse_us']:>10.1f} {r['bytes_per_detection']:>20}")
     print(json.dumps({"bench": "core", "results": rows, "fusion": fusion}))
     return 0 if all(r["meets_target"] for r in rows) else 1
 

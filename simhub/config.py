@@ -16,7 +16,7 @@ from typing import Any
 from agent.ekf import CHI2_2DOF_99
 from agent.filter import ControlNoise, MeasurementNoise
 from agent.node import AgentSettings
-from agent.fusion import FUSION_RULES
+from agent.fusion import ALL_FUSION_RULES
 from agent.ordering import DEFAULT_SIGHT_MARGIN_SIGMA
 from protocol.ids import IdError, team_ids, validate_team
 from protocol.schedule import Schedule
@@ -93,7 +93,7 @@ class ScenarioConfig:
     fov_deg: float = _f(360.0, "sensor field of view, centred on the heading", "deg")
     gate_nis: float = _f(CHI2_2DOF_99, "chi-square(2) gate on the innovation; 9.21 is 99 %")
     fusion: str = _f("ekf", "how an observer fuses a teammate's belief: " + "; ".join(
-        f"{name}: {text}" for name, text in FUSION_RULES.items()), choices=tuple(FUSION_RULES))
+        f"{name}: {text}" for name, text in ALL_FUSION_RULES.items()), choices=tuple(ALL_FUSION_RULES))
     sight_margin_sigma: float = _f(
         DEFAULT_SIGHT_MARGIN_SIGMA, "DE-EKF asks no belief of a teammate that the observer's own detection places farther from the "
         "anchor than itself by more than this many standard deviations (it would refuse); 0 always asks", "std")

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn, Sequence
 
 from agent.anchors import ANCHOR_POLICIES
+from agent.fusion import PAIRWISE
 from protocol.ids import IdError, validate_robot_id
 from protocol.security import SecurityError
 from protocol.keys import DEFAULT_TEAM
@@ -575,11 +576,12 @@ def read_landmark_file(path: Path) -> dict[str, tuple[float, float, float, float
 
 
 def _timed_settings(args: argparse.Namespace, config: ScenarioConfig) -> TimedSettings:
-    from agent.timed import LandmarkPosition, TimedSettings
+    from agent.timed import TIMED_FUSION_RULES, LandmarkPosition, TimedSettings
     from simhub.replay import ReplayConfig, ReplayError
 
-    if args.cfg_fusion not in (None, "ekf"):
-        raise CliError("--fusion: time-stamped agents (--anchors) fuse by the paper's rule, ekf, only")
+    fusion = args.cfg_fusion or "ekf"
+    if fusion not in TIMED_FUSION_RULES:
+        raise CliError(f"--fusion: time-stamped agents (--anchors) fuse by {' or '.join(TIMED_FUSION_RULES)}")
     given = [f"--{name.replace('_', '-')}" for name in ScenarioConfig.AGENT_SETTINGS
              if name not in ("robots", "robot_ids", "fusion") and getattr(args, "cfg_" + name) is not None]
     if given:
@@ -595,7 +597,15 @@ def _timed_settings(args: argparse.Namespace, config: ScenarioConfig) -> TimedSe
     timeout = None if args.lockstep else (args.reply_timeout_s or 0.5)
     return TimedSettings(args.id, config.team, args.anchors, log.control_noise(), log.measurement_noise(),
                          log.gate_nis, {k: LandmarkPosition(*v) for k, v in landmarks.items()},
-                         reply_timeout_s=timeout, clocked_by_through=args.lockstep, observers=_observers(args))
+                         reply_timeout_s=timeout, clocked_by_through=args.lockstep, observers=_observers(args),
+                         fusion=fusion)
+
+
+def _stepped_fusion(config: ScenarioConfig) -> None:
+    """The simulated swarm's agents share one step, and their rules correct the observer only."""
+    if config.fusion == PAIRWISE:
+        raise CliError("--fusion pairwise corrects both robots of a detection: it runs on time-stamped agents "
+                       "(swarm --source, agent --anchors) and in process (sim), not on the simulated swarm's agents")
 
 
 def _cmd_agent(args: argparse.Namespace, argv: Sequence[str]) -> int:
@@ -612,6 +622,7 @@ def _cmd_agent(args: argparse.Namespace, argv: Sequence[str]) -> int:
     elif args.lockstep or args.landmark_file is not None or args.filter_config is not None:
         raise CliError("--lockstep, --landmark-file and --filter-config go with --anchors (time-stamped inputs)")
     else:
+        _stepped_fusion(config)
         settings = config.agent_settings(args.id, args.seed, args.reply_timeout_s, _observers(args))
     realtime = settings.reply_timeout_s is not None
     faults = _faults(args, realtime, args.seed * 1000 + config.team.index(args.id))
@@ -782,8 +793,9 @@ def _cmd_swarm_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
         raise CliError("--inject-* and --restart go with the simulated swarm, not with --source")
     if args.rerun_keep_chunks:
         raise CliError("--rerun-keep-chunks goes with the simulated swarm, not with --source")
-    if getattr(args, "cfg_fusion", None) not in (None, "ekf"):
-        raise CliError("--fusion: the agents of a log (--source) fuse by the paper's rule, ekf, only")
+    fusion = getattr(args, "cfg_fusion", None) or "ekf"
+    if fusion not in ("ekf", PAIRWISE):
+        raise CliError(f"--fusion: the agents of a log (--source) fuse by ekf or {PAIRWISE}")
     config = _replay_config(args)
     try:
         folder = Path(parse_source(args.source))
@@ -794,7 +806,7 @@ def _cmd_swarm_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
     req = LogSwarmRequest(folder, config, out, args.run_mode, args.speed, args.router, args.team, args.rerun,
                           args.reply_timeout_s, args.startup_timeout_s, args.barrier_timeout_s, not args.quiet,
                           ("swarmloc", *argv), DEFAULT_RERUN_URL,
-                          args.filter_config.resolve() if args.filter_config else None, args.insecure)
+                          args.filter_config.resolve() if args.filter_config else None, args.insecure, fusion)
     try:
         return run_log_swarm(req)
     except LaunchError as exc:
@@ -812,6 +824,7 @@ def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
     if args.source:
         return _cmd_swarm_log(args, argv)
     config = _scenario_config(args)
+    _stepped_fusion(config)
     _keys(args)
     _positive(args, "speed", "reply_timeout_s", "startup_timeout_s", "barrier_timeout_s")
     _non_negative_seed(args)

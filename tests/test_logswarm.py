@@ -21,7 +21,7 @@ import pytest
 from agent.models import rowmajor_of
 from protocol.session import free_ports, loopback
 from simhub.mrclam import read_log
-from simhub.replay import ReplayConfig, replay_inputs
+from simhub.replay import FRAME, ReplayConfig, replay_inputs
 from swarmloc.eval.replay import run_replay
 from tests.conftest import SWARMLOC
 from tests.test_mrclam import DATASET6
@@ -70,6 +70,35 @@ def test_a_lockstep_replay_through_the_processes_equals_the_in_process_replay(ru
     assert summary["methods"]["de-ekf"]["pos_mean_err_m"] == pytest.approx(inproc["pos_mean_err_m"], abs=1e-9)
     for rid in log.team:
         assert (out / "tum" / "de-ekf" / f"{rid}.txt").stat().st_size > 0
+
+
+def test_on_the_pairwise_rule_a_lockstep_replay_through_the_processes_equals_the_in_process_one(runs, tmp_path):
+    out = tmp_path / "run"
+    r = runs.run(out, "--source", f"mrclam:{DATASET6}", "--anchors", "landmarks", "--until-s", "40.05", "--lockstep",
+                 "--fusion", "pairwise", timeout=300)
+    assert r.returncode == 0, r.stderr
+    log = read_log(DATASET6)
+    config = ReplayConfig(anchors="landmarks", until_s=40.05)
+    inputs = replay_inputs(log, config)
+    ref = run_replay("de-pairwise", inputs, log.landmarks, config)
+    worst = 0.0
+    for i, rid in enumerate(log.team):
+        got = read_grid(out / "estimates" / f"{rid}.csv", ref.stamps_s)
+        for g, row in enumerate(got):
+            want = ref.states[g, i]
+            assert (row is None) == bool(np.isnan(want).any()), (rid, g)
+            if row is not None:
+                worst = max(worst, float(np.max(np.abs(np.array(row) - want))))
+    assert worst <= 1e-9
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["fusion"] == "pairwise" and set(summary["methods"]) == {"de-pairwise"}
+    agents = summary["agents"]
+    assert agents["fused"] == sum(ref.counts.fused.values()) and agents["rejected"] == 0
+    # Two messages per robot-robot detection at most: the Seen and its Answer.
+    sightings = sum(1 for item in inputs.inputs if item.kind == FRAME
+                    for target, _, _ in item.sightings if target in log.team)
+    assert 0 < agents["inter_agent_messages_out"] <= 2 * sightings
+    assert all((out / "tum" / "de-pairwise" / f"{rid}.txt").stat().st_size > 0 for rid in log.team)
 
 
 class Group:

@@ -78,9 +78,9 @@ def start(log, config, inputs, **kw):
     return nodes, bus
 
 
-def run_lockstep(log, config, inputs, rng):
+def run_lockstep(log, config, inputs, rng, **kw):
     """What the lockstep replay does, in memory; the order of deliveries within a round is shuffled."""
-    nodes, bus = start(log, config, inputs, clocked_by_through=True)
+    nodes, bus = start(log, config, inputs, clocked_by_through=True, **kw)
     bus.rng = rng
     sent = dict.fromkeys(nodes, 0)
     for rnd in lockstep_rounds(inputs):
@@ -143,6 +143,51 @@ def test_the_lockstep_rounds_give_exactly_the_in_process_replay(anchors, source,
     assert sum(n.counters.corrected_target for n in nodes.values()) == sum(c.corrected_target.values())
     assert sum(n.counters.skipped for n in nodes.values()) == sum(c.skipped.values())
     assert all(n.counters.rejected == 0 and n.counters.too_old == 0 for n in nodes.values())
+
+
+@pytest.mark.parametrize("anchors, source", [("landmarks", "dataset6"), ("none", "dataset6"),
+                                             ("none", "simulated")])
+def test_under_the_pairwise_rule_the_lockstep_rounds_give_exactly_the_in_process_replay(anchors, source, tmp_path):
+    """Each detection corrects both robots: the target computes the pair's update
+    from the Seen, the observer the same update from the Answer."""
+    log = read_log(DATASET6 if source == "dataset6" else simulated_log(tmp_path / "log"))
+    config = ReplayConfig(anchors=anchors, until_s=60.05)
+    inputs = replay_inputs(log, config)
+    reference = run_replay("de-pairwise", inputs, log.landmarks, config)
+    nodes, bus = run_lockstep(log, config, inputs, random.Random(11), fusion="pairwise")
+    got = grid_estimates(bus.grid, inputs.team, reference.stamps_s)
+    assert np.array_equal(np.isnan(got), np.isnan(reference.states))
+    assert np.nanmax(np.abs(got - reference.states)) <= 1e-9
+    c = reference.counts
+    fused = sum(n.counters.fused for n in nodes.values())
+    assert fused == sum(c.fused.values()) > 0
+    assert sum(n.counters.gated for n in nodes.values()) == sum(c.gated.values())
+    halves = sum(n.counters.corrected_by_teammates for n in nodes.values())  # the targets' halves
+    assert 0 < halves <= fused  # fused counts the landmarks too
+    assert anchors != "none" or halves == fused
+    assert all(n.counters.rejected == 0 and n.counters.skipped_rule == 0 for n in nodes.values())
+    # Not the paper's rule: the same inputs give other estimates.
+    ekf = run_replay("de-ekf", inputs, log.landmarks, config)
+    assert np.nanmax(np.abs(ekf.states - reference.states)) > 1e-3
+
+
+def test_a_teammate_on_another_rule_is_answered_none_and_counted_and_nothing_is_corrected(tmp_path):
+    log = read_log(small_log(tmp_path / "log"))
+    config = ReplayConfig(anchors="none")
+    inputs = replay_inputs(log, config)
+    nodes, bus = start(log, config, inputs, fusion="pairwise")
+    a = nodes["robot1"]
+    before = (a.filter.pose, a.filter.cov)
+    seen = Seen("robot2", 0.0, "robot1", 2.0, 0.1, 3.0, 0.0, 1.0, rowmajor_of((4.0, 0, 0, 4.0, 0, 0.1)), False)
+    out = a.handle(seen, 0.0)  # from a teammate on the paper's rule: no factor
+    assert [s.msg.corrects for s in out] == ["none"] and a.log[-1][0] == "inconsistent"
+    assert (a.filter.pose, a.filter.cov) == before
+    # An observer on the pairwise rule, answered by a teammate on another rule, corrects nothing and counts it.
+    out = a.handle(Frame("robot1", 0.1, (("robot2", 2.5, 0.3),)), 0.0)
+    sent = out[-1].msg
+    assert isinstance(sent, Seen) and len(sent.factor) == 9
+    a.handle(Answer("robot2", 0.1, "robot1", "observer", "none", 0, 0, 0, (1, 0, 0, 0, 1, 0, 0, 0, 1)), 0.0)
+    assert a.counters.skipped_rule == 1 and a.counters.fused == 0 and not a.busy
 
 
 def test_a_seen_from_the_past_is_answered_from_the_history_and_beyond_it_with_none(tmp_path):

@@ -27,7 +27,7 @@ import numpy as np
 
 from agent.ekf import Outcome
 from agent.filter import RobotFilter
-from agent.fusion import FusionRule, make_rule
+from agent.fusion import PAIRWISE, FusionRule, make_rule
 from agent.pairwise import PairwiseFactors, pair_fuse
 from agent.models import COV3_FIELDS, Cov3, Pose, cov3_of, motion_step
 from agent.ordering import RankKey, correction_order, may_fuse, rank_key, sight_gaps_sigma, unasked_by_sight
@@ -72,7 +72,7 @@ class MethodResult:
 
 def rule_for(fusion: str, robot_id: str, team: tuple[str, ...], prior_cov: Cov3) -> FusionRule:
     """One robot's fusion rule: one of ``agent.fusion.FUSION_RULES``, or ``pairwise``."""
-    return PairwiseFactors(robot_id, team) if fusion == "pairwise" else make_rule(fusion, prior_cov)
+    return PairwiseFactors(robot_id, team) if fusion == PAIRWISE else make_rule(fusion, prior_cov)
 
 
 def _filters(scenario: Scenario, fusion: str = "ekf") -> dict[str, RobotFilter]:
@@ -234,7 +234,7 @@ def run_de_pairwise(scenario: Scenario, ordered: bool = False) -> MethodResult:
     config = scenario.config
     measurement = config.measurement_noise()
     team = scenario.team
-    filters = _filters(scenario, "pairwise")
+    filters = _filters(scenario, PAIRWISE)
     counts = {o: dict.fromkeys(team, 0) for o in Outcome}
     states = np.empty((len(scenario.steps), len(team), len(STATE_COLUMNS)))
     for k, step in enumerate(scenario.steps):

@@ -30,6 +30,7 @@ import numpy as np
 from agent.anchors import Corrected, DutyRoster, DutyWatch, StillnessDetector, corrected_side
 from agent.ekf import Outcome
 from agent.filter import RobotFilter
+from agent.fusion import PAIRWISE
 from agent.pairwise import pair_fuse
 from agent.models import Cov3, Pose, cov3_of
 from agent.timeline import TimedFilter
@@ -88,7 +89,7 @@ class _PerRobot:
         # A decentralized method's fusion rule; only the paper's also corrects the
         # robot seen (agent.anchors.corrected_side), an EKF update of the target.
         # de-pairwise: each detection corrects both robots (agent.pairwise).
-        self.fusion = "pairwise" if method == "de-pairwise" else METHODS[method].fusion
+        self.fusion = PAIRWISE if method == "de-pairwise" else METHODS[method].fusion
         self.use_robots = bool(self.fusion)
         self.use_landmarks = method == "l-ekf" or (self.use_robots and config.anchors == "landmarks")
         control, measurement = config.control_noise(), config.measurement_noise()
@@ -134,7 +135,7 @@ class _PerRobot:
                 self.counts.skipped[robot] += 1
                 continue
             other.predict_to(stamp_s)
-            if self.fusion == "pairwise":
+            if self.fusion == PAIRWISE:
                 var_r, var_b = tf.filter.measurement_noise.variances(range_m)
                 self.counts.add(robot, pair_fuse(tf.filter, other.filter, range_m, bearing_rad, var_r, var_b,
                                                  self.config.gate_nis))

@@ -90,6 +90,7 @@ class ReplayArgs:
     team_name: str
     observers: tuple[str, ...]
     filter_config: Path | None = None  # the time-stamped filter's settings, as the user gave them
+    fusion: str = "ekf"  # the agents' rule (agent.timed.TIMED_FUSION_RULES)
 
     def common(self) -> list[str]:
         return ["--team", self.team_name, "--observers", ",".join(self.observers), "--exit-with-parent",
@@ -112,7 +113,8 @@ def timed_agent_argv(run: ReplayArgs, robot_id: str, team: tuple[str, ...], land
                      zenoh: ZenohOptions, reply_timeout_s: float | None) -> list[str]:
     """A time-stamped agent: lockstep (it waits for the replay's Through) when ``reply_timeout_s`` is None."""
     argv = ["agent", "--id", robot_id, "--robot-ids", ",".join(team), "--anchors", run.anchors,
-            "--landmark-file", str(landmarks), *run.common(), "--report", str(report), *zenoh_argv(zenoh)]
+            "--landmark-file", str(landmarks), "--fusion", run.fusion, *run.common(), "--report", str(report),
+            *zenoh_argv(zenoh)]
     return argv + (["--lockstep"] if reply_timeout_s is None else ["--reply-timeout-s", repr(reply_timeout_s)])
 
 

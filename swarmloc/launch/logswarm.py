@@ -6,8 +6,9 @@ replaying the log, ``simhub.logplay``) and one time-stamped agent per robot
 (``agent.timed``), each its own process group. The launcher records every
 estimate, and writes a run folder: ``summary.json`` and ``summary.md``
 (the estimates scored against the log's truth at their stamps, and the
-log's hard inputs), ``estimates/<robot>.csv``, ``tum/de-ekf/<robot>.txt``
-and ``tum/truth/<robot>.txt``, ``agents/<robot>.json``, ``simhub.json``,
+log's hard inputs), ``estimates/<robot>.csv``, ``tum/<method>/<robot>.txt``
+(de-ekf, or de-pairwise with ``--fusion pairwise``) and
+``tum/truth/<robot>.txt``, ``agents/<robot>.json``, ``simhub.json``,
 ``logs/``.
 """
 
@@ -33,6 +34,7 @@ from protocol.session import direct, open_session
 from simhub.config import DEFAULT_BARRIER_TIMEOUT_S, DEFAULT_STARTUP_TIMEOUT_S, LOCKSTEP
 from simhub.mrclam import MrclamLog, read_log
 from simhub.replay import ReplayConfig, ReplayInputs, replay_inputs
+from swarmloc.eval.catalog import decentralized, label_of
 from swarmloc.eval.logrun import COLO_LS_CEN_MEAN_ERROR_M, DATASET_CITATION, hard_inputs, truth_on_grid
 from swarmloc.eval.metrics import Errors, errors, summarize
 from swarmloc.eval.progress import Progress
@@ -69,6 +71,12 @@ class LogSwarmRequest:
     rerun_connect_url: str = ""
     filter_config: Path | None = None  # passed on to the simhub and the agents
     insecure: bool = False  # plain TCP, no certificates, no access control
+    fusion: str = "ekf"  # the agents' rule: agent.timed.TIMED_FUSION_RULES
+
+    @property
+    def method(self) -> str:
+        """The in-process method the distributed run is: de-ekf or de-pairwise."""
+        return decentralized(self.fusion)
 
 
 class EstimateLog:
@@ -187,7 +195,7 @@ class LogSwarmRun:
             if serve_info is not None:
                 self.live_server = note_live_server(serve_info, self.record)
         replay = argv_of.ReplayArgs(Path(req.folder), req.config.anchors, req.config.until_s, req.config.blind,
-                                    req.team_name, observers, req.filter_config)
+                                    req.team_name, observers, req.filter_config, req.fusion)
         self.simhub = spawn("simhub", argv_of.log_simhub_argv(replay, req.mode, req.speed, req.startup_timeout_s,
                                                               req.barrier_timeout_s, self.out / "simhub.json",
                                                               self.topology.simhub), self.logs, self.env)
@@ -254,11 +262,12 @@ class LogSwarmRun:
         rows = self.estimates.rows
         scored, stamps, states, truth = _score(self.log, self.inputs, rows, self.team, self.req.config.sample_period_s)
         (self.out / "estimates").mkdir(exist_ok=True)
-        (self.out / "tum" / "de-ekf").mkdir(parents=True, exist_ok=True)
+        method = self.req.method
+        (self.out / "tum" / method).mkdir(parents=True, exist_ok=True)
         (self.out / "tum" / "truth").mkdir(parents=True, exist_ok=True)
         for r, rid in enumerate(self.team):
             write_estimates_csv(self.out / "estimates" / f"{rid}.csv", rows[rid])
-            write_tum(self.out / "tum" / "de-ekf" / f"{rid}.txt", stamps, states[:, r, :3])
+            write_tum(self.out / "tum" / method / f"{rid}.txt", stamps, states[:, r, :3])
             write_tum(self.out / "tum" / "truth" / f"{rid}.txt", stamps, truth[:, r])
         agents = {r: read_json(self.out / "agents" / f"{r}.json") for r in self.team}
         totals = {k: sum((rep or {}).get(k, 0) for rep in agents.values())
@@ -269,9 +278,10 @@ class LogSwarmRun:
         summary = {
             "source": f"mrclam:{self.req.folder}", "dataset": Path(self.req.folder).name,
             "dataset_citation": DATASET_CITATION, "mode": self.req.mode, "speed": self.req.speed,
-            "team": list(self.team), "anchors": self.req.config.anchors, "blind": list(self.req.config.blind),
+            "team": list(self.team), "anchors": self.req.config.anchors, "fusion": self.req.fusion,
+            "blind": list(self.req.config.blind),
             "until_s": self.req.config.until_s, "replayed_s": self.inputs.end_s,
-            "methods": {"de-ekf": scored | {"n_fused": totals["fused"], "n_gated": totals["gated"],
+            "methods": {method: scored | {"n_fused": totals["fused"], "n_gated": totals["gated"],
                                             "n_corrected_target": totals["corrected_target"]}},
             "agents": totals, "simhub": simhub, "hard_inputs": hard_inputs(self.log, self.inputs),
             "rejections": rejections(self.estimates.rejected, agents, simhub),
@@ -282,7 +292,7 @@ class LogSwarmRun:
         s = scored
         table = ("| method | mean position error [m] | position RMSE [m] | yaw RMSE [rad] | ANEES | fused | gated |\n"
                  "|---|---|---|---|---|---|---|\n"
-                 f"| DE-EKF (distributed, {self.req.mode}) | {s['pos_mean_err_m']:.3f} | {s['pos_rmse_m']:.3f} | "
+                 f"| {label_of(method)} (distributed, {self.req.mode}) | {s['pos_mean_err_m']:.3f} | {s['pos_rmse_m']:.3f} | "
                  f"{s['yaw_rmse_rad']:.3f} | {s['anees']:.1f} | {totals['fused']} | {totals['gated']} |\n"
                  if s["pos_mean_err_m"] is not None else "no estimate was scored\n")
         text = (f"{Path(self.req.folder).name}, {self.inputs.end_s:.0f} s replayed through {len(self.team)} agent "
