@@ -17,7 +17,11 @@ One input at a time, in order:
   two is corrected (``agent.anchors.corrected_side``), corrects itself or
   not, and answers. If the observer is to be corrected, it fuses j's belief.
   Only then does the next detection, or input, go. After the frame, an
-  Estimate.
+  Estimate. Under the pairwise rule (``fusion``), both are corrected by one
+  update of the pair (``agent.pairwise.pair_update``): the Seen carries the
+  observer's factor for j; j computes the update, applies its half and
+  answers ``both`` with its side as it was; the observer computes the same
+  update from the same numbers and applies its own half.
 
 A Seen at stamp t is answered once every input of this robot that comes
 before that detection is taken: in lockstep (``clocked_by_through``), once

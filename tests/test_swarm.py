@@ -230,7 +230,8 @@ def test_ctrl_c_stops_every_process(runs, tmp_path):
         ["agent", "--id", "r1", "--robot-ids", "a,b"],
         ["agent", "--id", "r1", "--fusion", "nonsense"],
         ["agent", "--id", "r1", "--anchors", "landmarks", "--fusion", "ci"],  # time-stamped agents run the paper's rule
-        ["swarm", "--fusion", "pairwise"],  # in process only
+        ["swarm", "--fusion", "pairwise"],  # time-stamped agents (--source) and in process only
+        ["agent", "--id", "r1", "--fusion", "pairwise"],
         ["swarm", "--source", "mrclam:/nonexistent", "--fusion", "split-ci"],
     ],
 )
