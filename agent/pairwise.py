@@ -144,7 +144,11 @@ def apply_pair_update(f: RobotFilter, update: PairUpdate, partner: str, observer
     carried by S_ii+ S_ii^-1."""
     factors = factors_of(f)
     pose, cov = update.observer if observer else update.target
-    carry = np.linalg.solve(cov3_to_matrix(f.cov).T, cov3_to_matrix(cov).T).T  # S_ii+ S_ii^-1
+    old, new = cov3_to_matrix(f.cov), cov3_to_matrix(cov)
+    try:
+        carry = np.linalg.solve(old.T, new.T).T  # S_ii+ S_ii^-1
+    except np.linalg.LinAlgError:  # a singular prior (a yaw known exactly): the pseudo-inverse
+        carry = new @ np.linalg.pinv(old)
     for l, s in factors.items():
         if l != partner:
             factors[l] = carry @ s

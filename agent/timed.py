@@ -55,6 +55,7 @@ from agent.ekf import CHI2_2DOF_999, Outcome
 from agent.filter import ControlNoise, MeasurementNoise, RobotFilter
 from agent.fusion import PAIRWISE, IndependentEkf
 from agent.models import Cov3, Pose, cov3_of, rowmajor_of
+from agent.joint import Mat
 from agent.pairwise import PairwiseFactors, apply_pair_update, factor_matrix, factors_of, pair_update
 from agent.node import ESTIMATE, READY, REPLY, REQUEST, Send
 from agent.timeline import DEFAULT_HISTORY_S, TimedFilter
@@ -130,6 +131,7 @@ class TimedCounters:
     skipped_timeout: int = 0
     skipped_lost: int = 0
     skipped_rule: int = 0  # the teammate runs another fusion rule: neither robot corrected (also logged)
+    refused_exchanging: int = 0  # pairwise, real time: a teammate's Seen answered none while ours was out
     unknown_targets: int = 0  # detections of neither a landmark we know nor a teammate
     landmarks_unused: int = 0  # landmark detections under a policy other than landmarks
     too_old: int = 0  # inputs stamped before the filter: dropped
@@ -151,6 +153,9 @@ class _FrameWork:
     next_index: int = 0
     waiting_for: str | None = None
     deadline_s: float | None = None
+    # The pairwise rule: our side as the Seen gave it (pose, covariance, factor), from
+    # which the target computed the update whose other half its Answer brings.
+    sent: tuple[Pose, Cov3, Mat] | None = None
 
 
 class TimedAgentNode:
@@ -357,7 +362,12 @@ class TimedAgentNode:
         if self.settings.clocked_by_through:
             idle = self._work is None and not self._inputs
             return idle and (req.stamp_s, self._index[req.sender]) <= self._through
-        return req.stamp_s <= self.filter.stamp_s
+        return req.stamp_s <= self.filter.stamp_s and not self._exchanging()
+
+    def _exchanging(self) -> bool:
+        """Under the pairwise rule, whether a Seen of ours is out: our belief must not
+        change until its Answer comes, for the target computed the pair's update from it."""
+        return self._pairwise and self._work is not None and self._work.waiting_for is not None
 
     # --- our own inputs, one at a time -----------------------------------------------------
 
@@ -395,6 +405,8 @@ class TimedAgentNode:
                 self._work = _FrameWork(msg, self.counters.inputs)
                 out += self._work_on_frame(now_s)
             out += self._answer_waiting(now_s)
+        if self._work is None:
+            out += self._answer_waiting(now_s)  # what our exchange held back
         return out + self._when_idle()  # a Through that came while we were busy
 
     def _standing(self, stamp_s: float) -> bool:
@@ -451,7 +463,11 @@ class TimedAgentNode:
             timeout = self.settings.reply_timeout_s
             w.deadline_s = None if timeout is None else now_s + timeout
             p = tf.pose
-            factor = tuple(factors_of(tf.filter)[target].ravel().tolist()) if self._pairwise else ()
+            factor: tuple[float, ...] = ()
+            if self._pairwise:
+                mine = factors_of(tf.filter)[target].copy()
+                w.sent = (p, tf.cov, mine)
+                factor = tuple(mine.ravel().tolist())
             seen = Seen(self.me, t, target, range_m, bearing_rad, p.x_m, p.y_m, p.yaw_rad, rowmajor_of(tf.cov),
                         self._standing(t), factor)
             return [Send(REQUEST, target, seen)]
@@ -473,7 +489,7 @@ class TimedAgentNode:
         if msg.corrects != "none" and (msg.corrects == "both") != self._pairwise:
             self._other_rule(msg.sender)
         elif msg.corrects == "both":
-            self._count(self._take_pair_half(msg, *self._measurement_of(w)))
+            self._count(self._take_pair_half(w, msg, *self._measurement_of(w)))
         elif msg.corrects == "observer":
             self._count(tf.filter.fuse_robot(Pose(msg.x_m, msg.y_m, msg.yaw_rad), cov3_of(msg.cov),
                                              *self._measurement_of(w)))
@@ -496,14 +512,21 @@ class TimedAgentNode:
         self.log.append((rj.INCONSISTENT, f"{teammate!r} runs another fusion rule than ours "
                                           f"({self.settings.fusion}): the detection corrects neither robot"))
 
-    def _take_pair_half(self, msg: Answer, range_m: float, bearing_rad: float) -> Outcome:
+    def _take_pair_half(self, w: _FrameWork, msg: Answer, range_m: float, bearing_rad: float) -> Outcome:
         """The observer's half of the pair update the target computed and applied:
         the same update, from the same numbers (ours as we sent them, the target's
         as it gave them)."""
         f = self.filter.filter  # type: ignore[union-attr]
+        assert w.sent is not None  # our belief has not changed since: _exchanging held it
+        pose, cov, factor = w.sent
         var_r, var_b = f.measurement_noise.variances(range_m)
-        u = pair_update(f.pose, f.cov, factors_of(f)[msg.sender], Pose(msg.x_m, msg.y_m, msg.yaw_rad),
-                        cov3_of(msg.cov), factor_matrix(msg.factor), range_m, bearing_rad, var_r, var_b, f.gate_nis)
+        u = pair_update(pose, cov, factor, Pose(msg.x_m, msg.y_m, msg.yaw_rad), cov3_of(msg.cov),
+                        factor_matrix(msg.factor), range_m, bearing_rad, var_r, var_b, f.gate_nis)
+        if u.outcome.value != msg.outcome:
+            self.counters.rejected += 1
+            self.log.append((rj.INCONSISTENT, f"the pair's update with {msg.sender!r} came out {u.outcome.value} "
+                                              f"here and {msg.outcome} there: the two agents' noise settings or "
+                                              "gates differ"))
         if u.outcome is Outcome.FUSED:
             apply_pair_update(f, u, msg.sender, observer=True)
         return u.outcome
@@ -522,6 +545,14 @@ class TimedAgentNode:
             return self._reject(rj.UNKNOWN_SENDER, f"seen from unknown robot {msg.sender!r}")
         if self._too_far(msg):
             return []
+        if (self._exchanging() and not self.settings.clocked_by_through
+                and self._index[msg.sender] < self._index[self.me]):
+            # Held, it could wait on us while we wait on it: only a Seen from a teammate
+            # after us in the team's order waits for our exchange, so no cycle of waits
+            # forms. (In lockstep none is answered while we are busy, and the replay's
+            # order forms none either.)
+            self.counters.refused_exchanging += 1
+            return [self._answer_none(msg)]
         if not self._may_answer(msg):
             if len(self._requests) >= len(self.settings.team) * 64:
                 self.counters.dropped_inputs += 1

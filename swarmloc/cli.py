@@ -681,6 +681,7 @@ def _cmd_collect(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from swarmloc.launch.attach import CollectRequest, run_collect
 
     config = _scenario_config(args)
+    _stepped_fusion(config)
     keys = _keys(args)
     _positive(args, "startup_timeout_s", "speed")
     _non_negative_seed(args)

@@ -13,7 +13,7 @@ import pytest
 from agent.node import ESTIMATE, READY, REPLY, REQUEST
 from agent.timed import DUTY
 from agent.timed import LandmarkPosition, TimedAgentNode, TimedSettings
-from agent.models import rowmajor_of
+from agent.models import Pose, cov3_of, rowmajor_of
 from protocol.messages import Answer, Estimate, Frame, Motion, Prior, Seen, Through, decode
 from simhub.mrclam import read_log
 from simhub.replay import FRAME, ReplayConfig, lockstep_rounds, replay_inputs
@@ -188,6 +188,61 @@ def test_a_teammate_on_another_rule_is_answered_none_and_counted_and_nothing_is_
     assert isinstance(sent, Seen) and len(sent.factor) == 9
     a.handle(Answer("robot2", 0.1, "robot1", "observer", "none", 0, 0, 0, (1, 0, 0, 0, 1, 0, 0, 0, 1)), 0.0)
     assert a.counters.skipped_rule == 1 and a.counters.fused == 0 and not a.busy
+
+
+def test_in_real_time_a_pairwise_agent_keeps_its_belief_while_its_own_seen_is_out():
+    """The target computed the pair's update from our Seen: until its Answer, a
+    teammate's Seen is held (one after us in the team's order) or answered none
+    (one before us, which could be waiting on us), and both halves are of one update."""
+    from agent.pairwise import factor_matrix, pair_update
+
+    team = ("a", "b", "c")
+    nodes = {r: TimedAgentNode(TimedSettings(r, team, "none", reply_timeout_s=1.0, fusion="pairwise")) for r in team}
+    cov = rowmajor_of((0.04, 0.0, 0.0, 0.04, 0.0, 0.01))
+    for r, (x, y) in zip(team, ((0.0, 0.0), (2.0, 0.0), (2.0, 2.0))):
+        nodes[r].handle(Prior(r, 0.0, 0, x, y, 0.0, cov), 0.0)
+    b, c = nodes["b"], nodes["c"]
+    out = b.handle(Frame("b", 0.1, (("c", 2.1, 1.5),)), 0.0)
+    seen = out[-1].msg
+    assert isinstance(seen, Seen) and seen.target == "c" and b.busy
+    before = (b.filter.pose, b.filter.cov)
+    from_a = Seen("a", 0.05, "b", 2.0, 0.0, 0.0, 0.0, 0.0, cov, False, (0.0,) * 9)
+    from_c = Seen("c", 0.05, "b", 2.0, -1.6, 2.0, 2.0, 0.0, cov, False, (0.0,) * 9)
+    assert [s.msg.corrects for s in b.handle(from_a, 0.0)] == ["none"] and b.counters.refused_exchanging == 1
+    assert b.handle(from_c, 0.0) == []  # held until our exchange is done
+    assert (b.filter.pose, b.filter.cov) == before
+    c.handle(Motion("c", 0.1, 0.0, 0.0), 0.0)  # c's inputs reach the stamp: it may answer
+    answer = next(s.msg for s in c.handle(decode(seen.encode()), 0.0) if isinstance(s.msg, Answer))
+    assert answer.corrects == "both" and answer.outcome == "fused"
+    u = pair_update(Pose(seen.x_m, seen.y_m, seen.yaw_rad), cov3_of(seen.cov), factor_matrix(seen.factor),
+                    Pose(answer.x_m, answer.y_m, answer.yaw_rad), cov3_of(answer.cov), factor_matrix(answer.factor),
+                    seen.range_m, seen.bearing_rad, *b.settings.measurement_noise.variances(seen.range_m),
+                    b.settings.gate_nis)
+    assert (c.filter.pose, c.filter.cov) == u.target  # the target's half
+    out = b.handle(decode(answer.encode()), 0.0)
+    assert b.counters.fused == 1 and not b.busy
+    held = [s.msg for s in out if isinstance(s.msg, Answer)]
+    assert [m.target for m in held] == ["c"] and held[0].corrects == "both"  # answered once ours was done
+    # Our half is of the same update, and the held Seen was answered from the state after it.
+    assert (held[0].x_m, held[0].y_m, held[0].yaw_rad) == tuple(u.observer[0])
+    assert held[0].factor == tuple(u.cross.ravel().tolist())  # s_bc = S_bc+ of the first update
+
+
+@pytest.mark.parametrize("prior", [(0.0,) * 6, (0.01, 0.0, 0.0, 0.01, 0.0, 0.0)])
+def test_a_pairwise_agent_with_a_singular_covariance_answers_and_carries_on(prior):
+    """A Prior may be only semi-definite (a yaw known exactly): the factors are still
+    carried through the update (by the pseudo-inverse), and nothing stops."""
+    team = ("a", "b")
+    nodes = {r: TimedAgentNode(TimedSettings(r, team, "none", reply_timeout_s=1.0, fusion="pairwise")) for r in team}
+    for r, x in zip(team, (0.0, 2.0)):
+        nodes[r].handle(Prior(r, 0.0, 0, x, 0.0, 0.0, rowmajor_of(prior)), 0.0)
+    seen = nodes["a"].handle(Frame("a", 0.0, (("b", 2.05, 0.02),)), 0.0)[-1].msg
+    answer = next(s.msg for s in nodes["b"].handle(seen, 0.0) if isinstance(s.msg, Answer))
+    assert answer.corrects == "both" and answer.outcome in ("fused", "gated", "degenerate")
+    nodes["a"].handle(answer, 0.0)
+    assert not nodes["a"].busy and nodes["a"].counters.rejected == 0
+    for n in nodes.values():
+        assert all(np.isfinite(f).all() for f in n.filter.filter.fusion.factors.values())
 
 
 def test_a_seen_from_the_past_is_answered_from_the_history_and_beyond_it_with_none(tmp_path):

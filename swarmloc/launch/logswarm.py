@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from agent.fusion import PAIRWISE
 from protocol.keys import DEFAULT_TEAM, Keys, Leaf
 from protocol.messages import Estimate, ProtocolError, decode
 from protocol.session import direct, open_session
@@ -271,7 +272,8 @@ class LogSwarmRun:
             write_tum(self.out / "tum" / "truth" / f"{rid}.txt", stamps, truth[:, r])
         agents = {r: read_json(self.out / "agents" / f"{r}.json") for r in self.team}
         totals = {k: sum((rep or {}).get(k, 0) for rep in agents.values())
-                  for k in ("inputs", "frames", "fused", "gated", "degenerate", "corrected_target", "corrected_late",
+                  for k in ("inputs", "frames", "fused", "gated", "degenerate", "corrected_target",
+                            "corrected_by_teammates", "corrected_late", "skipped_rule", "refused_exchanging",
                             "skipped", "skipped_timeout", "too_old", "rejected", "stale", "inter_agent_messages_out",
                             "inter_agent_bytes_out")}
         simhub = read_json(self.out / "simhub.json") or {}
@@ -282,7 +284,11 @@ class LogSwarmRun:
             "blind": list(self.req.config.blind),
             "until_s": self.req.config.until_s, "replayed_s": self.inputs.end_s,
             "methods": {method: scored | {"n_fused": totals["fused"], "n_gated": totals["gated"],
-                                            "n_corrected_target": totals["corrected_target"]}},
+                                            # the paper's rule corrects the target instead of the observer,
+                                            # the pairwise rule beside it
+                                            "n_corrected_target": totals["corrected_by_teammates" if
+                                                                         self.req.fusion == PAIRWISE else
+                                                                         "corrected_target"]}},
             "agents": totals, "simhub": simhub, "hard_inputs": hard_inputs(self.log, self.inputs),
             "rejections": rejections(self.estimates.rejected, agents, simhub),
             "reference": {"colo_ls_cen_mean_position_error_m_first_600_s_dataset6": COLO_LS_CEN_MEAN_ERROR_M},
