@@ -53,7 +53,7 @@ from typing import Mapping, NamedTuple
 from agent.anchors import ANCHOR_POLICIES, DUTY_S, Corrected, DutyRoster, DutyWatch, StillnessDetector, corrected_side
 from agent.ekf import CHI2_2DOF_999, Outcome
 from agent.filter import ControlNoise, MeasurementNoise, RobotFilter
-from agent.fusion import PAIRWISE, IndependentEkf
+from agent.fusion import ALL_FUSION_RULES, PAIRWISE, IndependentEkf, make_rule
 from agent.models import Cov3, Pose, cov3_of, rowmajor_of
 from agent.joint import Mat
 from agent.pairwise import PairwiseFactors, apply_pair_update, factor_matrix, factors_of, pair_update
@@ -69,9 +69,10 @@ DUTY = Leaf.DUTY  # the channel of this robot's standing duties, for its control
 MAX_INPUT_GAP_S = 600.0
 # The most grid beliefs published at once; the older ones of a longer gap are skipped.
 MAX_SAMPLES_AT_ONCE = 100
-# The fusion rules of time-stamped agents: the paper's, and the pairwise rule, whose one
-# joint update per detection the target computes from the Seen and the observer from the Answer.
-TIMED_FUSION_RULES = (IndependentEkf.name, PAIRWISE)
+# The fusion rules of time-stamped agents: all of them. The paper's corrects the less
+# certain robot of the two (agent.anchors), ci and split-ci the observer (which fuses
+# nothing while it stands), the pairwise rule both.
+TIMED_FUSION_RULES = tuple(ALL_FUSION_RULES)
 
 
 class LandmarkPosition(NamedTuple):
@@ -102,8 +103,8 @@ class TimedSettings:
     duty_s: float = DUTY_S
     max_buffered_inputs: int = 100_000
     observers: tuple[str, ...] = ()
-    # TIMED_FUSION_RULES: "ekf", the paper's update of one robot of the two; "pairwise",
-    # both robots corrected by one joint update (agent.pairwise).
+    # agent.fusion.ALL_FUSION_RULES: "ekf", the paper's update of one robot of the two;
+    # "ci", "split-ci", the observer's; "pairwise", both robots by one joint update.
     fusion: str = "ekf"
 
     def __post_init__(self) -> None:
@@ -131,6 +132,7 @@ class TimedCounters:
     skipped_timeout: int = 0
     skipped_lost: int = 0
     skipped_rule: int = 0  # the teammate runs another fusion rule: neither robot corrected (also logged)
+    skipped_standing: int = 0  # ci, split-ci: our detections while we stood, which we fuse not
     refused_exchanging: int = 0  # pairwise, real time: a teammate's Seen answered none while ours was out
     unknown_targets: int = 0  # detections of neither a landmark we know nor a teammate
     landmarks_unused: int = 0  # landmark detections under a policy other than landmarks
@@ -143,7 +145,8 @@ class TimedCounters:
 
     @property
     def skipped(self) -> int:
-        return self.skipped_not_started + self.skipped_timeout + self.skipped_lost + self.skipped_rule
+        return (self.skipped_not_started + self.skipped_timeout + self.skipped_lost + self.skipped_rule
+                + self.skipped_standing)
 
 
 @dataclass
@@ -185,6 +188,8 @@ class TimedAgentNode:
         self._observers_seen: set[str] = set()
         self._lost: set[str] = set()
         self._pairwise = settings.fusion == PAIRWISE
+        # ci and split-ci correct the observer only, with the target's belief and shared part.
+        self._observer_rule = settings.fusion not in (IndependentEkf.name, PAIRWISE)
 
     # --- what the transport asks -------------------------------------------------------
 
@@ -304,7 +309,7 @@ class TimedAgentNode:
             return self._reject(rj.MISADDRESSED, f"prior of {msg.sender!r} sent to {self.me!r}")
         if self.filter is None:
             s = self.settings
-            rule = PairwiseFactors(self.me, s.team) if self._pairwise else IndependentEkf()
+            rule = PairwiseFactors(self.me, s.team) if self._pairwise else make_rule(s.fusion, cov3_of(msg.cov))
             self.filter = TimedFilter(RobotFilter(self.me, Pose(msg.x_m, msg.y_m, msg.yaw_rad), cov3_of(msg.cov),
                                                   s.control_noise, s.measurement_noise, s.gate_nis, rule),
                                       msg.stamp_s, s.history_s)
@@ -459,6 +464,9 @@ class TimedAgentNode:
             if target in self._lost:
                 self.counters.skipped_lost += 1
                 continue
+            if self._observer_rule and self._standing(t):
+                self.counters.skipped_standing += 1  # an anchor fuses nothing, as in the simulated swarm
+                continue
             w.waiting_for = target
             timeout = self.settings.reply_timeout_s
             w.deadline_s = None if timeout is None else now_s + timeout
@@ -486,13 +494,14 @@ class TimedAgentNode:
             return []
         tf = self.filter
         assert tf is not None
-        if msg.corrects != "none" and (msg.corrects == "both") != self._pairwise:
+        if msg.corrects != "none" and ((msg.corrects == "both") != self._pairwise or (
+                self._observer_rule and (msg.corrects != "observer" or len(msg.shared) != tf.filter.fusion.shared_size))):
             self._other_rule(msg.sender)
         elif msg.corrects == "both":
             self._count(self._take_pair_half(w, msg, *self._measurement_of(w)))
         elif msg.corrects == "observer":
             self._count(tf.filter.fuse_robot(Pose(msg.x_m, msg.y_m, msg.yaw_rad), cov3_of(msg.cov),
-                                             *self._measurement_of(w)))
+                                             *self._measurement_of(w), msg.shared))
         elif msg.corrects == "target":
             self.counters.corrected_target += 1
             self._count(Outcome(msg.outcome))
@@ -510,7 +519,8 @@ class TimedAgentNode:
         else:
             self.counters.rejected += 1
         self.log.append((rj.INCONSISTENT, f"{teammate!r} runs another fusion rule than ours "
-                                          f"({self.settings.fusion}): the detection corrects neither robot"))
+                                          f"({self.settings.fusion}): " + ("its answer is not fused" if observer
+                                                                           else "its Seen is answered none")))
 
     def _take_pair_half(self, w: _FrameWork, msg: Answer, range_m: float, bearing_rad: float) -> Outcome:
         """The observer's half of the pair update the target computed and applied:
@@ -623,6 +633,16 @@ class TimedAgentNode:
         observer_cov = cov3_of(req.cov)
         if self._pairwise or req.factor:
             return out + self._answer_pair(req, observer_pose, observer_cov, late)
+        if self._observer_rule:
+            # The observer fuses our belief by its rule. On our clock there are no steps:
+            # what was given is given from our next input on, as in the in-process replay.
+            pose, cov = at_t
+            rule = tf.filter.fusion
+            shared = rule.shared()
+            rule.given()
+            rule.step_started()
+            return out + [Send(REPLY, req.sender, Answer(self.me, t, req.sender, "observer", "none", pose.x_m,
+                                                         pose.y_m, pose.yaw_rad, rowmajor_of(cov), shared=shared))]
         side = corrected_side(observer_cov, at_t[1], req.standing, self._standing(t))
         if side is Corrected.OBSERVER:
             pose, cov = at_t

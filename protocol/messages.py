@@ -28,7 +28,7 @@ from protocol.ids import SIMHUB, IdError, validate_robot_id
 SCHEMA_MAJOR = 1
 SCHEMA_MINOR = 6  # 1.1: Sensors; 1.2: time-stamped inputs (Motion, Frame, Through, Seen, Answer, Duty); 1.3: End;
 # 1.4: Missed; 1.5: Belief.shared (optional: a field with a default may be left out);
-# 1.6: Seen.factor, Answer.factor and corrects "both" (the pairwise rule)
+# 1.6: Seen.factor, Answer.factor and corrects "both" (the pairwise rule), Answer.shared
 
 # Tolerances for covariance checks on decode: values come from filters that
 # keep symmetry by construction, so only rounding is forgiven.
@@ -572,6 +572,9 @@ class Answer(Message):
     sender's *before* it, with ``factor``, the sender's cross-covariance
     factor for the observer, so that the observer computes the same update
     and takes its own half; ``outcome`` says how it went.
+
+    ``shared``: with ``observer``, what the sender's fusion rule sends beside
+    its belief, as in Belief (split-ci: its independent part). Since 1.6.
     """
 
     KIND: ClassVar[str] = "answer"
@@ -583,8 +586,11 @@ class Answer(Message):
     yaw_rad: Float
     cov: Covariance
     factor: Numbers = ()
+    shared: Numbers = ()
 
     def check(self) -> None:
+        if self.shared and self.corrects != "observer":
+            raise ProtocolError(f"shared numbers go with corrects 'observer', not {self.corrects!r}")
         if (self.corrects in ("target", "both")) != (self.outcome != "none"):
             raise ProtocolError(f"outcome {self.outcome!r} does not go with corrects {self.corrects!r}: "
                                 "a correction of the sender has an outcome, nothing else has")

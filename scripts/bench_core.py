@@ -104,14 +104,16 @@ def bytes_per_detection(reply_numbers: int) -> int:
     return len(request.encode()) + len(reply.encode())
 
 
-def seen_answer_bytes(pairwise: bool) -> int:
-    """A time-stamped detection's Seen and Answer, encoded (the target corrected, or both robots)."""
+def seen_answer_bytes(rule: str) -> int:
+    """A time-stamped detection's Seen and Answer under ``rule``, encoded: the paper's
+    corrects the target here, ci and split-ci the observer, pairwise both."""
     cov = (0.01, 0.001, 0.0005, 0.001, 0.012, -0.0003, 0.0005, -0.0003, 0.004)
-    factor = tuple(0.001 * (k + 1) for k in range(9)) if pairwise else ()
+    factor = tuple(0.001 * (k + 1) for k in range(9)) if rule == "pairwise" else ()
+    shared = tuple(0.001 * (k + 1) for k in range(6)) if rule == "split-ci" else ()
+    corrects, outcome = {"ekf": ("target", "fused"), "pairwise": ("both", "fused")}.get(rule, ("observer", "none"))
     seen = Seen("robot3", 1288631420.123, "robot2", 2.345678, 0.345678, 0.987654, 1.234567, -2.345678, cov, False,
                 factor)
-    answer = Answer("robot2", 1288631420.123, "robot3", "both" if pairwise else "target", "fused", 1.5, -0.5,
-                    0.25, cov, factor)
+    answer = Answer("robot2", 1288631420.123, "robot3", corrects, outcome, 1.5, -0.5, 0.25, cov, factor, shared)
     return len(seen.encode()) + len(answer.encode())
 
 
@@ -146,11 +148,10 @@ def main() -> int:
     fusion = [{"rule": name, "path": "stepped", "fuse_us": median_us(
                    rule_fuse(name), max(1, args.number // (1 if name == "ekf" else 20)), args.repeat),
                "bytes_per_detection": bytes_per_detection(n)} for name, n in shared.items()]
-    fusion.append({"rule": "ekf", "path": "time-stamped", "fuse_us": fusion[0]["fuse_us"],
-                   "bytes_per_detection": seen_answer_bytes(pairwise=False)})
-    fusion.append({"rule": "pairwise", "path": "time-stamped",
-                   "fuse_us": median_us(pairwise_fuse, max(1, args.number // 50), args.repeat),
-                   "bytes_per_detection": seen_answer_bytes(pairwise=True)})
+    fuse_us = {r["rule"]: r["fuse_us"] for r in fusion}
+    fuse_us["pairwise"] = median_us(pairwise_fuse, max(1, args.number // 50), args.repeat)
+    fusion += [{"rule": name, "path": "time-stamped", "fuse_us": fuse_us[name],
+                "bytes_per_detection": seen_answer_bytes(name)} for name in ("ekf", "ci", "split-ci", "pairwise")]
     print(f"{'rule':<9} {'agents':<13} {'fuse [us]':>10} {'bytes per detection':>20}")
     for r in fusion:
         print(f"{r['rule']:<9} {r['path']:<13} {r['fuse_us']:>10.1f} {r['bytes_per_detection']:>20}")

@@ -576,12 +576,10 @@ def read_landmark_file(path: Path) -> dict[str, tuple[float, float, float, float
 
 
 def _timed_settings(args: argparse.Namespace, config: ScenarioConfig) -> TimedSettings:
-    from agent.timed import TIMED_FUSION_RULES, LandmarkPosition, TimedSettings
+    from agent.timed import LandmarkPosition, TimedSettings
     from simhub.replay import ReplayConfig, ReplayError
 
-    fusion = args.cfg_fusion or "ekf"
-    if fusion not in TIMED_FUSION_RULES:
-        raise CliError(f"--fusion: time-stamped agents (--anchors) fuse by {' or '.join(TIMED_FUSION_RULES)}")
+    fusion = args.cfg_fusion or "ekf"  # every rule runs on time-stamped agents
     given = [f"--{name.replace('_', '-')}" for name in ScenarioConfig.AGENT_SETTINGS
              if name not in ("robots", "robot_ids", "fusion") and getattr(args, "cfg_" + name) is not None]
     if given:
@@ -794,9 +792,7 @@ def _cmd_swarm_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
         raise CliError("--inject-* and --restart go with the simulated swarm, not with --source")
     if args.rerun_keep_chunks:
         raise CliError("--rerun-keep-chunks goes with the simulated swarm, not with --source")
-    fusion = getattr(args, "cfg_fusion", None) or "ekf"
-    if fusion not in ("ekf", PAIRWISE):
-        raise CliError(f"--fusion: the agents of a log (--source) fuse by ekf or {PAIRWISE}")
+    fusion = getattr(args, "cfg_fusion", None) or "ekf"  # every rule runs on time-stamped agents
     config = _replay_config(args)
     try:
         folder = Path(parse_source(args.source))

@@ -72,15 +72,18 @@ def test_a_lockstep_replay_through_the_processes_equals_the_in_process_replay(ru
         assert (out / "tum" / "de-ekf" / f"{rid}.txt").stat().st_size > 0
 
 
-def test_on_the_pairwise_rule_a_lockstep_replay_through_the_processes_equals_the_in_process_one(runs, tmp_path):
+@pytest.mark.parametrize("fusion", ["pairwise", "split-ci"])
+def test_on_another_fusion_rule_a_lockstep_replay_through_the_processes_equals_the_in_process_one(
+        runs, tmp_path, fusion):
     out = tmp_path / "run"
     r = runs.run(out, "--source", f"mrclam:{DATASET6}", "--anchors", "landmarks", "--until-s", "40.05", "--lockstep",
-                 "--fusion", "pairwise", timeout=300)
+                 "--fusion", fusion, timeout=300)
     assert r.returncode == 0, r.stderr
+    method = f"de-{fusion}"
     log = read_log(DATASET6)
     config = ReplayConfig(anchors="landmarks", until_s=40.05)
     inputs = replay_inputs(log, config)
-    ref = run_replay("de-pairwise", inputs, log.landmarks, config)
+    ref = run_replay(method, inputs, log.landmarks, config)
     worst = 0.0
     for i, rid in enumerate(log.team):
         got = read_grid(out / "estimates" / f"{rid}.csv", ref.stamps_s)
@@ -91,14 +94,15 @@ def test_on_the_pairwise_rule_a_lockstep_replay_through_the_processes_equals_the
                 worst = max(worst, float(np.max(np.abs(np.array(row) - want))))
     assert worst <= 1e-9
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["fusion"] == "pairwise" and set(summary["methods"]) == {"de-pairwise"}
+    assert summary["fusion"] == fusion and set(summary["methods"]) == {method}
     agents = summary["agents"]
     assert agents["fused"] == sum(ref.counts.fused.values()) and agents["rejected"] == 0
+    assert agents["skipped_rule"] == 0
     # Two messages per robot-robot detection at most: the Seen and its Answer.
     sightings = sum(1 for item in inputs.inputs if item.kind == FRAME
                     for target, _, _ in item.sightings if target in log.team)
     assert 0 < agents["inter_agent_messages_out"] <= 2 * sightings
-    assert all((out / "tum" / "de-pairwise" / f"{rid}.txt").stat().st_size > 0 for rid in log.team)
+    assert all((out / "tum" / method / f"{rid}.txt").stat().st_size > 0 for rid in log.team)
 
 
 class Group:

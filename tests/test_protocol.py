@@ -127,12 +127,13 @@ def test_a_belief_of_an_older_minor_version_without_shared_numbers_decodes_with_
 
 
 def test_the_pairwise_rules_factor_goes_with_seen_and_a_joint_answer_and_is_left_out_otherwise():
-    """1.6 added Seen.factor and Answer.factor, with corrects "both"."""
+    """1.6 added Seen.factor and Answer.factor, with corrects "both", and Answer.shared."""
     factor = tuple(0.1 * k for k in range(9))
     seen = Seen("robot1", 12.5, "robot2", 2.5, -3.1, 1.5, -2.0, 0.3, COV, False, factor)
     both = Answer("robot2", 12.5, "robot1", "both", "gated", 1.0, 0.5, -0.2, COV, factor)
-    assert decode(seen.encode()) == seen and decode(both.encode()) == both
-    assert layout(Seen).optional == {"factor"} and layout(Answer).optional == {"factor"}
+    given = Answer("robot2", 12.5, "robot1", "observer", "none", 1.0, 0.5, -0.2, COV, shared=(0.1,) * 6)
+    assert decode(seen.encode()) == seen and decode(both.encode()) == both and decode(given.encode()) == given
+    assert layout(Seen).optional == {"factor"} and layout(Answer).optional == {"factor", "shared"}
     plain = Seen("robot1", 12.5, "robot2", 2.5, -3.1, 1.5, -2.0, 0.3, COV, False)
     assert "factor" not in plain.to_map()  # the paper's rule sends the bytes of 1.5
     old = {k: v for k, v in _map(plain).items()} | {"v": [1, 5]}
@@ -140,7 +141,8 @@ def test_the_pairwise_rules_factor_goes_with_seen_and_a_joint_answer_and_is_left
     for data, why in (({**_map(seen), "factor": [0.1] * 4}, "factor must be 9 numbers"),
                       ({**_map(both), "factor": []}, "a joint update carries"),
                       ({**_map(both), "corrects": "observer", "outcome": "none"}, "a joint update carries"),
-                      ({**_map(both), "outcome": "none"}, "does not go with")):
+                      ({**_map(both), "outcome": "none"}, "does not go with"),
+                      ({**_map(both), "shared": [0.1] * 6}, "shared numbers go with corrects 'observer'")):
         with pytest.raises(ProtocolError, match=why):
             decode(_bad(data))
 

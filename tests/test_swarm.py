@@ -229,10 +229,10 @@ def test_ctrl_c_stops_every_process(runs, tmp_path):
         ["swarm", "--robot-ids", "a,a"],
         ["agent", "--id", "r1", "--robot-ids", "a,b"],
         ["agent", "--id", "r1", "--fusion", "nonsense"],
-        ["agent", "--id", "r1", "--anchors", "landmarks", "--fusion", "ci"],  # time-stamped agents run the paper's rule
         ["swarm", "--fusion", "pairwise"],  # time-stamped agents (--source) and in process only
         ["agent", "--id", "r1", "--fusion", "pairwise"],
         ["swarm", "--source", "mrclam:/nonexistent", "--fusion", "split-ci"],
+        ["swarm", "--source", "mrclam:/nonexistent", "--fusion", "nonsense"],
     ],
 )
 def test_bad_runtime_arguments_print_one_line_and_exit_1(args):

@@ -145,16 +145,19 @@ def test_the_lockstep_rounds_give_exactly_the_in_process_replay(anchors, source,
     assert all(n.counters.rejected == 0 and n.counters.too_old == 0 for n in nodes.values())
 
 
-@pytest.mark.parametrize("anchors, source", [("landmarks", "dataset6"), ("none", "dataset6"),
-                                             ("none", "simulated")])
-def test_under_the_pairwise_rule_the_lockstep_rounds_give_exactly_the_in_process_replay(anchors, source, tmp_path):
-    """Each detection corrects both robots: the target computes the pair's update
-    from the Seen, the observer the same update from the Answer."""
+@pytest.mark.parametrize("fusion, anchors, source", [
+    ("pairwise", "landmarks", "dataset6"), ("pairwise", "none", "dataset6"), ("pairwise", "none", "simulated"),
+    ("ci", "landmarks", "dataset6"), ("split-ci", "landmarks", "dataset6"), ("split-ci", "stationary", "dataset6"),
+    ("split-ci", "none", "simulated")])
+def test_each_fusion_rule_in_lockstep_rounds_gives_exactly_the_in_process_replay(fusion, anchors, source, tmp_path):
+    """ci and split-ci: the observer fuses the Answer's belief and shared part by its
+    rule. pairwise: each detection corrects both robots, the target computing the
+    pair's update from the Seen, the observer the same update from the Answer."""
     log = read_log(DATASET6 if source == "dataset6" else simulated_log(tmp_path / "log"))
     config = ReplayConfig(anchors=anchors, until_s=60.05)
     inputs = replay_inputs(log, config)
-    reference = run_replay("de-pairwise", inputs, log.landmarks, config)
-    nodes, bus = run_lockstep(log, config, inputs, random.Random(11), fusion="pairwise")
+    reference = run_replay(f"de-{fusion}", inputs, log.landmarks, config)
+    nodes, bus = run_lockstep(log, config, inputs, random.Random(11), fusion=fusion)
     got = grid_estimates(bus.grid, inputs.team, reference.stamps_s)
     assert np.array_equal(np.isnan(got), np.isnan(reference.states))
     assert np.nanmax(np.abs(got - reference.states)) <= 1e-9
@@ -162,9 +165,13 @@ def test_under_the_pairwise_rule_the_lockstep_rounds_give_exactly_the_in_process
     fused = sum(n.counters.fused for n in nodes.values())
     assert fused == sum(c.fused.values()) > 0
     assert sum(n.counters.gated for n in nodes.values()) == sum(c.gated.values())
+    assert sum(n.counters.skipped for n in nodes.values()) == sum(c.skipped.values())
     halves = sum(n.counters.corrected_by_teammates for n in nodes.values())  # the targets' halves
-    assert 0 < halves <= fused  # fused counts the landmarks too
-    assert anchors != "none" or halves == fused
+    if fusion == "pairwise":
+        assert 0 < halves <= fused  # fused counts the landmarks too
+        assert anchors != "none" or halves == fused
+    else:
+        assert halves == 0  # the observer only
     assert all(n.counters.rejected == 0 and n.counters.skipped_rule == 0 for n in nodes.values())
     # Not the paper's rule: the same inputs give other estimates.
     ekf = run_replay("de-ekf", inputs, log.landmarks, config)

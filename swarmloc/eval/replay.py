@@ -134,15 +134,15 @@ class _PerRobot:
             if other is None or other.stamp_s > stamp_s:  # the target has not started yet
                 self.counts.skipped[robot] += 1
                 continue
+            if self.fusion not in ("ekf", PAIRWISE) and self._standing(robot, stamp_s):
+                self.counts.skipped[robot] += 1  # ci and split-ci correct the observer only, and an anchor stays
+                continue  # (asking nothing of the target, as an agent does)
             other.predict_to(stamp_s)
             if self.fusion == PAIRWISE:
                 var_r, var_b = tf.filter.measurement_noise.variances(range_m)
                 self.counts.add(robot, pair_fuse(tf.filter, other.filter, range_m, bearing_rad, var_r, var_b,
                                                  self.config.gate_nis))
                 other.corrected()
-                continue
-            if self.fusion != "ekf" and self._standing(robot, stamp_s):
-                self.counts.skipped[robot] += 1  # the other rules correct the observer only, and an anchor stays
                 continue
             side = corrected_side(tf.cov, other.cov, self._standing(robot, stamp_s), self._standing(target, stamp_s))
             if side is Corrected.OBSERVER or self.fusion != "ekf":
