@@ -40,6 +40,20 @@ def read_grid(path: Path, stamps_s) -> list[tuple[float, ...] | None]:
     return out
 
 
+def worst_on_grid(out: Path, ref) -> float:
+    """The largest difference between the run's estimates and the in-process replay's
+    on its grid; a sample must come exactly where the reference has one."""
+    worst = 0.0
+    for i, rid in enumerate(ref.team):
+        got = read_grid(out / "estimates" / f"{rid}.csv", ref.stamps_s)
+        for g, row in enumerate(got):
+            want = ref.states[g, i]
+            assert (row is None) == bool(np.isnan(want).any()), (rid, g)
+            if row is not None:
+                worst = max(worst, float(np.max(np.abs(np.array(row) - want))))
+    return worst
+
+
 def test_a_lockstep_replay_through_the_processes_equals_the_in_process_replay(runs, tmp_path):
     out = tmp_path / "run"
     r = runs.run(out, "--source", f"mrclam:{DATASET6}", "--anchors", "landmarks", "--until-s", "60.05", "--lockstep",
@@ -48,15 +62,7 @@ def test_a_lockstep_replay_through_the_processes_equals_the_in_process_replay(ru
     log = read_log(DATASET6)
     config = ReplayConfig(anchors="landmarks", until_s=60.05)  # ends between two grid stamps
     ref = run_replay("de-ekf", replay_inputs(log, config), log.landmarks, config)
-    worst = 0.0
-    for i, rid in enumerate(log.team):
-        got = read_grid(out / "estimates" / f"{rid}.csv", ref.stamps_s)
-        for g, row in enumerate(got):
-            want = ref.states[g, i]
-            assert (row is None) == bool(np.isnan(want).any()), (rid, g)
-            if row is not None:
-                worst = max(worst, float(np.max(np.abs(np.array(row) - want))))
-    assert worst <= 1e-9
+    assert worst_on_grid(out, ref) <= 1e-9
     summary = json.loads((out / "summary.json").read_text())
     assert summary["agents"]["fused"] == sum(ref.counts.fused.values())
     assert summary["agents"]["gated"] == sum(ref.counts.gated.values())
@@ -84,15 +90,7 @@ def test_on_another_fusion_rule_a_lockstep_replay_through_the_processes_equals_t
     config = ReplayConfig(anchors="landmarks", until_s=40.05)
     inputs = replay_inputs(log, config)
     ref = run_replay(method, inputs, log.landmarks, config)
-    worst = 0.0
-    for i, rid in enumerate(log.team):
-        got = read_grid(out / "estimates" / f"{rid}.csv", ref.stamps_s)
-        for g, row in enumerate(got):
-            want = ref.states[g, i]
-            assert (row is None) == bool(np.isnan(want).any()), (rid, g)
-            if row is not None:
-                worst = max(worst, float(np.max(np.abs(np.array(row) - want))))
-    assert worst <= 1e-9
+    assert worst_on_grid(out, ref) <= 1e-9
     summary = json.loads((out / "summary.json").read_text())
     assert summary["fusion"] == fusion and set(summary["methods"]) == {method}
     agents = summary["agents"]
