@@ -494,8 +494,7 @@ class TimedAgentNode:
             return []
         tf = self.filter
         assert tf is not None
-        if msg.corrects != "none" and ((msg.corrects == "both") != self._pairwise or (
-                self._observer_rule and (msg.corrects != "observer" or len(msg.shared) != tf.filter.fusion.shared_size))):
+        if msg.corrects != "none" and not self._of_our_rule(msg):
             self._other_rule(msg.sender)
         elif msg.corrects == "both":
             self._count(self._take_pair_half(w, msg, *self._measurement_of(w)))
@@ -510,6 +509,17 @@ class TimedAgentNode:
         w.waiting_for = None
         w.deadline_s = None
         return self._continue(now_s)
+
+    def _of_our_rule(self, msg: Answer) -> bool:
+        """Whether an Answer that corrects someone is one our rule can take: ``both``
+        for the pairwise rule; ``observer`` with a shared part of our rule's length
+        for ci and split-ci; ``observer`` or ``target`` for the paper's rule."""
+        if self._pairwise or msg.corrects == "both":
+            return self._pairwise and msg.corrects == "both"
+        if self._observer_rule:
+            rule = self.filter.filter.fusion  # type: ignore[union-attr]
+            return msg.corrects == "observer" and len(msg.shared) == rule.shared_size
+        return True
 
     def _other_rule(self, teammate: str, observer: bool = True) -> None:
         """A teammate on another fusion rule: as the observer, the detection is
@@ -557,10 +567,11 @@ class TimedAgentNode:
             return []
         if (self._exchanging() and not self.settings.clocked_by_through
                 and self._index[msg.sender] < self._index[self.me]):
-            # Held, it could wait on us while we wait on it: only a Seen from a teammate
-            # after us in the team's order waits for our exchange, so no cycle of waits
-            # forms. (In lockstep none is answered while we are busy, and the replay's
-            # order forms none either.)
+            # From a teammate before us in the team's order: held, it could wait on us
+            # while we wait on it. One from a teammate after us waits for our exchange
+            # (_may_answer): a robot only ever waits on one before it that holds its
+            # Seen, so no cycle of waits forms. (In lockstep no Seen is answered while
+            # we are busy, and the replay's order forms no cycle.)
             self.counters.refused_exchanging += 1
             return [self._answer_none(msg)]
         if not self._may_answer(msg):

@@ -197,6 +197,20 @@ def test_a_teammate_on_another_rule_is_answered_none_and_counted_and_nothing_is_
     assert a.counters.skipped_rule == 1 and a.counters.fused == 0 and not a.busy
 
 
+def test_a_split_ci_observer_skips_and_counts_an_answer_without_the_independent_part(tmp_path):
+    log = read_log(small_log(tmp_path / "log"))
+    config = ReplayConfig(anchors="none")
+    inputs = replay_inputs(log, config)
+    nodes, bus = start(log, config, inputs, fusion="split-ci")
+    a = nodes["robot1"]
+    seen = a.handle(Frame("robot1", 0.1, (("robot2", 2.5, 0.3),)), 0.0)[-1].msg
+    assert isinstance(seen, Seen) and seen.factor == ()
+    before = (a.filter.pose, a.filter.cov)
+    a.handle(Answer("robot2", 0.1, "robot1", "observer", "none", 2.0, 0.5, 0.0, (1, 0, 0, 0, 1, 0, 0, 0, 1)), 0.0)
+    assert a.counters.skipped_rule == 1 and a.counters.fused == 0 and not a.busy
+    assert (a.filter.pose, a.filter.cov) == before and a.log[-1][0] == "inconsistent"
+
+
 def test_in_real_time_a_pairwise_agent_keeps_its_belief_while_its_own_seen_is_out():
     """The target computed the pair's update from our Seen: until its Answer, a
     teammate's Seen is held (one after us in the team's order) or answered none
