@@ -92,13 +92,16 @@ def test_a_dead_router_is_restarted_and_the_team_goes_on(runs, tmp_path):
     assert json.loads((out / "summary.json").read_text())["failures"] == []
 
 
-@pytest.mark.parametrize("mode", ["--lockstep", "--realtime"])
-def test_a_killed_simhub_is_restarted_and_the_team_goes_on(runs, tmp_path, mode):
+# Lockstep goes as fast as the machine (1000 steps took 1.4 s on an idle host, and
+# once the run was over before the kill came): it runs 20 times longer, so that the
+# kill lands well inside it.
+@pytest.mark.parametrize("mode, steps", [("--lockstep", 20 * STEPS), ("--realtime", STEPS)])
+def test_a_killed_simhub_is_restarted_and_the_team_goes_on(runs, tmp_path, mode, steps):
     """The new simhub computes the world again up to the newest step estimated,
     sends each agent the odometry it missed (each keeps what it has), and goes
     on. The agents never stop: at most the step in flight is lost to each."""
     out = tmp_path / "run"
-    p = runs.start(out, "--robots", str(ROBOTS), "--steps", str(STEPS), "--seed", str(SEED), "--p", str(P),
+    p = runs.start(out, "--robots", str(ROBOTS), "--steps", str(steps), "--seed", str(SEED), "--p", str(P),
                    mode, "--speed", "2", "--restart")
     wait_for_step(out, 300)
     os.kill(json.loads((out / "run.json").read_text())["processes"]["simhub"], signal.SIGKILL)
@@ -107,20 +110,24 @@ def test_a_killed_simhub_is_restarted_and_the_team_goes_on(runs, tmp_path, mode)
     assert "the simhub died (SIGKILL) after step" in stderr and "restarting it (1)" in stderr
     assert json.loads((out / "run.json").read_text())["restarts"] == {"simhub": 1}
     simhub = json.loads((out / "simhub.json").read_text())
-    assert simhub["resumed_after_step"] >= 300 and simhub["steps"] == STEPS
+    assert simhub["resumed_after_step"] >= 300 and simhub["steps"] == steps
     assert "resumed after step" in (out / "logs" / "simhub.restart1.log").read_text()
     reports = [json.loads((out / "agents" / f"r{i}.json").read_text()) for i in (1, 2, 3)]
-    assert all(r["done_step"] == STEPS - 1 for r in reports)
+    assert all(r["done_step"] == steps - 1 for r in reports)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["failures"] == []
     assert sum(r["missed_steps"] + r["lost_steps"] for r in reports) <= sum(summary["gaps"].values()) <= 30
-    got = read_states(out / "estimates" / "de-ekf.csv", STEPS, ROBOTS)
-    sc = simulate(ScenarioConfig(steps=STEPS, robots=ROBOTS, p=P), SEED)
+    got = read_states(out / "estimates" / "de-ekf.csv", steps, ROBOTS)
+    sc = simulate(ScenarioConfig(steps=steps, robots=ROBOTS, p=P), SEED)
     ref = run_de_ekf(sc).states
     truth = np.array([[[t.x_m, t.y_m] for t in step.truth] for step in sc.steps])
-    tail = slice(STEPS - 200, STEPS)
-    err = np.mean(np.linalg.norm(got[tail, :, :2] - truth[tail], axis=2))
-    err_ref = np.mean(np.linalg.norm(ref[tail, :, :2] - truth[tail], axis=2))
-    print(f"{mode}: after a simhub restart, mean error over the last 200 steps {err:.3f} m, "
-          f"uninterrupted {err_ref:.3f} m; gaps {summary['gaps']}")
+    # 200 steps from 500 after the restart (or the last 200): far enough for the gap to
+    # be corrected, near enough that the two runs have not drifted apart (an overconfident
+    # filter's error wanders, and a long run's end would compare two draws of it).
+    start = min(simhub["resumed_after_step"] + 500, steps - 200)
+    judged = slice(start, start + 200)
+    err = np.mean(np.linalg.norm(got[judged, :, :2] - truth[judged], axis=2))
+    err_ref = np.mean(np.linalg.norm(ref[judged, :, :2] - truth[judged], axis=2))
+    print(f"{mode}: after a simhub restart at step {simhub['resumed_after_step']}, mean error over steps "
+          f"{start} to {start + 199} {err:.3f} m, uninterrupted {err_ref:.3f} m; gaps {summary['gaps']}")
     assert err < err_ref + 0.05
