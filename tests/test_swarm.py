@@ -229,8 +229,6 @@ def test_ctrl_c_stops_every_process(runs, tmp_path):
         ["swarm", "--robot-ids", "a,a"],
         ["agent", "--id", "r1", "--robot-ids", "a,b"],
         ["agent", "--id", "r1", "--fusion", "nonsense"],
-        ["swarm", "--fusion", "pairwise"],  # time-stamped agents (--source) and in process only
-        ["agent", "--id", "r1", "--fusion", "pairwise"],
         ["swarm", "--source", "mrclam:/nonexistent", "--fusion", "split-ci"],
         ["swarm", "--source", "mrclam:/nonexistent", "--fusion", "nonsense"],
     ],
@@ -240,6 +238,15 @@ def test_bad_runtime_arguments_print_one_line_and_exit_1(args):
     assert r.returncode == 1, r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "error" in lines[0], r.stderr
+
+
+@pytest.mark.parametrize("args", [["swarm"], ["agent", "--id", "r1"], ["collect", "--out", "runs/not-written"]])
+def test_the_simulated_swarms_agents_refuse_the_pairwise_rule_in_one_line(args):
+    """The pairwise rule runs on time-stamped agents (--source, --anchors) and in process."""
+    r = subprocess.run([*SWARMLOC, *args, "--fusion", "pairwise"], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 1, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--fusion pairwise" in lines[0] and "time-stamped agents" in lines[0], r.stderr
 
 
 def test_a_running_agent_logs_counts_and_survives_bad_messages(runs, tmp_path):
