@@ -178,12 +178,16 @@ def test_each_fusion_rule_in_lockstep_rounds_gives_exactly_the_in_process_replay
     assert np.nanmax(np.abs(ekf.states - reference.states)) > 1e-3
 
 
-def test_a_teammate_on_another_rule_is_answered_none_and_counted_and_nothing_is_corrected(tmp_path):
+def first_of_two(tmp_path, fusion):
+    """robot1's agent of the two-robot log on rule ``fusion``, started."""
     log = read_log(small_log(tmp_path / "log"))
     config = ReplayConfig(anchors="none")
-    inputs = replay_inputs(log, config)
-    nodes, bus = start(log, config, inputs, fusion="pairwise")
-    a = nodes["robot1"]
+    nodes, _ = start(log, config, replay_inputs(log, config), fusion=fusion)
+    return nodes["robot1"]
+
+
+def test_a_teammate_on_another_rule_is_answered_none_and_counted_and_nothing_is_corrected(tmp_path):
+    a = first_of_two(tmp_path, "pairwise")
     before = (a.filter.pose, a.filter.cov)
     seen = Seen("robot2", 0.0, "robot1", 2.0, 0.1, 3.0, 0.0, 1.0, rowmajor_of((4.0, 0, 0, 4.0, 0, 0.1)), False)
     out = a.handle(seen, 0.0)  # from a teammate on the paper's rule: no factor
@@ -198,11 +202,7 @@ def test_a_teammate_on_another_rule_is_answered_none_and_counted_and_nothing_is_
 
 
 def test_a_split_ci_observer_skips_and_counts_an_answer_without_the_independent_part(tmp_path):
-    log = read_log(small_log(tmp_path / "log"))
-    config = ReplayConfig(anchors="none")
-    inputs = replay_inputs(log, config)
-    nodes, bus = start(log, config, inputs, fusion="split-ci")
-    a = nodes["robot1"]
+    a = first_of_two(tmp_path, "split-ci")
     seen = a.handle(Frame("robot1", 0.1, (("robot2", 2.5, 0.3),)), 0.0)[-1].msg
     assert isinstance(seen, Seen) and seen.factor == ()
     before = (a.filter.pose, a.filter.cov)
