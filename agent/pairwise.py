@@ -22,6 +22,13 @@ meets can rebuild its own 6x6 joint covariance from what the two hold.
 A landmark update of i alone (A = I - K H) moves its cross-covariances
 exactly: s_il <- A s_il. So does a prediction (A = G).
 
+Across processes one half of an update can be lost (an Answer after the
+observer's deadline): the two factors then disagree, and s_ij s_ji^T may be
+no cross-covariance of the two at all, the pair's joint covariance not
+positive semi-definite. The next update of the pair then drops it, as if the
+two were uncorrelated, and leaves factors that agree again; without that,
+every later update of the pair would fail.
+
 Messages: the pair's exchange only. ``pair_update`` is pure, so each robot
 of the pair computes the same update from the same numbers: the observer
 sends its side (X_i, S_ii, s_ij) with the measurement, the target computes
@@ -107,6 +114,7 @@ class PairUpdate(NamedTuple):
     target: tuple[Pose, Cov3]
     cross: Mat
     prior_covs: tuple[Cov3, Cov3]  # (S_ii, S_jj) before the update
+    factors_disagreed: bool = False  # s_ij s_ji^T was no cross-covariance: the update took it as zero
 
 
 def pair_update(
@@ -128,6 +136,10 @@ def pair_update(
     x = np.array([*observer_pose, *target_pose])
     cross = observer_factor @ target_factor.T
     p = np.block([[cov3_to_matrix(observer_cov), cross], [cross.T, cov3_to_matrix(target_cov)]])
+    disagreed = not _joint_is_covariance(p)
+    if disagreed:
+        cross = np.zeros((3, 3))
+        p[:3, 3:] = p[3:, :3] = 0.0
     outcome = update_detection(x, p, 0, 1, range_m, bearing_rad, var_range_m2, var_bearing_rad2, gate_nis)
     if outcome is Outcome.FUSED:
         new_i, new_j = cov3_of(list(p[:3, :3].ravel())), cov3_of(list(p[3:, 3:].ravel()))
@@ -136,9 +148,18 @@ def pair_update(
         else:
             return PairUpdate(outcome, (Pose(float(x[0]), float(x[1]), float(x[2])), new_i),
                               (Pose(float(x[3]), float(x[4]), float(x[5])), new_j), p[:3, 3:].copy(),
-                              (observer_cov, target_cov))
+                              (observer_cov, target_cov), disagreed)
     return PairUpdate(outcome, (observer_pose, observer_cov), (target_pose, target_cov), cross,
-                      (observer_cov, target_cov))
+                      (observer_cov, target_cov), disagreed)
+
+
+# A joint covariance's smallest eigenvalue may be below zero by rounding, relative to its trace.
+_PSD_TOLERANCE = 1e-9
+
+
+def _joint_is_covariance(p: Mat) -> bool:
+    """Whether the pair's joint covariance is positive semi-definite, up to rounding."""
+    return bool(np.linalg.eigvalsh(p)[0] >= -_PSD_TOLERANCE * float(np.trace(p)))
 
 
 def apply_pair_update(f: RobotFilter, update: PairUpdate, partner: str, observer: bool) -> None:

@@ -134,6 +134,7 @@ class TimedCounters:
     skipped_rule: int = 0  # the teammate runs another fusion rule: neither robot corrected (also logged)
     skipped_standing: int = 0  # ci, split-ci: our detections while we stood, which we fuse not
     refused_exchanging: int = 0  # pairwise, real time: a teammate's Seen answered none while ours was out
+    factors_disagreed: int = 0  # pairwise, as the target: the pair's factors disagreed (a half was lost), reset
     unknown_targets: int = 0  # detections of neither a landmark we know nor a teammate
     landmarks_unused: int = 0  # landmark detections under a policy other than landmarks
     too_old: int = 0  # inputs stamped before the filter: dropped
@@ -467,6 +468,7 @@ class TimedAgentNode:
             if self._observer_rule and self._standing(t):
                 self.counters.skipped_standing += 1  # an anchor fuses nothing, as in the simulated swarm
                 continue
+            released = self._release_earlier_teammates()
             w.waiting_for = target
             timeout = self.settings.reply_timeout_s
             w.deadline_s = None if timeout is None else now_s + timeout
@@ -478,7 +480,7 @@ class TimedAgentNode:
                 factor = tuple(mine.ravel().tolist())
             seen = Seen(self.me, t, target, range_m, bearing_rad, p.x_m, p.y_m, p.yaw_rad, rowmajor_of(tf.cov),
                         self._standing(t), factor)
-            return [Send(REQUEST, target, seen)]
+            return [*released, Send(REQUEST, target, seen)]
         self._work = None
         tf.corrected()
         return [self._estimate(t)]
@@ -582,6 +584,26 @@ class TimedAgentNode:
             return []
         return self._answer(msg)
 
+    def _release_earlier_teammates(self) -> list[Send]:
+        """Pairwise, real time, as a Seen of ours is about to go out: a Seen we hold
+        (our inputs had not reached its stamp) from a teammate before us in the
+        team's order must not wait for our exchange, for its sender may be waiting
+        on us. It is answered now if our inputs have reached its stamp (before our
+        Seen, which then carries the result), and none otherwise."""
+        if not self._pairwise or self.settings.clocked_by_through or not self._requests:
+            return []
+        mine = self._index[self.me]
+        earlier = [r for r in self._requests if self._index[r.sender] < mine]
+        self._requests = [r for r in self._requests if self._index[r.sender] >= mine]
+        out: list[Send] = []
+        for req in earlier:
+            if req.stamp_s <= self.filter.stamp_s:  # type: ignore[union-attr]
+                out += self._answer(req)
+            else:
+                self.counters.refused_exchanging += 1
+                out.append(self._answer_none(req))
+        return out
+
     def _answer_waiting(self, now_s: float) -> list[Send]:
         if not self._requests or self.filter is None:
             return []
@@ -609,6 +631,11 @@ class TimedAgentNode:
         u = pair_update(observer_pose, observer_cov, factor_matrix(req.factor), pose, cov, factor, req.range_m,
                         req.bearing_rad, var_r, var_b, f.gate_nis)
         given = tuple(factor.ravel().tolist())
+        if u.factors_disagreed:
+            self.counters.factors_disagreed += 1
+            self.log.append((rj.INCONSISTENT, f"our factor for {req.sender!r} and its factor for us disagree "
+                                              "(a half of an earlier update was lost): their cross-covariance "
+                                              "is taken as zero"))
         if u.outcome is Outcome.FUSED:
             apply_pair_update(f, u, req.sender, observer=False)
             tf.corrected()

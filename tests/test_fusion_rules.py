@@ -164,6 +164,29 @@ def test_a_pair_update_carries_the_factors_from_the_covariance_it_started_from()
         np.testing.assert_allclose(factors_of(f)["r3"], _m(new) @ np.linalg.inv(_m(prior)) @ s_3, atol=1e-12)
 
 
+def test_a_pair_whose_factors_disagree_is_updated_as_uncorrelated_and_agrees_again():
+    """A lost half (both factors I: each robot last took a target's half) makes
+    s_ij s_ji^T no cross-covariance of the pair. The update takes it as zero,
+    says so, and leaves factors that agree: the pair's next update is a
+    proper one. Factors that agree are used as they are."""
+    eye = np.eye(3)
+    assert np.linalg.eigvalsh(np.block([[_m(OBSERVER_COV), eye], [eye, _m(PARTNER_COV)]]))[0] < 0
+    u = pair_update(OBSERVER, OBSERVER_COV, eye, PARTNER, PARTNER_COV, eye, *_z(), VAR_R, VAR_B, NO_GATE)
+    zero = np.zeros((3, 3))
+    independent = pair_update(OBSERVER, OBSERVER_COV, zero, PARTNER, PARTNER_COV, zero, *_z(), VAR_R, VAR_B,
+                              NO_GATE)
+    assert u.outcome is Outcome.FUSED and u.factors_disagreed and not independent.factors_disagreed
+    assert (u.observer, u.target) == (independent.observer, independent.target)
+    np.testing.assert_array_equal(u.cross, independent.cross)
+    team = ("r1", "r2")
+    f = {"r1": _pairwise("r1", OBSERVER, OBSERVER_COV, team), "r2": _pairwise("r2", PARTNER, PARTNER_COV, team)}
+    factors_of(f["r1"])["r2"], factors_of(f["r2"])["r1"] = eye.copy(), eye.copy()
+    assert pair_fuse(f["r1"], f["r2"], *_z(), VAR_R, VAR_B, NO_GATE) is Outcome.FUSED
+    again = pair_update(f["r1"].pose, f["r1"].cov, factors_of(f["r1"])["r2"], f["r2"].pose, f["r2"].cov,
+                        factors_of(f["r2"])["r1"], *_z(), VAR_R, VAR_B, NO_GATE)
+    assert again.outcome is Outcome.FUSED and not again.factors_disagreed
+
+
 def test_a_landmark_or_a_prediction_moves_the_pairwise_factors_exactly():
     """Both touch one robot alone: S_ab+ = A S_ab, with A = G, or I - K H."""
     f = _pairwise("a", OBSERVER, OBSERVER_COV, ("a", "b"))

@@ -249,6 +249,55 @@ def test_in_real_time_a_pairwise_agent_keeps_its_belief_while_its_own_seen_is_ou
     assert held[0].factor == tuple(u.cross.ravel().tolist())  # s_bc = S_bc+ of the first update
 
 
+def _pairwise_pair(reply_timeout_s: float = 1.0) -> tuple[TimedAgentNode, TimedAgentNode]:
+    team = ("a", "b")
+    nodes = [TimedAgentNode(TimedSettings(r, team, "none", reply_timeout_s=reply_timeout_s, fusion="pairwise"))
+             for r in team]
+    cov = rowmajor_of((0.04, 0.0, 0.0, 0.04, 0.0, 0.01))
+    for n, x in zip(nodes, (0.0, 2.0)):
+        n.handle(Prior(n.me, 0.0, 0, x, 0.0, 0.0, cov), 0.0)
+    return nodes[0], nodes[1]
+
+
+def _answer_in(out: list) -> Answer:
+    return next(s.msg for s in out if isinstance(s.msg, Answer))
+
+
+def _exchange(out: list) -> list:
+    """The Seens and Answers among an agent's outputs (not its estimates)."""
+    return [s for s in out if isinstance(s.msg, (Seen, Answer))]
+
+
+def test_in_real_time_two_pairwise_agents_that_see_each_other_at_one_stamp_both_fuse():
+    """b holds a's Seen (its inputs had not reached the stamp), then sees a at
+    that stamp: it answers a before its own Seen goes out. Otherwise each would
+    hold the other's Seen until their deadlines, and both halves be lost."""
+    a, b = _pairwise_pair()
+    seen_by_a = a.handle(Frame("a", 0.1, (("b", 2.02, 0.01),)), 0.0)[-1].msg
+    assert b.handle(seen_by_a, 0.0) == []  # held: b's inputs have not reached 0.1
+    out = _exchange(b.handle(Frame("b", 0.1, (("a", 1.98, math.pi - 0.01),)), 0.0))
+    assert [type(s.msg) for s in out] == [Answer, Seen]  # a's detection first, as in the replay's order
+    assert out[0].msg.corrects == "both" and out[0].msg.outcome == "fused"
+    a.handle(out[0].msg, 0.0)
+    assert not a.busy
+    b.handle(_answer_in(a.handle(out[1].msg, 0.0)), 0.0)
+    assert not b.busy
+    for n in (a, b):
+        assert n.counters.fused == n.counters.corrected_by_teammates == 1
+        assert n.counters.refused_exchanging == n.counters.skipped_timeout == n.counters.stale == 0
+
+
+def test_in_real_time_a_held_seen_from_a_teammate_before_us_and_ahead_of_our_inputs_gets_none():
+    """Its sender may be waiting on us while our Seen waits on it: answered none
+    as our Seen goes out, and counted."""
+    a, b = _pairwise_pair()
+    cov = rowmajor_of((0.04, 0.0, 0.0, 0.04, 0.0, 0.01))
+    assert b.handle(Seen("a", 0.2, "b", 2.0, 0.0, 0.0, 0.0, 0.0, cov, False, (0.0,) * 9), 0.0) == []
+    out = _exchange(b.handle(Frame("b", 0.1, (("a", 1.98, math.pi - 0.01),)), 0.0))
+    assert [type(s.msg) for s in out] == [Answer, Seen] and out[0].msg.corrects == "none"
+    assert b.counters.refused_exchanging == 1
+
+
 @pytest.mark.parametrize("prior", [(0.0,) * 6, (0.01, 0.0, 0.0, 0.01, 0.0, 0.0)])
 def test_a_pairwise_agent_with_a_singular_covariance_answers_and_carries_on(prior):
     """A Prior may be only semi-definite (a yaw known exactly): the factors are still
