@@ -7,7 +7,10 @@ Multi-Robot Cooperative Localization and Mapping Dataset", IJRR 2011):
 - ``Landmark_Groundtruth.dat``: subject, x, y, x std, y std (metres);
 - ``Robot<N>_Odometry.dat``: time, v [m/s], omega [rad/s];
 - ``Robot<N>_Measurement.dat``: time, barcode, range [m], bearing [rad];
-- ``Robot<N>_Groundtruth.dat``: time, x, y, yaw (truth, for evaluation only).
+- ``Robot<N>_Groundtruth.dat``: time, x, y, yaw (truth, for evaluation only);
+- ``Initial_Estimates.dat`` (optional; swarmloc writes it for a simulated
+  run): subject, x, y, yaw, the belief a robot starts from where the replay
+  would otherwise take its truth.
 
 Times are Unix seconds; the reader makes them relative to the first
 odometry stamp of any robot. Robots are named ``robot<N>`` and landmarks
@@ -34,6 +37,7 @@ from agent.models import Pose, wrap_angle_rad
 
 # Truth is never interpolated across a gap longer than this.
 MAX_TRUTH_GAP_S = 0.5
+INITIAL_ESTIMATES = "Initial_Estimates.dat"
 _ROBOT_FILE = re.compile(r"Robot(\d+)_(Odometry|Measurement|Groundtruth)\.dat")
 
 
@@ -141,6 +145,7 @@ class MrclamLog:
     detections: dict[str, list[Sighting]]
     truth: dict[str, TruthTrack]
     report: ReadReport
+    initial_estimates: dict[str, Pose] = field(default_factory=dict)  # robot -> its first belief, if the log has one
 
     def until(self, end_s: float) -> MrclamLog:
         """The first ``end_s`` seconds of the log (stamps <= end_s)."""
@@ -150,7 +155,7 @@ class MrclamLog:
                          {r: cut(v) for r, v in self.odometry.items()},
                          {r: cut(v) for r, v in self.detections.items()},
                          {r: TruthTrack(t.table[: bisect.bisect_right(t.stamps_s, end_s)], t.max_gap_s)
-                          for r, t in self.truth.items()}, self.report)
+                          for r, t in self.truth.items()}, self.report, self.initial_estimates)
 
 
 def _within_pi(angle_rad: float) -> float:
@@ -299,4 +304,13 @@ def read_log(folder: Path) -> MrclamLog:
             table[:, 0] -= start
             table[:, 3] = [_within_pi(yaw) for yaw in table[:, 3].tolist()]
         truth[rid] = TruthTrack(table)
-    return MrclamLog(folder, team, landmarks, start, odometry, detections, truth, report)
+    path = folder / INITIAL_ESTIMATES
+    initial = {}
+    if path.is_file():
+        for subject, x, y, yaw in _rows(path, 4, report).tolist():
+            rid = robot_id(int(subject))
+            if rid in team:
+                initial[rid] = Pose(x, y, _within_pi(yaw))
+            else:
+                report.malformed_lines[path.name] = report.malformed_lines.get(path.name, 0) + 1
+    return MrclamLog(folder, team, landmarks, start, odometry, detections, truth, report, initial)

@@ -4,9 +4,10 @@ The replay gives each robot what its own sensors gave it, at their stamps:
 odometry samples (irregular dt, duplicates, gaps) and camera frames (several
 detections at one stamp). Inputs are ordered by stamp; at equal stamps
 odometry comes before detections, then robots in team order. A robot starts
-at its first odometry stamp where truth is known, from that true pose with
-the stated initial covariance; its inputs before then are counted and left
-out. Truth is for the evaluator and the viewer only.
+at its first odometry stamp where truth is known, from that true pose (or
+the log's initial estimate of it, ``simhub.mrclam``) with the stated
+initial covariance; its inputs before then are counted and left out. Truth
+is for the evaluator and the viewer only.
 """
 
 from __future__ import annotations
@@ -46,7 +47,8 @@ class ReplayConfig:
     range_std_per_m: float = 0.035
     bearing_std_rad: float = 0.01
     gate_nis: float = CHI2_2DOF_999
-    # The initial belief: truth at the robot's first odometry stamp, with this spread.
+    # The initial belief: truth (or the log's initial estimate) at the robot's first odometry stamp,
+    # with this spread.
     initial_std_m: float = 0.02
     initial_yaw_std_rad: float = 0.02
     # Where the evaluation samples the estimates, and the TUM files are written.
@@ -168,7 +170,7 @@ def replay_inputs(log: MrclamLog, config: ReplayConfig) -> ReplayInputs:
         for sample in log.odometry[rid]:
             pose = log.truth[rid].at(sample.stamp_s)
             if pose is not None:
-                start = Start(sample.stamp_s, pose)
+                start = Start(sample.stamp_s, log.initial_estimates.get(rid, pose))
                 break
         n_before = 0
         count = [0]

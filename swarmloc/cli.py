@@ -39,6 +39,7 @@ from swarmloc.viz.web import DEFAULT_RERUN_URL
 if TYPE_CHECKING:
     from agent.timed import TimedSettings
     from simhub.replay import ReplayConfig
+    from swarmloc.launch.logswarm import LogSwarmRequest
 
 EXIT_USAGE = 1
 MAX_SWEEP_VALUES = 1000
@@ -187,7 +188,9 @@ def build_parser() -> argparse.ArgumentParser:
         description=(
             "Start the simhub and N agent processes (and a Zenoh router with --router), supervise them, "
             "and write a run folder: run.json, summary.json (methods.de-ekf, or de-<rule> with --fusion, and a "
-            "transport section), estimates/de-<rule>.csv, truth.csv, transport_per_step.csv, agents/<id>.json and logs/."
+            "transport section), estimates/de-<rule>.csv, truth.csv, transport_per_step.csv, agents/<id>.json and logs/. "
+            "With --fusion pairwise, which corrects both robots of a detection, the scenario is written into the run "
+            "folder as a log (log/, filter.json) and replayed through time-stamped agents, as --source replays one."
         ),
     )
     _add_run_mode_flags(swarm)
@@ -603,7 +606,8 @@ def _stepped_fusion(config: ScenarioConfig) -> None:
     """The simulated swarm's agents share one step, and their rules correct the observer only."""
     if config.fusion == PAIRWISE:
         raise CliError("--fusion pairwise corrects both robots of a detection: it runs on time-stamped agents "
-                       "(swarm --source, agent --anchors) and in process (sim), not on the simulated swarm's agents")
+                       "(swarm, which then runs the scenario on them; agent --anchors) and in process (sim), "
+                       "not on the simulated swarm's stepped agents")
 
 
 def _cmd_agent(args: argparse.Namespace, argv: Sequence[str]) -> int:
@@ -778,20 +782,37 @@ def _cmd_view(args: argparse.Namespace, argv: Sequence[str]) -> int:
         raise CliError(str(exc)) from None
 
 
-def _cmd_swarm_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
-    from simhub.mrclam import MrclamError
-    from simhub.replay import ReplayError, parse_source
-    from swarmloc.launch.logswarm import LogSwarmRequest, run_log_swarm
-    from swarmloc.launch.team import LaunchError
-
+def _time_stamped_swarm(args: argparse.Namespace, where: str) -> None:
+    """The flags a swarm of time-stamped agents takes (``where`` names what made it one)."""
     _keys(args)
     _positive(args, "speed", "reply_timeout_s", "startup_timeout_s", "barrier_timeout_s")
     if args.tap:
-        raise CliError("--tap counts the simulator's steps; it does not combine with --source")
+        raise CliError(f"--tap counts the simulator's steps; it does not combine with {where}")
     if args.inject_loss or args.inject_delay_ms or args.inject_reorder or args.restart:
-        raise CliError("--inject-* and --restart go with the simulated swarm, not with --source")
+        raise CliError(f"--inject-* and --restart go with the simulated swarm's agents, not with {where}")
     if args.rerun_keep_chunks:
-        raise CliError("--rerun-keep-chunks goes with the simulated swarm, not with --source")
+        raise CliError(f"--rerun-keep-chunks goes with the simulated swarm's agents, not with {where}")
+
+
+def _run_log_swarm(req: LogSwarmRequest) -> int:
+    from simhub.mrclam import MrclamError
+    from simhub.replay import ReplayError
+    from swarmloc.launch.logswarm import run_log_swarm
+    from swarmloc.launch.team import LaunchError
+
+    try:
+        return run_log_swarm(req)
+    except LaunchError as exc:
+        raise CliError(str(exc)) from None
+    except (MrclamError, ReplayError) as exc:
+        raise CliError(f"--source: {exc}") from None
+
+
+def _cmd_swarm_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    from simhub.replay import ReplayError, parse_source
+    from swarmloc.launch.logswarm import LogSwarmRequest
+
+    _time_stamped_swarm(args, "--source")
     fusion = getattr(args, "cfg_fusion", None) or "ekf"  # every rule runs on time-stamped agents
     config = _replay_config(args)
     try:
@@ -804,12 +825,34 @@ def _cmd_swarm_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
                           args.reply_timeout_s, args.startup_timeout_s, args.barrier_timeout_s, not args.quiet,
                           ("swarmloc", *argv), DEFAULT_RERUN_URL,
                           args.filter_config.resolve() if args.filter_config else None, args.insecure, fusion)
+    return _run_log_swarm(req)
+
+
+def _cmd_swarm_pairwise(args: argparse.Namespace, argv: Sequence[str], config: ScenarioConfig) -> int:
+    """The simulated scenario on time-stamped agents: the pairwise rule's runtime."""
+    from simhub.replay import ReplayConfig
+    from swarmloc.launch.logswarm import LogSwarmRequest, write_simulated_source
+    from swarmloc.launch.team import LaunchError
+
+    where = "--fusion pairwise, which runs the scenario on time-stamped agents"
+    _time_stamped_swarm(args, where)
+    _non_negative_seed(args)
+    if args.until_s is not None or args.blind or args.filter_config is not None or args.anchors != "landmarks":
+        raise CliError(f"--anchors, --until-s, --blind and --filter-config go with --source, not with {where} "
+                       "(anchors: none; the filter assumes the scenario's noise)")
+    if config.robot_ids:
+        raise CliError(f"--robot-ids does not combine with {where}: a log names its robots robot1..robotN")
+    out = args.out or Path("runs") / time.strftime("swarm-%Y%m%d-%H%M%S")
+    _check_out(out, args.force)
     try:
-        return run_log_swarm(req)
+        folder, filter_path, settings = write_simulated_source(config, args.seed, out)
     except LaunchError as exc:
         raise CliError(str(exc)) from None
-    except (MrclamError, ReplayError) as exc:
-        raise CliError(f"--source: {exc}") from None
+    req = LogSwarmRequest(folder, ReplayConfig(anchors="none", **settings), out, args.run_mode, args.speed,
+                          args.router, args.team, args.rerun, args.reply_timeout_s, args.startup_timeout_s,
+                          args.barrier_timeout_s, not args.quiet, ("swarmloc", *argv), DEFAULT_RERUN_URL,
+                          filter_path.resolve(), args.insecure, PAIRWISE, simulated_seed=args.seed)
+    return _run_log_swarm(req)
 
 
 def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
@@ -821,7 +864,8 @@ def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
     if args.source:
         return _cmd_swarm_log(args, argv)
     config = _scenario_config(args)
-    _stepped_fusion(config)
+    if config.fusion == PAIRWISE:
+        return _cmd_swarm_pairwise(args, argv, config)
     _keys(args)
     _positive(args, "speed", "reply_timeout_s", "startup_timeout_s", "barrier_timeout_s")
     _non_negative_seed(args)

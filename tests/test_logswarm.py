@@ -257,3 +257,36 @@ def test_a_simulated_run_exported_as_a_log_runs_through_the_agents_as_in_process
     sim = json.loads((tmp_path / "sim" / "summary.json").read_text())["methods"]["dr"]["pos_mean_err_m"]
     swarm = json.loads((out / "summary.json").read_text())["methods"]["de-ekf"]["pos_mean_err_m"]
     assert swarm < sim  # the landmarks and the teammates help, as they do in the simulation
+
+
+def test_the_simulated_swarm_on_the_pairwise_rule_runs_its_scenario_on_time_stamped_agents(runs, tmp_path):
+    """`swarm --fusion pairwise` writes the scenario into the run folder as a
+    log, with the filter settings of its noise, and replays it through the
+    time-stamped agents: the estimates are the in-process replay's of that log,
+    within 1e-9, with two inter-agent messages per robot-robot detection at most."""
+    from simhub.config import ScenarioConfig
+    from simhub.export import filter_settings_of
+
+    out = tmp_path / "run"
+    r = runs.run(out, "--fusion", "pairwise", "--robots", "3", "--steps", "300", "--p", "0.5", "--seed", "4",
+                 "--lockstep", timeout=300)
+    assert r.returncode == 0, r.stderr
+    config = ScenarioConfig(**json.loads((out / "scenario.json").read_text()))
+    assert (config.robots, config.steps, config.p, config.fusion) == (3, 300, 0.5, "pairwise")
+    settings = json.loads((out / "filter.json").read_text())
+    assert settings == filter_settings_of(config)
+    log = read_log(out / "log")
+    assert log.team == ("robot1", "robot2", "robot3") and log.report.total() == 0
+    replay = ReplayConfig(anchors="none", **settings)
+    inputs = replay_inputs(log, replay)
+    ref = run_replay("de-pairwise", inputs, log.landmarks, replay)
+    assert worst_on_grid(out, ref) <= 1e-9
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["source"] == "simulated:seed=4" and summary["fusion"] == "pairwise"
+    assert summary["anchors"] == "none" and summary["dataset_citation"] is None
+    agents = summary["agents"]
+    assert agents["fused"] == sum(ref.counts.fused.values()) > 0 and agents["rejected"] == 0
+    sightings = sum(1 for item in inputs.inputs if item.kind == FRAME
+                    for target, _, _ in item.sightings if target in log.team)
+    assert 0 < agents["inter_agent_messages_out"] <= 2 * sightings
+    assert "simulated scenario (seed 4)" in (out / "summary.md").read_text()

@@ -330,6 +330,60 @@ def test_a_simulated_run_written_as_a_log_replays_to_the_accuracy_of_the_simulat
     assert all(abs(r - 1.0) < 0.1 for r in ratios["l-ekf"]), ratios["l-ekf"]
 
 
+def test_a_log_with_initial_estimates_starts_its_robots_there_and_counts_a_row_of_no_robot(tmp_path):
+    folder = small_log(tmp_path / "log")
+    without = replay_inputs(read_log(folder), ReplayConfig())
+    write(folder, "Initial_Estimates.dat", ["2 1.5 -0.5 4.0", "9 0 0 0", "1 not a row"])
+    log = read_log(folder)
+    assert log.initial_estimates == {"robot2": Pose(1.5, -0.5, 4.0 - 2 * math.pi)}
+    assert log.report.malformed_lines == {"Initial_Estimates.dat": 2}  # subject 9 is no robot; one line is no row
+    starts = replay_inputs(log, ReplayConfig()).starts
+    assert starts["robot1"] == without.starts["robot1"]  # truth, as before
+    assert starts["robot2"].stamp_s == without.starts["robot2"].stamp_s
+    assert starts["robot2"].pose == Pose(1.5, -0.5, 4.0 - 2 * math.pi) != without.starts["robot2"].pose
+
+
+def test_the_filter_settings_of_a_scenario_are_its_noise_and_its_prior():
+    """What `swarm --fusion pairwise` gives the time-stamped agents: per step of
+    dt, the odometry noise the simulator's filters assume; the same range and
+    bearing noise at every range; the same gate and initial covariance."""
+    from simhub.export import filter_settings_of
+
+    config = ScenarioConfig(dt_s=0.08, sigma_v_mps=0.02, sigma_omega_radps=0.07, range_std_m=0.03,
+                            bearing_std_rad=0.02, gate_nis=11.0, init_err_pos_std_m=0.05, init_err_yaw_std_rad=0.04)
+    replay = ReplayConfig(**filter_settings_of(config))
+    for v, w in ((0.2, 0.0), (0.0, 0.0), (0.5, -1.2)):
+        assert replay.control_noise().covariance(v, w, config.dt_s) == pytest.approx(
+            config.control_noise().covariance(v, w, config.dt_s), rel=1e-12)
+    for range_m in (0.5, 3.0, 9.0):
+        assert replay.measurement_noise().variances(range_m) == pytest.approx(
+            config.measurement_noise().variances(range_m), rel=1e-12)
+    assert replay.gate_nis == config.gate_nis
+    prior = simulate(config, 0).priors[0]
+    assert replay.initial_cov() == pytest.approx(cov3_of(prior.cov), rel=1e-12)
+
+
+def test_a_simulated_run_written_as_a_log_replays_on_the_pairwise_rule_as_the_simulation_does(tmp_path):
+    """The log carries the simulation's priors, and the filter its noise: on
+    the pairwise rule the replay's error and ANEES come within a fifth of the
+    simulation's own, seed by seed. (The replay predicts the standing robot,
+    with its process noise; the simulation does not.)"""
+    from simhub.export import filter_settings_of
+
+    config = ScenarioConfig(landmarks="none", fusion="pairwise", steps=600)
+    replay = ReplayConfig(anchors="none", **filter_settings_of(config))
+    for seed in range(4):
+        scenario = simulate(config, seed)
+        write_mrclam(scenario, tmp_path / f"seed{seed}")
+        log = read_log(tmp_path / f"seed{seed}")
+        assert [log.initial_estimates[r] for r in log.team] == [Pose(p.x_m, p.y_m, p.yaw_rad) for p in scenario.priors]
+        run = run_replay("de-pairwise", replay_inputs(log, replay), log.landmarks, replay)
+        replayed = summarize(errors(run.states, truth_on_grid(log, run.team, run.stamps_s)))
+        simulated = summarize(errors(run_method("de-pairwise", scenario).states, truth_array(scenario)))
+        for figure in ("pos_mean_err_m", "anees"):
+            assert 0.8 < replayed[figure] / simulated[figure] < 1.2, (seed, figure, replayed, simulated)
+
+
 def test_the_c_ekf_on_a_log_equals_predicting_the_joint_state_at_every_sample():
     """C-EKF defers the cross-covariances' prediction until an update needs
     them; the result is the joint EKF predicted in full at every sample."""

@@ -240,13 +240,28 @@ def test_bad_runtime_arguments_print_one_line_and_exit_1(args):
     assert len(lines) == 1 and "error" in lines[0], r.stderr
 
 
-@pytest.mark.parametrize("args", [["swarm"], ["agent", "--id", "r1"], ["collect", "--out", "runs/not-written"]])
-def test_the_simulated_swarms_agents_refuse_the_pairwise_rule_in_one_line(args):
-    """The pairwise rule runs on time-stamped agents (--source, --anchors) and in process."""
+@pytest.mark.parametrize("args", [["agent", "--id", "r1"], ["collect", "--out", "runs/not-written"]])
+def test_the_simulated_swarms_stepped_agents_refuse_the_pairwise_rule_in_one_line(args):
+    """The pairwise rule runs on time-stamped agents (swarm, --source, --anchors) and in process."""
     r = subprocess.run([*SWARMLOC, *args, "--fusion", "pairwise"], capture_output=True, text=True, timeout=30)
     assert r.returncode == 1, r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "--fusion pairwise" in lines[0] and "time-stamped agents" in lines[0], r.stderr
+
+
+@pytest.mark.parametrize("flag, named", [(["--tap"], "--tap"), (["--restart"], "--restart"),
+                                         (["--inject-loss", "0.1"], "--inject-"),
+                                         (["--anchors", "stationary"], "--anchors"), (["--until-s", "5"], "--until-s"),
+                                         (["--robot-ids", "a,b"], "--robot-ids")])
+def test_a_pairwise_swarm_refuses_the_stepped_agents_and_the_real_logs_flags_in_one_line(tmp_path, flag, named):
+    """`swarm --fusion pairwise` runs the scenario on time-stamped agents; what they cannot take, it names."""
+    out = tmp_path / "run"
+    r = subprocess.run([*SWARMLOC, "swarm", "--fusion", "pairwise", "--out", str(out), *flag], capture_output=True,
+                       text=True, timeout=30)
+    assert r.returncode == 1, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and named in lines[0] and "--fusion pairwise" in lines[0], r.stderr
+    assert not out.exists()  # refused before anything is written
 
 
 def test_a_running_agent_logs_counts_and_survives_bad_messages(runs, tmp_path):

@@ -34,7 +34,7 @@ METHODS: dict[str, Method] = {
         "run_de_ekf", rule, ordered)
        for ordered in (True, False) for rule, label in RULE_LABELS.items()},
     "de-pairwise": Method("DE-PW", "each detection fused into both robots, with pairwise cross-covariance factors "
-                          "(Luft et al. 2018; in process, and on the agents of a log with --fusion pairwise)",
+                          "(Luft et al. 2018; in process, and on time-stamped agents with --fusion pairwise)",
                           "run_de_pairwise"),
     "de-pairwise-ordered": Method("DE-PW ordered", "the pairwise rule, fusing only what the near-to-far order allows "
                                   "(in process only)", "run_de_pairwise_ordered"),

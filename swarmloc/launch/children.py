@@ -109,18 +109,23 @@ def log_simhub_argv(run: ReplayArgs, mode: str, speed: float, startup_timeout_s:
     return argv
 
 
-def timed_agent_argv(run: ReplayArgs, robot_id: str, team: tuple[str, ...], landmarks: Path, report: Path,
+def _landmark_argv(landmarks: Path | None) -> list[str]:
+    return [] if landmarks is None else ["--landmark-file", str(landmarks)]
+
+
+def timed_agent_argv(run: ReplayArgs, robot_id: str, team: tuple[str, ...], landmarks: Path | None, report: Path,
                      zenoh: ZenohOptions, reply_timeout_s: float | None) -> list[str]:
-    """A time-stamped agent: lockstep (it waits for the replay's Through) when ``reply_timeout_s`` is None."""
+    """A time-stamped agent: lockstep (it waits for the replay's Through) when ``reply_timeout_s`` is None.
+    ``landmarks``: the log's landmark file, None if it has no landmark."""
     argv = ["agent", "--id", robot_id, "--robot-ids", ",".join(team), "--anchors", run.anchors,
-            "--landmark-file", str(landmarks), "--fusion", run.fusion, *run.common(), "--report", str(report),
+            *_landmark_argv(landmarks), "--fusion", run.fusion, *run.common(), "--report", str(report),
             *zenoh_argv(zenoh)]
     return argv + (["--lockstep"] if reply_timeout_s is None else ["--reply-timeout-s", repr(reply_timeout_s)])
 
 
-def log_viewer_argv(team: tuple[str, ...], landmarks: Path, team_name: str, recording: Path, recording_id: str,
+def log_viewer_argv(team: tuple[str, ...], landmarks: Path | None, team_name: str, recording: Path, recording_id: str,
                     report: Path, zenoh: ZenohOptions, connect_url: str | None,
                     serve_info: Path | None = None) -> list[str]:
     return ["viewer", "--save", str(recording), *live_argv(connect_url, serve_info),
-            "--team", team_name, "--robot-ids", ",".join(team), "--landmark-file", str(landmarks),
+            "--team", team_name, "--robot-ids", ",".join(team), *_landmark_argv(landmarks),
             "--recording-id", recording_id, "--report", str(report), "--exit-with-parent", *zenoh_argv(zenoh)]

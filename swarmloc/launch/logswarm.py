@@ -10,6 +10,13 @@ log's hard inputs), ``estimates/<robot>.csv``, ``tum/<method>/<robot>.txt``
 (de-ekf, or de-pairwise with ``--fusion pairwise``) and
 ``tum/truth/<robot>.txt``, ``agents/<robot>.json``, ``simhub.json``,
 ``logs/``.
+
+``swarm --fusion pairwise`` without ``--source`` runs the simulated
+scenario the same way (``write_simulated_source``): the pairwise rule
+corrects both robots of a detection, which the time-stamped agents' exchange
+does and the simulated swarm's ordered step does not. The run folder then
+also holds the scenario as a log (``log/``), the filter settings of its noise
+(``filter.json``) and the scenario itself (``scenario.json``).
 """
 
 from __future__ import annotations
@@ -32,9 +39,11 @@ from agent.fusion import PAIRWISE
 from protocol.keys import DEFAULT_TEAM, Keys, Leaf
 from protocol.messages import Estimate, ProtocolError, decode
 from protocol.session import direct, open_session
-from simhub.config import DEFAULT_BARRIER_TIMEOUT_S, DEFAULT_STARTUP_TIMEOUT_S, LOCKSTEP
+from simhub.config import DEFAULT_BARRIER_TIMEOUT_S, DEFAULT_STARTUP_TIMEOUT_S, LOCKSTEP, ScenarioConfig
+from simhub.export import filter_settings_of, write_mrclam
 from simhub.mrclam import MrclamLog, read_log
-from simhub.replay import ReplayConfig, ReplayInputs, replay_inputs
+from simhub.replay import ReplayConfig, ReplayError, ReplayInputs, replay_inputs
+from simhub.scenario import simulate
 from swarmloc.eval.catalog import decentralized, label_of
 from swarmloc.eval.logrun import COLO_LS_CEN_MEAN_ERROR_M, DATASET_CITATION, hard_inputs, truth_on_grid
 from swarmloc.eval.metrics import Errors, errors, summarize
@@ -51,6 +60,8 @@ from swarmloc.launch.secure import plan_network
 
 LOG_SWARM_OUTPUTS = ("run.json", "summary.json", "summary.md", "recording.rrd", "viewer.json", "estimates", "tum",
                      "agents", "logs", "simhub.json", "security", "live-viewer.json", "viewer-status.json")
+# What write_simulated_source adds to a run folder.
+SIMULATED_SOURCE = ("log", "filter.json", "scenario.json")
 _AGENTS_LEAVE_S = 5.0
 
 
@@ -73,6 +84,13 @@ class LogSwarmRequest:
     filter_config: Path | None = None  # passed on to the simhub and the agents
     insecure: bool = False  # plain TCP, no certificates, no access control
     fusion: str = "ekf"  # the agents' rule: agent.timed.TIMED_FUSION_RULES
+    # The log is a simulated scenario (write_simulated_source): its seed, or None for a real log.
+    simulated_seed: int | None = None
+
+    @property
+    def source(self) -> str:
+        """What the run replays, as run.json and the summary name it."""
+        return f"mrclam:{self.folder}" if self.simulated_seed is None else f"simulated:seed={self.simulated_seed}"
 
     @property
     def method(self) -> str:
@@ -163,7 +181,7 @@ class LogSwarmRun:
         self.keys = Keys(req.team_name)
         self.out = req.out_dir
         self.logs = self.out / "logs"
-        self.landmark_file = Path(req.folder) / "Landmark_Groundtruth.dat"
+        self.landmark_file = Path(req.folder) / "Landmark_Groundtruth.dat" if self.log.landmarks else None
         self.recording = self.out / "recording.rrd" if req.rerun != "none" else None
         self.topology, security = plan_network(self.team, req.router, self.recording is not None, self.out,
                                                self.keys, req.insecure)
@@ -171,7 +189,7 @@ class LogSwarmRun:
         self.reply_timeout_s = req.reply_timeout_s if req.reply_timeout_s is not None else (
             None if req.mode == LOCKSTEP else 0.5)
         self.estimates = EstimateLog(self.keys, self.team)
-        self.record: dict[str, Any] = {"command": list(req.command), "source": f"mrclam:{req.folder}",
+        self.record: dict[str, Any] = {"command": list(req.command), "source": req.source,
                                        "mode": req.mode, "speed": req.speed, "team": list(self.team),
                                        "key_prefix": self.keys.prefix, "config": req.config.to_dict(),
                                        "rerun": req.rerun, "processes": {}, "security": security,
@@ -209,9 +227,14 @@ class LogSwarmRun:
             self.children.append(self.agents[rid])
         self.record["processes"].update({c.name: c.popen.pid for c in self.children})
         write_json(self.out / "run.json", self.record)
-        print(f"swarm: replaying {self.inputs.end_s:.0f} s of {Path(req.folder).name} with "
+        print(f"swarm: replaying {self.inputs.end_s:.0f} s of {self.what()} with "
               f"{'a router, ' if router else ''}the simhub and {len(self.team)} agents ({req.mode}); "
               f"logs in {self.logs}", file=sys.stderr, flush=True)
+
+    def what(self) -> str:
+        """The log, as the messages name it."""
+        seed = self.req.simulated_seed
+        return Path(self.req.folder).name if seed is None else f"the simulated scenario (seed {seed}) as a log"
 
     def supervise(self, bar: Progress) -> None:
         assert self.simhub is not None
@@ -227,6 +250,9 @@ class LogSwarmRun:
                 if code not in (None, 0) and not any(rid in f for f in self.failures):
                     self.failures.append(f"agent {rid} died ({c.how_it_ended()})")
                     print(f"swarm: {self.failures[-1]}; last log lines:\n{c.tail()}", file=sys.stderr, flush=True)
+            if all(c.popen.poll() not in (None, 0) for c in self.agents.values()):
+                self.aborted = True  # nothing is left to replay to
+                break
             done = int(max(0.0, self.estimates.latest_stamp_s))
             if done > shown:
                 bar.advance(min(done, bar.total) - shown)
@@ -273,13 +299,14 @@ class LogSwarmRun:
         agents = {r: read_json(self.out / "agents" / f"{r}.json") for r in self.team}
         totals = {k: sum((rep or {}).get(k, 0) for rep in agents.values())
                   for k in ("inputs", "frames", "fused", "gated", "degenerate", "corrected_target",
-                            "corrected_by_teammates", "corrected_late", "skipped_rule", "refused_exchanging",
+                            "corrected_by_teammates", "corrected_late", "skipped_rule", "refused_exchanging", "factors_disagreed",
                             "skipped", "skipped_timeout", "too_old", "rejected", "stale", "inter_agent_messages_out",
                             "inter_agent_bytes_out")}
         simhub = read_json(self.out / "simhub.json") or {}
+        real = self.req.simulated_seed is None
         summary = {
-            "source": f"mrclam:{self.req.folder}", "dataset": Path(self.req.folder).name,
-            "dataset_citation": DATASET_CITATION, "mode": self.req.mode, "speed": self.req.speed,
+            "source": self.req.source, "dataset": Path(self.req.folder).name if real else None,
+            "dataset_citation": DATASET_CITATION if real else None, "mode": self.req.mode, "speed": self.req.speed,
             "team": list(self.team), "anchors": self.req.config.anchors, "fusion": self.req.fusion,
             "blind": list(self.req.config.blind),
             "until_s": self.req.config.until_s, "replayed_s": self.inputs.end_s,
@@ -291,7 +318,8 @@ class LogSwarmRun:
                                                                          "corrected_target"]}},
             "agents": totals, "simhub": simhub, "hard_inputs": hard_inputs(self.log, self.inputs),
             "rejections": rejections(self.estimates.rejected, agents, simhub),
-            "reference": {"colo_ls_cen_mean_position_error_m_first_600_s_dataset6": COLO_LS_CEN_MEAN_ERROR_M},
+            "reference": ({"colo_ls_cen_mean_position_error_m_first_600_s_dataset6": COLO_LS_CEN_MEAN_ERROR_M}
+                          if real else {}),
             "failures": self.failures, "interrupted": bool(self.interrupted),
         }
         write_json(self.out / "summary.json", summary)
@@ -301,11 +329,12 @@ class LogSwarmRun:
                  f"| {label_of(method)} (distributed, {self.req.mode}) | {s['pos_mean_err_m']:.3f} | {s['pos_rmse_m']:.3f} | "
                  f"{s['yaw_rmse_rad']:.3f} | {s['anees']:.1f} | {totals['fused']} | {totals['gated']} |\n"
                  if s["pos_mean_err_m"] is not None else "no estimate was scored\n")
-        text = (f"{Path(self.req.folder).name}, {self.inputs.end_s:.0f} s replayed through {len(self.team)} agent "
-                f"processes, anchors: {self.req.config.anchors}. The estimates at every "
+        what = self.what()
+        text = (f"{what[:1].upper()}{what[1:]}, {self.inputs.end_s:.0f} s replayed through "
+                f"{len(self.team)} agent processes, anchors: {self.req.config.anchors}. The estimates at every "
                 f"{self.req.config.sample_period_s:g} s scored against truth where it is known, as "
                 f"`swarmloc sim --source` scores them.\n\n{table}")
-        (self.out / "summary.md").write_text(text + f"\nData: {DATASET_CITATION}.\n")
+        (self.out / "summary.md").write_text(text + (f"\nData: {DATASET_CITATION}.\n" if real else ""))
         if not self.interrupted:
             print(text, end="")
             if simhub.get("wall_s") is not None:
@@ -319,14 +348,36 @@ class LogSwarmRun:
         return 1 if self.failures else 0
 
 
+def write_simulated_source(config: ScenarioConfig, seed: int, out_dir: Path) -> tuple[Path, Path, dict[str, float]]:
+    """Simulate the scenario and write it into the run folder as a log (``log/``),
+    with the time-stamped filter's settings that model its noise
+    (``filter.json``) and the scenario's settings (``scenario.json``, as the
+    simulated swarm writes them). Returns the log's folder, the settings' file
+    and the settings."""
+    settings = filter_settings_of(config)
+    try:
+        ReplayConfig(**settings)
+    except ReplayError as exc:
+        raise LaunchError(f"the scenario cannot run on time-stamped agents: {exc}") from None
+    out_dir.mkdir(parents=True, exist_ok=True)
+    clear_outputs(out_dir, SIMULATED_SOURCE)
+    write_mrclam(simulate(config, seed), out_dir / "log")
+    write_json(out_dir / "filter.json", settings)
+    write_json(out_dir / "scenario.json", config.to_dict())
+    return out_dir / "log", out_dir / "filter.json", settings
+
+
 def run_log_swarm(req: LogSwarmRequest) -> int:
     """Replay the log through the whole team; write the run folder; return the exit code."""
     log = read_log(req.folder)
     inputs = replay_inputs(log, req.config)
     if not inputs.starts:
         raise LaunchError("no robot of the log has truth at any of its odometry stamps: none can start")
+    if req.config.anchors == "landmarks" and not log.landmarks:
+        raise LaunchError(f"{req.folder} has no landmark: --anchors landmarks needs them (pick another --anchors)")
     req.out_dir.mkdir(parents=True, exist_ok=True)
-    clear_outputs(req.out_dir, LOG_SWARM_OUTPUTS)
+    clear_outputs(req.out_dir, LOG_SWARM_OUTPUTS if req.simulated_seed is not None else
+                  LOG_SWARM_OUTPUTS + SIMULATED_SOURCE)
     run = LogSwarmRun(req, log, inputs)
 
     def on_signal(signum: int, _frame: Any) -> None:
