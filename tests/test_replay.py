@@ -343,6 +343,21 @@ def test_a_log_with_initial_estimates_starts_its_robots_there_and_counts_a_row_o
     assert starts["robot2"].pose == Pose(1.5, -0.5, 4.0 - 2 * math.pi) != without.starts["robot2"].pose
 
 
+def test_a_simulated_run_written_as_a_log_stamps_a_steps_odometry_and_its_detections_at_one_instant(tmp_path):
+    """A step's control is held from the stamp of the step before, where that
+    step's detections and truth are: the very same number, so a frame and the
+    odometry that follows it are never a rounding apart (Unix stamps near 1.7e9
+    keep 7 digits after the point)."""
+    scenario = simulate(ScenarioConfig(steps=300, p=0.5, dt_s=0.1), 1)
+    write_mrclam(scenario, tmp_path / "log")
+    log = read_log(tmp_path / "log")
+    for rid in log.team:
+        odometry = [o.stamp_s for o in log.odometry[rid]]
+        truth = log.truth[rid].stamps_s
+        assert odometry == truth[:-1]  # truth at 0 and at every step's end; odometry from 0 to the last start
+        assert {d.stamp_s for d in log.detections[rid]} <= set(truth)
+
+
 def test_the_filter_settings_of_a_scenario_are_its_noise_and_its_prior():
     """What `swarm --fusion pairwise` gives the time-stamped agents: per step of
     dt, the odometry noise the simulator's filters assume; the same range and
