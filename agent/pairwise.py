@@ -158,8 +158,14 @@ _PSD_TOLERANCE = 1e-9
 
 
 def _joint_is_covariance(p: Mat) -> bool:
-    """Whether the pair's joint covariance is positive semi-definite, up to rounding."""
-    return bool(np.linalg.eigvalsh(p)[0] >= -_PSD_TOLERANCE * float(np.trace(p)))
+    """Whether the pair's joint covariance is positive semi-definite, up to rounding.
+    A Cholesky factorization settles the usual, definite case at a quarter of
+    the cost of the eigenvalues, which decide the rest (a yaw known exactly)."""
+    try:
+        np.linalg.cholesky(p)
+        return True
+    except np.linalg.LinAlgError:
+        return bool(np.linalg.eigvalsh(p)[0] >= -_PSD_TOLERANCE * float(np.trace(p)))
 
 
 def apply_pair_update(f: RobotFilter, update: PairUpdate, partner: str, observer: bool) -> None:

@@ -420,7 +420,7 @@ def _add_source_flags(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("real log (replaces the simulated scenario; its flags are then ignored)")
     g.add_argument("--source", metavar="mrclam:DIR",
                    help="replay an MRCLAM log folder (odometry, detections, truth at their own stamps)")
-    g.add_argument("--anchors", choices=ANCHOR_POLICIES, default="landmarks",
+    g.add_argument("--anchors", choices=ANCHOR_POLICIES,
                    help="what holds the estimates to the world: landmarks (known positions), stationary (robots "
                         "truly standing still), none (robot-robot detections only; the less certain robot is "
                         "corrected), schedule (the paper's standing duties) (default: landmarks)")
@@ -837,7 +837,7 @@ def _cmd_swarm_pairwise(args: argparse.Namespace, argv: Sequence[str], config: S
     where = "--fusion pairwise, which runs the scenario on time-stamped agents"
     _time_stamped_swarm(args, where)
     _non_negative_seed(args)
-    if args.until_s is not None or args.blind or args.filter_config is not None or args.anchors != "landmarks":
+    if args.until_s is not None or args.blind or args.filter_config is not None or args.anchors is not None:
         raise CliError(f"--anchors, --until-s, --blind and --filter-config go with --source, not with {where} "
                        "(anchors: none; the filter assumes the scenario's noise)")
     if config.robot_ids:
@@ -908,7 +908,8 @@ def _replay_config(args: argparse.Namespace) -> ReplayConfig:
 
     blind = tuple(r.strip() for r in args.blind.split(",") if r.strip())
     try:
-        return ReplayConfig(anchors=args.anchors, until_s=args.until_s, blind=blind, **_filter_config(args))
+        return ReplayConfig(anchors=args.anchors or "landmarks", until_s=args.until_s, blind=blind,
+                            **_filter_config(args))
     except ReplayError as exc:
         raise CliError(str(exc).replace("until_s", "--until-s")) from None
 
