@@ -133,7 +133,9 @@ class TimedCounters:
     skipped_lost: int = 0
     skipped_rule: int = 0  # the teammate runs another fusion rule: neither robot corrected (also logged)
     skipped_standing: int = 0  # ci, split-ci: our detections while we stood, which we fuse not
-    refused_exchanging: int = 0  # pairwise, real time: a teammate's Seen answered none while ours was out
+    # Pairwise, real time: a Seen of a teammate before us answered none while ours was out, or held
+    # from before ours and still ahead of our inputs when ours went out.
+    refused_exchanging: int = 0
     factors_disagreed: int = 0  # pairwise, as the target: the pair's factors disagreed (a half was lost), reset
     unknown_targets: int = 0  # detections of neither a landmark we know nor a teammate
     landmarks_unused: int = 0  # landmark detections under a policy other than landmarks

@@ -82,11 +82,14 @@ class ReadReport:
     self_detections: dict[str, int] = field(default_factory=dict)  # robot -> detections of itself dropped
     missing_files: list[str] = field(default_factory=list)
     robots_without_odometry: list[str] = field(default_factory=list)  # left out of the team
+    # Robots an Initial_Estimates.dat leaves out: they start from their truth.
+    robots_without_initial_estimate: list[str] = field(default_factory=list)
 
     def total(self) -> int:
         return (sum(self.malformed_lines.values()) + sum(self.out_of_order_rows.values())
                 + sum(self.unknown_barcodes.values()) + sum(self.self_detections.values())
-                + len(self.missing_files) + len(self.robots_without_odometry))
+                + len(self.missing_files) + len(self.robots_without_odometry)
+                + len(self.robots_without_initial_estimate))
 
 
 class TruthTrack:
@@ -309,8 +312,9 @@ def read_log(folder: Path) -> MrclamLog:
     if path.is_file():
         for subject, x, y, yaw in _rows(path, 4, report).tolist():
             rid = robot_id(int(subject))
-            if rid in team:
+            if rid in team and rid not in initial:
                 initial[rid] = Pose(x, y, _within_pi(yaw))
-            else:
+            else:  # no robot of the team, or one given already (the first line counts)
                 report.malformed_lines[path.name] = report.malformed_lines.get(path.name, 0) + 1
+        report.robots_without_initial_estimate = [rid for rid in team if rid not in initial]
     return MrclamLog(folder, team, landmarks, start, odometry, detections, truth, report, initial)

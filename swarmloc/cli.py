@@ -188,9 +188,10 @@ def build_parser() -> argparse.ArgumentParser:
         description=(
             "Start the simhub and N agent processes (and a Zenoh router with --router), supervise them, "
             "and write a run folder: run.json, summary.json (methods.de-ekf, or de-<rule> with --fusion, and a "
-            "transport section), estimates/de-<rule>.csv, truth.csv, transport_per_step.csv, agents/<id>.json and logs/. "
-            "With --fusion pairwise, which corrects both robots of a detection, the scenario is written into the run "
-            "folder as a log (log/, filter.json) and replayed through time-stamped agents, as --source replays one."
+            "transport section), estimates/de-<rule>.csv, truth.csv, transport_per_step.csv, agents/<id>.json and "
+            "logs/. With --fusion pairwise, which corrects both robots of a detection, the scenario is written into "
+            "the run folder as a log (log/, filter.json, scenario.json) and replayed through time-stamped agents, "
+            "and the run folder is the one --source writes."
         ),
     )
     _add_run_mode_flags(swarm)
@@ -208,7 +209,8 @@ def build_parser() -> argparse.ArgumentParser:
                             "compacting it at the end (it then loads many times slower; for comparisons)")
     swarm.add_argument("--team", default=DEFAULT_TEAM, help=f"team name, the second level of every key (default: {DEFAULT_TEAM})")
     swarm.add_argument("--reply-timeout-s", type=_finite_float, metavar="S",
-                       help="real time: skip a partner's reply after this long (default: half a step)")
+                       help="real time: skip a partner's reply after this long (default: half a step; "
+                            "0.5 s on time-stamped agents, with --source or --fusion pairwise)")
     swarm.add_argument("--startup-timeout-s", type=_finite_float, default=DEFAULT_STARTUP_TIMEOUT_S, metavar="S",
                        help=f"give up if the agents are not all up after this long (default: {DEFAULT_STARTUP_TIMEOUT_S:g})")
     swarm.add_argument("--barrier-timeout-s", type=_finite_float, default=DEFAULT_BARRIER_TIMEOUT_S, metavar="S",
@@ -794,7 +796,8 @@ def _time_stamped_swarm(args: argparse.Namespace, where: str) -> None:
         raise CliError(f"--rerun-keep-chunks goes with the simulated swarm's agents, not with {where}")
 
 
-def _run_log_swarm(req: LogSwarmRequest) -> int:
+def _run_log_swarm(req: LogSwarmRequest, where: str) -> int:
+    """Run it; an error of the log's names ``where`` it came from."""
     from simhub.mrclam import MrclamError
     from simhub.replay import ReplayError
     from swarmloc.launch.logswarm import run_log_swarm
@@ -805,7 +808,7 @@ def _run_log_swarm(req: LogSwarmRequest) -> int:
     except LaunchError as exc:
         raise CliError(str(exc)) from None
     except (MrclamError, ReplayError) as exc:
-        raise CliError(f"--source: {exc}") from None
+        raise CliError(f"{where}: {exc}") from None
 
 
 def _cmd_swarm_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
@@ -825,7 +828,7 @@ def _cmd_swarm_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
                           args.reply_timeout_s, args.startup_timeout_s, args.barrier_timeout_s, not args.quiet,
                           ("swarmloc", *argv), DEFAULT_RERUN_URL,
                           args.filter_config.resolve() if args.filter_config else None, args.insecure, fusion)
-    return _run_log_swarm(req)
+    return _run_log_swarm(req, "--source")
 
 
 def _cmd_swarm_pairwise(args: argparse.Namespace, argv: Sequence[str], config: ScenarioConfig) -> int:
@@ -842,6 +845,9 @@ def _cmd_swarm_pairwise(args: argparse.Namespace, argv: Sequence[str], config: S
                        "(anchors: none; the filter assumes the scenario's noise)")
     if config.robot_ids:
         raise CliError(f"--robot-ids does not combine with {where}: a log names its robots robot1..robotN")
+    if not (config.sigma_v_mps > 0 and config.sigma_omega_radps > 0):
+        raise CliError(f"--sigma-v-mps and --sigma-omega-radps must be > 0 with {where}: the time-stamped "
+                       "filter's odometry noise is a density that never vanishes")
     out = args.out or Path("runs") / time.strftime("swarm-%Y%m%d-%H%M%S")
     _check_out(out, args.force)
     try:
@@ -852,7 +858,7 @@ def _cmd_swarm_pairwise(args: argparse.Namespace, argv: Sequence[str], config: S
                           args.router, args.team, args.rerun, args.reply_timeout_s, args.startup_timeout_s,
                           args.barrier_timeout_s, not args.quiet, ("swarmloc", *argv), DEFAULT_RERUN_URL,
                           filter_path.resolve(), args.insecure, PAIRWISE, simulated_seed=args.seed)
-    return _run_log_swarm(req)
+    return _run_log_swarm(req, "the scenario as a log")
 
 
 def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:

@@ -300,7 +300,7 @@ def test_a_simulated_run_written_as_a_log_replays_to_the_accuracy_of_the_simulat
     """The reader, the time-stamped filters and the replay know nothing of the
     simulator, yet on its run written as a log they reach the accuracy that
     the simulation's own methods reach, seed by seed, for DR and L-EKF."""
-    # A prior almost exactly true: the log starts each robot from its truth.
+    # A prior almost exactly true, as the log's initial estimates give it.
     config = ScenarioConfig(steps=600, p=0.2, init_err_pos_std_m=1e-6, init_err_yaw_std_rad=1e-6)
     # The simulation's noise, as densities over its constant dt; its prior's spread.
     replay_config = ReplayConfig(
@@ -333,10 +333,12 @@ def test_a_simulated_run_written_as_a_log_replays_to_the_accuracy_of_the_simulat
 def test_a_log_with_initial_estimates_starts_its_robots_there_and_counts_a_row_of_no_robot(tmp_path):
     folder = small_log(tmp_path / "log")
     without = replay_inputs(read_log(folder), ReplayConfig())
-    write(folder, "Initial_Estimates.dat", ["2 1.5 -0.5 4.0", "9 0 0 0", "1 not a row"])
+    write(folder, "Initial_Estimates.dat", ["2 1.5 -0.5 4.0", "9 0 0 0", "1 not a row", "2 0 0 0"])
     log = read_log(folder)
     assert log.initial_estimates == {"robot2": Pose(1.5, -0.5, 4.0 - 2 * math.pi)}
-    assert log.report.malformed_lines == {"Initial_Estimates.dat": 2}  # subject 9 is no robot; one line is no row
+    # Subject 9 is no robot, one line is no row, robot2 is given twice (the first counts).
+    assert log.report.malformed_lines == {"Initial_Estimates.dat": 3}
+    assert log.report.robots_without_initial_estimate == ["robot1"]  # it starts from its truth
     starts = replay_inputs(log, ReplayConfig()).starts
     assert starts["robot1"] == without.starts["robot1"]  # truth, as before
     assert starts["robot2"].stamp_s == without.starts["robot2"].stamp_s

@@ -149,3 +149,22 @@ def test_the_readme_is_a_users_guide_of_at_most_15000_characters():
 
     raw = (Path(__file__).resolve().parents[1] / "README.md").read_bytes()
     assert len(raw) <= 15_000  # bytes, so characters too
+
+
+def test_a_reused_swarm_folder_loses_every_kind_of_runs_outputs_but_the_inputs_it_holds(tmp_path):
+    """A stepped run after a pairwise one, or a replay after either, leaves
+    nothing of the other behind; a log or filter config kept in the folder
+    that the new run reads is not removed, nor is a file of the user's."""
+    from swarmloc.launch.outputs import clear_swarm_folder
+
+    out = tmp_path / "run"
+    for name in ("log", "tum", "estimates", "agents"):
+        (out / name).mkdir(parents=True)
+        (out / name / "x.txt").write_text("old")
+    for name in ("filter.json", "scenario.json", "truth.csv", "transport_per_step.csv", "status.json",
+                 "summary.json", "notes.txt"):
+        (out / name).write_text("old")
+    clear_swarm_folder(out, (out / "log", out / "filter.json", None))
+    assert sorted(p.name for p in out.iterdir()) == ["filter.json", "log", "notes.txt"]
+    clear_swarm_folder(out)
+    assert [p.name for p in out.iterdir()] == ["notes.txt"]

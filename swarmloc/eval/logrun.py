@@ -96,6 +96,7 @@ def hard_inputs(log: MrclamLog, inputs: ReplayInputs) -> dict:
         "self_detections": r.self_detections,
         "missing_files": r.missing_files,
         "robots_without_odometry": r.robots_without_odometry,
+        "robots_without_initial_estimate": r.robots_without_initial_estimate,
         "robots_never_started": [rid for rid in inputs.team if rid not in inputs.starts],
         "inputs_before_start": inputs.before_start,
         "truth_gaps": {rid: t.gaps() for rid, t in log.truth.items()},

@@ -49,19 +49,15 @@ from swarmloc.eval.logrun import COLO_LS_CEN_MEAN_ERROR_M, DATASET_CITATION, har
 from swarmloc.eval.metrics import Errors, errors, summarize
 from swarmloc.eval.progress import Progress
 from swarmloc.eval.replay import sample_stamps_s
-from swarmloc.eval.report import clear_outputs, write_json
+from swarmloc.eval.report import write_json
 from swarmloc.eval.tum import write_tum
 from swarmloc.launch import children as argv_of
-from swarmloc.launch.outputs import read_json, rejections
+from swarmloc.launch.outputs import clear_swarm_folder, read_json, rejections
 from swarmloc.launch.supervisor import Child, spawn, stop_children
 from swarmloc.launch.team import (SERVE_INFO, LaunchError, finish_viewer, live_sink, note_live_server, start_router,
                                   router_failure, start_viewer, stop_at_once, stop_live_sink)
 from swarmloc.launch.secure import plan_network
 
-LOG_SWARM_OUTPUTS = ("run.json", "summary.json", "summary.md", "recording.rrd", "viewer.json", "estimates", "tum",
-                     "agents", "logs", "simhub.json", "security", "live-viewer.json", "viewer-status.json")
-# What write_simulated_source adds to a run folder.
-SIMULATED_SOURCE = ("log", "filter.json", "scenario.json")
 _AGENTS_LEAVE_S = 5.0
 
 
@@ -299,14 +295,15 @@ class LogSwarmRun:
         agents = {r: read_json(self.out / "agents" / f"{r}.json") for r in self.team}
         totals = {k: sum((rep or {}).get(k, 0) for rep in agents.values())
                   for k in ("inputs", "frames", "fused", "gated", "degenerate", "corrected_target",
-                            "corrected_by_teammates", "corrected_late", "skipped_rule", "refused_exchanging", "factors_disagreed",
-                            "skipped", "skipped_timeout", "too_old", "rejected", "stale", "inter_agent_messages_out",
-                            "inter_agent_bytes_out")}
+                            "corrected_by_teammates", "corrected_late", "skipped_rule", "refused_exchanging",
+                            "factors_disagreed", "skipped", "skipped_timeout", "too_old", "rejected", "stale",
+                            "inter_agent_messages_out", "inter_agent_bytes_out")}
         simhub = read_json(self.out / "simhub.json") or {}
         real = self.req.simulated_seed is None
         summary = {
             "source": self.req.source, "dataset": Path(self.req.folder).name if real else None,
-            "dataset_citation": DATASET_CITATION if real else None, "mode": self.req.mode, "speed": self.req.speed,
+            "dataset_citation": DATASET_CITATION if real else None,
+            "mode": self.req.mode, "speed": self.req.speed,
             "team": list(self.team), "anchors": self.req.config.anchors, "fusion": self.req.fusion,
             "blind": list(self.req.config.blind),
             "until_s": self.req.config.until_s, "replayed_s": self.inputs.end_s,
@@ -360,7 +357,7 @@ def write_simulated_source(config: ScenarioConfig, seed: int, out_dir: Path) -> 
     except ReplayError as exc:
         raise LaunchError(f"the scenario cannot run on time-stamped agents: {exc}") from None
     out_dir.mkdir(parents=True, exist_ok=True)
-    clear_outputs(out_dir, SIMULATED_SOURCE)
+    clear_swarm_folder(out_dir)
     write_mrclam(simulate(config, seed), out_dir / "log")
     write_json(out_dir / "filter.json", settings)
     write_json(out_dir / "scenario.json", config.to_dict())
@@ -376,8 +373,8 @@ def run_log_swarm(req: LogSwarmRequest) -> int:
     if req.config.anchors == "landmarks" and not log.landmarks:
         raise LaunchError(f"{req.folder} has no landmark: --anchors landmarks needs them (pick another --anchors)")
     req.out_dir.mkdir(parents=True, exist_ok=True)
-    clear_outputs(req.out_dir, LOG_SWARM_OUTPUTS if req.simulated_seed is not None else
-                  LOG_SWARM_OUTPUTS + SIMULATED_SOURCE)
+    if req.simulated_seed is None:  # else write_simulated_source cleared the folder before it wrote the log
+        clear_swarm_folder(req.out_dir, (req.folder, req.filter_config))
     run = LogSwarmRun(req, log, inputs)
 
     def on_signal(signum: int, _frame: Any) -> None:

@@ -32,10 +32,10 @@ from protocol.session import open_session
 from protocol.keys import DEFAULT_TEAM
 from simhub.config import DEFAULT_BARRIER_TIMEOUT_S, DEFAULT_STARTUP_TIMEOUT_S, LOCKSTEP, REALTIME, ScenarioConfig
 from swarmloc.eval.progress import Progress
-from swarmloc.eval.report import clear_outputs, markdown_table, write_json
+from swarmloc.eval.report import markdown_table, write_json
 from swarmloc.launch import children as argv_of
 from swarmloc.launch.collector import Collector
-from swarmloc.launch.outputs import HEADLINE_LATENCIES, SWARM_OUTPUTS, read_json, summarize_run
+from swarmloc.launch.outputs import HEADLINE_LATENCIES, clear_swarm_folder, read_json, summarize_run
 from swarmloc.launch.supervisor import Child, spawn, stop_children
 from swarmloc.launch.team import (SERVE_INFO, finish_viewer, live_sink, note_live_server, router_failure, start_router,
                                   start_viewer, stop_at_once, stop_live_sink)
@@ -365,7 +365,7 @@ class SwarmRun:
 def run_swarm(req: SwarmRequest) -> int:
     """Run the whole team; write the run folder; return the exit code."""
     req.out_dir.mkdir(parents=True, exist_ok=True)
-    clear_outputs(req.out_dir, SWARM_OUTPUTS)
+    clear_swarm_folder(req.out_dir)
     run = SwarmRun(req)
     write_json(run.scenario_path, req.config.to_dict())
 
