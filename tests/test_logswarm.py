@@ -290,3 +290,19 @@ def test_the_simulated_swarm_on_the_pairwise_rule_runs_its_scenario_on_time_stam
                     for target, _, _ in item.sightings if target in log.team)
     assert 0 < agents["inter_agent_messages_out"] <= 2 * sightings
     assert "simulated scenario (seed 4)" in (out / "summary.md").read_text()
+
+
+def test_a_log_without_landmarks_under_the_landmarks_policy_is_refused_in_one_line(tmp_path):
+    """Before any process starts: every agent would stop on its empty landmark file."""
+    from simhub.config import ScenarioConfig
+    from simhub.export import write_mrclam
+    from simhub.scenario import simulate
+
+    write_mrclam(simulate(ScenarioConfig(robots=2, steps=20, landmarks="none"), 0), tmp_path / "log")
+    out = tmp_path / "run"
+    r = subprocess.run([*SWARMLOC, "swarm", "--source", f"mrclam:{tmp_path / 'log'}", "--anchors", "landmarks",
+                        "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no landmark" in lines[0] and "--anchors" in lines[0], r.stderr
+    assert not (out / "run.json").exists()
