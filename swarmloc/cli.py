@@ -811,9 +811,20 @@ def _run_log_swarm(req: LogSwarmRequest, where: str) -> int:
         raise CliError(f"{where}: {exc}") from None
 
 
+def _log_swarm_request(args: argparse.Namespace, argv: Sequence[str], folder: Path, config: ReplayConfig,
+                       out: Path, filter_config: Path | None, fusion: str,
+                       simulated_seed: int | None = None) -> LogSwarmRequest:
+    """The run of a log through time-stamped agents, with the swarm's own flags."""
+    from swarmloc.launch.logswarm import LogSwarmRequest
+
+    return LogSwarmRequest(folder, config, out, args.run_mode, args.speed, args.router, args.team, args.rerun,
+                           args.reply_timeout_s, args.startup_timeout_s, args.barrier_timeout_s, not args.quiet,
+                           ("swarmloc", *argv), DEFAULT_RERUN_URL, filter_config, args.insecure, fusion,
+                           simulated_seed)
+
+
 def _cmd_swarm_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from simhub.replay import ReplayError, parse_source
-    from swarmloc.launch.logswarm import LogSwarmRequest
 
     _time_stamped_swarm(args, "--source")
     fusion = getattr(args, "cfg_fusion", None) or "ekf"  # every rule runs on time-stamped agents
@@ -824,18 +835,14 @@ def _cmd_swarm_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
         raise CliError(f"--source: {exc}") from None
     out = args.out or Path("runs") / time.strftime("swarm-log-%Y%m%d-%H%M%S")
     _check_out(out, args.force)
-    req = LogSwarmRequest(folder, config, out, args.run_mode, args.speed, args.router, args.team, args.rerun,
-                          args.reply_timeout_s, args.startup_timeout_s, args.barrier_timeout_s, not args.quiet,
-                          ("swarmloc", *argv), DEFAULT_RERUN_URL,
-                          args.filter_config.resolve() if args.filter_config else None, args.insecure, fusion)
+    req = _log_swarm_request(args, argv, folder, config, out,
+                             args.filter_config.resolve() if args.filter_config else None, fusion)
     return _run_log_swarm(req, "--source")
 
 
 def _cmd_swarm_pairwise(args: argparse.Namespace, argv: Sequence[str], config: ScenarioConfig) -> int:
     """The simulated scenario on time-stamped agents: the pairwise rule's runtime."""
-    from simhub.replay import ReplayConfig
-    from swarmloc.launch.logswarm import LogSwarmRequest, write_simulated_source
-    from swarmloc.launch.team import LaunchError
+    from swarmloc.launch.logswarm import write_simulated_source
 
     where = "--fusion pairwise, which runs the scenario on time-stamped agents"
     _time_stamped_swarm(args, where)
@@ -850,14 +857,8 @@ def _cmd_swarm_pairwise(args: argparse.Namespace, argv: Sequence[str], config: S
                        "filter's odometry noise is a density that never vanishes")
     out = args.out or Path("runs") / time.strftime("swarm-%Y%m%d-%H%M%S")
     _check_out(out, args.force)
-    try:
-        folder, filter_path, settings = write_simulated_source(config, args.seed, out)
-    except LaunchError as exc:
-        raise CliError(str(exc)) from None
-    req = LogSwarmRequest(folder, ReplayConfig(anchors="none", **settings), out, args.run_mode, args.speed,
-                          args.router, args.team, args.rerun, args.reply_timeout_s, args.startup_timeout_s,
-                          args.barrier_timeout_s, not args.quiet, ("swarmloc", *argv), DEFAULT_RERUN_URL,
-                          filter_path.resolve(), args.insecure, PAIRWISE, simulated_seed=args.seed)
+    folder, filter_path, replay = write_simulated_source(config, args.seed, out)
+    req = _log_swarm_request(args, argv, folder, replay, out, filter_path.resolve(), PAIRWISE, args.seed)
     return _run_log_swarm(req, "the scenario as a log")
 
 

@@ -42,7 +42,7 @@ from protocol.session import direct, open_session
 from simhub.config import DEFAULT_BARRIER_TIMEOUT_S, DEFAULT_STARTUP_TIMEOUT_S, LOCKSTEP, ScenarioConfig
 from simhub.export import filter_settings_of, write_mrclam
 from simhub.mrclam import MrclamLog, read_log
-from simhub.replay import ReplayConfig, ReplayError, ReplayInputs, replay_inputs
+from simhub.replay import ReplayConfig, ReplayInputs, replay_inputs
 from simhub.scenario import simulate
 from swarmloc.eval.catalog import decentralized, label_of
 from swarmloc.eval.logrun import COLO_LS_CEN_MEAN_ERROR_M, DATASET_CITATION, hard_inputs, truth_on_grid
@@ -345,23 +345,20 @@ class LogSwarmRun:
         return 1 if self.failures else 0
 
 
-def write_simulated_source(config: ScenarioConfig, seed: int, out_dir: Path) -> tuple[Path, Path, dict[str, float]]:
-    """Simulate the scenario and write it into the run folder as a log (``log/``),
-    with the time-stamped filter's settings that model its noise
+def write_simulated_source(config: ScenarioConfig, seed: int, out_dir: Path) -> tuple[Path, Path, ReplayConfig]:
+    """Simulate the scenario and write it into the cleared run folder as a log
+    (``log/``), with the time-stamped filter's settings that model its noise
     (``filter.json``) and the scenario's settings (``scenario.json``, as the
-    simulated swarm writes them). Returns the log's folder, the settings' file
-    and the settings."""
+    simulated swarm writes them). Returns the log's folder, the settings'
+    file, and the replay's config: those settings, anchors none."""
     settings = filter_settings_of(config)
-    try:
-        ReplayConfig(**settings)
-    except ReplayError as exc:
-        raise LaunchError(f"the scenario cannot run on time-stamped agents: {exc}") from None
+    replay = ReplayConfig(anchors="none", **settings)  # a ReplayError for a noise of 0, before anything is written
     out_dir.mkdir(parents=True, exist_ok=True)
     clear_swarm_folder(out_dir)
     write_mrclam(simulate(config, seed), out_dir / "log")
     write_json(out_dir / "filter.json", settings)
     write_json(out_dir / "scenario.json", config.to_dict())
-    return out_dir / "log", out_dir / "filter.json", settings
+    return out_dir / "log", out_dir / "filter.json", replay
 
 
 def run_log_swarm(req: LogSwarmRequest) -> int:

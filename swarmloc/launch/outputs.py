@@ -22,24 +22,21 @@ from swarmloc.eval.plots import matplotlib_available, write_plots
 from swarmloc.eval.report import clear_outputs, markdown_table, write_estimates, write_json, write_truth
 from swarmloc.launch.collector import Collector
 
-# What a run folder of `swarmloc swarm` holds: the simulated swarm's, a replayed log's
-# (swarmloc.launch.logswarm), and what a pairwise run adds to the latter, the scenario
-# as a log. All are cleared first, so a reused folder holds one run only.
+# What a run folder of `swarmloc swarm` may hold: the simulated swarm's outputs, a replayed
+# log's (swarmloc.launch.logswarm: tum/), and the scenario written as a log under
+# --fusion pairwise (log/, filter.json). All are cleared first, so a reused folder holds
+# one run only.
 SWARM_OUTPUTS = ("run.json", "status.json", "scenario.json", "summary.json", "summary.md", "truth.csv",
                  "recording.rrd", "viewer.json", "estimates", "agents", "logs", "simhub.json",
-                 "transport_per_step.csv", "security", "live-viewer.json", "viewer-status.json")
-LOG_SWARM_OUTPUTS = ("run.json", "summary.json", "summary.md", "recording.rrd", "viewer.json", "estimates", "tum",
-                     "agents", "logs", "simhub.json", "security", "live-viewer.json", "viewer-status.json")
-SIMULATED_SOURCE = ("log", "filter.json", "scenario.json")
+                 "transport_per_step.csv", "security", "live-viewer.json", "viewer-status.json", "tum", "log",
+                 "filter.json")
 
 
 def clear_swarm_folder(out: Path, inputs: Sequence[Path | None] = ()) -> None:
     """Remove what any swarm run leaves in ``out``, but for what holds one of the
     run's own ``inputs`` (a log or a filter config kept in the folder)."""
     held = [Path(p).resolve() for p in inputs if p is not None]
-    names = dict.fromkeys(SWARM_OUTPUTS + LOG_SWARM_OUTPUTS + SIMULATED_SOURCE)
-    clear_outputs(out, [n for n in names
-                        if not any(h == (out / n).resolve() or h.is_relative_to((out / n).resolve()) for h in held)])
+    clear_outputs(out, [n for n in SWARM_OUTPUTS if not any(h.is_relative_to((out / n).resolve()) for h in held)])
 
 # The latency figures the launcher prints, best first: a run without fused
 # detections has none of the first.
