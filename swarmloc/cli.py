@@ -188,10 +188,10 @@ def build_parser() -> argparse.ArgumentParser:
         description=(
             "Start the simhub and N agent processes (and a Zenoh router with --router), supervise them, "
             "and write a run folder: run.json, summary.json (methods.de-ekf, or de-<rule> with --fusion, and a "
-            "transport section), estimates/de-<rule>.csv, truth.csv, transport_per_step.csv, agents/<id>.json and "
-            "logs/. With --fusion pairwise, which corrects both robots of a detection, the scenario is written into "
-            "the run folder as a log (log/, filter.json, scenario.json) and replayed through time-stamped agents, "
-            "and the run folder is the one --source writes."
+            "transport section), estimates/de-<rule>.csv, truth.csv, transport_per_step.csv, plots/, agents/<id>.json "
+            "and logs/. With --fusion pairwise, which corrects both robots of a detection, the scenario is written "
+            "into the run folder as a log (log/, filter.json, scenario.json) and replayed through time-stamped "
+            "agents, and the run folder is the one --source writes."
         ),
     )
     _add_run_mode_flags(swarm)

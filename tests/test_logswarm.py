@@ -22,6 +22,7 @@ from agent.models import rowmajor_of
 from protocol.session import free_ports, loopback
 from simhub.mrclam import read_log
 from simhub.replay import FRAME, ReplayConfig, replay_inputs
+from swarmloc.eval.plots import color_of
 from swarmloc.eval.replay import run_replay
 from tests.conftest import SWARMLOC
 from tests.test_mrclam import DATASET6
@@ -38,6 +39,15 @@ def read_grid(path: Path, stamps_s) -> list[tuple[float, ...] | None]:
         if g is not None:
             out[g] = tuple(float(row[k]) for k in ("x_m", "y_m", "yaw_rad", "cxx", "cxy", "cxt", "cyy", "cyt", "ctt"))
     return out
+
+
+def colour_pixels(png: Path, colour: str) -> int:
+    """How many pixels of the image are this matplotlib colour (within 2 of 255 per channel)."""
+    from matplotlib.colors import to_rgb
+    from matplotlib.image import imread
+
+    rgb = imread(png)[..., :3]
+    return int((np.abs(rgb - np.array(to_rgb(colour))) <= 2 / 255).all(axis=-1).sum())
 
 
 def worst_on_grid(out: Path, ref) -> float:
@@ -290,6 +300,8 @@ def test_the_simulated_swarm_on_the_pairwise_rule_runs_its_scenario_on_time_stam
                     for target, _, _ in item.sightings if target in log.team)
     assert 0 < agents["inter_agent_messages_out"] <= 2 * sightings
     assert "simulated scenario (seed 4)" in (out / "summary.md").read_text()
+    for plot in ("trajectories", "errors_over_time"):  # the run's own estimates drawn, in its method's colour
+        assert colour_pixels(out / "plots" / f"{plot}.png", color_of("de-pairwise")) > 100, plot
 
 
 def test_a_log_without_landmarks_under_the_landmarks_policy_is_refused_in_one_line(tmp_path):

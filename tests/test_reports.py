@@ -158,7 +158,7 @@ def test_a_reused_swarm_folder_loses_every_kind_of_runs_outputs_but_the_inputs_i
     from swarmloc.launch.outputs import clear_swarm_folder
 
     out = tmp_path / "run"
-    for name in ("log", "tum", "estimates", "agents"):
+    for name in ("log", "tum", "estimates", "plots", "agents"):
         (out / name).mkdir(parents=True)
         (out / name / "x.txt").write_text("old")
     for name in ("filter.json", "scenario.json", "truth.csv", "transport_per_step.csv", "status.json",

@@ -168,8 +168,8 @@ def run_log(req: LogRequest) -> dict:
             from swarmloc.eval.plots import matplotlib_available, plot_log_run
 
             if matplotlib_available():
-                (out / "plots").mkdir(exist_ok=True)
-                plot_log_run(out / "plots", runs, truth)
+                plot_log_run(out / "plots", inputs.team, next(iter(runs.values())).stamps_s,
+                             {m: run.states for m, run in runs.items()}, truth)
             else:
                 print("swarmloc: matplotlib is not installed, so no plots (pip install 'swarmloc[plot]')",
                       file=sys.stderr)

@@ -2,16 +2,16 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
+import warnings
 from pathlib import Path
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 
 from swarmloc.eval.evaluate import SeedResult
 from swarmloc.eval.catalog import label_of
 from swarmloc.eval.report import mean_over_seeds
-from swarmloc.eval.metrics import anees_bounds
+from swarmloc.eval.metrics import anees_bounds, errors
 
 COLORS = {"truth": "black", "dr": "tab:red", "l-ekf": "tab:green", "de-ekf": "tab:blue", "c-ekf": "tab:purple",
           "de-ci": "tab:orange", "de-split-ci": "tab:brown", "de-ekf-unordered": "tab:cyan",
@@ -158,25 +158,26 @@ def plot_error_vs_p(path: Path, rows: list[dict], n_seeds: int) -> None:
     plt.close(fig)
 
 
-def plot_log_run(folder: Path, runs: dict, truth: np.ndarray) -> None:
-    """A replayed log: every robot's path (truth and each method), and the
-    position error over time, averaged over robots."""
+def plot_log_run(folder: Path, team: Sequence[str], stamps_s: np.ndarray, states: Mapping[str, np.ndarray],
+                 truth: np.ndarray) -> None:
+    """A replayed log: every robot's path (truth and each method's ``states``,
+    (samples, robots, 9) on the grid ``stamps_s``), and the position error and
+    NEES over time, averaged over robots. Writes trajectories.png and errors_over_time.png."""
     plt = _pyplot()
-    first = next(iter(runs.values()))
-    team = first.team
+    folder.mkdir(parents=True, exist_ok=True)
     # A line of more points than a figure has pixels only costs time to draw.
-    every = max(1, len(first.stamps_s) // 2000)
+    every = max(1, len(stamps_s) // 2000)
     truth = truth[::every]
-    runs = {m: replace(run, stamps_s=run.stamps_s[::every], states=run.states[::every]) for m, run in runs.items()}
+    stamps_s = stamps_s[::every]
+    states = {m: s[::every] for m, s in states.items()}
     cols = min(3, len(team))
     rows = (len(team) + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 4.2 * rows), squeeze=False)
-    fig.subplots_adjust(left=0.06, right=0.98, bottom=0.07, top=0.95, wspace=0.25, hspace=0.3)
+    fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 4.2 * rows), squeeze=False, layout="constrained")
     for r, rid in enumerate(team):
         ax = axes[r // cols][r % cols]
         ax.plot(truth[:, r, 0], truth[:, r, 1], color=COLORS["truth"], lw=2.5, label="truth")
-        for m, run in runs.items():
-            ax.plot(run.states[:, r, 0], run.states[:, r, 1], color=COLORS.get(m), lw=1.0,
+        for m, st in states.items():
+            ax.plot(st[:, r, 0], st[:, r, 1], color=color_of(m), lw=1.0,
                     ls="--" if m == "dr" else "-", label=label_of(m))
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_title(rid)
@@ -189,18 +190,23 @@ def plot_log_run(folder: Path, runs: dict, truth: np.ndarray) -> None:
     fig.savefig(folder / "trajectories.png", dpi=100)
     plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(9, 4))
-    fig.subplots_adjust(left=0.09, right=0.98, bottom=0.13, top=0.92)
-    for m, run in runs.items():
-        err = np.hypot(run.states[:, :, 0] - truth[:, :, 0], run.states[:, :, 1] - truth[:, :, 1])
-        with np.errstate(invalid="ignore"):
-            mean = np.nanmean(np.where(np.isfinite(err), err, np.nan), axis=1) if err.size else err
-        ax.plot(run.stamps_s, mean, color=COLORS.get(m), lw=1.0, label=label_of(m))
-    ax.set_yscale("log")
-    ax.set_xlabel("time in the log [s]")
+    fig, (ax, ax_n) = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True, layout="constrained")
+    for m, st in states.items():
+        err = errors(st, truth)
+        with warnings.catch_warnings():  # a grid sample before any robot started: NaN, not a warning
+            warnings.simplefilter("ignore", RuntimeWarning)
+            ax.plot(stamps_s, np.nanmean(err.pos_err_m, axis=1), color=color_of(m), lw=1.0, label=label_of(m))
+            ax_n.plot(stamps_s, np.nanmean(err.nees, axis=1), color=color_of(m), lw=1.0)
+    lo, hi = anees_bounds(len(team))
+    ax_n.axhspan(lo, hi, color="0.8", alpha=0.6, label="95 % band, consistent")
+    ax_n.axhline(3.0, color="0.4", lw=0.8)
+    for a in (ax, ax_n):
+        a.set_yscale("log")
+        a.grid(alpha=0.3, which="both")
+        a.legend(loc="upper left")
     ax.set_ylabel("position error, mean over robots [m]")
-    ax.set_title("Position error over time")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(loc="upper left")
+    ax.set_title("Position error and consistency over time")
+    ax_n.set_ylabel("NEES, mean over robots (3 = consistent)")
+    ax_n.set_xlabel("time in the log [s]")
     fig.savefig(folder / "errors_over_time.png", dpi=100)
     plt.close(fig)

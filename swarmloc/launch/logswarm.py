@@ -8,8 +8,8 @@ estimate, and writes a run folder: ``summary.json`` and ``summary.md``
 (the estimates scored against the log's truth at their stamps, and the
 log's hard inputs), ``estimates/<robot>.csv``, ``tum/<method>/<robot>.txt``
 (de-ekf, or de-pairwise with ``--fusion pairwise``) and
-``tum/truth/<robot>.txt``, ``agents/<robot>.json``, ``simhub.json``,
-``logs/``.
+``tum/truth/<robot>.txt``, ``plots/`` (every robot's path, and the error
+over time), ``agents/<robot>.json``, ``simhub.json``, ``logs/``.
 
 ``swarm --fusion pairwise`` without ``--source`` runs the simulated
 scenario the same way (``write_simulated_source``): the pairwise rule
@@ -47,6 +47,7 @@ from simhub.scenario import simulate
 from swarmloc.eval.catalog import decentralized, label_of
 from swarmloc.eval.logrun import COLO_LS_CEN_MEAN_ERROR_M, DATASET_CITATION, hard_inputs, truth_on_grid
 from swarmloc.eval.metrics import Errors, errors, summarize
+from swarmloc.eval.plots import matplotlib_available, plot_log_run
 from swarmloc.eval.progress import Progress
 from swarmloc.eval.replay import sample_stamps_s
 from swarmloc.eval.report import write_json
@@ -292,6 +293,8 @@ class LogSwarmRun:
             write_estimates_csv(self.out / "estimates" / f"{rid}.csv", rows[rid])
             write_tum(self.out / "tum" / method / f"{rid}.txt", stamps, states[:, r, :3])
             write_tum(self.out / "tum" / "truth" / f"{rid}.txt", stamps, truth[:, r])
+        if matplotlib_available():  # the [plot] extra, which scripts/run installs
+            plot_log_run(self.out / "plots", self.team, stamps, {method: states}, truth)
         agents = {r: read_json(self.out / "agents" / f"{r}.json") for r in self.team}
         totals = {k: sum((rep or {}).get(k, 0) for rep in agents.values())
                   for k in ("inputs", "frames", "fused", "gated", "degenerate", "corrected_target",

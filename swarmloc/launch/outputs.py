@@ -27,7 +27,7 @@ from swarmloc.launch.collector import Collector
 # --fusion pairwise (log/, filter.json). All are cleared first, so a reused folder holds
 # one run only.
 SWARM_OUTPUTS = ("run.json", "status.json", "scenario.json", "summary.json", "summary.md", "truth.csv",
-                 "recording.rrd", "viewer.json", "estimates", "agents", "logs", "simhub.json",
+                 "recording.rrd", "viewer.json", "estimates", "plots", "agents", "logs", "simhub.json",
                  "transport_per_step.csv", "security", "live-viewer.json", "viewer-status.json", "tum", "log",
                  "filter.json")
 
