@@ -13,6 +13,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -111,6 +112,35 @@ def test_on_another_fusion_rule_a_lockstep_replay_through_the_processes_equals_t
                     for target, _, _ in item.sightings if target in log.team)
     assert 0 < agents["inter_agent_messages_out"] <= 2 * sightings
     assert all((out / "tum" / method / f"{rid}.txt").stat().st_size > 0 for rid in log.team)
+
+
+def test_a_log_swarm_whose_every_agent_dies_stops_the_replay_and_says_so(runs, tmp_path):
+    """In real time the simhub would go on for the whole log with nobody to
+    replay to; the launcher stops it, names each death and exits 1."""
+    out = tmp_path / "run"
+    p = runs.start(out, "--source", f"mrclam:{DATASET6}", "--anchors", "landmarks", "--until-s", "600",
+                   "--realtime", "--speed", "1")
+    agents: dict[str, int] = {}
+    for _ in range(1200):  # the processes are written down once they are all started
+        try:
+            procs = json.loads((out / "run.json").read_text())["processes"]
+            agents = {name: pid for name, pid in procs.items() if name.startswith("agent-")}
+        except (OSError, ValueError, KeyError):
+            pass
+        if agents or p.poll() is not None:
+            break
+        time.sleep(0.05)
+    assert len(agents) == 5, p.poll()
+    for pid in agents.values():
+        os.killpg(pid, signal.SIGKILL)
+    _, stderr = p.communicate(timeout=180)  # a hang guard: the log lasts 600 s
+    assert p.returncode == 1, stderr
+    assert "every agent died, so the replay was stopped" in stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert {name.removeprefix("agent-") for name in agents} == \
+        {f.split()[1] for f in summary["failures"] if f.startswith("agent ") and "died (SIGKILL)" in f}
+    assert summary["failures"][-1] == "every agent died, so the replay was stopped"
+    assert not summary["interrupted"]
 
 
 class Group:

@@ -168,3 +168,20 @@ def test_a_reused_swarm_folder_loses_every_kind_of_runs_outputs_but_the_inputs_i
     assert sorted(p.name for p in out.iterdir()) == ["filter.json", "log", "notes.txt"]
     clear_swarm_folder(out)
     assert [p.name for p in out.iterdir()] == ["notes.txt"]
+
+
+def test_a_log_runs_plots_are_drawn_for_a_method_with_no_estimate_beside_one_with_estimates(tmp_path):
+    """A robot that never started (NaN) leaves its line out; a run with no
+    estimate at all still gets both figures, on a linear error axis."""
+    from swarmloc.eval.plots import plot_log_run
+
+    stamps = np.arange(50) * 0.1
+    truth = np.zeros((50, 2, 3))
+    truth[..., 0] = stamps[:, None]
+    good = np.zeros((50, 2, 9))
+    good[..., :3] = truth + 0.01
+    good[..., 3] = good[..., 6] = good[..., 8] = 1e-4
+    none = np.full((50, 2, 9), np.nan)
+    for name, states in (("both", {"de-ekf": good, "de-pairwise": none}), ("empty", {"de-pairwise": none})):
+        plot_log_run(tmp_path / name, ("a", "b"), stamps, states, truth)
+        assert sorted(p.name for p in (tmp_path / name).iterdir()) == ["errors_over_time.png", "trajectories.png"]

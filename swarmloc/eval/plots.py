@@ -191,17 +191,21 @@ def plot_log_run(folder: Path, team: Sequence[str], stamps_s: np.ndarray, states
     plt.close(fig)
 
     fig, (ax, ax_n) = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True, layout="constrained")
+    positive = False  # a log scale needs one error above 0
     for m, st in states.items():
         err = errors(st, truth)
         with warnings.catch_warnings():  # a grid sample before any robot started: NaN, not a warning
             warnings.simplefilter("ignore", RuntimeWarning)
-            ax.plot(stamps_s, np.nanmean(err.pos_err_m, axis=1), color=color_of(m), lw=1.0, label=label_of(m))
+            mean_err_m = np.nanmean(err.pos_err_m, axis=1)
+            ax.plot(stamps_s, mean_err_m, color=color_of(m), lw=1.0, label=label_of(m))
             ax_n.plot(stamps_s, np.nanmean(err.nees, axis=1), color=color_of(m), lw=1.0)
+        positive = positive or bool(np.any(mean_err_m > 0))
     lo, hi = anees_bounds(len(team))
     ax_n.axhspan(lo, hi, color="0.8", alpha=0.6, label="95 % band, consistent")
     ax_n.axhline(3.0, color="0.4", lw=0.8)
-    for a in (ax, ax_n):
+    for a in (ax, ax_n) if positive else (ax_n,):
         a.set_yscale("log")
+    for a in (ax, ax_n):
         a.grid(alpha=0.3, which="both")
         a.legend(loc="upper left")
     ax.set_ylabel("position error, mean over robots [m]")

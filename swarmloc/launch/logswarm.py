@@ -248,7 +248,9 @@ class LogSwarmRun:
                     self.failures.append(f"agent {rid} died ({c.how_it_ended()})")
                     print(f"swarm: {self.failures[-1]}; last log lines:\n{c.tail()}", file=sys.stderr, flush=True)
             if all(c.popen.poll() not in (None, 0) for c in self.agents.values()):
-                self.aborted = True  # nothing is left to replay to
+                self.failures.append("every agent died, so the replay was stopped")  # nothing is left to replay to
+                print(f"swarm: {self.failures[-1]}", file=sys.stderr, flush=True)
+                self.aborted = True
                 break
             done = int(max(0.0, self.estimates.latest_stamp_s))
             if done > shown:
@@ -293,8 +295,6 @@ class LogSwarmRun:
             write_estimates_csv(self.out / "estimates" / f"{rid}.csv", rows[rid])
             write_tum(self.out / "tum" / method / f"{rid}.txt", stamps, states[:, r, :3])
             write_tum(self.out / "tum" / "truth" / f"{rid}.txt", stamps, truth[:, r])
-        if matplotlib_available():  # the [plot] extra, which scripts/run installs
-            plot_log_run(self.out / "plots", self.team, stamps, {method: states}, truth)
         agents = {r: read_json(self.out / "agents" / f"{r}.json") for r in self.team}
         totals = {k: sum((rep or {}).get(k, 0) for rep in agents.values())
                   for k in ("inputs", "frames", "fused", "gated", "degenerate", "corrected_target",
@@ -335,6 +335,8 @@ class LogSwarmRun:
                 f"{self.req.config.sample_period_s:g} s scored against truth where it is known, as "
                 f"`swarmloc sim --source` scores them.\n\n{table}")
         (self.out / "summary.md").write_text(text + (f"\nData: {DATASET_CITATION}.\n" if real else ""))
+        if s["pos_mean_err_m"] is not None and matplotlib_available():  # the [plot] extra, which scripts/run installs
+            plot_log_run(self.out / "plots", self.team, stamps, {method: states}, truth)
         if not self.interrupted:
             print(text, end="")
             if simhub.get("wall_s") is not None:

@@ -267,7 +267,8 @@ class SwarmRun:
             self._note_dead_agents()
             if self.dead and (self.collector.progress_step(team) < 0 and not self.collector.any_estimate()
                               or self.dead == team):
-                _say("an agent failed before the run started; stopping")
+                _say("every agent died; stopping" if self.dead == team and self.collector.any_estimate() else
+                     "an agent failed before the run started; stopping")
                 break
             step = self.collector.progress_step(team - self.dead)
             if step > shown:
