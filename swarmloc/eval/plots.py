@@ -172,7 +172,11 @@ def plot_log_run(folder: Path, team: Sequence[str], stamps_s: np.ndarray, states
     states = {m: s[::every] for m, s in states.items()}
     cols = min(3, len(team))
     rows = (len(team) + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 4.2 * rows), squeeze=False, layout="constrained")
+    height_in = 4.2 * rows
+    fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, height_in), squeeze=False)
+    # Margins in inches, as a constrained layout would leave them, at a tenth of its cost.
+    fig.subplots_adjust(left=0.06, right=0.98, bottom=0.55 / height_in, top=1 - 0.35 / height_in, wspace=0.25,
+                        hspace=0.3)
     for r, rid in enumerate(team):
         ax = axes[r // cols][r % cols]
         ax.plot(truth[:, r, 0], truth[:, r, 1], color=COLORS["truth"], lw=2.5, label="truth")
@@ -190,7 +194,8 @@ def plot_log_run(folder: Path, team: Sequence[str], stamps_s: np.ndarray, states
     fig.savefig(folder / "trajectories.png", dpi=100)
     plt.close(fig)
 
-    fig, (ax, ax_n) = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True, layout="constrained")
+    fig, (ax, ax_n) = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
+    fig.subplots_adjust(left=0.1, right=0.98, bottom=0.08, top=0.95, hspace=0.08)
     positive = False  # a log scale needs one error above 0
     for m, st in states.items():
         err = errors(st, truth)
