@@ -23,7 +23,8 @@ from agent.models import rowmajor_of
 from protocol.session import free_ports, loopback
 from simhub.mrclam import read_log
 from simhub.replay import FRAME, ReplayConfig, replay_inputs
-from swarmloc.eval.plots import color_of
+from swarmloc.eval.logrun import truth_on_grid
+from swarmloc.eval.plots import color_of, plot_log_run
 from swarmloc.eval.replay import run_replay
 from tests.conftest import SWARMLOC
 from tests.test_mrclam import DATASET6
@@ -80,7 +81,6 @@ def test_a_lockstep_replay_through_the_processes_equals_the_in_process_replay(ru
     assert summary["agents"]["too_old"] == 0 and summary["agents"]["rejected"] == 0
     assert summary["hard_inputs"]["unknown_barcodes"] == {"robot1": 1, "robot3": 2, "robot4": 3}  # the whole log's
     # Scored on the grid, the distributed run's figures are the in-process run's.
-    from swarmloc.eval.logrun import truth_on_grid
     from swarmloc.eval.metrics import errors, summarize
 
     inproc = summarize(errors(ref.states, truth_on_grid(log, ref.team, ref.stamps_s)))
@@ -330,8 +330,15 @@ def test_the_simulated_swarm_on_the_pairwise_rule_runs_its_scenario_on_time_stam
                     for target, _, _ in item.sightings if target in log.team)
     assert 0 < agents["inter_agent_messages_out"] <= 2 * sightings
     assert "simulated scenario (seed 4)" in (out / "summary.md").read_text()
-    for plot in ("trajectories", "errors_over_time"):  # the run's own estimates drawn, in its method's colour
-        assert colour_pixels(out / "plots" / f"{plot}.png", color_of("de-pairwise")) > 100, plot
+    # The run's figures draw its estimates as the in-process replay's would: as many pixels of
+    # the method's colour, well beyond what text and truth of that grey give with no estimate.
+    truth = truth_on_grid(log, log.team, ref.stamps_s)
+    plot_log_run(tmp_path / "ref", log.team, ref.stamps_s, {"de-pairwise": ref.states}, truth)
+    plot_log_run(tmp_path / "none", log.team, ref.stamps_s, {"de-pairwise": np.full_like(ref.states, np.nan)}, truth)
+    for plot in ("trajectories", "errors_over_time"):
+        got, want, without = (colour_pixels(folder / f"{plot}.png", color_of("de-pairwise"))
+                              for folder in (out / "plots", tmp_path / "ref", tmp_path / "none"))
+        assert want > 2 * without and abs(got - want) <= 0.05 * want, (plot, got, want, without)
 
 
 def test_a_log_without_landmarks_under_the_landmarks_policy_is_refused_in_one_line(tmp_path):

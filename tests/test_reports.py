@@ -171,8 +171,9 @@ def test_a_reused_swarm_folder_loses_every_kind_of_runs_outputs_but_the_inputs_i
 
 
 def test_a_log_runs_plots_are_drawn_for_a_method_with_no_estimate_beside_one_with_estimates(tmp_path):
-    """A robot that never started (NaN) leaves its line out; a run with no
-    estimate at all still gets both figures, on a linear error axis."""
+    """A method with no estimate (NaN) leaves its line out; a run with no
+    estimate at all still gets both figures (matplotlib cannot draw a log
+    axis with nothing positive on it)."""
     from swarmloc.eval.plots import plot_log_run
 
     stamps = np.arange(50) * 0.1
@@ -185,3 +186,17 @@ def test_a_log_runs_plots_are_drawn_for_a_method_with_no_estimate_beside_one_wit
     for name, states in (("both", {"de-ekf": good, "de-pairwise": none}), ("empty", {"de-pairwise": none})):
         plot_log_run(tmp_path / name, ("a", "b"), stamps, states, truth)
         assert sorted(p.name for p in (tmp_path / name).iterdir()) == ["errors_over_time.png", "trajectories.png"]
+
+
+def test_a_log_swarms_figure_that_fails_is_said_in_one_line_and_the_run_goes_on(tmp_path, monkeypatch, capsys):
+    from types import SimpleNamespace
+
+    from swarmloc.launch import logswarm
+
+    def broken(*_args):
+        raise ValueError("no room")
+
+    monkeypatch.setattr(logswarm, "plot_log_run", broken)
+    run = SimpleNamespace(out=tmp_path, team=("a",))
+    logswarm.LogSwarmRun._plot(run, np.zeros(1), {"de-ekf": np.zeros((1, 1, 9))}, np.zeros((1, 1, 3)))
+    assert capsys.readouterr().err.splitlines() == ["swarm: the plots could not be drawn (ValueError: no room)"]

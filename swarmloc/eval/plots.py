@@ -22,6 +22,9 @@ def color_of(method: str) -> str:
     return COLORS.get(method, "gold")
 
 
+NO_MATPLOTLIB = "matplotlib is not installed, so no plots (pip install 'swarmloc[plot]')"
+
+
 def matplotlib_available() -> bool:
     try:
         import matplotlib  # noqa: F401

@@ -9,7 +9,7 @@ estimate, and writes a run folder: ``summary.json`` and ``summary.md``
 log's hard inputs), ``estimates/<robot>.csv``, ``tum/<method>/<robot>.txt``
 (de-ekf, or de-pairwise with ``--fusion pairwise``) and
 ``tum/truth/<robot>.txt``, ``plots/`` (every robot's path, and the error
-over time), ``agents/<robot>.json``, ``simhub.json``, ``logs/``.
+and NEES over time), ``agents/<robot>.json``, ``simhub.json``, ``logs/``.
 
 ``swarm --fusion pairwise`` without ``--source`` runs the simulated
 scenario the same way (``write_simulated_source``): the pairwise rule
@@ -47,7 +47,7 @@ from simhub.scenario import simulate
 from swarmloc.eval.catalog import decentralized, label_of
 from swarmloc.eval.logrun import COLO_LS_CEN_MEAN_ERROR_M, DATASET_CITATION, hard_inputs, truth_on_grid
 from swarmloc.eval.metrics import Errors, errors, summarize
-from swarmloc.eval.plots import matplotlib_available, plot_log_run
+from swarmloc.eval.plots import NO_MATPLOTLIB, matplotlib_available, plot_log_run
 from swarmloc.eval.progress import Progress
 from swarmloc.eval.replay import sample_stamps_s
 from swarmloc.eval.report import write_json
@@ -170,7 +170,7 @@ class LogSwarmRun:
     interrupted: list[int] = field(default_factory=list)
     failures: list[str] = field(default_factory=list)
     router: Child | None = None
-    aborted: bool = False  # the router died: everything is stopped at once
+    aborted: bool = False  # the router or every agent died: everything is stopped at once
 
     def __post_init__(self) -> None:
         req = self.req
@@ -242,12 +242,13 @@ class LogSwarmRun:
                 print(f"swarm: {why}", file=sys.stderr, flush=True)
                 self.aborted = True
                 break
-            for rid, c in self.agents.items():
-                code = c.popen.poll()
+            codes = {rid: c.popen.poll() for rid, c in self.agents.items()}  # one look: a death is named once seen
+            for rid, code in codes.items():
                 if code not in (None, 0) and not any(rid in f for f in self.failures):
+                    c = self.agents[rid]
                     self.failures.append(f"agent {rid} died ({c.how_it_ended()})")
                     print(f"swarm: {self.failures[-1]}; last log lines:\n{c.tail()}", file=sys.stderr, flush=True)
-            if all(c.popen.poll() not in (None, 0) for c in self.agents.values()):
+            if all(code not in (None, 0) for code in codes.values()):
                 self.failures.append("every agent died, so the replay was stopped")  # nothing is left to replay to
                 print(f"swarm: {self.failures[-1]}", file=sys.stderr, flush=True)
                 self.aborted = True
@@ -335,8 +336,8 @@ class LogSwarmRun:
                 f"{self.req.config.sample_period_s:g} s scored against truth where it is known, as "
                 f"`swarmloc sim --source` scores them.\n\n{table}")
         (self.out / "summary.md").write_text(text + (f"\nData: {DATASET_CITATION}.\n" if real else ""))
-        if s["pos_mean_err_m"] is not None and matplotlib_available():  # the [plot] extra, which scripts/run installs
-            plot_log_run(self.out / "plots", self.team, stamps, {method: states}, truth)
+        if s["pos_mean_err_m"] is not None and not self.interrupted:
+            self._plot(stamps, {method: states}, truth)
         if not self.interrupted:
             print(text, end="")
             if simhub.get("wall_s") is not None:
@@ -348,6 +349,18 @@ class LogSwarmRun:
         if self.interrupted:
             return 130 if self.interrupted[0] == signal.SIGINT else 143
         return 1 if self.failures else 0
+
+
+    def _plot(self, stamps_s: np.ndarray, states: dict[str, np.ndarray], truth: np.ndarray) -> None:
+        """plots/, if matplotlib is there (the [plot] extra, which scripts/run installs). A figure
+        that fails is said in one line: the run's summary and exit code stand."""
+        if not matplotlib_available():
+            print(f"swarm: {NO_MATPLOTLIB}", file=sys.stderr)
+            return
+        try:
+            plot_log_run(self.out / "plots", self.team, stamps_s, states, truth)
+        except Exception as e:  # noqa: BLE001 - a figure is not worth the run's outcome
+            print(f"swarm: the plots could not be drawn ({type(e).__name__}: {e})", file=sys.stderr)
 
 
 def write_simulated_source(config: ScenarioConfig, seed: int, out_dir: Path) -> tuple[Path, Path, ReplayConfig]:

@@ -8,6 +8,7 @@ collector saw as the decentralized method of the run's fusion rule
 from __future__ import annotations
 
 import json
+import sys
 from collections import Counter
 from pathlib import Path
 from typing import Any, Sequence
@@ -18,7 +19,7 @@ from agent.histogram import LatencyHistogram
 from swarmloc.eval.catalog import decentralized
 from swarmloc.eval.evaluate import SeedResult, aggregate, method_seed_result
 from swarmloc.eval.methods import MethodResult
-from swarmloc.eval.plots import matplotlib_available, write_plots
+from swarmloc.eval.plots import NO_MATPLOTLIB, matplotlib_available, write_plots
 from swarmloc.eval.report import clear_outputs, markdown_table, write_estimates, write_json, write_truth
 from swarmloc.launch.collector import Collector
 
@@ -174,6 +175,8 @@ def write_run_folder(out: Path, summary: dict[str, Any], seed_result: SeedResult
     if matplotlib_available():  # the [plot] extra, which scripts/run installs
         write_plots(out / "plots", [seed_result], list(seed_result.methods),
                     next(iter(summary["methods"].values()))["anees_bounds_95"])
+    else:
+        print(f"swarm: {NO_MATPLOTLIB}", file=sys.stderr)
     write_truth(out / "truth.csv", [seed_result])
     write_transport_per_step(out / "transport_per_step.csv", col, tapped)
 
