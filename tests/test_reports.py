@@ -200,3 +200,13 @@ def test_a_log_swarms_figure_that_fails_is_said_in_one_line_and_the_run_goes_on(
     run = SimpleNamespace(out=tmp_path, team=("a",))
     logswarm.LogSwarmRun._plot(run, np.zeros(1), {"de-ekf": np.zeros((1, 1, 9))}, np.zeros((1, 1, 3)))
     assert capsys.readouterr().err.splitlines() == ["swarm: the plots could not be drawn (ValueError: no room)"]
+
+
+def test_the_nees_band_of_a_log_run_widens_where_fewer_robots_are_scored():
+    from swarmloc.eval.metrics import anees_bounds
+    from swarmloc.eval.plots import band_of_means
+
+    lo, hi = band_of_means(np.array([0, 1, 5, 5, 2]))
+    assert np.isnan(lo[0]) and np.isnan(hi[0])
+    assert (lo[1], hi[1]) == anees_bounds(1) and (lo[2], hi[2]) == (lo[3], hi[3]) == anees_bounds(5)
+    assert (lo[4], hi[4]) == anees_bounds(2) and hi[1] > hi[4] > hi[2] and lo[1] < lo[4] < lo[2]

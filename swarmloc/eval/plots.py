@@ -161,11 +161,20 @@ def plot_error_vs_p(path: Path, rows: list[dict], n_seeds: int) -> None:
     plt.close(fig)
 
 
+def band_of_means(n_robots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per sample, the 95 % bounds of a consistent filter's NEES averaged over
+    that many robots (NaN where there are none): fewer robots, a wider band."""
+    lo, hi = np.full(len(n_robots), np.nan), np.full(len(n_robots), np.nan)
+    for n in np.unique(n_robots[n_robots > 0]):
+        lo[n_robots == n], hi[n_robots == n] = anees_bounds(int(n))
+    return lo, hi
+
+
 def plot_log_run(folder: Path, team: Sequence[str], stamps_s: np.ndarray, states: Mapping[str, np.ndarray],
                  truth: np.ndarray) -> None:
     """A replayed log: every robot's path (truth and each method's ``states``,
     (samples, robots, 9) on the grid ``stamps_s``), and the position error and
-    NEES over time, averaged over robots. Writes trajectories.png and errors_over_time.png."""
+    NEES over time, averaged over the robots scored at each sample. Writes trajectories.png and errors_over_time.png."""
     plt = _pyplot()
     folder.mkdir(parents=True, exist_ok=True)
     # A line of more points than a figure has pixels only costs time to draw.
@@ -200,16 +209,18 @@ def plot_log_run(folder: Path, team: Sequence[str], stamps_s: np.ndarray, states
     fig, (ax, ax_n) = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
     fig.subplots_adjust(left=0.1, right=0.98, bottom=0.08, top=0.95, hspace=0.08)
     positive = False  # a log scale needs one error above 0
+    scored = np.zeros(truth.shape[:2], dtype=bool)  # (samples, robots): some method's NEES there
     for m, st in states.items():
         err = errors(st, truth)
+        scored |= np.isfinite(err.nees)
         with warnings.catch_warnings():  # a grid sample before any robot started: NaN, not a warning
             warnings.simplefilter("ignore", RuntimeWarning)
             mean_err_m = np.nanmean(err.pos_err_m, axis=1)
             ax.plot(stamps_s, mean_err_m, color=color_of(m), lw=1.0, label=label_of(m))
             ax_n.plot(stamps_s, np.nanmean(err.nees, axis=1), color=color_of(m), lw=1.0)
         positive = positive or bool(np.any(mean_err_m > 0))
-    lo, hi = anees_bounds(len(team))
-    ax_n.axhspan(lo, hi, color="0.8", alpha=0.6, label="95 % band, consistent")
+    lo, hi = band_of_means(scored.sum(axis=1))
+    ax_n.fill_between(stamps_s, lo, hi, step="mid", color="0.8", alpha=0.6, label="95 % band, consistent")
     ax_n.axhline(3.0, color="0.4", lw=0.8)
     for a in (ax, ax_n) if positive else (ax_n,):
         a.set_yscale("log")
