@@ -785,9 +785,7 @@ def _cmd_view(args: argparse.Namespace, argv: Sequence[str]) -> int:
 
 
 def _time_stamped_swarm(args: argparse.Namespace, where: str) -> None:
-    """The flags a swarm of time-stamped agents takes (``where`` names what made it one)."""
-    _keys(args)
-    _positive(args, "speed", "reply_timeout_s", "startup_timeout_s", "barrier_timeout_s")
+    """The flags a swarm of time-stamped agents does not take (``where`` names what made it one)."""
     if args.tap:
         raise CliError(f"--tap counts the simulator's steps; it does not combine with {where}")
     if args.inject_loss or args.inject_delay_ms or args.inject_reorder or args.restart:
@@ -840,13 +838,12 @@ def _cmd_swarm_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
     return _run_log_swarm(req, "--source")
 
 
-def _cmd_swarm_pairwise(args: argparse.Namespace, argv: Sequence[str], config: ScenarioConfig) -> int:
+def _cmd_swarm_pairwise(args: argparse.Namespace, argv: Sequence[str], config: ScenarioConfig, out: Path) -> int:
     """The simulated scenario on time-stamped agents: the pairwise rule's runtime."""
     from swarmloc.launch.logswarm import write_simulated_source
 
     where = "--fusion pairwise, which runs the scenario on time-stamped agents"
     _time_stamped_swarm(args, where)
-    _non_negative_seed(args)
     if args.until_s is not None or args.blind or args.filter_config is not None or args.anchors is not None:
         raise CliError(f"--anchors, --until-s, --blind and --filter-config go with --source, not with {where} "
                        "(anchors: none; the filter assumes the scenario's noise)")
@@ -855,8 +852,6 @@ def _cmd_swarm_pairwise(args: argparse.Namespace, argv: Sequence[str], config: S
     if not (config.sigma_v_mps > 0 and config.sigma_omega_radps > 0):
         raise CliError(f"--sigma-v-mps and --sigma-omega-radps must be > 0 with {where}: the time-stamped "
                        "filter's odometry noise is a density that never vanishes")
-    out = args.out or Path("runs") / time.strftime("swarm-%Y%m%d-%H%M%S")
-    _check_out(out, args.force)
     folder, filter_path, replay = write_simulated_source(config, args.seed, out)
     req = _log_swarm_request(args, argv, folder, replay, out, filter_path.resolve(), PAIRWISE, args.seed)
     return _run_log_swarm(req, "the scenario as a log")
@@ -868,16 +863,16 @@ def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
 
     if args.rerun != "none":
         _need_rerun(f"--rerun {args.rerun}")
+    _keys(args)
+    _positive(args, "speed", "reply_timeout_s", "startup_timeout_s", "barrier_timeout_s")
     if args.source:
         return _cmd_swarm_log(args, argv)
     config = _scenario_config(args)
-    if config.fusion == PAIRWISE:
-        return _cmd_swarm_pairwise(args, argv, config)
-    _keys(args)
-    _positive(args, "speed", "reply_timeout_s", "startup_timeout_s", "barrier_timeout_s")
     _non_negative_seed(args)
     out = args.out or Path("runs") / time.strftime("swarm-%Y%m%d-%H%M%S")
     _check_out(out, args.force)
+    if config.fusion == PAIRWISE:
+        return _cmd_swarm_pairwise(args, argv, config, out)
     req = SwarmRequest(
         config=config, seed=args.seed, out_dir=out, scenario_name=args.scenario, mode=args.run_mode,
         speed=args.speed, router=args.router, team_name=args.team, rerun=args.rerun,

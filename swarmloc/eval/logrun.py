@@ -165,13 +165,11 @@ def run_log(req: LogRequest) -> dict:
     if truth is not None:
         _write_tum(out / "tum", runs, truth, inputs.team)
         if req.plots:
-            from swarmloc.eval.plots import NO_MATPLOTLIB, matplotlib_available, plot_log_run
+            from swarmloc.eval.plots import can_plot, plot_log_run
 
-            if matplotlib_available():
+            if can_plot("swarmloc"):
                 plot_log_run(out / "plots", inputs.team, next(iter(runs.values())).stamps_s,
                              {m: run.states for m, run in runs.items()}, truth)
-            else:
-                print(f"swarmloc: {NO_MATPLOTLIB}", file=sys.stderr)
     return summary
 
 

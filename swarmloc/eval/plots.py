@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import warnings
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -22,13 +23,13 @@ def color_of(method: str) -> str:
     return COLORS.get(method, "gold")
 
 
-NO_MATPLOTLIB = "matplotlib is not installed, so no plots (pip install 'swarmloc[plot]')"
-
-
-def matplotlib_available() -> bool:
+def can_plot(who: str) -> bool:
+    """Whether matplotlib (the [plot] extra, which scripts/run installs) is
+    there; if not, ``who`` says so in one line on stderr."""
     try:
         import matplotlib  # noqa: F401
     except ImportError:
+        print(f"{who}: matplotlib is not installed, so no plots (pip install 'swarmloc[plot]')", file=sys.stderr)
         return False
     return True
 

@@ -11,7 +11,7 @@ from typing import Sequence
 from simhub.config import ScenarioConfig
 from swarmloc import __version__
 from swarmloc.eval.evaluate import aggregate, run_seeds, sweep_p
-from swarmloc.eval.plots import NO_MATPLOTLIB, matplotlib_available, plot_error_vs_p, write_plots
+from swarmloc.eval.plots import can_plot, plot_error_vs_p, write_plots
 from swarmloc.eval.progress import Progress
 from swarmloc.eval.tum import write_tum
 from swarmloc.eval.report import (
@@ -62,9 +62,7 @@ def run_sim(req: SimRequest) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     clear_outputs(out, RUN_OUTPUTS)
     write_json(out / "config.json", _config_record(req))
-    want_plots = req.plots and matplotlib_available()
-    if req.plots and not want_plots:
-        print(f"swarmloc: {NO_MATPLOTLIB}", file=sys.stderr)
+    want_plots = req.plots and can_plot("swarmloc")
     started = time.monotonic()
     if req.sweep_p:
         return _run_sweep(req, want_plots, started)

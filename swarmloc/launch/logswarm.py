@@ -47,7 +47,7 @@ from simhub.scenario import simulate
 from swarmloc.eval.catalog import decentralized, label_of
 from swarmloc.eval.logrun import COLO_LS_CEN_MEAN_ERROR_M, DATASET_CITATION, hard_inputs, truth_on_grid
 from swarmloc.eval.metrics import Errors, errors, summarize
-from swarmloc.eval.plots import NO_MATPLOTLIB, matplotlib_available, plot_log_run
+from swarmloc.eval.plots import can_plot, plot_log_run
 from swarmloc.eval.progress import Progress
 from swarmloc.eval.replay import sample_stamps_s
 from swarmloc.eval.report import write_json
@@ -85,9 +85,13 @@ class LogSwarmRequest:
     simulated_seed: int | None = None
 
     @property
+    def real_log(self) -> bool:
+        return self.simulated_seed is None
+
+    @property
     def source(self) -> str:
         """What the run replays, as run.json and the summary name it."""
-        return f"mrclam:{self.folder}" if self.simulated_seed is None else f"simulated:seed={self.simulated_seed}"
+        return f"mrclam:{self.folder}" if self.real_log else f"simulated:seed={self.simulated_seed}"
 
     @property
     def method(self) -> str:
@@ -169,6 +173,7 @@ class LogSwarmRun:
     live_server: int | None = None  # pid of the live web viewer (--rerun serve)
     interrupted: list[int] = field(default_factory=list)
     failures: list[str] = field(default_factory=list)
+    dead: set[str] = field(default_factory=set)  # agents that exited with an error
     router: Child | None = None
     aborted: bool = False  # the router or every agent died: everything is stopped at once
 
@@ -230,8 +235,8 @@ class LogSwarmRun:
 
     def what(self) -> str:
         """The log, as the messages name it."""
-        seed = self.req.simulated_seed
-        return Path(self.req.folder).name if seed is None else f"the simulated scenario (seed {seed}) as a log"
+        req = self.req
+        return Path(req.folder).name if req.real_log else f"the simulated scenario (seed {req.simulated_seed}) as a log"
 
     def supervise(self, bar: Progress) -> None:
         assert self.simhub is not None
@@ -242,13 +247,12 @@ class LogSwarmRun:
                 print(f"swarm: {why}", file=sys.stderr, flush=True)
                 self.aborted = True
                 break
-            codes = {rid: c.popen.poll() for rid, c in self.agents.items()}  # one look: a death is named once seen
-            for rid, code in codes.items():
-                if code not in (None, 0) and not any(rid in f for f in self.failures):
-                    c = self.agents[rid]
+            for rid, c in self.agents.items():
+                if rid not in self.dead and c.popen.poll() not in (None, 0):  # 0: it left after the simhub
+                    self.dead.add(rid)
                     self.failures.append(f"agent {rid} died ({c.how_it_ended()})")
                     print(f"swarm: {self.failures[-1]}; last log lines:\n{c.tail()}", file=sys.stderr, flush=True)
-            if all(code not in (None, 0) for code in codes.values()):
+            if self.dead == set(self.agents):
                 self.failures.append("every agent died, so the replay was stopped")  # nothing is left to replay to
                 print(f"swarm: {self.failures[-1]}", file=sys.stderr, flush=True)
                 self.aborted = True
@@ -303,7 +307,7 @@ class LogSwarmRun:
                             "factors_disagreed", "skipped", "skipped_timeout", "too_old", "rejected", "stale",
                             "inter_agent_messages_out", "inter_agent_bytes_out")}
         simhub = read_json(self.out / "simhub.json") or {}
-        real = self.req.simulated_seed is None
+        real = self.req.real_log
         summary = {
             "source": self.req.source, "dataset": Path(self.req.folder).name if real else None,
             "dataset_citation": DATASET_CITATION if real else None,
@@ -350,12 +354,10 @@ class LogSwarmRun:
             return 130 if self.interrupted[0] == signal.SIGINT else 143
         return 1 if self.failures else 0
 
-
     def _plot(self, stamps_s: np.ndarray, states: dict[str, np.ndarray], truth: np.ndarray) -> None:
-        """plots/, if matplotlib is there (the [plot] extra, which scripts/run installs). A figure
-        that fails is said in one line: the run's summary and exit code stand."""
-        if not matplotlib_available():
-            print(f"swarm: {NO_MATPLOTLIB}", file=sys.stderr)
+        """plots/, if matplotlib is there. A figure that fails is said in one
+        line: the run's summary and exit code stand."""
+        if not can_plot("swarm"):
             return
         try:
             plot_log_run(self.out / "plots", self.team, stamps_s, states, truth)
@@ -388,7 +390,7 @@ def run_log_swarm(req: LogSwarmRequest) -> int:
     if req.config.anchors == "landmarks" and not log.landmarks:
         raise LaunchError(f"{req.folder} has no landmark: --anchors landmarks needs them (pick another --anchors)")
     req.out_dir.mkdir(parents=True, exist_ok=True)
-    if req.simulated_seed is None:  # else write_simulated_source cleared the folder before it wrote the log
+    if req.real_log:  # else write_simulated_source cleared the folder before it wrote the log
         clear_swarm_folder(req.out_dir, (req.folder, req.filter_config))
     run = LogSwarmRun(req, log, inputs)
 

@@ -8,7 +8,6 @@ collector saw as the decentralized method of the run's fusion rule
 from __future__ import annotations
 
 import json
-import sys
 from collections import Counter
 from pathlib import Path
 from typing import Any, Sequence
@@ -19,7 +18,7 @@ from agent.histogram import LatencyHistogram
 from swarmloc.eval.catalog import decentralized
 from swarmloc.eval.evaluate import SeedResult, aggregate, method_seed_result
 from swarmloc.eval.methods import MethodResult
-from swarmloc.eval.plots import NO_MATPLOTLIB, matplotlib_available, write_plots
+from swarmloc.eval.plots import can_plot, write_plots
 from swarmloc.eval.report import clear_outputs, markdown_table, write_estimates, write_json, write_truth
 from swarmloc.launch.collector import Collector
 
@@ -172,11 +171,9 @@ def write_run_folder(out: Path, summary: dict[str, Any], seed_result: SeedResult
     (out / "estimates").mkdir(exist_ok=True)
     for method in seed_result.methods:
         write_estimates(out / "estimates" / f"{method}.csv", [seed_result], method)
-    if matplotlib_available():  # the [plot] extra, which scripts/run installs
+    if can_plot("swarm"):
         write_plots(out / "plots", [seed_result], list(seed_result.methods),
                     next(iter(summary["methods"].values()))["anees_bounds_95"])
-    else:
-        print(f"swarm: {NO_MATPLOTLIB}", file=sys.stderr)
     write_truth(out / "truth.csv", [seed_result])
     write_transport_per_step(out / "transport_per_step.csv", col, tapped)
 
