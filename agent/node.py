@@ -264,7 +264,7 @@ class AgentNode:
         pose, cov, shared = self._final_belief
         self.filter.fusion.given()  # type: ignore[union-attr]
         return Belief(self.me, req.stamp_s, req.step, req.sender, key.distance_m,
-                      pose.x_m, pose.y_m, pose.yaw_rad, rowmajor_of(cov), shared)
+                      pose.x_m, pose.y_m, pose.yaw_rad, rowmajor_of(cov), shared, self.settings.fusion)
 
     def _refusal(self, req: BeliefRequest, reason: str) -> Send:
         return Send(REPLY, req.sender, Refusal(self.me, req.stamp_s, req.step, req.sender, reason))
@@ -743,6 +743,16 @@ class AgentNode:
         self._early_requests.append(req)
         return []
 
+    def _rule_mismatch(self, msg: Belief) -> str | None:
+        """What shows that a teammate's belief was sent under another rule than ours:
+        the rule it names (since 1.7), or shared numbers our rule does not take."""
+        if msg.rule and msg.rule != self.settings.fusion:
+            return f"was sent under {msg.rule}"
+        size = self.filter.fusion.shared_size  # type: ignore[union-attr]
+        if len(msg.shared) != size:
+            return f"carries {len(msg.shared)} shared numbers where we take {size}"
+        return None
+
     def _on_reply(self, msg: Belief | Refusal, now_s: float) -> list[Send]:
         if msg.target != self.me:
             return self._reject(rj.MISADDRESSED, f"reply for {msg.target!r} sent to {self.me!r}")
@@ -753,12 +763,12 @@ class AgentNode:
             self.log.append((rj.UNSOLICITED, f"{msg.KIND} from {msg.sender!r} for step {msg.step} answers no "
                                              "request we wait for"))
             return []
-        if isinstance(msg, Belief) and len(msg.shared) != self.filter.fusion.shared_size:  # type: ignore[union-attr]
+        mismatch = self._rule_mismatch(msg) if isinstance(msg, Belief) else None
+        if mismatch:
             # A teammate running another rule: answered, but not fused.
             self.counters.rejected += 1
-            self.log.append((rj.INCONSISTENT, f"belief from {msg.sender!r} carries {len(msg.shared)} shared numbers; "
-                                              f"fusion rule {self.settings.fusion} needs "
-                                              f"{self.filter.fusion.shared_size}: the team runs different rules"))  # type: ignore[union-attr]
+            self.log.append((rj.INCONSISTENT, f"belief from {msg.sender!r} {mismatch}; we fuse by "
+                                              f"{self.settings.fusion}: the team runs different rules"))
             w.answers[msg.sender] = "mismatched"
             return self._finalize(now_s) if w.answered() else []
         w.answers[msg.sender] = msg

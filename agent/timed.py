@@ -481,7 +481,7 @@ class TimedAgentNode:
                 w.sent = (p, tf.cov, mine)
                 factor = tuple(mine.ravel().tolist())
             seen = Seen(self.me, t, target, range_m, bearing_rad, p.x_m, p.y_m, p.yaw_rad, rowmajor_of(tf.cov),
-                        self._standing(t), factor)
+                        self._standing(t), factor, self.settings.fusion)
             return [*released, Send(REQUEST, target, seen)]
         self._work = None
         tf.corrected()
@@ -499,7 +499,7 @@ class TimedAgentNode:
         tf = self.filter
         assert tf is not None
         if msg.corrects != "none" and not self._of_our_rule(msg):
-            self._other_rule(msg.sender)
+            self._other_rule(msg.sender, msg.rule)
         elif msg.corrects == "both":
             self._count(self._take_pair_half(w, msg, *self._measurement_of(w)))
         elif msg.corrects == "observer":
@@ -515,9 +515,12 @@ class TimedAgentNode:
         return self._continue(now_s)
 
     def _of_our_rule(self, msg: Answer) -> bool:
-        """Whether an Answer that corrects someone is one our rule can take: ``both``
-        for the pairwise rule; ``observer`` with a shared part of our rule's length
-        for ci and split-ci; ``observer`` or ``target`` for the paper's rule."""
+        """Whether an Answer that corrects someone is one our rule can take: sent
+        under our rule, if it names one (since 1.7), and ``both`` for the pairwise
+        rule; ``observer`` with a shared part of our rule's length for ci and
+        split-ci; ``observer`` or ``target`` for the paper's rule."""
+        if msg.rule and msg.rule != self.settings.fusion:
+            return False
         if self._pairwise or msg.corrects == "both":
             return self._pairwise and msg.corrects == "both"
         if self._observer_rule:
@@ -525,16 +528,17 @@ class TimedAgentNode:
             return msg.corrects == "observer" and len(msg.shared) == rule.shared_size
         return True
 
-    def _other_rule(self, teammate: str, observer: bool = True) -> None:
-        """A teammate on another fusion rule: as the observer, the detection is
-        skipped; as the target, its Seen is rejected (and answered ``none``)."""
+    def _other_rule(self, teammate: str, theirs: str, observer: bool = True) -> None:
+        """A teammate on another fusion rule (``theirs``, if its message named it):
+        as the observer, the detection is skipped; as the target, its Seen is
+        rejected (and answered ``none``)."""
         if observer:
             self.counters.skipped_rule += 1
         else:
             self.counters.rejected += 1
-        self.log.append((rj.INCONSISTENT, f"{teammate!r} runs another fusion rule than ours "
-                                          f"({self.settings.fusion}): " + ("its answer is not fused" if observer
-                                                                           else "its Seen is answered none")))
+        self.log.append((rj.INCONSISTENT, f"{teammate!r} runs another fusion rule ({theirs or 'not named'}) than "
+                                          f"ours ({self.settings.fusion}): "
+                                          + ("its answer is not fused" if observer else "its Seen is answered none")))
 
     def _take_pair_half(self, w: _FrameWork, msg: Answer, range_m: float, bearing_rad: float) -> Outcome:
         """The observer's half of the pair update the target computed and applied:
@@ -625,7 +629,7 @@ class TimedAgentNode:
         tf = self.filter
         assert tf is not None
         if not (self._pairwise and req.factor):
-            self._other_rule(req.sender, observer=False)
+            self._other_rule(req.sender, req.rule, observer=False)
             return [self._answer_none(req)]
         f = tf.filter
         pose, cov, factor = f.pose, f.cov, factors_of(f)[req.sender]
@@ -644,7 +648,8 @@ class TimedAgentNode:
             self.counters.corrected_by_teammates += 1
             self.counters.corrected_late += late
         out = [Send(REPLY, req.sender, Answer(self.me, req.stamp_s, req.sender, "both", u.outcome.value, pose.x_m,
-                                              pose.y_m, pose.yaw_rad, rowmajor_of(cov), given))]
+                                              pose.y_m, pose.yaw_rad, rowmajor_of(cov), given,
+                                              rule=self.settings.fusion))]
         if self._work is None and u.outcome is Outcome.FUSED:
             out.append(self._estimate(tf.stamp_s))
         return out
@@ -653,7 +658,7 @@ class TimedAgentNode:
         f = self.filter
         pose, cov = (f.pose, f.cov) if f is not None else (Pose(0.0, 0.0, 0.0), (0.0,) * 6)
         return Send(REPLY, req.sender, Answer(self.me, req.stamp_s, req.sender, "none", "none", pose.x_m, pose.y_m,
-                                              pose.yaw_rad, rowmajor_of(cov)))
+                                              pose.yaw_rad, rowmajor_of(cov), rule=self.settings.fusion))
 
     def _answer(self, req: Seen) -> list[Send]:
         tf = self.filter
@@ -669,6 +674,9 @@ class TimedAgentNode:
             at_t, late = tf.belief_at(t), True
             if at_t is None:  # before we started, or older than our history: the observer counts it
                 return out + [self._answer_none(req)]
+        if req.rule and req.rule != self.settings.fusion:
+            self._other_rule(req.sender, req.rule, observer=False)
+            return out + [self._answer_none(req)]
         observer_pose = Pose(req.x_m, req.y_m, req.yaw_rad)
         observer_cov = cov3_of(req.cov)
         if self._pairwise or req.factor:
@@ -682,19 +690,21 @@ class TimedAgentNode:
             rule.given()
             rule.step_started()
             return out + [Send(REPLY, req.sender, Answer(self.me, t, req.sender, "observer", "none", pose.x_m,
-                                                         pose.y_m, pose.yaw_rad, rowmajor_of(cov), shared=shared))]
+                                                         pose.y_m, pose.yaw_rad, rowmajor_of(cov), shared=shared,
+                                                         rule=self.settings.fusion))]
         side = corrected_side(observer_cov, at_t[1], req.standing, self._standing(t))
         if side is Corrected.OBSERVER:
             pose, cov = at_t
             return out + [Send(REPLY, req.sender, Answer(self.me, t, req.sender, "observer", "none", pose.x_m,
-                                                         pose.y_m, pose.yaw_rad, rowmajor_of(cov)))]
+                                                         pose.y_m, pose.yaw_rad, rowmajor_of(cov),
+                                                         rule=self.settings.fusion))]
         outcome = tf.filter.fuse_seen_by(observer_pose, observer_cov, req.range_m, req.bearing_rad)
         tf.corrected()
         self.counters.corrected_by_teammates += outcome is Outcome.FUSED
         self.counters.corrected_late += late and outcome is Outcome.FUSED
         p = tf.pose
         out.append(Send(REPLY, req.sender, Answer(self.me, t, req.sender, "target", outcome.value, p.x_m, p.y_m,
-                                                  p.yaw_rad, rowmajor_of(tf.cov))))
+                                                  p.yaw_rad, rowmajor_of(tf.cov), rule=self.settings.fusion)))
         if self._work is None:
             out.append(self._estimate(tf.stamp_s))
         return out

@@ -26,9 +26,10 @@ import msgpack
 from protocol.ids import SIMHUB, IdError, validate_robot_id
 
 SCHEMA_MAJOR = 1
-SCHEMA_MINOR = 6  # 1.1: Sensors; 1.2: time-stamped inputs (Motion, Frame, Through, Seen, Answer, Duty); 1.3: End;
+SCHEMA_MINOR = 7  # 1.1: Sensors; 1.2: time-stamped inputs (Motion, Frame, Through, Seen, Answer, Duty); 1.3: End;
 # 1.4: Missed; 1.5: Belief.shared (optional: a field with a default may be left out);
-# 1.6: Seen.factor, Answer.factor and corrects "both" (the pairwise rule), Answer.shared
+# 1.6: Seen.factor, Answer.factor and corrects "both" (the pairwise rule), Answer.shared;
+# 1.7: the sender's fusion rule in Belief, Seen and Answer (``rule``)
 
 # Tolerances for covariance checks on decode: values come from filters that
 # keep symmetry by construction, so only rounding is forgiven.
@@ -239,6 +240,10 @@ CORRECTS = ("observer", "target", "both", "none")
 Corrects = Annotated[str, one_of(*CORRECTS)]
 OUTCOMES = ("fused", "gated", "degenerate", "none")
 OutcomeName = Annotated[str, one_of(*OUTCOMES)]
+# The fusion rules a belief can be sent under (agent.fusion.ALL_FUSION_RULES); "" is a sender before 1.7,
+# which does not say.
+FUSION_RULES = ("ekf", "ci", "split-ci", "pairwise")
+RuleName = Annotated[str, one_of("", *FUSION_RULES)]
 
 _RULES: dict[type, tuple[tuple[str, Callable[[str, Any], Any]], ...]] = {}
 
@@ -340,10 +345,12 @@ class Odometry(Message):
 FACTOR_NUMBERS = 9
 
 
-def _a_factor_or_none(factor: tuple[float, ...]) -> None:
+def _a_factor_under_its_rule(factor: tuple[float, ...], rule: str) -> None:
     if len(factor) not in (0, FACTOR_NUMBERS):
         raise ProtocolError(f"factor must be {FACTOR_NUMBERS} numbers (a 3x3 matrix, row-major) or none, "
                             f"got {len(factor)}")
+    if factor and rule not in ("", "pairwise"):
+        raise ProtocolError(f"a factor goes with the pairwise rule, not {rule!r}")
 
 
 def _not_itself(sender: str, target: str) -> None:
@@ -468,6 +475,10 @@ class Belief(Message):
     ``shared``: what the sender's fusion rule sends beside it (empty for the
     paper's rule; split-ci: the independent part of ``cov``, its upper
     triangle). Since 1.5; a 1.4 sender leaves it out.
+
+    ``rule``: the sender's fusion rule, one of ``FUSION_RULES``, so that a
+    team that runs two rules is told. Since 1.7; an older sender leaves it
+    out ("").
     """
 
     KIND: ClassVar[str] = "belief"
@@ -479,6 +490,7 @@ class Belief(Message):
     yaw_rad: Float
     cov: Covariance
     shared: Numbers = ()
+    rule: RuleName = ""
 
 
 @dataclass(frozen=True, slots=True)
@@ -541,6 +553,8 @@ class Seen(Message):
     ``factor``: under the pairwise rule (``agent.pairwise``), the sender's
     3x3 cross-covariance factor for the target, row-major; empty otherwise.
     Since 1.6.
+
+    ``rule``: the sender's fusion rule, as in Belief. Since 1.7.
     """
 
     KIND: ClassVar[str] = "seen"
@@ -553,10 +567,11 @@ class Seen(Message):
     cov: Covariance
     standing: Flag
     factor: Numbers = ()
+    rule: RuleName = ""
 
     def check(self) -> None:
         _not_itself(self.sender, self.target)
-        _a_factor_or_none(self.factor)
+        _a_factor_under_its_rule(self.factor, self.rule)
 
 
 @dataclass(frozen=True, slots=True)
@@ -575,6 +590,8 @@ class Answer(Message):
 
     ``shared``: with ``observer``, what the sender's fusion rule sends beside
     its belief, as in Belief (split-ci: its independent part). Since 1.6.
+
+    ``rule``: the sender's fusion rule, as in Belief. Since 1.7.
     """
 
     KIND: ClassVar[str] = "answer"
@@ -587,6 +604,7 @@ class Answer(Message):
     cov: Covariance
     factor: Numbers = ()
     shared: Numbers = ()
+    rule: RuleName = ""
 
     def check(self) -> None:
         if self.shared and self.corrects != "observer":
@@ -597,7 +615,7 @@ class Answer(Message):
         if (self.corrects == "both") != bool(self.factor):
             raise ProtocolError(f"corrects {self.corrects!r} with {len(self.factor)} factor numbers: "
                                 f"a joint update carries the {FACTOR_NUMBERS} of a factor, nothing else any")
-        _a_factor_or_none(self.factor)
+        _a_factor_under_its_rule(self.factor, self.rule)
 
 
 @dataclass(frozen=True, slots=True)

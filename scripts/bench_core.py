@@ -95,12 +95,12 @@ def pairwise_fuse() -> None:
     pair_fuse(a, b, Z[0], Z[1], 1e-4, 1e-4, 1e9)
 
 
-def bytes_per_detection(reply_numbers: int) -> int:
-    """A BeliefRequest and its Belief, the Belief's ``shared`` carrying ``reply_numbers`` numbers."""
+def bytes_per_detection(rule: str, reply_numbers: int) -> int:
+    """A BeliefRequest and its Belief under ``rule``, the Belief's ``shared`` carrying ``reply_numbers`` numbers."""
     cov = (0.01, 0.001, 0.0005, 0.001, 0.012, -0.0003, 0.0005, -0.0003, 0.004)
     request = BeliefRequest("robot3", 12.35, 247, "robot2", 1.234567)
     reply = Belief("robot2", 12.35, 247, "robot3", 0.987654, 1.234567, -2.345678, 0.456789, cov,
-                   tuple(0.001 * (k + 1) for k in range(reply_numbers)))
+                   tuple(0.001 * (k + 1) for k in range(reply_numbers)), rule)
     return len(request.encode()) + len(reply.encode())
 
 
@@ -112,8 +112,9 @@ def seen_answer_bytes(rule: str) -> int:
     shared = tuple(0.001 * (k + 1) for k in range(6)) if rule == "split-ci" else ()
     corrects, outcome = {"ekf": ("target", "fused"), "pairwise": ("both", "fused")}.get(rule, ("observer", "none"))
     seen = Seen("robot3", 1288631420.123, "robot2", 2.345678, 0.345678, 0.987654, 1.234567, -2.345678, cov, False,
-                factor)
-    answer = Answer("robot2", 1288631420.123, "robot3", corrects, outcome, 1.5, -0.5, 0.25, cov, factor, shared)
+                factor, rule)
+    answer = Answer("robot2", 1288631420.123, "robot3", corrects, outcome, 1.5, -0.5, 0.25, cov, factor, shared,
+                    rule)
     return len(seen.encode()) + len(answer.encode())
 
 
@@ -147,7 +148,7 @@ def main() -> int:
     shared = {"ekf": 0, "ci": 0, "split-ci": 6}
     fusion = [{"rule": name, "path": "stepped", "fuse_us": median_us(
                    rule_fuse(name), max(1, args.number // (1 if name == "ekf" else 20)), args.repeat),
-               "bytes_per_detection": bytes_per_detection(n)} for name, n in shared.items()]
+               "bytes_per_detection": bytes_per_detection(name, n)} for name, n in shared.items()]
     fuse_us = {r["rule"]: r["fuse_us"] for r in fusion}
     fuse_us["pairwise"] = median_us(pairwise_fuse, max(1, args.number // 50), args.repeat)
     fusion += [{"rule": name, "path": "time-stamped", "fuse_us": fuse_us[name],

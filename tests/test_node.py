@@ -50,10 +50,12 @@ def test_each_fusion_rule_equals_the_in_process_reference(scenario, fusion):
         assert node.filter.fusion.name == fusion
 
 
-def test_a_teammate_on_another_rule_is_answered_counted_and_not_fused(scenario):
-    """r1 runs split-ci in a team on ekf: the beliefs it gets lack the shared part.
-    It says so, counts each, fuses none of them and keeps stepping."""
-    nodes = {rid: AgentNode(dataclasses.replace(settings_for(scenario, rid), fusion="split-ci" if rid == "r1" else "ekf"))
+@pytest.mark.parametrize("odd_rule", ["split-ci", "ci"])
+def test_a_teammate_on_another_rule_is_answered_counted_and_not_fused(scenario, odd_rule):
+    """r1 runs another rule in a team on ekf: the beliefs it gets name the paper's
+    rule (and, for split-ci, lack the shared part). It says so, counts each, fuses
+    none of them and keeps stepping. ci sends what ekf sends, but names its rule."""
+    nodes = {rid: AgentNode(dataclasses.replace(settings_for(scenario, rid), fusion=odd_rule if rid == "r1" else "ekf"))
              for rid in scenario.team}
     bus = FakeBus(nodes)
     bus.start(scenario)
@@ -66,7 +68,7 @@ def test_a_teammate_on_another_rule_is_answered_counted_and_not_fused(scenario):
     assert any("the team runs different rules" in text for _, text in odd.log)
     others = [nodes[r] for r in scenario.team if r != "r1"]
     assert all(n.counters.fused > 0 for n in others)
-    assert sum(n.counters.skipped_rule for n in others) > 0  # r1's beliefs carry numbers theirs do not
+    assert sum(n.counters.skipped_rule for n in others) > 0  # r1's beliefs are of another rule
 
 
 @pytest.mark.parametrize("shuffle_seed", [1, 2, 3])

@@ -8,8 +8,10 @@ from pathlib import Path
 import msgpack
 import pytest
 
+from agent.fusion import ALL_FUSION_RULES
 from protocol.ids import IdError, validate_robot_id
 from protocol.messages import (
+    FUSION_RULES,
     MAX_MISSED_STEPS,
     MAX_SHARED_NUMBERS,
     MESSAGE_TYPES,
@@ -116,7 +118,7 @@ def test_a_belief_of_an_older_minor_version_without_shared_numbers_decodes_with_
     assert decode(_bad(data)).shared == (0.1, 0.0, 0.0, 0.1, 0.0, 0.01)
     old = {k: v for k, v in data.items() if k != "shared"} | {"v": [1, 4]}
     assert decode(_bad(old)).shared == ()
-    assert layout(Belief).optional == {"shared"}
+    assert layout(Belief).optional == {"shared", "rule"}
     # At its default it is left out: the paper's rule sends the bytes of 1.4.
     plain = Belief("r2", 0.05, 0, "r1", 0.5, 1.5, -2.0, 0.3, COV)
     assert "shared" not in plain.to_map() and decode(plain.encode()) == plain
@@ -133,7 +135,7 @@ def test_the_pairwise_rules_factor_goes_with_seen_and_a_joint_answer_and_is_left
     both = Answer("robot2", 12.5, "robot1", "both", "gated", 1.0, 0.5, -0.2, COV, factor)
     given = Answer("robot2", 12.5, "robot1", "observer", "none", 1.0, 0.5, -0.2, COV, shared=(0.1,) * 6)
     assert decode(seen.encode()) == seen and decode(both.encode()) == both and decode(given.encode()) == given
-    assert layout(Seen).optional == {"factor"} and layout(Answer).optional == {"factor", "shared"}
+    assert layout(Seen).optional == {"factor", "rule"} and layout(Answer).optional == {"factor", "shared", "rule"}
     plain = Seen("robot1", 12.5, "robot2", 2.5, -3.1, 1.5, -2.0, 0.3, COV, False)
     assert "factor" not in plain.to_map()  # the paper's rule sends the bytes of 1.5
     old = {k: v for k, v in _map(plain).items()} | {"v": [1, 5]}
@@ -145,6 +147,25 @@ def test_the_pairwise_rules_factor_goes_with_seen_and_a_joint_answer_and_is_left
                       ({**_map(both), "shared": [0.1] * 6}, "shared numbers go with corrects 'observer'")):
         with pytest.raises(ProtocolError, match=why):
             decode(_bad(data))
+
+
+def test_a_belief_seen_and_answer_name_their_senders_fusion_rule_and_an_older_sender_names_none():
+    """1.7 added ``rule`` to the three messages that carry a belief to be fused."""
+    sent = (Belief("r2", 0.05, 0, "r1", 0.5, 1.5, -2.0, 0.3, COV, rule="ci"),
+            Seen("robot1", 12.5, "robot2", 2.5, -3.1, 1.5, -2.0, 0.3, COV, False, (0.1,) * 9, "pairwise"),
+            Answer("robot2", 12.5, "robot1", "observer", "none", 1.0, 0.5, -0.2, COV, shared=(0.1,) * 6,
+                   rule="split-ci"))
+    for msg in sent:
+        assert decode(msg.encode()) == msg and msg.to_map()["rule"] == msg.rule
+        old = {k: v for k, v in _map(msg).items() if k != "rule"} | {"v": [1, 6]}
+        assert decode(_bad(old)).rule == ""
+        for bad, why in (("kalman", "rule must be one of"), (3, "rule must be one of")):
+            with pytest.raises(ProtocolError, match=why):
+                decode(_bad({**_map(msg), "rule": bad}))
+    with pytest.raises(ProtocolError, match="a factor goes with the pairwise rule, not 'ekf'"):
+        decode(_bad({**_map(sent[1]), "rule": "ekf"}))
+    # The protocol's rule names are the agents' rules.
+    assert set(FUSION_RULES) == set(ALL_FUSION_RULES)
 
 
 @pytest.mark.parametrize("msg", EXAMPLES, ids=lambda m: m.KIND)

@@ -201,6 +201,28 @@ def test_a_teammate_on_another_rule_is_answered_none_and_counted_and_nothing_is_
     assert a.counters.skipped_rule == 1 and a.counters.fused == 0 and not a.busy
 
 
+@pytest.mark.parametrize("ours, theirs", [("ekf", "ci"), ("ci", "ekf")])
+def test_a_teammate_that_sends_what_our_rule_sends_but_names_another_is_answered_none_and_not_fused(
+        tmp_path, ours, theirs):
+    """ekf and ci send the same numbers: only the rule a Seen or an Answer names tells them apart."""
+    a = first_of_two(tmp_path, ours)
+    before = (a.filter.pose, a.filter.cov)
+    seen = Seen("robot2", 0.0, "robot1", 2.0, 0.1, 3.0, 0.0, 1.0, rowmajor_of((4.0, 0, 0, 4.0, 0, 0.1)), False,
+                rule=theirs)
+    out = a.handle(seen, 0.0)
+    assert [s.msg.corrects for s in out] == ["none"] and a.counters.rejected == 1
+    assert a.log[-1] == ("inconsistent", f"'robot2' runs another fusion rule ({theirs}) than ours ({ours}): "
+                                         "its Seen is answered none")
+    assert (a.filter.pose, a.filter.cov) == before
+    sent = a.handle(Frame("robot1", 0.1, (("robot2", 2.5, 0.3),)), 0.0)[-1].msg
+    assert isinstance(sent, Seen) and sent.rule == ours
+    before = (a.filter.pose, a.filter.cov)
+    a.handle(Answer("robot2", 0.1, "robot1", "observer", "none", 2.0, 0.5, 0.0, (1, 0, 0, 0, 1, 0, 0, 0, 1),
+                    rule=theirs), 0.0)
+    assert a.counters.skipped_rule == 1 and a.counters.fused == 0 and not a.busy
+    assert (a.filter.pose, a.filter.cov) == before and a.log[-1][0] == "inconsistent"
+
+
 def test_a_split_ci_observer_skips_and_counts_an_answer_without_the_independent_part(tmp_path):
     a = first_of_two(tmp_path, "split-ci")
     seen = a.handle(Frame("robot1", 0.1, (("robot2", 2.5, 0.3),)), 0.0)[-1].msg
