@@ -498,7 +498,7 @@ class TimedAgentNode:
             return []
         tf = self.filter
         assert tf is not None
-        if msg.corrects != "none" and not self._of_our_rule(msg):
+        if not self._of_our_rule(msg):
             self._other_rule(msg.sender, msg.rule)
         elif msg.corrects == "both":
             self._count(self._take_pair_half(w, msg, *self._measurement_of(w)))
@@ -515,12 +515,15 @@ class TimedAgentNode:
         return self._continue(now_s)
 
     def _of_our_rule(self, msg: Answer) -> bool:
-        """Whether an Answer that corrects someone is one our rule can take: sent
-        under our rule, if it names one (since 1.7), and ``both`` for the pairwise
+        """Whether an Answer is one our rule can take: sent under our rule, if it
+        names one (since 1.7) (a ``none`` from a teammate on another rule is
+        counted as such); then any ``none``, and ``both`` for the pairwise
         rule; ``observer`` with a shared part of our rule's length for ci and
         split-ci; ``observer`` or ``target`` for the paper's rule."""
         if msg.rule and msg.rule != self.settings.fusion:
             return False
+        if msg.corrects == "none":
+            return True
         if self._pairwise or msg.corrects == "both":
             return self._pairwise and msg.corrects == "both"
         if self._observer_rule:

@@ -221,6 +221,10 @@ def test_a_teammate_that_sends_what_our_rule_sends_but_names_another_is_answered
                     rule=theirs), 0.0)
     assert a.counters.skipped_rule == 1 and a.counters.fused == 0 and not a.busy
     assert (a.filter.pose, a.filter.cov) == before and a.log[-1][0] == "inconsistent"
+    # Its none (it refused our Seen) is counted as the other rule's, not as a teammate that had not started.
+    a.handle(Frame("robot1", 0.2, (("robot2", 2.5, 0.3),)), 0.0)
+    a.handle(Answer("robot2", 0.2, "robot1", "none", "none", 0, 0, 0, (1, 0, 0, 0, 1, 0, 0, 0, 1), rule=theirs), 0.0)
+    assert a.counters.skipped_rule == 2 and a.counters.skipped_not_started == 0 and not a.busy
 
 
 def test_a_split_ci_observer_skips_and_counts_an_answer_without_the_independent_part(tmp_path):
