@@ -138,6 +138,7 @@ class AgentCounters:
     dropped_inputs: int = 0  # inputs beyond max_buffered_steps
     too_far: int = 0  # inputs for a step beyond max_buffered_steps ahead: refused
     lost_steps: int = 0  # steps whose inputs never came (paused, cut off): dead-reckoned, no estimate
+    lost_detections: int = 0  # announced by a step's odometry, never came, while a later step's inputs did
     missed_steps: int = 0  # missed while cut off, dead-reckoned from their odometry sent afterwards: no estimate
 
     @property
@@ -456,14 +457,19 @@ class AgentNode:
         if isinstance(msg, Odometry):
             if inputs.odom is not None:
                 return self._reject(rj.DUPLICATE, f"second odometry for step {k}")
-            if len(inputs.detections) > msg.n_detections:
-                return self._reject(rj.INCONSISTENT, f"odometry for step {k} announces {msg.n_detections} detections, "
-                                    f"{len(inputs.detections)} came")
             inputs.odom = msg
+            surplus = len(inputs.detections) - msg.n_detections
+            if surplus > 0:  # the step goes on with the ones announced; the last to come are refused
+                del inputs.detections[msg.n_detections:]
+                self._reject(rj.INCONSISTENT, f"odometry for step {k} announces {msg.n_detections} detections, "
+                                              f"{msg.n_detections + surplus} came: the last {surplus} refused")
         else:
+            sighting = (msg.target, msg.range_m, msg.bearing_rad)
+            if sighting in inputs.detections:
+                return self._reject(rj.DUPLICATE, f"the same detection of {msg.target!r} twice for step {k}")
             if inputs.odom is not None and len(inputs.detections) >= inputs.expected:
                 return self._reject(rj.INCONSISTENT, f"more detections for step {k} than its odometry announced")
-            inputs.detections.append((msg.target, msg.range_m, msg.bearing_rad))
+            inputs.detections.append(sighting)
         return self._advance(now_s)
 
     def _on_missed(self, msg: Missed, now_s: float) -> list[Send]:
@@ -501,6 +507,8 @@ class AgentNode:
             if inputs is None and self._rejoining and (later := self._first_complete_after(k)) is not None:
                 out += self._skip_lost_steps(k, later)
                 continue
+            if inputs is not None and inputs.odom is not None and not inputs.complete() and self._complete_after(k):
+                self._give_up_lost_detections(k, inputs)
             if inputs is None or not inputs.complete():
                 break
             still = self.stationary_at(k)
@@ -516,6 +524,20 @@ class AgentNode:
             out += self._start_step(k, inputs, still, period, now_s)
             anchor_timed_out = False
         return out
+
+    def _complete_after(self, k: int) -> bool:
+        """Whether a later step than ``k`` has all its inputs here."""
+        return any(j > k and inputs.complete() for j, inputs in self._inputs.items())
+
+    def _give_up_lost_detections(self, k: int, inputs: _StepInputs) -> None:
+        """Step ``k`` has its odometry but not every detection it announced, and a
+        later step is complete: a robot's inputs come in step order on one key, so
+        the rest were lost. The step goes on with the detections that came."""
+        lost = inputs.expected - len(inputs.detections)
+        self.counters.lost_detections += lost
+        inputs.odom = dataclasses.replace(inputs.odom, n_detections=len(inputs.detections))  # type: ignore[arg-type]
+        self.log.append((rj.INCONSISTENT, f"{lost} of the detections step {k}'s odometry announced never came, "
+                                          "and a later step's inputs have: the step goes on without them"))
 
     def _first_complete_after(self, k: int) -> int | None:
         """The first step after ``k`` whose inputs are all here, if ``k`` has none at all.
