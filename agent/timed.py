@@ -61,12 +61,12 @@ from agent.node import ESTIMATE, READY, REPLY, REQUEST, Send
 from agent.timeline import DEFAULT_HISTORY_S, TimedFilter
 from protocol import rejections as rj
 from protocol.keys import Leaf
-from protocol.messages import Answer, Duty, Estimate, Frame, Message, Motion, Prior, Ready, Seen, Through
+from protocol.messages import (MAX_INPUT_GAP_S, Answer, Duty, Estimate, Frame, Message, Motion, Prior, Ready, Seen,
+                               Through)
 
 DUTY = Leaf.DUTY  # the channel of this robot's standing duties, for its controller
-# An input stamped further than this after the filter is refused: a clock that jumped
+# An input stamped more than MAX_INPUT_GAP_S after the filter is refused: a clock that jumped
 # (or a forged stamp) would otherwise predict across hours and fill the grid.
-MAX_INPUT_GAP_S = 600.0
 # The most grid beliefs published at once; the older ones of a longer gap are skipped.
 MAX_SAMPLES_AT_ONCE = 100
 # The fusion rules of time-stamped agents: all of them. The paper's corrects the less
@@ -180,6 +180,10 @@ class TimedAgentNode:
         self._inputs: deque[Motion | Frame] = deque()
         self._work: _FrameWork | None = None
         self._requests: list[Seen] = []  # Seen waiting for our inputs to reach their stamp
+        self._last_frame_s: float | None = None  # the stamp of the last frame we took
+        # Per teammate, the stamp of its latest Seen of us, and the (range, bearing) of each Seen at it:
+        # a repeat is refused, for answering it would correct us twice with one detection.
+        self._seen_at: dict[str, tuple[float, set[tuple[float, float]]]] = {}
         # How far a lockstep replay says our inputs are complete: the position
         # (stamp, team index of the observer) of the detection it holds back.
         self._through: tuple[float, int] = (float("-inf"), 0)
@@ -297,6 +301,8 @@ class TimedAgentNode:
         if isinstance(msg, Through):
             if msg.before not in self._index:
                 return self._reject(rj.UNKNOWN_SENDER, f"through before unknown robot {msg.before!r}")
+            if self._too_far(msg):
+                return []
             self._through = max(self._through, (msg.stamp_s, self._index[msg.before]))
             # Every input before this Through has come (one key, in order): once none is in
             # hand, our beliefs before its stamp are final.
@@ -408,6 +414,12 @@ class TimedAgentNode:
                     self.warnings.append(f"robot {self.me} moved during its standing duty [{broken.start_s:g} s, "
                                          f"{broken.end_s:g} s): it is no anchor for the rest of that duty")
             else:
+                if self._last_frame_s is not None and msg.stamp_s <= self._last_frame_s:
+                    self.counters.rejected += 1
+                    self.log.append((rj.DUPLICATE, f"a second frame at {msg.stamp_s:.3f} s: one camera frame "
+                                                   "holds every detection of its stamp"))
+                    continue
+                self._last_frame_s = msg.stamp_s
                 tf.predict_to(msg.stamp_s)
                 self.counters.frames += 1
                 self._work = _FrameWork(msg, self.counters.inputs)
@@ -576,6 +588,8 @@ class TimedAgentNode:
             return self._reject(rj.UNKNOWN_SENDER, f"seen from unknown robot {msg.sender!r}")
         if self._too_far(msg):
             return []
+        if self._a_repeat(msg):
+            return self._reject(rj.DUPLICATE, f"the same Seen from {msg.sender!r} at {msg.stamp_s:.3f} s twice")
         if (self._exchanging() and not self.settings.clocked_by_through
                 and self._index[msg.sender] < self._index[self.me]):
             # From a teammate before us in the team's order: held, it could wait on us
@@ -592,6 +606,21 @@ class TimedAgentNode:
             self._requests.append(msg)
             return []
         return self._answer(msg)
+
+    def _a_repeat(self, msg: Seen) -> bool:
+        """Whether this Seen came before: the same teammate, stamp, range and bearing
+        (a teammate's Seens of us come in stamp order, on one key)."""
+        stamp_s, taken = self._seen_at.get(msg.sender, (float("-inf"), set()))
+        if msg.stamp_s > stamp_s:
+            stamp_s, taken = msg.stamp_s, set()
+            self._seen_at[msg.sender] = (stamp_s, taken)
+        elif msg.stamp_s < stamp_s:
+            return False  # out of order: not one we can tell
+        key = (msg.range_m, msg.bearing_rad)
+        if key in taken:
+            return True
+        taken.add(key)
+        return False
 
     def _release_earlier_teammates(self) -> list[Send]:
         """Pairwise, real time, as a Seen of ours is about to go out: a Seen we hold

@@ -173,6 +173,42 @@ def sightings(name: str, value: Any) -> tuple[tuple[str, float, float], ...]:
     return tuple(out)
 
 
+# Bounds of a robot's control, beyond any ground or aerial robot's: a control past them is a fault (a
+# bridge's bug, a unit mistaken), and a filter that predicted with it could overflow its covariance.
+MAX_SPEED_MPS = 100.0
+MAX_TURN_RATE_RADPS = 100.0
+# The longest time between two of a robot's inputs that is not a fault: the most a control's dt_s may
+# be, and how far ahead of the last input its agent took a time-stamped input may be stamped.
+MAX_INPUT_GAP_S = 600.0
+
+
+def within(limit: float, unit: str) -> Callable[[str, Any], float]:
+    """A rule: a finite number of magnitude at most ``limit``."""
+    def rule(name: str, value: Any) -> float:
+        value = finite(name, value)
+        if abs(value) > limit:
+            raise ProtocolError(f"{name} must be within +-{limit:g} {unit}, got {value}")
+        return value
+    rule.__doc__ = f"finite, within +-{limit:g} {unit}"
+    return rule
+
+
+# A position is within a million kilometres of the world frame's origin: further is a fault, and the
+# squares a filter takes of it could overflow.
+MAX_COORDINATE_M = 1e9
+coordinate = within(MAX_COORDINATE_M, "m")
+speed = within(MAX_SPEED_MPS, "m/s")
+turn_rate = within(MAX_TURN_RATE_RADPS, "rad/s")
+
+
+def interval(name: str, value: Any) -> float:
+    """A control's duration: 0 to MAX_INPUT_GAP_S."""
+    value = non_negative(name, value)
+    if value > MAX_INPUT_GAP_S:
+        raise ProtocolError(f"{name} must be at most {MAX_INPUT_GAP_S:g} s, got {value}")
+    return value
+
+
 # A Missed message holds at most this many steps: 1000 of them is some 40 kB,
 # well within MAX_MESSAGE_BYTES.
 MAX_MISSED_STEPS = 1000
@@ -187,8 +223,8 @@ def controls(name: str, value: Any) -> tuple[tuple[float, float, float, float], 
         if not isinstance(c, (list, tuple)) or len(c) != 4:
             raise ProtocolError(f"{name}[{n}] must be [stamp_s, v_mps, omega_radps, dt_s]")
         try:
-            out.append((finite("stamp_s", c[0]), finite("v_mps", c[1]), finite("omega_radps", c[2]),
-                        non_negative("dt_s", c[3])))
+            out.append((finite("stamp_s", c[0]), speed("v_mps", c[1]), turn_rate("omega_radps", c[2]),
+                        interval("dt_s", c[3])))
         except ProtocolError as exc:
             raise ProtocolError(f"{name}[{n}].{exc}") from None
     return tuple(out)
@@ -233,6 +269,10 @@ Covariance = Annotated[tuple[float, ...], covariance]
 Sightings = Annotated[tuple[tuple[str, float, float], ...], sightings]
 Controls = Annotated[tuple[tuple[float, float, float, float], ...], controls]
 Numbers = Annotated[tuple[float, ...], numbers]
+Coordinate = Annotated[float, coordinate]
+Speed = Annotated[float, speed]
+TurnRate = Annotated[float, turn_rate]
+Interval = Annotated[float, interval]
 REFUSAL_REASONS = ("order", "stale", "stationary")
 Reason = Annotated[str, one_of(*REFUSAL_REASONS)]
 Flag = Annotated[bool, flag]
@@ -335,9 +375,9 @@ class Odometry(Message):
 
     KIND: ClassVar[str] = "odom"
     step: Count
-    v_mps: Float
-    omega_radps: Float
-    dt_s: NonNegative
+    v_mps: Speed
+    omega_radps: TurnRate
+    dt_s: Interval
     n_detections: Count
 
 
@@ -384,9 +424,9 @@ class Sensors(Message):
 
     KIND: ClassVar[str] = "sensors"
     step: Count
-    v_mps: Float
-    omega_radps: Float
-    dt_s: NonNegative
+    v_mps: Speed
+    omega_radps: TurnRate
+    dt_s: Interval
     detections: Sightings
     sent_s: NonNegative
 
@@ -412,8 +452,8 @@ class Truth(Message):
 
     KIND: ClassVar[str] = "truth"
     step: Count
-    x_m: Float
-    y_m: Float
+    x_m: Coordinate
+    y_m: Coordinate
     yaw_rad: Float
 
 
@@ -423,8 +463,8 @@ class Estimate(Message):
 
     KIND: ClassVar[str] = "estimate"
     step: Count
-    x_m: Float
-    y_m: Float
+    x_m: Coordinate
+    y_m: Coordinate
     yaw_rad: Float
     cov: Covariance
 
@@ -450,8 +490,8 @@ class Anchor(Message):
     KIND: ClassVar[str] = "anchor"
     step: Count
     period: Count
-    x_m: Float
-    y_m: Float
+    x_m: Coordinate
+    y_m: Coordinate
 
 
 @dataclass(frozen=True, slots=True)
@@ -485,8 +525,8 @@ class Belief(Message):
     step: Count
     target: RobotId
     distance_m: NonNegative
-    x_m: Float
-    y_m: Float
+    x_m: Coordinate
+    y_m: Coordinate
     yaw_rad: Float
     cov: Covariance
     shared: Numbers = ()
@@ -515,8 +555,8 @@ class Motion(Message):
     """The control (v, omega) measured at ``stamp_s``, held until the next Motion."""
 
     KIND: ClassVar[str] = "motion"
-    v_mps: Float
-    omega_radps: Float
+    v_mps: Speed
+    omega_radps: TurnRate
 
 
 @dataclass(frozen=True, slots=True)
@@ -561,8 +601,8 @@ class Seen(Message):
     target: RobotId
     range_m: NonNegative
     bearing_rad: Bearing
-    x_m: Float
-    y_m: Float
+    x_m: Coordinate
+    y_m: Coordinate
     yaw_rad: Float
     cov: Covariance
     standing: Flag
@@ -598,8 +638,8 @@ class Answer(Message):
     target: RobotId
     corrects: Corrects
     outcome: OutcomeName
-    x_m: Float
-    y_m: Float
+    x_m: Coordinate
+    y_m: Coordinate
     yaw_rad: Float
     cov: Covariance
     factor: Numbers = ()

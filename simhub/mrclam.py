@@ -17,7 +17,8 @@ odometry stamp of any robot. Robots are named ``robot<N>`` and landmarks
 ``lm<subject>``. Nothing here is tuned to one log. Every kind of bad input
 is counted in ``ReadReport`` and dropped, never raised: a malformed line,
 a barcode of no subject, a detection of oneself, rows out of time order
-(sorted back, stably), a missing robot file. Only a folder that is not a
+(sorted back, stably), rows stamped far from the rest of their file, an
+odometry row whose control no robot has, a missing robot file. Only a folder that is not a
 log at all (no ``Barcodes.dat``, no robot) raises ``MrclamError``.
 """
 
@@ -34,6 +35,7 @@ from typing import NamedTuple
 import numpy as np
 
 from agent.models import Pose, wrap_angle_rad
+from protocol.messages import MAX_INPUT_GAP_S, MAX_SPEED_MPS, MAX_TURN_RATE_RADPS
 
 # Truth is never interpolated across a gap longer than this.
 MAX_TRUTH_GAP_S = 0.5
@@ -78,6 +80,11 @@ class ReadReport:
 
     malformed_lines: dict[str, int] = field(default_factory=dict)  # file name -> lines
     out_of_order_rows: dict[str, int] = field(default_factory=dict)  # file name -> rows sorted back
+    # file name -> rows stamped more than MAX_INPUT_GAP_S away from the rest of their file (a clock gone
+    # wrong, a digit lost): kept, they would stretch the run over hours or years.
+    stray_stamps: dict[str, int] = field(default_factory=dict)
+    # file name -> odometry rows whose speed or turn rate no robot has (protocol.messages.MAX_SPEED_MPS)
+    implausible_controls: dict[str, int] = field(default_factory=dict)
     unknown_barcodes: dict[str, int] = field(default_factory=dict)  # robot -> detections dropped
     self_detections: dict[str, int] = field(default_factory=dict)  # robot -> detections of itself dropped
     missing_files: list[str] = field(default_factory=list)
@@ -87,6 +94,7 @@ class ReadReport:
 
     def total(self) -> int:
         return (sum(self.malformed_lines.values()) + sum(self.out_of_order_rows.values())
+                + sum(self.stray_stamps.values()) + sum(self.implausible_controls.values())
                 + sum(self.unknown_barcodes.values()) + sum(self.self_detections.values())
                 + len(self.missing_files) + len(self.robots_without_odometry)
                 + len(self.robots_without_initial_estimate))
@@ -217,12 +225,38 @@ def _rows_one_by_one(path: Path, columns: int, report: ReadReport) -> list[tuple
 
 
 def _in_time_order(rows: np.ndarray, name: str, report: ReadReport) -> np.ndarray:
-    """Rows sorted by their stamp, stably; the rows that came out of order are counted."""
+    """Rows sorted by their stamp, stably, and only the longest run of them with no
+    gap over MAX_INPUT_GAP_S: the rows that came out of order are counted, and so
+    are the ones dropped as stray."""
     late = int(np.count_nonzero(np.diff(rows[:, 0]) < 0)) if len(rows) > 1 else 0
-    if not late:
+    if late:
+        report.out_of_order_rows[name] = late
+        rows = rows[np.argsort(rows[:, 0], kind="stable")]
+    first, end = longest_run_without_gap(rows[:, 0], MAX_INPUT_GAP_S)
+    if end - first < len(rows):
+        report.stray_stamps[name] = len(rows) - (end - first)
+        rows = rows[first:end]
+    return rows
+
+
+def longest_run_without_gap(stamps_s: np.ndarray, max_gap_s: float) -> tuple[int, int]:
+    """[first, end) of the longest run of sorted stamps in which no two neighbours
+    are more than ``max_gap_s`` apart (the earliest of equal runs)."""
+    if len(stamps_s) == 0:
+        return 0, 0
+    cuts = np.flatnonzero(np.diff(stamps_s) > max_gap_s) + 1
+    bounds = np.concatenate(([0], cuts, [len(stamps_s)]))
+    k = int(np.argmax(np.diff(bounds)))
+    return int(bounds[k]), int(bounds[k + 1])
+
+
+def _plausible_controls(rows: np.ndarray, name: str, report: ReadReport) -> np.ndarray:
+    """Odometry rows (stamp, v, omega) whose control a robot can have; the others counted and dropped."""
+    ok = (np.abs(rows[:, 1]) <= MAX_SPEED_MPS) & (np.abs(rows[:, 2]) <= MAX_TURN_RATE_RADPS)
+    if ok.all():
         return rows
-    report.out_of_order_rows[name] = late
-    return rows[np.argsort(rows[:, 0], kind="stable")]
+    report.implausible_controls[name] = int(np.count_nonzero(~ok))
+    return rows[ok]
 
 
 def read_landmarks(path: Path, report: ReadReport | None = None) -> dict[str, Landmark]:
@@ -260,7 +294,8 @@ def read_log(folder: Path) -> MrclamLog:
             if kind not in subjects[subject]:
                 report.missing_files.append(f"Robot{subject}_{kind}.dat")
         path = folder / f"Robot{subject}_Odometry.dat"
-        rows = _in_time_order(_rows(path, 3, report), path.name, report) if path.is_file() else np.empty((0, 3))
+        rows = (_in_time_order(_plausible_controls(_rows(path, 3, report), path.name, report), path.name, report)
+                if path.is_file() else np.empty((0, 3)))
         if len(rows):
             odometry_rows[rid] = rows
         else:

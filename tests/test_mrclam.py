@@ -5,9 +5,11 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from simhub.mrclam import MAX_TRUTH_GAP_S, MrclamError, read_log
+from protocol.messages import MAX_TURN_RATE_RADPS
+from simhub.mrclam import MAX_TRUTH_GAP_S, MrclamError, longest_run_without_gap, read_log
 
 HEADER = "# UTIAS Multi-Robot Cooperative Localization and Mapping Dataset\n# produced by a test\n# Format:\n# columns\n"
 T0 = 1248444187.0
@@ -74,6 +76,44 @@ def test_rows_out_of_time_order_are_sorted_back_and_counted(tmp_path):
     assert [round(s.stamp_s, 3) for s in log.odometry["robot1"]] == sorted(stamps)
     assert [s.v_mps for s in log.odometry["robot1"]] == sorted(stamps)  # each row kept whole
     assert log.report.out_of_order_rows == {"Robot1_Odometry.dat": 2}
+
+
+def test_a_row_stamped_far_from_the_rest_of_its_file_is_dropped_and_counted(tmp_path):
+    """A stamp of 0 (a clock not yet set) would start the log in 1970, and a lost digit
+    end it years later: either would stretch the replay and its grid over the gap."""
+    folder = small_log(tmp_path / "log")
+    stamps = [T0 + 0.05 * k for k in range(8)]
+    rows = [f"{t:.3f} \t 0.1 \t 0.0" for t in stamps]
+    rows[2] = "0.000 \t 0.1 \t 0.0"
+    rows[6] = f"{T0 + 1e7:.3f} \t 0.1 \t 0.0"
+    write(folder, "Robot1_Odometry.dat", rows)
+    measured = [f"{T0 + 0.1:.3f} \t 14 \t 2.0 \t 0.1", f"{T0 + 5e6:.3f} \t 14 \t 2.0 \t 0.1"]
+    write(folder, "Robot1_Measurement.dat", measured)
+    log = read_log(folder)
+    assert len(log.odometry["robot1"]) == 6 and log.start_unix_s == T0
+    assert log.odometry["robot1"][-1].stamp_s < 1.0
+    assert log.report.stray_stamps == {"Robot1_Odometry.dat": 2, "Robot1_Measurement.dat": 1}
+    assert len(log.detections["robot1"]) == 1
+
+
+def test_an_odometry_row_whose_control_no_robot_has_is_dropped_and_counted(tmp_path):
+    folder = small_log(tmp_path / "log")
+    rows = [f"{T0 + 0.05 * k:.3f} \t 0.1 \t 0.0" for k in range(6)]
+    rows[1] = f"{T0 + 0.05:.3f} \t 1e200 \t 0.0"
+    rows[4] = f"{T0 + 0.2:.3f} \t 0.1 \t -{1.5 * MAX_TURN_RATE_RADPS}"
+    write(folder, "Robot1_Odometry.dat", rows)
+    log = read_log(folder)
+    assert [s.v_mps for s in log.odometry["robot1"]] == [0.1] * 4
+    assert log.report.implausible_controls == {"Robot1_Odometry.dat": 2}
+
+
+def test_longest_run_without_gap_takes_the_longest_and_the_earliest_of_equals():
+    stamps = np.array([0.0, 1.0, 2.0, 100.0, 101.0, 200.0, 201.0, 202.0])
+    assert longest_run_without_gap(stamps, 10.0) == (0, 3)
+    assert longest_run_without_gap(stamps[3:7], 10.0) == (0, 2)  # two of two: the earlier
+    assert longest_run_without_gap(stamps[3:], 10.0) == (2, 5)
+    assert longest_run_without_gap(stamps, 1000.0) == (0, 8)
+    assert longest_run_without_gap(np.array([]), 1.0) == (0, 0)
 
 
 def test_truth_is_never_interpolated_across_a_gap_nor_beyond_its_end(tmp_path):

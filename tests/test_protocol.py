@@ -12,7 +12,11 @@ from agent.fusion import ALL_FUSION_RULES
 from protocol.ids import IdError, validate_robot_id
 from protocol.messages import (
     FUSION_RULES,
+    MAX_COORDINATE_M,
+    MAX_INPUT_GAP_S,
     MAX_MISSED_STEPS,
+    MAX_SPEED_MPS,
+    MAX_TURN_RATE_RADPS,
     MAX_SHARED_NUMBERS,
     MESSAGE_TYPES,
     SCHEMA_MAJOR,
@@ -147,6 +151,40 @@ def test_the_pairwise_rules_factor_goes_with_seen_and_a_joint_answer_and_is_left
                       ({**_map(both), "shared": [0.1] * 6}, "shared numbers go with corrects 'observer'")):
         with pytest.raises(ProtocolError, match=why):
             decode(_bad(data))
+
+
+@pytest.mark.parametrize("msg", [m for m in EXAMPLES if m.KIND in ("odom", "sensors", "motion", "missed")],
+                         ids=lambda m: m.KIND)
+def test_a_control_beyond_any_robots_is_refused_as_a_fault(msg):
+    """A speed, turn rate or step past its bound would overflow a filter's covariance: the message is refused."""
+    limits = {"v_mps": MAX_SPEED_MPS, "omega_radps": MAX_TURN_RATE_RADPS, "dt_s": MAX_INPUT_GAP_S}
+    data = _map(msg)
+    for key, limit in limits.items():
+        at_limit = -limit if key != "dt_s" else limit
+        for value, ok in ((at_limit, True), (1.01 * at_limit, False), (1e160, False)):
+            if msg.KIND == "missed":
+                index = ("stamp_s", "v_mps", "omega_radps", "dt_s").index(key)
+                controls = [list(c) for c in data["controls"]]
+                controls[-1][index] = value
+                changed = {**data, "controls": controls}
+            elif key in data:
+                changed = {**data, key: value}
+            else:
+                continue
+            if ok:
+                decode(_bad(changed))
+            else:
+                with pytest.raises(ProtocolError, match=f"{key} must be (within|at most)"):
+                    decode(_bad(changed))
+
+
+@pytest.mark.parametrize("msg", [m for m in EXAMPLES if "x_m" in _map(m)], ids=lambda m: m.KIND)
+def test_a_position_beyond_a_million_kilometres_is_refused(msg):
+    data = _map(msg)
+    for key in ("x_m", "y_m"):
+        decode(_bad({**data, key: -MAX_COORDINATE_M}))
+        with pytest.raises(ProtocolError, match=f"{key} must be within"):
+            decode(_bad({**data, key: 1.7e308}))
 
 
 def test_a_belief_seen_and_answer_name_their_senders_fusion_rule_and_an_older_sender_names_none():

@@ -420,7 +420,8 @@ def test_under_the_schedule_an_agent_announces_its_duties_and_warns_once_when_it
 
 
 def test_a_jump_in_the_clock_is_refused_or_bounded_not_a_flood():
-    from agent.timed import MAX_INPUT_GAP_S, MAX_SAMPLES_AT_ONCE
+    from agent.timed import MAX_SAMPLES_AT_ONCE
+    from protocol.messages import MAX_INPUT_GAP_S, Through
 
     node = TimedAgentNode(TimedSettings("a", ("a",), "none"))
     node.handle(Prior("a", 0.0, 0, 0.0, 0.0, 0.0, rowmajor_of((0.01, 0, 0, 0.01, 0, 0.01))), 0.0)
@@ -430,6 +431,36 @@ def test_a_jump_in_the_clock_is_refused_or_bounded_not_a_flood():
     out = node.handle(Motion("a", MAX_INPUT_GAP_S - 1.0, 0.1, 0.0), 0.0)  # a long gap, still taken
     assert node.filter.stamp_s == MAX_INPUT_GAP_S - 1.0
     assert 1 <= len(out) <= MAX_SAMPLES_AT_ONCE + 1  # the latest beliefs of the gap, not thousands
+    # A replay's Through as far ahead is refused too: it would make every belief before it final.
+    stamp = node.filter.stamp_s
+    assert node.handle(Through("simhub", stamp + 2 * MAX_INPUT_GAP_S, "a"), 0.0) == []
+    assert node.counters.too_far == 2 and node.filter.stamp_s == stamp and node.log[-1][0] == "too-far"
+
+
+def test_a_frame_or_a_seen_delivered_twice_is_refused_not_fused_twice():
+    cov = rowmajor_of((0.01, 0, 0, 0.01, 0, 0.01))
+    landmarks = {"lm1": LandmarkPosition(5.0, 0.0, 0.01, 0.01)}
+    a = TimedAgentNode(TimedSettings("a", ("a", "b"), "landmarks", landmarks=landmarks))
+    a.handle(Prior("a", 0.0, 0, 0.0, 0.0, 0.0, cov), 0.0)
+    a.peer_alive("b", 0.0)
+    a.handle(Motion("a", 0.1, 0.0, 0.0), 0.0)
+    frame = Frame("a", 0.2, (("lm1", 5.0, 0.0),))
+    a.handle(frame, 0.0)
+    after_one = a.filter.cov
+    a.handle(frame, 0.0)
+    assert a.counters.fused == 1 and a.counters.frames == 1 and a.filter.cov == after_one
+    assert a.counters.rejected == 1 and a.log[-1][0] == "duplicate"
+    a.handle(Motion("a", 0.3, 0.0, 0.0), 0.0)  # our inputs reach the Seen's stamp
+    # b, far more certain, sees a: a is corrected once, however often the Seen comes.
+    seen = Seen("b", 0.3, "a", 8.0, math.pi, 8.0, 0.0, 0.0, rowmajor_of((1e-6, 0, 0, 1e-6, 0, 1e-6)), False)
+    first = a.handle(seen, 0.0)
+    assert [s.msg.corrects for s in first if isinstance(s.msg, Answer)] == ["target"]
+    after_one = a.filter.cov
+    assert a.handle(seen, 0.0) == [] and a.filter.cov == after_one
+    assert a.counters.corrected_by_teammates == 1 and a.counters.rejected == 2 and a.log[-1][0] == "duplicate"
+    # Two detections of us in one frame of b's are two Seens at one stamp: both answered.
+    other = Seen("b", 0.3, "a", 8.01, math.pi, 8.0, 0.0, 0.0, rowmajor_of((1e-6, 0, 0, 1e-6, 0, 1e-6)), False)
+    assert [s.msg.corrects for s in a.handle(other, 0.0) if isinstance(s.msg, Answer)] == ["target"]
 
 
 def test_a_through_that_comes_while_a_frame_waits_is_acted_on_after_it():

@@ -92,6 +92,8 @@ def hard_inputs(log: MrclamLog, inputs: ReplayInputs) -> dict:
     return {
         "malformed_lines": r.malformed_lines,
         "out_of_order_rows": r.out_of_order_rows,
+        "stray_stamps": r.stray_stamps,
+        "implausible_controls": r.implausible_controls,
         "unknown_barcodes": r.unknown_barcodes,
         "self_detections": r.self_detections,
         "missing_files": r.missing_files,
