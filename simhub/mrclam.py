@@ -17,8 +17,8 @@ odometry stamp of any robot. Robots are named ``robot<N>`` and landmarks
 ``lm<subject>``. Nothing here is tuned to one log. Every kind of bad input
 is counted in ``ReadReport`` and dropped, never raised: a malformed line,
 a barcode of no subject, a detection of oneself, rows out of time order
-(sorted back, stably), rows stamped far from the rest of their file, an
-odometry row whose control no robot has, a missing robot file. Only a folder that is not a
+(sorted back, stably), rows stamped far from the rest of their file, a
+row with a control or a position no robot has, a missing robot file. Only a folder that is not a
 log at all (no ``Barcodes.dat``, no robot) raises ``MrclamError``.
 """
 
@@ -30,12 +30,12 @@ import re
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import NamedTuple
+from typing import Mapping, NamedTuple
 
 import numpy as np
 
 from agent.models import Pose, wrap_angle_rad
-from protocol.messages import MAX_INPUT_GAP_S, MAX_SPEED_MPS, MAX_TURN_RATE_RADPS
+from protocol.messages import MAX_COORDINATE_M, MAX_INPUT_GAP_S, MAX_SPEED_MPS, MAX_TURN_RATE_RADPS
 
 # Truth is never interpolated across a gap longer than this.
 MAX_TRUTH_GAP_S = 0.5
@@ -83,8 +83,9 @@ class ReadReport:
     # file name -> rows stamped more than MAX_INPUT_GAP_S away from the rest of their file (a clock gone
     # wrong, a digit lost): kept, they would stretch the run over hours or years.
     stray_stamps: dict[str, int] = field(default_factory=dict)
-    # file name -> odometry rows whose speed or turn rate no robot has (protocol.messages.MAX_SPEED_MPS)
-    implausible_controls: dict[str, int] = field(default_factory=dict)
+    # file name -> rows with a speed, turn rate or position no robot has (protocol.messages.MAX_SPEED_MPS,
+    # MAX_TURN_RATE_RADPS, MAX_COORDINATE_M)
+    implausible_rows: dict[str, int] = field(default_factory=dict)
     unknown_barcodes: dict[str, int] = field(default_factory=dict)  # robot -> detections dropped
     self_detections: dict[str, int] = field(default_factory=dict)  # robot -> detections of itself dropped
     missing_files: list[str] = field(default_factory=list)
@@ -94,7 +95,7 @@ class ReadReport:
 
     def total(self) -> int:
         return (sum(self.malformed_lines.values()) + sum(self.out_of_order_rows.values())
-                + sum(self.stray_stamps.values()) + sum(self.implausible_controls.values())
+                + sum(self.stray_stamps.values()) + sum(self.implausible_rows.values())
                 + sum(self.unknown_barcodes.values()) + sum(self.self_detections.values())
                 + len(self.missing_files) + len(self.robots_without_odometry)
                 + len(self.robots_without_initial_estimate))
@@ -250,18 +251,26 @@ def longest_run_without_gap(stamps_s: np.ndarray, max_gap_s: float) -> tuple[int
     return int(bounds[k]), int(bounds[k + 1])
 
 
-def _plausible_controls(rows: np.ndarray, name: str, report: ReadReport) -> np.ndarray:
-    """Odometry rows (stamp, v, omega) whose control a robot can have; the others counted and dropped."""
-    ok = (np.abs(rows[:, 1]) <= MAX_SPEED_MPS) & (np.abs(rows[:, 2]) <= MAX_TURN_RATE_RADPS)
+def _plausible(rows: np.ndarray, limits: Mapping[int, float], name: str, report: ReadReport) -> np.ndarray:
+    """The rows whose value in each column of ``limits`` is within its bound; the others counted and dropped."""
+    ok = np.ones(len(rows), dtype=bool)
+    for column, limit in limits.items():
+        ok &= np.abs(rows[:, column]) <= limit
     if ok.all():
         return rows
-    report.implausible_controls[name] = int(np.count_nonzero(~ok))
+    report.implausible_rows[name] = report.implausible_rows.get(name, 0) + int(np.count_nonzero(~ok))
     return rows[ok]
+
+
+# The columns of each file that are bounded, and their bounds.
+_CONTROL_LIMITS = {1: MAX_SPEED_MPS, 2: MAX_TURN_RATE_RADPS}  # stamp, v, omega
+_POSITION_LIMITS = {1: MAX_COORDINATE_M, 2: MAX_COORDINATE_M}  # stamp or subject, x, y, ...
 
 
 def read_landmarks(path: Path, report: ReadReport | None = None) -> dict[str, Landmark]:
     """A ``Landmark_Groundtruth.dat`` file: landmark id -> position and its std."""
-    rows = _rows(Path(path), 5, report if report is not None else ReadReport())
+    report = report if report is not None else ReadReport()
+    rows = _plausible(_rows(Path(path), 5, report), _POSITION_LIMITS, Path(path).name, report)
     return {landmark_id(int(subject)): Landmark(x, y, sx, sy) for subject, x, y, sx, sy in rows.tolist()}
 
 
@@ -294,8 +303,8 @@ def read_log(folder: Path) -> MrclamLog:
             if kind not in subjects[subject]:
                 report.missing_files.append(f"Robot{subject}_{kind}.dat")
         path = folder / f"Robot{subject}_Odometry.dat"
-        rows = (_in_time_order(_plausible_controls(_rows(path, 3, report), path.name, report), path.name, report)
-                if path.is_file() else np.empty((0, 3)))
+        rows = (_in_time_order(_plausible(_rows(path, 3, report), _CONTROL_LIMITS, path.name, report), path.name,
+                               report) if path.is_file() else np.empty((0, 3)))
         if len(rows):
             odometry_rows[rid] = rows
         else:
@@ -338,14 +347,15 @@ def read_log(folder: Path) -> MrclamLog:
         path = folder / f"Robot{subject}_Groundtruth.dat"
         table = np.empty((0, 4))
         if path.is_file():
-            table = _in_time_order(_rows(path, 4, report), path.name, report).copy()
+            table = _in_time_order(_plausible(_rows(path, 4, report), _POSITION_LIMITS, path.name, report),
+                                   path.name, report).copy()
             table[:, 0] -= start
             table[:, 3] = [_within_pi(yaw) for yaw in table[:, 3].tolist()]
         truth[rid] = TruthTrack(table)
     path = folder / INITIAL_ESTIMATES
     initial = {}
     if path.is_file():
-        for subject, x, y, yaw in _rows(path, 4, report).tolist():
+        for subject, x, y, yaw in _plausible(_rows(path, 4, report), _POSITION_LIMITS, path.name, report).tolist():
             rid = robot_id(int(subject))
             if rid in team and rid not in initial:
                 initial[rid] = Pose(x, y, _within_pi(yaw))

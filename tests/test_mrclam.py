@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from protocol.messages import MAX_TURN_RATE_RADPS
+from protocol.messages import MAX_COORDINATE_M, MAX_TURN_RATE_RADPS
 from simhub.mrclam import MAX_TRUTH_GAP_S, MrclamError, longest_run_without_gap, read_log
 
 HEADER = "# UTIAS Multi-Robot Cooperative Localization and Mapping Dataset\n# produced by a test\n# Format:\n# columns\n"
@@ -96,15 +96,20 @@ def test_a_row_stamped_far_from_the_rest_of_its_file_is_dropped_and_counted(tmp_
     assert len(log.detections["robot1"]) == 1
 
 
-def test_an_odometry_row_whose_control_no_robot_has_is_dropped_and_counted(tmp_path):
+def test_a_row_with_a_control_or_a_position_no_robot_has_is_dropped_and_counted(tmp_path):
+    """Replayed, it would be refused by every agent, and stop the replay that sends it."""
     folder = small_log(tmp_path / "log")
     rows = [f"{T0 + 0.05 * k:.3f} \t 0.1 \t 0.0" for k in range(6)]
     rows[1] = f"{T0 + 0.05:.3f} \t 1e200 \t 0.0"
     rows[4] = f"{T0 + 0.2:.3f} \t 0.1 \t -{1.5 * MAX_TURN_RATE_RADPS}"
     write(folder, "Robot1_Odometry.dat", rows)
+    truth = [f"{T0 + 0.05 * k:.3f} \t 1.0 \t 2.0 \t 0.0" for k in range(4)]
+    truth[2] = f"{T0 + 0.1:.3f} \t 1.0 \t {2 * MAX_COORDINATE_M} \t 0.0"
+    write(folder, "Robot1_Groundtruth.dat", truth)
     log = read_log(folder)
     assert [s.v_mps for s in log.odometry["robot1"]] == [0.1] * 4
-    assert log.report.implausible_controls == {"Robot1_Odometry.dat": 2}
+    assert len(log.truth["robot1"].stamps_s) == 3
+    assert log.report.implausible_rows == {"Robot1_Odometry.dat": 2, "Robot1_Groundtruth.dat": 1}
 
 
 def test_longest_run_without_gap_takes_the_longest_and_the_earliest_of_equals():

@@ -93,7 +93,7 @@ def hard_inputs(log: MrclamLog, inputs: ReplayInputs) -> dict:
         "malformed_lines": r.malformed_lines,
         "out_of_order_rows": r.out_of_order_rows,
         "stray_stamps": r.stray_stamps,
-        "implausible_controls": r.implausible_controls,
+        "implausible_rows": r.implausible_rows,
         "unknown_barcodes": r.unknown_barcodes,
         "self_detections": r.self_detections,
         "missing_files": r.missing_files,
