@@ -188,18 +188,28 @@ def test_a_log_runs_plots_are_drawn_for_a_method_with_no_estimate_beside_one_wit
         assert sorted(p.name for p in (tmp_path / name).iterdir()) == ["errors_over_time.png", "trajectories.png"]
 
 
-def test_a_log_swarms_figure_that_fails_is_said_in_one_line_and_the_run_goes_on(tmp_path, monkeypatch, capsys):
-    from types import SimpleNamespace
+def test_a_swarms_figure_that_fails_is_said_in_one_line_and_the_run_goes_on(capsys):
+    from swarmloc.launch.outputs import draw_plots
 
-    from swarmloc.launch import logswarm
-
-    def broken(*_args):
+    def broken():
         raise ValueError("no room")
 
-    monkeypatch.setattr(logswarm, "plot_log_run", broken)
-    run = SimpleNamespace(out=tmp_path, team=("a",))
-    logswarm.LogSwarmRun._plot(run, np.zeros(1), {"de-ekf": np.zeros((1, 1, 9))}, np.zeros((1, 1, 3)))
+    draw_plots(broken)
     assert capsys.readouterr().err.splitlines() == ["swarm: the plots could not be drawn (ValueError: no room)"]
+
+
+def test_a_swarm_stopped_before_its_first_step_writes_its_folder_and_no_plots(tmp_path):
+    """Ctrl-C while the processes start: nothing to plot, and run.json is still written."""
+    from protocol.keys import Keys
+    from swarmloc.launch.collector import Collector
+    from swarmloc.launch.outputs import summarize_run
+
+    col = Collector(Keys(), ("r1", "r2"), 0)
+    record = {"scenario": "paper", "mode": "lockstep", "speed": None, "config": {"p": 0.2, "fusion": "ekf"}}
+    summary = summarize_run(tmp_path, col, np.zeros(0), 3, record, [], True, False)
+    assert summary["interrupted"] and summary["n_steps"] == 0
+    assert (tmp_path / "run.json").is_file() and (tmp_path / "summary.json").is_file()
+    assert not (tmp_path / "plots").exists()
 
 
 def test_the_nees_band_of_a_log_run_widens_where_fewer_robots_are_scored():

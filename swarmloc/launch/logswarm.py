@@ -47,13 +47,13 @@ from simhub.scenario import simulate
 from swarmloc.eval.catalog import decentralized, label_of
 from swarmloc.eval.logrun import COLO_LS_CEN_MEAN_ERROR_M, DATASET_CITATION, hard_inputs, truth_on_grid
 from swarmloc.eval.metrics import Errors, errors, summarize
-from swarmloc.eval.plots import can_plot, plot_log_run
+from swarmloc.eval.plots import plot_log_run
 from swarmloc.eval.progress import Progress
 from swarmloc.eval.replay import sample_stamps_s
 from swarmloc.eval.report import write_json
 from swarmloc.eval.tum import write_tum
 from swarmloc.launch import children as argv_of
-from swarmloc.launch.outputs import clear_swarm_folder, read_json, rejections
+from swarmloc.launch.outputs import clear_swarm_folder, draw_plots, read_json, rejections
 from swarmloc.launch.supervisor import Child, spawn, stop_children
 from swarmloc.launch.team import (SERVE_INFO, LaunchError, finish_viewer, live_sink, note_live_server, start_router,
                                   router_failure, start_viewer, stop_at_once, stop_live_sink)
@@ -341,7 +341,7 @@ class LogSwarmRun:
                 f"`swarmloc sim --source` scores them.\n\n{table}")
         (self.out / "summary.md").write_text(text + (f"\nData: {DATASET_CITATION}.\n" if real else ""))
         if s["pos_mean_err_m"] is not None and not self.interrupted:
-            self._plot(stamps, {method: states}, truth)
+            draw_plots(lambda: plot_log_run(self.out / "plots", self.team, stamps, {method: states}, truth))
         if not self.interrupted:
             print(text, end="")
             if simhub.get("wall_s") is not None:
@@ -353,16 +353,6 @@ class LogSwarmRun:
         if self.interrupted:
             return 130 if self.interrupted[0] == signal.SIGINT else 143
         return 1 if self.failures else 0
-
-    def _plot(self, stamps_s: np.ndarray, states: dict[str, np.ndarray], truth: np.ndarray) -> None:
-        """plots/, if matplotlib is there. A figure that fails is said in one
-        line: the run's summary and exit code stand."""
-        if not can_plot("swarm"):
-            return
-        try:
-            plot_log_run(self.out / "plots", self.team, stamps_s, states, truth)
-        except Exception as e:  # noqa: BLE001 - a figure is not worth the run's outcome
-            print(f"swarm: the plots could not be drawn ({type(e).__name__}: {e})", file=sys.stderr)
 
 
 def write_simulated_source(config: ScenarioConfig, seed: int, out_dir: Path) -> tuple[Path, Path, ReplayConfig]:

@@ -8,9 +8,10 @@ collector saw as the decentralized method of the run's fusion rule
 from __future__ import annotations
 
 import json
+import sys
 from collections import Counter
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -164,16 +165,28 @@ def write_transport_per_step(path: Path, col: Collector, tapped: bool) -> None:
             f.write(f"{k},{still or ''},{counts}\n")
 
 
+def draw_plots(draw: Callable[[], None]) -> None:
+    """A swarm's plots/, if matplotlib is there. A figure that fails is said in
+    one line: the run's summary and exit code stand."""
+    if not can_plot("swarm"):
+        return
+    try:
+        draw()
+    except Exception as e:  # noqa: BLE001 - a figure is not worth the run's outcome
+        print(f"swarm: the plots could not be drawn ({type(e).__name__}: {e})", file=sys.stderr)
+
+
 def write_run_folder(out: Path, summary: dict[str, Any], seed_result: SeedResult, col: Collector,
                      tapped: bool) -> None:
+    """The simulated swarm's outputs; its plots only for a run that took a step and was not interrupted."""
     write_json(out / "summary.json", summary)
     (out / "summary.md").write_text(markdown_table(summary["methods"], 1))
     (out / "estimates").mkdir(exist_ok=True)
     for method in seed_result.methods:
         write_estimates(out / "estimates" / f"{method}.csv", [seed_result], method)
-    if can_plot("swarm"):
-        write_plots(out / "plots", [seed_result], list(seed_result.methods),
-                    next(iter(summary["methods"].values()))["anees_bounds_95"])
+    if len(seed_result.stamps_s) and not summary["interrupted"]:
+        draw_plots(lambda: write_plots(out / "plots", [seed_result], list(seed_result.methods),
+                                       next(iter(summary["methods"].values()))["anees_bounds_95"]))
     write_truth(out / "truth.csv", [seed_result])
     write_transport_per_step(out / "transport_per_step.csv", col, tapped)
 
