@@ -249,3 +249,53 @@ def test_the_launchers_child_command_lines_parse_as_their_commands(tmp_path):
     assert (lv.command, lv.cfg_robot_ids, lv.landmark_file) == ("viewer", "robot1,robot2", tmp_path / "lm.dat")
     r = parser.parse_args(children.router_argv(ZenohOptions("router", ("tcp/127.0.0.1:7447",), ())))
     assert (r.command, r.mode, r.listen, r.exit_with_parent) == ("router", "router", ["tcp/127.0.0.1:7447"], True)
+
+
+
+def test_ctrl_c_on_a_sim_with_worker_processes_says_one_line_and_exits_130(tmp_path):
+    """Ctrl-C reaches the whole process group: the workers leave it to the parent."""
+    import signal
+    import threading
+
+    p = subprocess.Popen([str(Path(sys.executable).with_name("swarmloc")), "sim", "--seeds", "0:2000", "--jobs", "2",
+                          "--no-csv", "--no-plots", "--out", str(tmp_path / "run")],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    err = bytearray()
+    first_seed_done = threading.Event()
+
+    def read() -> None:
+        while chunk := p.stderr.read1(4096):
+            err.extend(chunk)
+            if b" 1/2000" in err or b" 2/2000" in err:  # the progress bar: the workers are at work
+                first_seed_done.set()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        assert first_seed_done.wait(120), err.decode()
+        workers = [c for c in _children(p.pid) if b"resource_tracker" not in Path(f"/proc/{c}/cmdline").read_bytes()]
+        assert len(workers) == 2
+        # Each ignores SIGINT (a worker hit by Ctrl-C mid-seed would print its own traceback, if it got to).
+        assert all(_ignores_sigint(c) for c in workers)
+        os.killpg(p.pid, signal.SIGINT)
+        p.wait(timeout=60)
+        reader.join(timeout=10)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+    assert p.returncode == 130
+    lines = [ln for ln in err.decode().replace("\r", "\n").splitlines() if ln.strip() and not ln.startswith("seeds [")]
+    assert lines == ["swarmloc sim: interrupted"], err.decode()
+
+
+def _children(pid: int) -> list[int]:
+    return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+
+
+def _ignores_sigint(pid: int) -> bool:
+    import signal
+
+    status = Path(f"/proc/{pid}/status").read_text()
+    ignored = int(next(ln for ln in status.splitlines() if ln.startswith("SigIgn:")).split()[1], 16)
+    return bool(ignored >> (signal.SIGINT - 1) & 1)

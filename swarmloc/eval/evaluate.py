@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
 from dataclasses import dataclass, replace
 from typing import Callable, Sequence
 
@@ -67,6 +68,12 @@ def _run_seed_task(args: tuple[ScenarioConfig, int, tuple[str, ...], bool]) -> S
     return run_seed(*args)
 
 
+def _leave_ctrl_c_to_the_parent() -> None:
+    """A worker ignores SIGINT: Ctrl-C reaches the whole process group, and the
+    parent, which stops the pool, is the one to say so (in one line)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def run_tasks(
     tasks: Sequence[tuple[ScenarioConfig, int]],
     methods: Sequence[str],
@@ -84,7 +91,7 @@ def run_tasks(
             if on_done:
                 on_done(results[-1])
         return results
-    with multiprocessing.get_context("spawn").Pool(jobs) as pool:
+    with multiprocessing.get_context("spawn").Pool(jobs, initializer=_leave_ctrl_c_to_the_parent) as pool:
         for r in pool.imap(_run_seed_task, args):
             results.append(r)
             if on_done:
