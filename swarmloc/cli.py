@@ -750,7 +750,7 @@ def _cmd_viewer(args: argparse.Namespace, argv: Sequence[str]) -> int:
     import uuid
 
     from simhub.scenario import landmark_positions
-    from swarmloc.viz.viewer import run_viewer_process
+    from swarmloc.viz.viewer import NothingToLog, run_viewer_process
     from swarmloc.viz.web import ViewError
 
     _need_rerun("the viewer")
@@ -769,7 +769,7 @@ def _cmd_viewer(args: argparse.Namespace, argv: Sequence[str]) -> int:
                            optimize=not args.keep_chunks, status_path=args.status,
                            serve_ports=_serve_ports(args), allow_remote=args.allow_remote,
                            last_step=config.steps - 1 if args.config is not None else None)
-    except ViewError as exc:
+    except (ViewError, NothingToLog) as exc:
         raise CliError(str(exc)) from None
     return 0
 

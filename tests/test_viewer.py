@@ -138,8 +138,22 @@ def test_connect_without_a_native_viewer_still_records(runs, tmp_path):
     out = tmp_path / "run"
     r = runs.run(out, "--robots", "3", "--steps", "100", "--seed", "1", "--p", "0.5", "--rerun", "connect")
     assert r.returncode == 0, r.stderr
-    assert "no Rerun viewer answers" in (out / "logs" / "viewer.log").read_text()
+    assert "swarm: no Rerun viewer answers at rerun+http://127.0.0.1:9876/proxy" in r.stderr  # said on the console
+    log = (out / "logs" / "viewer.log").read_text()
+    assert "no Rerun viewer answers" in log and "streaming to" not in log
     assert (out / "recording.rrd").stat().st_size > 0
+
+
+def test_a_viewer_with_nothing_to_log_to_says_so_in_one_line():
+    import subprocess
+
+    from tests.conftest import SWARMLOC
+
+    r = subprocess.run([*SWARMLOC, "viewer", "--rerun-connect", "rerun+http://127.0.0.1:9/proxy"], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 1
+    assert r.stderr.splitlines() == ["swarmloc viewer: error: no Rerun viewer answers at rerun+http://127.0.0.1:9/proxy "
+                                     "(start one with `rerun`), and there is no --save: nothing to log to"]
 
 
 def test_agents_never_import_rerun():

@@ -20,6 +20,7 @@ from protocol.session import wait_for_port
 from swarmloc.launch import children as argv_of
 from swarmloc.launch.supervisor import Child, spawn, stop_children, wait_for_token
 from swarmloc.launch.topology import Topology
+from swarmloc.viz.viewer import rerun_viewer_answers
 
 # The viewer may take as long as it needs to finish its recording, as long as it
 # gets on: it fails only when its status file shows no progress for this long.
@@ -58,8 +59,15 @@ def router_failure(router: Child | None) -> str | None:
 def live_sink(rerun: str, connect_url: str) -> str | None:
     """Where the viewer streams live besides its recording: a native viewer's
     URL (``connect``); with ``serve`` the viewer serves its own web viewer, so
-    that it stops it when it goes, even when the launcher dies first."""
-    return connect_url if rerun == "connect" else None
+    that it stops it when it goes, even when the launcher dies first. A native
+    viewer that does not answer is said on the console: the run goes on, and
+    is recorded."""
+    if rerun != "connect":
+        return None
+    if not rerun_viewer_answers(connect_url):
+        print(f"swarm: no Rerun viewer answers at {connect_url} (start one with `rerun`): the run goes on, "
+              "recorded to recording.rrd only", file=sys.stderr, flush=True)
+    return connect_url
 
 
 def note_live_server(info: Path, record: dict[str, Any]) -> int | None:

@@ -556,7 +556,11 @@ def _source(q: QueuedSubscriber, decoded: Any) -> Any:
     return take
 
 
-def _reachable(url: str) -> bool:
+class NothingToLog(RuntimeError):
+    """The viewer was given no sink that works: no file, and no live viewer answers."""
+
+
+def rerun_viewer_answers(url: str) -> bool:
     """Whether something accepts TCP connections at a rerun+http://host:port/... URL."""
     import re
 
@@ -586,14 +590,17 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
     if save is not None:
         save.parent.mkdir(parents=True, exist_ok=True)
         sinks.append(rr.FileSink(str(save)))
-    if connect_url is not None:
-        if _reachable(connect_url):
-            sinks.append(rr.GrpcSink(connect_url))  # a live viewer: native, or `rerun --serve-web`
-        else:
-            print(f"viewer: no Rerun viewer answers at {connect_url} (start one with `rerun`); not streaming",
-                  file=log, flush=True)
+    streaming = connect_url if connect_url is not None and rerun_viewer_answers(connect_url) else None
+    if streaming is not None:
+        sinks.append(rr.GrpcSink(streaming))  # a live viewer: native, or `rerun --serve-web`
+    elif connect_url is not None:
+        if save is None:
+            raise NothingToLog(f"no Rerun viewer answers at {connect_url} (start one with `rerun`), and there is "
+                               "no --save: nothing to log to")
+        print(f"viewer: no Rerun viewer answers at {connect_url} (start one with `rerun`); not streaming",
+              file=log, flush=True)
     if not sinks:
-        raise ValueError("the viewer needs --save or --connect")
+        raise NothingToLog("the viewer needs --save or a live viewer that answers")
     rec.set_sinks(*sinks, default_blueprint=blueprint(list(team)))
     log_landmarks(rec, landmarks or {})
     rec.log(ent.TEAM_MEAN_ERROR, rr.SeriesLines(colors=[TEAM_MEAN_COLOR], names=["team mean"]), static=True)
@@ -620,7 +627,7 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
             session.liveliness().declare_subscriber(keys.all_alive_agents, direct(viewer.on_agent), history=True),
         ]
         token = session.liveliness().declare_token(keys.alive_observer("viewer"))
-        print(f"viewer: up{f', recording to {save}' if save else ''}{f', streaming to {connect_url}' if connect_url else ''}",
+        print(f"viewer: up{f', recording to {save}' if save else ''}{f', streaming to {streaming}' if streaming else ''}",
               file=log, flush=True)
         behind_windows: list[int] = []  # the most steps behind in each 10 s of wall time, to see a trend
         window_end = time.monotonic() + 10.0
