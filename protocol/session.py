@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import socket
 import time
 from dataclasses import dataclass, field
@@ -145,6 +146,18 @@ def write_config_file(opts: ZenohOptions, path: Path) -> Path:
     return path
 
 
+def zenoh_error_text(exc: BaseException) -> str:
+    """Zenoh's error in one line for a user: without the Rust source it was raised
+    at, and a config parser's excerpt reduced to its position and complaint."""
+    text = re.sub(r" at /\S+\.rs:\d+\.?\s*$", "", str(exc).strip())
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    position = next((ln[3:].strip() for ln in lines if ln.startswith("-->")), None)
+    complaint = next((ln[1:].strip() for ln in lines if ln.startswith("=")), None)
+    if position is not None and complaint is not None:
+        return f"at line:column {position}: {complaint}"
+    return " ".join(lines)
+
+
 def zenoh_config(opts: ZenohOptions):
     """A zenoh.Config: the file if given, then the flags; safe defaults otherwise."""
     import zenoh
@@ -153,7 +166,7 @@ def zenoh_config(opts: ZenohOptions):
         try:
             conf = zenoh.Config.from_file(str(opts.config_file))
         except Exception as exc:  # zenoh raises ZError with the parser's text
-            raise NetError(f"cannot load zenoh config {opts.config_file}: {exc}") from None
+            raise NetError(f"cannot load zenoh config {opts.config_file}: {zenoh_error_text(exc)}") from None
     else:
         conf = zenoh.Config()
     for key, value in config_entries(opts).items():
@@ -222,7 +235,8 @@ def open_session(opts: ZenohOptions, runtime: str = ONE_THREAD_RUNTIME):
         return zenoh.open(zenoh_config(opts))
     except zenoh.ZError as exc:
         where = ", ".join(opts.connect) or "(no endpoint)"
-        raise NetError(f"cannot open a zenoh {opts.mode or ''} session (connect: {where}): {exc}") from None
+        raise NetError(f"cannot open a zenoh {opts.mode or ''} session (connect: {where}): "
+                       f"{zenoh_error_text(exc)}") from None
     finally:
         if ours:
             del os.environ["ZENOH_RUNTIME"]
