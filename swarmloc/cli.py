@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, NoReturn, Sequence
 
 from agent.anchors import ANCHOR_POLICIES
 from agent.fusion import PAIRWISE
-from protocol.ids import IdError, validate_robot_id
+from protocol.ids import IdError, validate_robot_id, validate_team
 from protocol.security import SecurityError
 from protocol.keys import DEFAULT_TEAM
 from protocol.session import MODES, NetError, ZenohOptions
@@ -715,9 +715,10 @@ def _cmd_certs(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from swarmloc.launch.secure import deployment_configs
 
     keys = _keys(args)
-    robots = tuple(r.strip() for r in args.robot_ids.split(",") if r.strip())
-    if not robots:
-        raise CliError("--robot-ids: give at least one robot")
+    try:
+        robots = validate_team(r.strip() for r in args.robot_ids.split(",") if r.strip())
+    except IdError as exc:
+        raise CliError(f"--robot-ids: {exc}") from None
     if (args.out / "ca.pem").exists() and not args.force:
         raise CliError(f"{args.out} already holds a CA (ca.pem); pick another --out or add --force")
     files = deployment_configs(args.out, keys, robots, args.router, tuple(args.host), args.allow_remote)

@@ -310,3 +310,10 @@ def test_a_broken_zenoh_config_and_a_missing_one_are_said_in_one_line_without_ru
             r = swarmloc(*args, timeout=60)
             assert r.returncode == 1
             assert r.stderr.splitlines() == [f"swarmloc {args[0]}: error: cannot load zenoh config {path}: {why}"]
+
+
+def test_certs_refuses_a_robot_named_twice_or_no_robot_in_one_line_and_writes_nothing(tmp_path):
+    for ids, why in (("r1,r2,r1", "the team lists r1 more than once"), (",", "a team needs at least one robot")):
+        r = swarmloc("certs", "--out", str(tmp_path / "pki"), "--robot-ids", ids)
+        assert r.returncode == 1 and r.stderr.splitlines() == [f"swarmloc certs: error: --robot-ids: {why}"]
+        assert not (tmp_path / "pki").exists()
