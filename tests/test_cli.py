@@ -317,3 +317,13 @@ def test_certs_refuses_a_robot_named_twice_or_no_robot_in_one_line_and_writes_no
         r = swarmloc("certs", "--out", str(tmp_path / "pki"), "--robot-ids", ids)
         assert r.returncode == 1 and r.stderr.splitlines() == [f"swarmloc certs: error: --robot-ids: {why}"]
         assert not (tmp_path / "pki").exists()
+
+
+def test_view_refuses_a_file_that_is_no_recording_and_a_folder_without_one_in_one_line(tmp_path):
+    notes = tmp_path / "notes.json"
+    notes.write_text("{}")
+    for target, why in ((notes, f"{notes} is not a Rerun recording (an .rrd file starts with RRF)"),
+                        (tmp_path, f"no recording at {tmp_path / 'recording.rrd'} (run `swarmloc swarm --rerun save` "
+                                   "first)")):
+        r = swarmloc("view", str(target), timeout=60)
+        assert r.returncode == 1 and r.stderr.splitlines() == [f"swarmloc view: error: {why}"]

@@ -40,10 +40,18 @@ class ViewError(RuntimeError):
     """No recording to show, or the viewer could not start."""
 
 
+# The first bytes of every Rerun recording file (an .rrd): "RRF", then the format's version.
+RRD_MAGIC = b"RRF"
+
+
 def recording_of(run_dir: Path) -> Path:
+    """The recording of a run folder, or the file given, if it is one."""
     path = run_dir / "recording.rrd" if run_dir.is_dir() else run_dir
     if not path.is_file():
         raise ViewError(f"no recording at {path} (run `swarmloc swarm --rerun save` first)")
+    with path.open("rb") as f:
+        if f.read(len(RRD_MAGIC)) != RRD_MAGIC:
+            raise ViewError(f"{path} is not a Rerun recording (an .rrd file starts with {RRD_MAGIC.decode()})")
     return path
 
 
