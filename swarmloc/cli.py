@@ -785,6 +785,17 @@ def _cmd_view(args: argparse.Namespace, argv: Sequence[str]) -> int:
         raise CliError(str(exc)) from None
 
 
+def _no_log_flags(args: argparse.Namespace, where: str, why: str = "") -> None:
+    """The real log's flags, refused where no log is replayed (``where``)."""
+    if args.until_s is not None or args.blind or args.filter_config is not None or args.anchors is not None:
+        raise CliError(f"--anchors, --until-s, --blind and --filter-config go with --source, not with {where}{why}")
+
+
+def _speed_in_real_time(args: argparse.Namespace) -> None:
+    if args.speed != 1.0 and args.run_mode != "realtime":
+        raise CliError("--speed goes with --realtime: a lockstep run goes as fast as its agents do")
+
+
 def _time_stamped_swarm(args: argparse.Namespace, where: str) -> None:
     """The flags a swarm of time-stamped agents does not take (``where`` names what made it one)."""
     if args.tap:
@@ -845,9 +856,7 @@ def _cmd_swarm_pairwise(args: argparse.Namespace, argv: Sequence[str], config: S
 
     where = "--fusion pairwise, which runs the scenario on time-stamped agents"
     _time_stamped_swarm(args, where)
-    if args.until_s is not None or args.blind or args.filter_config is not None or args.anchors is not None:
-        raise CliError(f"--anchors, --until-s, --blind and --filter-config go with --source, not with {where} "
-                       "(anchors: none; the filter assumes the scenario's noise)")
+    _no_log_flags(args, where, " (anchors: none; the filter assumes the scenario's noise)")
     if config.robot_ids:
         raise CliError(f"--robot-ids does not combine with {where}: a log names its robots robot1..robotN")
     if not (config.sigma_v_mps > 0 and config.sigma_omega_radps > 0):
@@ -866,6 +875,9 @@ def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
         _need_rerun(f"--rerun {args.rerun}")
     _keys(args)
     _positive(args, "speed", "reply_timeout_s", "startup_timeout_s", "barrier_timeout_s")
+    _speed_in_real_time(args)
+    if args.rerun_keep_chunks and args.rerun == "none":
+        raise CliError("--rerun-keep-chunks goes with a recording (--rerun save, serve or connect)")
     if args.source:
         return _cmd_swarm_log(args, argv)
     config = _scenario_config(args)
@@ -874,6 +886,7 @@ def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
     _check_out(out, args.force)
     if config.fusion == PAIRWISE:
         return _cmd_swarm_pairwise(args, argv, config, out)
+    _no_log_flags(args, "the simulated scenario")
     req = SwarmRequest(
         config=config, seed=args.seed, out_dir=out, scenario_name=args.scenario, mode=args.run_mode,
         speed=args.speed, router=args.router, team_name=args.team, rerun=args.rerun,
@@ -948,6 +961,7 @@ def _cmd_sim(args: argparse.Namespace, argv: Sequence[str]) -> int:
 
     if args.source:
         return _cmd_sim_log(args, argv)
+    _no_log_flags(args, "the simulated scenario")
     config = _scenario_config(args)
     try:
         methods = parse_methods(args.methods, config.fusion)

@@ -103,7 +103,7 @@ def test_a_killed_simhub_is_restarted_and_the_team_goes_on(runs, tmp_path, mode,
     on. The agents never stop: at most the step in flight is lost to each."""
     out = tmp_path / "run"
     p = runs.start(out, "--robots", str(ROBOTS), "--steps", str(steps), "--seed", str(SEED), "--p", str(P),
-                   mode, "--speed", "2", "--restart")
+                   mode, *(("--speed", "2") if mode == "--realtime" else ()), "--restart")
     wait_for_step(out, 300)
     os.kill(json.loads((out / "run.json").read_text())["processes"]["simhub"], signal.SIGKILL)
     _, stderr = p.communicate(timeout=300)

@@ -264,6 +264,22 @@ def test_a_pairwise_swarm_refuses_the_stepped_agents_and_the_real_logs_flags_in_
     assert not out.exists()  # refused before anything is written
 
 
+@pytest.mark.parametrize("args, named", [
+    (["sim", "--until-s", "-5"], "go with --source"), (["sim", "--blind", "robot9"], "go with --source"),
+    (["sim", "--filter-config", "nofile.json"], "go with --source"), (["swarm", "--anchors", "stationary"],
+                                                                      "go with --source"),
+    (["swarm", "--speed", "5"], "--speed goes with --realtime"),
+    (["swarm", "--source", "mrclam:/nonexistent", "--lockstep", "--speed", "5"], "--speed goes with --realtime"),
+    (["swarm", "--rerun-keep-chunks"], "--rerun-keep-chunks goes with a recording")])
+def test_a_flag_the_run_would_ignore_is_refused_in_one_line_and_nothing_is_written(tmp_path, args, named):
+    out = tmp_path / "run"
+    r = subprocess.run([*SWARMLOC, *args, "--out", str(out)], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 1, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and named in lines[0], r.stderr
+    assert not out.exists()
+
+
 def test_a_running_agent_logs_counts_and_survives_bad_messages(runs, tmp_path):
     """A stranger joins an insecure mesh (`--insecure`) and sends garbage to r2's keys mid-run."""
     import msgpack
