@@ -327,3 +327,11 @@ def test_view_refuses_a_file_that_is_no_recording_and_a_folder_without_one_in_on
                                    "first)")):
         r = swarmloc("view", str(target), timeout=60)
         assert r.returncode == 1 and r.stderr.splitlines() == [f"swarmloc view: error: {why}"]
+
+
+def test_collect_with_no_simhub_says_so_and_writes_no_summary(tmp_path):
+    out = tmp_path / "run"
+    r = swarmloc("collect", "--out", str(out), "--team", "nobody-here", "--startup-timeout-s", "1", timeout=60)
+    assert r.returncode == 1 and r.stdout == ""
+    assert r.stderr.splitlines()[-1] == "collect: no simhub came within 1 s"
+    assert not (out / "summary.json").exists() and not (out / "run.json").exists()

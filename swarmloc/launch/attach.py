@@ -132,6 +132,10 @@ def run_collect(req: CollectRequest) -> int:
     finally:
         for s, h in handlers.items():
             signal.signal(s, h)
+    if not seen.simhub_up and not interrupted():  # nothing ran: nothing to summarize
+        for f in failures:
+            _say(f)
+        return 1
     if not failures and not interrupted():
         _until(lambda: all((out / "agents" / f"{r}.json").exists() for r in cfg.team), _REPORTS_S, interrupted)
         if seen.viewer_seen:  # its recording is compacted once the run is over: wait while it gets on
