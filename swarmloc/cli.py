@@ -247,7 +247,8 @@ def build_parser() -> argparse.ArgumentParser:
     agent.add_argument("--persist", type=Path, metavar="FILE.json",
                        help="write the belief here (durably, once a second), for --resume after a crash")
     agent.add_argument("--resume", type=Path, metavar="FILE.json",
-                       help="start from the belief a --persist file holds, and rejoin the running team")
+                       help="start from the belief a --persist file holds, and rejoin the running team (a file "
+                            "that cannot be read as one is said, and the agent waits for a prior instead)")
     timed = agent.add_argument_group(
         "time-stamped inputs (a live robot or a replayed log; docs/protocol.md, \"Time-stamped inputs\")")
     timed.add_argument("--anchors", choices=ANCHOR_POLICIES,
@@ -621,6 +622,8 @@ def _cmd_agent(args: argparse.Namespace, argv: Sequence[str]) -> int:
         raise CliError(f"--id {args.id!r} is not in the team {', '.join(config.team)}")
     _positive(args, "reply_timeout_s")
     _non_negative_seed(args)
+    if args.resume is not None and not args.resume.is_file():
+        raise CliError(f"--resume: there is no belief file at {args.resume}")
     if args.anchors is not None:
         settings = _timed_settings(args, config)
     elif args.lockstep or args.landmark_file is not None or args.filter_config is not None:

@@ -231,6 +231,7 @@ def test_ctrl_c_stops_every_process(runs, tmp_path):
         ["agent", "--id", "r1", "--fusion", "nonsense"],
         ["swarm", "--source", "mrclam:/nonexistent", "--fusion", "split-ci"],
         ["swarm", "--source", "mrclam:/nonexistent", "--fusion", "nonsense"],
+        ["agent", "--id", "r1", "--resume", "nofile.json"],
     ],
 )
 def test_bad_runtime_arguments_print_one_line_and_exit_1(args):
