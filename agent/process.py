@@ -391,7 +391,9 @@ def run_agent(
 
     with session_opener() as session:
         loop.attach(ZenohAgentTransport(session, keys, settings, loop.process, faults))
-        loop._say(f"up, waiting for {len(settings.team) - 1} teammates and the simhub")
+        source = ("its prior on its inputs key (from a replay, or the robot's bridge)"
+                  if isinstance(settings, TimedSettings) else "the simhub")
+        loop._say(f"up, waiting for {len(settings.team) - 1} teammates and {source}")
         parent = os.getppid()
         try:
             while not stop.is_set():

@@ -87,7 +87,8 @@ class ScenarioConfig:
     init_err_yaw_std_rad: float = _f(0.01, "std of the initial estimate's error in yaw", "rad")
     range_std_m: float = _f(_MEASUREMENT.range_std_m, "std of the range noise", "m")
     bearing_std_rad: float = _f(_MEASUREMENT.bearing_std_rad, "std of the bearing noise", "rad")
-    landmarks: str = _f("corners", "known landmarks for L-EKF: the area's 4 corners, or none", choices=LANDMARK_LAYOUTS)
+    landmarks: str = _f("corners", "known landmarks: the area's 4 corners, or none; L-EKF (sim) fixes on them, "
+                        "DE-EKF's agents do not, the viewer draws them", choices=LANDMARK_LAYOUTS)
     landmark_p: float = _f(-1.0, "probability that a robot detects a landmark per step; < 0 means the same as p")
     max_range_m: float = _f(0.0, "sensor range limit; 0 means unlimited", "m")
     fov_deg: float = _f(360.0, "sensor field of view, centred on the heading", "deg")

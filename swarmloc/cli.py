@@ -191,7 +191,8 @@ def build_parser() -> argparse.ArgumentParser:
             "transport section), estimates/de-<rule>.csv, truth.csv, transport_per_step.csv, plots/, agents/<id>.json "
             "and logs/. With --fusion pairwise, which corrects both robots of a detection, the scenario is written "
             "into the run folder as a log (log/, filter.json, scenario.json) and replayed through time-stamped "
-            "agents, and the run folder is the one --source writes."
+            "agents, and the run folder is the one --source writes: estimates/<robot>.csv and tum/<method>/<robot>.txt "
+            "in place of estimates/de-<rule>.csv and truth.csv, and no transport_per_step.csv."
         ),
     )
     _add_run_mode_flags(swarm)
@@ -397,7 +398,10 @@ def build_parser() -> argparse.ArgumentParser:
             "dr (dead reckoning), l-ekf (4 known landmarks), de-ekf (the paper's decentralized EKF) "
             "and c-ekf (a centralized joint EKF, the accuracy reference). Writes a run folder with "
             "config.json, summary.json, summary.md, truth.csv, estimates/<method>.csv, "
-            "errors/<method>.csv and plots/*.png."
+            "errors/<method>.csv and plots/*.png (with --sweep-p: the sweep's summary and its plot of error "
+            "against p; with --no-csv: no .csv). With --source, a log's run folder holds config.json, summary.json, summary.md, "
+            "tum/<method>/<robot>.txt (and tum/truth/, for evo) and plots/ (trajectories, errors and NEES over "
+            "time)."
         ),
     )
     sim.add_argument("--seeds", default="0:20", help="seeds: N, START:STOP (STOP excluded) or N,M,... (default: 0:20)")
