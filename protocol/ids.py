@@ -15,16 +15,17 @@ class IdError(ValueError):
     """An id that could break a key expression or a file name."""
 
 
-def validate_robot_id(robot_id: object) -> str:
+def validate_robot_id(robot_id: object, what: str = "robot id") -> str:
     """Return ``robot_id`` if valid: 1-64 of [A-Za-z0-9_-], starting alphanumeric.
 
     This keeps '/', '*', '$', '?', '#' and whitespace out of key expressions.
+    ``what`` names the id in the error (a team's name obeys the same rule).
     """
     if not isinstance(robot_id, str):
-        raise IdError(f"robot id must be a string, got {type(robot_id).__name__}")
+        raise IdError(f"{what} must be a string, got {type(robot_id).__name__}")
     if not _ID_RE.fullmatch(robot_id):
         raise IdError(
-            f"invalid robot id {robot_id!r}: use 1-64 letters, digits, '_' or '-', "
+            f"invalid {what} {robot_id!r}: use 1-64 letters, digits, '_' or '-', "
             "starting with a letter or digit"
         )
     return robot_id

@@ -63,7 +63,7 @@ class Keys:
     team: str = DEFAULT_TEAM
 
     def __post_init__(self) -> None:
-        validate_robot_id(self.team)  # the same safe alphabet
+        validate_robot_id(self.team, "team name")  # the same safe alphabet
 
     @property
     def prefix(self) -> str:

@@ -1006,7 +1006,10 @@ def _cmd_sim(args: argparse.Namespace, argv: Sequence[str]) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra:  # said in the name of the command, if there is one
+        prog = f"swarmloc {args.command}" if args.command else "swarmloc"
+        parser.exit(EXIT_USAGE, f"{prog}: error: unrecognized arguments: {' '.join(extra)} (see {prog} --help)\n")
     if args.command is None:
         parser.print_help()
         return EXIT_USAGE

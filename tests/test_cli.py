@@ -335,3 +335,13 @@ def test_collect_with_no_simhub_says_so_and_writes_no_summary(tmp_path):
     assert r.returncode == 1 and r.stdout == ""
     assert r.stderr.splitlines()[-1] == "collect: no simhub came within 1 s"
     assert not (out / "summary.json").exists() and not (out / "run.json").exists()
+
+
+@pytest.mark.parametrize("args, line", [
+    (["sim", "--robot-ids", "a", "b"], "swarmloc sim: error: unrecognized arguments: b (see swarmloc sim --help)"),
+    (["--bogus"], "swarmloc: error: unrecognized arguments: --bogus (see swarmloc --help)"),
+    (["swarm", "--team", "a/b"], "swarmloc swarm: error: --team: invalid team name 'a/b': use 1-64 letters, digits, "
+                                 "'_' or '-', starting with a letter or digit")])
+def test_a_mistake_is_said_in_the_name_of_its_command_and_of_what_it_names(args, line):
+    r = swarmloc(*args, timeout=60)
+    assert r.returncode == 1 and r.stderr.splitlines() == [line]
