@@ -19,6 +19,7 @@ from agent.node import AgentSettings
 from agent.fusion import ALL_FUSION_RULES
 from agent.ordering import DEFAULT_SIGHT_MARGIN_SIGMA
 from protocol.ids import IdError, team_ids, validate_team
+from protocol.messages import MAX_INPUT_GAP_S, MAX_SPEED_MPS, MAX_TURN_RATE_RADPS
 from protocol.schedule import Schedule
 
 # How the simhub paces its steps, and how long it waits for the agents.
@@ -125,6 +126,14 @@ class ScenarioConfig:
             (self.sight_margin_sigma >= 0, "sight_margin_sigma", "must be >= 0 (0 always asks)"),
             (self.range_std_m > 0, "range_std_m", "must be > 0"),
             (self.bearing_std_rad > 0, "bearing_std_rad", "must be > 0"),
+            # What the protocol takes (protocol.messages): past it, every agent would refuse the odometry.
+            # A measured control is the command plus its noise, taken here out to 10 standard deviations.
+            (self.v_mps + 10 * self.sigma_v_mps <= MAX_SPEED_MPS, "v_mps",
+             f"plus 10 sigma_v_mps must be at most {MAX_SPEED_MPS:g} m/s (the protocol's bound on a speed)"),
+            (max(10 * self.omega_std_radps, self.max_turn_radps) + 10 * self.sigma_omega_radps <= MAX_TURN_RATE_RADPS,
+             "omega_std_radps", f"times 10 (or max_turn_radps, if larger), plus 10 sigma_omega_radps, must be at most "
+             f"{MAX_TURN_RATE_RADPS:g} rad/s (the protocol's bound on a turn rate)"),
+            (self.dt_s <= MAX_INPUT_GAP_S, "dt_s", f"must be at most {MAX_INPUT_GAP_S:g} s (the protocol's bound)"),
         ]
         for f in dataclasses.fields(self):
             choices = f.metadata.get("choices")

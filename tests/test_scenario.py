@@ -136,6 +136,18 @@ def test_bad_config_is_a_config_error(change):
         dataclasses.replace(ScenarioConfig(), **change)
 
 
+@pytest.mark.parametrize("change, setting", [
+    (dict(v_mps=150.0, border="none"), "v_mps"), (dict(v_mps=99.0, sigma_v_mps=0.2, border="none"), "v_mps"),
+    (dict(omega_std_radps=20.0), "omega_std_radps"), (dict(max_turn_radps=150.0), "omega_std_radps"),
+    (dict(dt_s=601.0), "dt_s")])
+def test_a_scenario_whose_odometry_the_protocol_would_refuse_is_a_config_error(change, setting):
+    """Else the swarm's agents would refuse every step's Sensors, and the run would stall."""
+    with pytest.raises(ConfigError, match="the protocol's bound") as caught:
+        dataclasses.replace(ScenarioConfig(), **change)
+    assert caught.value.setting == setting
+    dataclasses.replace(ScenarioConfig(), v_mps=90.0, omega_std_radps=9.0, border="none")  # within it
+
+
 def test_detection_messages_are_valid(short_scenario):
     for step in short_scenario.steps:
         for d in step.detections:
