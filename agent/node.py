@@ -138,7 +138,6 @@ class AgentCounters:
     dropped_inputs: int = 0  # inputs beyond max_buffered_steps
     too_far: int = 0  # inputs for a step beyond max_buffered_steps ahead: refused
     lost_steps: int = 0  # steps whose inputs never came (paused, cut off): dead-reckoned, no estimate
-    lost_detections: int = 0  # announced by a step's odometry, never came, while a later step's inputs did
     missed_steps: int = 0  # missed while cut off, dead-reckoned from their odometry sent afterwards: no estimate
 
     @property
@@ -507,8 +506,6 @@ class AgentNode:
             if inputs is None and self._rejoining and (later := self._first_complete_after(k)) is not None:
                 out += self._skip_lost_steps(k, later)
                 continue
-            if inputs is not None and inputs.odom is not None and not inputs.complete() and self._complete_after(k):
-                self._give_up_lost_detections(k, inputs)
             if inputs is None or not inputs.complete():
                 break
             still = self.stationary_at(k)
@@ -524,20 +521,6 @@ class AgentNode:
             out += self._start_step(k, inputs, still, period, now_s)
             anchor_timed_out = False
         return out
-
-    def _complete_after(self, k: int) -> bool:
-        """Whether a later step than ``k`` has all its inputs here."""
-        return any(j > k and inputs.complete() for j, inputs in self._inputs.items())
-
-    def _give_up_lost_detections(self, k: int, inputs: _StepInputs) -> None:
-        """Step ``k`` has its odometry but not every detection it announced, and a
-        later step is complete: a robot's inputs come in step order on one key, so
-        the rest were lost. The step goes on with the detections that came."""
-        lost = inputs.expected - len(inputs.detections)
-        self.counters.lost_detections += lost
-        inputs.odom = dataclasses.replace(inputs.odom, n_detections=len(inputs.detections))  # type: ignore[arg-type]
-        self.log.append((rj.INCONSISTENT, f"{lost} of the detections step {k}'s odometry announced never came, "
-                                          "and a later step's inputs have: the step goes on without them"))
 
     def _first_complete_after(self, k: int) -> int | None:
         """The first step after ``k`` whose inputs are all here, if ``k`` has none at all.

@@ -301,8 +301,8 @@ class TimedAgentNode:
         if isinstance(msg, Through):
             if msg.before not in self._index:
                 return self._reject(rj.UNKNOWN_SENDER, f"through before unknown robot {msg.before!r}")
-            if self._too_far(msg):
-                return []
+            # No gap check, as Motion and Frame have: a replay's last Through lies just past the log's end,
+            # however long before it this robot's inputs ended.
             self._through = max(self._through, (msg.stamp_s, self._index[msg.before]))
             # Every input before this Through has come (one key, in order): once none is in
             # hand, our beliefs before its stamp are final.
@@ -588,8 +588,9 @@ class TimedAgentNode:
             return self._reject(rj.UNKNOWN_SENDER, f"seen from unknown robot {msg.sender!r}")
         if self._too_far(msg):
             return []
-        if self._a_repeat(msg):
-            return self._reject(rj.DUPLICATE, f"the same Seen from {msg.sender!r} at {msg.stamp_s:.3f} s twice")
+        if self._a_repeat(msg):  # answered none: its sender may wait for an answer (lockstep: for ever)
+            self._reject(rj.DUPLICATE, f"the same Seen from {msg.sender!r} at {msg.stamp_s:.3f} s twice")
+            return [self._answer_none(msg)]
         if (self._exchanging() and not self.settings.clocked_by_through
                 and self._index[msg.sender] < self._index[self.me]):
             # From a teammate before us in the team's order: held, it could wait on us

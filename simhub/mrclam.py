@@ -80,9 +80,11 @@ class ReadReport:
 
     malformed_lines: dict[str, int] = field(default_factory=dict)  # file name -> lines
     out_of_order_rows: dict[str, int] = field(default_factory=dict)  # file name -> rows sorted back
-    # file name -> rows stamped more than MAX_INPUT_GAP_S away from the rest of their file (a clock gone
-    # wrong, a digit lost): kept, they would stretch the run over hours or years.
+    # file name -> rows stamped far from the log (a clock gone wrong, a digit lost): odometry after a gap of
+    # over MAX_INPUT_GAP_S from its longest run, other rows that far outside the odometry's span. Kept, they
+    # would stretch the run over hours or years.
     stray_stamps: dict[str, int] = field(default_factory=dict)
+    repeated_rows: dict[str, int] = field(default_factory=dict)  # file name -> measurement rows given twice
     # file name -> rows with a speed, turn rate or position no robot has (protocol.messages.MAX_SPEED_MPS,
     # MAX_TURN_RATE_RADPS, MAX_COORDINATE_M)
     implausible_rows: dict[str, int] = field(default_factory=dict)
@@ -96,6 +98,7 @@ class ReadReport:
     def total(self) -> int:
         return (sum(self.malformed_lines.values()) + sum(self.out_of_order_rows.values())
                 + sum(self.stray_stamps.values()) + sum(self.implausible_rows.values())
+                + sum(self.repeated_rows.values())
                 + sum(self.unknown_barcodes.values()) + sum(self.self_detections.values())
                 + len(self.missing_files) + len(self.robots_without_odometry)
                 + len(self.robots_without_initial_estimate))
@@ -226,18 +229,44 @@ def _rows_one_by_one(path: Path, columns: int, report: ReadReport) -> list[tuple
 
 
 def _in_time_order(rows: np.ndarray, name: str, report: ReadReport) -> np.ndarray:
-    """Rows sorted by their stamp, stably, and only the longest run of them with no
-    gap over MAX_INPUT_GAP_S: the rows that came out of order are counted, and so
-    are the ones dropped as stray."""
+    """Rows sorted by their stamp, stably; the rows that came out of order are counted."""
     late = int(np.count_nonzero(np.diff(rows[:, 0]) < 0)) if len(rows) > 1 else 0
-    if late:
-        report.out_of_order_rows[name] = late
-        rows = rows[np.argsort(rows[:, 0], kind="stable")]
+    if not late:
+        return rows
+    report.out_of_order_rows[name] = late
+    return rows[np.argsort(rows[:, 0], kind="stable")]
+
+
+def _one_run(rows: np.ndarray, name: str, report: ReadReport) -> np.ndarray:
+    """A robot's sorted odometry, only its longest run with no gap over MAX_INPUT_GAP_S
+    (the rest counted as stray): its agent would refuse whatever came after such a gap."""
     first, end = longest_run_without_gap(rows[:, 0], MAX_INPUT_GAP_S)
-    if end - first < len(rows):
-        report.stray_stamps[name] = len(rows) - (end - first)
-        rows = rows[first:end]
-    return rows
+    if end - first == len(rows):
+        return rows
+    report.stray_stamps[name] = len(rows) - (end - first)
+    return rows[first:end]
+
+
+def _within(rows: np.ndarray, first_s: float, last_s: float, name: str, report: ReadReport) -> np.ndarray:
+    """The sorted rows stamped in [first_s, last_s]; the others counted as stray."""
+    lo = int(np.searchsorted(rows[:, 0], first_s, side="left"))
+    hi = int(np.searchsorted(rows[:, 0], last_s, side="right"))
+    if hi - lo == len(rows):
+        return rows
+    report.stray_stamps[name] = len(rows) - (hi - lo)
+    return rows[lo:hi]
+
+
+def _without_repeats(rows: np.ndarray, name: str, report: ReadReport) -> np.ndarray:
+    """The rows, each only once: a measurement row given twice (stamp, barcode, range,
+    bearing) is one detection, and fused twice it would count its information twice."""
+    if len(rows) < 2:
+        return rows
+    _, first = np.unique(rows, axis=0, return_index=True)
+    if len(first) == len(rows):
+        return rows
+    report.repeated_rows[name] = len(rows) - len(first)
+    return rows[np.sort(first)]
 
 
 def longest_run_without_gap(stamps_s: np.ndarray, max_gap_s: float) -> tuple[int, int]:
@@ -303,8 +332,9 @@ def read_log(folder: Path) -> MrclamLog:
             if kind not in subjects[subject]:
                 report.missing_files.append(f"Robot{subject}_{kind}.dat")
         path = folder / f"Robot{subject}_Odometry.dat"
-        rows = (_in_time_order(_plausible(_rows(path, 3, report), _CONTROL_LIMITS, path.name, report), path.name,
-                               report) if path.is_file() else np.empty((0, 3)))
+        rows = (_one_run(_in_time_order(_plausible(_rows(path, 3, report), _CONTROL_LIMITS, path.name, report),
+                                        path.name, report), path.name, report)
+                if path.is_file() else np.empty((0, 3)))
         if len(rows):
             odometry_rows[rid] = rows
         else:
@@ -313,6 +343,9 @@ def read_log(folder: Path) -> MrclamLog:
         raise MrclamError(f"{folder}: no robot has any odometry")
     team = tuple(rid for rid in (robot_id(s) for s in sorted(subjects)) if rid in odometry_rows)
     start = min(float(rows[0, 0]) for rows in odometry_rows.values())
+    # Measurements and truth far outside the odometry's span are stray; a long gap inside it is not.
+    first_s = start - MAX_INPUT_GAP_S
+    last_s = max(float(rows[-1, 0]) for rows in odometry_rows.values()) + MAX_INPUT_GAP_S
 
     def target_of(barcode: int) -> str | None:
         subject = subject_of_barcode.get(barcode)
@@ -333,7 +366,9 @@ def read_log(folder: Path) -> MrclamLog:
         path = folder / f"Robot{subject}_Measurement.dat"
         sightings = []
         if path.is_file():
-            for t, barcode, range_m, bearing_rad in _in_time_order(_rows(path, 4, report), path.name, report).tolist():
+            rows = _without_repeats(_within(_in_time_order(_rows(path, 4, report), path.name, report), first_s, last_s,
+                                            path.name, report), path.name, report)
+            for t, barcode, range_m, bearing_rad in rows.tolist():
                 target = target_of(int(barcode))
                 if target is None:
                     report.unknown_barcodes[rid] = report.unknown_barcodes.get(rid, 0) + 1
@@ -347,8 +382,8 @@ def read_log(folder: Path) -> MrclamLog:
         path = folder / f"Robot{subject}_Groundtruth.dat"
         table = np.empty((0, 4))
         if path.is_file():
-            table = _in_time_order(_plausible(_rows(path, 4, report), _POSITION_LIMITS, path.name, report),
-                                   path.name, report).copy()
+            table = _within(_in_time_order(_plausible(_rows(path, 4, report), _POSITION_LIMITS, path.name, report),
+                                           path.name, report), first_s, last_s, path.name, report).copy()
             table[:, 0] -= start
             table[:, 3] = [_within_pi(yaw) for yaw in table[:, 3].tolist()]
         truth[rid] = TruthTrack(table)

@@ -304,12 +304,13 @@ def _ignores_sigint(pid: int) -> bool:
 def test_a_broken_zenoh_config_and_a_missing_one_are_said_in_one_line_without_rust_paths(tmp_path):
     bad = tmp_path / "bad.json5"
     bad.write_text('{ mode: "peer", listen: { endpoints: [ "tcp/127.0.0.1:7447" ] \n')
-    for path, why in ((bad, "at line:column 1:40: expected boolean or null"),
-                      (tmp_path / "none.json5", "No such file or directory (os error 2)")):
+    for path, why in ((bad, "at line:column 1:40: "), (tmp_path / "none.json5", "No such file or directory")):
         for args in (("health", "--id", "r1", "--zenoh-config", str(path)), ("router", "--config", str(path))):
             r = swarmloc(*args, timeout=60)
             assert r.returncode == 1
-            assert r.stderr.splitlines() == [f"swarmloc {args[0]}: error: cannot load zenoh config {path}: {why}"]
+            [line] = r.stderr.splitlines()  # Zenoh's own words follow; their wording is Zenoh's to change
+            assert line.startswith(f"swarmloc {args[0]}: error: cannot load zenoh config {path}: {why}"), line
+            assert ".rs" not in line and "-->" not in line, line
 
 
 def test_certs_refuses_a_robot_named_twice_or_no_robot_in_one_line_and_writes_nothing(tmp_path):

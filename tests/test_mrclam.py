@@ -96,6 +96,26 @@ def test_a_row_stamped_far_from_the_rest_of_its_file_is_dropped_and_counted(tmp_
     assert len(log.detections["robot1"]) == 1
 
 
+def test_a_long_gap_inside_the_logs_span_is_no_stray_stamp(tmp_path):
+    """Measurements are sparse: a camera may see nothing for many minutes while the robots drive."""
+    folder = small_log(tmp_path / "log")
+    write(folder, "Robot1_Odometry.dat", [f"{T0 + 300.0 * k:.3f} \t 0.1 \t 0.0" for k in range(5)])
+    write(folder, "Robot1_Measurement.dat", [f"{T0 + 100.0:.3f} \t 14 \t 2.0 \t 0.1",
+                                             f"{T0 + 900.0:.3f} \t 14 \t 2.0 \t 0.1"])
+    log = read_log(folder)
+    assert [round(d.stamp_s) for d in log.detections["robot1"]] == [100, 900]
+    assert log.report.stray_stamps == {}
+
+
+def test_a_measurement_row_given_twice_is_one_detection(tmp_path):
+    folder = small_log(tmp_path / "log")
+    row = f"{T0 + 0.1:.3f} \t 14 \t 2.0 \t 0.1"
+    write(folder, "Robot1_Measurement.dat", [row, f"{T0 + 0.1:.3f} \t 14 \t 2.5 \t 0.1", row])
+    log = read_log(folder)
+    assert [d.range_m for d in log.detections["robot1"]] == [2.0, 2.5]  # two sightings of one stamp stay two
+    assert log.report.repeated_rows == {"Robot1_Measurement.dat": 1}
+
+
 def test_a_row_with_a_control_or_a_position_no_robot_has_is_dropped_and_counted(tmp_path):
     """Replayed, it would be refused by every agent, and stop the replay that sends it."""
     folder = small_log(tmp_path / "log")

@@ -272,17 +272,6 @@ def test_a_detection_delivered_twice_before_its_odometry_is_refused_and_the_step
     assert node.counters.rejected == 2 and "the last 1 refused" in node.log[-1][1]
 
 
-def test_a_detection_that_never_comes_holds_its_step_only_until_a_later_step_is_complete(scenario):
-    """A robot's inputs come in step order on one key: once a later step's are all
-    here, an announced detection still missing was lost."""
-    node, me = _stationary_node(scenario)
-    node.handle(Odometry(me, 0.05, 0, 0.2, 0.0, 0.05, 1), 0.0)
-    assert node.done_step == -1  # its detection may still come
-    node.handle(Odometry(me, 0.1, 1, 0.2, 0.0, 0.05, 0), 0.0)
-    assert node.done_step == 1 and node.counters.lost_detections == 1
-    assert "never came" in node.log[-1][1] and node.counters.robot_detections == 0
-
-
 def test_end_to_end_latency_runs_from_the_sensors_publication():
     """The agent times a step from its Sensors' sent_s (a wall clock) to its estimate."""
     sc = simulate(dataclasses.replace(ScenarioConfig(), steps=3, p=1.0), seed=4)

@@ -431,10 +431,10 @@ def test_a_jump_in_the_clock_is_refused_or_bounded_not_a_flood():
     out = node.handle(Motion("a", MAX_INPUT_GAP_S - 1.0, 0.1, 0.0), 0.0)  # a long gap, still taken
     assert node.filter.stamp_s == MAX_INPUT_GAP_S - 1.0
     assert 1 <= len(out) <= MAX_SAMPLES_AT_ONCE + 1  # the latest beliefs of the gap, not thousands
-    # A replay's Through as far ahead is refused too: it would make every belief before it final.
+    # A replay's last Through lies past the log's end, however long before it our inputs ended: taken.
     stamp = node.filter.stamp_s
-    assert node.handle(Through("simhub", stamp + 2 * MAX_INPUT_GAP_S, "a"), 0.0) == []
-    assert node.counters.too_far == 2 and node.filter.stamp_s == stamp and node.log[-1][0] == "too-far"
+    out = node.handle(Through("simhub", stamp + 2 * MAX_INPUT_GAP_S, "a"), 0.0)
+    assert node.counters.too_far == 1 and 1 <= len(out) <= MAX_SAMPLES_AT_ONCE + 1
 
 
 def test_a_frame_or_a_seen_delivered_twice_is_refused_not_fused_twice():
@@ -456,7 +456,8 @@ def test_a_frame_or_a_seen_delivered_twice_is_refused_not_fused_twice():
     first = a.handle(seen, 0.0)
     assert [s.msg.corrects for s in first if isinstance(s.msg, Answer)] == ["target"]
     after_one = a.filter.cov
-    assert a.handle(seen, 0.0) == [] and a.filter.cov == after_one
+    again = a.handle(seen, 0.0)  # answered none, so that b does not wait for ever
+    assert [s.msg.corrects for s in again] == ["none"] and a.filter.cov == after_one
     assert a.counters.corrected_by_teammates == 1 and a.counters.rejected == 2 and a.log[-1][0] == "duplicate"
     # Two detections of us in one frame of b's are two Seens at one stamp: both answered.
     other = Seen("b", 0.3, "a", 8.01, math.pi, 8.0, 0.0, 0.0, rowmajor_of((1e-6, 0, 0, 1e-6, 0, 1e-6)), False)

@@ -94,6 +94,7 @@ def hard_inputs(log: MrclamLog, inputs: ReplayInputs) -> dict:
         "out_of_order_rows": r.out_of_order_rows,
         "stray_stamps": r.stray_stamps,
         "implausible_rows": r.implausible_rows,
+        "repeated_rows": r.repeated_rows,
         "unknown_barcodes": r.unknown_barcodes,
         "self_detections": r.self_detections,
         "missing_files": r.missing_files,
