@@ -196,7 +196,7 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     _add_run_mode_flags(swarm)
-    swarm.add_argument("--seed", type=int, default=0, help="seed of the world and of the stationary schedule (default: 0)")
+    swarm.add_argument("--seed", type=int, help="seed of the world and of the stationary schedule (default: 0)")
     swarm.add_argument("--out", type=Path, metavar="DIR", help="run folder to write (default: runs/swarm-<time>)")
     swarm.add_argument("--force", action="store_true", help="overwrite a run folder that already holds a summary")
     swarm.add_argument("--router", action="store_true",
@@ -404,7 +404,7 @@ def build_parser() -> argparse.ArgumentParser:
             "time)."
         ),
     )
-    sim.add_argument("--seeds", default="0:20", help="seeds: N, START:STOP (STOP excluded) or N,M,... (default: 0:20)")
+    sim.add_argument("--seeds", help="seeds: N, START:STOP (STOP excluded) or N,M,... (default: 0:20)")
     sim.add_argument("--methods", default="all",
                      help="comma-separated subset of " + "; ".join(f"{n} ({m.summary})" for n, m in METHODS.items())
                           + "; or all (default: all)")
@@ -424,7 +424,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _add_source_flags(parser: argparse.ArgumentParser) -> None:
     """Flags of a real log as the source, in place of the simulated scenario."""
-    g = parser.add_argument_group("real log (replaces the simulated scenario; its flags are then ignored)")
+    g = parser.add_argument_group("real log (replaces the simulated scenario, whose flags it then refuses)")
     g.add_argument("--source", metavar="mrclam:DIR",
                    help="replay an MRCLAM log folder (odometry, detections, truth at their own stamps)")
     g.add_argument("--anchors", choices=ANCHOR_POLICIES,
@@ -792,6 +792,18 @@ def _cmd_view(args: argparse.Namespace, argv: Sequence[str]) -> int:
         raise CliError(str(exc)) from None
 
 
+def _no_scenario_flags(args: argparse.Namespace, seed_flag: str) -> None:
+    """The simulated scenario's flags, refused with --source, whose log replaces the scenario
+    (``seed_flag``: the command's flag of seeds; --fusion is a flag of both)."""
+    given = [f"--{f.name.replace('_', '-')}" for f in dataclasses.fields(ScenarioConfig)
+             if f.name != "fusion" and getattr(args, "cfg_" + f.name, None) is not None]
+    given += [flag for flag, value in (("--config", args.config), (seed_flag, getattr(args, seed_flag[2:], None)))
+              if value is not None]
+    if given or args.scenario != "paper":
+        raise CliError(f"{', '.join(given or ['--scenario'])} set the simulated scenario, which --source replaces "
+                       "with a log")
+
+
 def _no_log_flags(args: argparse.Namespace, where: str, why: str = "") -> None:
     """The real log's flags, refused where no log is replayed (``where``)."""
     if args.until_s is not None or args.blind or args.filter_config is not None or args.anchors is not None:
@@ -844,6 +856,7 @@ def _cmd_swarm_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from simhub.replay import ReplayError, parse_source
 
     _time_stamped_swarm(args, "--source")
+    _no_scenario_flags(args, "--seed")
     fusion = getattr(args, "cfg_fusion", None) or "ekf"  # every rule runs on time-stamped agents
     config = _replay_config(args)
     try:
@@ -888,6 +901,7 @@ def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
     if args.source:
         return _cmd_swarm_log(args, argv)
     config = _scenario_config(args)
+    args.seed = 0 if args.seed is None else args.seed  # left unset to tell it from --source's refusal
     _non_negative_seed(args)
     out = args.out or Path("runs") / time.strftime("swarm-%Y%m%d-%H%M%S")
     _check_out(out, args.force)
@@ -944,6 +958,7 @@ def _cmd_sim_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
 
     if args.sweep_p or args.write_mrclam:
         raise CliError("--sweep-p and --write-mrclam run the simulated scenario; they do not combine with --source")
+    _no_scenario_flags(args, "--seeds")
     try:
         folder = Path(parse_source(args.source))
         methods = parse_methods(args.methods, args.cfg_fusion or "ekf")
@@ -981,7 +996,7 @@ def _cmd_sim(args: argparse.Namespace, argv: Sequence[str]) -> int:
     req = SimRequest(
         scenario_name=args.scenario,
         config=config,
-        seeds=parse_seeds(args.seeds),
+        seeds=parse_seeds(args.seeds or "0:20"),
         methods=methods,
         out_dir=out,
         jobs=args.jobs,

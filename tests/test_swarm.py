@@ -271,7 +271,10 @@ def test_a_pairwise_swarm_refuses_the_stepped_agents_and_the_real_logs_flags_in_
                                                                       "go with --source"),
     (["swarm", "--speed", "5"], "--speed goes with --realtime"),
     (["swarm", "--source", "mrclam:/nonexistent", "--lockstep", "--speed", "5"], "--speed goes with --realtime"),
-    (["swarm", "--rerun-keep-chunks"], "--rerun-keep-chunks goes with a recording")])
+    (["swarm", "--rerun-keep-chunks"], "--rerun-keep-chunks goes with a recording"),
+    (["sim", "--source", "mrclam:/nonexistent", "--seeds", "0:5"], "--seeds set the simulated scenario"),
+    (["swarm", "--source", "mrclam:/nonexistent", "--robots", "3", "--seed", "2"],
+     "--robots, --seed set the simulated scenario")])
 def test_a_flag_the_run_would_ignore_is_refused_in_one_line_and_nothing_is_written(tmp_path, args, named):
     out = tmp_path / "run"
     r = subprocess.run([*SWARMLOC, *args, "--out", str(out)], capture_output=True, text=True, timeout=30)
