@@ -186,10 +186,11 @@ def landmark_id(subject: int) -> str:
     return f"lm{subject}"
 
 
-def _rows(path: Path, columns: int, report: ReadReport) -> np.ndarray:
+def _rows(path: Path, columns: int, report: ReadReport, whole: tuple[int, ...] = ()) -> np.ndarray:
     """The numeric rows of a ``.dat`` file, (rows, columns): comment lines
-    skipped, a line with the wrong number of fields or a value that is not a
-    finite number counted as malformed and dropped. A clean file is parsed in
+    skipped, a line with the wrong number of fields, a value that is not a
+    finite number, or a fraction in a column of ``whole`` numbers (a subject,
+    a barcode) counted as malformed and dropped. A clean file is parsed in
     one numpy call; any doubt sends it through the line-by-line reader, which
     counts what it drops."""
     try:
@@ -198,14 +199,15 @@ def _rows(path: Path, columns: int, report: ReadReport) -> np.ndarray:
             table = np.loadtxt(path, comments="#", ndmin=2, dtype=float, encoding="utf-8")
     except (ValueError, UnicodeDecodeError):
         table = None
-    if table is not None and table.shape[1] == columns and np.isfinite(table).all():
+    if (table is not None and table.shape[1] == columns and np.isfinite(table).all()
+            and all((table[:, c] == np.round(table[:, c])).all() for c in whole)):
         return table
     if table is not None and table.size == 0:
         return np.empty((0, columns))
-    return np.array(_rows_one_by_one(path, columns, report), dtype=float).reshape(-1, columns)
+    return np.array(_rows_one_by_one(path, columns, report, whole), dtype=float).reshape(-1, columns)
 
 
-def _rows_one_by_one(path: Path, columns: int, report: ReadReport) -> list[tuple[float, ...]]:
+def _rows_one_by_one(path: Path, columns: int, report: ReadReport, whole: tuple[int, ...]) -> list[tuple[float, ...]]:
     rows = []
     bad = 0
     with path.open("r", encoding="utf-8", errors="replace") as f:
@@ -219,7 +221,8 @@ def _rows_one_by_one(path: Path, columns: int, report: ReadReport) -> list[tuple
             except ValueError:
                 bad += 1
                 continue
-            if len(values) != columns or not all(math.isfinite(v) for v in values):
+            if (len(values) != columns or not all(math.isfinite(v) for v in values)
+                    or any(values[c] != round(values[c]) for c in whole)):
                 bad += 1
                 continue
             rows.append(values)
@@ -299,7 +302,7 @@ _POSITION_LIMITS = {1: MAX_COORDINATE_M, 2: MAX_COORDINATE_M}  # stamp or subjec
 def read_landmarks(path: Path, report: ReadReport | None = None) -> dict[str, Landmark]:
     """A ``Landmark_Groundtruth.dat`` file: landmark id -> position and its std."""
     report = report if report is not None else ReadReport()
-    rows = _plausible(_rows(Path(path), 5, report), _POSITION_LIMITS, Path(path).name, report)
+    rows = _plausible(_rows(Path(path), 5, report, whole=(0,)), _POSITION_LIMITS, Path(path).name, report)
     return {landmark_id(int(subject)): Landmark(x, y, sx, sy) for subject, x, y, sx, sy in rows.tolist()}
 
 
@@ -312,7 +315,7 @@ def read_log(folder: Path) -> MrclamLog:
     barcodes_path = folder / "Barcodes.dat"
     if not barcodes_path.is_file():
         raise MrclamError(f"{folder} is not an MRCLAM log: it has no Barcodes.dat")
-    subject_of_barcode = {int(b): int(s) for s, b in _rows(barcodes_path, 2, report).tolist()}
+    subject_of_barcode = {int(b): int(s) for s, b in _rows(barcodes_path, 2, report, whole=(0, 1)).tolist()}
     subjects: dict[int, set[str]] = {}
     for path in folder.iterdir():
         m = _ROBOT_FILE.fullmatch(path.name)
@@ -366,8 +369,8 @@ def read_log(folder: Path) -> MrclamLog:
         path = folder / f"Robot{subject}_Measurement.dat"
         sightings = []
         if path.is_file():
-            rows = _without_repeats(_within(_in_time_order(_rows(path, 4, report), path.name, report), first_s, last_s,
-                                            path.name, report), path.name, report)
+            rows = _in_time_order(_rows(path, 4, report, whole=(1,)), path.name, report)
+            rows = _without_repeats(_within(rows, first_s, last_s, path.name, report), path.name, report)
             for t, barcode, range_m, bearing_rad in rows.tolist():
                 target = target_of(int(barcode))
                 if target is None:
@@ -390,7 +393,8 @@ def read_log(folder: Path) -> MrclamLog:
     path = folder / INITIAL_ESTIMATES
     initial = {}
     if path.is_file():
-        for subject, x, y, yaw in _plausible(_rows(path, 4, report), _POSITION_LIMITS, path.name, report).tolist():
+        rows = _plausible(_rows(path, 4, report, whole=(0,)), _POSITION_LIMITS, path.name, report)
+        for subject, x, y, yaw in rows.tolist():
             rid = robot_id(int(subject))
             if rid in team and rid not in initial:
                 initial[rid] = Pose(x, y, _within_pi(yaw))

@@ -107,6 +107,16 @@ def test_a_long_gap_inside_the_logs_span_is_no_stray_stamp(tmp_path):
     assert log.report.stray_stamps == {}
 
 
+def test_a_fraction_where_a_barcode_or_a_subject_is_written_is_a_malformed_line(tmp_path):
+    """int() would take barcode 14.5 for 14: another robot's detection."""
+    folder = small_log(tmp_path / "log")
+    write(folder, "Robot1_Measurement.dat", [f"{T0 + 0.1:.3f} \t 14.5 \t 2.0 \t 0.1",
+                                             f"{T0 + 0.2:.3f} \t 14 \t 2.0 \t 0.1"])
+    log = read_log(folder)
+    assert [round(d.stamp_s, 3) for d in log.detections["robot1"]] == [0.2]
+    assert log.report.malformed_lines == {"Robot1_Measurement.dat": 1}
+
+
 def test_a_measurement_row_given_twice_is_one_detection(tmp_path):
     folder = small_log(tmp_path / "log")
     row = f"{T0 + 0.1:.3f} \t 14 \t 2.0 \t 0.1"
