@@ -78,7 +78,7 @@ def test_rows_out_of_time_order_are_sorted_back_and_counted(tmp_path):
     assert log.report.out_of_order_rows == {"Robot1_Odometry.dat": 2}
 
 
-def test_a_row_stamped_far_from_the_rest_of_its_file_is_dropped_and_counted(tmp_path):
+def test_a_row_stamped_far_from_the_log_is_dropped_and_counted(tmp_path):
     """A stamp of 0 (a clock not yet set) would start the log in 1970, and a lost digit
     end it years later: either would stretch the replay and its grid over the gap."""
     folder = small_log(tmp_path / "log")
