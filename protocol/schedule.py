@@ -8,8 +8,8 @@ agree on it without exchanging a single message.
 from __future__ import annotations
 
 import hashlib
+import threading
 from dataclasses import dataclass
-from functools import lru_cache
 from typing import Sequence
 
 
@@ -18,13 +18,19 @@ def _draw(seed: int, period: int, n_choices: int) -> int:
     return int.from_bytes(digest, "little") % n_choices
 
 
-@lru_cache(maxsize=64)
-def _anchor_indices(seed: int, n_robots: int, n_periods: int) -> tuple[int, ...]:
-    picks = [_draw(seed, 0, n_robots)]
-    for q in range(1, n_periods):
-        # Pick among the other n-1 robots: an offset of 1..n-1 from the last one.
-        picks.append((picks[-1] + 1 + _draw(seed, q, n_robots - 1)) % n_robots)
-    return tuple(picks)
+# The picks of each (seed, team size) so far, period by period: each depends on the one before, so
+# the list only grows, and a long run costs O(periods) in all. Agents ask from several threads.
+_PICKS: dict[tuple[int, int], list[int]] = {}
+_PICKS_LOCK = threading.Lock()
+
+
+def _anchor_index(seed: int, n_robots: int, period: int) -> int:
+    with _PICKS_LOCK:
+        picks = _PICKS.setdefault((seed, n_robots), [_draw(seed, 0, n_robots)])
+        while len(picks) <= period:
+            # Pick among the other n-1 robots: an offset of 1..n-1 from the last one.
+            picks.append((picks[-1] + 1 + _draw(seed, len(picks), n_robots - 1)) % n_robots)
+        return picks[period]
 
 
 def stationary_robot(seed: int, step: int, team: Sequence[str], period_steps: int) -> str:
@@ -40,10 +46,7 @@ def stationary_robot(seed: int, step: int, team: Sequence[str], period_steps: in
         raise ValueError("team is empty")
     if len(team) == 1:
         return team[0]
-    period = step // period_steps
-    # Grow the cached prefix in chunks so a long run costs O(periods) in all.
-    n_periods = (period // 256 + 1) * 256
-    return team[_anchor_indices(seed, len(team), n_periods)[period]]
+    return team[_anchor_index(seed, len(team), step // period_steps)]
 
 
 @dataclass(frozen=True)

@@ -32,7 +32,7 @@ def test_every_robot_serves_and_seeds_differ():
 
 def test_order_of_calls_does_not_matter():
     late_first = [stationary_robot(5, s, TEAM, 7) for s in (9000, 5, 700, 0)]
-    stationary_robot.__globals__["_anchor_indices"].cache_clear()
+    stationary_robot.__globals__["_PICKS"].clear()
     early_first = [stationary_robot(5, s, TEAM, 7) for s in (0, 700, 5, 9000)]
     assert late_first == [early_first[3], early_first[2], early_first[1], early_first[0]]
 
