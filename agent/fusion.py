@@ -319,6 +319,12 @@ ALL_FUSION_RULES: dict[str, str] = {
 }
 
 
+def names_another_rule(said: str, ours: str) -> bool:
+    """Whether a teammate's message names a fusion rule other than ours (``said``:
+    its ``rule``, "" from a sender before schema 1.7, which names none)."""
+    return bool(said) and said != ours
+
+
 def make_rule(name: str, prior_cov: Cov3) -> FusionRule:
     """The rule called ``name`` for one robot whose prior covariance is ``prior_cov``."""
     if name == IndependentEkf.name:

@@ -42,7 +42,7 @@ from typing import NamedTuple
 
 from agent.ekf import CHI2_2DOF_99, Outcome
 from agent.filter import ControlNoise, MeasurementNoise, RobotFilter
-from agent.fusion import FUSION_RULES, given_away, make_rule
+from agent.fusion import FUSION_RULES, given_away, make_rule, names_another_rule
 from agent.histogram import LatencyHistogram
 from agent.models import Cov3, Pose, cov3_of, rowmajor_of
 from agent.ordering import DEFAULT_SIGHT_MARGIN_SIGMA, RankKey, may_fuse, rank_key, sight_gaps_sigma, unasked_by_sight
@@ -751,7 +751,7 @@ class AgentNode:
     def _rule_mismatch(self, msg: Belief) -> str | None:
         """What shows that a teammate's belief was sent under another rule than ours:
         the rule it names (since 1.7), or shared numbers our rule does not take."""
-        if msg.rule and msg.rule != self.settings.fusion:
+        if names_another_rule(msg.rule, self.settings.fusion):
             return f"was sent under {msg.rule}"
         size = self.filter.fusion.shared_size  # type: ignore[union-attr]
         if len(msg.shared) != size:

@@ -53,7 +53,7 @@ from typing import Mapping, NamedTuple
 from agent.anchors import ANCHOR_POLICIES, DUTY_S, Corrected, DutyRoster, DutyWatch, StillnessDetector, corrected_side
 from agent.ekf import CHI2_2DOF_999, Outcome
 from agent.filter import ControlNoise, MeasurementNoise, RobotFilter
-from agent.fusion import ALL_FUSION_RULES, PAIRWISE, IndependentEkf, make_rule
+from agent.fusion import ALL_FUSION_RULES, PAIRWISE, IndependentEkf, make_rule, names_another_rule
 from agent.models import Cov3, Pose, cov3_of, rowmajor_of
 from agent.joint import Mat
 from agent.pairwise import PairwiseFactors, apply_pair_update, factor_matrix, factors_of, pair_update
@@ -532,7 +532,7 @@ class TimedAgentNode:
         counted as such); then any ``none``, and ``both`` for the pairwise
         rule; ``observer`` with a shared part of our rule's length for ci and
         split-ci; ``observer`` or ``target`` for the paper's rule."""
-        if msg.rule and msg.rule != self.settings.fusion:
+        if names_another_rule(msg.rule, self.settings.fusion):
             return False
         if msg.corrects == "none":
             return True
@@ -588,6 +588,9 @@ class TimedAgentNode:
             return self._reject(rj.UNKNOWN_SENDER, f"seen from unknown robot {msg.sender!r}")
         if self._too_far(msg):
             return []
+        if names_another_rule(msg.rule, self.settings.fusion):  # said at once: nothing to wait for
+            self._other_rule(msg.sender, msg.rule, observer=False)
+            return [self._answer_none(msg)]
         if self._a_repeat(msg):  # answered none: its sender may wait for an answer (lockstep: for ever)
             self._reject(rj.DUPLICATE, f"the same Seen from {msg.sender!r} at {msg.stamp_s:.3f} s twice")
             return [self._answer_none(msg)]
@@ -680,18 +683,21 @@ class TimedAgentNode:
             tf.corrected()
             self.counters.corrected_by_teammates += 1
             self.counters.corrected_late += late
-        out = [Send(REPLY, req.sender, Answer(self.me, req.stamp_s, req.sender, "both", u.outcome.value, pose.x_m,
-                                              pose.y_m, pose.yaw_rad, rowmajor_of(cov), given,
-                                              rule=self.settings.fusion))]
+        out = [self._reply(req, "both", u.outcome.value, pose, cov, factor=given)]
         if self._work is None and u.outcome is Outcome.FUSED:
             out.append(self._estimate(tf.stamp_s))
         return out
 
+    def _reply(self, req: Seen, corrects: str, outcome: str, pose: Pose, cov: Cov3, factor: tuple[float, ...] = (),
+               shared: tuple[float, ...] = ()) -> Send:
+        """Our Answer to ``req``, which names our rule."""
+        return Send(REPLY, req.sender, Answer(self.me, req.stamp_s, req.sender, corrects, outcome, pose.x_m, pose.y_m,
+                                              pose.yaw_rad, rowmajor_of(cov), factor, shared, self.settings.fusion))
+
     def _answer_none(self, req: Seen) -> Send:
         f = self.filter
         pose, cov = (f.pose, f.cov) if f is not None else (Pose(0.0, 0.0, 0.0), (0.0,) * 6)
-        return Send(REPLY, req.sender, Answer(self.me, req.stamp_s, req.sender, "none", "none", pose.x_m, pose.y_m,
-                                              pose.yaw_rad, rowmajor_of(cov), rule=self.settings.fusion))
+        return self._reply(req, "none", "none", pose, cov)
 
     def _answer(self, req: Seen) -> list[Send]:
         tf = self.filter
@@ -707,9 +713,6 @@ class TimedAgentNode:
             at_t, late = tf.belief_at(t), True
             if at_t is None:  # before we started, or older than our history: the observer counts it
                 return out + [self._answer_none(req)]
-        if req.rule and req.rule != self.settings.fusion:
-            self._other_rule(req.sender, req.rule, observer=False)
-            return out + [self._answer_none(req)]
         observer_pose = Pose(req.x_m, req.y_m, req.yaw_rad)
         observer_cov = cov3_of(req.cov)
         if self._pairwise or req.factor:
@@ -722,22 +725,16 @@ class TimedAgentNode:
             shared = rule.shared()
             rule.given()
             rule.step_started()
-            return out + [Send(REPLY, req.sender, Answer(self.me, t, req.sender, "observer", "none", pose.x_m,
-                                                         pose.y_m, pose.yaw_rad, rowmajor_of(cov), shared=shared,
-                                                         rule=self.settings.fusion))]
+            return out + [self._reply(req, "observer", "none", pose, cov, shared=shared)]
         side = corrected_side(observer_cov, at_t[1], req.standing, self._standing(t))
         if side is Corrected.OBSERVER:
             pose, cov = at_t
-            return out + [Send(REPLY, req.sender, Answer(self.me, t, req.sender, "observer", "none", pose.x_m,
-                                                         pose.y_m, pose.yaw_rad, rowmajor_of(cov),
-                                                         rule=self.settings.fusion))]
+            return out + [self._reply(req, "observer", "none", pose, cov)]
         outcome = tf.filter.fuse_seen_by(observer_pose, observer_cov, req.range_m, req.bearing_rad)
         tf.corrected()
         self.counters.corrected_by_teammates += outcome is Outcome.FUSED
         self.counters.corrected_late += late and outcome is Outcome.FUSED
-        p = tf.pose
-        out.append(Send(REPLY, req.sender, Answer(self.me, t, req.sender, "target", outcome.value, p.x_m, p.y_m,
-                                                  p.yaw_rad, rowmajor_of(tf.cov), rule=self.settings.fusion)))
+        out.append(self._reply(req, "target", outcome.value, tf.pose, tf.cov))
         if self._work is None:
             out.append(self._estimate(tf.stamp_s))
         return out

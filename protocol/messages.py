@@ -185,6 +185,8 @@ MAX_INPUT_GAP_S = 600.0
 def within(limit: float, unit: str) -> Callable[[str, Any], float]:
     """A rule: a finite number of magnitude at most ``limit``."""
     def rule(name: str, value: Any) -> float:
+        if value.__class__ is float and -limit <= value <= limit:  # the common case; NaN fails it
+            return value
         value = finite(name, value)
         if abs(value) > limit:
             raise ProtocolError(f"{name} must be within +-{limit:g} {unit}, got {value}")
@@ -203,6 +205,8 @@ turn_rate = within(MAX_TURN_RATE_RADPS, "rad/s")
 
 def interval(name: str, value: Any) -> float:
     """A control's duration: 0 to MAX_INPUT_GAP_S."""
+    if value.__class__ is float and 0.0 <= value <= MAX_INPUT_GAP_S:  # the common case; NaN fails it
+        return value
     value = non_negative(name, value)
     if value > MAX_INPUT_GAP_S:
         raise ProtocolError(f"{name} must be at most {MAX_INPUT_GAP_S:g} s, got {value}")

@@ -243,21 +243,20 @@ def _in_time_order(rows: np.ndarray, name: str, report: ReadReport) -> np.ndarra
 def _one_run(rows: np.ndarray, name: str, report: ReadReport) -> np.ndarray:
     """A robot's sorted odometry, only its longest run with no gap over MAX_INPUT_GAP_S
     (the rest counted as stray): its agent would refuse whatever came after such a gap."""
-    first, end = longest_run_without_gap(rows[:, 0], MAX_INPUT_GAP_S)
-    if end - first == len(rows):
-        return rows
-    report.stray_stamps[name] = len(rows) - (end - first)
-    return rows[first:end]
+    return _keep(rows, *longest_run_without_gap(rows[:, 0], MAX_INPUT_GAP_S), name, report)
 
 
 def _within(rows: np.ndarray, first_s: float, last_s: float, name: str, report: ReadReport) -> np.ndarray:
     """The sorted rows stamped in [first_s, last_s]; the others counted as stray."""
-    lo = int(np.searchsorted(rows[:, 0], first_s, side="left"))
-    hi = int(np.searchsorted(rows[:, 0], last_s, side="right"))
-    if hi - lo == len(rows):
-        return rows
-    report.stray_stamps[name] = len(rows) - (hi - lo)
-    return rows[lo:hi]
+    return _keep(rows, int(np.searchsorted(rows[:, 0], first_s, side="left")),
+                 int(np.searchsorted(rows[:, 0], last_s, side="right")), name, report)
+
+
+def _keep(rows: np.ndarray, first: int, end: int, name: str, report: ReadReport) -> np.ndarray:
+    """rows[first:end]; the rows left out counted as stray stamps."""
+    if end - first < len(rows):
+        report.stray_stamps[name] = len(rows) - (end - first)
+    return rows[first:end]
 
 
 def _without_repeats(rows: np.ndarray, name: str, report: ReadReport) -> np.ndarray:

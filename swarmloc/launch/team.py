@@ -20,7 +20,7 @@ from protocol.session import wait_for_port
 from swarmloc.launch import children as argv_of
 from swarmloc.launch.supervisor import Child, spawn, stop_children, wait_for_token
 from swarmloc.launch.topology import Topology
-from swarmloc.viz.viewer import rerun_viewer_answers
+from swarmloc.viz.viewer import no_viewer_at, rerun_viewer_answers
 
 # The viewer may take as long as it needs to finish its recording, as long as it
 # gets on: it fails only when its status file shows no progress for this long.
@@ -65,8 +65,8 @@ def live_sink(rerun: str, connect_url: str) -> str | None:
     if rerun != "connect":
         return None
     if not rerun_viewer_answers(connect_url):
-        print(f"swarm: no Rerun viewer answers at {connect_url} (start one with `rerun`): the run goes on, "
-              "recorded to recording.rrd only", file=sys.stderr, flush=True)
+        print(f"swarm: {no_viewer_at(connect_url)}: the run goes on, recorded to recording.rrd only",
+              file=sys.stderr, flush=True)
     return connect_url
 
 

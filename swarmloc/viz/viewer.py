@@ -560,6 +560,11 @@ class NothingToLog(RuntimeError):
     """The viewer was given no sink that works: no file, and no live viewer answers."""
 
 
+def no_viewer_at(url: str) -> str:
+    """What to say when no Rerun viewer answers at ``url``."""
+    return f"no Rerun viewer answers at {url} (start one with `rerun`)"
+
+
 def rerun_viewer_answers(url: str) -> bool:
     """Whether something accepts TCP connections at a rerun+http://host:port/... URL."""
     import re
@@ -595,10 +600,8 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
         sinks.append(rr.GrpcSink(streaming))  # a live viewer: native, or `rerun --serve-web`
     elif connect_url is not None:
         if save is None:
-            raise NothingToLog(f"no Rerun viewer answers at {connect_url} (start one with `rerun`), and there is "
-                               "no --save: nothing to log to")
-        print(f"viewer: no Rerun viewer answers at {connect_url} (start one with `rerun`); not streaming",
-              file=log, flush=True)
+            raise NothingToLog(f"{no_viewer_at(connect_url)}, and there is no --save: nothing to log to")
+        print(f"viewer: {no_viewer_at(connect_url)}; not streaming", file=log, flush=True)
     if not sinks:
         raise NothingToLog("the viewer needs --save or a live viewer that answers")
     rec.set_sinks(*sinks, default_blueprint=blueprint(list(team)))
