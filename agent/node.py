@@ -134,6 +134,7 @@ class AgentCounters:
     late_steps: int = 0  # the next step's inputs were already waiting
     robot_detections: int = 0  # detections of teammates received
     rejected: int = 0  # invalid or misaddressed input
+    failed: int = 0  # inputs whose handling raised (a defect): dropped, the agent went on
     stale: int = 0  # replies or requests for a step no longer current
     dropped_inputs: int = 0  # inputs beyond max_buffered_steps
     too_far: int = 0  # inputs for a step beyond max_buffered_steps ahead: refused

@@ -6,7 +6,8 @@ for real-time deadlines, so the agent logic stays single-threaded and
 deterministic. Publishers are declared once.
 
 Bad input (undecodable bytes, an invalid message, a misaddressed one) is
-logged in one line, counted, and dropped; the agent carries on.
+logged in one line, counted, and dropped; the agent carries on. So is an
+input whose handling raised, which is a defect of ours (``rejections.FAILED``).
 """
 
 from __future__ import annotations
@@ -18,7 +19,9 @@ import signal
 import sys
 import threading
 import time
+import traceback
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -29,6 +32,7 @@ from agent.timed import DUTY, TimedAgentNode, TimedSettings
 from protocol.ids import SIMHUB
 from protocol.keys import Keys, Leaf
 from protocol.messages import End, Message, ProtocolError, WrongSender, decode
+from protocol import rejections as rj
 from protocol.rejections import Rejections
 from protocol.session import declare_publisher, direct
 
@@ -251,11 +255,11 @@ class AgentLoop:
                     self.wake.set()
                 return
             if kind == _OBSERVER:
-                out = node.observer_alive(key, now)
+                out = self._guarded(f"the observer {key!r} coming up", node.observer_alive, key, now)
             elif kind == _ALIVE:
-                out = node.peer_alive(key, now)
+                out = self._guarded(f"{key!r} coming up", node.peer_alive, key, now)
             elif kind == _LOST:
-                out = node.peer_lost(key, now)
+                out = self._guarded(f"{key!r} going away", node.peer_lost, key, now)
                 if key != node.me and key in node.team_set:
                     self._say(f"teammate {key} is gone; skipping its detections")
             else:
@@ -271,7 +275,7 @@ class AgentLoop:
                     self.exit_at_s = now + (_LINGER_S if node.busy else 0.0)
                     self.wake.set()
                     return
-                out = node.handle(msg, now)
+                out = self._guarded(f"a {msg.KIND} from {msg.sender!r}", node.handle, msg, now)
             self._send(out)
             deadline = self._next_wake_s()
             if deadline is not None and deadline < self.sleeping_until_s:
@@ -293,7 +297,7 @@ class AgentLoop:
         with self.lock:
             now = time.monotonic() if now_s is None else now_s
             if self.transport is not None:
-                self._send(self.node.tick(now))
+                self._send(self._guarded("a deadline", self.node.tick, now))
                 self.transport.send_due(now)
                 if self.status_path is not None and now >= self._next_status_s:
                     self._next_status_s = now + STATUS_EVERY_S
@@ -309,6 +313,20 @@ class AgentLoop:
             timeout = _MAX_SLEEP_S if deadline is None else max(0.0, min(_MAX_SLEEP_S, deadline - now))
             self.sleeping_until_s = now + timeout
         return timeout
+
+    def _guarded(self, what: str, handler: Callable[..., list[Send]], *args: Any) -> list[Send]:
+        """``handler(*args)``, or nothing if it raised: that is a defect of the agent, not of its input,
+        said (once per interval, with where it arose) and counted; the agent carries on with its next input.
+        What the handler had changed before it raised stays changed."""
+        try:
+            return handler(*args)
+        except Exception as exc:  # noqa: BLE001 -- one bad input must not end a robot's localization
+            self.node.counters.failed += 1
+            frame = traceback.extract_tb(exc.__traceback__)[-1]
+            where = f"{Path(frame.filename).name}:{frame.lineno}"
+            self.rejections.note(rj.FAILED, f"{what} raised {type(exc).__name__}: {exc} (at {where})",
+                                 time.monotonic())
+            return []
 
     def _next_wake_s(self) -> float | None:
         """The earliest of the node's deadline and the next held message's release."""

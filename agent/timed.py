@@ -143,6 +143,7 @@ class TimedCounters:
     too_far: int = 0  # inputs stamped more than MAX_INPUT_GAP_S after the filter: dropped
     duties_broken: int = 0  # --anchors schedule: duties during which our odometry showed motion
     rejected: int = 0
+    failed: int = 0  # inputs whose handling raised (a defect): dropped, the agent went on
     stale: int = 0  # answers to a Seen we no longer wait for
     dropped_inputs: int = 0
 

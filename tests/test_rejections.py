@@ -89,3 +89,38 @@ def test_far_future_stamps_never_take_a_place_in_a_timed_agents_buffer():
     assert node.counters.dropped_inputs == 0 and {kind for kind, _ in node.log} == {"too-far"}
     node.handle(Motion("a", 0.5, 0.1, 0.0), 0.0)  # the real input still has its place
     assert node.counters.inputs == 1 and node.filter.stamp_s == 0.5
+
+
+def test_an_input_whose_handling_raises_is_said_once_counted_and_the_agent_takes_its_next_inputs():
+    """In the process, an exception from the node went up into Zenoh's callback
+    thread: a traceback per message, and nothing said in the agent's report.
+    A defect reached by one kind of input now costs that input alone."""
+    import dataclasses
+
+    class Defective(AgentNode):
+        def _on_request(self, req, now_s):
+            raise ZeroDivisionError("float division by zero")
+
+    config = ScenarioConfig(steps=5, p=0.0)
+    sc = simulate(config, 4)
+    me = sc.steps[0].tick.stationary  # final at once, every step of the period: no partner needed
+    assert all(step.tick.stationary == me for step in sc.steps)
+    log = io.StringIO()
+    loop = AgentLoop(Defective(config.agent_settings(me, 4)), log)
+    transport = RecordingTransport()
+    loop.attach(transport)
+    for other in sc.team:
+        loop.process("alive", other, b"")
+    loop.process("msg", "prior", next(p for p in sc.priors if p.sender == me).encode())
+    asker = next(r for r in sc.team if r != me)
+    for _ in range(50):
+        loop.process("msg", "belief/request", BeliefRequest(asker, 0.05, 0, me, 1.0).encode())
+    for step in sc.steps:
+        mine = next(m for m in step.sensors() if m.sender == me)
+        loop.process("msg", "sensors", dataclasses.replace(mine, sent_s=0.0).encode())
+    lines = log.getvalue().splitlines()
+    assert len(lines) == 1, lines
+    assert lines[0].startswith(f"agent {me}: refused (failed): a belief_request from {asker!r} raised ZeroDivisionError")
+    assert "(at test_rejections.py:" in lines[0]
+    assert loop.rejections.counts == {"failed": 50} and loop.node.counters.failed == 50
+    assert [s.msg.step for s in transport.sent if s.channel == "estimate"] == list(range(len(sc.steps)))
