@@ -139,6 +139,7 @@ class AgentCounters:
     dropped_inputs: int = 0  # inputs beyond max_buffered_steps
     too_far: int = 0  # inputs for a step beyond max_buffered_steps ahead: refused
     lost_steps: int = 0  # steps whose inputs never came (paused, cut off): dead-reckoned, no estimate
+    lost_detections: int = 0  # real time: announced by a step's odometry, not come within the reply timeout
     missed_steps: int = 0  # missed while cut off, dead-reckoned from their odometry sent afterwards: no estimate
 
     @property
@@ -156,6 +157,7 @@ Sighting = tuple[str, float, float]
 class _StepInputs:
     odom: Odometry | Sensors | None = None  # the control of the step: v_mps, omega_radps, dt_s, stamp_s
     detections: list[Sighting] = field(default_factory=list)
+    given_up: bool = False  # real time: the detections still missing were waited for long enough
 
     @property
     def expected(self) -> int:
@@ -169,7 +171,7 @@ class _StepInputs:
         return self.odom.sent_s if isinstance(self.odom, Sensors) else 0.0
 
     def complete(self) -> bool:
-        return self.odom is not None and len(self.detections) >= self.expected
+        return self.odom is not None and (self.given_up or len(self.detections) >= self.expected)
 
 
 @dataclass
@@ -218,6 +220,8 @@ class AgentNode:
         self._announced_period = -1
         self._anchor_sent: Anchor | None = None  # our last anchor announcement, said again to a teammate back
         self._anchor_wait_since_s: float | None = None
+        # Real time: since when the next step's inputs are incomplete while it could go on (``_inputs_overdue``).
+        self._inputs_wait_since_s: float | None = None
         self._work: _StepWork | None = None
         self._last_estimate: Estimate | None = None  # the newest one published
         self._early_requests: list[BeliefRequest] = []
@@ -276,8 +280,8 @@ class AgentNode:
 
     @property
     def busy(self) -> bool:
-        """Whether a step is in hand (waiting for replies or the anchor)."""
-        return self._work is not None or self._anchor_wait_since_s is not None
+        """Whether a step is in hand (waiting for replies, the anchor, or inputs overdue)."""
+        return self._work is not None or self._anchor_wait_since_s is not None or self._inputs_wait_since_s is not None
 
     @property
     def ready(self) -> bool:
@@ -293,9 +297,10 @@ class AgentNode:
         """When ``tick`` next has something to do, or None."""
         if self._work is not None:
             return self._work.deadline_s
-        if self._anchor_wait_since_s is not None and self.settings.reply_timeout_s is not None:
-            return self._anchor_wait_since_s + self.settings.reply_timeout_s
-        return None
+        timeout = self.settings.reply_timeout_s
+        waits = [t + timeout for t in (self._anchor_wait_since_s, self._inputs_wait_since_s)
+                 if t is not None and timeout is not None]
+        return min(waits) if waits else None
 
     # --- inputs ------------------------------------------------------------
 
@@ -396,9 +401,13 @@ class AgentNode:
             for target in w.detections:
                 w.answers.setdefault(target, "timeout")
             return self._finalize(now_s)
-        if self._anchor_wait_since_s is not None and self.settings.reply_timeout_s is not None:
-            if now_s >= self._anchor_wait_since_s + self.settings.reply_timeout_s:
+        timeout = self.settings.reply_timeout_s
+        if self._anchor_wait_since_s is not None and timeout is not None:
+            if now_s >= self._anchor_wait_since_s + timeout:
                 return self._advance(now_s, anchor_timed_out=True)
+        if self._inputs_wait_since_s is not None and timeout is not None:
+            if now_s >= self._inputs_wait_since_s + timeout:
+                return self._advance(now_s, inputs_timed_out=True)
         return []
 
     def _ready_message(self) -> list[Send]:
@@ -495,7 +504,7 @@ class AgentNode:
 
     # --- one step ----------------------------------------------------------
 
-    def _advance(self, now_s: float, anchor_timed_out: bool = False) -> list[Send]:
+    def _advance(self, now_s: float, anchor_timed_out: bool = False, inputs_timed_out: bool = False) -> list[Send]:
         """Start every step whose inputs are complete, one after the other."""
         out: list[Send] = []
         while self._work is None and self.filter is not None:
@@ -508,7 +517,16 @@ class AgentNode:
                 out += self._skip_lost_steps(k, later)
                 continue
             if inputs is None or not inputs.complete():
-                break
+                if not self._inputs_overdue(k, inputs, now_s, inputs_timed_out):
+                    break
+                inputs_timed_out = False
+                if inputs is None or inputs.odom is None:
+                    later = self._first_complete_after(k)
+                    assert later is not None
+                    out += self._skip_lost_steps(k, later)
+                    continue
+                self._go_on_without_detections(k, inputs)
+            self._inputs_wait_since_s = None
             still = self.stationary_at(k)
             period = self.period_of(k)
             # A dead anchor will never announce itself: go on without it.
@@ -523,12 +541,39 @@ class AgentNode:
             anchor_timed_out = False
         return out
 
+    def _inputs_overdue(self, k: int, inputs: _StepInputs | None, now_s: float, timed_out: bool) -> bool:
+        """Whether step ``k``'s incomplete inputs are given up on: only in real time, only when the step could go
+        on without what is missing (its odometry came, or a later step's inputs are all here), and only once they
+        have been so for ``reply_timeout_s``. A sensor bridge that announces a detection it never sends, or loses
+        a step's odometry, then costs that step's detection or step, not every step after it."""
+        if self.settings.reply_timeout_s is None:
+            return False  # lockstep: every input comes, and waiting for it keeps the run deterministic
+        could_go_on = ((inputs is not None and inputs.odom is not None)
+                       or self._first_complete_after(k) is not None)
+        if not could_go_on:
+            self._inputs_wait_since_s = None
+            return False
+        if self._inputs_wait_since_s is None:
+            self._inputs_wait_since_s = now_s
+        return timed_out
+
+    def _go_on_without_detections(self, k: int, inputs: _StepInputs) -> None:
+        """Step ``k`` goes on with the detections that came; the ones its odometry announced and that did not
+        come are counted, and said (rate-limited, as an inconsistent input)."""
+        missing = inputs.expected - len(inputs.detections)
+        self.counters.lost_detections += missing
+        inputs.given_up = True
+        self.log.append((rj.INCONSISTENT, f"odometry for step {k} announced {inputs.expected} detections, "
+                                          f"{missing} of them did not come within {self.settings.reply_timeout_s:g} s: "
+                                          "the step went on without them"))
+
     def _first_complete_after(self, k: int) -> int | None:
         """The first step after ``k`` whose inputs are all here, if ``k`` has none at all.
 
-        Asked only after a cut (``rejoin``): a robot's inputs come in step
+        Asked after a cut (``rejoin``): a robot's inputs come in step
         order on one key, so when a later step's are here and none of ``k``'s,
-        those of ``k`` went out while we were cut off, and will never come."""
+        those of ``k`` went out while we were cut off, and will never come.
+        And in real time, of inputs overdue (``_inputs_overdue``)."""
         later = [j for j, inputs in self._inputs.items() if j > k and inputs.complete()]
         later += [j for j in self._missed if j > k]
         return min(later) if later else None

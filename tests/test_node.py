@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from agent.histogram import BIN_WIDTH
-from agent.node import REPLY, REQUEST, ANCHOR, AgentNode
+from agent.node import ANCHOR, ESTIMATE, REPLY, REQUEST, AgentNode
 from agent.ordering import may_fuse
 from protocol.messages import Anchor, Belief, BeliefRequest, Detection, Missed, Odometry, Refusal, Sensors
 from simhub.config import ScenarioConfig
@@ -270,6 +270,41 @@ def test_a_detection_delivered_twice_before_its_odometry_is_refused_and_the_step
     node.handle(Odometry(me, 0.1, 1, 0.2, 0.0, 0.05, 1), 0.0)
     assert node.done_step == 1
     assert node.counters.rejected == 2 and "the last 1 refused" in node.log[-1][1]
+
+
+@pytest.mark.parametrize("reply_timeout_s", [0.5, None], ids=["real-time", "lockstep"])
+def test_in_real_time_a_step_whose_inputs_never_all_come_goes_on_without_them(reply_timeout_s):
+    """A bridge that announced a detection it never sent, or lost one step's
+    odometry, held the agent at that step for the rest of the run. In real time
+    it now waits the reply timeout, then goes on without what is missing; in
+    lockstep it waits, as every input comes there."""
+    sc = simulate(dataclasses.replace(ScenarioConfig(), steps=5, p=0.0), seed=5)
+    me = sc.steps[0].tick.stationary  # final at once: no partner needed
+    assert all(step.tick.stationary == me for step in sc.steps)
+    node = AgentNode(settings_for(sc, me, reply_timeout_s=reply_timeout_s))
+    for other in sc.team:
+        node.peer_alive(other, 0.0)
+    node.handle(next(p for p in sc.priors if p.sender == me), 0.0)
+    estimates = lambda out: [s.msg.step for s in out if s.channel == ESTIMATE]  # noqa: E731
+
+    out = node.handle(Odometry(me, 0.05, 0, 0.2, 0.0, 0.05, 1), 0.0)  # its detection never comes
+    out += node.tick(0.4)
+    assert estimates(out) == [] and node.done_step == -1
+    out = node.tick(0.6)
+    if reply_timeout_s is None:
+        assert estimates(out) == [] and node.done_step == -1 and node.next_deadline_s() is None
+        return
+    assert estimates(out) == [0] and node.counters.lost_detections == 1
+    assert node.log[-1][0] == "inconsistent" and "did not come within 0.5 s" in node.log[-1][1]
+
+    # Step 1's inputs are lost; step 2's come. Still a wait first: they may be on their way.
+    out = node.handle(Sensors(me, 0.15, 2, 0.2, 0.0, 0.05, (), 0.0), 1.0)
+    assert estimates(out) == [] and node.next_deadline_s() == 1.5
+    out = node.tick(1.5)
+    assert estimates(out) == [2] and node.counters.lost_steps == 1 and node.next_deadline_s() is None
+    # Inputs that are only not here yet are no loss.
+    out = node.tick(10.0) + node.handle(Sensors(me, 0.2, 3, 0.2, 0.0, 0.05, (), 0.0), 10.0)
+    assert estimates(out) == [3] and node.counters.lost_steps == 1 and node.counters.lost_detections == 1
 
 
 def test_end_to_end_latency_runs_from_the_sensors_publication():
