@@ -27,13 +27,14 @@ from pathlib import Path
 
 from protocol.session import free_ports
 from swarmloc.viz.browser import chromium, time_until_shown
-from swarmloc.viz.web import optimize_recording, rerun_executable, serve, start_web_viewer, stop, viewer_url
+from swarmloc.viz.web import (optimize_recording, rerun_env, rerun_executable, serve, start_web_viewer, stop,
+                               viewer_url)
 
 SWARMLOC = str(Path(sys.executable).with_name("swarmloc"))
 
 
 def chunks(rrd: Path) -> int:
-    done = subprocess.run([rerun_executable(), "rrd", "stats", str(rrd)], capture_output=True, text=True)
+    done = subprocess.run([rerun_executable(), "rrd", "stats", str(rrd)], capture_output=True, text=True, env=rerun_env())
     out, err = done.stdout, done.stderr
     found = re.findall(r"^num_chunks = (\d[\d ]*)", out + err, flags=re.M)
     return max((int(n.replace(" ", "")) for n in found), default=-1)

@@ -358,3 +358,26 @@ def test_a_tick_draws_the_exchanges_of_its_steps_however_deep_the_traffic_queue(
     assert merged.drain(viewer.handle_message) == len(steps) * 3 + 2
     # Drawn at the step of the exchange, once that step is over, and then cleared.
     assert drawn_at == [85, 185]
+
+
+def test_a_rerun_viewer_we_start_has_its_usage_analytics_off_and_leaves_the_users_config_alone(tmp_path, monkeypatch):
+    """Without CI in the environment, the Rerun CLI wrote the user's
+    ~/.config/rerun/analytics.json with analytics on at its first start, and
+    queued an event. Ours read a config of their own that says off."""
+    import subprocess
+
+    from protocol.session import free_ports
+    from swarmloc.viz.web import rerun_env, rerun_executable, start_web_viewer, stop
+
+    home = tmp_path / "home"
+    home.mkdir()
+    for var in ("CI", "XDG_CONFIG_HOME", "XDG_CACHE_HOME", "FORCE_RERUN_ANALYTICS"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("HOME", str(home))
+    port = free_ports(1)[0]
+    proc = start_web_viewer(["--web-viewer-port", str(port)], [port])
+    stop(proc)
+    assert not (home / ".config" / "rerun").exists()
+    said = subprocess.run([rerun_executable(), "analytics", "config"], env=rerun_env(), capture_output=True, text=True,
+                          timeout=30)
+    assert said.returncode == 0 and json.loads(said.stdout[said.stdout.index("{"):])["analytics_enabled"] is False

@@ -10,8 +10,9 @@ lines between robots are the exchanges of the last two seconds of this
 anchor period, one per pair, by outcome; the events (anchor changes, refusals, gating, agents lost and
 back) go to a text log.
 
-Rerun's usage analytics are switched off by the project's set-up (and by
-CI=true); servers bind 127.0.0.1 only.
+The Rerun CLI processes we start (the web viewer, ``rrd optimize``) read a
+config of their own with usage analytics off (``web.rerun_env``); the SDK in
+this process sends none. Servers bind 127.0.0.1 only.
 """
 
 from __future__ import annotations

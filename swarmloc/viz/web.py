@@ -74,7 +74,24 @@ def rerun_executable() -> str:
     return found
 
 
-_RERUN_ENV = {"RERUN_TELEMETRY_ENABLED": "false"}
+def rerun_env() -> dict[str, str]:
+    """The environment of a Rerun CLI child: its usage analytics off, whatever the user's own Rerun config says.
+
+    The CLI reads whether to send them from ``$XDG_CONFIG_HOME/rerun/analytics.json``, which it creates, with
+    analytics on, the first time it runs (only ``CI`` in the environment stops that). Our children read a config
+    of their own, which ``rerun analytics disable`` wrote, so a user's own choice and file stay as they are."""
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "swarmloc" / "rerun-config"
+    env = {**os.environ, "XDG_CONFIG_HOME": str(base), "RERUN_TELEMETRY_ENABLED": "false"}
+    if not (base / "rerun" / "analytics.json").is_file():
+        try:
+            base.mkdir(parents=True, exist_ok=True)
+            subprocess.run([rerun_executable(), "analytics", "disable"], env=env, capture_output=True, timeout=30)
+        except (OSError, subprocess.SubprocessError) as exc:
+            raise ViewError(f"cannot switch Rerun's usage analytics off in {base} ({exc})") from None
+        if not (base / "rerun" / "analytics.json").is_file():
+            raise ViewError(f"rerun analytics disable wrote no config in {base}: Rerun's usage analytics "
+                            "would be on, so no Rerun viewer is started")
+    return env
 
 
 def start_web_viewer(args: list[str], ports: list[int], ready_timeout_s: float = 30.0,
@@ -84,7 +101,7 @@ def start_web_viewer(args: list[str], ports: list[int], ready_timeout_s: float =
     proc = subprocess.Popen(
         [rerun_executable(), "--serve-web", "--bind", bind, *args],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
-        start_new_session=True, env={**os.environ, **_RERUN_ENV},
+        start_new_session=True, env=rerun_env(),
     )
     for port in ports:
         if not wait_for_port(f"tcp/127.0.0.1:{port}", ready_timeout_s):
@@ -171,7 +188,7 @@ def optimize_recording(rrd: Path, timeout_s: float = OPTIMIZE_TIMEOUT_S) -> tupl
     before = rrd.stat().st_size
     try:
         done = subprocess.run([rerun_executable(), "rrd", "optimize", str(rrd), "-o", str(tmp)],
-                              capture_output=True, text=True, timeout=timeout_s, env={**os.environ, **_RERUN_ENV},
+                              capture_output=True, text=True, timeout=timeout_s, env=rerun_env(),
                               stdin=subprocess.DEVNULL)
     except subprocess.TimeoutExpired:
         tmp.unlink(missing_ok=True)
