@@ -323,6 +323,7 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--startup-timeout-s", type=_finite_float, default=120.0, metavar="S",
                          help="fail if no simhub comes within this long (default: 120)")
     collect.add_argument("--quiet", action="store_true", help="no progress bar")
+    collect.add_argument("--force", action="store_true", help="overwrite a run folder that already holds a summary")
     _add_run_mode_flags(collect)
     _add_scenario_flags(collect)
     add_zenoh_args(collect)
@@ -696,6 +697,7 @@ def _cmd_collect(args: argparse.Namespace, argv: Sequence[str]) -> int:
     keys = _keys(args)
     _positive(args, "startup_timeout_s", "speed")
     _non_negative_seed(args)
+    _check_out(args.out, args.force)
     req = CollectRequest(config, args.seed, args.out, _zenoh_options(args), keys.team, args.run_mode, args.speed,
                          args.scenario, args.startup_timeout_s, not args.quiet, ("swarmloc", *argv))
     return run_collect(req)

@@ -338,6 +338,23 @@ def test_collect_with_no_simhub_says_so_and_writes_no_summary(tmp_path):
     assert not (out / "summary.json").exists() and not (out / "run.json").exists()
 
 
+def test_collect_into_a_folder_that_holds_a_run_refuses_and_keeps_it(tmp_path):
+    """It deleted the earlier run's summary and reports before it tried to connect, and then failed."""
+    out = tmp_path / "run"
+    (out / "agents").mkdir(parents=True)
+    kept = {out / "summary.json": "{}", out / "simhub.json": "{}", out / "agents" / "r1.json": "{}"}
+    for path, text in kept.items():
+        path.write_text(text)
+    r = swarmloc("collect", "--out", str(out), "--team", "nobody-here", "--startup-timeout-s", "1", timeout=60)
+    assert r.returncode == 1 and r.stderr.splitlines() == [
+        f"swarmloc collect: error: {out} already holds a run (summary.json); pick another --out or add --force"]
+    assert all(path.read_text() == text for path, text in kept.items())
+    forced = swarmloc("collect", "--out", str(out), "--team", "nobody-here", "--startup-timeout-s", "1", "--force",
+                      timeout=60)
+    assert forced.stderr.splitlines()[-1] == "collect: no simhub came within 1 s"
+    assert not (out / "summary.json").exists() and not (out / "agents" / "r1.json").exists()
+
+
 @pytest.mark.parametrize("args, line", [
     (["sim", "--robot-ids", "a", "b"], "swarmloc sim: error: unrecognized arguments: b (see swarmloc sim --help)"),
     (["--bogus"], "swarmloc: error: unrecognized arguments: --bogus (see swarmloc --help)"),
