@@ -343,8 +343,9 @@ def build_parser() -> argparse.ArgumentParser:
     router = sub.add_parser(
         "router",
         help="run a Zenoh router (a Python session in router mode)",
-        description="A Zenoh router for many agents or several hosts. Agents then run with "
-                    "--mode client --connect tcp/<host>:<port>.",
+        description="A Zenoh router for many agents or several hosts. A team's processes reach it through "
+                    "the config files `swarmloc certs` writes (--zenoh-config FILE, router.json5 for this one); "
+                    "without TLS, with --mode client --connect tcp/<host>:<port>.",
     )
     add_zenoh_args(router, default_mode="router")
     router.add_argument("--config", dest="zenoh_config_alias", type=Path, metavar="FILE.json5",

@@ -363,3 +363,17 @@ def test_collect_into_a_folder_that_holds_a_run_refuses_and_keeps_it(tmp_path):
 def test_a_mistake_is_said_in_the_name_of_its_command_and_of_what_it_names(args, line):
     r = swarmloc(*args, timeout=60)
     assert r.returncode == 1 and r.stderr.splitlines() == [line]
+
+
+@pytest.mark.parametrize("flags, line", [
+    # It wrote a router that listens on 127.0.0.1 only, which no robot on another host reaches.
+    (["--router", "tls/10.0.0.5:7447"], "the router at tls/10.0.0.5:7447 is to be reached beyond loopback, but it "
+                                        "would listen on 127.0.0.1 only: add --allow-remote"),
+    (["--router", "tcp/7447"], "--router 'tcp/7447' is not an endpoint: use e.g. tls/10.0.0.5:7447"),
+    # Both went into every certificate's names.
+    (["--host", ""], "--host '' is neither a host name nor an address"),
+    (["--host", "bad name!"], "--host 'bad name!' is neither a host name nor an address")])
+def test_certs_refuses_a_team_its_robots_could_not_reach_or_name_in_one_line(tmp_path, flags, line):
+    r = swarmloc("certs", "--out", str(tmp_path / "team"), "--robot-ids", "r1,r2", *flags, timeout=60)
+    assert r.returncode == 1 and r.stderr.splitlines() == [f"swarmloc certs: error: {line}"]
+    assert not (tmp_path / "team").exists()

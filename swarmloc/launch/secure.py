@@ -10,6 +10,7 @@ started by hand or by compose would.
 
 from __future__ import annotations
 
+import re
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -17,7 +18,7 @@ from typing import Any
 from protocol.keys import Keys
 from protocol.ids import SIMHUB
 from protocol.security import ROUTER, Credentials, check_names, secure_entries, tls_endpoint
-from protocol.session import ZenohOptions, default_listen, endpoint_host_port, write_config_file
+from protocol.session import LOOPBACK_HOSTS, NetError, ZenohOptions, default_listen, endpoint_host_port, write_config_file
 from swarmloc.launch.pki import LOOPBACK_NAMES, make_team_credentials
 from swarmloc.launch.topology import Topology, plan_topology
 
@@ -71,6 +72,10 @@ def plan_network(team: tuple[str, ...], router: bool, viewer: bool, out: Path, k
         "certificates": str(folder), "ca": str(folder / "ca.pem")}
 
 
+# A DNS name (letters, digits, '-' and '.'), an IPv4 address, or an IPv6 one in brackets or not.
+_HOST_NAME = re.compile(r"[A-Za-z0-9](?:[A-Za-z0-9.-]{0,251}[A-Za-z0-9])?|\[?[0-9A-Fa-f:.]+\]?")
+
+
 def deployment_configs(folder: Path, keys: Keys, robots: tuple[str, ...], router_endpoint: str,
                        hosts: tuple[str, ...], allow_remote: bool) -> dict[str, Path]:
     """A team's files for processes started by hand or by compose, around one
@@ -79,8 +84,18 @@ def deployment_configs(folder: Path, keys: Keys, robots: tuple[str, ...], router
     the viewer and each robot. The router listens on that port on every
     interface with ``allow_remote`` (as in a container), else on loopback."""
     robots = check_names(robots)
-    endpoint = tls_endpoint(router_endpoint)
+    try:
+        endpoint_host_port(router_endpoint)
+    except NetError:
+        raise NetError(f"--router {router_endpoint!r} is not an endpoint: use e.g. tls/10.0.0.5:7447") from None
+    endpoint = tls_endpoint(router_endpoint)  # tcp/ is taken as tls/: a team's links are all TLS
     host, port = endpoint_host_port(endpoint)
+    for name in hosts:
+        if not _HOST_NAME.fullmatch(name):
+            raise NetError(f"--host {name!r} is neither a host name nor an address")
+    if host not in LOOPBACK_HOSTS and not allow_remote:
+        raise NetError(f"the router at {endpoint} is to be reached beyond loopback, but it would listen on "
+                       f"127.0.0.1 only: add --allow-remote")
     listen = f"tls/{'0.0.0.0' if allow_remote else '127.0.0.1'}:{port}"
     client = ZenohOptions("client", (), (endpoint,), allow_remote=allow_remote)
     options = {ROUTER: ZenohOptions("router", (listen,), (), allow_remote=allow_remote), SIMHUB: client,
