@@ -119,6 +119,30 @@ def secure_entries(creds: Credentials, keys: Keys, robots: Iterable[str]) -> dic
             "access_control": access_control(keys, robots)}
 
 
+# Where a config file that ``swarmloc certs`` (or a swarm) wrote says whose it is: Zenoh keeps ``metadata`` as given.
+IDENTITY_KEY = "metadata"
+
+
+def identity_entry(role: str, team: str) -> dict[str, Any]:
+    """The Zenoh setting that names the holder of a config file and its team, for ``check_identity``."""
+    return {IDENTITY_KEY: {"swarmloc": {"role": role, "team": team}}}
+
+
+def check_identity(metadata: Any, role: str, team: str | None, config_file: Path) -> None:
+    """SecurityError if a config file written for another process or team is used by ``role`` of ``team``: its
+    certificate would be another's, and the router's access control would drop all it sends, in silence.
+    A config file that names no holder (written by hand) is taken as it is."""
+    ours = metadata.get("swarmloc") if isinstance(metadata, dict) else None
+    if not isinstance(ours, dict):
+        return
+    if ours.get("role") != role:
+        raise SecurityError(f"{config_file} is the config file of {ours.get('role')!r}, not of {role!r}: "
+                            f"start {role} with its own (its certificate is in its name)")
+    if team is not None and ours.get("team") != team:
+        raise SecurityError(f"{config_file} is for team {ours.get('team')!r}, not {team!r}: give --team "
+                            f"{ours.get('team')} or the config file of team {team}")
+
+
 def tls_endpoint(endpoint: str) -> str:
     """``tcp/host:port`` as ``tls/host:port``; other endpoints as they are."""
     proto, sep, rest = endpoint.partition("/")

@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from protocol.security import IDENTITY_KEY, check_identity
+
 MODES = ("peer", "client", "router")
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "[::1]")
 DEFAULT_ROUTER_PORT = 7447
@@ -34,6 +36,10 @@ class ZenohOptions:
     config_file: Path | None = None
     allow_remote: bool = False
     extra: dict[str, Any] = field(default_factory=dict)  # raw key -> JSON value, for tests and tuning
+    # Who opens the session (a robot's id, simhub, viewer, launcher, router) and its team, if known: a config
+    # file that names another holder is refused (``protocol.security.check_identity``).
+    holder: str | None = None
+    team: str | None = None
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in MODES:
@@ -167,6 +173,9 @@ def zenoh_config(opts: ZenohOptions):
             conf = zenoh.Config.from_file(str(opts.config_file))
         except Exception as exc:  # zenoh raises ZError with the parser's text
             raise NetError(f"cannot load zenoh config {opts.config_file}: {zenoh_error_text(exc)}") from None
+        if opts.holder is not None:
+            check_identity(_setting(conf, IDENTITY_KEY), opts.holder, opts.team, opts.config_file)
+        _check_tls_files(_setting(conf, "transport/link/tls"), opts.config_file)
     else:
         conf = zenoh.Config()
     for key, value in config_entries(opts).items():
@@ -176,22 +185,42 @@ def zenoh_config(opts: ZenohOptions):
     return conf
 
 
-def _listen_endpoints(conf: Any, mode: str | None = None) -> list[str]:
-    """The endpoints a config listens on: those of ``mode`` if they are given per
-    mode, else of every mode."""
+def _setting(conf: Any, key: str) -> Any:
+    """One setting of a zenoh.Config as JSON values, or None."""
     try:
-        listen = json.loads(conf.get_json("listen/endpoints"))
-    except Exception:
-        return []
-    if isinstance(listen, dict):  # per-mode values
-        values = [listen.get(mode)] if mode is not None else list(listen.values())
+        return json.loads(conf.get_json(key))
+    except Exception:  # zenoh raises ZError for a key it does not hold
+        return None
+
+
+# The files Zenoh's TLS link reads, by their setting's name.
+_TLS_FILES = ("root_ca_certificate", "listen_certificate", "listen_private_key", "connect_certificate",
+              "connect_private_key")
+
+
+def _check_tls_files(tls: Any, config_file: Path) -> None:
+    """NetError if a TLS file the config names is not there. Zenoh reads it only as a link opens, and then says
+    only that it could not connect, after its whole timeout."""
+    for name in _TLS_FILES:
+        path = tls.get(name) if isinstance(tls, dict) else None
+        if path and not Path(path).is_file():
+            where = "" if Path(path).is_absolute() else f" (read from the folder this process runs in, {Path.cwd()})"
+            raise NetError(f"{config_file} names {name} {path}, which is not there{where}")
+
+
+def _endpoints(conf: Any, kind: str, mode: str | None = None) -> list[str]:
+    """The endpoints a config listens on or connects to (``kind``: listen, connect): those of ``mode`` if they are
+    given per mode, else of every mode."""
+    found = _setting(conf, f"{kind}/endpoints")
+    if isinstance(found, dict):  # per-mode values
+        values = [found.get(mode)] if mode is not None else list(found.values())
         return [str(e) for v in values if v for e in (v if isinstance(v, list) else [v])]
-    return [str(e) for e in listen or []]
+    return [str(e) for e in found or []]
 
 
 def _check_listen_loopback(conf: Any) -> None:
     """Refuse a config (from a file, or zenoh's defaults) that listens beyond loopback."""
-    for ep in _listen_endpoints(conf):
+    for ep in _endpoints(conf, "listen"):
         try:
             host, _ = endpoint_host_port(ep)
         except NetError:
@@ -231,12 +260,14 @@ def open_session(opts: ZenohOptions, runtime: str = ONE_THREAD_RUNTIME):
     ours = "ZENOH_RUNTIME" not in os.environ
     if ours:
         os.environ["ZENOH_RUNTIME"] = runtime  # read by Zenoh when its runtime starts
+    conf = None
     try:
-        return zenoh.open(zenoh_config(opts))
+        conf = zenoh_config(opts)
+        return zenoh.open(conf)
     except zenoh.ZError as exc:
-        where = ", ".join(opts.connect) or "(no endpoint)"
-        raise NetError(f"cannot open a zenoh {opts.mode or ''} session (connect: {where}): "
-                       f"{zenoh_error_text(exc)}") from None
+        mode = opts.mode or (_setting(conf, "mode") if conf is not None else None) or "peer"
+        where = ", ".join(_endpoints(conf, "connect") if conf is not None else opts.connect) or "none"
+        raise NetError(f"cannot open a zenoh {mode} session (connect: {where}): {zenoh_error_text(exc)}") from None
     finally:
         if ours:
             del os.environ["ZENOH_RUNTIME"]

@@ -15,8 +15,8 @@ from typing import TYPE_CHECKING, NoReturn, Sequence
 
 from agent.anchors import ANCHOR_POLICIES
 from agent.fusion import PAIRWISE
-from protocol.ids import IdError, validate_robot_id, validate_team
-from protocol.security import SecurityError
+from protocol.ids import SIMHUB, IdError, validate_robot_id, validate_team
+from protocol.security import ROUTER, SecurityError
 from protocol.keys import DEFAULT_TEAM
 from protocol.session import MODES, NetError, ZenohOptions
 from simhub.config import (
@@ -496,19 +496,21 @@ def _check_out(out: Path, force: bool) -> None:
         raise CliError(f"{out} already holds a run (summary.json); pick another --out or add --force")
 
 
-def _zenoh_options(args: argparse.Namespace, default_mode: str = "peer") -> ZenohOptions:
+def _zenoh_options(args: argparse.Namespace, default_mode: str = "peer", holder: str | None = None) -> ZenohOptions:
+    """The session of this command; ``holder``: who it is (a config file written for another is refused)."""
     mode = args.mode if args.mode is not None or args.zenoh_config is not None else default_mode
     try:
         return ZenohOptions(mode=mode, listen=tuple(args.listen), connect=tuple(args.connect),
-                            config_file=args.zenoh_config, allow_remote=args.allow_remote)
+                            config_file=args.zenoh_config, allow_remote=args.allow_remote, holder=holder,
+                            team=getattr(args, "team", None))
     except NetError as exc:
         raise CliError(str(exc)) from None
 
 
-def _session_opener(args: argparse.Namespace, default_mode: str = "peer"):
+def _session_opener(args: argparse.Namespace, default_mode: str = "peer", holder: str | None = None):
     from protocol.session import open_session
 
-    opts = _zenoh_options(args, default_mode)
+    opts = _zenoh_options(args, default_mode, holder)
     return lambda: open_session(opts)
 
 
@@ -639,7 +641,7 @@ def _cmd_agent(args: argparse.Namespace, argv: Sequence[str]) -> int:
         settings = config.agent_settings(args.id, args.seed, args.reply_timeout_s, _observers(args))
     realtime = settings.reply_timeout_s is not None
     faults = _faults(args, realtime, args.seed * 1000 + config.team.index(args.id))
-    run_agent(settings, _session_opener(args), keys, args.report, exit_with_parent=args.exit_with_parent,
+    run_agent(settings, _session_opener(args, holder=args.id), keys, args.report, exit_with_parent=args.exit_with_parent,
               faults=faults, status_path=args.status, persist_path=args.persist, resume_path=args.resume)
     return 0
 
@@ -661,7 +663,7 @@ def _cmd_simhub_log(args: argparse.Namespace) -> int:
     options = SimhubOptions(args.run_mode, args.speed, args.startup_timeout_s, args.barrier_timeout_s,
                             args.exit_with_parent, _observers(args))
     try:
-        run_log_player(_session_opener(args), keys, log, inputs, config, options, args.report)
+        run_log_player(_session_opener(args, holder=SIMHUB), keys, log, inputs, config, options, args.report)
     except SimhubError as exc:
         raise CliError(str(exc)) from None
     return 0
@@ -684,7 +686,7 @@ def _cmd_simhub(args: argparse.Namespace, argv: Sequence[str]) -> int:
     options = SimhubOptions(args.run_mode, args.speed, args.startup_timeout_s, args.barrier_timeout_s,
                             args.exit_with_parent, _observers(args), args.resume_after_step)
     try:
-        run_simhub(_session_opener(args), keys, config, args.seed, options, args.report)
+        run_simhub(_session_opener(args, holder=SIMHUB), keys, config, args.seed, options, args.report)
     except SimhubError as exc:
         raise CliError(str(exc)) from None
     return 0
@@ -699,7 +701,7 @@ def _cmd_collect(args: argparse.Namespace, argv: Sequence[str]) -> int:
     _positive(args, "startup_timeout_s", "speed")
     _non_negative_seed(args)
     _check_out(args.out, args.force)
-    req = CollectRequest(config, args.seed, args.out, _zenoh_options(args), keys.team, args.run_mode, args.speed,
+    req = CollectRequest(config, args.seed, args.out, _zenoh_options(args, holder="launcher"), keys.team, args.run_mode, args.speed,
                          args.scenario, args.startup_timeout_s, not args.quiet, ("swarmloc", *argv))
     return run_collect(req)
 
@@ -750,6 +752,7 @@ def _cmd_router(args: argparse.Namespace, argv: Sequence[str]) -> int:
             connect=tuple(args.connect),
             config_file=config_file,
             allow_remote=args.allow_remote,
+            holder=ROUTER,
         )
         run_router(opts, exit_with_parent=args.exit_with_parent)
     except NetError as exc:
@@ -774,7 +777,7 @@ def _cmd_viewer(args: argparse.Namespace, argv: Sequence[str]) -> int:
     landmarks = ({k: (v[0], v[1]) for k, v in read_landmark_file(args.landmark_file).items()}
                  if args.landmark_file is not None else landmark_positions(config))
     try:
-        run_viewer_process(_session_opener(args), keys, args.save, args.recording_id or str(uuid.uuid4()),
+        run_viewer_process(_session_opener(args, holder="viewer"), keys, args.save, args.recording_id or str(uuid.uuid4()),
                            serve=args.serve, connect_url=args.rerun_connect, exit_with_parent=args.exit_with_parent,
                            team=config.team, landmarks=landmarks, report_path=args.report, serve_info=args.serve_info,
                            optimize=not args.keep_chunks, status_path=args.status,

@@ -377,3 +377,29 @@ def test_certs_refuses_a_team_its_robots_could_not_reach_or_name_in_one_line(tmp
     r = swarmloc("certs", "--out", str(tmp_path / "team"), "--robot-ids", "r1,r2", *flags, timeout=60)
     assert r.returncode == 1 and r.stderr.splitlines() == [f"swarmloc certs: error: {line}"]
     assert not (tmp_path / "team").exists()
+
+
+def test_a_process_given_another_ones_config_or_a_config_whose_files_are_gone_says_so_in_one_line(tmp_path):
+    """Each of these waited in silence: another robot's certificate or another
+    team's name is dropped by the router's access control; a TLS file that is
+    not there made Zenoh say, after 10 s, only that it could not connect."""
+    team = tmp_path / "team"
+    assert swarmloc("certs", "--out", str(team), "--robot-ids", "r1,r2", timeout=60).returncode == 0
+    common = ["--robot-ids", "r1,r2", "--startup-timeout-s", "1"]
+    for argv, line in (
+            (["agent", "--id", "r2", "--robot-ids", "r1,r2", "--zenoh-config", str(team / "r1.json5")],
+             f"swarmloc agent: error: {team / 'r1.json5'} is the config file of 'r1', not of 'r2': start r2 with "
+             "its own (its certificate is in its name)"),
+            (["simhub", *common, "--team", "other", "--zenoh-config", str(team / "simhub.json5")],
+             f"swarmloc simhub: error: {team / 'simhub.json5'} is for team 'team', not 'other': give --team team "
+             "or the config file of team other"),
+            (["viewer", "--save", str(tmp_path / "x.rrd"), "--robot-ids", "r1,r2", "--zenoh-config",
+              str(team / "simhub.json5")],
+             f"swarmloc viewer: error: {team / 'simhub.json5'} is the config file of 'simhub', not of 'viewer': "
+             "start viewer with its own (its certificate is in its name)")):
+        r = swarmloc(*argv, timeout=60)
+        assert r.returncode == 1 and r.stderr.splitlines() == [line]
+    (team / "ca.pem").unlink()
+    r = swarmloc("agent", "--id", "r1", "--robot-ids", "r1,r2", "--zenoh-config", str(team / "r1.json5"), timeout=60)
+    assert r.returncode == 1 and r.stderr.splitlines() == [
+        f"swarmloc agent: error: {team / 'r1.json5'} names root_ca_certificate {team / 'ca.pem'}, which is not there"]

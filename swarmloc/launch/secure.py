@@ -17,7 +17,7 @@ from typing import Any
 
 from protocol.keys import Keys
 from protocol.ids import SIMHUB
-from protocol.security import ROUTER, Credentials, check_names, secure_entries, tls_endpoint
+from protocol.security import ROUTER, Credentials, check_names, identity_entry, secure_entries, tls_endpoint
 from protocol.session import LOOPBACK_HOSTS, NetError, ZenohOptions, default_listen, endpoint_host_port, write_config_file
 from swarmloc.launch.pki import LOOPBACK_NAMES, make_team_credentials
 from swarmloc.launch.topology import Topology, plan_topology
@@ -25,11 +25,14 @@ from swarmloc.launch.topology import Topology, plan_topology
 SECURITY_FOLDER = "security"
 
 
-def secure_options(opts: ZenohOptions, creds: Credentials, keys: Keys, robots: tuple[str, ...]) -> ZenohOptions:
-    """The same session over TLS, with mutual authentication and the team's access control."""
+def secure_options(opts: ZenohOptions, creds: Credentials, keys: Keys, robots: tuple[str, ...],
+                   role: str | None = None) -> ZenohOptions:
+    """The same session over TLS, with mutual authentication and the team's access control; ``role``, if given,
+    named in it as its holder (``protocol.security.check_identity``)."""
     listen = opts.listen or default_listen(opts.mode)
+    named = identity_entry(role, keys.team) if role is not None else {}
     return replace(opts, listen=tuple(map(tls_endpoint, listen)), connect=tuple(map(tls_endpoint, opts.connect)),
-                   extra={**opts.extra, **secure_entries(creds, keys, robots)})
+                   extra={**opts.extra, **secure_entries(creds, keys, robots), **named})
 
 
 def write_team_configs(folder: Path, options: dict[str, ZenohOptions], keys: Keys, robots: tuple[str, ...],
@@ -38,7 +41,7 @@ def write_team_configs(folder: Path, options: dict[str, ZenohOptions], keys: Key
     creds = make_team_credentials(folder, options, hosts)
     out = {}
     for name, opts in options.items():
-        path = write_config_file(secure_options(opts, creds[name], keys, robots), folder / f"{name}.json5")
+        path = write_config_file(secure_options(opts, creds[name], keys, robots, name), folder / f"{name}.json5")
         out[name] = ZenohOptions(mode=None, config_file=path, allow_remote=opts.allow_remote)
     return out
 
