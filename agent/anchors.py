@@ -32,7 +32,7 @@ from enum import Enum
 from typing import NamedTuple
 
 from agent.models import Cov3
-from protocol.schedule import Schedule
+from protocol.schedule import MAX_PERIODS, Schedule
 
 ANCHOR_POLICIES = ("schedule", "landmarks", "stationary", "none")
 
@@ -112,6 +112,11 @@ class DutyRoster:
             raise ValueError(f"duty_s must be > 0, got {duty_s}")
         self.schedule = Schedule(seed, team, 1)
         self.duty_s = duty_s
+
+    @property
+    def end_s(self) -> float:
+        """Where the schedule ends (``protocol.schedule.MAX_PERIODS`` duties from stamp 0)."""
+        return MAX_PERIODS * self.duty_s
 
     def duty(self, index: int) -> Duty:
         return Duty(index, self.schedule.stationary_at(index), index * self.duty_s, (index + 1) * self.duty_s)

@@ -91,6 +91,9 @@ class AgentSettings:
     reply_timeout_s: float | None = None
     # Inputs held for future steps at most; more means the agent is hopelessly behind.
     max_buffered_steps: int = 1000
+    # Back from a cut, inputs are taken this many steps ahead at most (some 80 minutes at 20 Hz): the agent
+    # predicts through every step it missed, so a forged step far ahead would hold it for hours.
+    max_jump_steps: int = 100_000
     # Observers (launcher, viewer) whose tokens must be seen before Ready: then our
     # estimates reach them from the first step.
     observers: tuple[str, ...] = ()
@@ -422,18 +425,27 @@ class AgentNode:
         out = self._ready_message() if self.ready else []
         return out + self._advance(now_s)
 
+    def _too_far(self, msg: Message, k: int, rejoining: bool = False) -> bool:
+        """Whether step ``k`` of ``msg`` is too far ahead to be taken: then counted and said.
+
+        Kept, an input far ahead would take the place of a real one; refused, the buffer's window always has room
+        for every step it covers. Back from a cut the team may be far ahead, so the window is then
+        ``max_jump_steps``."""
+        window = self.settings.max_jump_steps if rejoining or self._rejoining else self.settings.max_buffered_steps
+        if k <= self.done_step + window:
+            return False
+        self.counters.too_far += 1
+        self.log.append((rj.TOO_FAR, f"{msg.KIND} for step {k} is more than {window} steps ahead of step "
+                                     f"{self.done_step}"))
+        return True
+
     def _inputs_of(self, msg: Sensors | Odometry | Detection) -> _StepInputs | None:
         """The buffer of the step ``msg`` belongs to, or None if it is stale or too far ahead."""
         k = msg.step
         if k <= self.done_step or (self._work is not None and k == self._work.step):
             self.counters.stale += 1
             return None
-        if k > self.done_step + self.settings.max_buffered_steps and not self._rejoining:
-            # Kept, it would take the place of a real input: refused, so the window
-            # below always has room for every step it covers.
-            self.counters.too_far += 1
-            self.log.append((rj.TOO_FAR, f"{msg.KIND} for step {k} is more than {self.settings.max_buffered_steps} "
-                                         f"steps ahead of step {self.done_step}"))
+        if self._too_far(msg, k):
             return None
         inputs = self._inputs.get(k)
         if inputs is None:
@@ -486,6 +498,8 @@ class AgentNode:
         us for those steps are kept; the others are dead-reckoned in turn."""
         if msg.sender != self.me:
             return self._reject(rj.MISADDRESSED, f"{msg.KIND} of {msg.sender!r} sent to {self.me!r}")
+        if self._too_far(msg, msg.first_step + len(msg.controls) - 1, rejoining=True):
+            return []
         self._rejoining = True  # the steps after these may be far ahead of ours
         busy = self._work.step if self._work is not None else -1
         for j, control in enumerate(msg.controls, start=msg.first_step):
@@ -494,6 +508,8 @@ class AgentNode:
         return self._advance(now_s)
 
     def _on_anchor(self, msg: Anchor, now_s: float) -> list[Send]:
+        if self._too_far(msg, msg.step):  # before the schedule is asked: it counts its periods from the first
+            return []
         if msg.sender != self.stationary_at(msg.step) or msg.period != self.period_of(msg.step):
             return self._reject(rj.OFF_SCHEDULE, f"anchor from {msg.sender!r} for step {msg.step} does not match the schedule")
         self._anchors[msg.period] = (msg.x_m, msg.y_m)

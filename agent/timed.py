@@ -317,6 +317,10 @@ class TimedAgentNode:
     def _on_prior(self, msg: Prior, now_s: float) -> list[Send]:
         if msg.sender != self.me:
             return self._reject(rj.MISADDRESSED, f"prior of {msg.sender!r} sent to {self.me!r}")
+        if self.duties is not None and not abs(msg.stamp_s) < self.duties.roster.end_s:
+            return self._reject(rj.TOO_FAR, f"prior stamped {msg.stamp_s:g} s: --anchors schedule counts stamps "
+                                            f"from the team's start, and its duties end at {self.duties.roster.end_s:g} s "
+                                            "(a Unix-time clock?)")
         if self.filter is None:
             s = self.settings
             rule = PairwiseFactors(self.me, s.team) if self._pairwise else make_rule(s.fusion, cov3_of(msg.cov))

@@ -138,6 +138,8 @@ def covariance(name: str, value: Any) -> tuple[float, ...]:
             c = tuple(finite(f"{name}[{k}]", v) for k, v in enumerate(c))  # converts, or says which is bad
             break
     a00, a01, a02, a10, a11, a12, a20, a21, a22 = c
+    if not (a00 <= MAX_VARIANCE and a11 <= MAX_VARIANCE and a22 <= MAX_VARIANCE):
+        raise ProtocolError(f"{name} holds a variance above {MAX_VARIANCE:g}: ({a00}, {a11}, {a22})")
     if not (a01 == a10 and a02 == a20 and a12 == a21):  # as filters send them; else within rounding
         for i, j in ((0, 1), (0, 2), (1, 2)):
             a, b = c[3 * i + j], c[3 * j + i]
@@ -199,6 +201,13 @@ def within(limit: float, unit: str) -> Callable[[str, Any], float]:
 # squares a filter takes of it could overflow.
 MAX_COORDINATE_M = 1e9
 coordinate = within(MAX_COORDINATE_M, "m")
+# A stamp is within some 3000 years of its clock's zero (Unix time, or the team's start): further is a fault,
+# and a grid of samples or duties counted from it would not fit an integer.
+MAX_STAMP_S = 1e11
+stamp = within(MAX_STAMP_S, "s")
+# No variance is larger than the square of the largest coordinate: one that is says nothing a filter can use,
+# and the products a check of positive definiteness takes of it would overflow.
+MAX_VARIANCE = MAX_COORDINATE_M ** 2
 speed = within(MAX_SPEED_MPS, "m/s")
 turn_rate = within(MAX_TURN_RATE_RADPS, "rad/s")
 
@@ -227,7 +236,7 @@ def controls(name: str, value: Any) -> tuple[tuple[float, float, float, float], 
         if not isinstance(c, (list, tuple)) or len(c) != 4:
             raise ProtocolError(f"{name}[{n}] must be [stamp_s, v_mps, omega_radps, dt_s]")
         try:
-            out.append((finite("stamp_s", c[0]), speed("v_mps", c[1]), turn_rate("omega_radps", c[2]),
+            out.append((stamp("stamp_s", c[0]), speed("v_mps", c[1]), turn_rate("omega_radps", c[2]),
                         interval("dt_s", c[3])))
         except ProtocolError as exc:
             raise ProtocolError(f"{name}[{n}].{exc}") from None
@@ -274,6 +283,7 @@ Sightings = Annotated[tuple[tuple[str, float, float], ...], sightings]
 Controls = Annotated[tuple[tuple[float, float, float, float], ...], controls]
 Numbers = Annotated[tuple[float, ...], numbers]
 Coordinate = Annotated[float, coordinate]
+Stamp = Annotated[float, stamp]
 Speed = Annotated[float, speed]
 TurnRate = Annotated[float, turn_rate]
 Interval = Annotated[float, interval]
@@ -332,7 +342,7 @@ class Message:
 
     KIND: ClassVar[str] = ""
     sender: SenderId
-    stamp_s: Float
+    stamp_s: Stamp
 
     def __post_init__(self) -> None:
         for name, rule in field_rules(type(self)):
@@ -668,7 +678,7 @@ class Duty(Message):
     ``end_s`` (``--anchors schedule``). Published when the previous duty starts."""
 
     KIND: ClassVar[str] = "duty"
-    end_s: Float
+    end_s: Stamp
 
     def check(self) -> None:
         if not self.end_s > self.stamp_s:

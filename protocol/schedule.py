@@ -24,6 +24,11 @@ _PICKS: dict[tuple[int, int], list[int]] = {}
 _PICKS_LOCK = threading.Lock()
 
 
+# The schedule's length in periods: each pick needs the one before, so period q costs q hashes once (about
+# a second and 8 MB for the last one). Some 58 days of the paper's 5 s periods, 116 of 10 s duties.
+MAX_PERIODS = 10**6
+
+
 def _anchor_index(seed: int, n_robots: int, period: int) -> int:
     with _PICKS_LOCK:
         picks = _PICKS.setdefault((seed, n_robots), [_draw(seed, 0, n_robots)])
@@ -44,6 +49,8 @@ def stationary_robot(seed: int, step: int, team: Sequence[str], period_steps: in
         raise ValueError(f"period_steps must be >= 1, got {period_steps}")
     if not team:
         raise ValueError("team is empty")
+    if step // period_steps >= MAX_PERIODS:
+        raise ValueError(f"step {step} is in period {step // period_steps}, past the schedule's {MAX_PERIODS}")
     if len(team) == 1:
         return team[0]
     return team[_anchor_index(seed, len(team), step // period_steps)]

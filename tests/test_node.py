@@ -481,6 +481,29 @@ def test_far_future_inputs_are_refused_and_cannot_crowd_out_the_real_ones():
     assert node.done_step == config.steps - 1  # every real step was taken
 
 
+def test_an_anchor_or_missed_steps_far_ahead_are_refused_before_they_cost_anything():
+    """An Anchor for step 1e15 made the schedule hash every period up to it, and a
+    Missed from step 1e15 made the agent predict through every step up to it:
+    either held the agent for ever. Back from a cut, a jump is taken up to
+    max_jump_steps, and no further."""
+    config = ScenarioConfig(steps=5, p=0.0)
+    sc = simulate(config, 1)
+    node = AgentNode(config.agent_settings("r2", 1))
+    for other in sc.team:
+        node.peer_alive(other, 0.0)
+    node.handle(next(p for p in sc.priors if p.sender == "r2"), 0.0)
+    far = 10**15
+    node.handle(Anchor("r1", 0.0, far, far // config.period_steps, 0.0, 0.0), 0.0)
+    node.handle(Missed("r2", 0.0, far, ((0.0, 0.2, 0.0, 0.05),)), 0.0)
+    node.rejoin()
+    node.handle(Sensors("r2", 0.0, far, 0.2, 0.0, 0.05, (), 0.0), 0.0)
+    assert node.counters.too_far == 3 and [kind for kind, _ in node.log] == ["too-far"] * 3
+    jump = node.settings.max_jump_steps
+    assert "more than 100000 steps ahead" in node.log[-1][1] and jump == 100_000
+    node.handle(Sensors("r2", 0.0, jump - 1, 0.2, 0.0, 0.05, (), 0.0), 0.0)  # within the jump: taken
+    assert node.counters.lost_steps == jump - 1 and node.done_step == jump - 2  # the step waits for its anchor
+
+
 def test_a_belief_nobody_asked_for_is_dropped_counted_and_said():
     config = ScenarioConfig(steps=10, p=0.0)
     scenario = simulate(config, 1)

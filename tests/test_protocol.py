@@ -16,7 +16,9 @@ from protocol.messages import (
     MAX_INPUT_GAP_S,
     MAX_MISSED_STEPS,
     MAX_SPEED_MPS,
+    MAX_STAMP_S,
     MAX_TURN_RATE_RADPS,
+    MAX_VARIANCE,
     MAX_SHARED_NUMBERS,
     MESSAGE_TYPES,
     SCHEMA_MAJOR,
@@ -185,6 +187,26 @@ def test_a_position_beyond_a_million_kilometres_is_refused(msg):
         decode(_bad({**data, key: -MAX_COORDINATE_M}))
         with pytest.raises(ProtocolError, match=f"{key} must be within"):
             decode(_bad({**data, key: 1.7e308}))
+
+
+@pytest.mark.parametrize("msg", EXAMPLES, ids=lambda m: m.KIND)
+def test_a_stamp_beyond_three_thousand_years_or_a_variance_beyond_a_coordinates_square_is_refused(msg):
+    """A Prior stamped 1.7e308 s raised OverflowError in a time-stamped agent as it
+    counted its grid from it; a variance of 1e200 overflowed the check of positive
+    definiteness, and a covariance of 1e300 the agent's next prediction."""
+    data = _map(msg)
+    decode(_bad({**data, "stamp_s": -MAX_STAMP_S}))
+    with pytest.raises(ProtocolError, match="stamp_s must be within"):
+        decode(_bad({**data, "stamp_s": 1.7e308}))
+    for key in [k for k in ("cov", "observer_cov") if k in data]:
+        for k, variance in ((0, MAX_VARIANCE), (8, MAX_VARIANCE)):
+            cov = [0.0] * 9
+            cov[0] = cov[4] = cov[8] = 1.0
+            cov[k] = variance
+            decode(_bad({**data, key: cov}))
+            cov[k] = 1e200
+            with pytest.raises(ProtocolError, match=f"{key} holds a variance above"):
+                decode(_bad({**data, key: cov}))
 
 
 def test_a_belief_seen_and_answer_name_their_senders_fusion_rule_and_an_older_sender_names_none():

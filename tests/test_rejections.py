@@ -44,17 +44,20 @@ def test_a_flood_of_bad_messages_is_one_log_line_and_every_one_counted():
     assert sc.team  # the scenario the settings came from
 
 
-def test_a_belief_at_the_largest_float_is_degenerate_counted_and_the_agent_goes_on():
-    """A valid-looking Belief whose variances are 1.797e308 once raised in the
-    agent's callback and silenced the team. Every belief of this run is such
-    a one: each update is skipped and counted, and every step is finished."""
+def test_a_belief_at_the_largest_variance_the_protocol_takes_leaves_every_step_finished_and_finite():
+    """A valid-looking Belief whose variances were 1.797e308 once raised in the
+    agent's callback and silenced the team; such a one is now refused on decode
+    (tests/test_protocol.py). Every belief of this run is at the largest
+    variance the protocol takes: no agent raises, every step is finished, and
+    every estimate is finite."""
     import dataclasses
 
     import numpy as np
 
     from agent.node import Send
+    from protocol.messages import MAX_VARIANCE
 
-    huge = (1.797e308, 0.0, 0.0, 0.0, 1.797e308, 0.0, 0.0, 0.0, 1.797e308)
+    huge = (MAX_VARIANCE, 0.0, 0.0, 0.0, MAX_VARIANCE, 0.0, 0.0, 0.0, MAX_VARIANCE)
 
     class Tampering(FakeBus):
         def _route(self, sender, out, now_s=0.0):
@@ -68,7 +71,7 @@ def test_a_belief_at_the_largest_float_is_degenerate_counted_and_the_agent_goes_
     for k in range(len(sc.steps)):
         bus.step(sc, k)
     counters = [n.counters for n in bus.nodes.values()]
-    assert sum(c.degenerate for c in counters) > 0 and sum(c.fused for c in counters) == 0
+    assert sum(c.robot_detections for c in counters) > 0
     assert all(n.done_step == len(sc.steps) - 1 for n in bus.nodes.values())
     assert all(np.isfinite([e.x_m, e.y_m, *e.cov]).all() for e in bus.estimates.values())
 

@@ -57,3 +57,12 @@ def test_the_schedule_value_is_the_function_and_knows_its_periods():
         Schedule(3, TEAM, 0)
     with pytest.raises(ValueError):
         Schedule(3, (), 10)
+
+
+def test_a_step_past_the_schedules_last_period_is_an_error_not_a_hash_of_every_period_before_it():
+    from protocol.schedule import MAX_PERIODS, stationary_robot
+
+    team = ("a", "b", "c")
+    with pytest.raises(ValueError, match="past the schedule's 1000000"):
+        stationary_robot(0, MAX_PERIODS * 100, team, 100)
+    assert stationary_robot(0, 10**5 * 100, team, 100) in team  # a long run's period is still computed

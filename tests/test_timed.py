@@ -390,6 +390,20 @@ def test_a_live_robot_answers_once_its_own_inputs_reach_the_stamp_and_times_out_
                     10.3) == [] and a.counters.stale == 1
 
 
+def test_under_the_schedule_a_prior_on_a_unix_time_clock_is_refused_in_one_line_and_a_good_one_taken():
+    """A Prior stamped 1.7e9 s (Unix time) made the agent hash the schedule's
+    1.7e8 duties before its first one: minutes and gigabytes, then once more at
+    each duty. The schedule counts stamps from the team's start."""
+    cov = rowmajor_of((0.01, 0, 0, 0.01, 0, 0.01))
+    node = TimedAgentNode(TimedSettings("a", ("a", "b", "c"), "schedule"))
+    assert node.handle(Prior("a", 1.7e9, 0, 0.0, 0.0, 0.0, cov), 0.0) == []
+    assert node.filter is None and node.counters.rejected == 1
+    assert node.log == [("too-far", "prior stamped 1.7e+09 s: --anchors schedule counts stamps from the team's "
+                                    "start, and its duties end at 1e+07 s (a Unix-time clock?)")]
+    out = node.handle(Prior("a", 0.0, 0, 0.0, 0.0, 0.0, cov), 0.0)
+    assert node.filter is not None and [s.channel for s in out].count(DUTY) == 1
+
+
 def test_under_the_schedule_an_agent_announces_its_duties_and_warns_once_when_it_breaks_one():
     from agent.anchors import DutyRoster
 
@@ -426,7 +440,7 @@ def test_a_jump_in_the_clock_is_refused_or_bounded_not_a_flood():
     node = TimedAgentNode(TimedSettings("a", ("a",), "none"))
     node.handle(Prior("a", 0.0, 0, 0.0, 0.0, 0.0, rowmajor_of((0.01, 0, 0, 0.01, 0, 0.01))), 0.0)
     node.handle(Motion("a", 0.05, 0.1, 0.0), 0.0)
-    out = node.handle(Motion("a", 1e200, 0.1, 0.0), 0.0)  # a clock gone wrong
+    out = node.handle(Motion("a", 1e10, 0.1, 0.0), 0.0)  # a clock gone wrong
     assert out == [] and node.counters.too_far == 1 and node.filter.stamp_s == 0.05 and len(node.log) == 1
     out = node.handle(Motion("a", MAX_INPUT_GAP_S - 1.0, 0.1, 0.0), 0.0)  # a long gap, still taken
     assert node.filter.stamp_s == MAX_INPUT_GAP_S - 1.0
