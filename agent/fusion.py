@@ -277,6 +277,9 @@ class SplitCovarianceIntersection:
     ) -> Correction:
         if len(partner_shared) != 6:
             raise ValueError(f"split-ci needs the partner's independent covariance (6 numbers), got {len(partner_shared)}")
+        if not (is_psd3(*partner_shared) and is_psd3(*_mix(partner_shared, -1.0, partner_cov))):
+            # No split of the partner's covariance: fused, its dependent part would make ours indefinite.
+            return Correction(own_pose, own_cov, Outcome.DEGENERATE, math.nan)
         own_ind = self.independent
         partner_ind = position_block(partner_shared)  # type: ignore[arg-type]
         c = _intersect(own_pose, _mix(own_ind, -1.0, own_cov), own_ind, partner_pose,  # type: ignore[arg-type]

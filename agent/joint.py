@@ -97,7 +97,10 @@ def joseph_update(
     s = h @ ph_t + r
     if not (np.isfinite(s).all() and positive_definite(s)):
         return Outcome.DEGENERATE, float("nan")
-    s_inv = np.linalg.inv(s)
+    try:
+        s_inv = np.linalg.inv(s)
+    except np.linalg.LinAlgError:  # positive definite by its minors, singular in floating point
+        return Outcome.DEGENERATE, float("nan")
     nis = float(innovation @ s_inv @ innovation)
     if not np.isfinite(nis):
         return Outcome.DEGENERATE, nis

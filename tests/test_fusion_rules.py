@@ -114,6 +114,17 @@ def test_split_ci_refuses_a_partner_that_shares_no_independent_part():
         raise AssertionError("split-ci fused without the partner's independent part")
 
 
+def test_split_ci_takes_no_partner_whose_independent_part_is_not_within_its_covariance():
+    """An Answer whose independent part exceeded its covariance was fused: the
+    partner's dependent part, cov - shared, was indefinite, and so, later, was ours."""
+    own_ind = (0.01, 0.0, 0.0, 0.02, 0.0, 0.004)
+    for partner_ind in ((0.3, 0.0, 0.0, 0.01, 0.0, 0.01),  # larger than the partner's covariance
+                        (0.01, 0.0, 0.0, -0.01, 0.0, 0.01)):  # not a covariance
+        rule = SplitCovarianceIntersection(own_ind)
+        got = rule.fuse(OBSERVER, OBSERVER_COV, PARTNER, PARTNER_COV, partner_ind, *_z(), VAR_R, VAR_B, NO_GATE)
+        assert got.outcome is Outcome.DEGENERATE and got.cov == OBSERVER_COV and rule.independent == own_ind
+
+
 def _pairwise(robot_id: str, pose: Pose, cov: tuple[float, ...], team: tuple[str, ...]) -> RobotFilter:
     return RobotFilter(robot_id, pose, cov, gate_nis=NO_GATE, fusion=PairwiseFactors(robot_id, team))
 
@@ -185,6 +196,23 @@ def test_a_pair_whose_factors_disagree_is_updated_as_uncorrelated_and_agrees_aga
     again = pair_update(f["r1"].pose, f["r1"].cov, factors_of(f["r1"])["r2"], f["r2"].pose, f["r2"].cov,
                         factors_of(f["r2"])["r1"], *_z(), VAR_R, VAR_B, NO_GATE)
     assert again.outcome is Outcome.FUSED and not again.factors_disagreed
+
+
+def test_a_factor_carried_past_what_a_float_holds_is_taken_as_no_correlation_not_kept_as_nan():
+    """A prior all but singular (1e-200) made S_ii+ S_ii^-1 some 1e200: the
+    factors it carried overflowed to NaN, and every later update with those
+    teammates, and every Answer carrying them, failed."""
+    from agent.pairwise import PairUpdate
+
+    team = ("r1", "r2", "r3")
+    f = _pairwise("r1", OBSERVER, OBSERVER_COV, team)
+    factors_of(f)["r3"] = np.full((3, 3), 1e200)
+    tiny = tuple(1e-200 * v for v in OBSERVER_COV)
+    cross = np.full((3, 3), 0.001)
+    apply_pair_update(f, PairUpdate(Outcome.FUSED, (OBSERVER, OBSERVER_COV), (PARTNER, PARTNER_COV), cross,
+                                    (tiny, PARTNER_COV)), "r2", observer=True)
+    assert np.array_equal(factors_of(f)["r3"], np.zeros((3, 3)))
+    assert np.array_equal(factors_of(f)["r2"], cross)
 
 
 def test_a_landmark_or_a_prediction_moves_the_pairwise_factors_exactly():
