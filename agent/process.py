@@ -43,6 +43,9 @@ _LINGER_S = 0.5
 # A simhub that vanished without ending the run (we were paused, or the
 # network failed) is waited for this long before the agent gives up.
 REJOIN_S = 60.0
+# A simhub's token may go before its End reaches us (another key, through a router): the agent says it waits
+# for a simhub gone without an End only once it has been so for this long.
+_END_GRACE_S = 1.0
 # The main thread's longest sleep: how soon it sees a stop or a lost launcher.
 _MAX_SLEEP_S = 0.5
 # How often an agent with a status file rewrites it.
@@ -222,6 +225,7 @@ class AgentLoop:
         self.simhub_seen = False
         self.exit_at_s: float | None = None  # set when the run ends, or the simhub is lost
         self.waiting_for_simhub = False  # lost without an End: it may come back
+        self._gone_unsaid_since_s: float | None = None  # lost, and not said yet (``_END_GRACE_S``)
         self.rejections = Rejections(self._say)
         self.status_path: Path | None = None  # rewritten every STATUS_EVERY_S while running
         self._next_status_s = 0.0
@@ -245,13 +249,14 @@ class AgentLoop:
                     if self.waiting_for_simhub:
                         self.waiting_for_simhub = False
                         self.exit_at_s = None
-                        self._say("the simhub is back: rejoining")
+                        if self._gone_unsaid_since_s is None:
+                            self._say("the simhub is back: rejoining")
+                        self._gone_unsaid_since_s = None
                         self._send(node.rejoin())
                 elif self.simhub_seen and self.exit_at_s is None:
-                    self._say(f"the simhub is gone without ending the run (a pause, or the network): "
-                              f"waiting up to {REJOIN_S:g} s for it")
                     self.waiting_for_simhub = True
                     self.exit_at_s = now + REJOIN_S
+                    self._gone_unsaid_since_s = now
                     self.wake.set()
                 return
             if kind == _OBSERVER:
@@ -272,6 +277,7 @@ class AgentLoop:
                 if isinstance(msg, End) and msg.sender == SIMHUB:
                     self._say(f"the simhub ended the run after {msg.inputs} inputs: finishing and exiting")
                     self.waiting_for_simhub = False
+                    self._gone_unsaid_since_s = None
                     self.exit_at_s = now + (_LINGER_S if node.busy else 0.0)
                     self.wake.set()
                     return
@@ -296,6 +302,10 @@ class AgentLoop:
         """
         with self.lock:
             now = time.monotonic() if now_s is None else now_s
+            if self._gone_unsaid_since_s is not None and now >= self._gone_unsaid_since_s + _END_GRACE_S:
+                self._gone_unsaid_since_s = None
+                self._say(f"the simhub is gone without ending the run (a pause, or the network): "
+                          f"waiting up to {REJOIN_S:g} s for it")
             if self.transport is not None:
                 self._send(self._guarded("a deadline", self.node.tick, now))
                 self.transport.send_due(now)
@@ -308,6 +318,9 @@ class AgentLoop:
                         replace_file(self.persist_path, json.dumps(snap) + "\n", durable=True)
                         self._next_persist_s = now + PERSIST_EVERY_S
             deadline = self._next_wake_s()
+            if self._gone_unsaid_since_s is not None:
+                said_at = self._gone_unsaid_since_s + _END_GRACE_S
+                deadline = said_at if deadline is None else min(deadline, said_at)
             if exit_at_s is not None:
                 deadline = exit_at_s if deadline is None else min(deadline, exit_at_s)
             timeout = _MAX_SLEEP_S if deadline is None else max(0.0, min(_MAX_SLEEP_S, deadline - now))

@@ -127,3 +127,28 @@ def test_an_input_whose_handling_raises_is_said_once_counted_and_the_agent_takes
     assert "(at test_rejections.py:" in lines[0]
     assert loop.rejections.counts == {"failed": 50} and loop.node.counters.failed == 50
     assert [s.msg.step for s in transport.sent if s.channel == "estimate"] == list(range(len(sc.steps)))
+
+
+def test_a_simhub_whose_token_goes_just_before_its_end_is_not_said_to_be_gone():
+    """Through a router the simhub's token often went before its End came, and
+    every agent said, at the end of every run, that the simhub was gone without
+    ending it. That is said only once it has been so for a second."""
+    import time
+
+    from agent.process import _SIMHUB_GONE, _SIMHUB_UP
+    from protocol.ids import SIMHUB
+    from protocol.messages import End
+
+    config = ScenarioConfig(steps=3, p=0.0)
+    for end_comes in (True, False):
+        log = io.StringIO()
+        loop = AgentLoop(AgentNode(config.agent_settings("r2", 4)), log)
+        loop.attach(RecordingTransport())
+        loop.process(_SIMHUB_UP, SIMHUB, b"")
+        loop.process(_SIMHUB_GONE, SIMHUB, b"")
+        if end_comes:
+            loop.process("msg", "sensors", End(SIMHUB, 0.15, 3).encode())
+        loop.tick_and_plan_sleep(loop.exit_at_s, now_s=time.monotonic() + 1.5)
+        said = log.getvalue()
+        assert ("gone without ending the run" in said) is not end_comes, said
+        assert ("ended the run after 3 inputs" in said) is end_comes
