@@ -508,7 +508,9 @@ class AgentNode:
         return self._advance(now_s)
 
     def _on_anchor(self, msg: Anchor, now_s: float) -> list[Send]:
-        if self._too_far(msg, msg.step):  # before the schedule is asked: it counts its periods from the first
+        # Before the schedule is asked, which counts its periods from the first. An anchor is one a period and is
+        # kept until its period has passed: it may be as far ahead as a team we come back to after a cut.
+        if self._too_far(msg, msg.step, rejoining=True):
             return []
         if msg.sender != self.stationary_at(msg.step) or msg.period != self.period_of(msg.step):
             return self._reject(rj.OFF_SCHEDULE, f"anchor from {msg.sender!r} for step {msg.step} does not match the schedule")

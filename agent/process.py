@@ -249,8 +249,9 @@ class AgentLoop:
                     if self.waiting_for_simhub:
                         self.waiting_for_simhub = False
                         self.exit_at_s = None
-                        if self._gone_unsaid_since_s is None:
-                            self._say("the simhub is back: rejoining")
+                        self._say("the simhub is back: rejoining" if self._gone_unsaid_since_s is None else
+                                  "the simhub was gone for a moment without ending the run (a pause, or the "
+                                  "network), and is back: rejoining")
                         self._gone_unsaid_since_s = None
                         self._send(node.rejoin())
                 elif self.simhub_seen and self.exit_at_s is None:

@@ -45,7 +45,7 @@ def test_an_agent_paused_for_15_s_rejoins_and_recovers(runs, tmp_path, mode, ste
     _, stderr = p.communicate(timeout=300)
     assert p.returncode == 0, stderr
     log = (out / "logs" / "agent-r2.log").read_text()
-    assert "the simhub is gone without ending the run" in log and "the simhub is back: rejoining" in log
+    assert "without ending the run" in log and "is back: rejoining" in log
     report = json.loads((out / "agents" / "r2.json").read_text())
     simhub = json.loads((out / "simhub.json").read_text())
     assert "r2" in simhub["rejoined"] and simhub["missed_steps_sent"] >= report["missed_steps"] > 0
