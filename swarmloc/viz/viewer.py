@@ -697,9 +697,11 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
               "max_steps_behind": max(behind_windows, default=0), "max_steps_behind_per_10s": behind_windows,
               "cpu_s": times.user + times.system, "wall_s": time.monotonic() - started,
               "recording_bytes": {"written": optimized[0], "optimized": optimized[1]} if optimized else None}
-    print(f"viewer: done, {viewer.logged_estimates} estimates logged, {viewer.rejected} rejected, "
-          f"lag p99 {report['lag_ms']['p99']} ms (arrival to logged) + {report['hold_ms']['p99']} ms (logged to "
-          f"sent), at most {report['max_steps_behind']} steps behind", file=log, flush=True)
+    lag = (f"lag p99 {report['lag_ms']['p99']} ms (arrival to logged) + {report['hold_ms']['p99']} ms (logged to "
+           f"sent), at most {report['max_steps_behind']} steps behind" if report["lag_ms"]["n"] else
+           "no lag measured (a replay's run has no clock ticks to measure it from)")
+    print(f"viewer: done, {viewer.logged_estimates} estimates logged, {viewer.rejected} rejected, {lag}", file=log,
+          flush=True)
     if report_path is not None:
         report_path.write_text(json.dumps(report, indent=2) + "\n")
     return report
