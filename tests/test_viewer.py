@@ -156,6 +156,24 @@ def test_a_viewer_with_nothing_to_log_to_says_so_in_one_line():
                                      "(start one with `rerun`), and there is no --save: nothing to log to"]
 
 
+def test_a_viewer_whose_web_port_is_taken_says_which_in_one_line(tmp_path):
+    """It printed the URL of the other process's server, then failed on a port that was free."""
+    import socket
+    import subprocess
+
+    from tests.conftest import SWARMLOC
+
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        r = subprocess.run([*SWARMLOC, "viewer", "--serve", "--serve-ports", f"{port},{port + 1}", "--robot-ids",
+                            "r1,r2", "--save", str(tmp_path / "x.rrd")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and r.stdout == ""
+    assert r.stderr.splitlines() == [f"swarmloc viewer: error: port {port} on 127.0.0.1 is in use by another process: "
+                                     "pick another"]
+
+
 def test_agents_never_import_rerun():
     import subprocess
     import sys

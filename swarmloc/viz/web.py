@@ -20,8 +20,10 @@ import http.server
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 import urllib.parse
@@ -97,17 +99,38 @@ def rerun_env() -> dict[str, str]:
 def start_web_viewer(args: list[str], ports: list[int], ready_timeout_s: float = 30.0,
                      bind: str = "127.0.0.1") -> subprocess.Popen:
     """``rerun --serve-web ARGS`` on ``bind`` (loopback unless told), in its own
-    process group, once it listens on ``ports``."""
+    process group, once it listens on ``ports``. ViewError if a port is taken, or Rerun does not start: with
+    the last line Rerun said."""
+    for port in ports:  # else the port answers at once, from the process that holds it, and Rerun fails
+        if not _free(bind, port):
+            raise ViewError(f"port {port} on {bind} is in use by another process: pick another")
+    said = tempfile.TemporaryFile()
     proc = subprocess.Popen(
         [rerun_executable(), "--serve-web", "--bind", bind, *args],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL, stderr=said, stdin=subprocess.DEVNULL,
         start_new_session=True, env=rerun_env(),
     )
+    deadline = time.monotonic() + ready_timeout_s
     for port in ports:
-        if not wait_for_port(f"tcp/127.0.0.1:{port}", ready_timeout_s):
-            stop(proc)
-            raise ViewError(f"the web viewer did not start on 127.0.0.1:{port}")
+        while not wait_for_port(f"tcp/127.0.0.1:{port}", 0.2):
+            if proc.poll() is not None or time.monotonic() > deadline:
+                stop(proc)
+                said.seek(0)
+                last = next((line for line in reversed(said.read().decode(errors="replace").splitlines())
+                             if line.strip()), "it said nothing")
+                raise ViewError(f"the web viewer did not start on 127.0.0.1:{port} ({last.strip()})")
+    said.close()
     return proc
+
+
+def _free(host: str, port: int) -> bool:
+    """Whether ``port`` on ``host`` can be listened on now."""
+    with socket.socket() as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
 
 
 def viewer_url(web_port: int, data_url: str) -> str:
