@@ -1,13 +1,14 @@
 """A robot's bridge written by a third party from docs/protocol.md alone.
 
 It imports zenoh, msgpack and the standard library, nothing of swarmloc.
-Two robots, a and b, drive and see each other. For each, the bridge hands
+Two robots (a and b unless named) drive and see each other. For each, the bridge hands
 the agent its initial belief (Prior, repeated until Ready), then publishes
 its odometry (Motion) and camera frames (Frame) on its sensors key, in
 stamp order, and listens to its estimates. It prints one JSON line with
 what it sent and what came back.
 
     python third_party_robot.py --listen tcp/127.0.0.1:P --connect tcp/127.0.0.1:Q ... --team T
+    python third_party_robot.py --zenoh-config team/simhub.json5 --robot-ids r1,r2   # a secure team
 """
 
 from __future__ import annotations
@@ -36,20 +37,29 @@ def wrap(angle: float) -> float:
 
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--listen", required=True)
-    ap.add_argument("--connect", action="append", default=[])
+    ap.add_argument("--listen", help="plain TCP: the endpoint to listen on")
+    ap.add_argument("--connect", action="append", default=[], help="plain TCP: an endpoint to connect to")
+    ap.add_argument("--zenoh-config", help="a secure team: the config file of the role simhub (swarmloc certs)")
+    ap.add_argument("--robot-ids", default="a,b", help="the two robots' ids (default: a,b)")
     ap.add_argument("--team", default="team")
     ap.add_argument("--seconds", type=float, default=8.0)
     args = ap.parse_args()
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("peer"))
-    conf.insert_json5("listen/endpoints", json.dumps([args.listen]))
-    conf.insert_json5("connect/endpoints", json.dumps(args.connect))
-    conf.insert_json5("scouting/multicast/enabled", "false")
+    if args.zenoh_config:
+        conf = zenoh.Config.from_file(args.zenoh_config)  # its TLS files, its router, scouting off
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps("peer"))
+        conf.insert_json5("listen/endpoints", json.dumps([args.listen]))
+        conf.insert_json5("connect/endpoints", json.dumps(args.connect))
+        conf.insert_json5("scouting/multicast/enabled", "false")
     session = zenoh.open(conf)
     prefix = f"swarmloc/{args.team}"
-    robots = ("a", "b")
+    robots = tuple(args.robot_ids.split(","))
+    if len(robots) != 2:
+        print(json.dumps({"error": "--robot-ids names two robots"}))
+        return 1
+    a, b = robots
     lock = threading.Lock()
     ready: set[str] = set()
     estimates: dict[str, list[dict]] = {r: [] for r in robots}
@@ -81,9 +91,9 @@ def main() -> int:
 
     # The true motion: a circles slowly, b drives the other way. a is well
     # localized at the start, b is not: b should gain from seeing a.
-    truth = {"a": [0.0, 0.0, 0.0], "b": [3.0, 0.5, math.pi]}
-    control = {"a": (0.2, 0.1), "b": (0.15, -0.05)}
-    start = {"a": ([0.0, 0.0, 0.0], 1e-4), "b": ([3.3, 0.2, math.pi - 0.1], 0.09)}
+    truth = {a: [0.0, 0.0, 0.0], b: [3.0, 0.5, math.pi]}
+    control = {a: (0.2, 0.1), b: (0.15, -0.05)}
+    start = {a: ([0.0, 0.0, 0.0], 1e-4), b: ([3.3, 0.2, math.pi - 0.1], 0.09)}
 
     # 2. Priors, every 0.25 s, until each agent says Ready.
     while True:
@@ -117,7 +127,7 @@ def main() -> int:
             sent[r] += 1
         if k % 12 == 0 or k == n:  # the last input of each robot is a frame
             for r in robots:
-                other = "b" if r == "a" else "a"
+                other = b if r == a else a
                 dx = truth[other][0] - truth[r][0]
                 dy = truth[other][1] - truth[r][1]
                 det = [other, math.hypot(dx, dy), wrap(math.atan2(dy, dx) - truth[r][2])]
@@ -139,8 +149,8 @@ def main() -> int:
             "estimates": {r: len(estimates[r]) for r in robots},
             "last_step": {r: (estimates[r][-1]["step"] if estimates[r] else -1) for r in robots},
             "last": {r: ([estimates[r][-1]["x_m"], estimates[r][-1]["y_m"]] if estimates[r] else None) for r in robots},
-            "first_var_b": estimates["b"][0]["cov"][0] if estimates["b"] else None,
-            "last_var_b": estimates["b"][-1]["cov"][0] if estimates["b"] else None,
+            "first_var_b": estimates[b][0]["cov"][0] if estimates[b] else None,
+            "last_var_b": estimates[b][-1]["cov"][0] if estimates[b] else None,
             "truth": {r: truth[r][:2] for r in robots},
         }
     print(json.dumps(report))
