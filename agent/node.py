@@ -223,8 +223,9 @@ class AgentNode:
         self._announced_period = -1
         self._anchor_sent: Anchor | None = None  # our last anchor announcement, said again to a teammate back
         self._anchor_wait_since_s: float | None = None
-        # Real time: since when the next step's inputs are incomplete while it could go on (``_inputs_overdue``).
-        self._inputs_wait_since_s: float | None = None
+        # Real time: (step, since when) the next step's inputs are incomplete while it could go on
+        # (``_inputs_overdue``).
+        self._inputs_wait: tuple[int, float] | None = None
         self._work: _StepWork | None = None
         self._last_estimate: Estimate | None = None  # the newest one published
         self._early_requests: list[BeliefRequest] = []
@@ -284,7 +285,7 @@ class AgentNode:
     @property
     def busy(self) -> bool:
         """Whether a step is in hand (waiting for replies, the anchor, or inputs overdue)."""
-        return self._work is not None or self._anchor_wait_since_s is not None or self._inputs_wait_since_s is not None
+        return self._work is not None or self._anchor_wait_since_s is not None or self._inputs_wait is not None
 
     @property
     def ready(self) -> bool:
@@ -301,8 +302,8 @@ class AgentNode:
         if self._work is not None:
             return self._work.deadline_s
         timeout = self.settings.reply_timeout_s
-        waits = [t + timeout for t in (self._anchor_wait_since_s, self._inputs_wait_since_s)
-                 if t is not None and timeout is not None]
+        inputs_since = self._inputs_wait[1] if self._inputs_wait is not None else None
+        waits = [t + timeout for t in (self._anchor_wait_since_s, inputs_since) if t is not None and timeout is not None]
         return min(waits) if waits else None
 
     # --- inputs ------------------------------------------------------------
@@ -408,9 +409,8 @@ class AgentNode:
         if self._anchor_wait_since_s is not None and timeout is not None:
             if now_s >= self._anchor_wait_since_s + timeout:
                 return self._advance(now_s, anchor_timed_out=True)
-        if self._inputs_wait_since_s is not None and timeout is not None:
-            if now_s >= self._inputs_wait_since_s + timeout:
-                return self._advance(now_s, inputs_timed_out=True)
+        if self._inputs_wait is not None and timeout is not None and now_s >= self._inputs_wait[1] + timeout:
+            return self._advance(now_s)
         return []
 
     def _ready_message(self) -> list[Send]:
@@ -522,29 +522,31 @@ class AgentNode:
 
     # --- one step ----------------------------------------------------------
 
-    def _advance(self, now_s: float, anchor_timed_out: bool = False, inputs_timed_out: bool = False) -> list[Send]:
+    def _advance(self, now_s: float, anchor_timed_out: bool = False) -> list[Send]:
         """Start every step whose inputs are complete, one after the other."""
         out: list[Send] = []
         while self._work is None and self.filter is not None:
             k = self.done_step + 1
             inputs = self._inputs.get(k)
             if inputs is None and k in self._missed:
+                self._inputs_wait = None
                 out += self._dead_reckon_missed(k)
                 continue
             if inputs is None and self._rejoining and (later := self._first_complete_after(k)) is not None:
+                self._inputs_wait = None
                 out += self._skip_lost_steps(k, later)
                 continue
             if inputs is None or not inputs.complete():
-                if not self._inputs_overdue(k, inputs, now_s, inputs_timed_out):
+                if not self._inputs_overdue(k, inputs, now_s):
                     break
-                inputs_timed_out = False
+                self._inputs_wait = None
                 if inputs is None or inputs.odom is None:
-                    later = self._first_complete_after(k)
+                    later = self._first_moved_after(k)
                     assert later is not None
-                    out += self._skip_lost_steps(k, later)
+                    out += self._skip_lost_steps(k, later, overdue=True)
                     continue
                 self._go_on_without_detections(k, inputs)
-            self._inputs_wait_since_s = None
+            self._inputs_wait = None
             still = self.stationary_at(k)
             period = self.period_of(k)
             # A dead anchor will never announce itself: go on without it.
@@ -559,21 +561,27 @@ class AgentNode:
             anchor_timed_out = False
         return out
 
-    def _inputs_overdue(self, k: int, inputs: _StepInputs | None, now_s: float, timed_out: bool) -> bool:
+    def _inputs_overdue(self, k: int, inputs: _StepInputs | None, now_s: float) -> bool:
         """Whether step ``k``'s incomplete inputs are given up on: only in real time, only when the step could go
-        on without what is missing (its odometry came, or a later step's inputs are all here), and only once they
-        have been so for ``reply_timeout_s``. A sensor bridge that announces a detection it never sends, or loses
-        a step's odometry, then costs that step's detection or step, not every step after it."""
-        if self.settings.reply_timeout_s is None:
+        on without what is missing (its odometry came, or a later step's did), and only once they have been so
+        for ``reply_timeout_s``. A sensor bridge that announces a detection it never sends, or loses a step's
+        odometry, then costs that step's detection or step, not every step after it."""
+        timeout = self.settings.reply_timeout_s
+        if timeout is None:
             return False  # lockstep: every input comes, and waiting for it keeps the run deterministic
-        could_go_on = ((inputs is not None and inputs.odom is not None)
-                       or self._first_complete_after(k) is not None)
+        could_go_on = (inputs is not None and inputs.odom is not None) or self._first_moved_after(k) is not None
         if not could_go_on:
-            self._inputs_wait_since_s = None
+            self._inputs_wait = None
             return False
-        if self._inputs_wait_since_s is None:
-            self._inputs_wait_since_s = now_s
-        return timed_out
+        if self._inputs_wait is None or self._inputs_wait[0] != k:
+            self._inputs_wait = (k, now_s)
+        return now_s >= self._inputs_wait[1] + timeout
+
+    def _first_moved_after(self, k: int) -> int | None:
+        """The first step after ``k`` whose odometry is here (or came in a Missed)."""
+        later = [j for j, inputs in self._inputs.items() if j > k and inputs.odom is not None]
+        later += [j for j in self._missed if j > k]
+        return min(later) if later else None
 
     def _go_on_without_detections(self, k: int, inputs: _StepInputs) -> None:
         """Step ``k`` goes on with the detections that came; the ones its odometry announced and that did not
@@ -581,7 +589,7 @@ class AgentNode:
         missing = inputs.expected - len(inputs.detections)
         self.counters.lost_detections += missing
         inputs.given_up = True
-        self.log.append((rj.INCONSISTENT, f"odometry for step {k} announced {inputs.expected} detections, "
+        self.log.append((rj.INCOMPLETE, f"odometry for step {k} announced {inputs.expected} detections, "
                                           f"{missing} of them did not come within {self.settings.reply_timeout_s:g} s: "
                                           "the step went on without them"))
 
@@ -590,16 +598,16 @@ class AgentNode:
 
         Asked after a cut (``rejoin``): a robot's inputs come in step
         order on one key, so when a later step's are here and none of ``k``'s,
-        those of ``k`` went out while we were cut off, and will never come.
-        And in real time, of inputs overdue (``_inputs_overdue``)."""
+        those of ``k`` went out while we were cut off, and will never come."""
         later = [j for j, inputs in self._inputs.items() if j > k and inputs.complete()]
         later += [j for j in self._missed if j > k]
         return min(later) if later else None
 
-    def _skip_lost_steps(self, k: int, later: int) -> list[Send]:
+    def _skip_lost_steps(self, k: int, later: int, overdue: bool = False) -> list[Send]:
         """Dead-reckon through steps ``k`` .. ``later - 1``, whose inputs were lost,
         with the last control we moved by (none while we stood still); no estimate
-        is published for them, and no teammate's request for them is answered."""
+        is published for them, and no teammate's request for them is answered.
+        ``overdue``: lost in real time, not in a cut (said rate-limited: a flaky bridge may lose many)."""
         f = self.filter
         assert f is not None
         # As a time-stamped agent does across a gap: the last control held, its
@@ -617,8 +625,13 @@ class AgentNode:
             del self._inputs[j]
         for j in [j for j in self._missed if j < later]:
             del self._missed[j]
-        self.warnings.append(f"the inputs of steps {k} to {later - 1} never came (a pause, or the network): "
-                             "dead-reckoned through them with the last control")
+        if overdue:
+            self.log.append((rj.INCOMPLETE, f"no odometry of steps {k} to {later - 1} came within "
+                                            f"{self.settings.reply_timeout_s:g} s: dead-reckoned through them with "
+                                            "the last control"))
+        else:
+            self.warnings.append(f"the inputs of steps {k} to {later - 1} never came (a pause, or the network): "
+                                 "dead-reckoned through them with the last control")
         return self._refuse_passed_requests()
 
     def _dead_reckon_missed(self, k: int) -> list[Send]:

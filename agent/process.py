@@ -46,6 +46,9 @@ REJOIN_S = 60.0
 # A simhub's token may go before its End reaches us (another key, through a router): the agent says it waits
 # for a simhub gone without an End only once it has been so for this long.
 _END_GRACE_S = 1.0
+# So many inputs whose handling raised, and the agent gives up, exit code 1: its state is no longer to be
+# trusted, and a supervisor (``swarm --restart``) may start it again from its last belief.
+MAX_FAILURES = 100
 # The main thread's longest sleep: how soon it sees a stop or a lost launcher.
 _MAX_SLEEP_S = 0.5
 # How often an agent with a status file rewrites it.
@@ -226,6 +229,7 @@ class AgentLoop:
         self.exit_at_s: float | None = None  # set when the run ends, or the simhub is lost
         self.waiting_for_simhub = False  # lost without an End: it may come back
         self._gone_unsaid_since_s: float | None = None  # lost, and not said yet (``_END_GRACE_S``)
+        self.gave_up = False  # MAX_FAILURES inputs failed: the agent exits with code 1
         self.rejections = Rejections(self._say)
         self.status_path: Path | None = None  # rewritten every STATUS_EVERY_S while running
         self._next_status_s = 0.0
@@ -279,11 +283,12 @@ class AgentLoop:
                     self._say(f"the simhub ended the run after {msg.inputs} inputs: finishing and exiting")
                     self.waiting_for_simhub = False
                     self._gone_unsaid_since_s = None
-                    self.exit_at_s = now + (_LINGER_S if node.busy else 0.0)
+                    # A step in hand may wait a reply timeout for what it misses.
+                    self.exit_at_s = now + (_LINGER_S + (node.settings.reply_timeout_s or 0.0) if node.busy else 0.0)
                     self.wake.set()
                     return
                 out = self._guarded(f"a {msg.KIND} from {msg.sender!r}", node.handle, msg, now)
-            self._send(out)
+            self._send(out or [])
             deadline = self._next_wake_s()
             if deadline is not None and deadline < self.sleeping_until_s:
                 self.wake.set()  # only when the main thread would sleep past it
@@ -307,13 +312,16 @@ class AgentLoop:
                 self._gone_unsaid_since_s = None
                 self._say(f"the simhub is gone without ending the run (a pause, or the network): "
                           f"waiting up to {REJOIN_S:g} s for it")
+            due: list[Send] | None = []
             if self.transport is not None:
-                self._send(self._guarded("a deadline", self.node.tick, now))
+                due = self._guarded("a deadline", self.node.tick, now)
+                self._send(due or [])
                 self.transport.send_due(now)
                 if self.status_path is not None and now >= self._next_status_s:
                     self._next_status_s = now + STATUS_EVERY_S
                     self._write_status(now)
-                if self.persist_path is not None and now >= self._next_persist_s:
+                # After a failure the belief may be half-updated: a restart resumes from the last one before it.
+                if self.persist_path is not None and now >= self._next_persist_s and not self.node.counters.failed:
                     snap = self.node.snapshot() if isinstance(self.node, AgentNode) else None
                     if snap is not None:  # else: a step in hand, try again at the next wake-up
                         replace_file(self.persist_path, json.dumps(snap) + "\n", durable=True)
@@ -325,22 +333,31 @@ class AgentLoop:
             if exit_at_s is not None:
                 deadline = exit_at_s if deadline is None else min(deadline, exit_at_s)
             timeout = _MAX_SLEEP_S if deadline is None else max(0.0, min(_MAX_SLEEP_S, deadline - now))
+            if due is None:
+                timeout = _MAX_SLEEP_S  # the deadline that raised is still due: not again at once
             self.sleeping_until_s = now + timeout
         return timeout
 
-    def _guarded(self, what: str, handler: Callable[..., list[Send]], *args: Any) -> list[Send]:
-        """``handler(*args)``, or nothing if it raised: that is a defect of the agent, not of its input,
-        said (once per interval, with where it arose) and counted; the agent carries on with its next input.
-        What the handler had changed before it raised stays changed."""
+    def _guarded(self, what: str, handler: Callable[..., list[Send]], *args: Any) -> list[Send] | None:
+        """``handler(*args)``, or None if it raised: that is a defect of the agent, not of its input, said (once
+        per interval, with where it arose) and counted; the agent carries on with its next input, and after
+        MAX_FAILURES of them gives up. What the handler had changed or was to send before it raised is as it was
+        then: changed, and not sent."""
         try:
             return handler(*args)
         except Exception as exc:  # noqa: BLE001 -- one bad input must not end a robot's localization
             self.node.counters.failed += 1
             frame = traceback.extract_tb(exc.__traceback__)[-1]
             where = f"{Path(frame.filename).name}:{frame.lineno}"
-            self.rejections.note(rj.FAILED, f"{what} raised {type(exc).__name__}: {exc} (at {where})",
-                                 time.monotonic())
-            return []
+            now = time.monotonic()
+            self.rejections.note(rj.FAILED, f"{what} raised {type(exc).__name__}: {exc} (at {where})", now)
+            if self.node.counters.failed >= MAX_FAILURES and not self.gave_up:
+                self.gave_up = True
+                self._say(f"{MAX_FAILURES} inputs failed (a defect of the agent's, said above): its state is not to "
+                          "be trusted, so it exits")
+                self.exit_at_s = now
+                self.wake.set()
+            return None
 
     def _next_wake_s(self) -> float | None:
         """The earliest of the node's deadline and the next held message's release."""
@@ -446,6 +463,7 @@ def run_agent(
         loop._say(f"refused in all: {loop.rejections.summary()}")
     report = agent_report(node, transport.counters, time.monotonic() - started, loop.rss_samples,
                           dict(loop.rejections.counts))
+    report["gave_up"] = loop.gave_up
     if transport.link is not None:
         report["injected_faults"] = asdict(transport.link.counters)
     text = (f"agent {me}: done at step {node.done_step}: fused {report['fused']}, gated {report['gated']}, "

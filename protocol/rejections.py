@@ -29,9 +29,10 @@ TOO_OLD = "too-old"  # for a stamp the filter has passed
 UNSOLICITED = "unsolicited"  # a reply to no request waited for: late, or never asked
 BUFFER_FULL = "buffer-full"  # more waiting inputs than the buffer holds
 FAILED = "failed"  # its handling raised: a defect of the receiver's, not of the input
+INCOMPLETE = "incomplete"  # a step's inputs that never all came, in real time: it went on without them
 
 KINDS = (UNDECODABLE, TOO_LARGE, WRONG_SENDER, MISADDRESSED, UNKNOWN_SENDER, UNEXPECTED, DUPLICATE, INCONSISTENT,
-         OFF_SCHEDULE, TOO_FAR, TOO_OLD, UNSOLICITED, BUFFER_FULL, FAILED)
+         OFF_SCHEDULE, TOO_FAR, TOO_OLD, UNSOLICITED, BUFFER_FULL, FAILED, INCOMPLETE)
 
 
 class Rejections:

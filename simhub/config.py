@@ -20,7 +20,7 @@ from agent.fusion import ALL_FUSION_RULES
 from agent.ordering import DEFAULT_SIGHT_MARGIN_SIGMA
 from protocol.ids import IdError, team_ids, validate_team
 from protocol.messages import MAX_INPUT_GAP_S, MAX_SPEED_MPS, MAX_TURN_RATE_RADPS
-from protocol.schedule import Schedule
+from protocol.schedule import MAX_PERIODS, Schedule
 
 # How the simhub paces its steps, and how long it waits for the agents.
 LOCKSTEP, REALTIME = "lockstep", "realtime"
@@ -120,6 +120,8 @@ class ScenarioConfig:
             (0.0 <= self.p <= 1.0, "p", "must be in [0, 1]"),
             (self.landmark_p <= 1.0, "landmark_p", "must be <= 1"),
             (self.period_steps >= 1, "period_steps", "must be >= 1"),
+            (self.steps <= MAX_PERIODS * self.period_steps, "steps",
+             f"must be at most {MAX_PERIODS} periods of period_steps (the stationary schedule's length)"),
             (self.max_range_m >= 0, "max_range_m", "must be >= 0"),
             (0 < self.fov_deg <= 360, "fov_deg", "must be in (0, 360]"),
             (self.gate_nis > 0, "gate_nis", "must be > 0"),

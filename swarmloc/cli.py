@@ -641,9 +641,10 @@ def _cmd_agent(args: argparse.Namespace, argv: Sequence[str]) -> int:
         settings = config.agent_settings(args.id, args.seed, args.reply_timeout_s, _observers(args))
     realtime = settings.reply_timeout_s is not None
     faults = _faults(args, realtime, args.seed * 1000 + config.team.index(args.id))
-    run_agent(settings, _session_opener(args, holder=args.id), keys, args.report, exit_with_parent=args.exit_with_parent,
-              faults=faults, status_path=args.status, persist_path=args.persist, resume_path=args.resume)
-    return 0
+    report = run_agent(settings, _session_opener(args, holder=args.id), keys, args.report,
+                       exit_with_parent=args.exit_with_parent, faults=faults, status_path=args.status,
+                       persist_path=args.persist, resume_path=args.resume)
+    return 1 if report["gave_up"] else 0
 
 
 def _cmd_simhub_log(args: argparse.Namespace) -> int:

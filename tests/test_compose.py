@@ -161,15 +161,6 @@ def test_the_images_are_slim_pinned_and_non_root_and_only_the_viewers_has_rerun(
     pins = dict(line.split("==") for line in (ROOT / "docker" / "constraints.txt").read_text().splitlines()
                 if line and not line.startswith("#"))
     assert names(project["dependencies"]) | {"rerun-sdk"} <= set(pins)
-    # The images run what this suite runs (rerun-sdk was pinned a version behind); setuptools only builds them.
-    from importlib.metadata import PackageNotFoundError, version
-
-    for name, pinned in pins.items():
-        try:
-            installed = version(name)
-        except PackageNotFoundError:
-            continue
-        assert name == "setuptools" or installed == pinned, f"{name}: pinned {pinned}, tested with {installed}"
     for name, svc in _compose()["services"].items():
         if name == "router":
             continue

@@ -261,7 +261,8 @@ def test_a_replay_in_real_time_records_the_landmarks_and_the_logs_own_seconds(ru
         sorted((round(lm.x_m, 4), round(lm.y_m, 4)) for lm in log.landmarks.values())
     assert 0.0 <= min(seconds) and 11.0 < max(seconds) <= 12.1  # the log's seconds, not steps or wall time
     said = (out / "logs" / "viewer.log").read_text()  # a lag of None ms, before: a replay has no clock ticks
-    assert "no lag measured (a replay's run has no clock ticks to measure it from)" in said and "None" not in said
+    assert "no lag measured (it is measured from the simulated world's clock ticks, which this run has not)" in said
+    assert "None" not in said
     assert errors_of == set(log.team)  # estimates and truth paired by their stamps
 
 

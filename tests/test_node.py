@@ -295,16 +295,25 @@ def test_in_real_time_a_step_whose_inputs_never_all_come_goes_on_without_them(re
         assert estimates(out) == [] and node.done_step == -1 and node.next_deadline_s() is None
         return
     assert estimates(out) == [0] and node.counters.lost_detections == 1
-    assert node.log[-1][0] == "inconsistent" and "did not come within 0.5 s" in node.log[-1][1]
+    assert node.log[-1][0] == "incomplete" and "did not come within 0.5 s" in node.log[-1][1]
 
     # Step 1's inputs are lost; step 2's come. Still a wait first: they may be on their way.
     out = node.handle(Sensors(me, 0.15, 2, 0.2, 0.0, 0.05, (), 0.0), 1.0)
     assert estimates(out) == [] and node.next_deadline_s() == 1.5
     out = node.tick(1.5)
     assert estimates(out) == [2] and node.counters.lost_steps == 1 and node.next_deadline_s() is None
+    assert node.log[-1] == ("incomplete", "no odometry of steps 1 to 1 came within 0.5 s: dead-reckoned through "
+                                          "them with the last control") and node.warnings == []
     # Inputs that are only not here yet are no loss.
     out = node.tick(10.0) + node.handle(Sensors(me, 0.2, 3, 0.2, 0.0, 0.05, (), 0.0), 10.0)
     assert estimates(out) == [3] and node.counters.lost_steps == 1 and node.counters.lost_detections == 1
+    # Step 4 lost; step 5's odometry here, its detection still on its way; step 6 whole. Only step 4 is lost,
+    # and step 5 goes on with its own odometry once its detection is overdue too.
+    node.handle(Odometry(me, 0.3, 5, 0.2, 0.0, 0.05, 1), 11.0)
+    out = node.handle(Sensors(me, 0.35, 6, 0.2, 0.0, 0.05, (), 0.0), 11.0) + node.tick(11.5)
+    assert estimates(out) == [] and node.counters.lost_steps == 2 and node.done_step == 4
+    out = node.tick(12.0)
+    assert estimates(out) == [5, 6] and node.counters.lost_detections == 2 and node.counters.lost_steps == 2
 
 
 def test_end_to_end_latency_runs_from_the_sensors_publication():

@@ -6,7 +6,7 @@ from __future__ import annotations
 import io
 
 from agent.node import AgentNode
-from agent.process import AgentLoop
+from agent.process import MAX_FAILURES, AgentLoop
 from protocol.messages import Belief, BeliefRequest
 from protocol.rejections import Rejections
 from simhub.config import ScenarioConfig
@@ -127,6 +127,30 @@ def test_an_input_whose_handling_raises_is_said_once_counted_and_the_agent_takes
     assert "(at test_rejections.py:" in lines[0]
     assert loop.rejections.counts == {"failed": 50} and loop.node.counters.failed == 50
     assert [s.msg.step for s in transport.sent if s.channel == "estimate"] == list(range(len(sc.steps)))
+    assert not loop.gave_up and loop.exit_at_s is None
+    # So many, and its state is not to be trusted: it exits, with code 1, for a supervisor to start it again.
+    for _ in range(MAX_FAILURES - 50):
+        loop.process("msg", "belief/request", BeliefRequest(asker, 0.05, 0, me, 1.0).encode())
+    assert loop.gave_up and loop.exit_at_s is not None
+    assert log.getvalue().splitlines()[-1].endswith(f"{MAX_FAILURES} inputs failed (a defect of the agent's, said "
+                                                    "above): its state is not to be trusted, so it exits")
+
+
+def test_a_deadline_whose_handling_raises_is_not_run_again_at_once():
+    """Its step stayed due, and the agent's main thread slept 0 s between tries: a core at 100 %."""
+    from agent.process import _MAX_SLEEP_S
+
+    class Defective(AgentNode):
+        def tick(self, now_s):
+            raise RuntimeError("a defect")
+
+        def next_deadline_s(self):
+            return 0.0  # long past
+
+    loop = AgentLoop(Defective(ScenarioConfig(steps=3, p=0.0).agent_settings("r2", 4)), io.StringIO())
+    loop.attach(RecordingTransport())
+    assert [loop.tick_and_plan_sleep(None, now_s=100.0 + k) for k in range(3)] == [_MAX_SLEEP_S] * 3
+    assert loop.node.counters.failed == 3
 
 
 def test_a_simhub_whose_token_goes_just_before_its_end_is_not_said_to_be_gone():

@@ -148,6 +148,16 @@ def test_a_scenario_whose_odometry_the_protocol_would_refuse_is_a_config_error(c
     dataclasses.replace(ScenarioConfig(), v_mps=90.0, omega_std_radps=9.0, border="none")  # within it
 
 
+def test_a_run_longer_than_the_stationary_schedule_is_a_config_error():
+    """Else the simhub would fail at the schedule's end, some 14 hours into a run of one-step periods."""
+    from protocol.schedule import MAX_PERIODS
+
+    with pytest.raises(ConfigError, match="the stationary schedule's length") as caught:
+        dataclasses.replace(ScenarioConfig(), steps=MAX_PERIODS + 1, period_steps=1)
+    assert caught.value.setting == "steps"
+    dataclasses.replace(ScenarioConfig(), steps=MAX_PERIODS, period_steps=1)  # within it
+
+
 def test_detection_messages_are_valid(short_scenario):
     for step in short_scenario.steps:
         for d in step.detections:

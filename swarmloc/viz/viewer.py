@@ -29,7 +29,7 @@ import time
 from pathlib import Path
 from typing import Any, TextIO
 
-from agent.histogram import LatencyHistogram
+from agent.histogram import MAX_S, LatencyHistogram
 from agent.models import cov3_of, wrap_angle_rad
 from agent.process import REJOIN_S
 from protocol.keys import Keys, Leaf
@@ -697,14 +697,19 @@ def run_viewer(session_opener: Any, keys: Keys, save: Path | None, recording_id:
               "max_steps_behind": max(behind_windows, default=0), "max_steps_behind_per_10s": behind_windows,
               "cpu_s": times.user + times.system, "wall_s": time.monotonic() - started,
               "recording_bytes": {"written": optimized[0], "optimized": optimized[1]} if optimized else None}
-    lag = (f"lag p99 {report['lag_ms']['p99']} ms (arrival to logged) + {report['hold_ms']['p99']} ms (logged to "
-           f"sent), at most {report['max_steps_behind']} steps behind" if report["lag_ms"]["n"] else
-           "no lag measured (a replay's run has no clock ticks to measure it from)")
+    lag = (f"lag p99 {_ms(report['lag_ms']['p99'])} (arrival to logged) + {_ms(report['hold_ms']['p99'])} (logged "
+           f"to sent), at most {report['max_steps_behind']} steps behind" if report["lag_ms"]["n"] else
+           "no lag measured (it is measured from the simulated world's clock ticks, which this run has not)")
     print(f"viewer: done, {viewer.logged_estimates} estimates logged, {viewer.rejected} rejected, {lag}", file=log,
           flush=True)
     if report_path is not None:
         report_path.write_text(json.dumps(report, indent=2) + "\n")
     return report
+
+
+def _ms(value: float | None) -> str:
+    """A percentile of ``agent.histogram.LatencyHistogram.summary_ms``, for a person: None is beyond its range."""
+    return f"over {MAX_S * 1e3:g} ms" if value is None else f"{value} ms"
 
 
 def run_viewer_process(session_opener: Any, keys: Keys, save: Path | None, recording_id: str, serve: bool,

@@ -81,19 +81,22 @@ def rerun_env() -> dict[str, str]:
 
     The CLI reads whether to send them from ``$XDG_CONFIG_HOME/rerun/analytics.json``, which it creates, with
     analytics on, the first time it runs (only ``CI`` in the environment stops that). Our children read a config
-    of their own, which ``rerun analytics disable`` wrote, so a user's own choice and file stay as they are."""
-    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "swarmloc" / "rerun-config"
-    env = {**os.environ, "XDG_CONFIG_HOME": str(base), "RERUN_TELEMETRY_ENABLED": "false"}
-    if not (base / "rerun" / "analytics.json").is_file():
+    of their own, which ``rerun analytics disable`` wrote, so a user's own choice and file stay as they are: in
+    the user's cache folder, or in the temporary folder if that cannot be written."""
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    for base in (cache / "swarmloc" / "rerun-config", Path(tempfile.gettempdir()) / f"swarmloc-rerun-{os.getuid()}"):
+        env = {**os.environ, "XDG_CONFIG_HOME": str(base), "RERUN_TELEMETRY_ENABLED": "false"}
+        if (base / "rerun" / "analytics.json").is_file():
+            return env
         try:
             base.mkdir(parents=True, exist_ok=True)
             subprocess.run([rerun_executable(), "analytics", "disable"], env=env, capture_output=True, timeout=30)
-        except (OSError, subprocess.SubprocessError) as exc:
-            raise ViewError(f"cannot switch Rerun's usage analytics off in {base} ({exc})") from None
-        if not (base / "rerun" / "analytics.json").is_file():
-            raise ViewError(f"rerun analytics disable wrote no config in {base}: Rerun's usage analytics "
-                            "would be on, so no Rerun viewer is started")
-    return env
+        except (OSError, subprocess.SubprocessError):
+            continue
+        if (base / "rerun" / "analytics.json").is_file():
+            return env
+    raise ViewError(f"cannot switch Rerun's usage analytics off (no config could be written in {cache} or the "
+                    "temporary folder), so no Rerun process is started")
 
 
 def start_web_viewer(args: list[str], ports: list[int], ready_timeout_s: float = 30.0,
@@ -104,28 +107,41 @@ def start_web_viewer(args: list[str], ports: list[int], ready_timeout_s: float =
     for port in ports:  # else the port answers at once, from the process that holds it, and Rerun fails
         if not _free(bind, port):
             raise ViewError(f"port {port} on {bind} is in use by another process: pick another")
-    said = tempfile.TemporaryFile()
     proc = subprocess.Popen(
         [rerun_executable(), "--serve-web", "--bind", bind, *args],
-        stdout=subprocess.DEVNULL, stderr=said, stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
         start_new_session=True, env=rerun_env(),
     )
+    said = _LastLine(proc.stderr)
     deadline = time.monotonic() + ready_timeout_s
     for port in ports:
         while not wait_for_port(f"tcp/127.0.0.1:{port}", 0.2):
             if proc.poll() is not None or time.monotonic() > deadline:
                 stop(proc)
-                said.seek(0)
-                last = next((line for line in reversed(said.read().decode(errors="replace").splitlines())
-                             if line.strip()), "it said nothing")
-                raise ViewError(f"the web viewer did not start on 127.0.0.1:{port} ({last.strip()})")
-    said.close()
+                raise ViewError(f"the web viewer did not start on 127.0.0.1:{port} ({said.line or 'it said nothing'})")
     return proc
+
+
+class _LastLine:
+    """The last line a child writes to ``stream``, read on a thread of its own until the child closes it: what
+    a child that fails said, kept without a file or a pipe that fills."""
+
+    def __init__(self, stream: Any) -> None:
+        self.line = ""
+        threading.Thread(target=self._read, args=(stream,), daemon=True).start()
+
+    def _read(self, stream: Any) -> None:
+        for raw in stream:
+            text = raw.decode(errors="replace").strip()
+            if text:
+                self.line = text
+        stream.close()
 
 
 def _free(host: str, port: int) -> bool:
     """Whether ``port`` on ``host`` can be listened on now."""
     with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as a server binds: TIME_WAIT is no holder
         try:
             s.bind((host, port))
         except OSError:
