@@ -240,7 +240,7 @@ class SplitCovarianceIntersection:
     def restore(self, shared: tuple[float, ...], cov: Cov3) -> None:
         if len(shared) != 6:
             raise ValueError(f"rule {self.name} keeps 6 numbers, got {len(shared)}")
-        if not (is_psd3(*shared) and is_psd3(*_mix(shared, -1.0, cov))):
+        if not _splits(shared, cov):
             raise ValueError(f"rule {self.name}: the independent part is not a covariance within the whole")
         self.independent = shared  # type: ignore[assignment]
 
@@ -277,7 +277,7 @@ class SplitCovarianceIntersection:
     ) -> Correction:
         if len(partner_shared) != 6:
             raise ValueError(f"split-ci needs the partner's independent covariance (6 numbers), got {len(partner_shared)}")
-        if not (is_psd3(*partner_shared) and is_psd3(*_mix(partner_shared, -1.0, partner_cov))):
+        if not _splits(partner_shared, partner_cov):
             # No split of the partner's covariance: fused, its dependent part would make ours indefinite.
             return Correction(own_pose, own_cov, Outcome.DEGENERATE, math.nan)
         own_ind = self.independent
@@ -287,6 +287,18 @@ class SplitCovarianceIntersection:
                        range_m, bearing_rad, var_range_m2, var_bearing_rad2, False, gate_nis)
         self.corrected(c)  # what came in is marked correlated
         return c
+
+
+# How far below zero the dependent part's eigenvalues may be, relative to the whole covariance: the rounding
+# of a subtraction, where an independent part is the whole (a robot's own noise since it last shared).
+_SPLIT_SLACK = 1e-9
+
+
+def _splits(independent: tuple[float, ...], cov: Cov3) -> bool:
+    """Whether ``independent`` is a covariance within ``cov`` (``cov - independent`` one too), up to rounding."""
+    slack = _SPLIT_SLACK * max(abs(cov[0]), abs(cov[3]), abs(cov[5]))
+    d = _mix(independent, -1.0, cov)
+    return is_psd3(*independent) and is_psd3(d[0] + slack, d[1], d[2], d[3] + slack, d[4], d[5] + slack)
 
 
 def _cost(c: Correction) -> float:
