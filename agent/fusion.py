@@ -289,16 +289,12 @@ class SplitCovarianceIntersection:
         return c
 
 
-# How far below zero the dependent part's eigenvalues may be, relative to the whole covariance: the rounding
-# of a subtraction, where an independent part is the whole (a robot's own noise since it last shared).
-_SPLIT_SLACK = 1e-9
-
-
 def _splits(independent: tuple[float, ...], cov: Cov3) -> bool:
-    """Whether ``independent`` is a covariance within ``cov`` (``cov - independent`` one too), up to rounding."""
-    slack = _SPLIT_SLACK * max(abs(cov[0]), abs(cov[3]), abs(cov[5]))
-    d = _mix(independent, -1.0, cov)
-    return is_psd3(*independent) and is_psd3(d[0] + slack, d[1], d[2], d[3] + slack, d[4], d[5] + slack)
+    """Whether ``independent`` is a covariance within ``cov`` (``cov - independent`` one too), up to the rounding
+    of that subtraction, which is relative to ``cov`` (an independent part may be the whole: a robot's own noise
+    since it last shared)."""
+    whole = max(abs(cov[0]), abs(cov[3]), abs(cov[5]))
+    return is_psd3(*independent) and is_psd3(*_mix(independent, -1.0, cov), scale=whole)
 
 
 def _cost(c: Correction) -> float:

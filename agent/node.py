@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -223,9 +224,9 @@ class AgentNode:
         self._announced_period = -1
         self._anchor_sent: Anchor | None = None  # our last anchor announcement, said again to a teammate back
         self._anchor_wait_since_s: float | None = None
-        # Real time: (step, since when) the next step's inputs are incomplete while it could go on
-        # (``_inputs_overdue``).
-        self._inputs_wait: tuple[int, float] | None = None
+        # Real time: since when the next step's inputs are incomplete while it could go on (``_inputs_overdue``).
+        # It is cleared whenever that step is taken or skipped, and never set beside the anchor's wait.
+        self._inputs_wait_since_s: float | None = None
         self._work: _StepWork | None = None
         self._last_estimate: Estimate | None = None  # the newest one published
         self._early_requests: list[BeliefRequest] = []
@@ -285,7 +286,7 @@ class AgentNode:
     @property
     def busy(self) -> bool:
         """Whether a step is in hand (waiting for replies, the anchor, or inputs overdue)."""
-        return self._work is not None or self._anchor_wait_since_s is not None or self._inputs_wait is not None
+        return self._work is not None or self._waiting_since_s() is not None
 
     @property
     def ready(self) -> bool:
@@ -301,10 +302,12 @@ class AgentNode:
         """When ``tick`` next has something to do, or None."""
         if self._work is not None:
             return self._work.deadline_s
-        timeout = self.settings.reply_timeout_s
-        inputs_since = self._inputs_wait[1] if self._inputs_wait is not None else None
-        waits = [t + timeout for t in (self._anchor_wait_since_s, inputs_since) if t is not None and timeout is not None]
-        return min(waits) if waits else None
+        since, timeout = self._waiting_since_s(), self.settings.reply_timeout_s
+        return since + timeout if since is not None and timeout is not None else None
+
+    def _waiting_since_s(self) -> float | None:
+        """Since when the next step waits for its anchor or, in real time, for inputs overdue; None if it does not."""
+        return self._anchor_wait_since_s if self._anchor_wait_since_s is not None else self._inputs_wait_since_s
 
     # --- inputs ------------------------------------------------------------
 
@@ -405,12 +408,9 @@ class AgentNode:
             for target in w.detections:
                 w.answers.setdefault(target, "timeout")
             return self._finalize(now_s)
-        timeout = self.settings.reply_timeout_s
-        if self._anchor_wait_since_s is not None and timeout is not None:
-            if now_s >= self._anchor_wait_since_s + timeout:
-                return self._advance(now_s, anchor_timed_out=True)
-        if self._inputs_wait is not None and timeout is not None and now_s >= self._inputs_wait[1] + timeout:
-            return self._advance(now_s)
+        deadline = self.next_deadline_s()
+        if deadline is not None and now_s >= deadline:
+            return self._advance(now_s, anchor_timed_out=self._anchor_wait_since_s is not None)
         return []
 
     def _ready_message(self) -> list[Send]:
@@ -425,13 +425,14 @@ class AgentNode:
         out = self._ready_message() if self.ready else []
         return out + self._advance(now_s)
 
-    def _too_far(self, msg: Message, k: int, rejoining: bool = False) -> bool:
+    def _too_far(self, msg: Message, k: int, as_far_as_a_jump: bool = False) -> bool:
         """Whether step ``k`` of ``msg`` is too far ahead to be taken: then counted and said.
 
         Kept, an input far ahead would take the place of a real one; refused, the buffer's window always has room
         for every step it covers. Back from a cut the team may be far ahead, so the window is then
-        ``max_jump_steps``."""
-        window = self.settings.max_jump_steps if rejoining or self._rejoining else self.settings.max_buffered_steps
+        ``max_jump_steps``; so it is always for what comes once a period or once a cut (``as_far_as_a_jump``)."""
+        jump = as_far_as_a_jump or self._rejoining
+        window = self.settings.max_jump_steps if jump else self.settings.max_buffered_steps
         if k <= self.done_step + window:
             return False
         self.counters.too_far += 1
@@ -498,7 +499,7 @@ class AgentNode:
         us for those steps are kept; the others are dead-reckoned in turn."""
         if msg.sender != self.me:
             return self._reject(rj.MISADDRESSED, f"{msg.KIND} of {msg.sender!r} sent to {self.me!r}")
-        if self._too_far(msg, msg.first_step + len(msg.controls) - 1, rejoining=True):
+        if self._too_far(msg, msg.first_step + len(msg.controls) - 1, as_far_as_a_jump=True):
             return []
         self._rejoining = True  # the steps after these may be far ahead of ours
         busy = self._work.step if self._work is not None else -1
@@ -510,7 +511,7 @@ class AgentNode:
     def _on_anchor(self, msg: Anchor, now_s: float) -> list[Send]:
         # Before the schedule is asked, which counts its periods from the first. An anchor is one a period and is
         # kept until its period has passed: it may be as far ahead as a team we come back to after a cut.
-        if self._too_far(msg, msg.step, rejoining=True):
+        if self._too_far(msg, msg.step, as_far_as_a_jump=True):
             return []
         if msg.sender != self.stationary_at(msg.step) or msg.period != self.period_of(msg.step):
             return self._reject(rj.OFF_SCHEDULE, f"anchor from {msg.sender!r} for step {msg.step} does not match the schedule")
@@ -529,24 +530,24 @@ class AgentNode:
             k = self.done_step + 1
             inputs = self._inputs.get(k)
             if inputs is None and k in self._missed:
-                self._inputs_wait = None
+                self._inputs_wait_since_s = None
                 out += self._dead_reckon_missed(k)
                 continue
             if inputs is None and self._rejoining and (later := self._first_complete_after(k)) is not None:
-                self._inputs_wait = None
+                self._inputs_wait_since_s = None
                 out += self._skip_lost_steps(k, later)
                 continue
             if inputs is None or not inputs.complete():
-                if not self._inputs_overdue(k, inputs, now_s):
+                if not self._inputs_overdue(inputs, now_s):
                     break
-                self._inputs_wait = None
+                self._inputs_wait_since_s = None
                 if inputs is None or inputs.odom is None:
                     later = self._first_moved_after(k)
                     assert later is not None
                     out += self._skip_lost_steps(k, later, overdue=True)
                     continue
                 self._go_on_without_detections(k, inputs)
-            self._inputs_wait = None
+            self._inputs_wait_since_s = None
             still = self.stationary_at(k)
             period = self.period_of(k)
             # A dead anchor will never announce itself: go on without it.
@@ -561,31 +562,24 @@ class AgentNode:
             anchor_timed_out = False
         return out
 
-    def _inputs_overdue(self, k: int, inputs: _StepInputs | None, now_s: float) -> bool:
-        """Whether step ``k``'s incomplete inputs are given up on: only in real time, only when the step could go
-        on without what is missing (its odometry came, or a later step's did), and only once they have been so
-        for ``reply_timeout_s``. A sensor bridge that announces a detection it never sends, or loses a step's
-        odometry, then costs that step's detection or step, not every step after it."""
+    def _inputs_overdue(self, inputs: _StepInputs | None, now_s: float) -> bool:
+        """Whether the next step's incomplete ``inputs`` are given up on: only in real time, only when the step
+        could go on without what is missing (its odometry came, or a later step's did), and only once they have
+        been so for ``reply_timeout_s``. A sensor bridge that announces a detection it never sends, or loses a
+        step's odometry, then costs that step's detection or step, not every step after it."""
         timeout = self.settings.reply_timeout_s
         if timeout is None:
             return False  # lockstep: every input comes, and waiting for it keeps the run deterministic
-        could_go_on = (inputs is not None and inputs.odom is not None) or self._first_moved_after(k) is not None
-        if not could_go_on:
-            self._inputs_wait = None
-            return False
-        if self._inputs_wait is None or self._inputs_wait[0] != k:
-            self._inputs_wait = (k, now_s)
-        return now_s >= self._inputs_wait[1] + timeout
-
-    def _first_moved_after(self, k: int) -> int | None:
-        """The first step after ``k`` whose odometry is here (or came in a Missed)."""
-        later = [j for j, inputs in self._inputs.items() if j > k and inputs.odom is not None]
-        later += [j for j in self._missed if j > k]
-        return min(later) if later else None
+        if self._inputs_wait_since_s is None:  # once the step could go on, it can until it is taken: asked once
+            k = self.done_step + 1
+            if (inputs is None or inputs.odom is None) and self._first_moved_after(k) is None:
+                return False
+            self._inputs_wait_since_s = now_s
+        return now_s >= self._inputs_wait_since_s + timeout
 
     def _go_on_without_detections(self, k: int, inputs: _StepInputs) -> None:
         """Step ``k`` goes on with the detections that came; the ones its odometry announced and that did not
-        come are counted, and said (rate-limited, as an inconsistent input)."""
+        come are counted, and said (rate-limited, as incomplete)."""
         missing = inputs.expected - len(inputs.detections)
         self.counters.lost_detections += missing
         inputs.given_up = True
@@ -594,12 +588,19 @@ class AgentNode:
                                           "the step went on without them"))
 
     def _first_complete_after(self, k: int) -> int | None:
-        """The first step after ``k`` whose inputs are all here, if ``k`` has none at all.
+        """The first step after ``k`` whose inputs are all here (or came in a Missed).
 
         Asked after a cut (``rejoin``): a robot's inputs come in step
         order on one key, so when a later step's are here and none of ``k``'s,
         those of ``k`` went out while we were cut off, and will never come."""
-        later = [j for j, inputs in self._inputs.items() if j > k and inputs.complete()]
+        return self._first_after(k, _StepInputs.complete)
+
+    def _first_moved_after(self, k: int) -> int | None:
+        """The first step after ``k`` whose odometry is here (or came in a Missed)."""
+        return self._first_after(k, lambda inputs: inputs.odom is not None)
+
+    def _first_after(self, k: int, taken: Callable[[_StepInputs], bool]) -> int | None:
+        later = [j for j, inputs in self._inputs.items() if j > k and taken(inputs)]
         later += [j for j in self._missed if j > k]
         return min(later) if later else None
 

@@ -180,13 +180,13 @@ def apply_pair_update(f: RobotFilter, update: PairUpdate, partner: str, observer
         carry = np.linalg.solve(old.T, new.T).T  # S_ii+ S_ii^-1
     except np.linalg.LinAlgError:  # a singular prior (a yaw known exactly): the pseudo-inverse
         carry = new @ np.linalg.pinv(old)
-    for l, s in factors.items():
-        if l != partner:
-            with np.errstate(over="ignore", invalid="ignore"):
+    with np.errstate(over="ignore", invalid="ignore"):
+        for l, s in factors.items():
+            if l != partner:
                 carried = carry @ s
-            # Past what a float holds (a prior all but singular): that correlation is taken as none, as for a pair
-            # whose factors disagree, rather than kept as NaN, which would poison every later update with l.
-            factors[l] = carried if np.isfinite(carried).all() else np.zeros((3, 3))
+                # Past what a float holds (a prior all but singular): that correlation is taken as none, as for a
+                # pair whose factors disagree, rather than kept as NaN, which would poison every later update with l.
+                factors[l] = carried if np.isfinite(carried).all() else np.zeros((3, 3))
     factors[partner] = update.cross.copy() if observer else np.eye(3)
     f.pose, f.cov = pose, cov
 

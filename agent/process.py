@@ -229,7 +229,6 @@ class AgentLoop:
         self.exit_at_s: float | None = None  # set when the run ends, or the simhub is lost
         self.waiting_for_simhub = False  # lost without an End: it may come back
         self._gone_unsaid_since_s: float | None = None  # lost, and not said yet (``_END_GRACE_S``)
-        self.gave_up = False  # MAX_FAILURES inputs failed: the agent exits with code 1
         self.rejections = Rejections(self._say)
         self.status_path: Path | None = None  # rewritten every STATUS_EVERY_S while running
         self._next_status_s = 0.0
@@ -265,11 +264,11 @@ class AgentLoop:
                     self.wake.set()
                 return
             if kind == _OBSERVER:
-                out = self._guarded(f"the observer {key!r} coming up", node.observer_alive, key, now)
+                out = self._guarded(node.observer_alive, key, now)
             elif kind == _ALIVE:
-                out = self._guarded(f"{key!r} coming up", node.peer_alive, key, now)
+                out = self._guarded(node.peer_alive, key, now)
             elif kind == _LOST:
-                out = self._guarded(f"{key!r} going away", node.peer_lost, key, now)
+                out = self._guarded(node.peer_lost, key, now)
                 if key != node.me and key in node.team_set:
                     self._say(f"teammate {key} is gone; skipping its detections")
             else:
@@ -287,7 +286,7 @@ class AgentLoop:
                     self.exit_at_s = now + (_LINGER_S + (node.settings.reply_timeout_s or 0.0) if node.busy else 0.0)
                     self.wake.set()
                     return
-                out = self._guarded(f"a {msg.KIND} from {msg.sender!r}", node.handle, msg, now)
+                out = self._guarded(node.handle, msg, now)
             self._send(out or [])
             deadline = self._next_wake_s()
             if deadline is not None and deadline < self.sleeping_until_s:
@@ -314,7 +313,7 @@ class AgentLoop:
                           f"waiting up to {REJOIN_S:g} s for it")
             due: list[Send] | None = []
             if self.transport is not None:
-                due = self._guarded("a deadline", self.node.tick, now)
+                due = self._guarded(self.node.tick, now)
                 self._send(due or [])
                 self.transport.send_due(now)
                 if self.status_path is not None and now >= self._next_status_s:
@@ -338,7 +337,12 @@ class AgentLoop:
             self.sleeping_until_s = now + timeout
         return timeout
 
-    def _guarded(self, what: str, handler: Callable[..., list[Send]], *args: Any) -> list[Send] | None:
+    @property
+    def gave_up(self) -> bool:
+        """MAX_FAILURES inputs failed: the agent exits with code 1."""
+        return self.node.counters.failed >= MAX_FAILURES
+
+    def _guarded(self, handler: Callable[..., list[Send]], *args: Any) -> list[Send] | None:
         """``handler(*args)``, or None if it raised: that is a defect of the agent, not of its input, said (once
         per interval, with where it arose) and counted; the agent carries on with its next input, and after
         MAX_FAILURES of them gives up. What the handler had changed or was to send before it raised is as it was
@@ -347,12 +351,14 @@ class AgentLoop:
             return handler(*args)
         except Exception as exc:  # noqa: BLE001 -- one bad input must not end a robot's localization
             self.node.counters.failed += 1
+            subject = args[0]  # the input: a message, the robot or observer of a token, or the clock
+            what = (f"a {subject.KIND} from {subject.sender!r}" if isinstance(subject, Message) else
+                    f"{handler.__name__}({subject!r})")
             frame = traceback.extract_tb(exc.__traceback__)[-1]
-            where = f"{Path(frame.filename).name}:{frame.lineno}"
             now = time.monotonic()
-            self.rejections.note(rj.FAILED, f"{what} raised {type(exc).__name__}: {exc} (at {where})", now)
-            if self.node.counters.failed >= MAX_FAILURES and not self.gave_up:
-                self.gave_up = True
+            self.rejections.note(rj.FAILED, f"{what} raised {type(exc).__name__}: {exc} (at "
+                                            f"{Path(frame.filename).name}:{frame.lineno})", now)
+            if self.node.counters.failed == MAX_FAILURES:
                 self._say(f"{MAX_FAILURES} inputs failed (a defect of the agent's, said above): its state is not to "
                           "be trusted, so it exits")
                 self.exit_at_s = now

@@ -420,9 +420,8 @@ class TimedAgentNode:
                                          f"{broken.end_s:g} s): it is no anchor for the rest of that duty")
             else:
                 if self._last_frame_s is not None and msg.stamp_s <= self._last_frame_s:
-                    self.counters.rejected += 1
-                    self.log.append((rj.DUPLICATE, f"a second frame at {msg.stamp_s:.3f} s: one camera frame "
-                                                   "holds every detection of its stamp"))
+                    self._reject(rj.DUPLICATE, f"a second frame at {msg.stamp_s:.3f} s: one camera frame holds "
+                                               "every detection of its stamp")
                     continue
                 self._last_frame_s = msg.stamp_s
                 tf.predict_to(msg.stamp_s)

@@ -150,9 +150,11 @@ def covariance(name: str, value: Any) -> tuple[float, ...]:
     return c
 
 
-def is_psd3(a00: float, a01: float, a02: float, a11: float, a12: float, a22: float) -> bool:
-    """Positive semi-definite iff all principal minors are >= 0 (up to rounding)."""
-    scale = max(abs(a00), abs(a11), abs(a22), 1e-300)
+def is_psd3(a00: float, a01: float, a02: float, a11: float, a12: float, a22: float,
+            scale: float | None = None) -> bool:
+    """Positive semi-definite iff all principal minors are >= 0 (up to rounding, relative to ``scale``: by
+    default the largest variance; that of the operands for a difference of two covariances)."""
+    scale = max(abs(a00), abs(a11), abs(a22), 1e-300) if scale is None else max(scale, 1e-300)
     tol = PSD_TOL * scale
     det = (a00 * (a11 * a22 - a12 * a12) - a01 * (a01 * a22 - a12 * a02) + a02 * (a01 * a12 - a11 * a02))
     return (min(a00, a11, a22) >= -tol

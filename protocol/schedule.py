@@ -30,6 +30,9 @@ MAX_PERIODS = 10**6
 
 
 def _anchor_index(seed: int, n_robots: int, period: int) -> int:
+    picks = _PICKS.get((seed, n_robots))
+    if picks is not None and period < len(picks):  # the common case: no hash, no lock (the list only grows)
+        return picks[period]
     with _PICKS_LOCK:
         picks = _PICKS.setdefault((seed, n_robots), [_draw(seed, 0, n_robots)])
         while len(picks) <= period:
@@ -49,11 +52,12 @@ def stationary_robot(seed: int, step: int, team: Sequence[str], period_steps: in
         raise ValueError(f"period_steps must be >= 1, got {period_steps}")
     if not team:
         raise ValueError("team is empty")
-    if step // period_steps >= MAX_PERIODS:
-        raise ValueError(f"step {step} is in period {step // period_steps}, past the schedule's {MAX_PERIODS}")
+    period = step // period_steps
+    if period >= MAX_PERIODS:
+        raise ValueError(f"step {step} is in period {period}, past the schedule's {MAX_PERIODS}")
     if len(team) == 1:
         return team[0]
-    return team[_anchor_index(seed, len(team), step // period_steps)]
+    return team[_anchor_index(seed, len(team), period)]
 
 
 @dataclass(frozen=True)

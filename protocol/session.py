@@ -208,13 +208,12 @@ def _check_tls_files(tls: Any, config_file: Path) -> None:
             raise NetError(f"{config_file} names {name} {path}, which is not there{where}")
 
 
-def _endpoints(conf: Any, kind: str, mode: str | None = None) -> list[str]:
-    """The endpoints a config listens on or connects to (``kind``: listen, connect): those of ``mode`` if they are
-    given per mode, else of every mode."""
+def _endpoints(conf: Any, kind: str) -> list[str]:
+    """The endpoints a config listens on or connects to (``kind``: listen, connect), of every mode if it gives
+    them per mode."""
     found = _setting(conf, f"{kind}/endpoints")
     if isinstance(found, dict):  # per-mode values
-        values = [found.get(mode)] if mode is not None else list(found.values())
-        return [str(e) for v in values if v for e in (v if isinstance(v, list) else [v])]
+        return [str(e) for v in found.values() if v for e in (v if isinstance(v, list) else [v])]
     return [str(e) for e in found or []]
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import datetime
 import ipaddress
 import os
+import re
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -34,16 +35,28 @@ def _write_private(path: Path, data: bytes) -> None:
         os.close(fd)
 
 
+# A DNS name: labels of letters, digits and '-' (not at either end), joined by '.', 253 characters at most.
+_DNS_NAME = re.compile(r"(?=.{1,253}$)[A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?"
+                       r"(?:\.[A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*")
+
+
+def subject_name(host: str) -> ipaddress.IPv4Address | ipaddress.IPv6Address | str:
+    """A host as a certificate names it: an IP address (an IPv6 one in brackets or not), or a DNS name.
+    ValueError if it is neither."""
+    try:
+        return ipaddress.ip_address(host.removeprefix("[").removesuffix("]"))
+    except ValueError:
+        pass
+    if not _DNS_NAME.fullmatch(host):
+        raise ValueError(f"{host!r} is neither a host name nor an address")
+    return host
+
+
 def _san(hosts: Iterable[str]) -> list:
     from cryptography import x509
 
-    names = []
-    for h in hosts:
-        try:
-            names.append(x509.IPAddress(ipaddress.ip_address(h)))
-        except ValueError:
-            names.append(x509.DNSName(h))
-    return names
+    names = [subject_name(h) for h in hosts]
+    return [x509.DNSName(n) if isinstance(n, str) else x509.IPAddress(n) for n in names]
 
 
 def make_team_credentials(folder: Path, names: Iterable[str],

@@ -10,7 +10,6 @@ started by hand or by compose would.
 
 from __future__ import annotations
 
-import re
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -18,8 +17,9 @@ from typing import Any
 from protocol.keys import Keys
 from protocol.ids import SIMHUB
 from protocol.security import ROUTER, Credentials, check_names, identity_entry, secure_entries, tls_endpoint
-from protocol.session import LOOPBACK_HOSTS, NetError, ZenohOptions, default_listen, endpoint_host_port, write_config_file
-from swarmloc.launch.pki import LOOPBACK_NAMES, make_team_credentials
+from protocol.session import (LOOPBACK_HOSTS, NetError, ZenohOptions, default_listen, endpoint_host_port,
+                              write_config_file)
+from swarmloc.launch.pki import LOOPBACK_NAMES, make_team_credentials, subject_name
 from swarmloc.launch.topology import Topology, plan_topology
 
 SECURITY_FOLDER = "security"
@@ -75,10 +75,6 @@ def plan_network(team: tuple[str, ...], router: bool, viewer: bool, out: Path, k
         "certificates": str(folder), "ca": str(folder / "ca.pem")}
 
 
-# A DNS name (letters, digits, '-' and '.'), an IPv4 address, or an IPv6 one in brackets or not.
-_HOST_NAME = re.compile(r"[A-Za-z0-9](?:[A-Za-z0-9.-]{0,251}[A-Za-z0-9])?|\[?[0-9A-Fa-f:.]+\]?")
-
-
 def deployment_configs(folder: Path, keys: Keys, robots: tuple[str, ...], router_endpoint: str,
                        hosts: tuple[str, ...], allow_remote: bool) -> dict[str, Path]:
     """A team's files for processes started by hand or by compose, around one
@@ -93,9 +89,11 @@ def deployment_configs(folder: Path, keys: Keys, robots: tuple[str, ...], router
         raise NetError(f"--router {router_endpoint!r} is not an endpoint: use e.g. tls/10.0.0.5:7447") from None
     endpoint = tls_endpoint(router_endpoint)  # tcp/ is taken as tls/: a team's links are all TLS
     host, port = endpoint_host_port(endpoint)
-    for name in hosts:
-        if not _HOST_NAME.fullmatch(name):
-            raise NetError(f"--host {name!r} is neither a host name nor an address")
+    for flag, name in (("--router", host), *(("--host", h) for h in hosts)):
+        try:
+            subject_name(name)  # before anything is written: every certificate will name it
+        except ValueError as exc:
+            raise NetError(f"{flag} {exc}") from None
     if host not in LOOPBACK_HOSTS and not allow_remote:
         raise NetError(f"the router at {endpoint} is to be reached beyond loopback, but it would listen on "
                        f"127.0.0.1 only: add --allow-remote")
