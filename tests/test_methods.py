@@ -1,5 +1,6 @@
-"""The four methods: reproducibility, agreement between kernels, and an
-accuracy regression over several seeds against figures measured earlier."""
+"""The methods: reproducibility, agreement between kernels, and an accuracy
+regression of the paper's four over several seeds against figures measured
+earlier."""
 
 from __future__ import annotations
 
@@ -11,9 +12,11 @@ import pytest
 from simhub.config import ScenarioConfig
 from simhub.scenario import simulate
 from swarmloc.eval.evaluate import aggregate, run_seed, run_seeds
-from swarmloc.eval.catalog import METHODS
+from swarmloc.eval.catalog import METHODS, parse_methods
 from swarmloc.eval.methods import run_dr, run_method, truth_array
 from swarmloc.eval.metrics import errors
+
+PAPERS = parse_methods("all")  # DR, L-EKF, DE-EKF and C-EKF: what these figures were measured for
 
 
 def test_same_seed_gives_identical_results():
@@ -27,11 +30,11 @@ def test_same_seed_gives_identical_results():
 
 def test_worker_processes_give_the_same_results_as_one_process():
     cfg = dataclasses.replace(ScenarioConfig(), steps=200)
-    serial = run_seeds(cfg, [0, 1, 2], METHODS, jobs=1)
-    parallel = run_seeds(cfg, [0, 1, 2], METHODS, jobs=2)
+    serial = run_seeds(cfg, [0, 1, 2], PAPERS, jobs=1)
+    parallel = run_seeds(cfg, [0, 1, 2], PAPERS, jobs=2)
     assert [r.seed for r in parallel] == [0, 1, 2]
     for s, p in zip(serial, parallel):
-        for m in METHODS:
+        for m in PAPERS:
             assert np.array_equal(s.methods[m].states, p.methods[m].states)
 
 
@@ -64,15 +67,15 @@ def test_every_method_starts_from_the_prior(short_scenario):
 
 @pytest.fixture(scope="module")
 def paper_p02():
-    results = run_seeds(ScenarioConfig(p=0.2), list(range(8)), METHODS, jobs=2, keep_states=False)
-    return aggregate(results, METHODS)
+    results = run_seeds(ScenarioConfig(p=0.2), list(range(8)), PAPERS, jobs=2, keep_states=False)
+    return aggregate(results, PAPERS)
 
 
 def test_accuracy_regression_at_p_0_2(paper_p02):
     """Mean position error over 8 seeds, within about 30 % of the figures
     first measured for these methods (DR 0.055, L-EKF 0.003, DE-EKF 0.019,
     C-EKF 0.008 m), and the paper's ceiling of 0.12 m for DE-EKF."""
-    err = {m: paper_p02[m]["pos_mean_err_m"] for m in METHODS}
+    err = {m: paper_p02[m]["pos_mean_err_m"] for m in PAPERS}
     assert err["de-ekf"] <= 0.12
     assert 0.013 <= err["de-ekf"] <= 0.025
     assert 0.005 <= err["c-ekf"] <= 0.0105
@@ -81,7 +84,7 @@ def test_accuracy_regression_at_p_0_2(paper_p02):
 
 
 def test_method_ranking(paper_p02):
-    err = {m: paper_p02[m]["pos_mean_err_m"] for m in METHODS}
+    err = {m: paper_p02[m]["pos_mean_err_m"] for m in PAPERS}
     assert err["dr"] == max(err.values())
     assert err["c-ekf"] <= err["de-ekf"]
     assert err["l-ekf"] <= err["c-ekf"]

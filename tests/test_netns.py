@@ -78,7 +78,8 @@ def test_a_real_time_team_across_namespaces_survives_a_five_second_cut(hosts, tm
                                            str(sec / "router.json5")], tmp_path / "router.log"))
         times = tmp_path / "times.json"
         procs.append(run_in(hosts["router"], [sys.executable, str(ROOT / "tests" / "estimate_times.py"),
-                                           str(sec / "launcher.json5"), str(times), "75"], tmp_path / "times.log"))
+                                           str(sec / "launcher.json5"), str(times), "75", ",".join(ROBOTS),
+                                           str(STEPS - 1)], tmp_path / "times.log"))
         agents = {}
         for i, rid in enumerate(ROBOTS, start=1):
             agents[rid] = run_in(hosts["agents"][rid], [
