@@ -48,21 +48,24 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Mapping, NamedTuple
+from typing import TYPE_CHECKING, Mapping, NamedTuple
 
 from agent.anchors import ANCHOR_POLICIES, DUTY_S, Corrected, DutyRoster, DutyWatch, StillnessDetector, corrected_side
 from agent.ekf import CHI2_2DOF_999, Outcome
 from agent.filter import ControlNoise, MeasurementNoise, RobotFilter
-from agent.fusion import ALL_FUSION_RULES, PAIRWISE, IndependentEkf, make_rule, names_another_rule
+from agent.fusion import ALL_FUSION_RULES, PAIRWISE, FusionRule, IndependentEkf, make_rule, names_another_rule
 from agent.models import Cov3, Pose, cov3_of, rowmajor_of
-from agent.joint import Mat
-from agent.pairwise import PairwiseFactors, apply_pair_update, factor_matrix, factors_of, pair_update
 from agent.node import ESTIMATE, READY, REPLY, REQUEST, Send
 from agent.timeline import DEFAULT_HISTORY_S, TimedFilter
 from protocol import rejections as rj
 from protocol.keys import Leaf
 from protocol.messages import (MAX_INPUT_GAP_S, Answer, Duty, Estimate, Frame, Message, Motion, Prior, Ready, Seen,
                                Through)
+
+# The pairwise rule's maths (agent.pairwise, on numpy) is imported where that rule runs:
+# an agent on another rule starts without numpy, about 0.1 s sooner and 11 MB smaller.
+if TYPE_CHECKING:
+    from agent.joint import Mat
 
 DUTY = Leaf.DUTY  # the channel of this robot's standing duties, for its controller
 # An input stamped more than MAX_INPUT_GAP_S after the filter is refused: a clock that jumped
@@ -323,7 +326,12 @@ class TimedAgentNode:
                                             "(a Unix-time clock?)")
         if self.filter is None:
             s = self.settings
-            rule = PairwiseFactors(self.me, s.team) if self._pairwise else make_rule(s.fusion, cov3_of(msg.cov))
+            if self._pairwise:
+                from agent.pairwise import PairwiseFactors
+
+                rule: FusionRule = PairwiseFactors(self.me, s.team)
+            else:
+                rule = make_rule(s.fusion, cov3_of(msg.cov))
             self.filter = TimedFilter(RobotFilter(self.me, Pose(msg.x_m, msg.y_m, msg.yaw_rad), cov3_of(msg.cov),
                                                   s.control_noise, s.measurement_noise, s.gate_nis, rule),
                                       msg.stamp_s, s.history_s)
@@ -493,6 +501,8 @@ class TimedAgentNode:
             p = tf.pose
             factor: tuple[float, ...] = ()
             if self._pairwise:
+                from agent.pairwise import factors_of
+
                 mine = factors_of(tf.filter)[target].copy()
                 w.sent = (p, tf.cov, mine)
                 factor = tuple(mine.ravel().tolist())
@@ -563,6 +573,8 @@ class TimedAgentNode:
         """The observer's half of the pair update the target computed and applied:
         the same update, from the same numbers (ours as we sent them, the target's
         as it gave them)."""
+        from agent.pairwise import apply_pair_update, factor_matrix, pair_update
+
         f = self.filter.filter  # type: ignore[union-attr]
         assert w.sent is not None  # our belief has not changed since: _exchanging held it
         pose, cov, factor = w.sent
@@ -666,6 +678,8 @@ class TimedAgentNode:
         """The pairwise rule's joint update, computed here from the Seen and our
         belief (the current one if the Seen is late, as ``fuse_seen_by`` takes it),
         applied to us; the Answer gives our side as it was, for the observer's half."""
+        from agent.pairwise import apply_pair_update, factor_matrix, factors_of, pair_update
+
         tf = self.filter
         assert tf is not None
         if not (self._pairwise and req.factor):

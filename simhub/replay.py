@@ -15,13 +15,15 @@ from __future__ import annotations
 import math
 import operator
 from dataclasses import asdict, dataclass
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 from agent.anchors import ANCHOR_POLICIES
 from agent.ekf import CHI2_2DOF_999
 from agent.filter import ControlNoise, MeasurementNoise
 from agent.models import Cov3, Pose
-from simhub.mrclam import MrclamLog
+
+if TYPE_CHECKING:  # the log's reader is numpy's: the settings, which every command's flags name, are not
+    from simhub.mrclam import MrclamLog
 
 SOURCE_PREFIX = "mrclam:"
 

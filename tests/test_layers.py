@@ -124,3 +124,15 @@ def test_no_module_imports_a_private_name_of_another():
                 wrong += [f"{module} imports {node.module}.{a.name}" for a in node.names
                           if a.name.startswith("_") and a.name != "__version__"]
     assert wrong == []
+
+
+def test_an_agent_off_the_pairwise_rule_starts_without_numpy():
+    """What ``swarmloc agent`` imports holds no numpy (only the pairwise rule's maths
+    needs it, imported where that rule runs): each agent process starts about 0.1 s
+    sooner and 11 MB smaller, which a team of 50 on one machine feels."""
+    import subprocess
+    import sys
+
+    code = ("import sys, swarmloc.cli, agent.process; "
+            "sys.exit(1 if 'numpy' in sys.modules else 0)")
+    assert subprocess.run([sys.executable, "-c", code], cwd=ROOT).returncode == 0
