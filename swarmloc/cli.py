@@ -188,8 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
         description=(
             "Start the simhub and N agent processes (and a Zenoh router with --router), supervise them, "
             "and write a run folder: run.json, summary.json (methods.de-ekf, or de-<rule> with --fusion, and a "
-            "transport section), estimates/de-<rule>.csv, truth.csv, transport_per_step.csv, plots/, agents/<id>.json "
-            "and logs/. With --fusion pairwise, which corrects both robots of a detection, the scenario is written "
+            "transport section), estimates/de-<rule>.csv, truth.csv, transport_per_step.csv, plots/ (not with "
+            "--no-plots), agents/<id>.json and logs/. With --fusion pairwise, which corrects both robots of a detection, the scenario is written "
             "into the run folder as a log (log/, filter.json, scenario.json) and replayed through time-stamped "
             "agents, and the run folder is the one --source writes: estimates/<robot>.csv and tum/<method>/<robot>.txt "
             "in place of estimates/de-<rule>.csv and truth.csv, and no transport_per_step.csv."
@@ -225,6 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="plain TCP with no certificates and no access control (default: every link is mutual "
                             "TLS with a CA made for this run, and each process may publish only its own keys)")
     swarm.add_argument("--quiet", action="store_true", help="no progress bar")
+    swarm.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     swarm.add_argument("--tap", action="store_true",
                        help="also record every detection and inter-agent message: an independent count per step "
                             "(transport_per_step.csv) and end-to-end latency; costs some CPU")
@@ -323,6 +324,7 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--startup-timeout-s", type=_finite_float, default=120.0, metavar="S",
                          help="fail if no simhub comes within this long (default: 120)")
     collect.add_argument("--quiet", action="store_true", help="no progress bar")
+    collect.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     collect.add_argument("--force", action="store_true", help="overwrite a run folder that already holds a summary")
     _add_run_mode_flags(collect)
     _add_scenario_flags(collect)
@@ -703,7 +705,8 @@ def _cmd_collect(args: argparse.Namespace, argv: Sequence[str]) -> int:
     _non_negative_seed(args)
     _check_out(args.out, args.force)
     req = CollectRequest(config, args.seed, args.out, _zenoh_options(args, holder="launcher"), keys.team, args.run_mode, args.speed,
-                         args.scenario, args.startup_timeout_s, not args.quiet, ("swarmloc", *argv))
+                         args.scenario, args.startup_timeout_s, not args.quiet, ("swarmloc", *argv),
+                         plots=not args.no_plots)
     return run_collect(req)
 
 
@@ -856,7 +859,7 @@ def _log_swarm_request(args: argparse.Namespace, argv: Sequence[str], folder: Pa
     return LogSwarmRequest(folder, config, out, args.run_mode, args.speed, args.router, args.team, args.rerun,
                            args.reply_timeout_s, args.startup_timeout_s, args.barrier_timeout_s, not args.quiet,
                            ("swarmloc", *argv), DEFAULT_RERUN_URL, filter_config, args.insecure, fusion,
-                           simulated_seed)
+                           simulated_seed, plots=not args.no_plots)
 
 
 def _cmd_swarm_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
@@ -922,7 +925,7 @@ def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
         barrier_timeout_s=args.barrier_timeout_s, progress=not args.quiet, tap=args.tap,
         command=("swarmloc", *argv), rerun_connect_url=DEFAULT_RERUN_URL, insecure=args.insecure,
         faults=_faults(args, args.run_mode == "realtime", args.seed), restart=args.restart,
-        rerun_keep_chunks=args.rerun_keep_chunks,
+        rerun_keep_chunks=args.rerun_keep_chunks, plots=not args.no_plots,
     )
     try:
         return run_swarm(req)

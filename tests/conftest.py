@@ -31,23 +31,24 @@ SWARMLOC = [str(Path(sys.executable).with_name("swarmloc"))]
 
 
 class Runs:
-    """Starts swarm commands and cleans up every process they started."""
+    """Starts swarm commands and cleans up every process they started. A run draws
+    no plots unless asked to (``plots=True``): they cost the launcher 1.6 s of CPU."""
 
     def __init__(self) -> None:
         self.launchers: list[subprocess.Popen] = []
         self.folders: list[Path] = []
 
-    def start(self, out: Path, *args: str) -> subprocess.Popen:
+    def start(self, out: Path, *args: str, plots: bool = False) -> subprocess.Popen:
         p = subprocess.Popen(
-            [*SWARMLOC, "swarm", "--out", str(out), "--quiet", *args],
+            [*SWARMLOC, "swarm", "--out", str(out), "--quiet", *(() if plots else ("--no-plots",)), *args],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
         )
         self.launchers.append(p)
         self.folders.append(out)
         return p
 
-    def run(self, out: Path, *args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-        p = self.start(out, *args)
+    def run(self, out: Path, *args: str, timeout: float = 120, plots: bool = False) -> subprocess.CompletedProcess:
+        p = self.start(out, *args, plots=plots)
         stdout, stderr = p.communicate(timeout=timeout)
         return subprocess.CompletedProcess(p.args, p.returncode, stdout, stderr)
 

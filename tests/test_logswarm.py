@@ -75,6 +75,7 @@ def test_a_lockstep_replay_through_the_processes_equals_the_in_process_replay(ru
     config = ReplayConfig(anchors="landmarks", until_s=60.05)  # ends between two grid stamps
     ref = run_replay("de-ekf", replay_inputs(log, config), log.landmarks, config)
     assert worst_on_grid(out, ref) <= 1e-9
+    assert not (out / "plots").exists()  # --no-plots, which tests.conftest.Runs passes
     summary = json.loads((out / "summary.json").read_text())
     assert summary["agents"]["fused"] == sum(ref.counts.fused.values())
     assert summary["agents"]["gated"] == sum(ref.counts.gated.values())
@@ -312,7 +313,7 @@ def test_the_simulated_swarm_on_the_pairwise_rule_runs_its_scenario_on_time_stam
 
     out = tmp_path / "run"
     r = runs.run(out, "--fusion", "pairwise", "--robots", "3", "--steps", "300", "--p", "0.5", "--seed", "4",
-                 "--lockstep", timeout=300)
+                 "--lockstep", timeout=300, plots=True)
     assert r.returncode == 0, r.stderr
     config = ScenarioConfig(**json.loads((out / "scenario.json").read_text()))
     assert (config.robots, config.steps, config.p, config.fusion) == (3, 300, 0.5, "pairwise")

@@ -49,7 +49,8 @@ def read_states(path: Path, steps: int, robots: int) -> np.ndarray:
 @pytest.mark.parametrize("p", [0.2, 0.5, 1.0])
 def test_lockstep_swarm_equals_the_in_process_reference(runs, tmp_path, p):
     out = tmp_path / "run"
-    r = runs.run(out, "--robots", "5", "--steps", "1000", "--seed", "3", "--p", str(p), "--lockstep", "--rerun", "none")
+    r = runs.run(out, "--robots", "5", "--steps", "1000", "--seed", "3", "--p", str(p), "--lockstep", "--rerun", "none",
+                 plots=True)
     assert r.returncode == 0, r.stderr
     got = read_states(out / "estimates" / "de-ekf.csv", 1000, 5)
     ref = run_de_ekf(simulate(ScenarioConfig(p=p), 3))
@@ -134,6 +135,7 @@ def test_router_mode_gives_the_same_estimates(runs, tmp_path):
     ref = run_de_ekf(simulate(ScenarioConfig(robots=4, steps=200, p=0.5), 8))
     assert np.max(np.abs(got - ref.states)) <= 1e-9
     assert json.loads((out / "run.json").read_text())["zenoh"]["topology"] == "router"
+    assert not (out / "plots").exists()  # --no-plots, which tests.conftest.Runs passes
     # status.json is fresh at the end, not a second old.
     assert json.loads((out / "status.json").read_text()) == {"step": 199, "dead": [], "done": True, "interrupted": False}
 

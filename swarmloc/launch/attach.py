@@ -55,6 +55,7 @@ class CollectRequest:
     startup_timeout_s: float = 120.0
     progress: bool = True
     command: tuple[str, ...] = ()
+    plots: bool = True  # plots/ in the run folder
 
 
 @dataclass
@@ -155,7 +156,7 @@ def run_collect(req: CollectRequest) -> int:
                         str(req.zenoh.config_file) if req.zenoh.config_file else None},
               "config": cfg.to_dict()}
     summary = summarize_run(out, collector, (np.arange(steps) + 1) * cfg.dt_s, req.seed, record, failures,
-                            interrupted(), False)
+                            interrupted(), False, req.plots)
     if not interrupted():
         print(markdown_table(summary["methods"], 1), end="")
         print(f"run folder: {out}")

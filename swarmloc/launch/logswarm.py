@@ -83,6 +83,7 @@ class LogSwarmRequest:
     fusion: str = "ekf"  # the agents' rule: agent.timed.TIMED_FUSION_RULES
     # The log is a simulated scenario (write_simulated_source): its seed, or None for a real log.
     simulated_seed: int | None = None
+    plots: bool = True  # plots/ in the run folder
 
     @property
     def real_log(self) -> bool:
@@ -340,7 +341,7 @@ class LogSwarmRun:
                 f"{self.req.config.sample_period_s:g} s scored against truth where it is known, as "
                 f"`swarmloc sim --source` scores them.\n\n{table}")
         (self.out / "summary.md").write_text(text + (f"\nData: {DATASET_CITATION}.\n" if real else ""))
-        if s["pos_mean_err_m"] is not None and not self.interrupted:
+        if self.req.plots and s["pos_mean_err_m"] is not None and not self.interrupted:
             draw_plots(lambda: plot_log_run(self.out / "plots", self.team, stamps, {method: states}, truth))
         if not self.interrupted:
             print(text, end="")

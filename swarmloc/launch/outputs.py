@@ -177,14 +177,15 @@ def draw_plots(draw: Callable[[], None]) -> None:
 
 
 def write_run_folder(out: Path, summary: dict[str, Any], seed_result: SeedResult, col: Collector,
-                     tapped: bool) -> None:
-    """The simulated swarm's outputs; its plots only for a run that took a step and was not interrupted."""
+                     tapped: bool, plots: bool = True) -> None:
+    """The simulated swarm's outputs; its plots (if asked) only for a run that took a step and was not
+    interrupted."""
     write_json(out / "summary.json", summary)
     (out / "summary.md").write_text(markdown_table(summary["methods"], 1))
     (out / "estimates").mkdir(exist_ok=True)
     for method in seed_result.methods:
         write_estimates(out / "estimates" / f"{method}.csv", [seed_result], method)
-    if len(seed_result.stamps_s) and not summary["interrupted"]:
+    if plots and len(seed_result.stamps_s) and not summary["interrupted"]:
         draw_plots(lambda: write_plots(out / "plots", [seed_result], list(seed_result.methods),
                                        next(iter(summary["methods"].values()))["anees_bounds_95"]))
     write_truth(out / "truth.csv", [seed_result])
@@ -192,7 +193,7 @@ def write_run_folder(out: Path, summary: dict[str, Any], seed_result: SeedResult
 
 
 def summarize_run(out: Path, col: Collector, stamps_s: np.ndarray, seed: int, run_record: dict[str, Any],
-                  failures: list[str], interrupted: bool, tapped: bool) -> dict[str, Any]:
+                  failures: list[str], interrupted: bool, tapped: bool, plots: bool = True) -> dict[str, Any]:
     """Score the run, write its folder, and return summary.json's content.
 
     ``run_record`` holds what run.json says of the run (its scenario's name,
@@ -229,6 +230,6 @@ def summarize_run(out: Path, col: Collector, stamps_s: np.ndarray, seed: int, ru
         "gaps": gaps_of(col, simhub_stats),
         "interrupted": interrupted,
     }
-    write_run_folder(out, summary, seed_result, col, tapped)
+    write_run_folder(out, summary, seed_result, col, tapped, plots)
     write_json(out / "run.json", {**run_record, "failures": failures})
     return summary

@@ -72,6 +72,7 @@ class SwarmRequest:
     insecure: bool = False  # plain TCP, no certificates, no access control
     faults: FaultSettings | None = None  # injected on inter-agent messages (real time)
     restart: bool = False  # an agent that dies is started again from its persisted belief
+    plots: bool = True  # plots/ in the run folder
 
 
 def _ms(value: float | None) -> str:
@@ -346,7 +347,7 @@ class SwarmRun:
         stamps_s = (np.arange(steps) + 1) * cfg.dt_s
         self.record["restarts"] = dict(self.restarts)
         summary = summarize_run(self.out, self.collector, stamps_s, self.req.seed, self.record, self.failures,
-                                bool(self.interrupted), self.req.tap)
+                                bool(self.interrupted), self.req.tap, self.req.plots)
         if not self.interrupted:
             print(markdown_table(summary["methods"], 1), end="")
             t = summary["transport"]
