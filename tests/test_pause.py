@@ -29,12 +29,14 @@ ROBOTS, SEED, P = 3, 4, 0.5
 
 # Lockstep outruns the wall clock once the paused agent is dropped: how far
 # depends on the machine (4300 to 6200 steps here), and so does how far off
-# r2 comes back. The run is made long enough to go on well after the agent
-# comes back, and r2 is judged over the run's last 200 steps.
-@pytest.mark.parametrize("mode, steps", [("--realtime", 1200), ("--lockstep", 12000)])
+# r2 comes back. Real time runs at twice the wall clock (the pause is 600
+# steps long): r2 comes back some 900 steps in. Each run is made long enough
+# to go on well after the agent comes back, and r2 is judged over the run's
+# last 200 steps.
+@pytest.mark.parametrize("mode, steps", [(("--realtime", "--speed", "2"), 1600), (("--lockstep",), 9000)])
 def test_an_agent_paused_for_15_s_rejoins_and_recovers(runs, tmp_path, mode, steps):
     out = tmp_path / "run"
-    p = runs.start(out, "--robots", str(ROBOTS), "--steps", str(steps), "--seed", str(SEED), "--p", str(P), mode)
+    p = runs.start(out, "--robots", str(ROBOTS), "--steps", str(steps), "--seed", str(SEED), "--p", str(P), *mode)
     wait_for_step(out, 200)
     pid = json.loads((out / "run.json").read_text())["processes"]["agent-r2"]
     os.kill(pid, signal.SIGSTOP)
@@ -73,7 +75,7 @@ def test_an_agent_paused_for_15_s_rejoins_and_recovers(runs, tmp_path, mode, ste
     var_back, var_tail, var_ref = (position_variance_m2(got, came_back), position_variance_m2(got, tail),
                                    position_variance_m2(ref, tail))
     err_back, err_tail, err_ref = error_m(got, came_back), error_m(got, tail), error_m(ref, tail)
-    print(f"{mode}: gap {summary['gaps']['r2']} steps, back at step {back}: r2 {err_back:.3f} m off, position "
+    print(f"{' '.join(mode)}: gap {summary['gaps']['r2']} steps, back at step {back}: r2 {err_back:.3f} m off, position "
           f"variance {var_back:.2e} m^2; over the last 200 steps {err_tail:.3f} m and {var_tail:.2e} m^2, "
           f"uninterrupted {err_ref:.3f} m and {var_ref:.2e} m^2")
     # It takes part again: its teammates' detections bring its uncertainty, grown over the
