@@ -79,6 +79,20 @@ def rss_mb() -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3
 
 
+def peak_rss_mb() -> float:
+    """The largest resident set size of this process's own program, in MB. Not
+    getrusage's ru_maxrss, which Linux carries through the exec from the fork: a
+    child of the launcher would report the launcher's memory as its own."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024 / 1e6
+    except (OSError, ValueError, IndexError):
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3
+
+
 @dataclass
 class TransportCounters:
     msgs_in: Counter = field(default_factory=Counter)
@@ -505,7 +519,7 @@ def agent_report(node: AgentNode | TimedAgentNode, t: TransportCounters, wall_s:
         "wall_s": wall_s,
         "cpu_s": times.user + times.system,
         "rss_mb": rss_mb(),
-        "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3,
+        "max_rss_mb": peak_rss_mb(),
         "rss_samples": rss_samples,
     }
     if isinstance(node, TimedAgentNode):

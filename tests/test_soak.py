@@ -1,4 +1,5 @@
-"""The soak script for one minute: 20 agents in real time, RSS and queues flat, no crash.
+"""The soak script for one minute: 20 agents in real time, RSS and queues flat, no crash; and an agent's
+peak memory, as its report gives it.
 
 The 10-minute figure is in docs/benchmarks.md (``scripts/soak.py --duration-s 600``).
 """
@@ -24,3 +25,15 @@ def test_twenty_agents_for_a_minute_stay_flat(tmp_path):
     assert team["rss_growth_max_mb"] < 5.0
     assert all(a["samples"] >= 6 for a in soak["agents"].values())  # sampled through the whole minute
     assert json.loads((out / "summary.json").read_text())["failures"] == []
+
+
+def test_an_agents_peak_memory_is_its_own_not_its_launchers():
+    """A process started by one that holds 300 MB reports its own peak: Linux's
+    getrusage counts the parent's pages at the fork as the child's."""
+    big = bytearray(300_000_000)
+    big[::4096] = b"\x01" * len(big[::4096])  # resident, page by page
+    code = "from agent.process import peak_rss_mb, rss_mb; print(peak_rss_mb(), rss_mb())"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    peak, now = map(float, r.stdout.split())
+    del big
+    assert now <= peak < 100.0, (peak, now)
