@@ -678,13 +678,13 @@ class TimedAgentNode:
         """The pairwise rule's joint update, computed here from the Seen and our
         belief (the current one if the Seen is late, as ``fuse_seen_by`` takes it),
         applied to us; the Answer gives our side as it was, for the observer's half."""
-        from agent.pairwise import apply_pair_update, factor_matrix, factors_of, pair_update
-
         tf = self.filter
         assert tf is not None
         if not (self._pairwise and req.factor):
             self._other_rule(req.sender, req.rule, observer=False)
             return [self._answer_none(req)]
+        from agent.pairwise import apply_pair_update, factor_matrix, factors_of, pair_update
+
         f = tf.filter
         pose, cov, factor = f.pose, f.cov, factors_of(f)[req.sender]
         var_r, var_b = f.measurement_noise.variances(req.range_m)

@@ -19,7 +19,7 @@ of repeated runs, and the in-process reference is timed in the same run.
    -> it receives the estimate).
 3. Scale in real time at 20 Hz: N = 5 and 20 as peers, N = 50 through the
    router: late steps (target for N = 20: < 1 %, median of --repeat runs),
-   CPU and RSS per agent.
+   CPU and peak RSS per agent.
 4. Agent RSS over a long lockstep run (target: flat within 5 MB).
 5. Real-time mean error against lockstep on the same seeds (target: 10 %).
 6. The viewer in real time at N = 20 (--rerun save): its lag from a
@@ -223,7 +223,7 @@ def main() -> int:
             (f"  in-agent latency p50 / p99 [ms]", f"{x['in_agent_latency_ms']['p50']} / {x['in_agent_latency_ms']['p99']}", ""),
             (f"  replies skipped at the deadline / detections", f"{x['reply_timeouts']} / {x['detections']}", ""),
             (f"  agent CPU [% of a core, mean]", x["agent_cpu_pct_mean"], ""),
-            (f"  agent RSS [MB, mean / max]", f"{x['agent_rss_mb_mean']} / {x['agent_rss_mb_max']}", ""),
+            (f"  agent peak RSS [MB, mean / max]", f"{x['agent_rss_mb_mean']} / {x['agent_rss_mb_max']}", ""),
         ]
     rows += [
         (f"agent RSS growth over {args.long_steps} steps [MB]", r["rss_long_run"]["max_growth_mb_after_step_1000"], "<= 5"),

@@ -133,6 +133,6 @@ def test_an_agent_off_the_pairwise_rule_starts_without_numpy():
     import subprocess
     import sys
 
-    code = ("import sys, swarmloc.cli, agent.process; "
+    code = ("import sys, swarmloc.cli, agent.process; swarmloc.cli.build_parser(); "
             "sys.exit(1 if 'numpy' in sys.modules else 0)")
-    assert subprocess.run([sys.executable, "-c", code], cwd=ROOT).returncode == 0
+    assert subprocess.run([sys.executable, "-c", code], cwd=ROOT, timeout=60).returncode == 0

@@ -30,10 +30,10 @@ ROBOTS, SEED, P = 3, 4, 0.5
 # Lockstep outruns the wall clock once the paused agent is dropped: how far
 # depends on the machine (4300 to 6200 steps here), and so does how far off
 # r2 comes back. Real time runs at twice the wall clock (the pause is 600
-# steps long): r2 comes back some 900 steps in. Each run is made long enough
+# steps long): r2 comes back some 800 steps in. Each run is made long enough
 # to go on well after the agent comes back, and r2 is judged over the run's
 # last 200 steps.
-@pytest.mark.parametrize("mode, steps", [(("--realtime", "--speed", "2"), 1600), (("--lockstep",), 9000)],
+@pytest.mark.parametrize("mode, steps", [(("--realtime", "--speed", "2"), 1800), (("--lockstep",), 9000)],
                          ids=["realtime", "lockstep"])
 def test_an_agent_paused_for_15_s_rejoins_and_recovers(runs, tmp_path, mode, steps):
     out = tmp_path / "run"

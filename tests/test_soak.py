@@ -32,8 +32,9 @@ def test_an_agents_peak_memory_is_its_own_not_its_launchers():
     getrusage counts the parent's pages at the fork as the child's."""
     big = bytearray(300_000_000)
     big[::4096] = b"\x01" * len(big[::4096])  # resident, page by page
-    code = "from agent.process import peak_rss_mb, rss_mb; print(peak_rss_mb(), rss_mb())"
+    code = "from agent.process import peak_rss_mb, rss_mb; print(rss_mb(), peak_rss_mb())"
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT)
-    peak, now = map(float, r.stdout.split())
     del big
+    assert r.returncode == 0, r.stderr
+    now, peak = map(float, r.stdout.split())
     assert now <= peak < 100.0, (peak, now)
