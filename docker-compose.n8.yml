@@ -33,7 +33,7 @@ services:
 
   collector:
     command: [collect, --robots, "8", --out, /runs/compose, --seed, "3", --p, "0.2", --landmarks, none, --quiet,
-              --force, --zenoh-config, /runs/security/launcher.json5]
+              --force, --no-plots, --zenoh-config, /runs/security/launcher.json5]
 
   viewer:
     command: [viewer, --robots, "8", --save, /runs/compose/recording.rrd, --serve, --serve-ports, "9090,9877",

@@ -60,7 +60,7 @@ services:
   collector:
     <<: *member
     command: [collect, --out, /runs/compose, --seed, "3", --p, "0.2", --landmarks, none, --quiet,
-              --force, --zenoh-config, /runs/security/launcher.json5]
+              --force, --no-plots, --zenoh-config, /runs/security/launcher.json5]
 
   viewer:
     <<: *member

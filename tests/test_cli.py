@@ -349,10 +349,19 @@ def test_collect_into_a_folder_that_holds_a_run_refuses_and_keeps_it(tmp_path):
     assert r.returncode == 1 and r.stderr.splitlines() == [
         f"swarmloc collect: error: {out} already holds a run (summary.json); pick another --out or add --force"]
     assert all(path.read_text() == text for path, text in kept.items())
+    # What the earlier run wrote goes, so that none of it passes for this run's; what the team's other processes
+    # may be writing or reading in the folder already (the viewer's recording, the certificates) stays.
+    earlier = [out / "estimates" / "de-ci.csv", out / "plots" / "trajectory.png", out / "truth.csv", out / "run.json"]
+    others = [out / "recording.rrd", out / "security" / "ca.pem"]
+    for path in earlier + others:
+        path.parent.mkdir(exist_ok=True)
+        path.write_text("earlier")
     forced = swarmloc("collect", "--out", str(out), "--team", "nobody-here", "--startup-timeout-s", "1", "--force",
                       timeout=60)
     assert forced.stderr.splitlines()[-1] == "collect: no simhub came within 1 s"
     assert not (out / "summary.json").exists() and not (out / "agents" / "r1.json").exists()
+    assert not any(path.exists() for path in earlier) and not (out / "plots").exists()
+    assert all(path.read_text() == "earlier" for path in others)
 
 
 @pytest.mark.parametrize("args, line", [

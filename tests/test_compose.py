@@ -258,6 +258,8 @@ def test_the_compose_demo_runs_from_up_to_a_summary_and_a_recording(compose_host
     summary = json.loads((out / "summary.json").read_text())
     assert summary["failures"] == [] and summary["n_robots"] == 5 and summary["n_steps"] == 1000
     assert "| DE-EKF |" in log and f"run folder: {out}" in log
+    # The images have no matplotlib: the collector is told to draw no plots, and says nothing of them.
+    assert not (out / "plots").exists() and "matplotlib" not in log and "plots" not in log
     # Lockstep, so the containers' run is the in-process reference of its seed.
     hub = build_parser().parse_args(services["simhub"]["command"])
     got = read_states(out / "estimates" / "de-ekf.csv", 1000, 5)

@@ -194,8 +194,9 @@ def test_a_swarms_figure_that_fails_is_said_in_one_line_and_the_run_goes_on(caps
     def broken():
         raise ValueError("no room")
 
-    draw_plots(broken)
-    assert capsys.readouterr().err.splitlines() == ["swarm: the plots could not be drawn (ValueError: no room)"]
+    for who in ("swarm", "collect"):
+        draw_plots(who, broken)
+        assert capsys.readouterr().err.splitlines() == [f"{who}: the plots could not be drawn (ValueError: no room)"]
 
 
 def test_a_swarm_stopped_before_its_first_step_writes_its_folder_and_no_plots(tmp_path):

@@ -26,7 +26,7 @@ from protocol.keys import Keys
 from protocol.session import ZenohOptions, open_session
 from simhub.config import ScenarioConfig
 from swarmloc.eval.progress import Progress
-from swarmloc.eval.report import markdown_table, write_json
+from swarmloc.eval.report import clear_outputs, markdown_table, write_json
 from swarmloc.launch.collector import Collector
 from swarmloc.launch.outputs import read_json, summarize_run
 from swarmloc.launch.team import VIEWER_STALL_S, VIEWER_STATUS, wait_while_progressing
@@ -35,7 +35,12 @@ from swarmloc.launch.team import VIEWER_STALL_S, VIEWER_STATUS, wait_while_progr
 # agents' report files to appear in a shared folder.
 _LAST_ESTIMATES_S = 2.0
 _REPORTS_S = 10.0
-_REPORTS = ("simhub.json", "viewer.json", VIEWER_STATUS, "summary.json", "summary.md")
+# What an earlier run left in the folder that would pass for this one's: the other
+# processes' reports (they write theirs only at the end), and what collect itself
+# writes. Not the viewer's recording, nor a security/ folder, which the team's other
+# processes may be writing or reading in the same folder already.
+_EARLIER = ("simhub.json", "viewer.json", VIEWER_STATUS, "summary.json", "summary.md", "run.json", "truth.csv",
+            "transport_per_step.csv", "estimates", "plots")
 
 
 def _say(text: str) -> None:
@@ -85,10 +90,9 @@ def run_collect(req: CollectRequest) -> int:
     keys = Keys(req.team_name)
     out = req.out_dir
     out.mkdir(parents=True, exist_ok=True)
-    # Reports of an earlier run in the same folder would pass for this one's: the
-    # processes write theirs only at the end, so they go now.
-    for stale in [*(out / "agents").glob("*.json"), *(out / name for name in _REPORTS)]:
-        stale.unlink(missing_ok=True)
+    clear_outputs(out, _EARLIER)
+    for report in (out / "agents").glob("*.json"):
+        report.unlink()
     write_json(out / "scenario.json", cfg.to_dict())
     seen = _Presence()
     handlers = {s: signal.signal(s, lambda signum, _f: seen.interrupted.append(signum))
@@ -156,7 +160,7 @@ def run_collect(req: CollectRequest) -> int:
                         str(req.zenoh.config_file) if req.zenoh.config_file else None},
               "config": cfg.to_dict()}
     summary = summarize_run(out, collector, (np.arange(steps) + 1) * cfg.dt_s, req.seed, record, failures,
-                            interrupted(), False, req.plots)
+                            interrupted(), False, req.plots, "collect")
     if not interrupted():
         print(markdown_table(summary["methods"], 1), end="")
         print(f"run folder: {out}")

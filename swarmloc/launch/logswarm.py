@@ -342,7 +342,7 @@ class LogSwarmRun:
                 f"`swarmloc sim --source` scores them.\n\n{table}")
         (self.out / "summary.md").write_text(text + (f"\nData: {DATASET_CITATION}.\n" if real else ""))
         if self.req.plots and s["pos_mean_err_m"] is not None and not self.interrupted:
-            draw_plots(lambda: plot_log_run(self.out / "plots", self.team, stamps, {method: states}, truth))
+            draw_plots("swarm", lambda: plot_log_run(self.out / "plots", self.team, stamps, {method: states}, truth))
         if not self.interrupted:
             print(text, end="")
             if simhub.get("wall_s") is not None:

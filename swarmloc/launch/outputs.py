@@ -165,19 +165,19 @@ def write_transport_per_step(path: Path, col: Collector, tapped: bool) -> None:
             f.write(f"{k},{still or ''},{counts}\n")
 
 
-def draw_plots(draw: Callable[[], None]) -> None:
-    """A swarm's plots/, if matplotlib is there. A figure that fails is said in
-    one line: the run's summary and exit code stand."""
-    if not can_plot("swarm"):
+def draw_plots(who: str, draw: Callable[[], None]) -> None:
+    """A run folder's plots/, if matplotlib is there; ``who``: the command that says so if not. A figure that
+    fails is said in one line: the run's summary and exit code stand."""
+    if not can_plot(who):
         return
     try:
         draw()
     except Exception as e:  # noqa: BLE001 - a figure is not worth the run's outcome
-        print(f"swarm: the plots could not be drawn ({type(e).__name__}: {e})", file=sys.stderr)
+        print(f"{who}: the plots could not be drawn ({type(e).__name__}: {e})", file=sys.stderr)
 
 
 def write_run_folder(out: Path, summary: dict[str, Any], seed_result: SeedResult, col: Collector,
-                     tapped: bool, plots: bool = True) -> None:
+                     tapped: bool, plots: bool = True, who: str = "swarm") -> None:
     """The simulated swarm's outputs; its plots (if asked) only for a run that took a step and was not
     interrupted."""
     write_json(out / "summary.json", summary)
@@ -186,18 +186,19 @@ def write_run_folder(out: Path, summary: dict[str, Any], seed_result: SeedResult
     for method in seed_result.methods:
         write_estimates(out / "estimates" / f"{method}.csv", [seed_result], method)
     if plots and len(seed_result.stamps_s) and not summary["interrupted"]:
-        draw_plots(lambda: write_plots(out / "plots", [seed_result], list(seed_result.methods),
+        draw_plots(who, lambda: write_plots(out / "plots", [seed_result], list(seed_result.methods),
                                        next(iter(summary["methods"].values()))["anees_bounds_95"]))
     write_truth(out / "truth.csv", [seed_result])
     write_transport_per_step(out / "transport_per_step.csv", col, tapped)
 
 
 def summarize_run(out: Path, col: Collector, stamps_s: np.ndarray, seed: int, run_record: dict[str, Any],
-                  failures: list[str], interrupted: bool, tapped: bool, plots: bool = True) -> dict[str, Any]:
+                  failures: list[str], interrupted: bool, tapped: bool, plots: bool = True,
+                  who: str = "swarm") -> dict[str, Any]:
     """Score the run, write its folder, and return summary.json's content.
 
     ``run_record`` holds what run.json says of the run (its scenario's name,
-    mode, speed and settings among them).
+    mode, speed and settings among them); ``who``, the command that writes it.
     """
     team = col.team
     reports = read_reports(out, team)
@@ -230,6 +231,6 @@ def summarize_run(out: Path, col: Collector, stamps_s: np.ndarray, seed: int, ru
         "gaps": gaps_of(col, simhub_stats),
         "interrupted": interrupted,
     }
-    write_run_folder(out, summary, seed_result, col, tapped, plots)
+    write_run_folder(out, summary, seed_result, col, tapped, plots, who)
     write_json(out / "run.json", {**run_record, "failures": failures})
     return summary
