@@ -90,6 +90,33 @@ class PairwiseFactors:
     def fuse(self, *args: object) -> Correction:
         raise TypeError("the pairwise rule corrects both robots: use agent.pairwise.pair_fuse")
 
+    # Across processes each robot of the pair computes the same update from the two sides
+    # (pose, covariance, and its factor for the other, as the 9 numbers a message carries).
+
+    def side(self, f: RobotFilter, partner: str) -> PairSide:
+        """This robot's side of an update with ``partner``, as it is now (``f``: the robot whose rule this is)."""
+        return PairSide(f.pose, f.cov, tuple(self.factors[partner].ravel().tolist()))
+
+    def update(self, f: RobotFilter, ours: PairSide, partner: str, theirs: tuple[Pose, Cov3, tuple[float, ...]],
+               range_m: float, bearing_rad: float, observer: bool) -> PairUpdate:
+        """The pair's update for a detection (``observer``: this robot made it) from the two sides, ours as we
+        gave it, theirs as their message did; applied to this robot if FUSED."""
+        var_r, var_b = f.measurement_noise.variances(range_m)
+        first, second = (ours, PairSide(*theirs)) if observer else (PairSide(*theirs), ours)
+        u = pair_update(first.pose, first.cov, factor_matrix(first.factor), second.pose, second.cov,
+                        factor_matrix(second.factor), range_m, bearing_rad, var_r, var_b, f.gate_nis)
+        if u.outcome is Outcome.FUSED:
+            apply_pair_update(f, u, partner, observer)
+        return u
+
+
+class PairSide(NamedTuple):
+    """One robot's side of a pair update: its belief, and its factor for the other (row-major)."""
+
+    pose: Pose
+    cov: Cov3
+    factor: tuple[float, ...]
+
 
 def factor_matrix(numbers: tuple[float, ...]) -> Mat:
     """A factor as a message carries it (row-major, 9 numbers) as a matrix."""

@@ -18,7 +18,7 @@ One input at a time, in order:
   not, and answers. If the observer is to be corrected, it fuses j's belief.
   Only then does the next detection, or input, go. After the frame, an
   Estimate. Under the pairwise rule (``fusion``), both are corrected by one
-  update of the pair (``agent.pairwise.pair_update``): the Seen carries the
+  update of the pair (``agent.pairwise.PairwiseFactors.update``): the Seen carries the
   observer's factor for j; j computes the update, applies its half and
   answers ``both`` with its side as it was; the observer computes the same
   update from the same numbers and applies its own half.
@@ -48,7 +48,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Mapping, NamedTuple
+from typing import TYPE_CHECKING, Mapping, NamedTuple, cast
 
 from agent.anchors import ANCHOR_POLICIES, DUTY_S, Corrected, DutyRoster, DutyWatch, StillnessDetector, corrected_side
 from agent.ekf import CHI2_2DOF_999, Outcome
@@ -62,10 +62,10 @@ from protocol.keys import Leaf
 from protocol.messages import (MAX_INPUT_GAP_S, Answer, Duty, Estimate, Frame, Message, Motion, Prior, Ready, Seen,
                                Through)
 
-# The pairwise rule's maths (agent.pairwise, on numpy) is imported where that rule runs:
-# an agent on another rule starts without numpy, about 0.1 s sooner and 11 MB smaller.
+# The pairwise rule (agent.pairwise, on numpy) is imported only for a robot that runs it: an
+# agent on another rule starts without numpy, about 0.1 s sooner and 11 MB smaller.
 if TYPE_CHECKING:
-    from agent.joint import Mat
+    from agent.pairwise import PairSide, PairwiseFactors
 
 DUTY = Leaf.DUTY  # the channel of this robot's standing duties, for its controller
 # An input stamped more than MAX_INPUT_GAP_S after the filter is refused: a clock that jumped
@@ -165,7 +165,7 @@ class _FrameWork:
     deadline_s: float | None = None
     # The pairwise rule: our side as the Seen gave it (pose, covariance, factor), from
     # which the target computed the update whose other half its Answer brings.
-    sent: tuple[Pose, Cov3, Mat] | None = None
+    sent: PairSide | None = None
 
 
 class TimedAgentNode:
@@ -501,11 +501,8 @@ class TimedAgentNode:
             p = tf.pose
             factor: tuple[float, ...] = ()
             if self._pairwise:
-                from agent.pairwise import factors_of
-
-                mine = factors_of(tf.filter)[target].copy()
-                w.sent = (p, tf.cov, mine)
-                factor = tuple(mine.ravel().tolist())
+                w.sent = self._pair_rule().side(tf.filter, target)
+                factor = w.sent.factor
             seen = Seen(self.me, t, target, range_m, bearing_rad, p.x_m, p.y_m, p.yaw_rad, rowmajor_of(tf.cov),
                         self._standing(t), factor, self.settings.fusion)
             return [*released, Send(REQUEST, target, seen)]
@@ -573,22 +570,21 @@ class TimedAgentNode:
         """The observer's half of the pair update the target computed and applied:
         the same update, from the same numbers (ours as we sent them, the target's
         as it gave them)."""
-        from agent.pairwise import apply_pair_update, factor_matrix, pair_update
-
         f = self.filter.filter  # type: ignore[union-attr]
         assert w.sent is not None  # our belief has not changed since: _exchanging held it
-        pose, cov, factor = w.sent
-        var_r, var_b = f.measurement_noise.variances(range_m)
-        u = pair_update(pose, cov, factor, Pose(msg.x_m, msg.y_m, msg.yaw_rad), cov3_of(msg.cov),
-                        factor_matrix(msg.factor), range_m, bearing_rad, var_r, var_b, f.gate_nis)
+        theirs = (Pose(msg.x_m, msg.y_m, msg.yaw_rad), cov3_of(msg.cov), msg.factor)
+        u = self._pair_rule().update(f, w.sent, msg.sender, theirs, range_m, bearing_rad, observer=True)
         if u.outcome.value != msg.outcome:
             self.counters.rejected += 1
             self.log.append((rj.INCONSISTENT, f"the pair's update with {msg.sender!r} came out {u.outcome.value} "
                                               f"here and {msg.outcome} there: the two agents' noise settings or "
                                               "gates differ"))
-        if u.outcome is Outcome.FUSED:
-            apply_pair_update(f, u, msg.sender, observer=True)
         return u.outcome
+
+    def _pair_rule(self) -> PairwiseFactors:
+        """Our rule, under the pairwise rule (``_pairwise``)."""
+        assert self._pairwise and self.filter is not None
+        return cast("PairwiseFactors", self.filter.filter.fusion)
 
     @staticmethod
     def _measurement_of(w: _FrameWork) -> tuple[float, float]:
@@ -683,25 +679,20 @@ class TimedAgentNode:
         if not (self._pairwise and req.factor):
             self._other_rule(req.sender, req.rule, observer=False)
             return [self._answer_none(req)]
-        from agent.pairwise import apply_pair_update, factor_matrix, factors_of, pair_update
-
         f = tf.filter
-        pose, cov, factor = f.pose, f.cov, factors_of(f)[req.sender]
-        var_r, var_b = f.measurement_noise.variances(req.range_m)
-        u = pair_update(observer_pose, observer_cov, factor_matrix(req.factor), pose, cov, factor, req.range_m,
-                        req.bearing_rad, var_r, var_b, f.gate_nis)
-        given = tuple(factor.ravel().tolist())
+        ours = self._pair_rule().side(f, req.sender)
+        u = self._pair_rule().update(f, ours, req.sender, (observer_pose, observer_cov, req.factor), req.range_m,
+                                     req.bearing_rad, observer=False)
         if u.factors_disagreed:
             self.counters.factors_disagreed += 1
             self.log.append((rj.INCONSISTENT, f"our factor for {req.sender!r} and its factor for us disagree "
                                               "(a half of an earlier update was lost): their cross-covariance "
                                               "is taken as zero"))
         if u.outcome is Outcome.FUSED:
-            apply_pair_update(f, u, req.sender, observer=False)
             tf.corrected()
             self.counters.corrected_by_teammates += 1
             self.counters.corrected_late += late
-        out = [self._reply(req, "both", u.outcome.value, pose, cov, factor=given)]
+        out = [self._reply(req, "both", u.outcome.value, ours.pose, ours.cov, factor=ours.factor)]
         if self._work is None and u.outcome is Outcome.FUSED:
             out.append(self._estimate(tf.stamp_s))
         return out
