@@ -317,14 +317,21 @@ def build_parser() -> argparse.ArgumentParser:
                     "from the first step (start the simhub with --observers launcher), and when the simhub has "
                     "ended the run, write the run folder of `swarmloc swarm`: summary.json, summary.md, the "
                     "CSVs; the agents' and the viewer's reports are read from it if they write there. Give it "
-                    "the scenario flags and seed the simhub has. Exit code 0, or 1 if the run failed.",
+                    "the scenario flags and seed the simhub has. Exit code 0, or 1 if the run failed. With "
+                    "--live, a team of time-stamped agents fed by the robots themselves (no simhub, no truth): "
+                    "every estimate from when it joins until Ctrl-C or until every agent has left, written as "
+                    "estimates/<id>.csv, tum/<id>.txt, plots/tracks.png and a summary per robot; exit code 0, "
+                    "or 1 if no estimate came.",
     )
     collect.add_argument("--out", type=Path, required=True, metavar="DIR", help="the run folder")
+    collect.add_argument("--live", action="store_true",
+                         help="record a live team (agent --anchors ..., fed by the robots' own processes) until "
+                              "Ctrl-C; name its robots with --robot-ids")
     collect.add_argument("--seed", type=int, default=0, help="the simhub's seed (default: 0)")
     collect.add_argument("--team", default=DEFAULT_TEAM, help=f"team name (default: {DEFAULT_TEAM})")
     collect.add_argument("--startup-timeout-s", type=_finite_float, default=120.0, metavar="S",
-                         help="fail if no simhub comes within this long (default: 120)")
-    collect.add_argument("--quiet", action="store_true", help="no progress bar")
+                         help="fail if no simhub (with --live: no agent) comes within this long (default: 120)")
+    collect.add_argument("--quiet", action="store_true", help="no progress bar (with --live: no status lines)")
     collect.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     collect.add_argument("--force", action="store_true", help="overwrite a run folder that already holds a summary")
     _add_run_mode_flags(collect)
@@ -697,9 +704,16 @@ def _cmd_simhub(args: argparse.Namespace, argv: Sequence[str]) -> int:
 
 
 def _cmd_collect(args: argparse.Namespace, argv: Sequence[str]) -> int:
-    from swarmloc.launch.attach import CollectRequest, run_collect
+    from swarmloc.launch.attach import CollectRequest, LiveCollectRequest, run_collect, run_live_collect
 
     config = _scenario_config(args)
+    if args.live:
+        keys = _keys(args)
+        _positive(args, "startup_timeout_s")
+        _check_out(args.out, args.force)
+        return run_live_collect(LiveCollectRequest(config.team, args.out, _zenoh_options(args, holder="launcher"),
+                                                   keys.team, args.startup_timeout_s, not args.quiet,
+                                                   ("swarmloc", *argv), plots=not args.no_plots))
     _stepped_fusion(config)
     keys = _keys(args)
     _positive(args, "startup_timeout_s", "speed")

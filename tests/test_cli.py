@@ -338,6 +338,15 @@ def test_collect_with_no_simhub_says_so_and_writes_no_summary(tmp_path):
     assert not (out / "summary.json").exists() and not (out / "run.json").exists()
 
 
+def test_collect_live_with_no_agent_says_so_and_exits_1(tmp_path):
+    out = tmp_path / "run"
+    r = swarmloc("collect", "--live", "--out", str(out), "--robot-ids", "a,b", "--team", "nobody-here",
+                 "--startup-timeout-s", "1", "--no-plots", timeout=60)
+    assert r.returncode == 1
+    assert r.stderr.splitlines()[-1] == "collect: no agent of team swarmloc/nobody-here came within 1 s"
+    assert not (out / "summary.json").exists() and not (out / "estimates").exists()
+
+
 def test_collect_into_a_folder_that_holds_a_run_refuses_and_keeps_it(tmp_path):
     """It deleted the earlier run's summary and reports before it tried to connect, and then failed."""
     out = tmp_path / "run"

@@ -214,6 +214,61 @@ def test_a_third_party_bridge_feeds_two_agents_and_gets_their_estimates(group, t
     assert math.dist(report["last"]["a"], report["truth"]["a"]) < 0.1, report
 
 
+def test_collect_live_records_a_team_fed_by_its_robots_until_every_agent_has_left(group, tmp_path):
+    """A live team (time-stamped agents, a robot bridge, no simhub, no truth) recorded by
+    `collect --live`: every estimate the bridge got back, in the run folder, and the
+    recording ends by itself once the agents have left."""
+    team = "livecollect"
+    p_bridge, p_a, p_b, p_c, p_d = (loopback(p) for p in free_ports(5))
+    agents = {}
+    for rid, mine, others in (("a", p_a, (p_b, p_bridge)), ("b", p_b, (p_a, p_bridge))):
+        argv = [*SWARMLOC, "agent", "--id", rid, "--robot-ids", "a,b", "--anchors", "none", "--team", team,
+                "--reply-timeout-s", "1.0", "--listen", mine]
+        for ep in others:
+            argv += ["--connect", ep]
+        agents[rid] = group.start(argv, stdout=subprocess.DEVNULL, stderr=(tmp_path / f"{rid}.log").open("w"))
+    # Two recordings of the same team: one ends by itself, the other by Ctrl-C.
+    collects = {}
+    for name, listen in (("live", p_c), ("stopped", p_d)):
+        said = tmp_path / f"{name}.err"
+        collects[name] = group.start([*SWARMLOC, "collect", "--live", "--robot-ids", "a,b", "--team", team, "--out",
+                                      str(tmp_path / name), "--listen", listen, "--connect", p_a, "--connect", p_b],
+                                     stdout=subprocess.PIPE, stderr=said.open("w"))
+        deadline = time.monotonic() + 120
+        while "the agents of all 2 robots are up" not in said.read_text():  # its links are up: it misses nothing
+            assert collects[name].poll() is None and time.monotonic() < deadline, said.read_text()
+            time.sleep(0.1)
+    bridge = group.start([sys.executable, str(HERE / "third_party_robot.py"), "--listen", p_bridge,
+                          "--connect", p_a, "--connect", p_b, "--team", team, "--seconds", "4"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    stdout, stderr = bridge.communicate(timeout=180)
+    assert bridge.returncode == 0, stderr
+    report = json.loads(stdout.strip().splitlines()[-1])
+    printed = {}
+    group.stop(collects["stopped"], signal.SIGINT)
+    printed["stopped"], _ = collects["stopped"].communicate(timeout=60)
+    for p in agents.values():
+        group.stop(p)
+    printed["live"], _ = collects["live"].communicate(timeout=60)
+    for name, ended in (("live", "every agent left"), ("stopped", "a signal")):
+        out = tmp_path / name
+        assert collects[name].returncode == 0, (tmp_path / f"{name}.err").read_text()
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["source"] == "live" and summary["ended"] == ended and summary["failures"] == []
+        for rid in ("a", "b"):
+            with (out / "estimates" / f"{rid}.csv").open() as f:
+                rows = list(csv.DictReader(f))
+            assert len(rows) == report["estimates"][rid] == summary["robots"][rid]["estimates"]
+            assert int(rows[-1]["step"]) == report["last_step"][rid]
+            assert [float(rows[-1]["x_m"]), float(rows[-1]["y_m"])] == report["last"][rid]
+            assert summary["robots"][rid]["last_pose"][:2] == report["last"][rid]
+            assert len((out / "tum" / f"{rid}.txt").read_text().splitlines()) == len(rows)
+        # b began unsure (a position std of 0.42 m) and was corrected by a.
+        assert summary["robots"]["b"]["last_position_std_m"] < math.sqrt(2 * 0.09) / 2
+        assert "| a |" in printed[name] and f"run folder: {out}" in printed[name]
+        assert (out / "plots" / "tracks.png").stat().st_size > 10_000
+
+
 def test_a_bridge_that_sends_inputs_out_of_order_loses_nothing_else(tmp_path):
     """An agent given an input older than one it took drops it, counts it, and goes on."""
     from agent.timed import TimedAgentNode, TimedSettings

@@ -234,3 +234,38 @@ def plot_log_run(folder: Path, team: Sequence[str], stamps_s: np.ndarray, states
     ax_n.set_xlabel("time in the log [s]")
     fig.savefig(folder / "errors_over_time.png", dpi=100)
     plt.close(fig)
+
+
+def plot_tracks(path: Path, tracks: Mapping[str, np.ndarray]) -> None:
+    """A team recorded live, with no truth: each robot's estimated path, and
+    how sure it was over time (the standard deviation of its position).
+    ``tracks``: per robot, rows of (stamp_s, x_m, y_m, position std in m)."""
+    plt = _pyplot()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, (ax, ax_s) = plt.subplots(1, 2, figsize=(12, 5.2), gridspec_kw={"width_ratios": [1, 1.2]})
+    fig.subplots_adjust(left=0.06, right=0.98, bottom=0.11, top=0.92, wspace=0.22)
+    cycle = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    positive = False
+    for k, (rid, rows) in enumerate(tracks.items()):
+        if not len(rows):
+            continue
+        rows = rows[:: max(1, len(rows) // 2000)]  # more points than pixels only cost time to draw
+        color = cycle[k % len(cycle)]
+        ax.plot(rows[:, 1], rows[:, 2], color=color, lw=1.2, label=rid)
+        ax.plot(rows[0, 1], rows[0, 2], "o", color=color, ms=5)
+        ax_s.plot(rows[:, 0], rows[:, 3], color=color, lw=1.0, label=rid)
+        positive = positive or bool(np.any(rows[:, 3] > 0))
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title("Estimated paths (a dot: where each began)")
+    ax_s.set_xlabel("time [s]")
+    ax_s.set_ylabel("position std, sqrt(cxx + cyy) [m]")
+    ax_s.set_title("How sure each robot was")
+    if positive:
+        ax_s.set_yscale("log")
+    for a in (ax, ax_s):
+        a.grid(alpha=0.3, which="both")
+        a.legend(loc="best", fontsize=8)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

@@ -13,8 +13,10 @@ if the simhub never came or failed, or an agent's estimates are missing.
 
 from __future__ import annotations
 
+import math
 import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,10 +27,12 @@ import numpy as np
 from protocol.keys import Keys
 from protocol.session import ZenohOptions, open_session
 from simhub.config import ScenarioConfig
+from swarmloc.eval.plots import plot_tracks
 from swarmloc.eval.progress import Progress
 from swarmloc.eval.report import clear_outputs, markdown_table, write_json
-from swarmloc.launch.collector import Collector
-from swarmloc.launch.outputs import read_json, summarize_run
+from swarmloc.eval.tum import write_tum
+from swarmloc.launch.collector import Collector, EstimateLog, write_estimates_csv
+from swarmloc.launch.outputs import draw_plots, read_json, summarize_run
 from swarmloc.launch.team import VIEWER_STALL_S, VIEWER_STATUS, wait_while_progressing
 
 # After the simhub has gone: how long the last estimates may take, and the
@@ -82,6 +86,13 @@ def _until(done: Callable[[], bool], timeout_s: float, interrupted: Callable[[],
     return True
 
 
+def _clear_earlier(out: Path, *also: str) -> None:
+    """What an earlier run left in ``out`` (_EARLIER, the agents' reports, and ``also``)."""
+    clear_outputs(out, (*_EARLIER, *also))
+    for report in (out / "agents").glob("*.json"):
+        report.unlink()
+
+
 def run_collect(req: CollectRequest) -> int:
     """Record a run of a team started elsewhere; write its folder; return the exit code."""
     import zenoh
@@ -90,9 +101,7 @@ def run_collect(req: CollectRequest) -> int:
     keys = Keys(req.team_name)
     out = req.out_dir
     out.mkdir(parents=True, exist_ok=True)
-    clear_outputs(out, _EARLIER)
-    for report in (out / "agents").glob("*.json"):
-        report.unlink()
+    _clear_earlier(out)
     write_json(out / "scenario.json", cfg.to_dict())
     seen = _Presence()
     handlers = {s: signal.signal(s, lambda signum, _f: seen.interrupted.append(signum))
@@ -168,4 +177,156 @@ def run_collect(req: CollectRequest) -> int:
         _say(f)
     if interrupted():
         return 130 if seen.interrupted[0] == signal.SIGINT else 143
+    return 1 if failures else 0
+
+
+# --- a live team: time-stamped agents, no simhub, no truth ---------------------------------------
+
+_STATUS_EVERY_S = 10.0
+
+
+@dataclass(frozen=True)
+class LiveCollectRequest:
+    team: tuple[str, ...]
+    out_dir: Path
+    zenoh: ZenohOptions
+    team_name: str
+    startup_timeout_s: float = 120.0
+    progress: bool = True  # a status line every 10 s
+    command: tuple[str, ...] = ()
+    plots: bool = True
+
+
+def track_of(rows: list[tuple]) -> np.ndarray:
+    """One robot's estimates, as EstimateLog keeps them, in stamp order: rows of
+    (stamp_s, x_m, y_m, yaw_rad, position std in m)."""
+    out = np.array([(stamp, x, y, yaw, math.sqrt(max(c[0] + c[4], 0.0))) for _, stamp, x, y, yaw, c in rows],
+                   dtype=float).reshape(-1, 5)
+    return out[np.argsort(out[:, 0], kind="stable")]
+
+
+def track_summary(track: np.ndarray) -> dict[str, Any]:
+    """What a robot's track says without truth: how many estimates, over which
+    stamps, how far it went, and where it ended and how sure it was."""
+    if not len(track):
+        return {"estimates": 0}
+    steps_m = np.hypot(np.diff(track[:, 1]), np.diff(track[:, 2]))
+    last = track[-1]
+    return {"estimates": len(track), "first_stamp_s": float(track[0, 0]), "last_stamp_s": float(last[0]),
+            "path_length_m": float(steps_m.sum()), "last_pose": [float(v) for v in last[1:4]],
+            "last_position_std_m": float(last[4]), "median_position_std_m": float(np.median(track[:, 4]))}
+
+
+def _tracks_table(robots: dict[str, dict[str, Any]]) -> str:
+    lines = ["| robot | estimates | stamps [s] | path [m] | last x, y [m] | position std, last / median [m] |",
+             "|---|---|---|---|---|---|"]
+    for rid, s in robots.items():
+        if not s["estimates"]:
+            lines.append(f"| {rid} | 0 | | | | |")
+            continue
+        x, y, _ = s["last_pose"]
+        lines.append(f"| {rid} | {s['estimates']} | {s['first_stamp_s']:.1f} to {s['last_stamp_s']:.1f} | "
+                     f"{s['path_length_m']:.2f} | {x:.3f}, {y:.3f} | "
+                     f"{s['last_position_std_m']:.3f} / {s['median_position_std_m']:.3f} |")
+    return "\n".join(lines) + "\n"
+
+
+def run_live_collect(req: LiveCollectRequest) -> int:
+    """Record the estimates of a live team (time-stamped agents fed by the robots' own
+    processes) until a signal ends the recording or every agent seen has left; write
+    the run folder; return the exit code: 0, or 1 if no agent or no estimate came
+    (no agent: no folder either)."""
+    import zenoh
+
+    keys = Keys(req.team_name)
+    out = req.out_dir
+    out.mkdir(parents=True, exist_ok=True)
+    _clear_earlier(out, "tum")
+    estimates = EstimateLog(keys, req.team)
+    alive: set[str] = set()
+    seen: set[str] = set()
+    stopped: list[int] = []
+    lock = threading.Lock()
+
+    def on_agent(sample: Any) -> None:
+        rid = str(sample.key_expr).rsplit("/", 1)[-1]
+        if rid not in req.team:
+            return
+        with lock:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                alive.discard(rid)
+            else:
+                alive.add(rid)
+                seen.add(rid)
+
+    handlers = {s: signal.signal(s, lambda signum, _f: stopped.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
+    failures: list[str] = []
+    ended = "a signal"
+    try:
+        with open_session(req.zenoh) as session:
+            subs = [estimates.subscribe(session),
+                    session.liveliness().declare_subscriber(keys.all_alive_agents, on_agent, history=True)]
+            token = session.liveliness().declare_token(keys.alive_observer("launcher"))
+            _say(f"recording the live team {keys.prefix} ({', '.join(req.team)}) into {out}; Ctrl-C ends it")
+            if not _until(lambda: bool(seen), req.startup_timeout_s, lambda: bool(stopped)) and not stopped:
+                failures.append(f"no agent of team {keys.prefix} came within {req.startup_timeout_s:g} s")
+            next_status_s = time.monotonic() + _STATUS_EVERY_S
+            all_said = False
+            while not failures and not stopped:
+                with lock:
+                    gone = bool(seen) and not alive
+                    all_up = len(seen) == len(req.team)
+                if all_up and not all_said:
+                    all_said = True
+                    _say(f"the agents of all {len(req.team)} robots are up")
+                if gone:
+                    ended = "every agent left"
+                    break
+                if req.progress and time.monotonic() >= next_status_s:
+                    next_status_s += _STATUS_EVERY_S
+                    with estimates.lock:
+                        n = sum(len(r) for r in estimates.rows.values())
+                    _say(f"{n} estimates from {len(seen)} of {len(req.team)} robots, the newest stamped "
+                         f"{estimates.latest_stamp_s:.1f} s")
+                time.sleep(0.1)
+            token.undeclare()
+            for s in subs:
+                s.undeclare()
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+    if not seen:  # nothing ran: nothing to summarize
+        for f in failures:
+            _say(f)
+        return 1
+    with estimates.lock:
+        rows = {rid: list(r) for rid, r in estimates.rows.items()}
+    tracks = {rid: track_of(rows[rid]) for rid in req.team}
+    robots = {rid: track_summary(tracks[rid]) for rid in req.team}
+    if not failures and not any(len(t) for t in tracks.values()):
+        failures.append(f"no estimate came from team {keys.prefix}")
+    (out / "estimates").mkdir(exist_ok=True)
+    (out / "tum").mkdir(exist_ok=True)
+    for rid in req.team:
+        write_estimates_csv(out / "estimates" / f"{rid}.csv", rows[rid])
+        write_tum(out / "tum" / f"{rid}.txt", tracks[rid][:, 0], tracks[rid][:, 1:4])
+    agents = {rid: read_json(out / "agents" / f"{rid}.json") for rid in req.team}
+    summary = {"source": "live", "team": list(req.team), "key_prefix": keys.prefix, "ended": ended,
+               "robots": robots, "agents": agents, "rejected": estimates.rejected, "failures": failures}
+    write_json(out / "summary.json", summary)
+    table = _tracks_table(robots)
+    (out / "summary.md").write_text(f"A live team ({keys.prefix}), recorded until {ended}. No truth: the "
+                                    f"estimates as the agents published them.\n\n{table}")
+    write_json(out / "run.json", {"command": list(req.command), "source": "live", "team": list(req.team),
+                                  "key_prefix": keys.prefix, "collected": True, "failures": failures,
+                                  "zenoh": {"mode": req.zenoh.mode, "connect": list(req.zenoh.connect),
+                                            "config_file": str(req.zenoh.config_file) if req.zenoh.config_file
+                                            else None}})
+    if req.plots and any(len(t) for t in tracks.values()):
+        draw_plots("collect", lambda: plot_tracks(out / "plots" / "tracks.png",
+                                                  {rid: t[:, [0, 1, 2, 4]] for rid, t in tracks.items()}))
+    print(table, end="")
+    print(f"run folder: {out}")
+    for f in failures:
+        _say(f)
     return 1 if failures else 0

@@ -6,8 +6,10 @@ every detection and inter-agent message, as an independent count.
 
 from __future__ import annotations
 
+import math
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -177,3 +179,40 @@ class Collector:
             if n and r not in dead:
                 out[r] = n
         return out
+
+
+class EstimateLog:
+    """Every estimate the launcher sees, per robot, in arrival order."""
+
+    def __init__(self, keys: Keys, team: tuple[str, ...]) -> None:
+        self.keys = keys
+        self.team = set(team)
+        self.lock = threading.Lock()
+        self.rows: dict[str, list[tuple[int, float, float, float, float, tuple[float, ...]]]] = {r: [] for r in team}
+        self.latest_stamp_s = -math.inf
+        self.rejected = 0
+
+    def subscribe(self, session: Any) -> Any:
+        return session.declare_subscriber(self.keys.all_robots(Leaf.ESTIMATE), direct(self._on_sample))
+
+    def _on_sample(self, sample: Any) -> None:
+        try:
+            msg = self.keys.check_sender(str(sample.key_expr), decode(sample.payload.to_bytes()))
+        except ProtocolError:
+            with self.lock:
+                self.rejected += 1
+            return
+        if not isinstance(msg, Estimate) or msg.sender not in self.team:
+            return
+        with self.lock:
+            self.rows[msg.sender].append((msg.step, msg.stamp_s, msg.x_m, msg.y_m, msg.yaw_rad, msg.cov))
+            self.latest_stamp_s = max(self.latest_stamp_s, msg.stamp_s)
+
+
+def write_estimates_csv(path: Path, rows: list[tuple]) -> None:
+    """Every estimate of one robot as it came, with its step (the inputs it had taken), full precision."""
+    with path.open("w") as f:
+        f.write("step,stamp_s,x_m,y_m,yaw_rad,cxx,cxy,cxt,cyy,cyt,ctt\n")
+        for step, stamp, x, y, yaw, c in rows:
+            f.write(",".join([str(step)] + [repr(v) for v in (stamp, x, y, yaw, c[0], c[1], c[2], c[4], c[5], c[8])])
+                    + "\n")

@@ -21,12 +21,9 @@ also holds the scenario as a log (``log/``), the filter settings of its noise
 
 from __future__ import annotations
 
-import math
 import os
 import signal
-import subprocess
 import sys
-import threading
 import time
 import uuid
 from dataclasses import dataclass, field
@@ -36,9 +33,8 @@ from typing import Any
 import numpy as np
 
 from agent.fusion import PAIRWISE
-from protocol.keys import DEFAULT_TEAM, Keys, Leaf
-from protocol.messages import Estimate, ProtocolError, decode
-from protocol.session import direct, open_session
+from protocol.keys import DEFAULT_TEAM, Keys
+from protocol.session import open_session
 from simhub.config import DEFAULT_BARRIER_TIMEOUT_S, DEFAULT_STARTUP_TIMEOUT_S, LOCKSTEP, ScenarioConfig
 from simhub.export import filter_settings_of, write_mrclam
 from simhub.mrclam import MrclamLog, read_log
@@ -53,6 +49,7 @@ from swarmloc.eval.replay import sample_stamps_s
 from swarmloc.eval.report import write_json
 from swarmloc.eval.tum import write_tum
 from swarmloc.launch import children as argv_of
+from swarmloc.launch.collector import EstimateLog, write_estimates_csv
 from swarmloc.launch.outputs import clear_swarm_folder, draw_plots, read_json, rejections
 from swarmloc.launch.supervisor import Child, spawn, stop_children
 from swarmloc.launch.team import (SERVE_INFO, LaunchError, finish_viewer, live_sink, note_live_server, start_router,
@@ -100,35 +97,6 @@ class LogSwarmRequest:
         return decentralized(self.fusion)
 
 
-class EstimateLog:
-    """Every estimate the launcher sees, per robot, in arrival order."""
-
-    def __init__(self, keys: Keys, team: tuple[str, ...]) -> None:
-        self.keys = keys
-        self.team = set(team)
-        self.lock = threading.Lock()
-        self.rows: dict[str, list[tuple[int, float, float, float, float, tuple[float, ...]]]] = {r: [] for r in team}
-        self.latest_stamp_s = -math.inf
-        self.rejected = 0
-
-    def subscribe(self, session: Any) -> Any:
-        return session.declare_subscriber(self.keys.all_robots(Leaf.ESTIMATE), direct(self._on_sample))
-
-    def _on_sample(self, sample: Any) -> None:
-        try:
-            msg = self.keys.check_sender(str(sample.key_expr), decode(sample.payload.to_bytes()))
-        except ProtocolError:
-            with self.lock:
-                self.rejected += 1
-            return
-        if not isinstance(msg, Estimate) or msg.sender not in self.team:
-            return
-        with self.lock:
-            self.rows[msg.sender].append((msg.step, msg.stamp_s, msg.x_m, msg.y_m, msg.yaw_rad, msg.cov))
-            self.latest_stamp_s = max(self.latest_stamp_s, msg.stamp_s)
-
-
-
 def on_grid(rows: list[tuple], stamps_s: np.ndarray) -> np.ndarray:
     """(samples, 9): a robot's estimates at the grid's stamps (the last at each), NaN where none came."""
     index = {t: g for g, t in enumerate(stamps_s.tolist())}
@@ -151,15 +119,6 @@ def _score(log: MrclamLog, inputs: ReplayInputs, rows: dict[str, list], team: tu
     per_robot = {rid: summarize(Errors(*(a[:, r] for a in err))) | {"n_samples": int(np.isfinite(err.pos_err_m[:, r]).sum())}
                  for r, rid in enumerate(team)}
     return summarize(err) | {"per_robot": per_robot}, stamps, states, truth
-
-
-def write_estimates_csv(path: Path, rows: list[tuple]) -> None:
-    """Every estimate of one robot as it came, with its step (the inputs it had taken), full precision."""
-    with path.open("w") as f:
-        f.write("step,stamp_s,x_m,y_m,yaw_rad,cxx,cxy,cxt,cyy,cyt,ctt\n")
-        for step, stamp, x, y, yaw, c in rows:
-            f.write(",".join([str(step)] + [repr(v) for v in (stamp, x, y, yaw, c[0], c[1], c[2], c[4], c[5], c[8])])
-                    + "\n")
 
 
 @dataclass
