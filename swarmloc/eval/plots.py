@@ -76,7 +76,8 @@ def plot_trajectory(path: Path, result: SeedResult, robot_index: int | None = No
     ax_e.set_title("Its position error")
     ax_e.grid(alpha=0.3)
     ax_e.legend(loc="upper left")
-    fig.tight_layout()
+    # Margins in inches, as a tight layout would leave them, for none of its cost (a third of the figure's).
+    fig.subplots_adjust(left=0.06, right=0.985, bottom=0.1, top=0.93, wspace=0.2)
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
@@ -96,7 +97,7 @@ def plot_errors_over_time(path: Path, results: Sequence[SeedResult], methods: Se
     for ax in (ax_p, ax_y):
         ax.grid(alpha=0.3)
         ax.legend(loc="upper left")
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.1, right=0.98, bottom=0.08, top=0.95, hspace=0.08)
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
@@ -118,7 +119,7 @@ def plot_nees_over_time(
     ax.set_title("Consistency: average NEES over seeds and robots")
     ax.grid(alpha=0.3, which="both")
     ax.legend(loc="upper left")
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.1, right=0.98, bottom=0.12, top=0.92)
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
@@ -157,7 +158,7 @@ def plot_error_vs_p(path: Path, rows: list[dict], n_seeds: int) -> None:
     for ax in (ax_e, ax_n):
         ax.grid(alpha=0.3, which="both")
         ax.legend(loc="best")
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.07, right=0.98, bottom=0.12, top=0.92, wspace=0.22)
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
