@@ -25,6 +25,9 @@ certificates come from ``swarmloc.launch.pki``.
 
 from __future__ import annotations
 
+import base64
+import binascii
+import re
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -141,6 +144,75 @@ def check_identity(metadata: Any, role: str, team: str | None, config_file: Path
     if team is not None and ours.get("team") != team:
         raise SecurityError(f"{config_file} is for team {ours.get('team')!r}, not {team!r}: give --team "
                             f"{ours.get('team')} or the config file of team {team}")
+
+
+# The certificate's subject, in its DER encoding (X.509, RFC 5280): Certificate is a SEQUENCE whose first
+# element, the TBSCertificate, holds [0] version (optional), serial, signature, issuer, validity, subject, ...
+_VERSION_TAG = 0xA0
+_SUBJECT_INDEX = 4  # after the version: serial, signature, issuer, validity, subject
+_OID_TAG = 0x06
+_COMMON_NAME_OID = bytes([0x55, 0x04, 0x03])  # 2.5.4.3
+_PEM_CERTIFICATE = re.compile(r"-----BEGIN CERTIFICATE-----(.*?)-----END CERTIFICATE-----", re.S)
+
+
+def _der_elements(der: bytes, start: int, end: int) -> list[tuple[int, int, int]]:
+    """The DER elements between ``start`` and ``end``: (tag, where the content starts, where it ends)."""
+    out = []
+    at = start
+    while at < end:
+        tag, size = der[at], der[at + 1]
+        at += 2
+        if size & 0x80:  # long form: the next (size & 0x7f) bytes hold the length
+            n = size & 0x7F
+            size = int.from_bytes(der[at:at + n], "big")
+            at += n
+        if at + size > end:
+            raise ValueError("a DER element runs past its parent")
+        out.append((tag, at, at + size))
+        at += size
+    return out
+
+
+def certificate_common_name(pem_text: str) -> str | None:
+    """The subject's common name of the first certificate in PEM text, or None
+    if there is no certificate or it names none."""
+    found = _PEM_CERTIFICATE.search(pem_text)
+    if found is None:
+        return None
+    try:
+        der = base64.b64decode("".join(found.group(1).split()), validate=True)
+        (_, cert_start, cert_end), *_ = _der_elements(der, 0, len(der))
+        (_, tbs_start, tbs_end), *_ = _der_elements(der, cert_start, cert_end)
+        fields = _der_elements(der, tbs_start, tbs_end)
+        if fields and fields[0][0] == _VERSION_TAG:
+            fields = fields[1:]
+        _, subject_start, subject_end = fields[_SUBJECT_INDEX]
+        for _, rdn_start, rdn_end in _der_elements(der, subject_start, subject_end):  # SET of attributes
+            for _, attr_start, attr_end in _der_elements(der, rdn_start, rdn_end):  # SEQUENCE {OID, value}
+                (tag, oid_start, oid_end), (_, value_start, value_end) = _der_elements(der, attr_start, attr_end)[:2]
+                if tag == _OID_TAG and der[oid_start:oid_end] == _COMMON_NAME_OID:
+                    return der[value_start:value_end].decode("utf-8")
+    except (ValueError, IndexError, binascii.Error):  # not a certificate this reads: Zenoh will say
+        return None
+    return None
+
+
+def check_certificate_holder(tls: Any, role: str, config_file: Path) -> None:
+    """SecurityError if a config file names another holder's certificate for ``role``: a certificate's common
+    name is its holder's role, which the access control trusts, so all that ``role`` sends would be dropped, in
+    silence. A file that cannot be read, or is no certificate, is left to Zenoh."""
+    for name in ("connect_certificate", "listen_certificate"):
+        path = tls.get(name) if isinstance(tls, dict) else None
+        if not path:
+            continue
+        try:
+            holder = certificate_common_name(Path(path).read_text())
+        except (OSError, UnicodeDecodeError):
+            continue
+        if holder is not None and holder != role:
+            raise SecurityError(f"{config_file} names {name} {path}, whose common name is {holder!r}, not "
+                                f"{role!r}: that is {holder}'s certificate, and the team's access control would "
+                                f"drop all that {role} sends")
 
 
 def tls_endpoint(endpoint: str) -> str:

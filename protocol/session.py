@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from protocol.security import IDENTITY_KEY, check_identity
+from protocol.security import IDENTITY_KEY, check_certificate_holder, check_identity
 
 MODES = ("peer", "client", "router")
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "[::1]")
@@ -175,7 +175,10 @@ def zenoh_config(opts: ZenohOptions):
             raise NetError(f"cannot load zenoh config {opts.config_file}: {zenoh_error_text(exc)}") from None
         if opts.holder is not None:
             check_identity(_setting(conf, IDENTITY_KEY), opts.holder, opts.team, opts.config_file)
-        _check_tls_files(_setting(conf, "transport/link/tls"), opts.config_file)
+        tls = _setting(conf, "transport/link/tls")
+        _check_tls_files(tls, opts.config_file)
+        if opts.holder is not None:
+            check_certificate_holder(tls, opts.holder, opts.config_file)
     else:
         conf = zenoh.Config()
     for key, value in config_entries(opts).items():

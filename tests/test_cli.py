@@ -404,6 +404,9 @@ def test_a_process_given_another_ones_config_or_a_config_whose_files_are_gone_sa
     team = tmp_path / "team"
     assert swarmloc("certs", "--out", str(team), "--robot-ids", "r1,r2", timeout=60).returncode == 0
     common = ["--robot-ids", "r1,r2", "--startup-timeout-s", "1"]
+    edited = team / "r2-edited.json5"
+    edited.write_text((team / "r2.json5").read_text().replace(str(team / "r2.pem"), str(team / "r1.pem"))
+                      .replace(str(team / "r2.key"), str(team / "r1.key")))
     for argv, line in (
             (["agent", "--id", "r2", "--robot-ids", "r1,r2", "--zenoh-config", str(team / "r1.json5")],
              f"swarmloc agent: error: {team / 'r1.json5'} is the config file of 'r1', not of 'r2': start r2 with "
@@ -414,7 +417,11 @@ def test_a_process_given_another_ones_config_or_a_config_whose_files_are_gone_sa
             (["viewer", "--save", str(tmp_path / "x.rrd"), "--robot-ids", "r1,r2", "--zenoh-config",
               str(team / "simhub.json5")],
              f"swarmloc viewer: error: {team / 'simhub.json5'} is the config file of 'simhub', not of 'viewer': "
-             "start viewer with its own (its certificate is in its name)")):
+             "start viewer with its own (its certificate is in its name)"),
+            # Its paths edited to files copied from another robot.
+            (["agent", "--id", "r2", "--robot-ids", "r1,r2", "--zenoh-config", str(edited)],
+             f"swarmloc agent: error: {edited} names connect_certificate {team / 'r1.pem'}, whose common name is "
+             "'r1', not 'r2': that is r1's certificate, and the team's access control would drop all that r2 sends")):
         r = swarmloc(*argv, timeout=60)
         assert r.returncode == 1 and r.stderr.splitlines() == [line]
     (team / "ca.pem").unlink()

@@ -8,6 +8,7 @@ attack must give the estimates of the in-process reference, bit for bit
 
 from __future__ import annotations
 
+import base64
 import json
 import os
 import stat
@@ -20,7 +21,7 @@ import pytest
 
 from protocol.keys import Keys
 from protocol.messages import Anchor, Belief, Estimate, Sensors
-from protocol.security import Credentials, SecurityError, access_control, check_names
+from protocol.security import Credentials, SecurityError, access_control, certificate_common_name, check_names
 from protocol.session import ZenohOptions, open_session
 from simhub.config import ScenarioConfig
 from simhub.scenario import simulate
@@ -103,6 +104,46 @@ def test_the_policy_lets_each_robot_publish_only_its_own_keys():
     policy = {p["id"]: p for p in acl["policies"]}
     assert policy["robot-r2"]["rules"] == ["robot-r2", "robot-r2-token"]
     assert acl["default_permission"] == "deny"
+
+
+def test_a_certificates_common_name_is_read_as_the_cryptography_package_reads_it(tmp_path):
+    """The holder check reads a certificate's subject without importing a crypto
+    package (17 MB an agent): against cryptography's reading, on the certificates
+    swarmloc certs writes and on one a CA of one's own might issue (RSA, several
+    attributes, the CN among them)."""
+    import datetime
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import rsa
+    from cryptography.x509.oid import NameOID
+
+    team = tmp_path / "team"
+    assert subprocess.run([*SWARMLOC, "certs", "--out", str(team), "--robot-ids", "r1,field-robot-2"],
+                          capture_output=True, timeout=60).returncode == 0
+    key = rsa.generate_private_key(public_exponent=65537, key_size=2048)
+    name = x509.Name([x509.NameAttribute(NameOID.COUNTRY_NAME, "DE"), x509.NameAttribute(NameOID.ORGANIZATION_NAME,
+                      "Lab Robots"), x509.NameAttribute(NameOID.COMMON_NAME, "r7"),
+                      x509.NameAttribute(NameOID.EMAIL_ADDRESS, "lab@example.org")])
+    now = datetime.datetime.now(datetime.timezone.utc)
+    cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(key.public_key())
+            .serial_number(x509.random_serial_number()).not_valid_before(now)
+            .not_valid_after(now + datetime.timedelta(days=1)).sign(key, hashes.SHA256()))
+    (team / "own.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    pems = sorted(team.glob("*.pem"))
+    assert len(pems) == 8  # ca, own, the two robots, simhub, router, launcher, viewer
+    for pem in pems:
+        theirs = x509.load_pem_x509_certificate(pem.read_bytes()).subject
+        assert certificate_common_name(pem.read_text()) == theirs.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value
+    assert certificate_common_name((team / "own.pem").read_text()) == "r7"
+    der = base64.b64decode("".join((team / "r1.pem").read_text().splitlines()[1:-1]))
+
+    def pem(data: bytes) -> str:
+        return f"-----BEGIN CERTIFICATE-----\n{base64.b64encode(data).decode()}\n-----END CERTIFICATE-----\n"
+
+    assert certificate_common_name(pem(der)) == "r1"
+    for broken in ("", "not a certificate", pem(der[:40]), pem(der[:-20]), pem(der[20:]), pem(b"\x30\x82")):
+        assert certificate_common_name(broken) is None
 
 
 def _publish_for(session, items: list[tuple[str, bytes]], duration_s: float) -> None:
