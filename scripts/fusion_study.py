@@ -14,7 +14,7 @@ same seeds, mean position error, pooled position RMSE, ANEES):
 
 Writes ``study.json`` and the plots ``error_vs_p.png`` (error and ANEES
 against p, with the consistency band) and ``nees_over_time.png`` (the
-pairwise and split-CI rules beside DE-EKF and C-EKF, p = 0.2) under ``--out``.
+pairwise, split-CI and relay rules beside DE-EKF and C-EKF, p = 0.2) under ``--out``.
 The figures in docs/benchmarks.md and the README come from this script.
 """
 
@@ -37,9 +37,9 @@ from swarmloc.eval.metrics import anees_bounds  # noqa: E402
 from swarmloc.eval.plots import plot_error_vs_p, plot_nees_over_time  # noqa: E402
 
 SWEEP_P = (0.1, 0.2, 0.5, 1.0)
-SWEEP_METHODS = ("de-ekf", "de-ci-unordered", "de-split-ci-unordered", "de-pairwise", "c-ekf")
+SWEEP_METHODS = ("de-ekf", "de-ci-unordered", "de-split-ci-unordered", "de-pairwise", "de-relay", "c-ekf")
 ORDER_METHODS = ("de-ekf", "de-ekf-unordered", "de-ci", "de-ci-unordered", "de-split-ci", "de-split-ci-unordered",
-                 "de-pairwise", "de-pairwise-ordered", "c-ekf")
+                 "de-pairwise", "de-pairwise-ordered", "de-relay", "c-ekf")
 VARIANTS = {
     "N = 10": {"robots": 10},
     "N = 20": {"robots": 20},
@@ -92,7 +92,8 @@ def main() -> int:
         if p == 0.2:
             study["order"] = _rows(agg, ORDER_METHODS)
             plot_nees_over_time(args.out / "nees_over_time.png", results,
-                                ("de-ekf", "de-split-ci-unordered", "de-pairwise", "c-ekf"), anees_bounds(len(results)))
+                                ("de-ekf", "de-split-ci-unordered", "de-pairwise", "de-relay", "c-ekf"),
+                                anees_bounds(len(results)))
         say(f"p = {p:g} done")
     plot_error_vs_p(args.out / "error_vs_p.png", study["sweep"], args.seeds)
     print(_table(f"Paper scenario, {args.seeds} seeds: error ratio to C-EKF, mean / RMSE position error, ANEES",

@@ -29,6 +29,7 @@ from agent.ekf import Outcome
 from agent.filter import RobotFilter
 from agent.fusion import PAIRWISE, FusionRule, make_rule
 from agent.pairwise import PairwiseFactors, pair_fuse
+from agent.relay import RelayEstimator, StepInputs, pose_block
 from agent.models import COV3_FIELDS, Cov3, Pose, cov3_of, motion_step
 from agent.ordering import RankKey, correction_order, may_fuse, rank_key, sight_gaps_sigma, unasked_by_sight
 from protocol.messages import Detection
@@ -297,6 +298,42 @@ def run_c_ekf(scenario: Scenario) -> MethodResult:
     zeros = dict.fromkeys(team, 0)
     return MethodResult("c-ekf", states, counts[Outcome.FUSED], counts[Outcome.GATED], dict(zeros), dict(zeros),
                         counts[Outcome.DEGENERATE])
+
+
+def run_de_relay(scenario: Scenario) -> MethodResult:
+    """Every robot runs the centralized filter on the inputs it holds, and a
+    detection's pair exchange what the other lacks (``agent.relay``)."""
+    config = scenario.config
+    control, measurement = config.control_noise(), config.measurement_noise()
+    team = scenario.team
+    n = len(team)
+    x0, p0 = np.zeros(3 * n), np.zeros((3 * n, 3 * n))
+    for i, prior in enumerate(sorted(scenario.priors, key=lambda pr: team.index(pr.sender))):
+        x0[3 * i : 3 * i + 3] = (prior.x_m, prior.y_m, prior.yaw_rad)
+        p0[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] = np.array(prior.cov).reshape(3, 3)
+    robots = {r: RelayEstimator(r, team, x0, p0, control, measurement, config.gate_nis) for r in team}
+    states = np.empty((len(scenario.steps), n, len(STATE_COLUMNS)))
+    exchanges = dict.fromkeys(team, 0)
+    for k, step in enumerate(scenario.steps):
+        mine: dict[str, list[tuple[str, float, float]]] = {r: [] for r in team}
+        for det in step.detections:
+            if det.target in robots:
+                mine[det.sender].append((det.target, det.range_m, det.bearing_rad))
+        for odo in step.odometry:
+            moved = None if odo.sender == step.tick.stationary else (odo.v_mps, odo.omega_radps, odo.dt_s)
+            robots[odo.sender].sensed(StepInputs(moved, tuple(mine[odo.sender])))
+        for det in step.detections:  # in the order they come: the Seen, then the Answer
+            if det.target in robots:
+                observer, target = robots[det.sender], robots[det.target]
+                target.take(observer.missing(target))
+                observer.take(target.missing(observer))
+                exchanges[det.sender] += 1
+        for i, r in enumerate(team):
+            pose, cov = pose_block(*robots[r].estimate(k), i)
+            states[k, i, :3] = pose
+            states[k, i, 3:] = cov3_of(cov.ravel())
+    zeros = dict.fromkeys(team, 0)
+    return MethodResult("de-relay", states, exchanges, dict(zeros), dict(zeros), dict(zeros), dict(zeros))
 
 
 def run_method(name: str, scenario: Scenario) -> MethodResult:

@@ -16,11 +16,18 @@ from swarmloc.eval.metrics import anees_bounds, errors
 
 COLORS = {"truth": "black", "dr": "tab:red", "l-ekf": "tab:green", "de-ekf": "tab:blue", "c-ekf": "tab:purple",
           "de-ci": "tab:orange", "de-split-ci": "tab:brown", "de-ekf-unordered": "tab:cyan",
-          "de-ci-unordered": "tab:olive", "de-split-ci-unordered": "tab:pink", "de-pairwise": "tab:gray"}
+          "de-ci-unordered": "tab:olive", "de-split-ci-unordered": "tab:pink", "de-pairwise": "tab:gray",
+          "de-relay": "lime"}
+# Dashed: dead reckoning, and the relay rule, which lies on C-EKF's line and would hide under it.
+DASHED = ("dr", "de-relay")
 
 
 def color_of(method: str) -> str:
     return COLORS.get(method, "gold")
+
+
+def line_of(method: str) -> str:
+    return "--" if method in DASHED else "-"
 
 
 def can_plot(who: str) -> bool:
@@ -62,7 +69,7 @@ def plot_trajectory(path: Path, result: SeedResult, robot_index: int | None = No
     for m in result.methods:
         if m in result.methods and result.methods[m].states is not None:
             s = result.methods[m].states[:, robot_index]
-            ax.plot(s[:, 0], s[:, 1], color=color_of(m), lw=1.2, ls="--" if m == "dr" else "-", label=label_of(m))
+            ax.plot(s[:, 0], s[:, 1], color=color_of(m), lw=1.2, ls=line_of(m), label=label_of(m))
             ax_e.plot(result.stamps_s, result.methods[m].errors.pos_err_m[:, robot_index], color=color_of(m), label=label_of(m))
     ax.plot(t[0, 0], t[0, 1], "ko", ms=6, label="start")
     ax.set_aspect("equal", adjustable="datalim")
@@ -88,8 +95,9 @@ def plot_errors_over_time(path: Path, results: Sequence[SeedResult], methods: Se
     fig, (ax_p, ax_y) = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True)
     stamps = results[0].stamps_s
     for m in methods:
-        ax_p.plot(stamps, mean_over_seeds(results, m, "pos_err_m"), color=color_of(m), label=label_of(m))
-        ax_y.plot(stamps, mean_over_seeds(results, m, "yaw_err_rad"), color=color_of(m), label=label_of(m))
+        ax_p.plot(stamps, mean_over_seeds(results, m, "pos_err_m"), color=color_of(m), ls=line_of(m), label=label_of(m))
+        ax_y.plot(stamps, mean_over_seeds(results, m, "yaw_err_rad"), color=color_of(m), ls=line_of(m),
+                  label=label_of(m))
     ax_p.set_ylabel("mean position error [m]")
     ax_y.set_ylabel("yaw RMS error [rad]")
     ax_y.set_xlabel("time [s]")
@@ -110,7 +118,7 @@ def plot_nees_over_time(
     fig, ax = plt.subplots(figsize=(8, 4))
     stamps = results[0].stamps_s
     for m in methods:
-        ax.plot(stamps, mean_over_seeds(results, m, "nees"), color=color_of(m), label=label_of(m))
+        ax.plot(stamps, mean_over_seeds(results, m, "nees"), color=color_of(m), ls=line_of(m), label=label_of(m))
     ax.axhspan(bounds[0], bounds[1], color="0.8", alpha=0.6, label="95 % band, consistent")
     ax.axhline(3.0, color="0.4", lw=0.8)
     ax.set_yscale("log")
@@ -143,8 +151,9 @@ def plot_error_vs_p(path: Path, rows: list[dict], n_seeds: int) -> None:
             np.std([s["pos_mean_err_m"] for s in row["methods"][m]["per_seed"].values()]) / np.sqrt(n_seeds)
             for row in rows
         ]
-        ax_e.errorbar(ps, mean, yerr=sem, color=color_of(m), marker="o", capsize=3, label=label_of(m))
-        ax_n.plot(ps, [row["methods"][m]["anees"] for row in rows], color=color_of(m), marker="o", label=label_of(m))
+        ax_e.errorbar(ps, mean, yerr=sem, color=color_of(m), ls=line_of(m), marker="o", capsize=3, label=label_of(m))
+        ax_n.plot(ps, [row["methods"][m]["anees"] for row in rows], color=color_of(m), ls=line_of(m), marker="o",
+                  label=label_of(m))
     ax_e.set_xlabel("detection probability p")
     ax_e.set_ylabel("mean position error [m]")
     ax_e.set_title(f"Error against p ({n_seeds} seeds, bars: std. error)")
@@ -196,7 +205,7 @@ def plot_log_run(folder: Path, team: Sequence[str], stamps_s: np.ndarray, states
         ax.plot(truth[:, r, 0], truth[:, r, 1], color=COLORS["truth"], lw=2.5, label="truth")
         for m, st in states.items():
             ax.plot(st[:, r, 0], st[:, r, 1], color=color_of(m), lw=1.0,
-                    ls="--" if m == "dr" else "-", label=label_of(m))
+                    ls=line_of(m), label=label_of(m))
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_title(rid)
         ax.set_xlabel("x [m]")
