@@ -34,12 +34,14 @@ message carries the inputs its receiver lacks (``missing``).
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
 
 from agent import joint
+from agent.ekf import Outcome
 from agent.filter import ControlNoise, MeasurementNoise
 from agent.joint import Mat, Vec
 from agent.models import motion_step
@@ -64,10 +66,12 @@ class RelayEstimator:
         self.inputs: dict[str, list[StepInputs]] = {r: [] for r in self.team}
         self._control, self._measurement, self._gate_nis = control, measurement, gate_nis
         self._checkpoint: tuple[int, Vec, Mat] = (-1, x0.copy(), p0.copy())  # (last final step, x, P)
-        # The filter after each step past the checkpoint, as far as computed, and the first of those steps
-        # whose inputs have grown since: the states before it still hold.
-        self._after: list[tuple[Vec, Mat]] = []
+        # The filter after each step past the checkpoint, as far as computed, with what became of this
+        # robot's own detections in it; and the first of those steps whose inputs have grown since: the
+        # states before it still hold.
+        self._after: list[tuple[Vec, Mat, Counter[Outcome]]] = []
         self._stale_from = 0
+        self._final_outcomes: Counter[Outcome] = Counter()  # of its detections in the steps up to the checkpoint
 
     def known(self, robot_id: str) -> int:
         """The last step of ``robot_id``'s inputs held (-1: none)."""
@@ -103,20 +107,31 @@ class RelayEstimator:
         base = self._checkpoint[0]
         valid = min(len(self._after), self._stale_from - base - 1, step - base)  # states that still hold
         del self._after[valid:]
-        x, p = self._after[-1] if self._after else self._checkpoint[1:]
+        x, p = self._after[-1][:2] if self._after else self._checkpoint[1:]
         x, p = x.copy(), p.copy()
         for s in range(base + 1 + valid, step + 1):
-            self._step(x, p, s)
-            self._after.append((x.copy(), p.copy()))
+            outcomes = self._step(x, p, s)
+            self._after.append((x.copy(), p.copy(), outcomes))
         self._stale_from = step + 1
         final = min(step, *(self.known(r) for r in self.team))
         if final > base:
-            self._checkpoint = (final, *self._after[final - base - 1])
+            for _, _, outcomes in self._after[:final - base]:
+                self._final_outcomes.update(outcomes)
+            self._checkpoint = (final, *self._after[final - base - 1][:2])
             del self._after[:final - base]
         return x, p
 
-    def _step(self, x: Vec, p: Mat, s: int) -> None:
-        """Step ``s`` of the joint filter: the held odometry, then the held detections, in team order."""
+    def outcomes(self) -> Counter[Outcome]:
+        """What became of this robot's own detections (fused, gated, degenerate) in the filter as last run."""
+        total = Counter(self._final_outcomes)
+        for _, _, outcomes in self._after:
+            total.update(outcomes)
+        return total
+
+    def _step(self, x: Vec, p: Mat, s: int) -> Counter[Outcome]:
+        """Step ``s`` of the joint filter: the held odometry, then the held detections, in team order;
+        returns what became of this robot's own."""
+        mine: Counter[Outcome] = Counter()
         held = {r: ins[s] for r, ins in self.inputs.items() if len(ins) > s}
         for r, ins in held.items():
             if ins.odometry is not None:
@@ -130,8 +145,11 @@ class RelayEstimator:
             for target, range_m, bearing_rad in held[r].detections:
                 if target in held:
                     var_r, var_b = self._measurement.variances(range_m)
-                    joint.update_detection(x, p, self._index[r], self._index[target], range_m, bearing_rad,
-                                           var_r, var_b, self._gate_nis)
+                    outcome = joint.update_detection(x, p, self._index[r], self._index[target], range_m,
+                                                     bearing_rad, var_r, var_b, self._gate_nis)
+                    if r == self.robot_id:
+                        mine[outcome] += 1
+        return mine
 
 
 def pose_block(x: Vec, p: Mat, robot_index: int) -> tuple[Vec, Mat]:

@@ -50,6 +50,7 @@ def test_the_centralized_filter_when_every_robot_sees_every_other_at_every_step(
     sc = simulate(ScenarioConfig(robots=4, steps=300, p=1.0), 2)
     relay, c = run_method("de-relay", sc), run_method("c-ekf", sc)
     assert np.max(np.abs(relay.states - c.states)) <= 1e-12
+    assert relay.fused == c.fused and relay.gated == c.gated and sum(c.gated.values()) > 0
 
 
 def test_in_a_two_robot_team_the_relay_rule_is_the_centralized_filter_at_every_step():

@@ -313,7 +313,6 @@ def run_de_relay(scenario: Scenario) -> MethodResult:
         p0[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] = np.array(prior.cov).reshape(3, 3)
     robots = {r: RelayEstimator(r, team, x0, p0, control, measurement, config.gate_nis) for r in team}
     states = np.empty((len(scenario.steps), n, len(STATE_COLUMNS)))
-    exchanges = dict.fromkeys(team, 0)
     for k, step in enumerate(scenario.steps):
         mine: dict[str, list[tuple[str, float, float]]] = {r: [] for r in team}
         for det in step.detections:
@@ -327,13 +326,14 @@ def run_de_relay(scenario: Scenario) -> MethodResult:
                 observer, target = robots[det.sender], robots[det.target]
                 target.take(observer.missing(target))
                 observer.take(target.missing(observer))
-                exchanges[det.sender] += 1
         for i, r in enumerate(team):
             pose, cov = pose_block(*robots[r].estimate(k), i)
             states[k, i, :3] = pose
             states[k, i, 3:] = cov3_of(cov.ravel())
+    counts = {o: {r: robots[r].outcomes()[o] for r in team} for o in Outcome}
     zeros = dict.fromkeys(team, 0)
-    return MethodResult("de-relay", states, exchanges, dict(zeros), dict(zeros), dict(zeros), dict(zeros))
+    return MethodResult("de-relay", states, counts[Outcome.FUSED], counts[Outcome.GATED], dict(zeros), dict(zeros),
+                        counts[Outcome.DEGENERATE])
 
 
 def run_method(name: str, scenario: Scenario) -> MethodResult:
