@@ -48,6 +48,9 @@ VARIANTS = {
     "4000 steps": {"steps": 4000},
     "range 3 m, 120 deg view": {"max_range_m": 3.0, "fov_deg": 120.0},
 }
+# Left out of a variant: the relay rule at N = 20, where each of the 20 robots runs the team's 60-state filter
+# in the one process, about 330 s a seed (C-EKF: 11 s).
+VARIANT_SKIP = {"N = 20": ("de-relay",)}
 KEYS = ("pos_mean_err_m", "pos_rmse_m", "anees")
 
 
@@ -62,7 +65,7 @@ def _table(title: str, rows: dict[str, dict[str, dict[str, float]]]) -> str:
     out = [f"\n{title}\n", "| method | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
     for m in methods:
         cells = [f"{r[m]['ratio_to_c_ekf']:.2f}x, {r[m]['pos_mean_err_m']:.4f} / {r[m]['pos_rmse_m']:.4f} m, "
-                 f"{r[m]['anees']:.2f}" for r in (rows[c] for c in cols)]
+                 f"{r[m]['anees']:.2f}" if m in r else "not run" for r in (rows[c] for c in cols)]
         out.append(f"| {label_of(m)} | " + " | ".join(cells) + " |")
     return "\n".join(out)
 
@@ -103,8 +106,9 @@ def main() -> int:
     vseeds = list(range(args.variant_seeds))
     for name, change in VARIANTS.items():
         config = dataclasses.replace(ScenarioConfig(), **change)
-        agg = aggregate(run_seeds(config, vseeds, SWEEP_METHODS, args.jobs, keep_states=False), SWEEP_METHODS)
-        variant_tables[name] = study["variants"][name] = _rows(agg, SWEEP_METHODS)
+        methods = tuple(m for m in SWEEP_METHODS if m not in VARIANT_SKIP.get(name, ()))
+        agg = aggregate(run_seeds(config, vseeds, methods, args.jobs, keep_states=False), methods)
+        variant_tables[name] = study["variants"][name] = _rows(agg, methods)
         say(f"variant {name} done")
     print(_table(f"Variants, p = 0.2, {args.variant_seeds} seeds", variant_tables))
     for row in study["sweep"]:
