@@ -1,5 +1,6 @@
 """The small benchmarks run and report what they measure: a real hop between two
-processes, the cost of a message, the safety of skipping by sight."""
+processes, the cost of a message, the safety of skipping by sight, what the
+relay rule sends and keeps."""
 
 from __future__ import annotations
 
@@ -47,3 +48,18 @@ def test_sight_benchmark_counts_refusals_seen_coming_and_no_lost_grant():
     assert row["granted_lost"] == 0 and row["max_granted_gap_sigma"] < result["margin_sigma"]
     bad = subprocess.run([sys.executable, str(script), "--p", "2"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 1 and "Traceback" not in bad.stderr
+
+
+def test_relay_benchmark_measures_what_the_rule_sends_and_keeps():
+    script = SCRIPT.parent / "bench_relay.py"
+    r = subprocess.run([sys.executable, str(script), "--seeds", "1", "--steps", "150", "--p", "0.5"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    (row,) = json.loads(r.stdout.strip().splitlines()[-1])["rows"]
+    # A message carries at least one step's odometry (three float64s, 27 bytes); the inputs held since the
+    # checkpoint are never negative and, with meetings at p = 0.5, do not reach back to the start.
+    assert 27 < row["bytes_median"] <= row["bytes_p99"] <= row["bytes_max"]
+    assert 0 <= row["lag_median"] <= row["lag_max"] < 150
+    assert row["cpu_ratio"] > 0 and row["c_ekf_cpu_s"] > 0
+    bad = subprocess.run([sys.executable, str(script), "--p", "0"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 1 and "Traceback" not in bad.stderr and bad.stderr.count("\n") == 1

@@ -9,7 +9,7 @@ from agent.filter import ControlNoise, MeasurementNoise
 from agent.relay import RelayEstimator, StepInputs
 from simhub.config import ScenarioConfig
 from simhub.scenario import simulate
-from swarmloc.eval.methods import run_method
+from swarmloc.eval.methods import relay_team, run_method
 
 TEAM = ("a", "b", "c")
 
@@ -70,25 +70,15 @@ def test_with_sparse_meetings_in_a_team_of_five_each_robot_runs_the_filter_on_wh
     relay, c = run_method("de-relay", sc), run_method("c-ekf", sc)
     assert np.max(np.abs(relay.states[..., :2] - c.states[..., :2])) > 1e-5
     config = sc.config
-    robots = {r: RelayEstimator(r, sc.team, *_priors(sc), config.control_noise(), config.measurement_noise(),
-                                config.gate_nis) for r in sc.team}
     checked = 0
-    for k, step in enumerate(sc.steps):
-        for odo in step.odometry:
-            moved = None if odo.sender == step.tick.stationary else (odo.v_mps, odo.omega_radps, odo.dt_s)
-            robots[odo.sender].sensed(StepInputs(moved, tuple((d.target, d.range_m, d.bearing_rad)
-                                                            for d in step.detections
-                                                            if d.sender == odo.sender and d.target in robots)))
-        for d in step.detections:
-            if d.target in robots:
-                _meet(robots[d.sender], robots[d.target])
-        for r, est in robots.items():
-            x, p = est.estimate(k)
-            if k % 20 == 19:
+    for step in relay_team(sc):
+        for r, est in step.robots.items():
+            x, p = est.estimate(step.k)
+            if step.k % 20 == 19:
                 fresh = RelayEstimator(r, sc.team, *_priors(sc), config.control_noise(), config.measurement_noise(),
                                        config.gate_nis)
                 fresh.take({l: list(held) for l, held in est.inputs.items()})
-                x_fresh, p_fresh = fresh.estimate(k)
+                x_fresh, p_fresh = fresh.estimate(step.k)
                 assert np.max(np.abs(x - x_fresh)) <= 1e-12 and np.max(np.abs(p - p_fresh)) <= 1e-12
                 checked += est.checkpoint_step > 0
     assert checked > 20  # the checkpoints moved on

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Callable, NamedTuple
+from typing import Callable, Iterator, NamedTuple
 
 import numpy as np
 
@@ -300,9 +300,20 @@ def run_c_ekf(scenario: Scenario) -> MethodResult:
                         counts[Outcome.DEGENERATE])
 
 
-def run_de_relay(scenario: Scenario) -> MethodResult:
-    """Every robot runs the centralized filter on the inputs it holds, and a
-    detection's pair exchange what the other lacks (``agent.relay``)."""
+@dataclass(frozen=True)
+class RelayStep:
+    """One step of the relay team: the step's index, every robot's estimator after
+    its inputs and exchanges, and what each exchange carried (from, to, inputs)."""
+
+    k: int
+    robots: dict[str, RelayEstimator]
+    sent: tuple[tuple[str, str, dict[str, list[StepInputs]]], ...]
+
+
+def relay_team(scenario: Scenario) -> Iterator[RelayStep]:
+    """The relay rule's team on ``scenario``, step by step: each robot senses its
+    odometry and detections, then each detection's pair exchange what the other
+    lacks, the Seen's side first (``agent.relay``)."""
     config = scenario.config
     control, measurement = config.control_noise(), config.measurement_noise()
     team = scenario.team
@@ -312,7 +323,6 @@ def run_de_relay(scenario: Scenario) -> MethodResult:
         x0[3 * i : 3 * i + 3] = (prior.x_m, prior.y_m, prior.yaw_rad)
         p0[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] = np.array(prior.cov).reshape(3, 3)
     robots = {r: RelayEstimator(r, team, x0, p0, control, measurement, config.gate_nis) for r in team}
-    states = np.empty((len(scenario.steps), n, len(STATE_COLUMNS)))
     for k, step in enumerate(scenario.steps):
         mine: dict[str, list[tuple[str, float, float]]] = {r: [] for r in team}
         for det in step.detections:
@@ -321,16 +331,31 @@ def run_de_relay(scenario: Scenario) -> MethodResult:
         for odo in step.odometry:
             moved = None if odo.sender == step.tick.stationary else (odo.v_mps, odo.omega_radps, odo.dt_s)
             robots[odo.sender].sensed(StepInputs(moved, tuple(mine[odo.sender])))
+        sent = []
         for det in step.detections:  # in the order they come: the Seen, then the Answer
             if det.target in robots:
                 observer, target = robots[det.sender], robots[det.target]
-                target.take(observer.missing(target))
-                observer.take(target.missing(observer))
+                seen = observer.missing(target)
+                target.take(seen)
+                answer = target.missing(observer)
+                observer.take(answer)
+                sent += [(det.sender, det.target, seen), (det.target, det.sender, answer)]
+        yield RelayStep(k, robots, tuple(sent))
+
+
+def run_de_relay(scenario: Scenario) -> MethodResult:
+    """Every robot runs the centralized filter on the inputs it holds, and a
+    detection's pair exchange what the other lacks (``agent.relay``)."""
+    team = scenario.team
+    states = np.empty((len(scenario.steps), len(team), len(STATE_COLUMNS)))
+    robots: dict[str, RelayEstimator] = {}
+    for step in relay_team(scenario):
+        robots = step.robots
         for i, r in enumerate(team):
-            pose, cov = pose_block(*robots[r].estimate(k), i)
-            states[k, i, :3] = pose
-            states[k, i, 3:] = cov3_of(cov.ravel())
-    counts = {o: {r: robots[r].outcomes()[o] for r in team} for o in Outcome}
+            pose, cov = pose_block(*robots[r].estimate(step.k), i)
+            states[step.k, i, :3] = pose
+            states[step.k, i, 3:] = cov3_of(cov.ravel())
+    counts = {o: {r: robots[r].outcomes()[o] if robots else 0 for r in team} for o in Outcome}
     zeros = dict.fromkeys(team, 0)
     return MethodResult("de-relay", states, counts[Outcome.FUSED], counts[Outcome.GATED], dict(zeros), dict(zeros),
                         counts[Outcome.DEGENERATE])

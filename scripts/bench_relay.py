@@ -1,0 +1,112 @@
+#!/usr/bin/env python3
+"""What the relay rule costs, in process, on the simulated paper scenario.
+
+    .venv/bin/python scripts/bench_relay.py [--seeds 5] [--robots 5] [--steps 1000] [--p 0.1,0.2,0.5,1.0]
+
+For each p, over ``--seeds`` seeds:
+
+- bytes per detection: the Seen's and the Answer's inputs together, as
+  msgpack encodes them ({robot: [first step, [[v, omega, dt] or nil,
+  [[target, range, bearing], ...]], ...]}, floats as float64), the
+  message's header left out; median, 99th percentile and largest;
+- steps held past the checkpoint (the inputs, and the filter states, a robot
+  keeps), per robot and step: median and largest;
+- CPU time of the whole team's run against C-EKF's on the same seed, run in
+  turn: the median ratio. In one process every robot runs the team's filter,
+  so a robot's own share is the team's time over N.
+
+The last line is JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from agent.relay import StepInputs  # noqa: E402
+from simhub.config import ScenarioConfig  # noqa: E402
+from simhub.scenario import simulate  # noqa: E402
+from swarmloc.eval.methods import relay_team, run_method  # noqa: E402
+
+
+def payload_bytes(sent: dict[str, list[StepInputs]], first: dict[str, int]) -> int:
+    """The inputs of one message, msgpack-encoded; ``first``: each robot's first step in it."""
+    body = {r: [first[r], [[list(s.odometry) if s.odometry else None, [list(d) for d in s.detections]]
+                           for s in more]] for r, more in sent.items()}
+    return len(msgpack.packb(body, use_bin_type=True))
+
+
+def one_seed(config: ScenarioConfig, seed: int) -> dict:
+    sc = simulate(config, seed)
+    per_detection, lag = [], []
+    for step in relay_team(sc):
+        sizes = []
+        for _, receiver, sent in step.sent:
+            held = step.robots[receiver]
+            first = {r: held.known(r) - len(more) + 1 for r, more in sent.items()}  # the receiver took them
+            sizes.append(payload_bytes(sent, first))
+        per_detection += [a + b for a, b in zip(sizes[::2], sizes[1::2])]
+        for est in step.robots.values():
+            est.estimate(step.k)
+            lag.append(step.k - est.checkpoint_step)
+    cpu = {}
+    for m in ("c-ekf", "de-relay"):
+        t0 = time.process_time()
+        run_method(m, sc)
+        cpu[m] = time.process_time() - t0
+    return {"bytes": per_detection, "lag": lag, "cpu_s": cpu}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=5, help="seeds per p (default 5)")
+    ap.add_argument("--robots", type=int, default=5, help="team size N (default 5)")
+    ap.add_argument("--steps", type=int, default=1000, help="steps per run (default 1000)")
+    ap.add_argument("--p", default="0.1,0.2,0.5,1.0", help="detection probabilities, comma-separated")
+    args = ap.parse_args()
+    try:
+        ps = [float(v) for v in args.p.split(",")]
+    except ValueError:
+        ps = []
+    if not ps or not all(0.0 < p <= 1.0 for p in ps) or args.seeds < 1 or args.robots < 2 or args.steps < 1:
+        print("bench_relay: --p takes probabilities in (0, 1], comma-separated; --seeds, --steps at least 1, "
+              "--robots at least 2", file=sys.stderr)
+        return 1
+    rows = []
+    print(f"N = {args.robots}, {args.seeds} seeds, {args.steps} steps\n")
+    print("| p | bytes per detection: median / p99 / max | steps past the checkpoint: median / max | "
+          "CPU time over C-EKF's (team) | relay CPU s per robot | C-EKF CPU s |")
+    print("|---|---|---|---|---|---|")
+    for p in ps:
+        runs = []
+        for seed in range(args.seeds):
+            runs.append(one_seed(ScenarioConfig(robots=args.robots, steps=args.steps, p=p), seed))
+            print(f"p = {p:g}: seed {seed + 1}/{args.seeds}", file=sys.stderr, flush=True)
+        sizes = np.concatenate([r["bytes"] for r in runs])
+        lags = np.concatenate([r["lag"] for r in runs])
+        ratio = statistics.median(r["cpu_s"]["de-relay"] / r["cpu_s"]["c-ekf"] for r in runs)
+        relay_s = statistics.median(r["cpu_s"]["de-relay"] for r in runs)
+        c_s = statistics.median(r["cpu_s"]["c-ekf"] for r in runs)
+        row = {"p": p, "bytes_median": float(np.median(sizes)), "bytes_p99": float(np.percentile(sizes, 99)),
+               "bytes_max": int(sizes.max()), "lag_median": float(np.median(lags)), "lag_max": int(lags.max()),
+               "cpu_ratio": ratio, "relay_cpu_s_per_robot": relay_s / args.robots, "c_ekf_cpu_s": c_s}
+        rows.append(row)
+        print(f"| {p:g} | {row['bytes_median']:.0f} / {row['bytes_p99']:.0f} / {row['bytes_max']} | "
+              f"{row['lag_median']:.0f} / {row['lag_max']} | {ratio:.1f}x | {row['relay_cpu_s_per_robot']:.2f} | "
+              f"{c_s:.2f} |", flush=True)
+    print(json.dumps({"robots": args.robots, "seeds": args.seeds, "rows": rows}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
