@@ -1,15 +1,21 @@
-"""The relayed-inputs rule (agent.relay): each robot runs the centralized filter
-on what it holds, and a detection's pair exchange what the other lacks."""
+"""The relayed-inputs rule (agent.relay, and its time-stamped form in the log
+replay): each robot runs the centralized filter on what it holds, and a
+detection's pair exchange what the other lacks."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from agent.filter import ControlNoise, MeasurementNoise
+from agent.models import Pose
 from agent.relay import RelayEstimator, StepInputs
 from simhub.config import ScenarioConfig
+from simhub.export import write_mrclam
+from simhub.mrclam import read_log
+from simhub.replay import FRAME, ODOMETRY, Input, ReplayConfig, ReplayInputs, Start, replay_inputs
 from simhub.scenario import simulate
 from swarmloc.eval.methods import relay_team, run_method
+from swarmloc.eval.replay import run_replay
 
 TEAM = ("a", "b", "c")
 
@@ -92,3 +98,57 @@ def _priors(sc) -> tuple[np.ndarray, np.ndarray]:
         x0[3 * i:3 * i + 3] = (prior.x_m, prior.y_m, prior.yaw_rad)
         p0[3 * i:3 * i + 3, 3 * i:3 * i + 3] = np.array(prior.cov).reshape(3, 3)
     return x0, p0
+
+
+def _simulated_log(tmp_path, robots: int, seed: int, blind: bool):
+    scenario = simulate(ScenarioConfig(robots=robots, steps=300, p=0.2), seed)
+    write_mrclam(scenario, tmp_path / f"log{seed}")
+    log = read_log(tmp_path / f"log{seed}")
+    config = ReplayConfig(blind=log.team if blind else ())
+    return log, replay_inputs(log, config), config
+
+
+def test_on_a_log_a_two_robot_team_on_the_relay_rule_is_the_centralized_filter(tmp_path):
+    """By time stamp: each robot's own block moves on its own inputs alone until the pair meet, and then
+    each holds all the other's. (Without landmarks: a teammate's landmark update, which it cannot know of
+    until they meet, moves the robot's block through their correlation.)"""
+    for seed in range(2):
+        log, inputs, config = _simulated_log(tmp_path, 2, seed, blind=True)
+        relay, c = (run_replay(m, inputs, log.landmarks, config) for m in ("de-relay", "c-ekf"))
+        assert np.allclose(relay.states, c.states, rtol=0.0, atol=1e-9, equal_nan=True)
+        assert relay.counts.fused == c.counts.fused and sum(c.counts.fused.values()) > 10
+
+
+def test_on_a_log_a_robot_hears_of_its_teammates_landmarks_only_when_they_meet(tmp_path):
+    log, inputs, config = _simulated_log(tmp_path, 3, 0, blind=False)
+    relay, c = (run_replay(m, inputs, log.landmarks, config) for m in ("de-relay", "c-ekf"))
+    both = ~np.isnan(c.states[..., 0])
+    assert np.all(np.isfinite(relay.states[both]))
+    gap = np.abs(relay.states[..., :2] - c.states[..., :2])[both]
+    assert gap.max() > 1e-6  # not the centralized filter, which has every input at once
+    assert gap.mean() < 0.01  # but near it: the paper's arena is 10 m across, and robots meet every few seconds
+
+
+def test_on_a_log_a_robot_seen_with_another_in_one_frame_takes_only_what_it_holds(tmp_path):
+    """a sees b and c in one frame: the Seen to b goes out before a has heard from c, so b takes a's
+    detection of itself but not of c, whose inputs it lacks; a, after both exchanges, holds every input."""
+    team = ("a", "b", "c")
+    starts = {"a": Start(0.0, Pose(0.0, 0.0, 0.0)), "b": Start(0.0, Pose(1.0, 0.0, 0.0)),
+              "c": Start(0.0, Pose(0.0, 1.0, 0.0))}
+    odo = [Input(0.0, ODOMETRY, 0, 0.1, 0.0, ()), Input(0.0, ODOMETRY, 1, 0.1, 0.1, ()),
+           Input(0.0, ODOMETRY, 2, 0.0, 0.0, ()), Input(0.5, ODOMETRY, 2, 0.05, 0.0, ())]  # c sets off: only c knows
+    sees_b, sees_c = ("b", 1.0, 0.02), ("c", 1.0, 1.645)  # c 2.5 cm from its start: its prior would pass the gate
+    later = [Input(1.5, ODOMETRY, 1, 0.1, 0.1, ()), Input(1.5, ODOMETRY, 0, 0.1, 0.0, ())]
+    config = ReplayConfig(sample_period_s=0.1)
+
+    def run(method: str, *items: Input):
+        return run_replay(method, ReplayInputs(team, starts, list(items), 1.5, {}, {}), {}, config)
+
+    relay = run("de-relay", *odo, Input(1.0, FRAME, 0, 0.0, 0.0, (sees_b, sees_c)), *later)
+    everything = run("c-ekf", *odo, Input(1.0, FRAME, 0, 0.0, 0.0, (sees_b, sees_c)), *later)
+    what_b_holds = run("c-ekf", *odo[:2], Input(1.0, FRAME, 0, 0.0, 0.0, (sees_b,)), *later)
+    between = (relay.stamps_s > 1.0) & (relay.stamps_s < 1.5)  # after the frame, before the next input
+    assert between.sum() >= 4 and everything.counts.fused == {"a": 2, "b": 0, "c": 0}
+    assert np.max(np.abs(relay.states[between, 1] - what_b_holds.states[between, 1])) <= 1e-12
+    assert np.max(np.abs(relay.states[between, 0] - everything.states[between, 0])) <= 1e-12
+    assert np.max(np.abs(what_b_holds.states[between, 1] - everything.states[between, 1])) > 1e-6

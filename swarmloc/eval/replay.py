@@ -13,6 +13,8 @@ robots' beliefs at t.
   other's belief taken as independent.
 - ``c-ekf``: one joint EKF over every robot, with landmarks and every
   robot-robot detection, cross-correlations kept: the accuracy reference.
+- ``de-relay``: each robot runs C-EKF's filter on the inputs it holds, which
+  the pair of each robot-robot detection exchange (``agent.relay``).
 
 The estimates are sampled on a regular grid of stamps (the state after every
 input at or before the stamp, predicted to it), where the evaluation
@@ -21,6 +23,7 @@ compares them with truth.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 from typing import Callable
@@ -40,7 +43,7 @@ from agent import joint
 from swarmloc.eval.catalog import METHODS
 from swarmloc.eval.methods import STATE_COLUMNS, rule_for
 
-LOG_METHODS = ("dr", "l-ekf", "de-ekf", "de-ci", "de-split-ci", "de-pairwise", "c-ekf")
+LOG_METHODS = ("dr", "l-ekf", "de-ekf", "de-ci", "de-split-ci", "de-pairwise", "de-relay", "c-ekf")
 
 
 @dataclass
@@ -256,6 +259,90 @@ class _Joint:
         return None if b is None else b.belief_at(stamp_s)
 
 
+class _Relay:
+    """de-relay: each robot runs C-EKF's joint filter (``_Joint``) on the inputs it
+    holds, and a robot-robot detection's pair exchange what the other lacks
+    (``agent.relay``, by time stamp).
+
+    A robot holds every input of its own up to the one being replayed, and of a
+    teammate every input up to where it last heard of it, directly or along a
+    chain of meetings: ``bound[r][l]``, an index into the replay's inputs. It
+    takes a teammate's detection of another once it holds the other's inputs up
+    to it, so its filter is C-EKF's on a subset of the inputs, in C-EKF's order.
+    Up to its checkpoint (the least of its bounds) nothing can change any more;
+    when an exchange brings anything, it runs its filter on from there.
+    """
+
+    def __init__(self, inputs: ReplayInputs, landmarks: dict[str, Landmark], config: ReplayConfig,
+                 counts: ReplayCounts) -> None:
+        self.team = inputs.team
+        self.items = inputs.inputs
+        self.counts = counts
+        self.n = -1  # the input being replayed
+        self.bound = {r: dict.fromkeys(self.team, -1) for r in self.team}
+        self.filters = {r: _Joint(inputs, landmarks, config, ReplayCounts.zero(self.team)) for r in self.team}
+        self.checkpoints = {r: (-1, copy.deepcopy(f)) for r, f in self.filters.items()}
+
+    def _apply(self, holder: str, index: int) -> None:
+        """Input ``index`` into the holder's filter, with the detections it may take."""
+        item, f, bound = self.items[index], self.filters[holder], self.bound[holder]
+        rid = self.team[item.robot_index]
+        if item.kind != FRAME:
+            f.odometry(rid, item.stamp_s, item.v_mps, item.omega_radps)
+            return
+        held = tuple(s for s in item.sightings if s[0] not in bound or bound[s[0]] >= index)
+        f.frame(rid, item.stamp_s, held)
+
+    def _rerun(self, holder: str) -> None:
+        """The holder's filter from its checkpoint over every input it holds; the checkpoint moves on."""
+        start, saved = self.checkpoints[holder]
+        bound = self.bound[holder]
+        final = min(bound.values())
+        self.filters[holder] = copy.deepcopy(saved)
+        for index in range(start + 1, self.n + 1):
+            if index <= bound[self.team[self.items[index].robot_index]]:
+                self._apply(holder, index)
+            if index == final:
+                self.checkpoints[holder] = (final, copy.deepcopy(self.filters[holder]))
+
+    def _next(self, robot: str) -> None:
+        """Input ``n + 1`` is the robot's: every robot holds its own inputs up to it."""
+        self.n += 1
+        for r in self.team:
+            self.bound[r][r] = self.n
+        if self.team[self.items[self.n].robot_index] != robot:
+            raise ReplayError(f"the relay replay lost its place at input {self.n}")
+
+    def odometry(self, robot: str, stamp_s: float, v_mps: float, omega_radps: float) -> None:
+        self._next(robot)
+        self._apply(robot, self.n)
+
+    def frame(self, robot: str, stamp_s: float, sightings: tuple[tuple[str, float, float], ...]) -> None:
+        self._next(robot)
+        grew = set()
+        for target, _, _ in sightings:
+            if target not in self.bound or target == robot:
+                continue
+            mine, theirs = self.bound[robot], self.bound[target]
+            for l in self.team:  # the Seen and the Answer: each side's inputs past the other's
+                if mine[l] != theirs[l]:
+                    grew.add(robot if mine[l] < theirs[l] else target)
+                    mine[l] = theirs[l] = max(mine[l], theirs[l])
+        if robot not in grew:
+            self._apply(robot, self.n)
+        for holder in grew:
+            self._rerun(holder)
+
+    def belief_at(self, robot: str, stamp_s: float) -> tuple[Pose, Cov3] | None:
+        return self.filters[robot].belief_at(robot, stamp_s)
+
+    def own_counts(self) -> None:
+        """Each robot's own detections, as its filter last took them, into the run's counts."""
+        for r, f in self.filters.items():
+            for kind in ("fused", "gated", "degenerate", "skipped"):
+                getattr(self.counts, kind)[r] = getattr(f.counts, kind)[r]
+
+
 def sample_stamps_s(inputs: ReplayInputs, period_s: float) -> np.ndarray:
     """The evaluation grid: every ``period_s`` from the first start to the last input."""
     if not inputs.starts:
@@ -273,8 +360,12 @@ def run_replay(method: str, inputs: ReplayInputs, landmarks: dict[str, Landmark]
         raise ReplayError(f"method {method!r} does not run on a log; choose from {', '.join(LOG_METHODS)}")
     team = inputs.team
     counts = ReplayCounts.zero(team)
-    estimator = _Joint(inputs, landmarks, config, counts) if method == "c-ekf" else _PerRobot(
-        method, inputs, landmarks, config, counts)
+    if method == "c-ekf":
+        estimator: _Joint | _Relay | _PerRobot = _Joint(inputs, landmarks, config, counts)
+    elif method == "de-relay":
+        estimator = _Relay(inputs, landmarks, config, counts)
+    else:
+        estimator = _PerRobot(method, inputs, landmarks, config, counts)
     stamps = sample_stamps_s(inputs, config.sample_period_s)
     states = np.full((len(stamps), len(team), len(STATE_COLUMNS)), np.nan)
     g = 0
@@ -304,6 +395,8 @@ def run_replay(method: str, inputs: ReplayInputs, landmarks: dict[str, Landmark]
         if on_progress is not None and n % every == 0:
             on_progress(n / len(inputs.inputs))
     record(math.inf)
+    if isinstance(estimator, _Relay):
+        estimator.own_counts()
     warnings = []
     if counts.duty_broken:
         warnings.append(f"{counts.duty_broken} duties of the schedule were broken: the robot on duty moved, "
