@@ -43,6 +43,8 @@ from agent import joint
 from swarmloc.eval.catalog import METHODS
 from swarmloc.eval.methods import STATE_COLUMNS, rule_for
 
+# How often the relay rule keeps a robot's filter, in inputs (about 0.6 s of an MRCLAM log).
+RELAY_SNAPSHOT_EVERY = 200
 LOG_METHODS = ("dr", "l-ekf", "de-ekf", "de-ci", "de-split-ci", "de-pairwise", "de-relay", "c-ekf")
 
 
@@ -270,7 +272,8 @@ class _Relay:
     takes a teammate's detection of another once it holds the other's inputs up
     to it, so its filter is C-EKF's on a subset of the inputs, in C-EKF's order.
     Up to its checkpoint (the least of its bounds) nothing can change any more;
-    when an exchange brings anything, it runs its filter on from there.
+    when an exchange brings anything, it runs its filter on from before the
+    first input it brought.
     """
 
     def __init__(self, inputs: ReplayInputs, landmarks: dict[str, Landmark], config: ReplayConfig,
@@ -281,7 +284,9 @@ class _Relay:
         self.n = -1  # the input being replayed
         self.bound = {r: dict.fromkeys(self.team, -1) for r in self.team}
         self.filters = {r: _Joint(inputs, landmarks, config, ReplayCounts.zero(self.team)) for r in self.team}
-        self.checkpoints = {r: (-1, copy.deepcopy(f)) for r, f in self.filters.items()}
+        # Each robot's filter after every RELAY_SNAPSHOT_EVERY-th input, from the last at or before its
+        # checkpoint on: an exchange runs the filter on from the last before what it brought.
+        self.snapshots = {r: [(-1, copy.deepcopy(f))] for r, f in self.filters.items()}
 
     def _apply(self, holder: str, index: int) -> None:
         """Input ``index`` into the holder's filter, with the detections it may take."""
@@ -289,21 +294,25 @@ class _Relay:
         rid = self.team[item.robot_index]
         if item.kind != FRAME:
             f.odometry(rid, item.stamp_s, item.v_mps, item.omega_radps)
-            return
-        held = tuple(s for s in item.sightings if s[0] not in bound or bound[s[0]] >= index)
-        f.frame(rid, item.stamp_s, held)
+        else:
+            f.frame(rid, item.stamp_s, tuple(s for s in item.sightings if s[0] not in bound or bound[s[0]] >= index))
+        if index % RELAY_SNAPSHOT_EVERY == RELAY_SNAPSHOT_EVERY - 1:
+            self.snapshots[holder].append((index, copy.deepcopy(f)))
 
-    def _rerun(self, holder: str) -> None:
-        """The holder's filter from its checkpoint over every input it holds; the checkpoint moves on."""
-        start, saved = self.checkpoints[holder]
-        bound = self.bound[holder]
-        final = min(bound.values())
+    def _rerun(self, holder: str, start: int) -> None:
+        """The holder's filter from before input ``start``, the first that an exchange changed, over every
+        input it holds; what its checkpoint makes final is forgotten."""
+        snapshots, bound = self.snapshots[holder], self.bound[holder]
+        while snapshots[-1][0] >= start:
+            snapshots.pop()
+        base, saved = snapshots[-1]
         self.filters[holder] = copy.deepcopy(saved)
-        for index in range(start + 1, self.n + 1):
+        for index in range(base + 1, self.n + 1):
             if index <= bound[self.team[self.items[index].robot_index]]:
                 self._apply(holder, index)
-            if index == final:
-                self.checkpoints[holder] = (final, copy.deepcopy(self.filters[holder]))
+        final = min(bound.values())
+        while len(snapshots) > 1 and snapshots[1][0] <= final:
+            snapshots.pop(0)
 
     def _next(self, robot: str) -> None:
         """Input ``n + 1`` is the robot's: every robot holds its own inputs up to it."""
@@ -319,19 +328,21 @@ class _Relay:
 
     def frame(self, robot: str, stamp_s: float, sightings: tuple[tuple[str, float, float], ...]) -> None:
         self._next(robot)
-        grew = set()
+        changed: dict[str, int] = {}  # holder: the first input its exchanges changed
         for target, _, _ in sightings:
             if target not in self.bound or target == robot:
                 continue
             mine, theirs = self.bound[robot], self.bound[target]
             for l in self.team:  # the Seen and the Answer: each side's inputs past the other's
                 if mine[l] != theirs[l]:
-                    grew.add(robot if mine[l] < theirs[l] else target)
+                    behind = mine if mine[l] < theirs[l] else theirs
+                    holder = robot if behind is mine else target
+                    changed[holder] = min(changed.get(holder, self.n), behind[l] + 1)
                     mine[l] = theirs[l] = max(mine[l], theirs[l])
-        if robot not in grew:
+        if robot not in changed:
             self._apply(robot, self.n)
-        for holder in grew:
-            self._rerun(holder)
+        for holder, start in changed.items():
+            self._rerun(holder, start)
 
     def belief_at(self, robot: str, stamp_s: float) -> tuple[Pose, Cov3] | None:
         return self.filters[robot].belief_at(robot, stamp_s)
