@@ -9,8 +9,8 @@ For each p, over ``--seeds`` seeds:
   msgpack encodes them ({robot: [first step, [[v, omega, dt] or nil,
   [[target, range, bearing], ...]], ...]}, floats as float64), the
   message's header left out; median, 99th percentile and largest;
-- steps held past the checkpoint (the inputs, and the filter states, a robot
-  keeps), per robot and step: median and largest;
+- steps held past the checkpoint (the filter states a robot keeps, one a
+  step), per robot and step: median and largest;
 - CPU time of the whole team's run against C-EKF's on the same seed, run in
   turn: the median ratio. In one process every robot runs the team's filter,
   so a robot's own share is the team's time over N.
@@ -50,11 +50,7 @@ def one_seed(config: ScenarioConfig, seed: int) -> dict:
     sc = simulate(config, seed)
     per_detection, lag = [], []
     for step in relay_team(sc):
-        sizes = []
-        for _, receiver, sent in step.sent:
-            held = step.robots[receiver]
-            first = {r: held.known(r) - len(more) + 1 for r, more in sent.items()}  # the receiver took them
-            sizes.append(payload_bytes(sent, first))
+        sizes = [payload_bytes(message.inputs, message.first_step) for message in step.sent]
         per_detection += [a + b for a, b in zip(sizes[::2], sizes[1::2])]
         for est in step.robots.values():
             est.estimate(step.k)

@@ -28,7 +28,7 @@ from swarmloc.eval.replay import run_replay  # noqa: E402
 DEFAULT_LOG = ROOT.parent / "shared" / "data" / "mrclam" / "MRCLAM_Dataset6"
 ROWS = (("dr", "landmarks"), ("l-ekf", "landmarks"), ("de-ekf", "landmarks"), ("de-ekf", "stationary"),
         ("de-ekf", "schedule"), ("de-ekf", "none"), ("de-ci", "landmarks"), ("de-split-ci", "landmarks"),
-        ("de-pairwise", "landmarks"), ("c-ekf", "landmarks"))
+        ("de-pairwise", "landmarks"), ("de-relay", "landmarks"), ("c-ekf", "landmarks"))
 
 
 def main() -> int:

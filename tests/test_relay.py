@@ -4,6 +4,8 @@ detection's pair exchange what the other lacks."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from agent.filter import ControlNoise, MeasurementNoise
@@ -15,6 +17,7 @@ from simhub.mrclam import read_log
 from simhub.replay import FRAME, ODOMETRY, Input, ReplayConfig, ReplayInputs, Start, replay_inputs
 from simhub.scenario import simulate
 from swarmloc.eval.methods import relay_team, run_method
+from swarmloc.eval import replay
 from swarmloc.eval.replay import run_replay
 
 TEAM = ("a", "b", "c")
@@ -90,6 +93,29 @@ def test_with_sparse_meetings_in_a_team_of_five_each_robot_runs_the_filter_on_wh
     assert checked > 20  # the checkpoints moved on
 
 
+def test_each_robot_of_five_ends_with_the_centralized_filter_on_exactly_the_inputs_it_holds():
+    """C-EKF on the scenario cut to what a robot holds at the end (a teammate's odometry and detections up
+    to the last step it heard of, and a detection only where its target's inputs are held too): its
+    estimate of itself is the relay's."""
+    sc = simulate(ScenarioConfig(steps=300, p=0.1), 6)
+    *_, last = relay_team(sc)
+    cut_some = 0
+    for i, (r, est) in enumerate(last.robots.items()):
+        x, p = est.estimate(last.k)
+        known = {l: est.known(l) for l in sc.team}
+        cut_some += min(known.values()) < last.k
+        steps = tuple(dataclasses.replace(
+            step,
+            odometry=tuple(o for o in step.odometry if k <= known[o.sender]),
+            detections=tuple(d for d in step.detections
+                             if k <= known[d.sender] and (d.target not in known or k <= known[d.target])))
+            for k, step in enumerate(sc.steps))
+        c = run_method("c-ekf", dataclasses.replace(sc, steps=steps)).states[-1, i]
+        assert np.max(np.abs(x[3 * i:3 * i + 3] - c[:3])) <= 1e-9
+        assert np.max(np.abs(p[3 * i:3 * i + 3, 3 * i:3 * i + 3].ravel()[[0, 1, 2, 4, 5, 8]] - c[3:])) <= 1e-9
+    assert cut_some >= 3  # most robots lack some teammate's latest steps
+
+
 def _priors(sc) -> tuple[np.ndarray, np.ndarray]:
     n = len(sc.team)
     x0, p0 = np.zeros(3 * n), np.zeros((3 * n, 3 * n))
@@ -152,3 +178,14 @@ def test_on_a_log_a_robot_seen_with_another_in_one_frame_takes_only_what_it_hold
     assert np.max(np.abs(relay.states[between, 1] - what_b_holds.states[between, 1])) <= 1e-12
     assert np.max(np.abs(relay.states[between, 0] - everything.states[between, 0])) <= 1e-12
     assert np.max(np.abs(what_b_holds.states[between, 1] - everything.states[between, 1])) > 1e-6
+
+
+def test_on_a_log_where_the_filter_is_kept_does_not_change_what_it_gives(tmp_path, monkeypatch):
+    """Running on from a filter kept 7 inputs back, or from the start every time: the same estimates."""
+    log, inputs, config = _simulated_log(tmp_path, 3, 1, blind=False)
+    runs = []
+    for every in (7, 10**9):
+        monkeypatch.setattr(replay, "RELAY_SNAPSHOT_EVERY", every)
+        runs.append(run_replay("de-relay", inputs, log.landmarks, config))
+    assert np.array_equal(runs[0].states, runs[1].states, equal_nan=True)
+    assert runs[0].counts == runs[1].counts and sum(runs[0].counts.fused.values()) > 10

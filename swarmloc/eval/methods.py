@@ -300,14 +300,24 @@ def run_c_ekf(scenario: Scenario) -> MethodResult:
                         counts[Outcome.DEGENERATE])
 
 
+class Relayed(NamedTuple):
+    """One message of an exchange: who sent it to whom, each robot's first step in it, and the inputs."""
+
+    sender: str
+    receiver: str
+    first_step: dict[str, int]
+    inputs: dict[str, list[StepInputs]]
+
+
 @dataclass(frozen=True)
 class RelayStep:
-    """One step of the relay team: the step's index, every robot's estimator after
-    its inputs and exchanges, and what each exchange carried (from, to, inputs)."""
+    """One step of the relay team: the step's index, the robots' estimators (the
+    live ones, which the next step moves on: read them before asking for it), and
+    the step's messages, in the order they went."""
 
     k: int
     robots: dict[str, RelayEstimator]
-    sent: tuple[tuple[str, str, dict[str, list[StepInputs]]], ...]
+    sent: tuple[Relayed, ...]
 
 
 def relay_team(scenario: Scenario) -> Iterator[RelayStep]:
@@ -331,15 +341,14 @@ def relay_team(scenario: Scenario) -> Iterator[RelayStep]:
         for odo in step.odometry:
             moved = None if odo.sender == step.tick.stationary else (odo.v_mps, odo.omega_radps, odo.dt_s)
             robots[odo.sender].sensed(StepInputs(moved, tuple(mine[odo.sender])))
-        sent = []
+        sent: list[Relayed] = []
         for det in step.detections:  # in the order they come: the Seen, then the Answer
             if det.target in robots:
-                observer, target = robots[det.sender], robots[det.target]
-                seen = observer.missing(target)
-                target.take(seen)
-                answer = target.missing(observer)
-                observer.take(answer)
-                sent += [(det.sender, det.target, seen), (det.target, det.sender, answer)]
+                for sender, receiver in ((det.sender, det.target), (det.target, det.sender)):
+                    to = robots[receiver]
+                    inputs = robots[sender].missing(to)
+                    sent.append(Relayed(sender, receiver, {r: to.known(r) + 1 for r in inputs}, inputs))
+                    to.take(inputs)
         yield RelayStep(k, robots, tuple(sent))
 
 

@@ -282,8 +282,9 @@ class _Relay:
         self.items = inputs.inputs
         self.counts = counts
         self.n = -1  # the input being replayed
-        self.bound = {r: dict.fromkeys(self.team, -1) for r in self.team}
-        self.filters = {r: _Joint(inputs, landmarks, config, ReplayCounts.zero(self.team)) for r in self.team}
+        self.starts = inputs.starts  # a robot that never starts has no inputs and no agent: no one holds it
+        self.bound = {r: dict.fromkeys(self.starts, -1) for r in self.starts}
+        self.filters = {r: _Joint(inputs, landmarks, config, ReplayCounts.zero(self.team)) for r in self.starts}
         # Each robot's filter after every RELAY_SNAPSHOT_EVERY-th input, from the last at or before its
         # checkpoint on: an exchange runs the filter on from the last before what it brought.
         self.snapshots = {r: [(-1, copy.deepcopy(f))] for r, f in self.filters.items()}
@@ -317,8 +318,8 @@ class _Relay:
     def _next(self, robot: str) -> None:
         """Input ``n + 1`` is the robot's: every robot holds its own inputs up to it."""
         self.n += 1
-        for r in self.team:
-            self.bound[r][r] = self.n
+        for r, bound in self.bound.items():
+            bound[r] = self.n
         if self.team[self.items[self.n].robot_index] != robot:
             raise ReplayError(f"the relay replay lost its place at input {self.n}")
 
@@ -330,10 +331,10 @@ class _Relay:
         self._next(robot)
         changed: dict[str, int] = {}  # holder: the first input its exchanges changed
         for target, _, _ in sightings:
-            if target not in self.bound or target == robot:
-                continue
+            if target not in self.bound or target == robot or self.starts[target].stamp_s > stamp_s:
+                continue  # a landmark, or a robot whose agent has not started: nothing to exchange
             mine, theirs = self.bound[robot], self.bound[target]
-            for l in self.team:  # the Seen and the Answer: each side's inputs past the other's
+            for l in self.bound:  # the Seen and the Answer: each side's inputs past the other's
                 if mine[l] != theirs[l]:
                     behind = mine if mine[l] < theirs[l] else theirs
                     holder = robot if behind is mine else target
