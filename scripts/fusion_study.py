@@ -2,15 +2,17 @@
 """How each fusion rule compares with the paper's DE-EKF and the centralized
 C-EKF, in process, on the simulated paper scenario.
 
-    .venv/bin/python scripts/fusion_study.py [--seeds 100] [--variant-seeds 20] [--out runs/fusion-study]
+    .venv/bin/python scripts/fusion_study.py [--seeds 100] [--variant-seeds 20] [--p 0.1,0.2,0.5,1.0]
+        [--out runs/fusion-study]
 
 Three parts, each printed as a markdown table (error ratio to C-EKF of the
 same seeds, mean position error, pooled position RMSE, ANEES):
 
-- the sweep: p in {0.1, 0.2, 0.5, 1.0}, ``--seeds`` seeds;
-- the order: each rule with and without the near-to-far order, at p = 0.2;
-- the variants, at p = 0.2 and ``--variant-seeds`` seeds: N = 10, N = 20,
-  odometry noise x5, 4000 steps, sensor range 3 m with a 120 deg view.
+- the sweep: p in {0.1, 0.2, 0.5, 1.0} (or ``--p``), ``--seeds`` seeds;
+- the order: each rule with and without the near-to-far order, at p = 0.2
+  (if the sweep holds it);
+- the variants, at p = 0.2 and ``--variant-seeds`` seeds (0: none): N = 10,
+  N = 20, odometry noise x5, 4000 steps, sensor range 3 m with a 120 deg view.
 
 Writes ``study.json`` and the plots ``error_vs_p.png`` (error and ANEES
 against p, with the consistency band) and ``nees_over_time.png`` (the
@@ -73,10 +75,20 @@ def _table(title: str, rows: dict[str, dict[str, dict[str, float]]]) -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=100, help="seeds of the p sweep and the order table (default 100)")
-    ap.add_argument("--variant-seeds", type=int, default=20, help="seeds of each variant (default 20)")
+    ap.add_argument("--variant-seeds", type=int, default=20, help="seeds of each variant (default 20; 0: none)")
+    ap.add_argument("--p", default=",".join(f"{p:g}" for p in SWEEP_P),
+                    help="detection probabilities of the sweep, comma-separated (default 0.1,0.2,0.5,1.0)")
     ap.add_argument("--jobs", type=int, default=0, help="worker processes (default: one per core)")
     ap.add_argument("--out", type=Path, default=Path("runs/fusion-study"), help="folder for study.json and plots")
     args = ap.parse_args()
+    try:
+        sweep_p = tuple(float(v) for v in args.p.split(","))
+    except ValueError:
+        sweep_p = ()
+    if not sweep_p or not all(0.0 < p <= 1.0 for p in sweep_p) or args.seeds < 1 or args.variant_seeds < 0:
+        print("fusion_study: --p takes probabilities in (0, 1], comma-separated; --seeds is at least 1, "
+              "--variant-seeds at least 0", file=sys.stderr)
+        return 1
     args.out.mkdir(parents=True, exist_ok=True)
     study: dict = {"seeds": args.seeds, "variant_seeds": args.variant_seeds, "sweep": [], "order": {}, "variants": {}}
     seeds = list(range(args.seeds))
@@ -86,7 +98,7 @@ def main() -> int:
         print(f"[{time.monotonic() - started:6.0f} s] {text}", file=sys.stderr, flush=True)
 
     sweep_tables: dict[str, dict] = {}
-    for p in SWEEP_P:
+    for p in sweep_p:
         methods = ORDER_METHODS if p == 0.2 else SWEEP_METHODS
         results = run_seeds(ScenarioConfig(p=p), seeds, methods, args.jobs, keep_states=False)
         agg = aggregate(results, methods)
@@ -101,16 +113,18 @@ def main() -> int:
     plot_error_vs_p(args.out / "error_vs_p.png", study["sweep"], args.seeds)
     print(_table(f"Paper scenario, {args.seeds} seeds: error ratio to C-EKF, mean / RMSE position error, ANEES",
                  sweep_tables))
-    print(_table(f"The order, p = 0.2, {args.seeds} seeds", {"p = 0.2": study["order"]}))
+    if study["order"]:
+        print(_table(f"The order, p = 0.2, {args.seeds} seeds", {"p = 0.2": study["order"]}))
     variant_tables: dict[str, dict] = {}
     vseeds = list(range(args.variant_seeds))
-    for name, change in VARIANTS.items():
+    for name, change in VARIANTS.items() if vseeds else ():
         config = dataclasses.replace(ScenarioConfig(), **change)
         methods = tuple(m for m in SWEEP_METHODS if m not in VARIANT_SKIP.get(name, ()))
         agg = aggregate(run_seeds(config, vseeds, methods, args.jobs, keep_states=False), methods)
         variant_tables[name] = study["variants"][name] = _rows(agg, methods)
         say(f"variant {name} done")
-    print(_table(f"Variants, p = 0.2, {args.variant_seeds} seeds", variant_tables))
+    if variant_tables:
+        print(_table(f"Variants, p = 0.2, {args.variant_seeds} seeds", variant_tables))
     for row in study["sweep"]:
         for m in row["methods"].values():
             m.pop("per_robot", None)

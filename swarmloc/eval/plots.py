@@ -30,6 +30,11 @@ def line_of(method: str) -> str:
     return "--" if method in DASHED else "-"
 
 
+def dashed_last(methods: Sequence[str]) -> list[str]:
+    """The methods in their order, the dashed ones last, so that they are drawn over the lines they follow."""
+    return sorted(methods, key=lambda m: m in DASHED)
+
+
 def can_plot(who: str) -> bool:
     """Whether matplotlib (the [plot] extra, which scripts/run installs) is
     there; if not, ``who`` says so in one line on stderr."""
@@ -94,7 +99,7 @@ def plot_errors_over_time(path: Path, results: Sequence[SeedResult], methods: Se
     plt = _pyplot()
     fig, (ax_p, ax_y) = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True)
     stamps = results[0].stamps_s
-    for m in methods:
+    for m in dashed_last(methods):
         ax_p.plot(stamps, mean_over_seeds(results, m, "pos_err_m"), color=color_of(m), ls=line_of(m), label=label_of(m))
         ax_y.plot(stamps, mean_over_seeds(results, m, "yaw_err_rad"), color=color_of(m), ls=line_of(m),
                   label=label_of(m))
@@ -117,7 +122,7 @@ def plot_nees_over_time(
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(8, 4))
     stamps = results[0].stamps_s
-    for m in methods:
+    for m in dashed_last(methods):
         ax.plot(stamps, mean_over_seeds(results, m, "nees"), color=color_of(m), ls=line_of(m), label=label_of(m))
     ax.axhspan(bounds[0], bounds[1], color="0.8", alpha=0.6, label="95 % band, consistent")
     ax.axhline(3.0, color="0.4", lw=0.8)
@@ -145,7 +150,7 @@ def plot_error_vs_p(path: Path, rows: list[dict], n_seeds: int) -> None:
     plt = _pyplot()
     fig, (ax_e, ax_n) = plt.subplots(1, 2, figsize=(11, 4.2))
     ps = [row["p"] for row in rows]
-    for m in rows[0]["methods"]:
+    for m in dashed_last(list(rows[0]["methods"])):
         mean = [row["methods"][m]["pos_mean_err_m"] for row in rows]
         sem = [
             np.std([s["pos_mean_err_m"] for s in row["methods"][m]["per_seed"].values()]) / np.sqrt(n_seeds)
