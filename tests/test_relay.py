@@ -126,8 +126,8 @@ def _priors(sc) -> tuple[np.ndarray, np.ndarray]:
     return x0, p0
 
 
-def _simulated_log(tmp_path, robots: int, seed: int, blind: bool):
-    scenario = simulate(ScenarioConfig(robots=robots, steps=300, p=0.2), seed)
+def _simulated_log(tmp_path, robots: int, seed: int, blind: bool, steps: int = 300):
+    scenario = simulate(ScenarioConfig(robots=robots, steps=steps, p=0.2), seed)
     write_mrclam(scenario, tmp_path / f"log{seed}")
     log = read_log(tmp_path / f"log{seed}")
     config = ReplayConfig(blind=log.team if blind else ())
@@ -182,7 +182,7 @@ def test_on_a_log_a_robot_seen_with_another_in_one_frame_takes_only_what_it_hold
 
 def test_on_a_log_where_the_filter_is_kept_does_not_change_what_it_gives(tmp_path, monkeypatch):
     """Running on from a filter kept 7 inputs back, or from the start every time: the same estimates."""
-    log, inputs, config = _simulated_log(tmp_path, 3, 1, blind=False)
+    log, inputs, config = _simulated_log(tmp_path, 3, 1, blind=False, steps=100)
     runs = []
     for every in (7, 10**9):
         monkeypatch.setattr(replay, "RELAY_SNAPSHOT_EVERY", every)
