@@ -51,7 +51,7 @@ VARIANTS = {
     "range 3 m, 120 deg view": {"max_range_m": 3.0, "fov_deg": 120.0},
 }
 # Left out of a variant: the relay rule at N = 20, where each of the 20 robots runs the team's 60-state filter
-# in the one process, about 330 s a seed (C-EKF: 11 s).
+# in the one process: minutes a seed, against seconds for C-EKF.
 VARIANT_SKIP = {"N = 20": ("de-relay",)}
 KEYS = ("pos_mean_err_m", "pos_rmse_m", "anees")
 
