@@ -146,7 +146,7 @@ def test_on_a_log_a_two_robot_team_on_the_relay_rule_is_the_centralized_filter(t
 
 
 def test_on_a_log_a_robot_hears_of_its_teammates_landmarks_only_when_they_meet(tmp_path):
-    log, inputs, config = _simulated_log(tmp_path, 3, 0, blind=False)
+    log, inputs, config = _simulated_log(tmp_path, 3, 0, blind=False, steps=150)
     relay, c = (run_replay(m, inputs, log.landmarks, config) for m in ("de-relay", "c-ekf"))
     both = ~np.isnan(c.states[..., 0])
     assert np.all(np.isfinite(relay.states[both]))
