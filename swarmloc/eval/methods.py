@@ -262,18 +262,24 @@ def run_de_pairwise_ordered(scenario: Scenario) -> MethodResult:
     return run_de_pairwise(scenario, ordered=True)
 
 
+def joint_prior(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """The team's prior as one joint state and covariance, robots in team order."""
+    n = len(scenario.team)
+    x, p = np.zeros(3 * n), np.zeros((3 * n, 3 * n))
+    for prior in scenario.priors:
+        i = scenario.team.index(prior.sender)
+        x[3 * i : 3 * i + 3] = (prior.x_m, prior.y_m, prior.yaw_rad)
+        p[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] = np.array(prior.cov).reshape(3, 3)
+    return x, p
+
+
 def run_c_ekf(scenario: Scenario) -> MethodResult:
     config = scenario.config
     control, measurement = config.control_noise(), config.measurement_noise()
     team = scenario.team
     index = {r: i for i, r in enumerate(team)}
     n = len(team)
-    x = np.zeros(3 * n)
-    p = np.zeros((3 * n, 3 * n))
-    for prior in scenario.priors:
-        i = index[prior.sender]
-        x[3 * i : 3 * i + 3] = (prior.x_m, prior.y_m, prior.yaw_rad)
-        p[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] = np.array(prior.cov).reshape(3, 3)
+    x, p = joint_prior(scenario)
     counts = {o: dict.fromkeys(team, 0) for o in Outcome}
     states = np.empty((len(scenario.steps), n, len(STATE_COLUMNS)))
     for k, step in enumerate(scenario.steps):
@@ -327,11 +333,7 @@ def relay_team(scenario: Scenario) -> Iterator[RelayStep]:
     config = scenario.config
     control, measurement = config.control_noise(), config.measurement_noise()
     team = scenario.team
-    n = len(team)
-    x0, p0 = np.zeros(3 * n), np.zeros((3 * n, 3 * n))
-    for i, prior in enumerate(sorted(scenario.priors, key=lambda pr: team.index(pr.sender))):
-        x0[3 * i : 3 * i + 3] = (prior.x_m, prior.y_m, prior.yaw_rad)
-        p0[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] = np.array(prior.cov).reshape(3, 3)
+    x0, p0 = joint_prior(scenario)
     robots = {r: RelayEstimator(r, team, x0, p0, control, measurement, config.gate_nis) for r in team}
     for k, step in enumerate(scenario.steps):
         mine: dict[str, list[tuple[str, float, float]]] = {r: [] for r in team}
