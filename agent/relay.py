@@ -30,13 +30,22 @@ sees every other at every step, it is the centralized filter exactly.
 What it costs: each robot keeps the team's 3N-state filter and the inputs
 since its checkpoint, and re-runs the filter over them at each estimate; a
 message carries the inputs its receiver lacks (``missing``).
+
+``RelayEstimator`` runs the rule by step (the simulated scenario);
+``TimedRelay`` by time stamp (logs and live robots, in process and in the
+agents), where what a robot holds of a teammate is bounded by a place in
+the order of the team's inputs, not by a step.
 """
 
 from __future__ import annotations
 
+import copy
+import heapq
+import math
+from bisect import bisect_right
 from collections import Counter
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Iterator, Mapping, NamedTuple, Sequence
 
 import numpy as np
 
@@ -44,7 +53,9 @@ from agent import joint
 from agent.ekf import Outcome
 from agent.filter import ControlNoise, MeasurementNoise
 from agent.joint import Mat, Vec
-from agent.models import motion_step
+from agent.models import Cov3, Pose, motion_step
+from agent.timedjoint import KnownLandmark, TimedJoint
+from agent.timeline import FRAME, MOTION
 
 
 @dataclass(frozen=True)
@@ -156,3 +167,223 @@ def pose_block(x: Vec, p: Mat, robot_index: int) -> tuple[Vec, Mat]:
     """One robot's pose and 3x3 covariance in the joint state."""
     k = 3 * robot_index
     return x[k:k + 3], p[k:k + 3, k:k + 3]
+
+
+# --- by time stamp ---------------------------------------------------------------------
+
+# How often a TimedRelay keeps its filter, in inputs run (about 0.6 s of an MRCLAM log): an
+# exchange runs the filter on from the last kept before the first place it changed.
+SNAPSHOT_EVERY = 200
+
+# A place in the order of the team's inputs: (stamp_s, rank), rank = kind * N + the robot's index in
+# the team. The order is the in-process replay's: by stamp, odometry before frames, then team order.
+Place = tuple[float, float]
+NOWHERE: Place = (-math.inf, 0.0)
+# An input's key: its place, then its number among its robot's inputs (a robot may have two at a place).
+Key = tuple[float, float, float]
+_FIRST: Key = (-math.inf, 0.0, -1.0)
+_LAST: Key = (math.inf, 0.0, 0.0)
+
+
+class TimedInput(NamedTuple):
+    """One input of one robot: its control from ``stamp_s`` on, or a camera frame."""
+
+    stamp_s: float
+    kind: int  # MOTION or FRAME
+    v_mps: float  # motion only (0 for a frame)
+    omega_radps: float
+    sightings: tuple[tuple[str, float, float], ...]  # frame only: (target, range_m, bearing_rad)
+
+
+class RobotStart(NamedTuple):
+    """Where a robot's filter starts: its prior."""
+
+    stamp_s: float
+    pose: Pose
+    cov: Cov3
+
+
+class Holding(NamedTuple):
+    """What a robot holds of one robot: every input at places up to ``bound``, ``count`` inputs."""
+
+    bound: Place
+    count: int
+
+
+class Section(NamedTuple):
+    """One robot's part of a relay message: its inputs from number ``first`` on, and the
+    bound the sender holds them to; its start, if the receiver may lack it."""
+
+    robot: str
+    bound: Place
+    first: int
+    start: RobotStart | None
+    inputs: tuple[TimedInput, ...]
+
+
+class RelayError(ValueError):
+    """Relayed inputs that do not continue what is held (a gap, or places out of order)."""
+
+
+def _upto(place: Place) -> Key:
+    """The last key at ``place``: every input at it or before comes at or before this."""
+    return (place[0], place[1], math.inf)
+
+
+class TimedRelay:
+    """One robot's relayed inputs, by time stamp, and C-EKF's filter (``TimedJoint``) on them.
+
+    ``holding[l]``: every input of robot ``l`` up to a place is held. A robot's own
+    bound moves with its inputs, and to the place of an exchange it answers (in
+    lockstep every input of its own before it has come). A teammate's detection of
+    another is taken once the other's inputs up to it are held. ``known[t]`` is
+    what the robot last learned that teammate ``t`` holds: a message to ``t``
+    carries what it holds past that. ``settle`` runs the filter on from the last
+    state that an exchange or an input out of order left valid.
+    """
+
+    def __init__(self, robot_id: str, team: Sequence[str], landmarks: Mapping[str, KnownLandmark],
+                 control: ControlNoise, measurement: MeasurementNoise, gate_nis: float,
+                 snapshot_every: int | None = None) -> None:
+        self.me = robot_id
+        self.team = tuple(team)
+        self._rank = {r: float(i) for i, r in enumerate(self.team)}
+        self._n = len(self.team)
+        self.inputs: dict[str, list[TimedInput]] = {r: [] for r in self.team}
+        self._places: dict[str, list[Place]] = {r: [] for r in self.team}
+        self.bound: dict[str, Place] = dict.fromkeys(self.team, NOWHERE)
+        self.starts: dict[str, RobotStart] = {}
+        self.known: dict[str, dict[str, Holding]] = {
+            t: dict.fromkeys(self.team, Holding(NOWHERE, 0)) for t in self.team if t != robot_id}
+        self.filter = TimedJoint(self.team, landmarks, control, measurement, gate_nis)
+        self._every = SNAPSHOT_EVERY if snapshot_every is None else snapshot_every
+        self._run = 0  # inputs run since the filter was made
+        self._snapshots: list[tuple[Key, TimedJoint]] = [(_FIRST, copy.deepcopy(self.filter))]
+        self._applied: Key = _FIRST  # the key of the last input run
+        self._valid: Key = _LAST  # the states after inputs up to this key still hold
+
+    def place(self, robot: str, stamp_s: float, kind: int) -> Place:
+        return (stamp_s, kind * self._n + self._rank[robot])
+
+    def holdings(self) -> dict[str, Holding]:
+        """What this robot holds: what its Seen tells the target."""
+        return {r: Holding(self.bound[r], len(self.inputs[r])) for r in self.team}
+
+    def start(self, robot: str, start: RobotStart) -> None:
+        """A robot's prior, once known: its block, uncorrelated, in the filter and in every state
+        kept (nothing of it was run before, so each holds it as it would have from the first)."""
+        if robot in self.starts:
+            return
+        self.starts[robot] = start
+        for f in (self.filter, *(kept for _, kept in self._snapshots)):
+            f.start(robot, *start)
+
+    def own(self, item: TimedInput) -> None:
+        """This robot's next input."""
+        self._add(self.me, (item,), len(self.inputs[self.me]))
+        self._raise(self.me, self.place(self.me, item.stamp_s, item.kind))
+
+    def reach(self, place: Place) -> None:
+        """Every input of this robot before ``place`` has been taken: its bound moves there."""
+        self._raise(self.me, place)
+
+    def missing_for(self, held: Mapping[str, Holding]) -> tuple[Section, ...]:
+        """What this robot holds past ``held``, robot by robot."""
+        out = []
+        for r in self.team:
+            theirs = held.get(r, Holding(NOWHERE, 0))
+            if self.bound[r] <= theirs.bound and len(self.inputs[r]) <= theirs.count:
+                continue
+            first = min(theirs.count, len(self.inputs[r]))
+            start = self.starts.get(r) if theirs.bound == NOWHERE else None
+            out.append(Section(r, self.bound[r], first, start, tuple(self.inputs[r][first:])))
+        return tuple(out)
+
+    def take(self, sections: Sequence[Section]) -> None:
+        """A teammate's sections: each robot's inputs past those held, and its bound.
+        Raises ``RelayError`` for a section that does not continue what is held."""
+        for sec in sections:
+            if sec.robot not in self._rank:
+                raise RelayError(f"inputs of {sec.robot!r}, who is not in the team")
+            held = self.inputs[sec.robot]
+            if sec.first > len(held):
+                raise RelayError(f"inputs of {sec.robot!r} from number {sec.first}, but {len(held)} are held")
+        for sec in sections:
+            if sec.start is not None:
+                self.start(sec.robot, sec.start)
+            held = self.inputs[sec.robot]
+            self._add(sec.robot, sec.inputs[len(held) - sec.first:], len(held))
+            self._raise(sec.robot, sec.bound)
+
+    def learned(self, teammate: str, held: Mapping[str, Holding]) -> None:
+        """What a teammate holds, as an exchange with it told."""
+        known = self.known[teammate]
+        for r, h in held.items():
+            if r in known:
+                k = known[r]
+                known[r] = Holding(max(k.bound, h.bound), max(k.count, h.count))
+
+    def _add(self, robot: str, items: Sequence[TimedInput], first: int) -> None:
+        if not items:
+            return
+        places = self._places[robot]
+        new = [self.place(robot, i.stamp_s, i.kind) for i in items]
+        last = places[-1] if places else NOWHERE
+        if any(b < a for a, b in zip([last, *new], new)):
+            raise RelayError(f"inputs of {robot!r} out of order")
+        key = (*new[0], first - 0.5)
+        if key < self._applied:
+            self._valid = min(self._valid, key)
+        self.inputs[robot].extend(items)
+        places.extend(new)
+
+    def _raise(self, robot: str, bound: Place) -> None:
+        old = self.bound[robot]
+        if bound <= old:
+            return
+        if _upto(old) < self._applied:  # detections of it between the two bounds may now be taken
+            self._valid = min(self._valid, _upto(old))
+        self.bound[robot] = bound
+
+    def settle(self) -> None:
+        """Run the filter over every input held: from the last state still valid, on."""
+        if self._valid < self._applied:
+            while self._snapshots[-1][0] > self._valid:
+                self._snapshots.pop()
+            self._applied, kept = self._snapshots[-1]
+            self.filter = copy.deepcopy(kept)
+        for key, robot, item in heapq.merge(*(self._after(r, self._applied) for r in self.team)):
+            self._apply(robot, item, key)
+        self._valid = _LAST
+        final = _upto(min(self.bound.values()))
+        while len(self._snapshots) > 1 and self._snapshots[1][0] <= final:
+            self._snapshots.pop(0)
+
+    def _after(self, robot: str, key: Key) -> Iterator[tuple[Key, str, TimedInput]]:
+        places = self._places[robot]
+        i = bisect_right(range(len(places)), key, key=lambda j: (*places[j], float(j)))
+        items = self.inputs[robot]
+        for j in range(i, len(places)):
+            yield (*places[j], float(j)), robot, items[j]
+
+    def _apply(self, robot: str, item: TimedInput, key: Key) -> None:
+        f = self.filter
+        if robot in f.blocks:
+            if item.kind == MOTION:
+                f.odometry(robot, item.stamp_s, item.v_mps, item.omega_radps)
+            else:
+                place = key[:2]
+                bound = self.bound
+                f.frame(robot, item.stamp_s, tuple(s for s in item.sightings if s[0] not in bound
+                                                   or bound[s[0]] >= place))
+        self._applied = key
+        self._run += 1
+        if self._run % self._every == 0:
+            self._snapshots.append((key, copy.deepcopy(f)))
+
+    def belief_at(self, robot: str, stamp_s: float) -> tuple[Pose, Cov3] | None:
+        return self.filter.belief_at(robot, stamp_s)
+
+    def outcomes(self) -> Counter[str]:
+        """What became of this robot's own detections in the filter as last run."""
+        return Counter({kind: n for (r, kind), n in self.filter.outcomes.items() if r == self.me})

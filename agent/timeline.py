@@ -32,6 +32,8 @@ from agent.ekf import predict
 from agent.filter import RobotFilter
 from agent.models import Cov3, MotionStep, Pose
 
+# The kinds of time-stamped input, in the order they take at one stamp.
+MOTION, FRAME = 0, 1
 # How far back an agent's ``belief_at`` reaches (``agent.timed.TimedSettings.history_s``).
 DEFAULT_HISTORY_S = 5.0
 

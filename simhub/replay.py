@@ -21,6 +21,7 @@ from agent.anchors import ANCHOR_POLICIES
 from agent.ekf import CHI2_2DOF_999
 from agent.filter import ControlNoise, MeasurementNoise
 from agent.models import Cov3, Pose
+from agent.timeline import FRAME, MOTION
 
 if TYPE_CHECKING:  # the log's reader is numpy's: the settings, which every command's flags name, are not
     from simhub.mrclam import MrclamLog
@@ -111,8 +112,7 @@ def parse_source(text: str) -> str:
     return text[len(SOURCE_PREFIX):]
 
 
-# The kinds of input, in the order they take at one stamp.
-ODOMETRY, FRAME = 0, 1
+ODOMETRY = MOTION
 _ORDER = operator.itemgetter(0, 1, 2)  # an input's place: (stamp_s, kind, robot_index)
 
 

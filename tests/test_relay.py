@@ -10,6 +10,7 @@ import numpy as np
 
 from agent.filter import ControlNoise, MeasurementNoise
 from agent.models import Pose
+from agent import relay as relay_module
 from agent.relay import RelayEstimator, StepInputs
 from simhub.config import ScenarioConfig
 from simhub.export import write_mrclam
@@ -17,7 +18,6 @@ from simhub.mrclam import read_log
 from simhub.replay import FRAME, ODOMETRY, Input, ReplayConfig, ReplayInputs, Start, replay_inputs
 from simhub.scenario import simulate
 from swarmloc.eval.methods import relay_team, run_method
-from swarmloc.eval import replay
 from swarmloc.eval.replay import run_replay
 
 TEAM = ("a", "b", "c")
@@ -185,7 +185,7 @@ def test_on_a_log_where_the_filter_is_kept_does_not_change_what_it_gives(tmp_pat
     log, inputs, config = _simulated_log(tmp_path, 3, 1, blind=False, steps=100)
     runs = []
     for every in (7, 10**9):
-        monkeypatch.setattr(replay, "RELAY_SNAPSHOT_EVERY", every)
+        monkeypatch.setattr(relay_module, "SNAPSHOT_EVERY", every)
         runs.append(run_replay("de-relay", inputs, log.landmarks, config))
     assert np.array_equal(runs[0].states, runs[1].states, equal_nan=True)
     assert runs[0].counts == runs[1].counts and sum(runs[0].counts.fused.values()) > 10

@@ -23,8 +23,8 @@ compares them with truth.
 
 from __future__ import annotations
 
-import copy
 import math
+from collections import Counter
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -36,15 +36,14 @@ from agent.filter import RobotFilter
 from agent.fusion import PAIRWISE
 from agent.pairwise import pair_fuse
 from agent.models import Cov3, Pose, cov3_of
+from agent.relay import MOTION, RobotStart, TimedInput, TimedRelay
+from agent.timedjoint import SKIPPED, TimedJoint, landmark_cov
 from agent.timeline import TimedFilter
 from simhub.mrclam import Landmark
 from simhub.replay import FRAME, ReplayConfig, ReplayError, ReplayInputs
-from agent import joint
 from swarmloc.eval.catalog import METHODS
 from swarmloc.eval.methods import STATE_COLUMNS, rule_for
 
-# How often the relay rule keeps a robot's filter, in inputs (about 0.6 s of an MRCLAM log).
-RELAY_SNAPSHOT_EVERY = 200
 LOG_METHODS = ("dr", "l-ekf", "de-ekf", "de-ci", "de-split-ci", "de-pairwise", "de-relay", "c-ekf")
 
 
@@ -63,6 +62,11 @@ class ReplayCounts:
     def zero(cls, team: tuple[str, ...]) -> ReplayCounts:
         return cls(*(dict.fromkeys(team, 0) for _ in range(5)))
 
+    def take(self, outcomes: Counter[tuple[str, str]]) -> None:
+        """A joint filter's counts, by (observer, kind)."""
+        for (robot, kind), n in outcomes.items():
+            getattr(self, kind)[robot] += n
+
     def add(self, robot: str, outcome: Outcome) -> None:
         {Outcome.FUSED: self.fused, Outcome.GATED: self.gated, Outcome.DEGENERATE: self.degenerate}[outcome][robot] += 1
 
@@ -75,10 +79,6 @@ class ReplayRun:
     states: np.ndarray  # (samples, robots, 9), columns STATE_COLUMNS; NaN before a robot starts
     counts: ReplayCounts
     warnings: list[str] = field(default_factory=list)
-
-
-def _landmark_cov(lm: Landmark) -> tuple[float, float, float]:
-    return lm.x_std_m * lm.x_std_m, 0.0, lm.y_std_m * lm.y_std_m
 
 
 class _PerRobot:
@@ -130,7 +130,7 @@ class _PerRobot:
             lm = self.landmarks.get(target)
             if lm is not None:
                 if self.use_landmarks:
-                    self.counts.add(robot, tf.filter.fuse_landmark(lm.x_m, lm.y_m, _landmark_cov(lm), range_m,
+                    self.counts.add(robot, tf.filter.fuse_landmark(lm.x_m, lm.y_m, landmark_cov(lm), range_m,
                                                                    bearing_rad))
                 continue
             if not self.use_robots:
@@ -164,195 +164,67 @@ class _PerRobot:
         return None if tf is None else tf.belief_at(stamp_s)
 
 
-class _Joint:
-    """C-EKF: one joint state; each robot's block has its own stamp and held control.
-
-    A prediction moves only its robot's block: Sigma_ii <- G Sigma_ii G^T + V M V^T
-    and Sigma_ij <- G Sigma_ij. Each G is the identity but for its yaw column,
-    so a run of them multiplies to one matrix of the same form, with the
-    columns summed. Each robot's pose and block are therefore predicted
-    alone (the agents' kernel) and the run's G is applied to the
-    cross-covariances only when an update needs the joint matrix: the same
-    result as predicting the joint state at every sample, far cheaper.
-    """
-
-    def __init__(self, inputs: ReplayInputs, landmarks: dict[str, Landmark], config: ReplayConfig,
-                 counts: ReplayCounts) -> None:
-        self.team = inputs.team
-        self.index = {r: i for i, r in enumerate(self.team)}
-        self.landmarks = landmarks
-        self.config = config
-        self.counts = counts
-        control, measurement = config.control_noise(), config.measurement_noise()
-        self.measurement = measurement
-        n = len(self.team)
-        self.x = np.zeros(3 * n)
-        self.p = np.zeros((3 * n, 3 * n))
-        self.blocks: dict[str, TimedFilter] = {}
-        self.pending: dict[str, tuple[float, float]] = {}  # the run's summed yaw column of G, per robot
-        for rid, s in inputs.starts.items():
-            k = 3 * self.index[rid]
-            self.x[k : k + 3] = s.pose
-            self.p[k : k + 3, k : k + 3] = joint.cov3_to_matrix(config.initial_cov())
-            self.blocks[rid] = TimedFilter(RobotFilter(rid, s.pose, config.initial_cov(), control, measurement,
-                                                       config.gate_nis), s.stamp_s)
-            self.pending[rid] = (0.0, 0.0)
-
-    def _predict_to(self, robot: str, stamp_s: float) -> None:
-        step = self.blocks[robot].predict_to(stamp_s)
-        if step is None:
-            return
-        gx, gy = self.pending[robot]
-        self.pending[robot] = (gx + step.g_xt, gy + step.g_yt)
-
-    def _flush(self) -> None:
-        """Bring the joint state up to every block's prediction."""
-        n = len(self.team)
-        f = np.eye(3 * n)
-        for rid, (gx, gy) in self.pending.items():
-            k = 3 * self.index[rid]
-            f[k, k + 2] = gx
-            f[k + 1, k + 2] = gy
-            self.pending[rid] = (0.0, 0.0)
-        self.p = f @ self.p @ f.T
-        for rid, b in self.blocks.items():
-            k = 3 * self.index[rid]
-            self.x[k : k + 3] = b.pose
-            self.p[k : k + 3, k : k + 3] = joint.cov3_to_matrix(b.cov)
-
-    def _absorb(self) -> None:
-        """Take the updated joint state back into the blocks."""
-        for rid, b in self.blocks.items():
-            k = 3 * self.index[rid]
-            b.filter.pose = joint.pose_of(self.x, self.index[rid])
-            b.filter.cov = cov3_of(self.p[k : k + 3, k : k + 3].ravel())
-
-    def odometry(self, robot: str, stamp_s: float, v_mps: float, omega_radps: float) -> None:
-        self._predict_to(robot, stamp_s)
-        b = self.blocks[robot]
-        b.v_mps, b.omega_radps = v_mps, omega_radps
-
-    def frame(self, robot: str, stamp_s: float, sightings: tuple[tuple[str, float, float], ...]) -> None:
-        self._predict_to(robot, stamp_s)
-        i = self.index[robot]
-        gate = self.config.gate_nis
-        for target, range_m, bearing_rad in sightings:
-            var_r, var_b = self.measurement.variances(range_m)
-            lm = self.landmarks.get(target)
-            other = self.blocks.get(target)
-            if lm is None and (other is None or other.stamp_s > stamp_s):
-                self.counts.skipped[robot] += 1
-                continue
-            if other is not None:
-                self._predict_to(target, stamp_s)
-            self._flush()
-            if lm is not None:
-                outcome = joint.update_landmark(self.x, self.p, i, lm.x_m, lm.y_m, _landmark_cov(lm), range_m,
-                                                bearing_rad, var_r, var_b, gate)
-            else:
-                outcome = joint.update_detection(self.x, self.p, i, self.index[target], range_m, bearing_rad,
-                                                 var_r, var_b, gate)
-            if outcome is Outcome.FUSED:
-                self._absorb()
-            self.counts.add(robot, outcome)
-
-    def belief_at(self, robot: str, stamp_s: float) -> tuple[Pose, Cov3] | None:
-        b = self.blocks.get(robot)
-        return None if b is None else b.belief_at(stamp_s)
+def _joint(inputs: ReplayInputs, landmarks: dict[str, Landmark], config: ReplayConfig) -> TimedJoint:
+    """C-EKF: one joint filter over every robot, from each one's start."""
+    f = TimedJoint(inputs.team, landmarks, config.control_noise(), config.measurement_noise(), config.gate_nis)
+    for rid, s in inputs.starts.items():
+        f.start(rid, s.stamp_s, s.pose, config.initial_cov())
+    return f
 
 
 class _Relay:
-    """de-relay: each robot runs C-EKF's joint filter (``_Joint``) on the inputs it
-    holds, and a robot-robot detection's pair exchange what the other lacks
-    (``agent.relay``, by time stamp).
+    """de-relay: each robot runs C-EKF's filter on the inputs it holds (``agent.relay.TimedRelay``),
+    and a robot-robot detection's pair exchange what the other lacks, as the agents do: the
+    observer's Seen carries its holdings and what it holds past what it last learned the target
+    holds; the target answers with what the observer lacks.
 
-    A robot holds every input of its own up to the one being replayed, and of a
-    teammate every input up to where it last heard of it, directly or along a
-    chain of meetings: ``bound[r][l]``, an index into the replay's inputs. It
-    takes a teammate's detection of another once it holds the other's inputs up
-    to it, so its filter is C-EKF's on a subset of the inputs, in C-EKF's order.
-    Up to its checkpoint (the least of its bounds) nothing can change any more;
-    when an exchange brings anything, it runs its filter on from before the
-    first input it brought.
+    A robot has every input of its own up to the one being replayed; at an exchange the target
+    has every input of its own before the detection (``reach``). An exchange is skipped with a
+    robot whose agent has not started by the detection's stamp.
     """
 
-    def __init__(self, inputs: ReplayInputs, landmarks: dict[str, Landmark], config: ReplayConfig,
-                 counts: ReplayCounts) -> None:
+    def __init__(self, inputs: ReplayInputs, landmarks: dict[str, Landmark], config: ReplayConfig) -> None:
         self.team = inputs.team
-        self.items = inputs.inputs
-        self.counts = counts
-        self.n = -1  # the input being replayed
         self.starts = inputs.starts  # a robot that never starts has no inputs and no agent: no one holds it
-        self.bound = {r: dict.fromkeys(self.starts, -1) for r in self.starts}
-        self.filters = {r: _Joint(inputs, landmarks, config, ReplayCounts.zero(self.team)) for r in self.starts}
-        # Each robot's filter after every RELAY_SNAPSHOT_EVERY-th input, from the last at or before its
-        # checkpoint on: an exchange runs the filter on from the last before what it brought.
-        self.snapshots = {r: [(-1, copy.deepcopy(f))] for r, f in self.filters.items()}
-
-    def _apply(self, holder: str, index: int) -> None:
-        """Input ``index`` into the holder's filter, with the detections it may take."""
-        item, f, bound = self.items[index], self.filters[holder], self.bound[holder]
-        rid = self.team[item.robot_index]
-        if item.kind != FRAME:
-            f.odometry(rid, item.stamp_s, item.v_mps, item.omega_radps)
-        else:
-            f.frame(rid, item.stamp_s, tuple(s for s in item.sightings if s[0] not in bound or bound[s[0]] >= index))
-        if index % RELAY_SNAPSHOT_EVERY == RELAY_SNAPSHOT_EVERY - 1:
-            self.snapshots[holder].append((index, copy.deepcopy(f)))
-
-    def _rerun(self, holder: str, start: int) -> None:
-        """The holder's filter from before input ``start``, the first that an exchange changed, over every
-        input it holds; what its checkpoint makes final is forgotten."""
-        snapshots, bound = self.snapshots[holder], self.bound[holder]
-        while snapshots[-1][0] >= start:
-            snapshots.pop()
-        base, saved = snapshots[-1]
-        self.filters[holder] = copy.deepcopy(saved)
-        for index in range(base + 1, self.n + 1):
-            if index <= bound[self.team[self.items[index].robot_index]]:
-                self._apply(holder, index)
-        final = min(bound.values())
-        while len(snapshots) > 1 and snapshots[1][0] <= final:
-            snapshots.pop(0)
-
-    def _next(self, robot: str) -> None:
-        """Input ``n + 1`` is the robot's: every robot holds its own inputs up to it."""
-        self.n += 1
-        for r, bound in self.bound.items():
-            bound[r] = self.n
-        if self.team[self.items[self.n].robot_index] != robot:
-            raise ReplayError(f"the relay replay lost its place at input {self.n}")
+        self.holders = {r: TimedRelay(r, self.team, landmarks, config.control_noise(), config.measurement_noise(),
+                                      config.gate_nis) for r in self.starts}
+        for r, h in self.holders.items():
+            s = self.starts[r]
+            h.start(r, RobotStart(s.stamp_s, s.pose, config.initial_cov()))
 
     def odometry(self, robot: str, stamp_s: float, v_mps: float, omega_radps: float) -> None:
-        self._next(robot)
-        self._apply(robot, self.n)
+        h = self.holders[robot]
+        h.own(TimedInput(stamp_s, MOTION, v_mps, omega_radps, ()))
+        h.settle()
 
     def frame(self, robot: str, stamp_s: float, sightings: tuple[tuple[str, float, float], ...]) -> None:
-        self._next(robot)
-        changed: dict[str, int] = {}  # holder: the first input its exchanges changed
-        for target, _, _ in sightings:
-            if target not in self.bound or target == robot or self.starts[target].stamp_s > stamp_s:
+        h = self.holders[robot]
+        h.own(TimedInput(stamp_s, FRAME, 0.0, 0.0, sightings))
+        place = h.place(robot, stamp_s, FRAME)
+        for target in dict.fromkeys(s[0] for s in sightings):
+            if target not in self.holders or target == robot or self.starts[target].stamp_s > stamp_s:
                 continue  # a landmark, or a robot whose agent has not started: nothing to exchange
-            mine, theirs = self.bound[robot], self.bound[target]
-            for l in self.bound:  # the Seen and the Answer: each side's inputs past the other's
-                if mine[l] != theirs[l]:
-                    behind = mine if mine[l] < theirs[l] else theirs
-                    holder = robot if behind is mine else target
-                    changed[holder] = min(changed.get(holder, self.n), behind[l] + 1)
-                    mine[l] = theirs[l] = max(mine[l], theirs[l])
-        if robot not in changed:
-            self._apply(robot, self.n)
-        for holder, start in changed.items():
-            self._rerun(holder, start)
+            t = self.holders[target]
+            t.reach(place)
+            held = h.holdings()
+            seen = h.missing_for(h.known[target])
+            t.take(seen)
+            answer = t.missing_for(held)
+            t.learned(robot, t.holdings())
+            t.settle()
+            h.take(answer)
+            h.learned(target, h.holdings())
+        h.settle()
 
     def belief_at(self, robot: str, stamp_s: float) -> tuple[Pose, Cov3] | None:
-        return self.filters[robot].belief_at(robot, stamp_s)
+        return self.holders[robot].belief_at(robot, stamp_s)
 
-    def own_counts(self) -> None:
+    def own_counts(self, counts: ReplayCounts) -> None:
         """Each robot's own detections, as its filter last took them, into the run's counts."""
-        for r, f in self.filters.items():
-            for kind in ("fused", "gated", "degenerate", "skipped"):
-                getattr(self.counts, kind)[r] = getattr(f.counts, kind)[r]
+        for r, h in self.holders.items():
+            outcomes = h.outcomes()
+            for kind in ("fused", "gated", "degenerate", SKIPPED):
+                getattr(counts, kind)[r] = outcomes[kind]
 
 
 def sample_stamps_s(inputs: ReplayInputs, period_s: float) -> np.ndarray:
@@ -373,9 +245,9 @@ def run_replay(method: str, inputs: ReplayInputs, landmarks: dict[str, Landmark]
     team = inputs.team
     counts = ReplayCounts.zero(team)
     if method == "c-ekf":
-        estimator: _Joint | _Relay | _PerRobot = _Joint(inputs, landmarks, config, counts)
+        estimator: TimedJoint | _Relay | _PerRobot = _joint(inputs, landmarks, config)
     elif method == "de-relay":
-        estimator = _Relay(inputs, landmarks, config, counts)
+        estimator = _Relay(inputs, landmarks, config)
     else:
         estimator = _PerRobot(method, inputs, landmarks, config, counts)
     stamps = sample_stamps_s(inputs, config.sample_period_s)
@@ -408,7 +280,9 @@ def run_replay(method: str, inputs: ReplayInputs, landmarks: dict[str, Landmark]
             on_progress(n / len(inputs.inputs))
     record(math.inf)
     if isinstance(estimator, _Relay):
-        estimator.own_counts()
+        estimator.own_counts(counts)
+    elif isinstance(estimator, TimedJoint):
+        counts.take(estimator.outcomes)
     warnings = []
     if counts.duty_broken:
         warnings.append(f"{counts.duty_broken} duties of the schedule were broken: the robot on duty moved, "
