@@ -323,11 +323,21 @@ FUSION_RULES: dict[str, str] = {
 # update: not a rule of the observer alone, so not in FUSION_RULES. Time-stamped agents
 # (agent.timed) and the in-process methods run it.
 PAIRWISE = "pairwise"
+# The relay rule (agent.relay, agent.relaynode) moves inputs, not beliefs: each robot runs the
+# centralized filter on what it holds. Not a rule of the observer alone either.
+RELAY = "relay"
+# The anchors it runs under: landmarks taken into its joint filter, or none.
+RELAY_ANCHORS = ("landmarks", "none")
 ALL_FUSION_RULES: dict[str, str] = {
     **FUSION_RULES,
     PAIRWISE: "pairwise cross-covariance factors, both robots corrected by one joint update (Luft et al. 2018; "
               "time-stamped agents and in process)",
+    RELAY: "relayed inputs: each robot runs the centralized filter on the inputs it holds, which a detection's "
+           "pair exchange (Leung et al. 2010; time-stamped agents and in process)",
 }
+# The rules that run on time-stamped agents only: each needs the target's part in the update, which
+# the stepped agents' order does not give.
+TIMESTAMPED_ONLY = (PAIRWISE, RELAY)
 
 
 def names_another_rule(said: str, ours: str) -> bool:

@@ -28,6 +28,7 @@ from typing import Any, TextIO
 
 from agent.node import ANCHOR, ESTIMATE, INTER_AGENT_CHANNELS, READY, REPLY, REQUEST, AgentNode, AgentSettings, Send
 from agent.faults import FaultSettings, FaultyLink
+from agent.fusion import RELAY
 from agent.timed import DUTY, TimedAgentNode, TimedSettings
 from protocol.ids import SIMHUB
 from protocol.keys import Keys, Leaf
@@ -418,6 +419,16 @@ class AgentLoop:
         replace_file(self.status_path, json.dumps(status) + "\n")
 
 
+def timed_node(settings: TimedSettings) -> TimedAgentNode:
+    """The time-stamped agent of the settings' rule: the relay rule's keeps the team's filter (on
+    numpy, imported only for it)."""
+    if settings.fusion == RELAY:
+        from agent.relaynode import RelayAgentNode
+
+        return RelayAgentNode(settings)
+    return TimedAgentNode(settings)
+
+
 def run_agent(
     settings: AgentSettings | TimedSettings,
     session_opener: Any,
@@ -434,7 +445,7 @@ def run_agent(
     """Run until ``stop`` is set (or SIGTERM/SIGINT, or the simhub leaves); return the counters.
     ``faults``: injected on what the agent sends its teammates (``agent.faults``)."""
     stop = stop or threading.Event()
-    node: AgentNode | TimedAgentNode = (TimedAgentNode(settings) if isinstance(settings, TimedSettings)
+    node: AgentNode | TimedAgentNode = (timed_node(settings) if isinstance(settings, TimedSettings)
                                         else AgentNode(settings))
     loop = AgentLoop(node, log)
     if resume_path is not None and isinstance(node, AgentNode):

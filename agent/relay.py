@@ -230,6 +230,34 @@ def _upto(place: Place) -> Key:
     return (place[0], place[1], math.inf)
 
 
+class Exchange(NamedTuple):
+    """What one detection's pair sent: the Seen's holdings and sections, the Answer's sections."""
+
+    observer: str
+    target: str
+    place: Place
+    held: dict[str, Holding]
+    seen: tuple[Section, ...]
+    answer: tuple[Section, ...]
+
+
+def exchange(observer: TimedRelay, target: TimedRelay, place: Place) -> Exchange:
+    """A detection at ``place`` in process, as the agents make it: the target, which has
+    every input of its own before the detection, takes the observer's Seen (its holdings, and
+    what it holds past what it last learned the target holds) and answers with what the
+    observer lacks; each then runs its filter on."""
+    target.reach(place)
+    held = observer.holdings()
+    seen = observer.missing_for(observer.known[target.me])
+    target.take(seen)
+    answer = target.missing_for(held)
+    target.learned(observer.me, target.holdings())
+    target.settle()
+    observer.take(answer)
+    observer.learned(target.me, observer.holdings())
+    return Exchange(observer.me, target.me, place, held, seen, answer)
+
+
 class TimedRelay:
     """One robot's relayed inputs, by time stamp, and C-EKF's filter (``TimedJoint``) on them.
 
@@ -302,12 +330,13 @@ class TimedRelay:
     def take(self, sections: Sequence[Section]) -> None:
         """A teammate's sections: each robot's inputs past those held, and its bound.
         Raises ``RelayError`` for a section that does not continue what is held."""
-        for sec in sections:
-            if sec.robot not in self._rank:
+        counts = {r: len(held) for r, held in self.inputs.items()}
+        for sec in sections:  # a robot's inputs may come in several sections, each continuing the last
+            if sec.robot not in counts:
                 raise RelayError(f"inputs of {sec.robot!r}, who is not in the team")
-            held = self.inputs[sec.robot]
-            if sec.first > len(held):
-                raise RelayError(f"inputs of {sec.robot!r} from number {sec.first}, but {len(held)} are held")
+            if sec.first > counts[sec.robot]:
+                raise RelayError(f"inputs of {sec.robot!r} from number {sec.first}, but {counts[sec.robot]} are held")
+            counts[sec.robot] = max(counts[sec.robot], sec.first + len(sec.inputs))
         for sec in sections:
             if sec.start is not None:
                 self.start(sec.robot, sec.start)

@@ -53,7 +53,7 @@ from typing import TYPE_CHECKING, Mapping, NamedTuple, cast
 from agent.anchors import ANCHOR_POLICIES, DUTY_S, Corrected, DutyRoster, DutyWatch, StillnessDetector, corrected_side
 from agent.ekf import CHI2_2DOF_999, Outcome
 from agent.filter import ControlNoise, MeasurementNoise, RobotFilter
-from agent.fusion import ALL_FUSION_RULES, PAIRWISE, FusionRule, IndependentEkf, make_rule, names_another_rule
+from agent.fusion import ALL_FUSION_RULES, PAIRWISE, RELAY, RELAY_ANCHORS, FusionRule, IndependentEkf, make_rule, names_another_rule
 from agent.models import Cov3, Pose, cov3_of, rowmajor_of
 from agent.node import ESTIMATE, READY, REPLY, REQUEST, Send
 from agent.timeline import DEFAULT_HISTORY_S, TimedFilter
@@ -119,6 +119,9 @@ class TimedSettings:
             raise ValueError(f"anchors must be one of {', '.join(ANCHOR_POLICIES)}, got {self.anchors!r}")
         if self.fusion not in TIMED_FUSION_RULES:
             raise ValueError(f"time-stamped agents fuse by {' or '.join(TIMED_FUSION_RULES)}, got {self.fusion!r}")
+        if self.fusion == RELAY and self.anchors not in RELAY_ANCHORS:
+            raise ValueError(f"the relay rule runs the centralized filter, which has no standing anchors: "
+                             f"--anchors {' or '.join(RELAY_ANCHORS)}, not {self.anchors}")
 
 
 @dataclass
@@ -149,6 +152,7 @@ class TimedCounters:
     failed: int = 0  # inputs whose handling raised (a defect): dropped, the agent went on
     stale: int = 0  # answers to a Seen we no longer wait for
     dropped_inputs: int = 0
+    relay_parts_out: int = 0  # the relay rule: messages sent as further parts of a Seen or an Answer too large for one
 
     @property
     def skipped(self) -> int:
@@ -166,6 +170,7 @@ class _FrameWork:
     # The pairwise rule: our side as the Seen gave it (pose, covariance, factor), from
     # which the target computed the update whose other half its Answer brings.
     sent: PairSide | None = None
+    asked: set[str] = field(default_factory=set)  # the relay rule: the teammates of the frame exchanged with
 
 
 class TimedAgentNode:
@@ -419,7 +424,7 @@ class TimedAgentNode:
             self.counters.inputs += 1
             out += self._announce_duty(msg.stamp_s)
             if isinstance(msg, Motion):
-                tf.odometry(msg.stamp_s, msg.v_mps, msg.omega_radps)
+                self._take_motion(msg)
                 self.still.odometry(msg.stamp_s, msg.v_mps, msg.omega_radps)
                 broken = self.duties.odometry(msg.stamp_s, msg.v_mps, msg.omega_radps) if self.duties else None
                 if broken is not None:
@@ -432,7 +437,7 @@ class TimedAgentNode:
                                                "every detection of its stamp")
                     continue
                 self._last_frame_s = msg.stamp_s
-                tf.predict_to(msg.stamp_s)
+                self._take_frame(msg)
                 self.counters.frames += 1
                 self._work = _FrameWork(msg, self.counters.inputs)
                 out += self._work_on_frame(now_s)
@@ -440,6 +445,14 @@ class TimedAgentNode:
         if self._work is None:
             out += self._answer_waiting(now_s)  # what our exchange held back
         return out + self._when_idle()  # a Through that came while we were busy
+
+    def _take_motion(self, msg: Motion) -> None:
+        """Our filter, on our own Motion."""
+        self.filter.odometry(msg.stamp_s, msg.v_mps, msg.omega_radps)  # type: ignore[union-attr]
+
+    def _take_frame(self, msg: Frame) -> None:
+        """Our filter, on our own Frame, before its detections are worked on."""
+        self.filter.predict_to(msg.stamp_s)  # type: ignore[union-attr]
 
     def _standing(self, stamp_s: float) -> bool:
         if self.duties is not None:

@@ -26,10 +26,11 @@ import msgpack
 from protocol.ids import SIMHUB, IdError, validate_robot_id
 
 SCHEMA_MAJOR = 1
-SCHEMA_MINOR = 7  # 1.1: Sensors; 1.2: time-stamped inputs (Motion, Frame, Through, Seen, Answer, Duty); 1.3: End;
+SCHEMA_MINOR = 8  # 1.1: Sensors; 1.2: time-stamped inputs (Motion, Frame, Through, Seen, Answer, Duty); 1.3: End;
 # 1.4: Missed; 1.5: Belief.shared (optional: a field with a default may be left out);
 # 1.6: Seen.factor, Answer.factor and corrects "both" (the pairwise rule), Answer.shared;
-# 1.7: the sender's fusion rule in Belief, Seen and Answer (``rule``)
+# 1.7: the sender's fusion rule in Belief, Seen and Answer (``rule``);
+# 1.8: the relay rule's inputs in Seen and Answer (``held``, ``relayed``, ``more``), corrects "inputs"
 
 # Tolerances for covariance checks on decode: values come from filters that
 # keep symmetry by construction, so only rounding is forgiven.
@@ -256,6 +257,66 @@ def numbers(name: str, value: Any) -> tuple[float, ...]:
     return tuple(finite(f"{name}[{k}]", v) for k, v in enumerate(value))
 
 
+# The relay rule (agent.relay) moves robots' inputs. A place in the order of the team's inputs is
+# (stamp_s, rank), rank = kind * N + the robot's index in the team (kind 0: motion, 1: frame).
+Held = tuple[tuple[str, float, int, int], ...]  # (robot, bound stamp_s, bound rank, count)
+RelayedInput = tuple[float, float, float] | tuple[float, tuple[tuple[str, float, float], ...]]
+# (robot, bound stamp_s, bound rank, first, start, inputs); start: () or (stamp_s, x_m, y_m, yaw_rad, 9 cov numbers)
+RelayedSection = tuple[str, float, int, int, tuple[float, ...], tuple[RelayedInput, ...]]
+START_NUMBERS = 13
+
+
+def held(name: str, value: Any) -> Held:
+    """What a robot holds of each robot: [robot, bound_stamp_s, bound_rank, count] quadruples."""
+    if not isinstance(value, (list, tuple)):
+        raise ProtocolError(f"{name} must be a list of [robot, bound_stamp_s, bound_rank, count]")
+    out = []
+    for n, h in enumerate(value):
+        if not isinstance(h, (list, tuple)) or len(h) != 4:
+            raise ProtocolError(f"{name}[{n}] must be [robot, bound_stamp_s, bound_rank, count]")
+        try:
+            out.append((robot_id("robot", h[0]), stamp("bound_stamp_s", h[1]), count("bound_rank", h[2]),
+                        count("count", h[3])))
+        except ProtocolError as exc:
+            raise ProtocolError(f"{name}[{n}].{exc}") from None
+    return tuple(out)
+
+
+def _relayed_input(name: str, value: Any) -> RelayedInput:
+    if isinstance(value, (list, tuple)) and len(value) == 3:
+        return stamp("stamp_s", value[0]), speed("v_mps", value[1]), turn_rate("omega_radps", value[2])
+    if isinstance(value, (list, tuple)) and len(value) == 2:
+        return stamp("stamp_s", value[0]), sightings("detections", value[1])
+    raise ProtocolError(f"{name} must be [stamp_s, v_mps, omega_radps] (motion) or [stamp_s, detections] (frame)")
+
+
+def relayed(name: str, value: Any) -> tuple[RelayedSection, ...]:
+    """Robots' inputs: [robot, bound_stamp_s, bound_rank, first, start, inputs] sections."""
+    if not isinstance(value, (list, tuple)):
+        raise ProtocolError(f"{name} must be a list of [robot, bound_stamp_s, bound_rank, first, start, inputs]")
+    out = []
+    for n, sec in enumerate(value):
+        if not isinstance(sec, (list, tuple)) or len(sec) != 6:
+            raise ProtocolError(f"{name}[{n}] must be [robot, bound_stamp_s, bound_rank, first, start, inputs]")
+        try:
+            start = sec[4]
+            if not isinstance(start, (list, tuple)) or len(start) not in (0, START_NUMBERS):
+                raise ProtocolError(f"start must be [] or {START_NUMBERS} numbers: stamp_s, x_m, y_m, yaw_rad "
+                                    "and a 3x3 covariance, row-major")
+            if start:
+                start = (stamp("stamp_s", start[0]), coordinate("x_m", start[1]), coordinate("y_m", start[2]),
+                         finite("yaw_rad", start[3]), *covariance("cov", start[4:]))
+            items = sec[5]
+            if not isinstance(items, (list, tuple)):
+                raise ProtocolError("inputs must be a list")
+            out.append((robot_id("robot", sec[0]), stamp("bound_stamp_s", sec[1]), count("bound_rank", sec[2]),
+                        count("first", sec[3]), tuple(start),
+                        tuple(_relayed_input(f"inputs[{k}]", i) for k, i in enumerate(items))))
+        except ProtocolError as exc:
+            raise ProtocolError(f"{name}[{n}].{exc}") from None
+    return tuple(out)
+
+
 def flag(name: str, value: Any) -> bool:
     """true or false."""
     if value is True or value is False:
@@ -292,13 +353,15 @@ Interval = Annotated[float, interval]
 REFUSAL_REASONS = ("order", "stale", "stationary")
 Reason = Annotated[str, one_of(*REFUSAL_REASONS)]
 Flag = Annotated[bool, flag]
-CORRECTS = ("observer", "target", "both", "none")
+Holdings = Annotated[Held, held]
+Relayed = Annotated[tuple[RelayedSection, ...], relayed]
+CORRECTS = ("observer", "target", "both", "inputs", "none")
 Corrects = Annotated[str, one_of(*CORRECTS)]
 OUTCOMES = ("fused", "gated", "degenerate", "none")
 OutcomeName = Annotated[str, one_of(*OUTCOMES)]
 # The fusion rules a belief can be sent under (agent.fusion.ALL_FUSION_RULES); "" is a sender before 1.7,
 # which does not say.
-FUSION_RULES = ("ekf", "ci", "split-ci", "pairwise")
+FUSION_RULES = ("ekf", "ci", "split-ci", "pairwise", "relay")
 RuleName = Annotated[str, one_of("", *FUSION_RULES)]
 
 _RULES: dict[type, tuple[tuple[str, Callable[[str, Any], Any]], ...]] = {}
@@ -407,6 +470,11 @@ def _a_factor_under_its_rule(factor: tuple[float, ...], rule: str) -> None:
                             f"got {len(factor)}")
     if factor and rule not in ("", "pairwise"):
         raise ProtocolError(f"a factor goes with the pairwise rule, not {rule!r}")
+
+
+def _relayed_under_its_rule(relaying: bool, rule: str) -> None:
+    if relaying and rule != "relay":
+        raise ProtocolError(f"relayed inputs go with the relay rule, not {rule or 'a rule not named'!r}")
 
 
 def _not_itself(sender: str, target: str) -> None:
@@ -611,6 +679,12 @@ class Seen(Message):
     Since 1.6.
 
     ``rule``: the sender's fusion rule, as in Belief. Since 1.7.
+
+    Under the relay rule (``agent.relay``), since 1.8: ``held``, what the
+    sender holds of each robot's inputs; ``relayed``, the inputs it holds
+    past what it last learned the target holds. A Seen too large for one
+    message goes in parts: each carries a share of ``relayed``, and all but
+    the last say ``more``; the target acts on the last.
     """
 
     KIND: ClassVar[str] = "seen"
@@ -624,10 +698,14 @@ class Seen(Message):
     standing: Flag
     factor: Numbers = ()
     rule: RuleName = ""
+    held: Holdings = ()
+    relayed: Relayed = ()
+    more: Flag = False
 
     def check(self) -> None:
         _not_itself(self.sender, self.target)
         _a_factor_under_its_rule(self.factor, self.rule)
+        _relayed_under_its_rule(self.held or self.relayed or self.more, self.rule)
 
 
 @dataclass(frozen=True, slots=True)
@@ -648,6 +726,12 @@ class Answer(Message):
     its belief, as in Belief (split-ci: its independent part). Since 1.6.
 
     ``rule``: the sender's fusion rule, as in Belief. Since 1.7.
+
+    ``inputs`` (since 1.8), the relay rule's: ``relayed`` carries what the
+    sender holds of robots' inputs that the observer's Seen said it lacks;
+    each side runs its own filter on what it then holds. The belief given is
+    the sender's; ``outcome`` is ``none``. An Answer too large for one
+    message goes in parts, as a Seen does (``more``).
     """
 
     KIND: ClassVar[str] = "answer"
@@ -661,8 +745,13 @@ class Answer(Message):
     factor: Numbers = ()
     shared: Numbers = ()
     rule: RuleName = ""
+    relayed: Relayed = ()
+    more: Flag = False
 
     def check(self) -> None:
+        if (self.relayed or self.more) and self.corrects != "inputs":
+            raise ProtocolError(f"relayed inputs go with corrects 'inputs', not {self.corrects!r}")
+        _relayed_under_its_rule(self.corrects == "inputs", self.rule)
         if self.shared and self.corrects != "observer":
             raise ProtocolError(f"shared numbers go with corrects 'observer', not {self.corrects!r}")
         if (self.corrects in ("target", "both")) != (self.outcome != "none"):

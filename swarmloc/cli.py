@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn, Sequence
 
 from agent.anchors import ANCHOR_POLICIES
-from agent.fusion import PAIRWISE
+from agent.fusion import PAIRWISE, RELAY, RELAY_ANCHORS, TIMESTAMPED_ONLY
 from protocol.ids import SIMHUB, IdError, validate_robot_id, validate_team
 from protocol.security import ROUTER, SecurityError
 from protocol.keys import DEFAULT_TEAM
@@ -617,16 +617,21 @@ def _timed_settings(args: argparse.Namespace, config: ScenarioConfig) -> TimedSe
     if args.anchors == "landmarks" and not landmarks:
         raise CliError("--anchors landmarks needs --landmark-file FILE")
     timeout = None if args.lockstep else (args.reply_timeout_s or 0.5)
-    return TimedSettings(args.id, config.team, args.anchors, log.control_noise(), log.measurement_noise(),
-                         log.gate_nis, {k: LandmarkPosition(*v) for k, v in landmarks.items()},
-                         reply_timeout_s=timeout, clocked_by_through=args.lockstep, observers=_observers(args),
-                         fusion=fusion)
+    try:
+        return TimedSettings(args.id, config.team, args.anchors, log.control_noise(), log.measurement_noise(),
+                             log.gate_nis, {k: LandmarkPosition(*v) for k, v in landmarks.items()},
+                             reply_timeout_s=timeout, clocked_by_through=args.lockstep, observers=_observers(args),
+                             fusion=fusion)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
 
 
 def _stepped_fusion(config: ScenarioConfig) -> None:
     """The simulated swarm's agents share one step, and their rules correct the observer only."""
-    if config.fusion == PAIRWISE:
-        raise CliError("--fusion pairwise corrects both robots of a detection: it runs on time-stamped agents "
+    if config.fusion in TIMESTAMPED_ONLY:
+        what = ("corrects both robots of a detection" if config.fusion == PAIRWISE
+                else "moves a detection's pair's inputs, which the stepped agents do not keep")
+        raise CliError(f"--fusion {config.fusion} {what}: it runs on time-stamped agents "
                        "(swarm, which then runs the scenario on them; agent --anchors) and in process (sim), "
                        "not on the simulated swarm's stepped agents")
 
@@ -884,6 +889,9 @@ def _cmd_swarm_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
     _no_scenario_flags(args, "--seed")
     fusion = getattr(args, "cfg_fusion", None) or "ekf"  # every rule runs on time-stamped agents
     config = _replay_config(args)
+    if fusion == RELAY and config.anchors not in RELAY_ANCHORS:
+        raise CliError(f"--fusion relay runs the centralized filter, which has no standing anchors: --anchors "
+                       f"{' or '.join(RELAY_ANCHORS)}, not {config.anchors}")
     try:
         folder = Path(parse_source(args.source))
     except ReplayError as exc:
@@ -895,11 +903,11 @@ def _cmd_swarm_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
     return _run_log_swarm(req, "--source")
 
 
-def _cmd_swarm_pairwise(args: argparse.Namespace, argv: Sequence[str], config: ScenarioConfig, out: Path) -> int:
-    """The simulated scenario on time-stamped agents: the pairwise rule's runtime."""
+def _cmd_swarm_timestamped(args: argparse.Namespace, argv: Sequence[str], config: ScenarioConfig, out: Path) -> int:
+    """The simulated scenario on time-stamped agents: the runtime of the pairwise and relay rules."""
     from swarmloc.launch.logswarm import write_simulated_source
 
-    where = "--fusion pairwise, which runs the scenario on time-stamped agents"
+    where = f"--fusion {config.fusion}, which runs the scenario on time-stamped agents"
     _time_stamped_swarm(args, where)
     _no_log_flags(args, where, " (anchors: none; the filter assumes the scenario's noise)")
     if config.robot_ids:
@@ -908,7 +916,7 @@ def _cmd_swarm_pairwise(args: argparse.Namespace, argv: Sequence[str], config: S
         raise CliError(f"--sigma-v-mps and --sigma-omega-radps must be > 0 with {where}: the time-stamped "
                        "filter's odometry noise is a density that never vanishes")
     folder, filter_path, replay = write_simulated_source(config, args.seed, out)
-    req = _log_swarm_request(args, argv, folder, replay, out, filter_path.resolve(), PAIRWISE, args.seed)
+    req = _log_swarm_request(args, argv, folder, replay, out, filter_path.resolve(), config.fusion, args.seed)
     return _run_log_swarm(req, "the scenario as a log")
 
 
@@ -930,8 +938,8 @@ def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
     _non_negative_seed(args)
     out = args.out or Path("runs") / time.strftime("swarm-%Y%m%d-%H%M%S")
     _check_out(out, args.force)
-    if config.fusion == PAIRWISE:
-        return _cmd_swarm_pairwise(args, argv, config, out)
+    if config.fusion in TIMESTAMPED_ONLY:
+        return _cmd_swarm_timestamped(args, argv, config, out)
     _no_log_flags(args, "the simulated scenario")
     req = SwarmRequest(
         config=config, seed=args.seed, out_dir=out, scenario_name=args.scenario, mode=args.run_mode,

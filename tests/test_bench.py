@@ -63,3 +63,20 @@ def test_relay_benchmark_measures_what_the_rule_sends_and_keeps():
     assert row["cpu_ratio"] > 0 and row["c_ekf_cpu_s"] > 0
     bad = subprocess.run([sys.executable, str(script), "--p", "0"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 1 and "Traceback" not in bad.stderr and bad.stderr.count("\n") == 1
+
+
+def test_relay_benchmark_on_a_log_measures_the_agents_messages():
+    from tests.test_mrclam import DATASET6
+
+    script = SCRIPT.parent / "bench_relay.py"
+    r = subprocess.run([sys.executable, str(script), "--log", str(DATASET6), "--until-s", "30"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    row = json.loads(r.stdout.strip().splitlines()[-1])
+    # A Seen and an Answer, each with its header, belief and holdings: some 300 bytes before any input.
+    assert 300 < row["bytes_median"] <= row["bytes_p99"] <= row["bytes_max"] and row["detections"] > 10
+    assert 0 <= row["in_parts"] <= row["parts_beyond_one"] and row["in_parts"] < row["detections"]
+    assert row["relay_cpu_s"] > 0 and row["c_ekf_cpu_s"] > 0
+    bad = subprocess.run([sys.executable, str(script), "--log", "no/such/log"], capture_output=True, text=True,
+                         timeout=60)
+    assert bad.returncode == 1 and "Traceback" not in bad.stderr and bad.stderr.count("\n") == 1

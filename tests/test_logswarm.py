@@ -90,7 +90,7 @@ def test_a_lockstep_replay_through_the_processes_equals_the_in_process_replay(ru
         assert (out / "tum" / "de-ekf" / f"{rid}.txt").stat().st_size > 0
 
 
-@pytest.mark.parametrize("fusion", ["pairwise", "split-ci"])
+@pytest.mark.parametrize("fusion", ["pairwise", "split-ci", "relay"])
 def test_on_another_fusion_rule_a_lockstep_replay_through_the_processes_equals_the_in_process_one(
         runs, tmp_path, fusion):
     out = tmp_path / "run"
@@ -108,10 +108,12 @@ def test_on_another_fusion_rule_a_lockstep_replay_through_the_processes_equals_t
     agents = summary["agents"]
     assert agents["fused"] == sum(ref.counts.fused.values()) and agents["rejected"] == 0
     assert agents["skipped_rule"] == 0
-    # Two messages per robot-robot detection at most: the Seen and its Answer.
+    # Two messages per robot-robot detection at most: the Seen and its Answer (the relay rule's,
+    # each in parts when too large for one message).
     sightings = sum(1 for item in inputs.inputs if item.kind == FRAME
                     for target, _, _ in item.sightings if target in log.team)
-    assert 0 < agents["inter_agent_messages_out"] <= 2 * sightings
+    assert 0 < agents["inter_agent_messages_out"] - agents["relay_parts_out"] <= 2 * sightings
+    assert (agents["relay_parts_out"] > 0) == (fusion == "relay")  # in 40 s some robots first meet
     assert all((out / "tum" / method / f"{rid}.txt").stat().st_size > 0 for rid in log.team)
 
 
@@ -358,8 +360,9 @@ def test_a_simulated_run_exported_as_a_log_runs_through_the_agents_as_in_process
     assert swarm < sim  # the landmarks and the teammates help, as they do in the simulation
 
 
-def test_the_simulated_swarm_on_the_pairwise_rule_runs_its_scenario_on_time_stamped_agents(runs, tmp_path):
-    """`swarm --fusion pairwise` writes the scenario into the run folder as a
+@pytest.mark.parametrize("fusion", ["pairwise", "relay"])
+def test_the_simulated_swarm_on_a_time_stamped_rule_runs_its_scenario_on_time_stamped_agents(runs, tmp_path, fusion):
+    """`swarm --fusion pairwise` (or relay) writes the scenario into the run folder as a
     log, with the filter settings of its noise, and replays it through the
     time-stamped agents: the estimates are the in-process replay's of that log,
     within 1e-9, with two inter-agent messages per robot-robot detection at most."""
@@ -367,35 +370,36 @@ def test_the_simulated_swarm_on_the_pairwise_rule_runs_its_scenario_on_time_stam
     from simhub.export import filter_settings_of
 
     out = tmp_path / "run"
-    r = runs.run(out, "--fusion", "pairwise", "--robots", "3", "--steps", "300", "--p", "0.5", "--seed", "4",
+    r = runs.run(out, "--fusion", fusion, "--robots", "3", "--steps", "300", "--p", "0.5", "--seed", "4",
                  "--lockstep", timeout=300, plots=True)
     assert r.returncode == 0, r.stderr
     config = ScenarioConfig(**json.loads((out / "scenario.json").read_text()))
-    assert (config.robots, config.steps, config.p, config.fusion) == (3, 300, 0.5, "pairwise")
+    assert (config.robots, config.steps, config.p, config.fusion) == (3, 300, 0.5, fusion)
     settings = json.loads((out / "filter.json").read_text())
     assert settings == filter_settings_of(config)
     log = read_log(out / "log")
     assert log.team == ("robot1", "robot2", "robot3") and log.report.total() == 0
     replay = ReplayConfig(anchors="none", **settings)
     inputs = replay_inputs(log, replay)
-    ref = run_replay("de-pairwise", inputs, log.landmarks, replay)
+    method = f"de-{fusion}"
+    ref = run_replay(method, inputs, log.landmarks, replay)
     assert worst_on_grid(out, ref) <= 1e-9
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["source"] == "simulated:seed=4" and summary["fusion"] == "pairwise"
+    assert summary["source"] == "simulated:seed=4" and summary["fusion"] == fusion
     assert summary["anchors"] == "none" and summary["dataset_citation"] is None
     agents = summary["agents"]
     assert agents["fused"] == sum(ref.counts.fused.values()) > 0 and agents["rejected"] == 0
     sightings = sum(1 for item in inputs.inputs if item.kind == FRAME
                     for target, _, _ in item.sightings if target in log.team)
-    assert 0 < agents["inter_agent_messages_out"] <= 2 * sightings
+    assert 0 < agents["inter_agent_messages_out"] - agents["relay_parts_out"] <= 2 * sightings
     assert "simulated scenario (seed 4)" in (out / "summary.md").read_text()
     # The run's figures draw its estimates as the in-process replay's would: as many pixels of
     # the method's colour, well beyond what text and truth of that grey give with no estimate.
     truth = truth_on_grid(log, log.team, ref.stamps_s)
-    plot_log_run(tmp_path / "ref", log.team, ref.stamps_s, {"de-pairwise": ref.states}, truth)
-    plot_log_run(tmp_path / "none", log.team, ref.stamps_s, {"de-pairwise": np.full_like(ref.states, np.nan)}, truth)
+    plot_log_run(tmp_path / "ref", log.team, ref.stamps_s, {method: ref.states}, truth)
+    plot_log_run(tmp_path / "none", log.team, ref.stamps_s, {method: np.full_like(ref.states, np.nan)}, truth)
     for plot in ("trajectories", "errors_over_time"):
-        got, want, without = (colour_pixels(folder / f"{plot}.png", color_of("de-pairwise"))
+        got, want, without = (colour_pixels(folder / f"{plot}.png", color_of(method))
                               for folder in (out / "plots", tmp_path / "ref", tmp_path / "none"))
         assert want > 2 * without and abs(got - want) <= 0.05 * want, (plot, got, want, without)
 

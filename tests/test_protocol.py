@@ -141,7 +141,8 @@ def test_the_pairwise_rules_factor_goes_with_seen_and_a_joint_answer_and_is_left
     both = Answer("robot2", 12.5, "robot1", "both", "gated", 1.0, 0.5, -0.2, COV, factor)
     given = Answer("robot2", 12.5, "robot1", "observer", "none", 1.0, 0.5, -0.2, COV, shared=(0.1,) * 6)
     assert decode(seen.encode()) == seen and decode(both.encode()) == both and decode(given.encode()) == given
-    assert layout(Seen).optional == {"factor", "rule"} and layout(Answer).optional == {"factor", "shared", "rule"}
+    assert layout(Seen).optional == {"factor", "rule", "held", "relayed", "more"}
+    assert layout(Answer).optional == {"factor", "shared", "rule", "relayed", "more"}
     plain = Seen("robot1", 12.5, "robot2", 2.5, -3.1, 1.5, -2.0, 0.3, COV, False)
     assert "factor" not in plain.to_map()  # the paper's rule sends the bytes of 1.5
     old = {k: v for k, v in _map(plain).items()} | {"v": [1, 5]}
@@ -151,6 +152,37 @@ def test_the_pairwise_rules_factor_goes_with_seen_and_a_joint_answer_and_is_left
                       ({**_map(both), "corrects": "observer", "outcome": "none"}, "a joint update carries"),
                       ({**_map(both), "outcome": "none"}, "does not go with"),
                       ({**_map(both), "shared": [0.1] * 6}, "shared numbers go with corrects 'observer'")):
+        with pytest.raises(ProtocolError, match=why):
+            decode(_bad(data))
+
+
+START = (0.0, 1.0, 2.0, 0.1, *COV)
+SECTION = ("robot2", 12.0, 6, 4, START, ((11.9, 0.2, -0.1), (12.0, (("robot1", 2.0, 0.5), ("lm3", 4.0, -0.2)))))
+
+
+def test_the_relay_rules_inputs_go_with_a_relay_seen_and_an_inputs_answer_and_bad_ones_are_refused():
+    """1.8 added Seen.held, .relayed and .more, Answer.relayed and .more, and corrects "inputs"."""
+    seen = Seen("robot1", 12.5, "robot2", 2.5, -3.1, 1.5, -2.0, 0.3, COV, False, (), "relay",
+                (("robot1", 12.5, 5, 7), ("robot2", 12.0, 6, 4)), (SECTION,), True)
+    answer = Answer("robot2", 12.5, "robot1", "inputs", "none", 1.0, 0.5, -0.2, COV, rule="relay",
+                    relayed=(SECTION,))
+    assert decode(seen.encode()) == seen and decode(answer.encode()) == answer
+    plain = Seen("robot1", 12.5, "robot2", 2.5, -3.1, 1.5, -2.0, 0.3, COV, False)
+    assert not {"held", "relayed", "more"} & set(plain.to_map())  # the other rules send the bytes of 1.7
+    section = list(SECTION)
+    for data, why in (({**_map(seen), "rule": "ekf"}, "relayed inputs go with the relay rule"),
+                      ({**_map(answer), "corrects": "observer"}, "relayed inputs go with corrects 'inputs'"),
+                      ({**_map(answer), "rule": "pairwise"}, "relayed inputs go with the relay rule"),
+                      ({**_map(seen), "held": [["robot1", 12.5, 5]]}, r"held\[0\] must be"),
+                      ({**_map(seen), "held": [["robot1", 12.5, -1, 3]]}, "bound_rank must be >= 0"),
+                      ({**_map(seen), "relayed": [section[:5]]}, r"relayed\[0\] must be"),
+                      ({**_map(seen), "relayed": [[*section[:4], [0.0, 1.0], section[5]]]}, "start must be"),
+                      ({**_map(seen), "relayed": [[*section[:5], [[11.9, 0.2]]]]}, "detections must be a list"),
+                      ({**_map(seen), "relayed": [[*section[:5], [[math.nan, 0.2, 0.1]]]]}, "stamp_s must be finite"),
+                      ({**_map(seen), "relayed": [[*section[:5], [[1.0, 0.2, 1e3]]]]}, "omega_radps must be within"),
+                      ({**_map(seen), "relayed": [[*section[:5], [[1.0, [["robot1", -2.0, 0.1]]]]]]},
+                       "range_m must be >= 0"),
+                      ({**_map(seen), "more": 1}, "more must be true or false")):
         with pytest.raises(ProtocolError, match=why):
             decode(_bad(data))
 

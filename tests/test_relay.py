@@ -5,13 +5,22 @@ detection's pair exchange what the other lacks."""
 from __future__ import annotations
 
 import dataclasses
+import math
+import random
 
 import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from agent.filter import ControlNoise, MeasurementNoise
 from agent.models import Pose
 from agent import relay as relay_module
-from agent.relay import RelayEstimator, StepInputs
+from agent.process import timed_node
+from agent.relay import RelayEstimator, StepInputs, TimedInput, exchange
+from agent.timed import TimedSettings
+from protocol.messages import Answer, Frame, Motion, Prior, Seen, decode
+from agent.models import rowmajor_of
 from simhub.config import ScenarioConfig
 from simhub.export import write_mrclam
 from simhub.mrclam import read_log
@@ -19,6 +28,8 @@ from simhub.replay import FRAME, ODOMETRY, Input, ReplayConfig, ReplayInputs, St
 from simhub.scenario import simulate
 from swarmloc.eval.methods import relay_team, run_method
 from swarmloc.eval.replay import run_replay
+from tests.test_mrclam import DATASET6
+from tests.test_timed import grid_estimates, run_lockstep
 
 TEAM = ("a", "b", "c")
 
@@ -189,3 +200,192 @@ def test_on_a_log_where_the_filter_is_kept_does_not_change_what_it_gives(tmp_pat
         runs.append(run_replay("de-relay", inputs, log.landmarks, config))
     assert np.array_equal(runs[0].states, runs[1].states, equal_nan=True)
     assert runs[0].counts == runs[1].counts and sum(runs[0].counts.fused.values()) > 10
+
+
+# --- the relay rule on time-stamped agents (agent.relaynode) ---------------------------------
+
+
+@pytest.mark.parametrize("anchors", ["landmarks", "none"])
+def test_relay_agents_in_lockstep_rounds_give_exactly_the_in_process_replay(anchors):
+    """Each agent keeps the team's filter on the inputs it holds; each detection's pair exchange
+    what the other lacks, in parts where one message cannot hold it; deliveries are shuffled
+    (each sender's messages to one receiver in order, as Zenoh keeps them)."""
+    log = read_log(DATASET6)
+    config = ReplayConfig(anchors=anchors, until_s=60.05)
+    inputs = replay_inputs(log, config)
+    reference = run_replay("de-relay", inputs, log.landmarks, config)
+    nodes, bus = run_lockstep(log, config, inputs, random.Random(11), fusion="relay")
+    got = grid_estimates(bus.grid, inputs.team, reference.stamps_s)
+    assert np.array_equal(np.isnan(got), np.isnan(reference.states))
+    assert np.nanmax(np.abs(got - reference.states)) <= 1e-9
+    c = reference.counts
+    assert sum(n.counters.fused for n in nodes.values()) == sum(c.fused.values()) > 0
+    assert sum(n.counters.gated for n in nodes.values()) == sum(c.gated.values())
+    assert all(n.counters.rejected == 0 and n.counters.skipped_rule == 0 for n in nodes.values())
+    # Robots that first meet after most of a minute: some 100 kB of inputs to give, in parts.
+    assert sum(n.counters.relay_parts_out for n in nodes.values()) > 0
+
+
+def _relay_pair(reply_timeout_s: float | None = 1.0):
+    team = ("a", "b")
+    nodes = [timed_node(TimedSettings(r, team, "none", reply_timeout_s=reply_timeout_s, fusion="relay"))
+             for r in team]
+    cov = rowmajor_of((0.04, 0.0, 0.0, 0.04, 0.0, 0.01))
+    for n, x in zip(nodes, (0.0, 2.0)):
+        n.handle(Prior(n.me, 0.0, 0, x, 0.0, 0.0, cov), 0.0)
+        n.handle(Motion(n.me, 0.05, 0.1, 0.0), 0.0)
+    return nodes[0], nodes[1]
+
+
+def _sent(out, kind):
+    return [decode(s.msg.encode()) for s in out if isinstance(s.msg, kind)]
+
+
+def test_in_real_time_two_relay_agents_that_see_each_other_at_one_stamp_answer_at_once_and_end_with_one_filter():
+    """Neither waits on the other: a Seen is answered at once with what is held. Each then holds
+    the other's inputs up to its frame, so both run the team's filter on the same inputs."""
+    a, b = _relay_pair()
+    seen_by_a = _sent(a.handle(Frame("a", 0.1, (("b", 2.0, 0.0),)), 0.0), Seen)
+    seen_by_b = _sent(b.handle(Frame("b", 0.1, (("a", 2.0, math.pi),)), 0.0), Seen)
+    assert a.busy and b.busy and len(seen_by_a) == len(seen_by_b) == 1
+    answer_of_b = _sent(b.handle(seen_by_a[0], 0.0), Answer)
+    answer_of_a = _sent(a.handle(seen_by_b[0], 0.0), Answer)
+    assert [m.corrects for m in answer_of_a + answer_of_b] == ["inputs", "inputs"]
+    a.handle(answer_of_b[0], 0.0)
+    b.handle(answer_of_a[0], 0.0)
+    assert not a.busy and not b.busy
+    assert a.holder.inputs == b.holder.inputs and len(a.holder.inputs["b"]) == 2
+    assert np.array_equal(a.holder.filter.x, b.holder.filter.x)
+    assert np.array_equal(a.holder.filter.p, b.holder.filter.p)
+    # a's detection is fused; b's waits for a's inputs past b's frame, which a next exchange brings.
+    assert (a.counters.fused, b.counters.fused) == (1, 0)
+    assert a.filter.pose != (0.0, 0.0, 0.0) and all(n.counters.rejected == 0 for n in (a, b))
+
+
+def test_relayed_inputs_that_do_not_continue_what_is_held_are_refused_and_the_agent_answers_and_goes_on():
+    a, b = _relay_pair()
+    seen = _sent(a.handle(Frame("a", 0.1, (("b", 2.0, 0.0),)), 0.0), Seen)[0]
+    robot, bound_s, rank, first, start, items = next(sec for sec in seen.relayed if sec[0] == "a")
+    gap = dataclasses.replace(seen, relayed=((robot, bound_s, rank, first + 5, start, items),))
+    answer = _sent(b.handle(gap, 0.0), Answer)
+    assert [m.corrects for m in answer] == ["inputs"] and b.counters.rejected == 1
+    assert b.log[-1][0] == "inconsistent" and "from number 5" in b.log[-1][1]
+    assert b.holder.inputs["a"] == [] and not b.busy
+    b.handle(Motion("b", 0.2, 0.1, 0.0), 0.0)  # and it goes on
+    assert b.counters.inputs == 2
+
+
+def test_a_relay_message_too_large_for_one_goes_in_parts_that_each_fit_and_give_back_the_whole():
+    from agent.relay import TimedRelay
+    from agent.relaywire import in_parts, sections_of_wire, sections_to_wire
+    from protocol.messages import MAX_MESSAGE_BYTES
+
+    log = read_log(DATASET6)
+    config = ReplayConfig(anchors="landmarks", until_s=60.0)
+    inputs = replay_inputs(log, config)
+    holder = TimedRelay("robot1", inputs.team, log.landmarks, config.control_noise(), config.measurement_noise(),
+                        config.gate_nis)
+    for item in inputs.inputs:  # as if robot1 had heard everything: a minute of five robots' inputs
+        rid = inputs.team[item.robot_index]
+        holder._add(rid, (TimedInput(item.stamp_s, item.kind, item.v_mps, item.omega_radps, item.sightings),),
+                    len(holder.inputs[rid]))
+        holder._raise(rid, holder.place(rid, item.stamp_s, item.kind))
+    whole = sections_to_wire(holder.missing_for({}))
+    parts = in_parts(whole)
+    assert len(parts) > 3
+    cov = (0.01, 0.0, 0.0, 0.0, 0.01, 0.0, 0.0, 0.0, 0.01)
+    for k, part in enumerate(parts):
+        seen = Seen("robot1", 60.0, "robot2", 2.0, 0.1, 0.0, 0.0, 0.0, cov, False, (), "relay",
+                    tuple((r, *h) for r, h in [("robot1", (60.0, 5, 10**6))]), part, k < len(parts) - 1)
+        assert len(seen.encode()) <= MAX_MESSAGE_BYTES
+    joined = sections_of_wire([sec for part in parts for sec in part], len(inputs.team))
+    for r in inputs.team:
+        assert [i for sec in joined if sec.robot == r for i in sec.inputs] == holder.inputs[r]
+    receiver = TimedRelay("robot2", inputs.team, log.landmarks, config.control_noise(),
+                          config.measurement_noise(), config.gate_nis)
+    receiver.take(joined)
+    assert receiver.inputs == holder.inputs and receiver.bound == holder.bound
+
+
+
+def _holders(team, priors, cov_diag, landmarks=None, gate_nis=1e300):
+    from agent.relay import RobotStart, TimedRelay
+
+    holders = {r: TimedRelay(r, team, landmarks or {}, ControlNoise(), MeasurementNoise(), gate_nis) for r in team}
+    for r, h in holders.items():
+        h.start(r, RobotStart(0.0, priors[r], cov_diag[r]))
+    return holders
+
+
+def _exchange(observer, target, place):
+    """What the agents' Seen and Answer do, in process; then the observer runs its filter."""
+    exchange(observer, target, place)
+    observer.settle()
+
+
+def test_two_robots_relaying_one_detection_make_the_hand_computed_joint_ekf_update():
+    """a at the origin sees b 2 m ahead and a little left. The joint 6-state EKF update,
+    written out here: h = (range, bearing of b from a), H = dh/d[a, b], K = P H^T S^-1."""
+    from agent.relay import FRAME as RELAY_FRAME
+
+    team = ("a", "b")
+    pa, pb = Pose(0.0, 0.0, 0.0), Pose(2.0, 0.5, 0.3)
+    ca, cb = (0.04, 0.0, 0.0, 0.09, 0.0, 0.01), (0.01, 0.0, 0.0, 0.04, 0.0, 0.02)
+    h = _holders(team, {"a": pa, "b": pb}, {"a": ca, "b": cb})
+    z_r, z_b = 2.1, 0.2
+    h["a"].own(TimedInput(0.0, RELAY_FRAME, 0.0, 0.0, (("b", z_r, z_b),)))
+    _exchange(h["a"], h["b"], h["a"].place("a", 0.0, RELAY_FRAME))
+    dx, dy = 2.0, 0.5
+    q = dx * dx + dy * dy
+    r = math.sqrt(q)
+    hm = np.array([[-dx / r, -dy / r, 0.0, dx / r, dy / r, 0.0],
+                   [dy / q, -dx / q, -1.0, -dy / q, dx / q, 0.0]])
+    p = np.diag([0.04, 0.09, 0.01, 0.01, 0.04, 0.02])
+    noise = MeasurementNoise()
+    big_r = np.diag(noise.variances(z_r))
+    innovation = np.array([z_r - r, math.remainder(z_b - math.atan2(dy, dx), 2 * math.pi)])
+    k = p @ hm.T @ np.linalg.inv(hm @ p @ hm.T + big_r)
+    x = np.array([*pa, *pb]) + k @ innovation
+    p_after = (np.eye(6) - k @ hm) @ p
+    for holder in h.values():  # both hold both robots' inputs: one filter
+        assert np.max(np.abs(holder.filter.x - x)) <= 1e-12
+        assert np.max(np.abs(holder.filter.p - p_after)) <= 1e-12
+    assert h["a"].outcomes()["fused"] == 1 and h["b"].outcomes()["fused"] == 0  # counted at the observer
+
+
+@st.composite
+def _meetings(draw):
+    n = 3
+    poses = [Pose(draw(st.floats(-4, 4)), draw(st.floats(-4, 4)), draw(st.floats(-3, 3))) for _ in range(n)]
+    covs = [(draw(st.floats(1e-6, 1.0)), 0.0, 0.0, draw(st.floats(1e-6, 1.0)), 0.0, draw(st.floats(1e-6, 1.0)))
+            for _ in range(n)]
+    events = draw(st.lists(st.tuples(st.integers(0, n - 1), st.integers(0, n - 1), st.floats(-0.5, 0.5),
+                                     st.floats(-1.0, 1.0), st.floats(0.2, 6.0), st.floats(-3.1, 3.1)),
+                           min_size=1, max_size=12))
+    return poses, covs, events
+
+
+@settings(max_examples=60, deadline=None)
+@given(_meetings())
+def test_the_relay_rules_joint_covariance_stays_symmetric_positive_definite(case):
+    """Any priors, controls and detections (consistent or not), any order of meetings:
+    every robot's joint covariance stays a covariance."""
+    from agent.relay import FRAME as RELAY_FRAME, MOTION as RELAY_MOTION
+
+    poses, covs, events = case
+    team = ("a", "b", "c")
+    h = _holders(team, dict(zip(team, poses)), dict(zip(team, covs)))
+    for k, (i, j, v, w, z_r, z_b) in enumerate(events):
+        t = 0.1 * (k + 1)
+        for r in team:
+            h[r].own(TimedInput(t, RELAY_MOTION, v, w, ()))
+            h[r].settle()
+        if i != j:
+            observer, target = h[team[i]], h[team[j]]
+            observer.own(TimedInput(t, RELAY_FRAME, 0.0, 0.0, ((team[j], z_r, z_b),)))
+            _exchange(observer, target, observer.place(team[i], t, RELAY_FRAME))
+        for holder in h.values():  # over the robots it has heard of (the rest are zero, unstarted)
+            held = [3 * team.index(r) + c for r in holder.filter.blocks for c in range(3)]
+            p = holder.filter.p[np.ix_(held, held)]
+            assert np.allclose(p, p.T, rtol=0.0, atol=1e-12)
+            assert np.min(np.linalg.eigvalsh(0.5 * (p + p.T))) > 0.0

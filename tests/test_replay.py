@@ -380,23 +380,26 @@ def test_the_filter_settings_of_a_scenario_are_its_noise_and_its_prior():
     assert replay.initial_cov() == pytest.approx(cov3_of(prior.cov), rel=1e-12)
 
 
-def test_a_simulated_run_written_as_a_log_replays_on_the_pairwise_rule_as_the_simulation_does(tmp_path):
+@pytest.mark.parametrize("fusion", ["pairwise", "relay"])
+def test_a_simulated_run_written_as_a_log_replays_on_a_time_stamped_rule_as_the_simulation_does(tmp_path, fusion):
     """The log carries the simulation's priors, and the filter its noise: on
-    the pairwise rule the replay's error and ANEES come within a fifth of the
-    simulation's own, seed by seed. (The replay predicts the standing robot,
-    with its process noise; the simulation does not.)"""
+    the pairwise and relay rules (which `swarm` runs on time-stamped agents)
+    the replay's error and ANEES come within a fifth of the simulation's own,
+    seed by seed. (The replay predicts the standing robot, with its process
+    noise; the simulation does not.)"""
     from simhub.export import filter_settings_of
 
-    config = ScenarioConfig(landmarks="none", fusion="pairwise", steps=600)
+    method = f"de-{fusion}"
+    config = ScenarioConfig(landmarks="none", fusion=fusion, steps=600)
     replay = ReplayConfig(anchors="none", **filter_settings_of(config))
-    for seed in range(4):
+    for seed in range(4 if fusion == "pairwise" else 2):  # the relay rule's replay reruns its filter: 20 s a seed
         scenario = simulate(config, seed)
         write_mrclam(scenario, tmp_path / f"seed{seed}")
         log = read_log(tmp_path / f"seed{seed}")
         assert [log.initial_estimates[r] for r in log.team] == [Pose(p.x_m, p.y_m, p.yaw_rad) for p in scenario.priors]
-        run = run_replay("de-pairwise", replay_inputs(log, replay), log.landmarks, replay)
+        run = run_replay(method, replay_inputs(log, replay), log.landmarks, replay)
         replayed = summarize(errors(run.states, truth_on_grid(log, run.team, run.stamps_s)))
-        simulated = summarize(errors(run_method("de-pairwise", scenario).states, truth_array(scenario)))
+        simulated = summarize(errors(run_method(method, scenario).states, truth_array(scenario)))
         for figure in ("pos_mean_err_m", "anees"):
             assert 0.8 < replayed[figure] / simulated[figure] < 1.2, (seed, figure, replayed, simulated)
 

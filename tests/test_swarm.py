@@ -243,13 +243,25 @@ def test_bad_runtime_arguments_print_one_line_and_exit_1(args):
     assert len(lines) == 1 and "error" in lines[0], r.stderr
 
 
+@pytest.mark.parametrize("fusion", ["pairwise", "relay"])
 @pytest.mark.parametrize("args", [["agent", "--id", "r1"], ["collect", "--out", "runs/not-written"]])
-def test_the_simulated_swarms_stepped_agents_refuse_the_pairwise_rule_in_one_line(args):
-    """The pairwise rule runs on time-stamped agents (swarm, --source, --anchors) and in process."""
-    r = subprocess.run([*SWARMLOC, *args, "--fusion", "pairwise"], capture_output=True, text=True, timeout=30)
+def test_the_simulated_swarms_stepped_agents_refuse_the_time_stamped_rules_in_one_line(args, fusion):
+    """The pairwise and relay rules run on time-stamped agents (swarm, --source, --anchors) and in process."""
+    r = subprocess.run([*SWARMLOC, *args, "--fusion", fusion], capture_output=True, text=True, timeout=30)
     assert r.returncode == 1, r.stderr
     lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and "--fusion pairwise" in lines[0] and "time-stamped agents" in lines[0], r.stderr
+    assert len(lines) == 1 and f"--fusion {fusion}" in lines[0] and "time-stamped agents" in lines[0], r.stderr
+
+
+@pytest.mark.parametrize("args", [["agent", "--id", "r1", "--anchors", "stationary"],
+                                  ["swarm", "--source", "mrclam:logs/none", "--anchors", "schedule"]])
+def test_the_relay_rule_under_a_standing_anchor_policy_is_refused_in_one_line(args, tmp_path):
+    """The centralized filter the relay rule runs has no standing anchors: landmarks, or none."""
+    r = subprocess.run([*SWARMLOC, *args, "--fusion", "relay", "--out", str(tmp_path / "run")] if args[0] == "swarm"
+                       else [*SWARMLOC, *args, "--fusion", "relay"], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 1, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no standing anchors" in lines[0] and args[-1] in lines[0], r.stderr
 
 
 @pytest.mark.parametrize("flag, named", [(["--tap"], "--tap"), (["--restart"], "--restart"),

@@ -12,6 +12,7 @@ import pytest
 
 from agent.node import ESTIMATE, READY, REPLY, REQUEST
 from agent.timed import DUTY
+from agent.process import timed_node
 from agent.timed import LandmarkPosition, TimedAgentNode, TimedSettings
 from agent.models import Pose, cov3_of, rowmajor_of
 from protocol.messages import Answer, Estimate, Frame, Motion, Prior, Seen, Through, decode
@@ -58,18 +59,21 @@ class Bus:
         self.take(rid, self.nodes[rid].handle(msg, 0.0))
 
     def pump(self):
+        """Deliver in a random order, but each sender's messages to one receiver in the order
+        they were sent, as a reliable Zenoh publisher does (the parts of a message stay in order)."""
         while self.queue:
             k = self.rng.randrange(len(self.queue)) if self.rng else 0
-            self.queue.rotate(-k)
-            to, msg = self.queue.popleft()
-            self.queue.rotate(k)
+            to, msg = self.queue[k]
+            k = next(j for j, (t, m) in enumerate(self.queue) if t == to and m.sender == msg.sender)
+            to, msg = self.queue[k]
+            del self.queue[k]
             self.give(to, msg)
 
 
 def start(log, config, inputs, **kw):
     team = tuple(inputs.starts)
     landmarks = {k: tuple(v) for k, v in log.landmarks.items()}
-    nodes = {r: TimedAgentNode(settings_for(r, team, config, landmarks, **kw)) for r in team}
+    nodes = {r: timed_node(settings_for(r, team, config, landmarks, **kw)) for r in team}
     bus = Bus(nodes)
     for r, s in inputs.starts.items():
         for other in team:

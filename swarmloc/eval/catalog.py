@@ -39,7 +39,8 @@ METHODS: dict[str, Method] = {
     "de-pairwise-ordered": Method("DE-PW ordered", "the pairwise rule, fusing only what the near-to-far order allows "
                                   "(in process only)", "run_de_pairwise_ordered"),
     "de-relay": Method("DE-RL", "each robot runs the centralized filter on the inputs it holds, which a detection's "
-                       "pair exchange (Leung et al. 2010; in process only)", "run_de_relay"),
+                       "pair exchange (Leung et al. 2010; in process, and on time-stamped agents with --fusion relay)",
+                       "run_de_relay"),
     "c-ekf": Method("C-EKF", "a centralized joint EKF, the accuracy reference", "run_c_ekf"),
 }
 # What 'all' runs: these, and the decentralized method of the chosen rule.

@@ -36,7 +36,7 @@ from agent.filter import RobotFilter
 from agent.fusion import PAIRWISE
 from agent.pairwise import pair_fuse
 from agent.models import Cov3, Pose, cov3_of
-from agent.relay import MOTION, RobotStart, TimedInput, TimedRelay
+from agent.relay import MOTION, Exchange, RobotStart, TimedInput, TimedRelay, exchange
 from agent.timedjoint import SKIPPED, TimedJoint, landmark_cov
 from agent.timeline import TimedFilter
 from simhub.mrclam import Landmark
@@ -183,9 +183,12 @@ class _Relay:
     robot whose agent has not started by the detection's stamp.
     """
 
-    def __init__(self, inputs: ReplayInputs, landmarks: dict[str, Landmark], config: ReplayConfig) -> None:
+    def __init__(self, inputs: ReplayInputs, landmarks: dict[str, Landmark], config: ReplayConfig,
+                 on_exchange: Callable[[Exchange], None] | None = None) -> None:
         self.team = inputs.team
+        self.on_exchange = on_exchange
         self.starts = inputs.starts  # a robot that never starts has no inputs and no agent: no one holds it
+        landmarks = landmarks if config.anchors == "landmarks" else {}  # as the agents take them
         self.holders = {r: TimedRelay(r, self.team, landmarks, config.control_noise(), config.measurement_noise(),
                                       config.gate_nis) for r in self.starts}
         for r, h in self.holders.items():
@@ -204,16 +207,9 @@ class _Relay:
         for target in dict.fromkeys(s[0] for s in sightings):
             if target not in self.holders or target == robot or self.starts[target].stamp_s > stamp_s:
                 continue  # a landmark, or a robot whose agent has not started: nothing to exchange
-            t = self.holders[target]
-            t.reach(place)
-            held = h.holdings()
-            seen = h.missing_for(h.known[target])
-            t.take(seen)
-            answer = t.missing_for(held)
-            t.learned(robot, t.holdings())
-            t.settle()
-            h.take(answer)
-            h.learned(target, h.holdings())
+            sent = exchange(h, self.holders[target], place)
+            if self.on_exchange is not None:
+                self.on_exchange(sent)
         h.settle()
 
     def belief_at(self, robot: str, stamp_s: float) -> tuple[Pose, Cov3] | None:
@@ -238,8 +234,10 @@ def sample_stamps_s(inputs: ReplayInputs, period_s: float) -> np.ndarray:
 
 
 def run_replay(method: str, inputs: ReplayInputs, landmarks: dict[str, Landmark], config: ReplayConfig,
-               on_progress: Callable[[float], None] | None = None) -> ReplayRun:
-    """Run one method over the inputs; sample every robot on the grid."""
+               on_progress: Callable[[float], None] | None = None,
+               on_exchange: Callable[[Exchange], None] | None = None) -> ReplayRun:
+    """Run one method over the inputs; sample every robot on the grid. ``on_exchange``: under
+    de-relay, told what each detection's pair sent."""
     if method not in LOG_METHODS:
         raise ReplayError(f"method {method!r} does not run on a log; choose from {', '.join(LOG_METHODS)}")
     team = inputs.team
@@ -247,7 +245,7 @@ def run_replay(method: str, inputs: ReplayInputs, landmarks: dict[str, Landmark]
     if method == "c-ekf":
         estimator: TimedJoint | _Relay | _PerRobot = _joint(inputs, landmarks, config)
     elif method == "de-relay":
-        estimator = _Relay(inputs, landmarks, config)
+        estimator = _Relay(inputs, landmarks, config, on_exchange)
     else:
         estimator = _PerRobot(method, inputs, landmarks, config, counts)
     stamps = sample_stamps_s(inputs, config.sample_period_s)

@@ -265,7 +265,7 @@ class LogSwarmRun:
                   for k in ("inputs", "frames", "fused", "gated", "degenerate", "corrected_target",
                             "corrected_by_teammates", "corrected_late", "skipped_rule", "refused_exchanging",
                             "factors_disagreed", "skipped", "skipped_timeout", "too_old", "rejected", "stale",
-                            "inter_agent_messages_out", "inter_agent_bytes_out")}
+                            "inter_agent_messages_out", "inter_agent_bytes_out", "relay_parts_out")}
         simhub = read_json(self.out / "simhub.json") or {}
         real = self.req.real_log
         summary = {

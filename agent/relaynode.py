@@ -1,0 +1,244 @@
+"""The time-stamped agent under the relay rule (``--fusion relay``): it moves inputs, not beliefs.
+
+Each agent keeps the team's joint filter (``agent.relay.TimedRelay``) on the
+inputs it holds: all of its own, and of each teammate those up to where it
+last heard of it, directly or along a chain of meetings. Its estimate is its
+own block of that filter.
+
+A frame that sees teammate j sends j a Seen with what this agent holds of
+every robot (``held``) and the inputs it holds past what it last learned j
+holds (``relayed``); j takes them, answers with what the Seen says this
+agent lacks (corrects ``inputs``), and runs its filter on. Once every
+teammate of the frame has answered, this agent runs its own. Two messages
+per detection; one that would pass the protocol's limit goes in parts
+(``more``). Nothing else is sent, and no robot hears every update.
+
+In lockstep (``clocked_by_through``) a Seen is answered once every input of
+this agent before the detection is taken, as under the other rules: the
+agent's bound of its own inputs moves to the detection's place, and the
+exchange is the in-process replay's (``swarmloc.eval.replay``, de-relay),
+estimate for estimate. Otherwise a Seen is answered at once with what is
+held: the relay rule has no belief to wait for, and what the agent's inputs
+bring later goes with its next exchange.
+"""
+
+from __future__ import annotations
+
+import math
+
+from agent.models import Pose, cov3_of, rowmajor_of
+from agent.node import REPLY, REQUEST, Send
+from agent.relay import FRAME, MOTION, RelayError, RobotStart, TimedInput, TimedRelay
+from agent.relaywire import held_of_wire, held_to_wire, in_parts, sections_of_wire, sections_to_wire
+from agent.timed import TimedAgentNode, TimedSettings
+from agent.fusion import RELAY, names_another_rule
+from protocol import rejections as rj
+from protocol.messages import Answer, Frame, Motion, Prior, RelayedSection, Seen
+
+# The most relayed inputs held in parts of messages not yet complete: beyond it, the oldest are dropped.
+MAX_PARTS_INPUTS = 1_000_000
+
+
+class RelayAgentNode(TimedAgentNode):
+    def __init__(self, settings: TimedSettings) -> None:
+        if settings.fusion != RELAY:
+            raise ValueError(f"a relay agent runs the relay rule, not {settings.fusion!r}")
+        super().__init__(settings)
+        self._observer_rule = False
+        self.holder: TimedRelay | None = None
+        # Parts of a Seen or an Answer not yet complete, by (sender, kind, stamp); and Seens complete,
+        # waiting to be answered, with their sections.
+        self._parts: dict[tuple[str, str, float], list[RelayedSection]] = {}
+        self._complete: dict[tuple[str, float], tuple[RelayedSection, ...]] = {}
+
+    # --- our inputs ----------------------------------------------------------------------
+
+    def _on_prior(self, msg: Prior, now_s: float) -> list[Send]:
+        if msg.sender != self.me:
+            return self._reject(rj.MISADDRESSED, f"prior of {msg.sender!r} sent to {self.me!r}")
+        if self.holder is None:
+            s = self.settings
+            landmarks = s.landmarks if s.anchors == "landmarks" else {}
+            self.holder = TimedRelay(self.me, s.team, landmarks, s.control_noise, s.measurement_noise, s.gate_nis)
+            self.holder.start(self.me, RobotStart(msg.stamp_s, Pose(msg.x_m, msg.y_m, msg.yaw_rad), cov3_of(msg.cov)))
+            self._refresh()
+            self._next_sample = math.floor(msg.stamp_s / s.sample_period_s)
+        out = self._ready_message() if self.ready else []
+        return out + self._continue(now_s)
+
+    def _refresh(self) -> None:
+        """Our filter is our block of the joint filter, which a rerun replaces."""
+        assert self.holder is not None
+        self.filter = self.holder.filter.blocks[self.me]
+
+    def _settle(self) -> None:
+        h = self.holder
+        assert h is not None
+        h.settle()
+        self._refresh()
+        outcomes = h.outcomes()
+        c = self.counters
+        c.fused, c.gated, c.degenerate = outcomes["fused"], outcomes["gated"], outcomes["degenerate"]
+
+    def _take_motion(self, msg: Motion) -> None:
+        assert self.holder is not None
+        self.holder.own(TimedInput(msg.stamp_s, MOTION, msg.v_mps, msg.omega_radps, ()))
+        self._settle()
+
+    def _take_frame(self, msg: Frame) -> None:
+        assert self.holder is not None
+        self.holder.own(TimedInput(msg.stamp_s, FRAME, 0.0, 0.0, msg.detections))
+
+    def _work_on_frame(self, now_s: float) -> list[Send]:
+        w = self._work
+        assert w is not None and self.holder is not None
+        if w.waiting_for is not None:
+            return []
+        t = w.frame.stamp_s
+        while w.next_index < len(w.frame.detections):
+            target, range_m, bearing_rad = w.frame.detections[w.next_index]
+            w.next_index += 1
+            if target in self.settings.landmarks:
+                continue  # the joint filter takes it
+            if target not in self.team_set:
+                self.counters.unknown_targets += 1
+                continue
+            if target in w.asked:
+                continue  # one exchange with a teammate per frame brings all there is
+            if target in self._lost:
+                self.counters.skipped_lost += 1
+                continue
+            w.asked.add(target)
+            w.waiting_for = target
+            timeout = self.settings.reply_timeout_s
+            w.deadline_s = None if timeout is None else now_s + timeout
+            return self._send_seen(target, t, range_m, bearing_rad)
+        self._work = None
+        self._settle()
+        return [self._estimate(t)]
+
+    def _send_seen(self, target: str, stamp_s: float, range_m: float, bearing_rad: float) -> list[Send]:
+        """Our Seen of ``target``, in parts if need be: what we hold, and what it may lack."""
+        h = self.holder
+        assert h is not None and self.filter is not None
+        pose, cov = self.filter.belief_at(stamp_s) or (self.filter.pose, self.filter.cov)
+        held = held_to_wire(h.holdings())
+        parts = in_parts(sections_to_wire(h.missing_for(h.known[target])))
+        self.counters.relay_parts_out += len(parts) - 1
+        return [Send(REQUEST, target, Seen(self.me, stamp_s, target, range_m, bearing_rad, pose.x_m, pose.y_m,
+                                           pose.yaw_rad, rowmajor_of(cov), False, (), RELAY, held, part,
+                                           k < len(parts) - 1))
+                for k, part in enumerate(parts)]
+
+    def _on_answer(self, msg: Answer, now_s: float) -> list[Send]:
+        if msg.target != self.me:
+            return self._reject(rj.MISADDRESSED, f"answer for {msg.target!r} sent to {self.me!r}")
+        w = self._work
+        if w is None or w.waiting_for != msg.sender or msg.stamp_s != w.frame.stamp_s:
+            self._parts.pop((msg.sender, msg.KIND, msg.stamp_s), None)
+            self.counters.stale += 1
+            self.log.append((rj.UNSOLICITED, f"answer from {msg.sender!r} for {msg.stamp_s:.3f} s answers no "
+                                             "detection we wait for"))
+            return []
+        sections = self._gather(msg.sender, msg.KIND, msg.stamp_s, msg.relayed, msg.more)
+        if sections is None:
+            return []
+        h = self.holder
+        assert h is not None
+        if names_another_rule(msg.rule, RELAY) or msg.corrects not in ("inputs", "none"):
+            self._other_rule(msg.sender, msg.rule)
+        elif msg.corrects == "none":
+            self.counters.skipped_not_started += 1
+        else:
+            try:
+                h.take(sections_of_wire(sections, len(self.settings.team)))
+            except RelayError as exc:
+                self._reject(rj.INCONSISTENT, f"the inputs {msg.sender!r} relayed: {exc}")
+            h.learned(msg.sender, h.holdings())
+        w.waiting_for = None
+        w.deadline_s = None
+        return self._continue(now_s)
+
+    def _gather(self, sender: str, kind: str, stamp_s: float, relayed: tuple[RelayedSection, ...],
+                more: bool) -> tuple[RelayedSection, ...] | None:
+        """A message's sections once its last part has come; None while more are to come."""
+        key = (sender, kind, stamp_s)
+        if more:
+            self._parts.setdefault(key, []).extend(relayed)
+            while sum(len(sec[5]) for parts in self._parts.values() for sec in parts) > MAX_PARTS_INPUTS:
+                dropped = next(iter(self._parts))
+                del self._parts[dropped]
+                self.counters.dropped_inputs += 1
+                self.log.append((rj.BUFFER_FULL, f"the parts of a {dropped[1]} from {dropped[0]!r} at "
+                                                 f"{dropped[2]:.3f} s: over {MAX_PARTS_INPUTS} inputs wait in parts"))
+            return None
+        return (*self._parts.pop(key, ()), *relayed)
+
+    # --- teammates' detections of us -----------------------------------------------------
+
+    def _on_seen(self, msg: Seen, now_s: float) -> list[Send]:
+        if msg.target != self.me:
+            return self._reject(rj.MISADDRESSED, f"seen of {msg.target!r} sent to {self.me!r}")
+        if msg.sender not in self.team_set:
+            return self._reject(rj.UNKNOWN_SENDER, f"seen from unknown robot {msg.sender!r}")
+        if self._too_far(msg):
+            return []
+        sections = self._gather(msg.sender, msg.KIND, msg.stamp_s, msg.relayed, msg.more)
+        if sections is None:
+            return []
+        if names_another_rule(msg.rule, RELAY) or msg.rule != RELAY:
+            self._other_rule(msg.sender, msg.rule, observer=False)
+            return [self._answer_none(msg)]
+        if self._a_repeat(msg):
+            self._reject(rj.DUPLICATE, f"the same Seen from {msg.sender!r} at {msg.stamp_s:.3f} s twice")
+            return [self._answer_none(msg)]
+        self._complete[(msg.sender, msg.stamp_s)] = sections
+        if not self._may_answer(msg):
+            if len(self._requests) >= len(self.settings.team) * 64:
+                self.counters.dropped_inputs += 1
+                del self._complete[(msg.sender, msg.stamp_s)]
+                return [self._answer_none(msg)]
+            self._requests.append(msg)
+            return []
+        return self._answer(msg)
+
+    def peer_lost(self, robot_id: str, now_s: float) -> list[Send]:
+        self._complete = {k: v for k, v in self._complete.items() if k[0] != robot_id}
+        self._parts = {k: v for k, v in self._parts.items() if k[0] != robot_id}
+        return super().peer_lost(robot_id, now_s)
+
+    def _may_answer(self, req: Seen) -> bool:
+        """In lockstep, once every input of ours before the detection is taken; otherwise at once."""
+        if self.holder is None:
+            return False
+        return super()._may_answer(req) if self.settings.clocked_by_through else True
+
+    def _answer(self, req: Seen) -> list[Send]:
+        h = self.holder
+        assert h is not None and self.filter is not None
+        sections = self._complete.pop((req.sender, req.stamp_s), ())
+        if req.stamp_s < h.starts[self.me].stamp_s:
+            return [self._answer_none(req)]  # before we started: the observer counts it
+        out: list[Send] = []
+        if self._work is None and req.stamp_s >= self.filter.stamp_s:
+            out += self._samples_before(req.stamp_s)  # our beliefs before the stamp are final
+        if self.settings.clocked_by_through:
+            h.reach(h.place(req.sender, req.stamp_s, FRAME))
+        try:
+            h.take(sections_of_wire(sections, len(self.settings.team)))
+        except RelayError as exc:
+            self._reject(rj.INCONSISTENT, f"the inputs {req.sender!r} relayed: {exc}")
+        back = h.missing_for(held_of_wire(req.held))
+        h.learned(req.sender, h.holdings())
+        self._settle()
+        self.counters.corrected_by_teammates += 1
+        pose, cov = self.filter.pose, self.filter.cov
+        parts = in_parts(sections_to_wire(back))
+        self.counters.relay_parts_out += len(parts) - 1
+        out += [Send(REPLY, req.sender, Answer(self.me, req.stamp_s, req.sender, "inputs", "none", pose.x_m, pose.y_m,
+                                               pose.yaw_rad, rowmajor_of(cov), (), (), RELAY, part,
+                                               k < len(parts) - 1))
+                for k, part in enumerate(parts)]
+        if self._work is None:
+            out.append(self._estimate(self.filter.stamp_s))
+        return out
