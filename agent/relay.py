@@ -245,16 +245,21 @@ def exchange(observer: TimedRelay, target: TimedRelay, place: Place) -> Exchange
     """A detection at ``place`` in process, as the agents make it: the target, which has
     every input of its own before the detection, takes the observer's Seen (its holdings, and
     what it holds past what it last learned the target holds) and answers with what the
-    observer lacks; each then runs its filter on."""
+    observer lacks, and its holdings; each then runs its filter on.
+
+    Each learns only what it knows the other holds: the observer, the target's holdings
+    as answered; the target, the observer's as the Seen gave them (it cannot know that
+    its Answer arrives)."""
     target.reach(place)
     held = observer.holdings()
     seen = observer.missing_for(observer.known[target.me])
     target.take(seen)
     answer = target.missing_for(held)
-    target.learned(observer.me, target.holdings())
+    target.learned(observer.me, held)
+    answered = target.holdings()
     target.settle()
     observer.take(answer)
-    observer.learned(target.me, observer.holdings())
+    observer.learned(target.me, answered)
     return Exchange(observer.me, target.me, place, held, seen, answer)
 
 
@@ -370,18 +375,34 @@ class TimedRelay:
         old = self.bound[robot]
         if bound <= old:
             return
-        if _upto(old) < self._applied:  # detections of it between the two bounds may now be taken
-            self._valid = min(self._valid, _upto(old))
         self.bound[robot] = bound
+        if _upto(old) < self._applied and self._sighted(robot, old, bound):
+            self._valid = min(self._valid, _upto(old))  # a detection of it run before may now be taken
+
+    def _sighted(self, robot: str, after: Place, upto: Place) -> bool:
+        """Whether a frame held at a place in (after, upto] detects ``robot``."""
+        for r, places in self._places.items():
+            if r == robot:
+                continue
+            items = self.inputs[r]
+            for k in range(bisect_right(places, after), bisect_right(places, upto)):
+                if items[k].kind == FRAME and any(s[0] == robot for s in items[k].sightings):
+                    return True
+        return False
 
     def settle(self) -> None:
-        """Run the filter over every input held: from the last state still valid, on."""
+        """Run the filter over every input held up to this robot's own bound (its clock: a
+        teammate's inputs past it wait until its own reach them, as the centralized filter would
+        take them), from the last state still valid, on."""
         if self._valid < self._applied:
             while self._snapshots[-1][0] > self._valid:
                 self._snapshots.pop()
             self._applied, kept = self._snapshots[-1]
             self.filter = copy.deepcopy(kept)
+        limit = _upto(self.bound[self.me])
         for key, robot, item in heapq.merge(*(self._after(r, self._applied) for r in self.team)):
+            if key > limit:
+                break
             self._apply(robot, item, key)
         self._valid = _LAST
         final = _upto(min(self.bound.values()))

@@ -133,31 +133,42 @@ class RelayAgentNode(TimedAgentNode):
     def _on_answer(self, msg: Answer, now_s: float) -> list[Send]:
         if msg.target != self.me:
             return self._reject(rj.MISADDRESSED, f"answer for {msg.target!r} sent to {self.me!r}")
-        w = self._work
-        if w is None or w.waiting_for != msg.sender or msg.stamp_s != w.frame.stamp_s:
-            self._parts.pop((msg.sender, msg.KIND, msg.stamp_s), None)
-            self.counters.stale += 1
-            self.log.append((rj.UNSOLICITED, f"answer from {msg.sender!r} for {msg.stamp_s:.3f} s answers no "
-                                             "detection we wait for"))
-            return []
         sections = self._gather(msg.sender, msg.KIND, msg.stamp_s, msg.relayed, msg.more)
         if sections is None:
             return []
-        h = self.holder
-        assert h is not None
-        if names_another_rule(msg.rule, RELAY) or msg.corrects not in ("inputs", "none"):
+        w = self._work
+        awaited = w is not None and w.waiting_for == msg.sender and msg.stamp_s == w.frame.stamp_s
+        ours = not names_another_rule(msg.rule, RELAY) and msg.corrects in ("inputs", "none")
+        if ours and msg.corrects == "inputs":
+            self._take_answer(msg, sections)
+        if not awaited:
+            # After our deadline (or never asked for): inputs are inputs, and they are taken all the same.
+            self.counters.stale += 1
+            if ours and msg.corrects == "inputs":
+                if w is None:
+                    self._settle()
+            else:
+                self.log.append((rj.UNSOLICITED, f"answer from {msg.sender!r} for {msg.stamp_s:.3f} s answers no "
+                                                 "detection we wait for"))
+            return []
+        assert w is not None
+        if not ours:
             self._other_rule(msg.sender, msg.rule)
         elif msg.corrects == "none":
             self.counters.skipped_not_started += 1
-        else:
-            try:
-                h.take(sections_of_wire(sections, len(self.settings.team)))
-            except RelayError as exc:
-                self._reject(rj.INCONSISTENT, f"the inputs {msg.sender!r} relayed: {exc}")
-            h.learned(msg.sender, h.holdings())
         w.waiting_for = None
         w.deadline_s = None
         return self._continue(now_s)
+
+    def _take_answer(self, msg: Answer, sections: tuple[RelayedSection, ...]) -> None:
+        h = self.holder
+        assert h is not None
+        try:
+            h.take(sections_of_wire(sections, len(self.settings.team)))
+        except RelayError as exc:
+            self._reject(rj.INCONSISTENT, f"the inputs {msg.sender!r} relayed: {exc}")
+            return
+        h.learned(msg.sender, held_of_wire(msg.held))
 
     def _gather(self, sender: str, kind: str, stamp_s: float, relayed: tuple[RelayedSection, ...],
                 more: bool) -> tuple[RelayedSection, ...] | None:
@@ -228,8 +239,12 @@ class RelayAgentNode(TimedAgentNode):
             h.take(sections_of_wire(sections, len(self.settings.team)))
         except RelayError as exc:
             self._reject(rj.INCONSISTENT, f"the inputs {req.sender!r} relayed: {exc}")
-        back = h.missing_for(held_of_wire(req.held))
-        h.learned(req.sender, h.holdings())
+            self._settle()  # what came before the gap is taken
+            return out + [self._answer_none(req)]
+        observer_held = held_of_wire(req.held)
+        back = h.missing_for(observer_held)
+        h.learned(req.sender, observer_held)  # what we know it holds: our Answer may not arrive
+        held = held_to_wire(h.holdings())
         self._settle()
         self.counters.corrected_by_teammates += 1
         pose, cov = self.filter.pose, self.filter.cov
@@ -237,7 +252,7 @@ class RelayAgentNode(TimedAgentNode):
         self.counters.relay_parts_out += len(parts) - 1
         out += [Send(REPLY, req.sender, Answer(self.me, req.stamp_s, req.sender, "inputs", "none", pose.x_m, pose.y_m,
                                                pose.yaw_rad, rowmajor_of(cov), (), (), RELAY, part,
-                                               k < len(parts) - 1))
+                                               k < len(parts) - 1, held))
                 for k, part in enumerate(parts)]
         if self._work is None:
             out.append(self._estimate(self.filter.stamp_s))

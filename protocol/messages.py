@@ -728,8 +728,9 @@ class Answer(Message):
     ``rule``: the sender's fusion rule, as in Belief. Since 1.7.
 
     ``inputs`` (since 1.8), the relay rule's: ``relayed`` carries what the
-    sender holds of robots' inputs that the observer's Seen said it lacks;
-    each side runs its own filter on what it then holds. The belief given is
+    sender holds of robots' inputs that the observer's Seen said it lacks,
+    and ``held`` what the sender holds, the Seen's inputs taken; each side
+    runs its own filter on what it then holds. The belief given is
     the sender's; ``outcome`` is ``none``. An Answer too large for one
     message goes in parts, as a Seen does (``more``).
     """
@@ -747,9 +748,10 @@ class Answer(Message):
     rule: RuleName = ""
     relayed: Relayed = ()
     more: Flag = False
+    held: Holdings = ()
 
     def check(self) -> None:
-        if (self.relayed or self.more) and self.corrects != "inputs":
+        if (self.relayed or self.more or self.held) and self.corrects != "inputs":
             raise ProtocolError(f"relayed inputs go with corrects 'inputs', not {self.corrects!r}")
         _relayed_under_its_rule(self.corrects == "inputs", self.rule)
         if self.shared and self.corrects != "observer":

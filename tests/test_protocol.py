@@ -142,7 +142,7 @@ def test_the_pairwise_rules_factor_goes_with_seen_and_a_joint_answer_and_is_left
     given = Answer("robot2", 12.5, "robot1", "observer", "none", 1.0, 0.5, -0.2, COV, shared=(0.1,) * 6)
     assert decode(seen.encode()) == seen and decode(both.encode()) == both and decode(given.encode()) == given
     assert layout(Seen).optional == {"factor", "rule", "held", "relayed", "more"}
-    assert layout(Answer).optional == {"factor", "shared", "rule", "relayed", "more"}
+    assert layout(Answer).optional == {"factor", "shared", "rule", "relayed", "more", "held"}
     plain = Seen("robot1", 12.5, "robot2", 2.5, -3.1, 1.5, -2.0, 0.3, COV, False)
     assert "factor" not in plain.to_map()  # the paper's rule sends the bytes of 1.5
     old = {k: v for k, v in _map(plain).items()} | {"v": [1, 5]}
@@ -165,13 +165,14 @@ def test_the_relay_rules_inputs_go_with_a_relay_seen_and_an_inputs_answer_and_ba
     seen = Seen("robot1", 12.5, "robot2", 2.5, -3.1, 1.5, -2.0, 0.3, COV, False, (), "relay",
                 (("robot1", 12.5, 5, 7), ("robot2", 12.0, 6, 4)), (SECTION,), True)
     answer = Answer("robot2", 12.5, "robot1", "inputs", "none", 1.0, 0.5, -0.2, COV, rule="relay",
-                    relayed=(SECTION,))
+                    relayed=(SECTION,), held=(("robot2", 12.5, 1, 3),))
     assert decode(seen.encode()) == seen and decode(answer.encode()) == answer
     plain = Seen("robot1", 12.5, "robot2", 2.5, -3.1, 1.5, -2.0, 0.3, COV, False)
     assert not {"held", "relayed", "more"} & set(plain.to_map())  # the other rules send the bytes of 1.7
     section = list(SECTION)
     for data, why in (({**_map(seen), "rule": "ekf"}, "relayed inputs go with the relay rule"),
                       ({**_map(answer), "corrects": "observer"}, "relayed inputs go with corrects 'inputs'"),
+                      ({**_map(answer), "corrects": "none", "relayed": []}, "relayed inputs go with corrects"),
                       ({**_map(answer), "rule": "pairwise"}, "relayed inputs go with the relay rule"),
                       ({**_map(seen), "held": [["robot1", 12.5, 5]]}, r"held\[0\] must be"),
                       ({**_map(seen), "held": [["robot1", 12.5, -1, 3]]}, "bound_rank must be >= 0"),

@@ -262,13 +262,13 @@ def test_in_real_time_two_relay_agents_that_see_each_other_at_one_stamp_answer_a
     assert a.filter.pose != (0.0, 0.0, 0.0) and all(n.counters.rejected == 0 for n in (a, b))
 
 
-def test_relayed_inputs_that_do_not_continue_what_is_held_are_refused_and_the_agent_answers_and_goes_on():
+def test_relayed_inputs_that_do_not_continue_what_is_held_are_refused_answered_none_and_the_agent_goes_on():
     a, b = _relay_pair()
     seen = _sent(a.handle(Frame("a", 0.1, (("b", 2.0, 0.0),)), 0.0), Seen)[0]
     robot, bound_s, rank, first, start, items = next(sec for sec in seen.relayed if sec[0] == "a")
     gap = dataclasses.replace(seen, relayed=((robot, bound_s, rank, first + 5, start, items),))
     answer = _sent(b.handle(gap, 0.0), Answer)
-    assert [m.corrects for m in answer] == ["inputs"] and b.counters.rejected == 1
+    assert [m.corrects for m in answer] == ["none"] and b.counters.rejected == 1
     assert b.log[-1][0] == "inconsistent" and "from number 5" in b.log[-1][1]
     assert b.holder.inputs["a"] == [] and not b.busy
     b.handle(Motion("b", 0.2, 0.1, 0.0), 0.0)  # and it goes on
@@ -389,3 +389,17 @@ def test_the_relay_rules_joint_covariance_stays_symmetric_positive_definite(case
             p = holder.filter.p[np.ix_(held, held)]
             assert np.allclose(p, p.T, rtol=0.0, atol=1e-12)
             assert np.min(np.linalg.eigvalsh(0.5 * (p + p.T))) > 0.0
+
+
+def test_an_answer_after_the_deadline_still_brings_its_inputs_and_each_side_learns_only_what_it_knows():
+    a, b = _relay_pair(reply_timeout_s=1.0)
+    seen = _sent(a.handle(Frame("a", 0.1, (("b", 2.0, 0.0),)), 0.0), Seen)[0]
+    a.tick(1.5)  # the deadline passes: a goes on without b
+    assert not a.busy and a.counters.skipped_timeout == 1 and a.holder.inputs["b"] == []
+    answer = _sent(b.handle(seen, 1.6), Answer)[0]
+    assert dict((r, n) for r, _, _, n in answer.held) == {"a": 2, "b": 1}  # b holds a's prior motion and frame
+    a.handle(answer, 1.7)
+    assert a.counters.stale == 1 and a.counters.rejected == 0 and a.log == []
+    assert a.holder.inputs["b"] == b.holder.inputs["b"] and a.holder.known["b"]["b"].count == 1
+    # b cannot know its Answer arrived: it holds a's inputs, and knows a holds nothing of its own.
+    assert b.holder.known["a"]["b"].count == 0 and b.holder.known["a"]["a"].count == 2
