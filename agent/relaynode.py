@@ -188,11 +188,7 @@ class RelayAgentNode(TimedAgentNode):
     # --- teammates' detections of us -----------------------------------------------------
 
     def _on_seen(self, msg: Seen, now_s: float) -> list[Send]:
-        if msg.target != self.me:
-            return self._reject(rj.MISADDRESSED, f"seen of {msg.target!r} sent to {self.me!r}")
-        if msg.sender not in self.team_set:
-            return self._reject(rj.UNKNOWN_SENDER, f"seen from unknown robot {msg.sender!r}")
-        if self._too_far(msg):
+        if self._not_ours(msg):
             return []
         sections = self._gather(msg.sender, msg.KIND, msg.stamp_s, msg.relayed, msg.more)
         if sections is None:

@@ -606,12 +606,18 @@ class TimedAgentNode:
 
     # --- teammates' detections of us -----------------------------------------------------------
 
-    def _on_seen(self, msg: Seen, now_s: float) -> list[Send]:
+    def _not_ours(self, msg: Seen) -> bool:
+        """A Seen not for us, from no teammate, or stamped too far ahead: refused (said and counted)."""
         if msg.target != self.me:
-            return self._reject(rj.MISADDRESSED, f"seen of {msg.target!r} sent to {self.me!r}")
-        if msg.sender not in self.team_set:
-            return self._reject(rj.UNKNOWN_SENDER, f"seen from unknown robot {msg.sender!r}")
-        if self._too_far(msg):
+            self._reject(rj.MISADDRESSED, f"seen of {msg.target!r} sent to {self.me!r}")
+        elif msg.sender not in self.team_set:
+            self._reject(rj.UNKNOWN_SENDER, f"seen from unknown robot {msg.sender!r}")
+        else:
+            return self._too_far(msg)
+        return True
+
+    def _on_seen(self, msg: Seen, now_s: float) -> list[Send]:
+        if self._not_ours(msg):
             return []
         if names_another_rule(msg.rule, self.settings.fusion):  # said at once: nothing to wait for
             self._other_rule(msg.sender, msg.rule, observer=False)
