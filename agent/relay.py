@@ -236,7 +236,8 @@ class Exchange(NamedTuple):
     observer: str
     target: str
     place: Place
-    held: dict[str, Holding]
+    held: dict[str, Holding]  # the observer's, in its Seen
+    answered: dict[str, Holding]  # the target's, in its Answer
     seen: tuple[Section, ...]
     answer: tuple[Section, ...]
 
@@ -252,15 +253,15 @@ def exchange(observer: TimedRelay, target: TimedRelay, place: Place) -> Exchange
     its Answer arrives)."""
     target.reach(place)
     held = observer.holdings()
-    seen = observer.missing_for(observer.known[target.me])
+    seen = observer.missing_for(observer.known[target.me], target.me)
     target.take(seen)
-    answer = target.missing_for(held)
+    answer = target.missing_for(held, observer.me)
     target.learned(observer.me, held)
     answered = target.holdings()
     target.settle()
     observer.take(answer)
     observer.learned(target.me, answered)
-    return Exchange(observer.me, target.me, place, held, seen, answer)
+    return Exchange(observer.me, target.me, place, held, answered, seen, answer)
 
 
 class TimedRelay:
@@ -320,29 +321,55 @@ class TimedRelay:
         """Every input of this robot before ``place`` has been taken: its bound moves there."""
         self._raise(self.me, place)
 
-    def missing_for(self, held: Mapping[str, Holding]) -> tuple[Section, ...]:
-        """What this robot holds past ``held``, robot by robot."""
+    def missing_for(self, held: Mapping[str, Holding], receiver: str | None = None) -> tuple[Section, ...]:
+        """What this robot holds past ``held``, robot by robot (none of ``receiver``'s own:
+        a robot holds all of its own)."""
         out = []
         for r in self.team:
             theirs = held.get(r, Holding(NOWHERE, 0))
-            if self.bound[r] <= theirs.bound and len(self.inputs[r]) <= theirs.count:
+            if r == receiver or (self.bound[r] <= theirs.bound and len(self.inputs[r]) <= theirs.count):
                 continue
             first = min(theirs.count, len(self.inputs[r]))
             start = self.starts.get(r) if theirs.bound == NOWHERE else None
             out.append(Section(r, self.bound[r], first, start, tuple(self.inputs[r][first:])))
         return tuple(out)
 
+    def accepts(self, item: TimedInput) -> bool:
+        """Whether an input of this robot's own comes at or after its last (else: too old)."""
+        places = self._places[self.me]
+        return not places or self.place(self.me, item.stamp_s, item.kind) >= places[-1]
+
     def take(self, sections: Sequence[Section]) -> None:
-        """A teammate's sections: each robot's inputs past those held, and its bound.
-        Raises ``RelayError`` for a section that does not continue what is held."""
+        """A teammate's sections: each robot's inputs past those held, and its bound; this
+        robot's own are left (it holds them all). All or nothing: ``RelayError`` for a section
+        that does not continue what is held, in order, from the robot's start, within its bound."""
         counts = {r: len(held) for r, held in self.inputs.items()}
+        last = {r: max(places[-1] if places else NOWHERE, self.bound[r]) for r, places in self._places.items()}
+        # (every input held of a robot is at or before its bound: a new one comes at it or after)
+        starts = dict(self.starts)
         for sec in sections:  # a robot's inputs may come in several sections, each continuing the last
-            if sec.robot not in counts:
-                raise RelayError(f"inputs of {sec.robot!r}, who is not in the team")
-            if sec.first > counts[sec.robot]:
-                raise RelayError(f"inputs of {sec.robot!r} from number {sec.first}, but {counts[sec.robot]} are held")
-            counts[sec.robot] = max(counts[sec.robot], sec.first + len(sec.inputs))
+            r = sec.robot
+            if r not in counts:
+                raise RelayError(f"inputs of {r!r}, who is not in the team")
+            if r == self.me:
+                continue
+            if sec.first > counts[r]:
+                raise RelayError(f"inputs of {r!r} from number {sec.first}, but {counts[r]} are held")
+            if sec.start is not None:
+                starts.setdefault(r, sec.start)
+            new = sec.inputs[counts[r] - sec.first:]
+            if new and r not in starts:
+                raise RelayError(f"inputs of {r!r}, whose start is not known")
+            for item in new:
+                place = self.place(r, item.stamp_s, item.kind)
+                if place < last[r] or place > sec.bound or item.stamp_s < starts[r].stamp_s:
+                    raise RelayError(f"an input of {r!r} at {item.stamp_s:.3f} s out of order: before what is held, "
+                                     "past the bound it came with, or before the robot's start")
+                last[r] = place
+            counts[r] = max(counts[r], sec.first + len(sec.inputs))
         for sec in sections:
+            if sec.robot == self.me:
+                continue
             if sec.start is not None:
                 self.start(sec.robot, sec.start)
             held = self.inputs[sec.robot]
@@ -395,7 +422,7 @@ class TimedRelay:
         teammate's inputs past it wait until its own reach them, as the centralized filter would
         take them), from the last state still valid, on."""
         if self._valid < self._applied:
-            while self._snapshots[-1][0] > self._valid:
+            while len(self._snapshots) > 1 and self._snapshots[-1][0] > self._valid:
                 self._snapshots.pop()
             self._applied, kept = self._snapshots[-1]
             self.filter = copy.deepcopy(kept)

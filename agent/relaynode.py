@@ -29,7 +29,7 @@ import math
 from agent.models import Pose, cov3_of, rowmajor_of
 from agent.node import REPLY, REQUEST, Send
 from agent.relay import FRAME, MOTION, RelayError, RobotStart, TimedInput, TimedRelay
-from agent.relaywire import held_of_wire, held_to_wire, in_parts, sections_of_wire, sections_to_wire
+from agent.relaywire import held_of_wire, held_to_wire, in_parts, room_for, sections_of_wire, sections_to_wire
 from agent.timed import TimedAgentNode, TimedSettings
 from agent.fusion import RELAY, names_another_rule
 from protocol import rejections as rj
@@ -80,6 +80,15 @@ class RelayAgentNode(TimedAgentNode):
         c = self.counters
         c.fused, c.gated, c.degenerate = outcomes["fused"], outcomes["gated"], outcomes["degenerate"]
 
+    def queue_lengths(self) -> dict[str, int]:
+        return super().queue_lengths() | {"parts": sum(len(parts) for parts in self._parts.values())}
+
+    def _too_old(self, msg: Motion | Frame) -> bool:
+        """Before our last input in the team's order (a Motion at a frame's stamp comes before it)."""
+        assert self.holder is not None
+        kind = MOTION if isinstance(msg, Motion) else FRAME
+        return not self.holder.accepts(TimedInput(msg.stamp_s, kind, 0.0, 0.0, ()))
+
     def _take_motion(self, msg: Motion) -> None:
         assert self.holder is not None
         self.holder.own(TimedInput(msg.stamp_s, MOTION, msg.v_mps, msg.omega_radps, ()))
@@ -99,7 +108,9 @@ class RelayAgentNode(TimedAgentNode):
             target, range_m, bearing_rad = w.frame.detections[w.next_index]
             w.next_index += 1
             if target in self.settings.landmarks:
-                continue  # the joint filter takes it
+                if self.settings.anchors != "landmarks":
+                    self.counters.landmarks_unused += 1
+                continue  # the joint filter takes it, under --anchors landmarks
             if target not in self.team_set:
                 self.counters.unknown_targets += 1
                 continue
@@ -123,16 +134,20 @@ class RelayAgentNode(TimedAgentNode):
         assert h is not None and self.filter is not None
         pose, cov = self.filter.belief_at(stamp_s) or (self.filter.pose, self.filter.cov)
         held = held_to_wire(h.holdings())
-        parts = in_parts(sections_to_wire(h.missing_for(h.known[target])))
+
+        def seen(part: tuple[RelayedSection, ...], more: bool) -> Seen:
+            return Seen(self.me, stamp_s, target, range_m, bearing_rad, pose.x_m, pose.y_m, pose.yaw_rad,
+                        rowmajor_of(cov), False, (), RELAY, held, part, more)
+
+        parts = in_parts(sections_to_wire(h.missing_for(h.known[target], target)), room_for(seen((), True)))
         self.counters.relay_parts_out += len(parts) - 1
-        return [Send(REQUEST, target, Seen(self.me, stamp_s, target, range_m, bearing_rad, pose.x_m, pose.y_m,
-                                           pose.yaw_rad, rowmajor_of(cov), False, (), RELAY, held, part,
-                                           k < len(parts) - 1))
-                for k, part in enumerate(parts)]
+        return [Send(REQUEST, target, seen(part, k < len(parts) - 1)) for k, part in enumerate(parts)]
 
     def _on_answer(self, msg: Answer, now_s: float) -> list[Send]:
         if msg.target != self.me:
             return self._reject(rj.MISADDRESSED, f"answer for {msg.target!r} sent to {self.me!r}")
+        if msg.sender not in self.team_set:
+            return self._reject(rj.UNKNOWN_SENDER, f"answer from unknown robot {msg.sender!r}")
         sections = self._gather(msg.sender, msg.KIND, msg.stamp_s, msg.relayed, msg.more)
         if sections is None:
             return []
@@ -147,6 +162,7 @@ class RelayAgentNode(TimedAgentNode):
             if ours and msg.corrects == "inputs":
                 if w is None:
                     self._settle()
+                    return [self._estimate(self.filter.stamp_s)]  # type: ignore[union-attr]
             else:
                 self.log.append((rj.UNSOLICITED, f"answer from {msg.sender!r} for {msg.stamp_s:.3f} s answers no "
                                                  "detection we wait for"))
@@ -165,25 +181,31 @@ class RelayAgentNode(TimedAgentNode):
         assert h is not None
         try:
             h.take(sections_of_wire(sections, len(self.settings.team)))
+            held = held_of_wire(msg.held, len(self.settings.team))
         except RelayError as exc:
             self._reject(rj.INCONSISTENT, f"the inputs {msg.sender!r} relayed: {exc}")
             return
-        h.learned(msg.sender, held_of_wire(msg.held))
+        h.learned(msg.sender, held)
 
     def _gather(self, sender: str, kind: str, stamp_s: float, relayed: tuple[RelayedSection, ...],
                 more: bool) -> tuple[RelayedSection, ...] | None:
-        """A message's sections once its last part has come; None while more are to come."""
+        """A message's sections once its last part has come; None while more are to come. A
+        sender's messages on one key come in order, so a part of another message from it drops
+        what is left of an earlier one, whose last part was lost."""
         key = (sender, kind, stamp_s)
-        if more:
-            self._parts.setdefault(key, []).extend(relayed)
-            while sum(len(sec[5]) for parts in self._parts.values() for sec in parts) > MAX_PARTS_INPUTS:
-                dropped = next(iter(self._parts))
-                del self._parts[dropped]
-                self.counters.dropped_inputs += 1
-                self.log.append((rj.BUFFER_FULL, f"the parts of a {dropped[1]} from {dropped[0]!r} at "
-                                                 f"{dropped[2]:.3f} s: over {MAX_PARTS_INPUTS} inputs wait in parts"))
-            return None
-        return (*self._parts.pop(key, ()), *relayed)
+        for lost in [k for k in self._parts if k[:2] == key[:2] and k != key]:
+            self._drop_parts(lost, "its last part never came")
+        if not more:
+            return (*self._parts.pop(key, ()), *relayed)
+        self._parts.setdefault(key, []).extend(relayed)
+        while sum(len(sec[5]) + 1 for parts in self._parts.values() for sec in parts) > MAX_PARTS_INPUTS:
+            self._drop_parts(next(iter(self._parts)), f"over {MAX_PARTS_INPUTS} inputs wait in parts")
+        return None
+
+    def _drop_parts(self, key: tuple[str, str, float], why: str) -> None:
+        parts = self._parts.pop(key)
+        self.counters.dropped_inputs += sum(len(sec[5]) for sec in parts)
+        self.log.append((rj.BUFFER_FULL, f"the parts of a {key[1]} from {key[0]!r} at {key[2]:.3f} s dropped: {why}"))
 
     # --- teammates' detections of us -----------------------------------------------------
 
@@ -232,24 +254,24 @@ class RelayAgentNode(TimedAgentNode):
         if self.settings.clocked_by_through:
             h.reach(h.place(req.sender, req.stamp_s, FRAME))
         try:
+            observer_held = held_of_wire(req.held, len(self.settings.team))
             h.take(sections_of_wire(sections, len(self.settings.team)))
         except RelayError as exc:
             self._reject(rj.INCONSISTENT, f"the inputs {req.sender!r} relayed: {exc}")
-            self._settle()  # what came before the gap is taken
             return out + [self._answer_none(req)]
-        observer_held = held_of_wire(req.held)
-        back = h.missing_for(observer_held)
+        back = h.missing_for(observer_held, req.sender)
         h.learned(req.sender, observer_held)  # what we know it holds: our Answer may not arrive
         held = held_to_wire(h.holdings())
         self._settle()
-        self.counters.corrected_by_teammates += 1
         pose, cov = self.filter.pose, self.filter.cov
-        parts = in_parts(sections_to_wire(back))
+
+        def answer(part: tuple[RelayedSection, ...], more: bool) -> Answer:
+            return Answer(self.me, req.stamp_s, req.sender, "inputs", "none", pose.x_m, pose.y_m, pose.yaw_rad,
+                          rowmajor_of(cov), (), (), RELAY, part, more, held)
+
+        parts = in_parts(sections_to_wire(back), room_for(answer((), True)))
         self.counters.relay_parts_out += len(parts) - 1
-        out += [Send(REPLY, req.sender, Answer(self.me, req.stamp_s, req.sender, "inputs", "none", pose.x_m, pose.y_m,
-                                               pose.yaw_rad, rowmajor_of(cov), (), (), RELAY, part,
-                                               k < len(parts) - 1, held))
-                for k, part in enumerate(parts)]
+        out += [Send(REPLY, req.sender, answer(part, k < len(parts) - 1)) for k, part in enumerate(parts)]
         if self._work is None:
             out.append(self._estimate(self.filter.stamp_s))
         return out

@@ -9,11 +9,18 @@ import msgpack
 
 from agent.models import cov3_of, rowmajor_of, Pose
 from agent.relay import FRAME, MOTION, Holding, RelayError, RobotStart, Section, TimedInput
-from protocol.messages import MAX_MESSAGE_BYTES, Held, RelayedInput, RelayedSection
+from protocol.messages import MAX_MESSAGE_BYTES, Held, Message, RelayedInput, RelayedSection
 
-# What a part's relayed inputs may take: a message's limit, less room for its other fields
-# (a Seen's belief and holdings: some 0.5 kB for a team of ten).
+# What a part's relayed inputs may take, by default: a message's limit, less room for its other
+# fields (``room_for`` gives a message's own).
 PART_BYTES = MAX_MESSAGE_BYTES - 4096
+# What a part's estimate of its size may miss (msgpack's array headers).
+_SLACK_BYTES = 1024
+
+
+def room_for(empty: Message) -> int:
+    """What a part's relayed inputs may take in ``empty``, a message of the part's other fields."""
+    return MAX_MESSAGE_BYTES - len(empty.encode()) - _SLACK_BYTES
 
 
 def held_to_wire(holdings: Mapping[str, Holding]) -> Held:
@@ -22,7 +29,10 @@ def held_to_wire(holdings: Mapping[str, Holding]) -> Held:
                  h.bound[0] > float("-inf"))
 
 
-def held_of_wire(held: Held) -> dict[str, Holding]:
+def held_of_wire(held: Held, team_size: int) -> dict[str, Holding]:
+    """Raises ``RelayError`` for a rank outside the team's (a sender with another team)."""
+    if any(rank >= 2 * team_size for _, _, rank, _ in held):
+        raise RelayError(f"holdings of a rank past a team of {team_size}'s")
     return {r: Holding((stamp_s, float(rank)), n) for r, stamp_s, rank, n in held}
 
 

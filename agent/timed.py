@@ -413,7 +413,7 @@ class TimedAgentNode:
         while self._work is None and self._inputs:
             msg = self._inputs.popleft()
             tf = self.filter
-            if msg.stamp_s < tf.stamp_s:
+            if self._too_old(msg):
                 self.counters.too_old += 1
                 self.log.append((rj.TOO_OLD, f"{msg.KIND} stamped {msg.stamp_s:.3f} s is older than the filter's "
                                              f"{tf.stamp_s:.3f} s"))
@@ -445,6 +445,10 @@ class TimedAgentNode:
         if self._work is None:
             out += self._answer_waiting(now_s)  # what our exchange held back
         return out + self._when_idle()  # a Through that came while we were busy
+
+    def _too_old(self, msg: Motion | Frame) -> bool:
+        """An input of ours stamped before the filter: the past cannot be rewritten."""
+        return msg.stamp_s < self.filter.stamp_s  # type: ignore[union-attr]
 
     def _take_motion(self, msg: Motion) -> None:
         """Our filter, on our own Motion."""

@@ -309,9 +309,14 @@ def relayed(name: str, value: Any) -> tuple[RelayedSection, ...]:
             items = sec[5]
             if not isinstance(items, (list, tuple)):
                 raise ProtocolError("inputs must be a list")
-            out.append((robot_id("robot", sec[0]), stamp("bound_stamp_s", sec[1]), count("bound_rank", sec[2]),
-                        count("first", sec[3]), tuple(start),
-                        tuple(_relayed_input(f"inputs[{k}]", i) for k, i in enumerate(items))))
+            robot = robot_id("robot", sec[0])
+            inputs = tuple(_relayed_input(f"inputs[{k}]", i) for k, i in enumerate(items))
+            for item in inputs:
+                if len(item) == 2:  # a frame: as Frame.check
+                    for target, _, _ in item[1]:  # type: ignore[union-attr]
+                        _not_itself(robot, target)
+            out.append((robot, stamp("bound_stamp_s", sec[1]), count("bound_rank", sec[2]), count("first", sec[3]),
+                        tuple(start), inputs))
         except ProtocolError as exc:
             raise ProtocolError(f"{name}[{n}].{exc}") from None
     return tuple(out)

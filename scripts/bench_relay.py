@@ -44,7 +44,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from agent.relay import Exchange, StepInputs  # noqa: E402
-from agent.relaywire import held_to_wire, in_parts, sections_to_wire  # noqa: E402
+from agent.relaywire import held_to_wire, in_parts, room_for, sections_to_wire  # noqa: E402
 from protocol.messages import Answer, Seen  # noqa: E402
 from simhub.mrclam import read_log  # noqa: E402
 from simhub.replay import ReplayConfig, replay_inputs  # noqa: E402
@@ -83,14 +83,21 @@ def message_bytes(ex: Exchange) -> tuple[int, int]:
     beyond one per message."""
     cov = (0.01, 0.0, 0.0, 0.0, 0.01, 0.0, 0.0, 0.0, 0.01)  # a belief's numbers: their size, not their values
     stamp_s = ex.place[0]
-    seen = in_parts(sections_to_wire(ex.seen))
-    answer = in_parts(sections_to_wire(ex.answer))
-    held = held_to_wire(ex.held)
-    size = sum(len(Seen(ex.observer, stamp_s, ex.target, 2.0, 0.1, 1.0, 2.0, 0.3, cov, False, (), "relay", held, part,
-                        k < len(seen) - 1).encode()) for k, part in enumerate(seen))
-    size += sum(len(Answer(ex.target, stamp_s, ex.observer, "inputs", "none", 1.0, 2.0, 0.3, cov, (), (), "relay",
-                           part, k < len(answer) - 1).encode()) for k, part in enumerate(answer))
-    return size, len(seen) + len(answer) - 2
+    held, answered = held_to_wire(ex.held), held_to_wire(ex.answered)
+
+    def seen(part: tuple, more: bool) -> Seen:
+        return Seen(ex.observer, stamp_s, ex.target, 2.0, 0.1, 1.0, 2.0, 0.3, cov, False, (), "relay", held, part,
+                    more)
+
+    def answer(part: tuple, more: bool) -> Answer:
+        return Answer(ex.target, stamp_s, ex.observer, "inputs", "none", 1.0, 2.0, 0.3, cov, (), (), "relay", part,
+                      more, answered)
+
+    messages = []
+    for make, sections in ((seen, ex.seen), (answer, ex.answer)):
+        parts = in_parts(sections_to_wire(sections), room_for(make((), True)))
+        messages += [make(part, k < len(parts) - 1) for k, part in enumerate(parts)]
+    return sum(len(m.encode()) for m in messages), len(messages) - 2
 
 
 def log_figures(folder: Path, until_s: float) -> dict:

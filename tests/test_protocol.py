@@ -183,6 +183,8 @@ def test_the_relay_rules_inputs_go_with_a_relay_seen_and_an_inputs_answer_and_ba
                       ({**_map(seen), "relayed": [[*section[:5], [[1.0, 0.2, 1e3]]]]}, "omega_radps must be within"),
                       ({**_map(seen), "relayed": [[*section[:5], [[1.0, [["robot1", -2.0, 0.1]]]]]]},
                        "range_m must be >= 0"),
+                      ({**_map(seen), "relayed": [[*section[:5], [[1.0, [["robot2", 2.0, 0.1]]]]]]},
+                       "robot 'robot2' cannot detect itself"),
                       ({**_map(seen), "more": 1}, "more must be true or false")):
         with pytest.raises(ProtocolError, match=why):
             decode(_bad(data))

@@ -276,8 +276,8 @@ def test_relayed_inputs_that_do_not_continue_what_is_held_are_refused_answered_n
 
 
 def test_a_relay_message_too_large_for_one_goes_in_parts_that_each_fit_and_give_back_the_whole():
-    from agent.relay import TimedRelay
-    from agent.relaywire import in_parts, sections_of_wire, sections_to_wire
+    from agent.relay import RobotStart, TimedRelay
+    from agent.relaywire import held_to_wire, in_parts, room_for, sections_of_wire, sections_to_wire
     from protocol.messages import MAX_MESSAGE_BYTES
 
     log = read_log(DATASET6)
@@ -285,27 +285,32 @@ def test_a_relay_message_too_large_for_one_goes_in_parts_that_each_fit_and_give_
     inputs = replay_inputs(log, config)
     holder = TimedRelay("robot1", inputs.team, log.landmarks, config.control_noise(), config.measurement_noise(),
                         config.gate_nis)
+    for rid, s in inputs.starts.items():
+        holder.start(rid, RobotStart(s.stamp_s, s.pose, config.initial_cov()))
     for item in inputs.inputs:  # as if robot1 had heard everything: a minute of five robots' inputs
         rid = inputs.team[item.robot_index]
         holder._add(rid, (TimedInput(item.stamp_s, item.kind, item.v_mps, item.omega_radps, item.sightings),),
                     len(holder.inputs[rid]))
         holder._raise(rid, holder.place(rid, item.stamp_s, item.kind))
-    whole = sections_to_wire(holder.missing_for({}))
-    parts = in_parts(whole)
-    assert len(parts) > 3
     cov = (0.01, 0.0, 0.0, 0.0, 0.01, 0.0, 0.0, 0.0, 0.01)
+    held = held_to_wire(holder.holdings()) * 40  # the holdings of a team of 200: what the room must leave
+
+    def seen(part, more):
+        return Seen("robot1", 60.0, "robot2", 2.0, 0.1, 0.0, 0.0, 0.0, cov, False, (), "relay", held, part, more)
+
+    parts = in_parts(sections_to_wire(holder.missing_for({}, "robot2")), room_for(seen((), True)))
+    assert len(parts) > 3
     for k, part in enumerate(parts):
-        seen = Seen("robot1", 60.0, "robot2", 2.0, 0.1, 0.0, 0.0, 0.0, cov, False, (), "relay",
-                    tuple((r, *h) for r, h in [("robot1", (60.0, 5, 10**6))]), part, k < len(parts) - 1)
-        assert len(seen.encode()) <= MAX_MESSAGE_BYTES
+        assert len(seen(part, k < len(parts) - 1).encode()) <= MAX_MESSAGE_BYTES
     joined = sections_of_wire([sec for part in parts for sec in part], len(inputs.team))
-    for r in inputs.team:
+    others = [r for r in inputs.team if r != "robot2"]
+    for r in others:
         assert [i for sec in joined if sec.robot == r for i in sec.inputs] == holder.inputs[r]
+    assert not [sec for sec in joined if sec.robot == "robot2"]  # the receiver's own: it holds them
     receiver = TimedRelay("robot2", inputs.team, log.landmarks, config.control_noise(),
                           config.measurement_noise(), config.gate_nis)
     receiver.take(joined)
-    assert receiver.inputs == holder.inputs and receiver.bound == holder.bound
-
+    assert all(receiver.inputs[r] == holder.inputs[r] and receiver.bound[r] == holder.bound[r] for r in others)
 
 
 def _holders(team, priors, cov_diag, landmarks=None, gate_nis=1e300):
@@ -403,3 +408,104 @@ def test_an_answer_after_the_deadline_still_brings_its_inputs_and_each_side_lear
     assert a.holder.inputs["b"] == b.holder.inputs["b"] and a.holder.known["b"]["b"].count == 1
     # b cannot know its Answer arrived: it holds a's inputs, and knows a holds nothing of its own.
     assert b.holder.known["a"]["b"].count == 0 and b.holder.known["a"]["a"].count == 2
+
+
+def _live_team(rng, team, loss, monkeypatch):
+    """Relay agents in real time on a clock of their own each, messages delayed at random (in order per
+    sender and receiver, as Zenoh keeps them) and a share of the Answers lost."""
+    import heapq
+
+    from agent.node import REPLY, REQUEST
+
+    monkeypatch.setattr(relay_module, "SNAPSHOT_EVERY", 3)  # reruns from close by and far back alike
+    nodes = {r: timed_node(TimedSettings(r, team, "none", gate_nis=1e300, reply_timeout_s=0.3, fusion="relay"))
+             for r in team}
+    cov = rowmajor_of((0.04, 0.0, 0.0, 0.04, 0.0, 0.01))
+    for k, r in enumerate(team):
+        nodes[r].handle(Prior(r, 0.0, 0, float(k), 0.0, 0.0, cov), 0.0)
+    events: list = []
+    order = iter(range(10**9))
+    for r in team:
+        lag_s, t = rng.uniform(0.0, 0.5), 0.0
+        while t < 5.0:
+            t = round(t + rng.choice([0.05, 0.07, 0.1]), 3)
+            if rng.random() < 0.3:
+                seen = rng.sample([o for o in team if o != r], rng.randint(1, len(team) - 1))
+                msg = Frame(r, t, tuple((o, rng.uniform(0.5, 3.0), rng.uniform(-3.0, 3.0)) for o in seen))
+            else:
+                msg = Motion(r, t, rng.uniform(0.0, 0.3), rng.uniform(-0.3, 0.3))
+            heapq.heappush(events, (t + lag_s, next(order), r, msg))
+        for k in range(140):
+            heapq.heappush(events, (0.05 * k, next(order), r, None))  # the agent's clock ticks
+    last_s: dict = {}
+    while events:
+        now_s, _, to, msg = heapq.heappop(events)
+        node = nodes[to]
+        for s in (node.tick(now_s) if msg is None else node.handle(decode(msg.encode()), now_s)):
+            if s.channel in (REQUEST, REPLY) and not (s.channel == REPLY and rng.random() < loss):
+                at_s = last_s[(to, s.to)] = max(now_s + rng.uniform(0.0, 0.4), last_s.get((to, s.to), 0.0))
+                heapq.heappush(events, (at_s, next(order), s.to, s.msg))
+        for r, n in nodes.items():  # what a robot knows a teammate holds, the teammate holds
+            for t, known in n.holder.known.items():
+                theirs = nodes[t].holder.holdings()
+                assert all(k.count <= theirs[l].count and k.bound <= theirs[l].bound for l, k in known.items())
+    return nodes
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_live_relay_agents_with_late_and_lost_answers_never_overreach_and_each_runs_the_filter_on_what_it_holds(
+        seed, monkeypatch):
+    from agent.relay import TimedRelay
+
+    nodes = _live_team(random.Random(seed), ("a", "b", "c", "d"), 0.2, monkeypatch)
+    assert sum(n.counters.skipped_timeout for n in nodes.values()) > 0  # answers were late or lost
+    for r, n in nodes.items():
+        assert n.counters.rejected == 0 and not any(kind == "inconsistent" for kind, _ in n.log)
+        h = n.holder
+        h.settle()
+        fresh = TimedRelay(r, h.team, {}, h.filter.control, h.filter.measurement, h.filter.gate_nis)
+        fresh.start(r, h.starts[r])
+        fresh.take(h.missing_for({}))
+        for item in h.inputs[r]:
+            fresh.own(item)
+        fresh.reach(h.bound[r])
+        fresh.settle()
+        assert fresh.inputs == h.inputs and fresh.bound == h.bound
+        assert np.max(np.abs(fresh.filter.x - h.filter.x)) <= 1e-9
+        assert np.max(np.abs(fresh.filter.p - h.filter.p)) <= 1e-9
+
+
+def test_relayed_sections_that_break_the_order_are_refused_whole_and_a_robots_own_are_left():
+    from agent.relay import RelayError, RobotStart, Section
+
+    team = ("a", "b", "c")
+    h = _holders(team, {r: Pose(float(k), 0.0, 0.0) for k, r in enumerate(team)},
+                 dict.fromkeys(team, (0.01, 0.0, 0.0, 0.01, 0.0, 0.01)))
+    a, b = h["a"], h["b"]
+    start_b = b.starts["b"]
+    for t in (0.1, 0.2):
+        b.own(TimedInput(t, 0, 0.1, 0.0, ()))
+    good = b.missing_for({}, "a")
+    moved = Section("b", b.bound["b"], 0, start_b, (TimedInput(0.2, 0, 0.1, 0.0, ()), TimedInput(0.1, 0, 0.1, 0.0, ())))
+    early = Section("b", b.bound["b"], 0, RobotStart(0.15, *start_b[1:]), good[0].inputs)
+    unknown = Section("c", (0.1, 2.0), 0, None, (TimedInput(0.1, 0, 0.1, 0.0, ()),))
+    beyond = Section("b", (0.1, 1.0), 0, start_b, good[0].inputs)
+    for bad in ((moved,), (early,), (beyond,), (*good, unknown)):  # the last: all or nothing
+        with pytest.raises(RelayError):
+            a.take(bad)
+        assert a.inputs["b"] == [] and "b" not in a.starts
+    a.take((*good, Section("a", (9.0, 0.0), 0, None, (TimedInput(9.0, 0, 1.0, 0.0, ()),))))
+    assert a.inputs["b"] == b.inputs["b"] and a.inputs["a"] == []  # its own, relayed back, are left
+
+
+def test_a_relay_agent_refuses_a_motion_at_its_last_frames_stamp_and_an_answer_from_outside_the_team():
+    a, b = _relay_pair()
+    seen = _sent(a.handle(Frame("a", 0.1, (("b", 2.0, 0.0),)), 0.0), Seen)[0]
+    a.handle(_sent(b.handle(seen, 0.0), Answer)[0], 0.0)
+    a.handle(Motion("a", 0.1, 0.2, 0.0), 0.0)  # before the frame in the team's order
+    assert a.counters.too_old == 1 and a.log[-1][0] == "too-old" and a.counters.failed == 0
+    stranger = Answer("z", 0.1, "a", "inputs", "none", 0.0, 0.0, 0.0, rowmajor_of((0.01, 0, 0, 0.01, 0, 0.01)),
+                      rule="relay", held=(("z", 0.1, 2, 1),))
+    assert a.handle(stranger, 0.0) == [] and a.counters.rejected == 1 and a.log[-1][0] == "unknown-sender"
+    a.handle(Motion("a", 0.2, 0.2, 0.0), 0.0)
+    assert a.counters.inputs == 3 and not a.busy  # it goes on
