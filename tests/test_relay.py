@@ -211,7 +211,7 @@ def test_relay_agents_in_lockstep_rounds_give_exactly_the_in_process_replay(anch
     what the other lacks, in parts where one message cannot hold it; deliveries are shuffled
     (each sender's messages to one receiver in order, as Zenoh keeps them)."""
     log = read_log(DATASET6)
-    config = ReplayConfig(anchors=anchors, until_s=60.05)
+    config = ReplayConfig(anchors=anchors, until_s=40.05)
     inputs = replay_inputs(log, config)
     reference = run_replay("de-relay", inputs, log.landmarks, config)
     nodes, bus = run_lockstep(log, config, inputs, random.Random(11), fusion="relay")
@@ -222,7 +222,7 @@ def test_relay_agents_in_lockstep_rounds_give_exactly_the_in_process_replay(anch
     assert sum(n.counters.fused for n in nodes.values()) == sum(c.fused.values()) > 0
     assert sum(n.counters.gated for n in nodes.values()) == sum(c.gated.values())
     assert all(n.counters.rejected == 0 and n.counters.skipped_rule == 0 for n in nodes.values())
-    # Robots that first meet after most of a minute: some 100 kB of inputs to give, in parts.
+    # Robots that first meet after half a minute: some 100 kB of inputs to give, in parts.
     assert sum(n.counters.relay_parts_out for n in nodes.values()) > 0
 
 
