@@ -174,6 +174,8 @@ def pose_block(x: Vec, p: Mat, robot_index: int) -> tuple[Vec, Mat]:
 # How often a TimedRelay keeps its filter, in inputs run (about 0.6 s of an MRCLAM log): an
 # exchange runs the filter on from the last kept before the first place it changed.
 SNAPSHOT_EVERY = 200
+# The fewest inputs of a robot forgotten at once, once every teammate holds them (``TimedRelay._drop``).
+DROP_EVERY = 1000
 
 # A place in the order of the team's inputs: (stamp_s, rank), rank = kind * N + the robot's index in
 # the team. The order is the in-process replay's: by stamp, odometry before frames, then team order.
@@ -267,13 +269,14 @@ def exchange(observer: TimedRelay, target: TimedRelay, place: Place) -> Exchange
 class TimedRelay:
     """One robot's relayed inputs, by time stamp, and C-EKF's filter (``TimedJoint``) on them.
 
-    ``holding[l]``: every input of robot ``l`` up to a place is held. A robot's own
+    ``bound[l]``: every input of robot ``l`` up to a place is held. A robot's own
     bound moves with its inputs, and to the place of an exchange it answers (in
     lockstep every input of its own before it has come). A teammate's detection of
     another is taken once the other's inputs up to it are held. ``known[t]`` is
     what the robot last learned that teammate ``t`` holds: a message to ``t``
     carries what it holds past that. ``settle`` runs the filter on from the last
-    state that an exchange or an input out of order left valid.
+    state that an exchange or an input out of order left valid, and forgets the
+    inputs that every teammate is known to hold and that no rerun needs.
     """
 
     def __init__(self, robot_id: str, team: Sequence[str], landmarks: Mapping[str, KnownLandmark],
@@ -283,7 +286,9 @@ class TimedRelay:
         self.team = tuple(team)
         self._rank = {r: float(i) for i, r in enumerate(self.team)}
         self._n = len(self.team)
+        # Each robot's inputs held, from number dropped[r] on (the earlier ones every teammate holds).
         self.inputs: dict[str, list[TimedInput]] = {r: [] for r in self.team}
+        self.dropped: dict[str, int] = dict.fromkeys(self.team, 0)
         self._places: dict[str, list[Place]] = {r: [] for r in self.team}
         self.bound: dict[str, Place] = dict.fromkeys(self.team, NOWHERE)
         self.starts: dict[str, RobotStart] = {}
@@ -301,7 +306,11 @@ class TimedRelay:
 
     def holdings(self) -> dict[str, Holding]:
         """What this robot holds: what its Seen tells the target."""
-        return {r: Holding(self.bound[r], len(self.inputs[r])) for r in self.team}
+        return {r: Holding(self.bound[r], self.count(r)) for r in self.team}
+
+    def count(self, robot: str) -> int:
+        """How many of ``robot``'s inputs are held, from its first: those dropped too."""
+        return self.dropped[robot] + len(self.inputs[robot])
 
     def start(self, robot: str, start: RobotStart) -> None:
         """A robot's prior, once known: its block, uncorrelated, in the filter and in every state
@@ -314,7 +323,7 @@ class TimedRelay:
 
     def own(self, item: TimedInput) -> None:
         """This robot's next input."""
-        self._add(self.me, (item,), len(self.inputs[self.me]))
+        self._add(self.me, (item,), self.count(self.me))
         self._raise(self.me, self.place(self.me, item.stamp_s, item.kind))
 
     def reach(self, place: Place) -> None:
@@ -327,11 +336,12 @@ class TimedRelay:
         out = []
         for r in self.team:
             theirs = held.get(r, Holding(NOWHERE, 0))
-            if r == receiver or (self.bound[r] <= theirs.bound and len(self.inputs[r]) <= theirs.count):
+            if r == receiver or (self.bound[r] <= theirs.bound and self.count(r) <= theirs.count):
                 continue
-            first = min(theirs.count, len(self.inputs[r]))
+            # (never before what was dropped: every teammate was known to hold that)
+            first = max(min(theirs.count, self.count(r)), self.dropped[r])
             start = self.starts.get(r) if theirs.bound == NOWHERE else None
-            out.append(Section(r, self.bound[r], first, start, tuple(self.inputs[r][first:])))
+            out.append(Section(r, self.bound[r], first, start, tuple(self.inputs[r][first - self.dropped[r]:])))
         return tuple(out)
 
     def accepts(self, item: TimedInput) -> bool:
@@ -343,7 +353,7 @@ class TimedRelay:
         """A teammate's sections: each robot's inputs past those held, and its bound; this
         robot's own are left (it holds them all). All or nothing: ``RelayError`` for a section
         that does not continue what is held, in order, from the robot's start, within its bound."""
-        counts = {r: len(held) for r, held in self.inputs.items()}
+        counts = {r: self.count(r) for r in self.team}
         last = {r: max(places[-1] if places else NOWHERE, self.bound[r]) for r, places in self._places.items()}
         # (every input held of a robot is at or before its bound: a new one comes at it or after)
         starts = dict(self.starts)
@@ -372,8 +382,8 @@ class TimedRelay:
                 continue
             if sec.start is not None:
                 self.start(sec.robot, sec.start)
-            held = self.inputs[sec.robot]
-            self._add(sec.robot, sec.inputs[len(held) - sec.first:], len(held))
+            held = self.count(sec.robot)
+            self._add(sec.robot, sec.inputs[held - sec.first:], held)
             self._raise(sec.robot, sec.bound)
 
     def learned(self, teammate: str, held: Mapping[str, Holding]) -> None:
@@ -435,13 +445,28 @@ class TimedRelay:
         final = _upto(min(self.bound.values()))
         while len(self._snapshots) > 1 and self._snapshots[1][0] <= final:
             self._snapshots.pop(0)
+        self._drop()
+
+    def _drop(self) -> None:
+        """Forget the inputs that every teammate is known to hold and that no rerun needs (up to
+        the oldest state kept): no message will carry them again. In runs of DROP_EVERY, so that
+        the lists are not shifted at every input."""
+        oldest = self._snapshots[0][0]
+        for r in self.team:
+            known = min((held[r].count for held in self.known.values()), default=0)
+            places, off = self._places[r], self.dropped[r]
+            n = min(known - off, bisect_right(range(len(places)), oldest, key=lambda j: (*places[j], float(j + off))))
+            if n >= DROP_EVERY:
+                del self.inputs[r][:n]
+                del places[:n]
+                self.dropped[r] += n
 
     def _after(self, robot: str, key: Key) -> Iterator[tuple[Key, str, TimedInput]]:
-        places = self._places[robot]
-        i = bisect_right(range(len(places)), key, key=lambda j: (*places[j], float(j)))
+        places, off = self._places[robot], self.dropped[robot]
+        i = bisect_right(range(len(places)), key, key=lambda j: (*places[j], float(j + off)))
         items = self.inputs[robot]
         for j in range(i, len(places)):
-            yield (*places[j], float(j)), robot, items[j]
+            yield (*places[j], float(j + off)), robot, items[j]
 
     def _apply(self, robot: str, item: TimedInput, key: Key) -> None:
         f = self.filter

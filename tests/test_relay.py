@@ -206,15 +206,20 @@ def test_on_a_log_where_the_filter_is_kept_does_not_change_what_it_gives(tmp_pat
 
 
 @pytest.mark.parametrize("anchors", ["landmarks", "none"])
-def test_relay_agents_in_lockstep_rounds_give_exactly_the_in_process_replay(anchors):
+def test_relay_agents_in_lockstep_rounds_give_exactly_the_in_process_replay(anchors, monkeypatch):
     """Each agent keeps the team's filter on the inputs it holds; each detection's pair exchange
     what the other lacks, in parts where one message cannot hold it; deliveries are shuffled
-    (each sender's messages to one receiver in order, as Zenoh keeps them)."""
+    (each sender's messages to one receiver in order, as Zenoh keeps them). What every teammate
+    holds is forgotten as soon as it may be, and that changes no estimate."""
     log = read_log(DATASET6)
     config = ReplayConfig(anchors=anchors, until_s=40.05)
     inputs = replay_inputs(log, config)
+    kept = run_replay("de-relay", inputs, log.landmarks, config)
+    monkeypatch.setattr(relay_module, "DROP_EVERY", 1)
     reference = run_replay("de-relay", inputs, log.landmarks, config)
+    assert np.array_equal(reference.states, kept.states, equal_nan=True) and reference.counts == kept.counts
     nodes, bus = run_lockstep(log, config, inputs, random.Random(11), fusion="relay")
+    assert any(n.holder.dropped[r] > 100 for n in nodes.values() for r in inputs.team)  # robot3 has met all
     got = grid_estimates(bus.grid, inputs.team, reference.stamps_s)
     assert np.array_equal(np.isnan(got), np.isnan(reference.states))
     assert np.nanmax(np.abs(got - reference.states)) <= 1e-9
