@@ -300,6 +300,7 @@ class TimedRelay:
         self._snapshots: list[tuple[Key, TimedJoint]] = [(_FIRST, copy.deepcopy(self.filter))]
         self._applied: Key = _FIRST  # the key of the last input run
         self._valid: Key = _LAST  # the states after inputs up to this key still hold
+        self._drop_due = False  # whether what may be forgotten has grown since it was last looked at
 
     def place(self, robot: str, stamp_s: float, kind: int) -> Place:
         return (stamp_s, kind * self._n + self._rank[robot])
@@ -344,10 +345,10 @@ class TimedRelay:
             out.append(Section(r, self.bound[r], first, start, tuple(self.inputs[r][first - self.dropped[r]:])))
         return tuple(out)
 
-    def accepts(self, item: TimedInput) -> bool:
+    def accepts(self, stamp_s: float, kind: int) -> bool:
         """Whether an input of this robot's own comes at or after its last (else: too old)."""
         places = self._places[self.me]
-        return not places or self.place(self.me, item.stamp_s, item.kind) >= places[-1]
+        return not places or self.place(self.me, stamp_s, kind) >= places[-1]
 
     def take(self, sections: Sequence[Section]) -> None:
         """A teammate's sections: each robot's inputs past those held, and its bound; this
@@ -389,6 +390,7 @@ class TimedRelay:
     def learned(self, teammate: str, held: Mapping[str, Holding]) -> None:
         """What a teammate holds, as an exchange with it told."""
         known = self.known[teammate]
+        self._drop_due = True  # what every teammate holds may have grown
         for r, h in held.items():
             if r in known:
                 k = known[r]
@@ -445,12 +447,15 @@ class TimedRelay:
         final = _upto(min(self.bound.values()))
         while len(self._snapshots) > 1 and self._snapshots[1][0] <= final:
             self._snapshots.pop(0)
-        self._drop()
+            self._drop_due = True
+        if self._drop_due:
+            self._drop()
 
     def _drop(self) -> None:
         """Forget the inputs that every teammate is known to hold and that no rerun needs (up to
         the oldest state kept): no message will carry them again. In runs of DROP_EVERY, so that
         the lists are not shifted at every input."""
+        self._drop_due = False
         oldest = self._snapshots[0][0]
         for r in self.team:
             known = min((held[r].count for held in self.known.values()), default=0)
@@ -489,3 +494,7 @@ class TimedRelay:
     def outcomes(self) -> Counter[str]:
         """What became of this robot's own detections in the filter as last run."""
         return Counter({kind: n for (r, kind), n in self.filter.outcomes.items() if r == self.me})
+
+    def outcome_count(self, outcome: Outcome) -> int:
+        """How many of this robot's own detections came out so (an agent asks after every input)."""
+        return self.filter.outcomes[self.me, outcome.value]

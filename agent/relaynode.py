@@ -31,6 +31,7 @@ from agent.node import REPLY, REQUEST, Send
 from agent.relay import FRAME, MOTION, RelayError, RobotStart, TimedInput, TimedRelay
 from agent.relaywire import held_of_wire, held_to_wire, in_parts, room_for, sections_of_wire, sections_to_wire
 from agent.timed import TimedAgentNode, TimedSettings
+from agent.ekf import Outcome
 from agent.fusion import RELAY, names_another_rule
 from protocol import rejections as rj
 from protocol.messages import Answer, Frame, Motion, Prior, RelayedSection, Seen
@@ -53,18 +54,13 @@ class RelayAgentNode(TimedAgentNode):
 
     # --- our inputs ----------------------------------------------------------------------
 
-    def _on_prior(self, msg: Prior, now_s: float) -> list[Send]:
-        if msg.sender != self.me:
-            return self._reject(rj.MISADDRESSED, f"prior of {msg.sender!r} sent to {self.me!r}")
-        if self.holder is None:
-            s = self.settings
-            landmarks = s.landmarks if s.anchors == "landmarks" else {}
-            self.holder = TimedRelay(self.me, s.team, landmarks, s.control_noise, s.measurement_noise, s.gate_nis)
-            self.holder.start(self.me, RobotStart(msg.stamp_s, Pose(msg.x_m, msg.y_m, msg.yaw_rad), cov3_of(msg.cov)))
-            self._refresh()
-            self._next_sample = math.floor(msg.stamp_s / s.sample_period_s)
-        out = self._ready_message() if self.ready else []
-        return out + self._continue(now_s)
+    def _start(self, msg: Prior) -> None:
+        """The team's filter, from our prior: teammates join it as their inputs come."""
+        s = self.settings
+        landmarks = s.landmarks if s.anchors == "landmarks" else {}
+        self.holder = TimedRelay(self.me, s.team, landmarks, s.control_noise, s.measurement_noise, s.gate_nis)
+        self.holder.start(self.me, RobotStart(msg.stamp_s, Pose(msg.x_m, msg.y_m, msg.yaw_rad), cov3_of(msg.cov)))
+        self._refresh()
 
     def _refresh(self) -> None:
         """Our filter is our block of the joint filter, which a rerun replaces."""
@@ -76,9 +72,9 @@ class RelayAgentNode(TimedAgentNode):
         assert h is not None
         h.settle()
         self._refresh()
-        outcomes = h.outcomes()
         c = self.counters
-        c.fused, c.gated, c.degenerate = outcomes["fused"], outcomes["gated"], outcomes["degenerate"]
+        c.fused, c.gated, c.degenerate = (h.outcome_count(o) for o in (Outcome.FUSED, Outcome.GATED,
+                                                                      Outcome.DEGENERATE))
 
     def queue_lengths(self) -> dict[str, int]:
         return super().queue_lengths() | {"parts": sum(len(parts) for parts in self._parts.values())}
@@ -86,8 +82,7 @@ class RelayAgentNode(TimedAgentNode):
     def _too_old(self, msg: Motion | Frame) -> bool:
         """Before our last input in the team's order (a Motion at a frame's stamp comes before it)."""
         assert self.holder is not None
-        kind = MOTION if isinstance(msg, Motion) else FRAME
-        return not self.holder.accepts(TimedInput(msg.stamp_s, kind, 0.0, 0.0, ()))
+        return not self.holder.accepts(msg.stamp_s, MOTION if isinstance(msg, Motion) else FRAME)
 
     def _take_motion(self, msg: Motion) -> None:
         assert self.holder is not None
@@ -215,21 +210,18 @@ class RelayAgentNode(TimedAgentNode):
         sections = self._gather(msg.sender, msg.KIND, msg.stamp_s, msg.relayed, msg.more)
         if sections is None:
             return []
-        if names_another_rule(msg.rule, RELAY) or msg.rule != RELAY:
+        if msg.rule != RELAY:  # another rule, or a sender before 1.7, which names none: it sends no inputs
             self._other_rule(msg.sender, msg.rule, observer=False)
             return [self._answer_none(msg)]
         if self._a_repeat(msg):
             self._reject(rj.DUPLICATE, f"the same Seen from {msg.sender!r} at {msg.stamp_s:.3f} s twice")
             return [self._answer_none(msg)]
-        self._complete[(msg.sender, msg.stamp_s)] = sections
-        if not self._may_answer(msg):
-            if len(self._requests) >= len(self.settings.team) * 64:
-                self.counters.dropped_inputs += 1
-                del self._complete[(msg.sender, msg.stamp_s)]
-                return [self._answer_none(msg)]
-            self._requests.append(msg)
-            return []
-        return self._answer(msg)
+        key = (msg.sender, msg.stamp_s)
+        self._complete[key] = sections
+        out = self._hold_or_answer(msg)
+        if all(held is not msg for held in self._requests):  # answered (which took them), or refused
+            self._complete.pop(key, None)
+        return out
 
     def peer_lost(self, robot_id: str, now_s: float) -> list[Send]:
         self._complete = {k: v for k, v in self._complete.items() if k[0] != robot_id}

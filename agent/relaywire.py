@@ -11,9 +11,6 @@ from agent.models import cov3_of, rowmajor_of, Pose
 from agent.relay import FRAME, MOTION, Holding, RelayError, RobotStart, Section, TimedInput
 from protocol.messages import MAX_MESSAGE_BYTES, Held, Message, RelayedInput, RelayedSection
 
-# What a part's relayed inputs may take, by default: a message's limit, less room for its other
-# fields (``room_for`` gives a message's own).
-PART_BYTES = MAX_MESSAGE_BYTES - 4096
 # What a part's estimate of its size may miss (msgpack's array headers).
 _SLACK_BYTES = 1024
 
@@ -68,7 +65,7 @@ def sections_of_wire(wire: Sequence[RelayedSection], team_size: int) -> tuple[Se
     return tuple(out)
 
 
-def in_parts(wire: Sequence[RelayedSection], part_bytes: int = PART_BYTES) -> list[tuple[RelayedSection, ...]]:
+def in_parts(wire: Sequence[RelayedSection], part_bytes: int) -> list[tuple[RelayedSection, ...]]:
     """The sections cut, between inputs, into parts of at most about ``part_bytes`` each when
     encoded (a section cut in two continues, in the next part, from the input where it was cut;
     its start goes with its first piece). At least one part, maybe empty."""

@@ -330,19 +330,23 @@ class TimedAgentNode:
                                             f"from the team's start, and its duties end at {self.duties.roster.end_s:g} s "
                                             "(a Unix-time clock?)")
         if self.filter is None:
-            s = self.settings
-            if self._pairwise:
-                from agent.pairwise import PairwiseFactors
-
-                rule: FusionRule = PairwiseFactors(self.me, s.team)
-            else:
-                rule = make_rule(s.fusion, cov3_of(msg.cov))
-            self.filter = TimedFilter(RobotFilter(self.me, Pose(msg.x_m, msg.y_m, msg.yaw_rad), cov3_of(msg.cov),
-                                                  s.control_noise, s.measurement_noise, s.gate_nis, rule),
-                                      msg.stamp_s, s.history_s)
-            self._next_sample = math.floor(msg.stamp_s / s.sample_period_s)
+            self._start(msg)
+            self._next_sample = math.floor(msg.stamp_s / self.settings.sample_period_s)
         out = self._ready_message() if self.ready else []
         return out + self._announce_duty(self.filter.stamp_s) + self._continue(now_s)
+
+    def _start(self, msg: Prior) -> None:
+        """Our filter, from our prior."""
+        s = self.settings
+        if self._pairwise:
+            from agent.pairwise import PairwiseFactors
+
+            rule: FusionRule = PairwiseFactors(self.me, s.team)
+        else:
+            rule = make_rule(s.fusion, cov3_of(msg.cov))
+        self.filter = TimedFilter(RobotFilter(self.me, Pose(msg.x_m, msg.y_m, msg.yaw_rad), cov3_of(msg.cov),
+                                              s.control_noise, s.measurement_noise, s.gate_nis, rule),
+                                  msg.stamp_s, s.history_s)
 
     def _estimate(self, stamp_s: float) -> Send:
         f = self.filter
@@ -638,13 +642,17 @@ class TimedAgentNode:
             # we are busy, and the replay's order forms no cycle.)
             self.counters.refused_exchanging += 1
             return [self._answer_none(msg)]
-        if not self._may_answer(msg):
-            if len(self._requests) >= len(self.settings.team) * 64:
-                self.counters.dropped_inputs += 1
-                return [self._answer_none(msg)]
-            self._requests.append(msg)
-            return []
-        return self._answer(msg)
+        return self._hold_or_answer(msg)
+
+    def _hold_or_answer(self, msg: Seen) -> list[Send]:
+        """A Seen answered now, or held until we may answer it (answered none if too many wait)."""
+        if self._may_answer(msg):
+            return self._answer(msg)
+        if len(self._requests) >= len(self.settings.team) * 64:
+            self.counters.dropped_inputs += 1
+            return [self._answer_none(msg)]
+        self._requests.append(msg)
+        return []
 
     def _a_repeat(self, msg: Seen) -> bool:
         """Whether this Seen came before: the same teammate, stamp, range and bearing

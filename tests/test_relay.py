@@ -29,7 +29,7 @@ from simhub.scenario import simulate
 from swarmloc.eval.methods import relay_team, run_method
 from swarmloc.eval.replay import run_replay
 from tests.test_mrclam import DATASET6
-from tests.test_timed import grid_estimates, run_lockstep
+from tests.test_timed import agent_pair, grid_estimates, run_lockstep
 
 TEAM = ("a", "b", "c")
 
@@ -231,15 +231,12 @@ def test_relay_agents_in_lockstep_rounds_give_exactly_the_in_process_replay(anch
     assert sum(n.counters.relay_parts_out for n in nodes.values()) > 0
 
 
-def _relay_pair(reply_timeout_s: float | None = 1.0):
-    team = ("a", "b")
-    nodes = [timed_node(TimedSettings(r, team, "none", reply_timeout_s=reply_timeout_s, fusion="relay"))
-             for r in team]
-    cov = rowmajor_of((0.04, 0.0, 0.0, 0.04, 0.0, 0.01))
-    for n, x in zip(nodes, (0.0, 2.0)):
-        n.handle(Prior(n.me, 0.0, 0, x, 0.0, 0.0, cov), 0.0)
+def _relay_pair(reply_timeout_s: float = 1.0):
+    """Two live relay agents, each with one Motion taken."""
+    a, b = agent_pair("relay", reply_timeout_s)
+    for n in (a, b):
         n.handle(Motion(n.me, 0.05, 0.1, 0.0), 0.0)
-    return nodes[0], nodes[1]
+    return a, b
 
 
 def _sent(out, kind):

@@ -279,9 +279,10 @@ def test_in_real_time_a_pairwise_agent_keeps_its_belief_while_its_own_seen_is_ou
     assert held[0].factor == tuple(u.cross.ravel().tolist())  # s_bc = S_bc+ of the first update
 
 
-def _pairwise_pair(reply_timeout_s: float = 1.0) -> tuple[TimedAgentNode, TimedAgentNode]:
+def agent_pair(fusion: str, reply_timeout_s: float = 1.0) -> tuple[TimedAgentNode, TimedAgentNode]:
+    """Two live agents on ``fusion``, a at the origin, b 2 m ahead, from their priors at 0 s."""
     team = ("a", "b")
-    nodes = [TimedAgentNode(TimedSettings(r, team, "none", reply_timeout_s=reply_timeout_s, fusion="pairwise"))
+    nodes = [timed_node(TimedSettings(r, team, "none", reply_timeout_s=reply_timeout_s, fusion=fusion))
              for r in team]
     cov = rowmajor_of((0.04, 0.0, 0.0, 0.04, 0.0, 0.01))
     for n, x in zip(nodes, (0.0, 2.0)):
@@ -302,7 +303,7 @@ def test_in_real_time_two_pairwise_agents_that_see_each_other_at_one_stamp_both_
     """b holds a's Seen (its inputs had not reached the stamp), then sees a at
     that stamp: it answers a before its own Seen goes out. Otherwise each would
     hold the other's Seen until their deadlines, and both halves be lost."""
-    a, b = _pairwise_pair()
+    a, b = agent_pair("pairwise")
     seen_by_a = a.handle(Frame("a", 0.1, (("b", 2.02, 0.01),)), 0.0)[-1].msg
     assert b.handle(seen_by_a, 0.0) == []  # held: b's inputs have not reached 0.1
     out = _exchange(b.handle(Frame("b", 0.1, (("a", 1.98, math.pi - 0.01),)), 0.0))
@@ -320,7 +321,7 @@ def test_in_real_time_two_pairwise_agents_that_see_each_other_at_one_stamp_both_
 def test_in_real_time_a_held_seen_from_a_teammate_before_us_and_ahead_of_our_inputs_gets_none():
     """Its sender may be waiting on us while our Seen waits on it: answered none
     as our Seen goes out, and counted."""
-    a, b = _pairwise_pair()
+    a, b = agent_pair("pairwise")
     cov = rowmajor_of((0.04, 0.0, 0.0, 0.04, 0.0, 0.01))
     assert b.handle(Seen("a", 0.2, "b", 2.0, 0.0, 0.0, 0.0, 0.0, cov, False, (0.0,) * 9), 0.0) == []
     out = _exchange(b.handle(Frame("b", 0.1, (("a", 1.98, math.pi - 0.01),)), 0.0))
