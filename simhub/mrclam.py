@@ -28,7 +28,7 @@ import bisect
 import math
 import re
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Mapping, NamedTuple
 
@@ -161,6 +161,11 @@ class MrclamLog:
     truth: dict[str, TruthTrack]
     report: ReadReport
     initial_estimates: dict[str, Pose] = field(default_factory=dict)  # robot -> its first belief, if the log has one
+
+    def odometry_later(self, delay_s: float) -> MrclamLog:
+        """The log with each odometry sample stamped ``delay_s`` later: when the robot moves as it says."""
+        return replace(self, odometry={r: [s._replace(stamp_s=s.stamp_s + delay_s) for s in v]
+                                       for r, v in self.odometry.items()})
 
     def until(self, end_s: float) -> MrclamLog:
         """The first ``end_s`` seconds of the log (stamps <= end_s)."""

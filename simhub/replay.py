@@ -27,6 +27,7 @@ if TYPE_CHECKING:  # the log's reader is numpy's: the settings, which every comm
     from simhub.mrclam import MrclamLog
 
 SOURCE_PREFIX = "mrclam:"
+MAX_ODOMETRY_DELAY_S = 2.0  # a robot that answers its commands later than this is not a delay to model
 
 
 class ReplayError(ValueError):
@@ -54,6 +55,9 @@ class ReplayConfig:
     # with this spread.
     initial_std_m: float = 0.02
     initial_yaw_std_rad: float = 0.02
+    # How much later than its stamp a robot moves as its odometry says: a commanded velocity
+    # leads the motion it commands (``swarmloc calibrate`` measures it against truth).
+    odometry_delay_s: float = 0.0
     # Where the evaluation samples the estimates, and the TUM files are written.
     sample_period_s: float = 0.1
 
@@ -67,6 +71,9 @@ class ReplayConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ReplayError(f"{name} must be a number > 0, got {value}")
+        if not (math.isfinite(self.odometry_delay_s) and 0.0 <= self.odometry_delay_s <= MAX_ODOMETRY_DELAY_S):
+            raise ReplayError(f"odometry_delay_s must be a number from 0 to {MAX_ODOMETRY_DELAY_S} s, "
+                              f"got {self.odometry_delay_s}")
 
     def control_noise(self) -> ControlNoise:
         return ControlNoise("density", density_v_m2ps=self.density_v_m2ps,
@@ -87,7 +94,7 @@ class ReplayConfig:
 
 # The settings of the time-stamped filter a --filter-config file may give.
 FILTER_SETTINGS = ("density_v_m2ps", "density_omega_rad2ps", "range_std_m", "range_std_per_m", "bearing_std_rad",
-                   "gate_nis", "initial_std_m", "initial_yaw_std_rad")
+                   "gate_nis", "initial_std_m", "initial_yaw_std_rad", "odometry_delay_s")
 
 
 def filter_settings(data: Any, where: str) -> dict[str, float]:
@@ -161,6 +168,8 @@ def replay_inputs(log: MrclamLog, config: ReplayConfig) -> ReplayInputs:
     unknown = [r for r in config.blind if r not in log.team]
     if unknown:
         raise ReplayError(f"blind robot(s) {unknown} are not in the log's team {list(log.team)}")
+    if config.odometry_delay_s:
+        log = log.odometry_later(config.odometry_delay_s)
     if config.until_s is not None:
         log = log.until(config.until_s)
     starts: dict[str, Start] = {}

@@ -338,6 +338,30 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_flags(collect)
     add_zenoh_args(collect)
 
+    calibrate = sub.add_parser(
+        "calibrate",
+        help="measure how much later than its odometry's stamps a log's robots move, against ground truth",
+        description="Compare each robot's odometry, held between samples as the filter holds it, with the motion "
+                    "its ground truth shows, for delays from 0 to --max-delay-s, and print the delay that matches "
+                    "best over the team, with each robot's own. Calibrate on a span the evaluation does not score "
+                    "(--from-s), then give the written file to sim, swarm or simhub as --filter-config. "
+                    "docs/design.md gives the method.",
+    )
+    calibrate.add_argument("--source", required=True, metavar="mrclam:DIR", help="a log with ground truth")
+    calibrate.add_argument("--from-s", type=_finite_float, default=0.0, metavar="S",
+                           help="the span's start, in seconds of log time (default: 0)")
+    calibrate.add_argument("--until-s", type=_finite_float, metavar="S",
+                           help="the span's end (default: the end of the log's odometry)")
+    calibrate.add_argument("--max-delay-s", type=_finite_float, default=1.0, metavar="S",
+                           help="the largest delay tried, in steps of 0.01 s (default: 1)")
+    calibrate.add_argument("--filter-config", type=Path, metavar="FILE.json",
+                           help="settings to keep in the written file; its odometry_delay_s is replaced")
+    calibrate.add_argument("--out", type=Path, metavar="FILE.json",
+                           help="write the settings here, as a --filter-config file (default: print only)")
+    calibrate.add_argument("--plot", type=Path, metavar="FILE.png",
+                           help="also draw each robot's match against the delay")
+    calibrate.add_argument("--force", action="store_true", help="overwrite an --out file that exists")
+
     health = sub.add_parser(
         "health",
         help="exit 0 if a robot's agent is up: its liveliness token is seen (a container's health check)",
@@ -453,7 +477,8 @@ def _add_filter_config_flag(group: argparse._ArgumentGroup) -> None:
     from simhub.replay import FILTER_SETTINGS
 
     group.add_argument("--filter-config", type=Path, metavar="FILE.json",
-                       help="JSON object of the time-stamped filter's noise and prior: " + ", ".join(FILTER_SETTINGS)
+                       help="JSON object of the time-stamped filter's noise, prior and odometry delay (swarmloc calibrate "
+                            "measures the delay): " + ", ".join(FILTER_SETTINGS)
                             + " (default: the settings docs/design.md gives for MRCLAM's robots)")
 
 
@@ -728,6 +753,40 @@ def _cmd_collect(args: argparse.Namespace, argv: Sequence[str]) -> int:
                          args.scenario, args.startup_timeout_s, not args.quiet, ("swarmloc", *argv),
                          plots=not args.no_plots)
     return run_collect(req)
+
+
+def _cmd_calibrate(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    from simhub.mrclam import MrclamError, read_log
+    from simhub.replay import MAX_ODOMETRY_DELAY_S, ReplayError, parse_source
+    from swarmloc.eval.calibrate import CalibrationError, calibrate_delay, calibration_table
+    from swarmloc.eval.report import write_json
+
+    if args.from_s < 0:
+        raise CliError(f"--from-s must be >= 0, got {args.from_s:g}")
+    if args.until_s is not None and not args.until_s > args.from_s:
+        raise CliError(f"--until-s must be after --from-s ({args.from_s:g}), got {args.until_s:g}")
+    if not 0 < args.max_delay_s <= MAX_ODOMETRY_DELAY_S:
+        raise CliError(f"--max-delay-s must be > 0 and at most {MAX_ODOMETRY_DELAY_S:g}, got {args.max_delay_s:g}")
+    if args.out is not None and args.out.exists() and not args.force:
+        raise CliError(f"--out: {args.out} exists (add --force to overwrite it)")
+    settings = _filter_config(args)
+    try:
+        log = read_log(Path(parse_source(args.source)))
+        cal = calibrate_delay(log, args.from_s, args.until_s, args.max_delay_s)
+    except (MrclamError, ReplayError, CalibrationError) as exc:
+        raise CliError(f"--source: {exc}") from None
+    print(calibration_table(cal))
+    settings["odometry_delay_s"] = cal.delay_s
+    if args.out is not None:
+        write_json(args.out, settings)
+        print(f"settings written to {args.out}: give it as --filter-config")
+    if args.plot is not None:
+        from swarmloc.eval.plots import can_plot, plot_delay_match
+
+        if can_plot("swarmloc calibrate"):
+            plot_delay_match(args.plot, cal)
+            print(f"plot: {args.plot}")
+    return 0
 
 
 def _cmd_health(args: argparse.Namespace, argv: Sequence[str]) -> int:
@@ -1062,7 +1121,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return EXIT_USAGE
     commands = {"sim": _cmd_sim, "swarm": _cmd_swarm, "agent": _cmd_agent, "simhub": _cmd_simhub,
-                "router": _cmd_router, "certs": _cmd_certs, "collect": _cmd_collect, "health": _cmd_health, "viewer": _cmd_viewer, "view": _cmd_view}
+                "router": _cmd_router, "certs": _cmd_certs, "collect": _cmd_collect, "calibrate": _cmd_calibrate,
+                "health": _cmd_health, "viewer": _cmd_viewer, "view": _cmd_view}
     try:
         return commands[args.command](args, argv)
     except (CliError, ConfigError, NetError, IdError, SecurityError) as exc:

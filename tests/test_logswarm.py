@@ -90,16 +90,19 @@ def test_a_lockstep_replay_through_the_processes_equals_the_in_process_replay(ru
         assert (out / "tum" / "de-ekf" / f"{rid}.txt").stat().st_size > 0
 
 
-@pytest.mark.parametrize("fusion", ["pairwise", "split-ci", "relay"])
+@pytest.mark.parametrize("fusion, odometry_delay_s", [("pairwise", 0.0), ("split-ci", 0.21), ("relay", 0.0)])
 def test_on_another_fusion_rule_a_lockstep_replay_through_the_processes_equals_the_in_process_one(
-        runs, tmp_path, fusion):
+        runs, tmp_path, fusion, odometry_delay_s):
+    """With a calibrated odometry delay too: the simhub moves the odometry, the agents run it."""
     out = tmp_path / "run"
+    settings = tmp_path / "filter.json"
+    settings.write_text(json.dumps({"odometry_delay_s": odometry_delay_s}))
     r = runs.run(out, "--source", f"mrclam:{DATASET6}", "--anchors", "landmarks", "--until-s", "40.05", "--lockstep",
-                 "--fusion", fusion, timeout=300)
+                 "--fusion", fusion, "--filter-config", str(settings), timeout=300)
     assert r.returncode == 0, r.stderr
     method = f"de-{fusion}"
     log = read_log(DATASET6)
-    config = ReplayConfig(anchors="landmarks", until_s=40.05)
+    config = ReplayConfig(anchors="landmarks", until_s=40.05, odometry_delay_s=odometry_delay_s)
     inputs = replay_inputs(log, config)
     ref = run_replay(method, inputs, log.landmarks, config)
     assert worst_on_grid(out, ref) <= 1e-9

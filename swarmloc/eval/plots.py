@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 import warnings
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import TYPE_CHECKING, Mapping, Sequence
 
 import numpy as np
 
@@ -13,6 +13,9 @@ from swarmloc.eval.evaluate import SeedResult
 from swarmloc.eval.catalog import label_of
 from swarmloc.eval.report import mean_over_seeds
 from swarmloc.eval.metrics import anees_bounds, errors
+
+if TYPE_CHECKING:
+    from swarmloc.eval.calibrate import DelayCalibration
 
 COLORS = {"truth": "black", "dr": "tab:red", "l-ekf": "tab:green", "de-ekf": "tab:blue", "c-ekf": "tab:purple",
           "de-ci": "tab:orange", "de-split-ci": "tab:brown", "de-ekf-unordered": "tab:cyan",
@@ -282,5 +285,23 @@ def plot_tracks(path: Path, tracks: Mapping[str, np.ndarray]) -> None:
     for a in (ax, ax_s):
         a.grid(alpha=0.3, which="both")
         a.legend(loc="best", fontsize=8)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_delay_match(path: Path, cal: DelayCalibration) -> None:
+    """Each robot's match of odometry to truth against the delay tried, and the team's pick."""
+    plt = _pyplot()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(8, 4.8))
+    fig.subplots_adjust(left=0.1, right=0.98, bottom=0.11, top=0.92)
+    for rid, match in cal.match.items():
+        ax.plot(cal.delays_s, match, lw=1.2, label=rid)
+    ax.axvline(cal.delay_s, color="0.3", ls="--", lw=1.0, label=f"team: {cal.delay_s:.2f} s")
+    ax.set_xlabel("odometry delay [s]")
+    ax.set_ylabel("correlation of speed + that of yaw rate (at most 2)")
+    ax.set_title(f"Odometry against truth, log time {cal.from_s:g} s to {cal.until_s:.0f} s")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
     fig.savefig(path, dpi=100)
     plt.close(fig)
