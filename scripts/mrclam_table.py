@@ -2,16 +2,18 @@
 """The accuracy table of a real MRCLAM log: every method and anchor policy,
 over the first 600 s and over the whole log, in process.
 
-    .venv/bin/python scripts/mrclam_table.py [--log DIR] [--blind robot2,robot4]
+    .venv/bin/python scripts/mrclam_table.py [--log DIR] [--blind robot2,robot4] [--filter-config FILE.json]
 
 Prints a markdown table: mean position error, pooled position RMSE, yaw
 RMSE, ANEES and the number of measurements gated, per method and policy.
-The same figures come from ``swarmloc sim --source mrclam:DIR --anchors P``.
+The same figures come from ``swarmloc sim --source mrclam:DIR --anchors P``
+(with its ``--filter-config``, such as the one ``swarmloc calibrate`` writes).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -19,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from simhub.mrclam import read_log  # noqa: E402
-from simhub.replay import ReplayConfig, replay_inputs  # noqa: E402
+from simhub.replay import ReplayConfig, filter_settings, replay_inputs  # noqa: E402
 from swarmloc.eval.catalog import label_of  # noqa: E402
 from swarmloc.eval.logrun import truth_on_grid  # noqa: E402
 from swarmloc.eval.metrics import Errors, errors, summarize  # noqa: E402
@@ -36,10 +38,13 @@ def main() -> int:
     ap.add_argument("--log", type=Path, default=DEFAULT_LOG, help="an MRCLAM log folder (default: Dataset 6)")
     ap.add_argument("--blind", default="", help="robots whose landmark detections are withheld, comma-separated")
     ap.add_argument("--spans", default="600,0", help="replay spans in s, 0 for the whole log (default: 600,0)")
+    ap.add_argument("--filter-config", type=Path, help="a JSON file of filter settings, as swarmloc sim takes")
     args = ap.parse_args()
+    settings = (filter_settings(json.loads(args.filter_config.read_text()), str(args.filter_config))
+                if args.filter_config else {})
     log = read_log(args.log)
     blind = tuple(r for r in args.blind.split(",") if r)
-    print(f"{args.log.name}; blind: {', '.join(blind) or 'none'}\n")
+    print(f"{args.log.name}; blind: {', '.join(blind) or 'none'}; settings: {settings or 'the defaults'}\n")
     header = "| method | anchors | span | mean position error [m] | position RMSE [m] | yaw RMSE [rad] | ANEES | gated |"
     if blind:
         header += " blind robots' mean error [m] | others' [m] |"
@@ -47,7 +52,7 @@ def main() -> int:
     print("|" + "---|" * (header.count("|") - 1))
     for span in (float(s) for s in args.spans.split(",")):
         for method, anchors in ROWS:
-            config = ReplayConfig(anchors=anchors, until_s=span or None, blind=blind)
+            config = ReplayConfig(anchors=anchors, until_s=span or None, blind=blind, **settings)
             inputs = replay_inputs(log, config)
             run = run_replay(method, inputs, log.landmarks, config)
             err = errors(run.states, truth_on_grid(log, run.team, run.stamps_s))
