@@ -638,6 +638,10 @@ def _timed_settings(args: argparse.Namespace, config: ScenarioConfig) -> TimedSe
         log = ReplayConfig(anchors=args.anchors, **_filter_config(args))
     except ReplayError as exc:
         raise CliError(f"--filter-config: {exc}") from None
+    if log.odometry_delay_s:
+        print(f"swarmloc agent: note: --filter-config's odometry_delay_s ({log.odometry_delay_s:g} s) is applied "
+              "where odometry is stamped (the simhub, for a log; a robot's own bridge, live), not here",
+              file=sys.stderr)
     landmarks = read_landmark_file(args.landmark_file) if args.landmark_file is not None else {}
     if args.anchors == "landmarks" and not landmarks:
         raise CliError("--anchors landmarks needs --landmark-file FILE")
@@ -757,19 +761,30 @@ def _cmd_collect(args: argparse.Namespace, argv: Sequence[str]) -> int:
 
 def _cmd_calibrate(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from simhub.mrclam import MrclamError, read_log
-    from simhub.replay import MAX_ODOMETRY_DELAY_S, ReplayError, parse_source
-    from swarmloc.eval.calibrate import CalibrationError, calibrate_delay, calibration_table
+    from simhub.replay import MAX_ODOMETRY_DELAY_S, ReplayConfig, ReplayError, parse_source
+    from swarmloc.eval.calibrate import (DELAY_STEP_S, PLOT_SUFFIXES, CalibrationError, calibrate_delay,
+                                         calibration_table)
     from swarmloc.eval.report import write_json
 
     if args.from_s < 0:
         raise CliError(f"--from-s must be >= 0, got {args.from_s:g}")
     if args.until_s is not None and not args.until_s > args.from_s:
         raise CliError(f"--until-s must be after --from-s ({args.from_s:g}), got {args.until_s:g}")
-    if not 0 < args.max_delay_s <= MAX_ODOMETRY_DELAY_S:
-        raise CliError(f"--max-delay-s must be > 0 and at most {MAX_ODOMETRY_DELAY_S:g}, got {args.max_delay_s:g}")
+    if not DELAY_STEP_S <= args.max_delay_s <= MAX_ODOMETRY_DELAY_S:
+        raise CliError(f"--max-delay-s must be from {DELAY_STEP_S:g} (the step) to {MAX_ODOMETRY_DELAY_S:g}, "
+                       f"got {args.max_delay_s:g}")
+    for flag, path in (("--out", args.out), ("--plot", args.plot)):
+        if path is not None and not path.resolve().parent.is_dir():
+            raise CliError(f"{flag}: there is no folder {path.resolve().parent} to write {path.name} in")
     if args.out is not None and args.out.exists() and not args.force:
         raise CliError(f"--out: {args.out} exists (add --force to overwrite it)")
+    if args.plot is not None and args.plot.suffix.lower() not in PLOT_SUFFIXES:
+        raise CliError(f"--plot: a plot is one of {', '.join(PLOT_SUFFIXES)}, got {args.plot.name!r}")
     settings = _filter_config(args)
+    try:
+        ReplayConfig(**settings)  # the settings kept must be ones sim and swarm take
+    except ReplayError as exc:
+        raise CliError(f"--filter-config: {exc}") from None
     try:
         log = read_log(Path(parse_source(args.source)))
         cal = calibrate_delay(log, args.from_s, args.until_s, args.max_delay_s)

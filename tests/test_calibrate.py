@@ -12,7 +12,7 @@ import pytest
 
 from simhub.mrclam import OdometrySample, read_log
 from simhub.replay import ODOMETRY, ReplayConfig, ReplayError, filter_settings, replay_inputs
-from swarmloc.cli import main
+from swarmloc.cli import _scenario_config, _timed_settings, build_parser, main
 from swarmloc.eval.calibrate import calibrate_delay, held_controls, odometry_table
 from tests.test_mrclam import DATASET6, T0, write
 
@@ -62,8 +62,16 @@ def test_the_delay_a_log_was_made_with_is_found_for_the_team_and_each_robot(tmp_
     assert [r.delay_s == pytest.approx(delay_s, abs=0.02) for r in cal.robots] == [True, True]
     for r in cal.robots:
         assert r.match_at_team_delay == pytest.approx(2.0, abs=0.1)  # speed and yaw rate both match
-        assert r.match_at_zero < r.match_at_delay or delay_s == 0.0
+        if delay_s:  # applied at their stamps, the samples match the motion they command far less
+            assert r.match_at_zero < r.match_at_team_delay - 0.2
         assert r.n_samples > 0.9 * (120 - 5 - 1) / 0.05
+
+
+def test_the_log_moved_by_its_calibrated_delay_shows_none_left():
+    log = read_log(DATASET6)
+    delay_s = calibrate_delay(log, from_s=600.0).delay_s
+    assert delay_s > 0.1
+    assert calibrate_delay(log.odometry_later(delay_s), from_s=600.0).delay_s <= 0.02
 
 
 def test_odometry_is_held_from_its_sample_to_the_next_and_unknown_before_the_first():
@@ -116,19 +124,46 @@ def test_calibrating_dataset_6_on_the_span_after_600_s_writes_a_filter_config_si
                  "--no-plots", "--filter-config", str(out), "--out", str(tmp_path / "run")]) == 0
     config = json.loads((tmp_path / "run" / "config.json").read_text())["config"]
     assert config["odometry_delay_s"] == settings["odometry_delay_s"]
+    assert main(["sim", "--source", f"mrclam:{DATASET6}", "--until-s", "10", "--methods", "de-ekf", "--quiet",
+                 "--no-plots", "--filter-config", str(given), "--out", str(tmp_path / "undelayed")]) == 0
+    figure = [json.loads((tmp_path / run / "summary.json").read_text())["methods"]["de-ekf"]["pos_mean_err_m"]
+              for run in ("run", "undelayed")]
+    assert figure[0] != figure[1]  # the delay was applied, not only recorded
 
 
 @pytest.mark.parametrize("args, says", [
     (["--from-s", "880"], "no delay can be measured"),
     (["--from-s", "-1"], "--from-s must be >= 0"),
     (["--from-s", "100", "--until-s", "50"], "--until-s must be after --from-s"),
-    (["--max-delay-s", "3"], "--max-delay-s must be > 0 and at most 2"),
+    (["--max-delay-s", "3"], "--max-delay-s must be from 0.01 (the step) to 2"),
+    (["--max-delay-s", "0.004"], "--max-delay-s must be from 0.01 (the step) to 2"),
+    (["--plot", "delay.xyz"], "--plot: a plot is one of .png, .svg, .pdf"),
+    (["--out", "/nonexistent/folder/f.json"], "--out: there is no folder /nonexistent/folder"),
     (["--until-s", "0.5"], "too short"),
 ])
 def test_a_span_no_delay_can_be_measured_on_is_one_line_and_exit_1(args, says, capsys):
     assert main(["calibrate", "--source", f"mrclam:{DATASET6}", *args]) == 1
     err = capsys.readouterr().err
     assert says in err and err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_settings_to_keep_that_sim_would_refuse_are_refused_before_anything_is_written(tmp_path, capsys):
+    given = tmp_path / "given.json"
+    given.write_text('{"range_std_m": -1}')
+    out = tmp_path / "filter.json"
+    assert main(["calibrate", "--source", f"mrclam:{DATASET6}", "--filter-config", str(given),
+                 "--out", str(out)]) == 1
+    assert "range_std_m must be a number > 0" in capsys.readouterr().err and not out.exists()
+
+
+def test_an_agent_given_a_delay_says_in_one_line_that_the_source_applies_it(tmp_path, capsys):
+    settings = tmp_path / "filter.json"
+    settings.write_text('{"odometry_delay_s": 0.2}')
+    args = build_parser().parse_args(["agent", "--id", "r1", "--robot-ids", "r1,r2", "--anchors", "none",
+                                      "--filter-config", str(settings)])
+    _timed_settings(args, _scenario_config(args))
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "odometry_delay_s (0.2 s) is applied where odometry is stamped" in err
 
 
 def test_an_out_file_that_exists_is_kept_unless_forced(tmp_path, capsys):

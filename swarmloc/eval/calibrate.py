@@ -28,6 +28,7 @@ HALF_WINDOW_S = 0.1  # truth's rates are central differences over twice this
 DELAY_STEP_S = 0.01
 MAX_DELAY_S = 1.0
 MIN_SAMPLES = 200  # compared stamps a robot needs for its correlation to count
+PLOT_SUFFIXES = (".png", ".svg", ".pdf")
 
 
 class CalibrationError(ValueError):
@@ -117,9 +118,11 @@ def calibrate_delay(log: MrclamLog, from_s: float = 0.0, until_s: float | None =
     counts: dict[str, int] = {}
     for rid in log.team:
         rates = truth_rates(log.truth[rid], stamps_s)
-        counts[rid] = int(np.isfinite(rates).all(axis=1).sum())
-        if counts[rid] >= MIN_SAMPLES and log.odometry[rid]:
-            match[rid] = match_by_delay(rates, odometry_table(log.odometry[rid]), stamps_s, delays_s).sum(axis=1)
+        odometry = odometry_table(log.odometry[rid])
+        both = np.isfinite(rates).all(axis=1) & np.isfinite(held_controls(odometry, stamps_s)).all(axis=1)
+        counts[rid] = int(both.sum())
+        if counts[rid] >= MIN_SAMPLES:
+            match[rid] = match_by_delay(rates, odometry, stamps_s, delays_s).sum(axis=1)
     usable = {rid: m for rid, m in match.items() if np.isfinite(m).all()}
     if not usable:
         raise CalibrationError(f"no robot both moves and has truth for {MIN_SAMPLES} stamps "
