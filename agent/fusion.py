@@ -328,6 +328,15 @@ PAIRWISE = "pairwise"
 RELAY = "relay"
 # The anchors it runs under: landmarks taken into its joint filter, or none.
 RELAY_ANCHORS = ("landmarks", "none")
+
+
+def anchors_refused(fusion: str, anchors: str) -> str | None:
+    """Why a fusion rule cannot run under an anchor policy (``--anchors``), or None if it can."""
+    if fusion == RELAY and anchors not in RELAY_ANCHORS:
+        return (f"the relay rule runs the centralized filter, which has no standing anchors: "
+                f"--anchors {' or '.join(RELAY_ANCHORS)}, not {anchors}")
+    return None
+
 ALL_FUSION_RULES: dict[str, str] = {
     **FUSION_RULES,
     PAIRWISE: "pairwise cross-covariance factors, both robots corrected by one joint update (Luft et al. 2018; "

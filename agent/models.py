@@ -20,7 +20,7 @@ import (``wrap_angles_rad`` takes numpy arrays through their operators).
 from __future__ import annotations
 
 import math
-from typing import Any, NamedTuple, Sequence
+from typing import Any, NamedTuple, Protocol, Sequence
 
 TWO_PI = 2.0 * math.pi
 
@@ -33,6 +33,24 @@ class Pose(NamedTuple):
     x_m: float
     y_m: float
     yaw_rad: float
+
+
+class KnownLandmark(Protocol):
+    """A landmark of known position: its coordinates and their standard deviations."""
+
+    @property
+    def x_m(self) -> float: ...
+    @property
+    def y_m(self) -> float: ...
+    @property
+    def x_std_m(self) -> float: ...
+    @property
+    def y_std_m(self) -> float: ...
+
+
+def landmark_cov(lm: KnownLandmark) -> tuple[float, float, float]:
+    """The landmark's position covariance (xx, xy, yy)."""
+    return lm.x_std_m * lm.x_std_m, 0.0, lm.y_std_m * lm.y_std_m
 
 
 Cov3 = tuple[float, float, float, float, float, float]

@@ -47,7 +47,6 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import Iterator, Mapping, NamedTuple, Sequence
 
-import numpy as np
 
 from agent import joint
 from agent.ekf import Outcome
@@ -256,13 +255,9 @@ def exchange(observer: TimedRelay, target: TimedRelay, place: Place) -> Exchange
     target.reach(place)
     held = observer.holdings()
     seen = observer.missing_for(observer.known[target.me], target.me)
-    target.take(seen)
-    answer = target.missing_for(held, observer.me)
-    target.learned(observer.me, held)
-    answered = target.holdings()
+    answer, answered = target.answer(observer.me, held, seen)
     target.settle()
-    observer.take(answer)
-    observer.learned(target.me, answered)
+    observer.answered(target.me, answer, answered)
     return Exchange(observer.me, target.me, place, held, answered, seen, answer)
 
 
@@ -280,8 +275,7 @@ class TimedRelay:
     """
 
     def __init__(self, robot_id: str, team: Sequence[str], landmarks: Mapping[str, KnownLandmark],
-                 control: ControlNoise, measurement: MeasurementNoise, gate_nis: float,
-                 snapshot_every: int | None = None) -> None:
+                 control: ControlNoise, measurement: MeasurementNoise, gate_nis: float) -> None:
         self.me = robot_id
         self.team = tuple(team)
         self._rank = {r: float(i) for i, r in enumerate(self.team)}
@@ -295,7 +289,7 @@ class TimedRelay:
         self.known: dict[str, dict[str, Holding]] = {
             t: dict.fromkeys(self.team, Holding(NOWHERE, 0)) for t in self.team if t != robot_id}
         self.filter = TimedJoint(self.team, landmarks, control, measurement, gate_nis)
-        self._every = SNAPSHOT_EVERY if snapshot_every is None else snapshot_every
+        self._every = SNAPSHOT_EVERY  # read here, so that a test may set the module's
         self._run = 0  # inputs run since the filter was made
         self._snapshots: list[tuple[Key, TimedJoint]] = [(_FIRST, copy.deepcopy(self.filter))]
         self._applied: Key = _FIRST  # the key of the last input run
@@ -387,6 +381,21 @@ class TimedRelay:
             self._add(sec.robot, sec.inputs[held - sec.first:], held)
             self._raise(sec.robot, sec.bound)
 
+    def answer(self, observer: str, held: Mapping[str, Holding], sections: Sequence[Section]
+               ) -> tuple[tuple[Section, ...], dict[str, Holding]]:
+        """The target's half of an exchange: take what the observer's Seen brought (``RelayError``
+        if it does not continue what is held) and learn what the observer holds; return what it
+        lacks and this robot's holdings, the Answer's. The filter is run on by ``settle``."""
+        self.take(sections)
+        back = self.missing_for(held, observer)
+        self.learned(observer, held)  # what we know it holds: our Answer may not arrive
+        return back, self.holdings()
+
+    def answered(self, target: str, sections: Sequence[Section], held: Mapping[str, Holding]) -> None:
+        """The observer's half: the target's Answer, its inputs and its holdings."""
+        self.take(sections)
+        self.learned(target, held)
+
     def learned(self, teammate: str, held: Mapping[str, Holding]) -> None:
         """What a teammate holds, as an exchange with it told."""
         known = self.known[teammate]
@@ -460,17 +469,24 @@ class TimedRelay:
         for r in self.team:
             known = min((held[r].count for held in self.known.values()), default=0)
             places, off = self._places[r], self.dropped[r]
-            n = min(known - off, bisect_right(range(len(places)), oldest, key=lambda j: (*places[j], float(j + off))))
+            n = min(known - off, self._index_after(r, oldest))
             if n >= DROP_EVERY:
                 del self.inputs[r][:n]
                 del places[:n]
                 self.dropped[r] += n
 
+    def _index_after(self, robot: str, key: Key) -> int:
+        """The index, among ``robot``'s inputs held, of its first input whose key is past ``key``."""
+        places, number = self._places[robot], key[2] - self.dropped[robot]
+        place = (key[0], key[1])
+        i = bisect_right(places, place)
+        while i > 0 and places[i - 1] == place and i - 1 > number:  # (a robot's inputs at one place: by number)
+            i -= 1
+        return i
+
     def _after(self, robot: str, key: Key) -> Iterator[tuple[Key, str, TimedInput]]:
-        places, off = self._places[robot], self.dropped[robot]
-        i = bisect_right(range(len(places)), key, key=lambda j: (*places[j], float(j + off)))
-        items = self.inputs[robot]
-        for j in range(i, len(places)):
+        places, off, items = self._places[robot], self.dropped[robot], self.inputs[robot]
+        for j in range(self._index_after(robot, key), len(places)):
             yield (*places[j], float(j + off)), robot, items[j]
 
     def _apply(self, robot: str, item: TimedInput, key: Key) -> None:

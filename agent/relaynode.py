@@ -24,12 +24,11 @@ bring later goes with its next exchange.
 
 from __future__ import annotations
 
-import math
 
 from agent.models import Pose, cov3_of, rowmajor_of
 from agent.node import REPLY, REQUEST, Send
 from agent.relay import FRAME, MOTION, RelayError, RobotStart, TimedInput, TimedRelay
-from agent.relaywire import held_of_wire, held_to_wire, in_parts, room_for, sections_of_wire, sections_to_wire
+from agent.relaywire import held_of_wire, held_to_wire, messages_in_parts, sections_of_wire
 from agent.timed import TimedAgentNode, TimedSettings
 from agent.ekf import Outcome
 from agent.fusion import RELAY, names_another_rule
@@ -132,11 +131,11 @@ class RelayAgentNode(TimedAgentNode):
 
         def seen(part: tuple[RelayedSection, ...], more: bool) -> Seen:
             return Seen(self.me, stamp_s, target, range_m, bearing_rad, pose.x_m, pose.y_m, pose.yaw_rad,
-                        rowmajor_of(cov), False, (), RELAY, held, part, more)
+                        rowmajor_of(cov), False, rule=RELAY, held=held, relayed=part, more=more)
 
-        parts = in_parts(sections_to_wire(h.missing_for(h.known[target], target)), room_for(seen((), True)))
-        self.counters.relay_parts_out += len(parts) - 1
-        return [Send(REQUEST, target, seen(part, k < len(parts) - 1)) for k, part in enumerate(parts)]
+        messages = messages_in_parts(seen, h.missing_for(h.known[target], target))
+        self.counters.relay_parts_out += len(messages) - 1
+        return [Send(REQUEST, target, m) for m in messages]
 
     def _on_answer(self, msg: Answer, now_s: float) -> list[Send]:
         if msg.target != self.me:
@@ -149,12 +148,13 @@ class RelayAgentNode(TimedAgentNode):
         w = self._work
         awaited = w is not None and w.waiting_for == msg.sender and msg.stamp_s == w.frame.stamp_s
         ours = not names_another_rule(msg.rule, RELAY) and msg.corrects in ("inputs", "none")
-        if ours and msg.corrects == "inputs":
+        brings_inputs = ours and msg.corrects == "inputs"
+        if brings_inputs:
             self._take_answer(msg, sections)
         if not awaited:
             # After our deadline (or never asked for): inputs are inputs, and they are taken all the same.
             self.counters.stale += 1
-            if ours and msg.corrects == "inputs":
+            if brings_inputs:
                 if w is None:
                     self._settle()
                     return [self._estimate(self.filter.stamp_s)]  # type: ignore[union-attr]
@@ -174,13 +174,11 @@ class RelayAgentNode(TimedAgentNode):
     def _take_answer(self, msg: Answer, sections: tuple[RelayedSection, ...]) -> None:
         h = self.holder
         assert h is not None
+        n = len(self.settings.team)
         try:
-            h.take(sections_of_wire(sections, len(self.settings.team)))
-            held = held_of_wire(msg.held, len(self.settings.team))
+            h.answered(msg.sender, sections_of_wire(sections, n), held_of_wire(msg.held, n))
         except RelayError as exc:
             self._reject(rj.INCONSISTENT, f"the inputs {msg.sender!r} relayed: {exc}")
-            return
-        h.learned(msg.sender, held)
 
     def _gather(self, sender: str, kind: str, stamp_s: float, relayed: tuple[RelayedSection, ...],
                 more: bool) -> tuple[RelayedSection, ...] | None:
@@ -245,25 +243,23 @@ class RelayAgentNode(TimedAgentNode):
             out += self._samples_before(req.stamp_s)  # our beliefs before the stamp are final
         if self.settings.clocked_by_through:
             h.reach(h.place(req.sender, req.stamp_s, FRAME))
+        n = len(self.settings.team)
         try:
-            observer_held = held_of_wire(req.held, len(self.settings.team))
-            h.take(sections_of_wire(sections, len(self.settings.team)))
+            back, holdings = h.answer(req.sender, held_of_wire(req.held, n), sections_of_wire(sections, n))
         except RelayError as exc:
             self._reject(rj.INCONSISTENT, f"the inputs {req.sender!r} relayed: {exc}")
             return out + [self._answer_none(req)]
-        back = h.missing_for(observer_held, req.sender)
-        h.learned(req.sender, observer_held)  # what we know it holds: our Answer may not arrive
-        held = held_to_wire(h.holdings())
+        held = held_to_wire(holdings)
         self._settle()
         pose, cov = self.filter.pose, self.filter.cov
 
         def answer(part: tuple[RelayedSection, ...], more: bool) -> Answer:
             return Answer(self.me, req.stamp_s, req.sender, "inputs", "none", pose.x_m, pose.y_m, pose.yaw_rad,
-                          rowmajor_of(cov), (), (), RELAY, part, more, held)
+                          rowmajor_of(cov), rule=RELAY, relayed=part, more=more, held=held)
 
-        parts = in_parts(sections_to_wire(back), room_for(answer((), True)))
-        self.counters.relay_parts_out += len(parts) - 1
-        out += [Send(REPLY, req.sender, answer(part, k < len(parts) - 1)) for k, part in enumerate(parts)]
+        messages = messages_in_parts(answer, back)
+        self.counters.relay_parts_out += len(messages) - 1
+        out += [Send(REPLY, req.sender, m) for m in messages]
         if self._work is None:
             out.append(self._estimate(self.filter.stamp_s))
         return out

@@ -3,7 +3,7 @@ and a Seen's or an Answer's sections cut into parts that each fit a message."""
 
 from __future__ import annotations
 
-from typing import Mapping, Sequence
+from typing import Callable, Mapping, Sequence, TypeVar
 
 import msgpack
 
@@ -13,6 +13,7 @@ from protocol.messages import MAX_MESSAGE_BYTES, Held, Message, RelayedInput, Re
 
 # What a part's estimate of its size may miss (msgpack's array headers).
 _SLACK_BYTES = 1024
+M = TypeVar("M", bound=Message)
 
 
 def room_for(empty: Message) -> int:
@@ -89,3 +90,10 @@ def in_parts(wire: Sequence[RelayedSection], part_bytes: int) -> list[tuple[Rela
         size += head
     parts.append(tuple(part))
     return parts
+
+
+def messages_in_parts(make: Callable[[tuple[RelayedSection, ...], bool], M], sections: Sequence[Section]) -> list[M]:
+    """A Seen's or an Answer's sections as the messages that carry them: ``make(part, more)``
+    builds one, and all but the last say more are to come."""
+    parts = in_parts(sections_to_wire(sections), room_for(make((), True)))
+    return [make(part, k < len(parts) - 1) for k, part in enumerate(parts)]

@@ -53,8 +53,9 @@ from typing import TYPE_CHECKING, Mapping, NamedTuple, cast
 from agent.anchors import ANCHOR_POLICIES, DUTY_S, Corrected, DutyRoster, DutyWatch, StillnessDetector, corrected_side
 from agent.ekf import CHI2_2DOF_999, Outcome
 from agent.filter import ControlNoise, MeasurementNoise, RobotFilter
-from agent.fusion import ALL_FUSION_RULES, PAIRWISE, RELAY, RELAY_ANCHORS, FusionRule, IndependentEkf, make_rule, names_another_rule
-from agent.models import Cov3, Pose, cov3_of, rowmajor_of
+from agent.fusion import (ALL_FUSION_RULES, PAIRWISE, FusionRule, IndependentEkf, anchors_refused, make_rule,
+                          names_another_rule)
+from agent.models import Cov3, Pose, cov3_of, landmark_cov, rowmajor_of
 from agent.node import ESTIMATE, READY, REPLY, REQUEST, Send
 from agent.timeline import DEFAULT_HISTORY_S, TimedFilter
 from protocol import rejections as rj
@@ -119,9 +120,9 @@ class TimedSettings:
             raise ValueError(f"anchors must be one of {', '.join(ANCHOR_POLICIES)}, got {self.anchors!r}")
         if self.fusion not in TIMED_FUSION_RULES:
             raise ValueError(f"time-stamped agents fuse by {' or '.join(TIMED_FUSION_RULES)}, got {self.fusion!r}")
-        if self.fusion == RELAY and self.anchors not in RELAY_ANCHORS:
-            raise ValueError(f"the relay rule runs the centralized filter, which has no standing anchors: "
-                             f"--anchors {' or '.join(RELAY_ANCHORS)}, not {self.anchors}")
+        refused = anchors_refused(self.fusion, self.anchors)
+        if refused:
+            raise ValueError(refused)
 
 
 @dataclass
@@ -501,8 +502,7 @@ class TimedAgentNode:
             lm = self.settings.landmarks.get(target)
             if lm is not None:
                 if self.settings.anchors == "landmarks":
-                    cov_xy = (lm.x_std_m * lm.x_std_m, 0.0, lm.y_std_m * lm.y_std_m)
-                    self._count(tf.filter.fuse_landmark(lm.x_m, lm.y_m, cov_xy, range_m, bearing_rad))
+                    self._count(tf.filter.fuse_landmark(lm.x_m, lm.y_m, landmark_cov(lm), range_m, bearing_rad))
                 else:
                     self.counters.landmarks_unused += 1
                 continue

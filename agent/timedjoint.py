@@ -22,35 +22,17 @@ The in-process log replay runs it as C-EKF on every input; the relay rule
 from __future__ import annotations
 
 from collections import Counter
-from typing import Mapping, Protocol
+from typing import Mapping
 
 import numpy as np
 
 from agent import joint
 from agent.ekf import Outcome
 from agent.filter import ControlNoise, MeasurementNoise, RobotFilter
-from agent.models import Cov3, Pose, cov3_of
+from agent.models import Cov3, KnownLandmark, Pose, cov3_of, landmark_cov
 from agent.timeline import TimedFilter
 
 SKIPPED = "skipped"  # the kind of a detection of a robot that had not started at its stamp
-
-
-class KnownLandmark(Protocol):
-    """A landmark of known position: its coordinates and their standard deviations."""
-
-    @property
-    def x_m(self) -> float: ...
-    @property
-    def y_m(self) -> float: ...
-    @property
-    def x_std_m(self) -> float: ...
-    @property
-    def y_std_m(self) -> float: ...
-
-
-def landmark_cov(lm: KnownLandmark) -> tuple[float, float, float]:
-    """The landmark's position covariance (xx, xy, yy)."""
-    return lm.x_std_m * lm.x_std_m, 0.0, lm.y_std_m * lm.y_std_m
 
 
 class TimedJoint:

@@ -19,7 +19,7 @@ import math
 import operator
 import typing
 from dataclasses import MISSING, dataclass, fields
-from typing import Annotated, Any, Callable, ClassVar, Mapping, NamedTuple
+from typing import Annotated, Any, Callable, ClassVar, Mapping, NamedTuple, Sequence, TypeVar
 
 import msgpack
 
@@ -163,19 +163,31 @@ def is_psd3(a00: float, a01: float, a02: float, a11: float, a12: float, a22: flo
             and det >= -tol * scale * scale)
 
 
-def sightings(name: str, value: Any) -> tuple[tuple[str, float, float], ...]:
-    """Detections as [target, range_m, bearing_rad] triples."""
-    if not isinstance(value, (list, tuple)):
-        raise ProtocolError(f"{name} must be a list of [target, range_m, bearing_rad]")
+Row = TypeVar("Row")
+
+
+def rows(name: str, value: Any, shape: str, parse: Callable[[Sequence[Any]], Row], least: int = 0,
+         most: int | None = None) -> tuple[Row, ...]:
+    """A list of rows, each a list as ``shape`` shows it (its width: the fields between commas)
+    that ``parse`` checks; an error names the row. ``least`` to ``most`` rows, if ``most`` is given."""
+    if not isinstance(value, (list, tuple)) or (most is not None and not least <= len(value) <= most):
+        raise ProtocolError(f"{name} must be a list of {'' if most is None else f'{least} to {most} '}{shape}")
+    width = shape.count(",") + 1
     out = []
-    for n, d in enumerate(value):
-        if not isinstance(d, (list, tuple)) or len(d) != 3:
-            raise ProtocolError(f"{name}[{n}] must be [target, range_m, bearing_rad]")
+    for n, row in enumerate(value):
+        if not isinstance(row, (list, tuple)) or len(row) != width:
+            raise ProtocolError(f"{name}[{n}] must be {shape}")
         try:
-            out.append((robot_id("target", d[0]), non_negative("range_m", d[1]), bearing("bearing_rad", d[2])))
+            out.append(parse(row))
         except ProtocolError as exc:
             raise ProtocolError(f"{name}[{n}].{exc}") from None
     return tuple(out)
+
+
+def sightings(name: str, value: Any) -> tuple[tuple[str, float, float], ...]:
+    """Detections as [target, range_m, bearing_rad] triples."""
+    return rows(name, value, "[target, range_m, bearing_rad]", lambda d: (
+        robot_id("target", d[0]), non_negative("range_m", d[1]), bearing("bearing_rad", d[2])))
 
 
 # Bounds of a robot's control, beyond any ground or aerial robot's: a control past them is a fault (a
@@ -232,18 +244,9 @@ MAX_MISSED_STEPS = 1000
 
 def controls(name: str, value: Any) -> tuple[tuple[float, float, float, float], ...]:
     """Odometry of consecutive steps as [stamp_s, v_mps, omega_radps, dt_s] quadruples, 1 to MAX_MISSED_STEPS."""
-    if not isinstance(value, (list, tuple)) or not 1 <= len(value) <= MAX_MISSED_STEPS:
-        raise ProtocolError(f"{name} must be a list of 1 to {MAX_MISSED_STEPS} [stamp_s, v_mps, omega_radps, dt_s]")
-    out = []
-    for n, c in enumerate(value):
-        if not isinstance(c, (list, tuple)) or len(c) != 4:
-            raise ProtocolError(f"{name}[{n}] must be [stamp_s, v_mps, omega_radps, dt_s]")
-        try:
-            out.append((stamp("stamp_s", c[0]), speed("v_mps", c[1]), turn_rate("omega_radps", c[2]),
-                        interval("dt_s", c[3])))
-        except ProtocolError as exc:
-            raise ProtocolError(f"{name}[{n}].{exc}") from None
-    return tuple(out)
+    return rows(name, value, "[stamp_s, v_mps, omega_radps, dt_s]", lambda c: (
+        stamp("stamp_s", c[0]), speed("v_mps", c[1]), turn_rate("omega_radps", c[2]), interval("dt_s", c[3])),
+        least=1, most=MAX_MISSED_STEPS)
 
 
 # What a fusion rule sends beside a belief (agent.fusion.FusionRule.shared) is at most this many numbers.
@@ -268,58 +271,44 @@ START_NUMBERS = 13
 
 def held(name: str, value: Any) -> Held:
     """What a robot holds of each robot: [robot, bound_stamp_s, bound_rank, count] quadruples."""
-    if not isinstance(value, (list, tuple)):
-        raise ProtocolError(f"{name} must be a list of [robot, bound_stamp_s, bound_rank, count]")
-    out = []
-    for n, h in enumerate(value):
-        if not isinstance(h, (list, tuple)) or len(h) != 4:
-            raise ProtocolError(f"{name}[{n}] must be [robot, bound_stamp_s, bound_rank, count]")
-        try:
-            out.append((robot_id("robot", h[0]), stamp("bound_stamp_s", h[1]), count("bound_rank", h[2]),
-                        count("count", h[3])))
-        except ProtocolError as exc:
-            raise ProtocolError(f"{name}[{n}].{exc}") from None
-    return tuple(out)
+    return rows(name, value, "[robot, bound_stamp_s, bound_rank, count]", lambda h: (
+        robot_id("robot", h[0]), stamp("bound_stamp_s", h[1]), count("bound_rank", h[2]), count("count", h[3])))
 
 
-def _relayed_input(name: str, value: Any) -> RelayedInput:
+def _relayed_input(name: str, value: Any, robot: str) -> RelayedInput:
     if isinstance(value, (list, tuple)) and len(value) == 3:
         return stamp("stamp_s", value[0]), speed("v_mps", value[1]), turn_rate("omega_radps", value[2])
     if isinstance(value, (list, tuple)) and len(value) == 2:
-        return stamp("stamp_s", value[0]), sightings("detections", value[1])
+        detections = sightings("detections", value[1])
+        for target, _, _ in detections:  # as Frame.check
+            _not_itself(robot, target)
+        return stamp("stamp_s", value[0]), detections
     raise ProtocolError(f"{name} must be [stamp_s, v_mps, omega_radps] (motion) or [stamp_s, detections] (frame)")
 
 
 def relayed(name: str, value: Any) -> tuple[RelayedSection, ...]:
     """Robots' inputs: [robot, bound_stamp_s, bound_rank, first, start, inputs] sections."""
-    if not isinstance(value, (list, tuple)):
-        raise ProtocolError(f"{name} must be a list of [robot, bound_stamp_s, bound_rank, first, start, inputs]")
-    out = []
-    for n, sec in enumerate(value):
-        if not isinstance(sec, (list, tuple)) or len(sec) != 6:
-            raise ProtocolError(f"{name}[{n}] must be [robot, bound_stamp_s, bound_rank, first, start, inputs]")
-        try:
-            start = sec[4]
-            if not isinstance(start, (list, tuple)) or len(start) not in (0, START_NUMBERS):
-                raise ProtocolError(f"start must be [] or {START_NUMBERS} numbers: stamp_s, x_m, y_m, yaw_rad "
-                                    "and a 3x3 covariance, row-major")
-            if start:
-                start = (stamp("stamp_s", start[0]), coordinate("x_m", start[1]), coordinate("y_m", start[2]),
-                         finite("yaw_rad", start[3]), *covariance("cov", start[4:]))
-            items = sec[5]
-            if not isinstance(items, (list, tuple)):
-                raise ProtocolError("inputs must be a list")
-            robot = robot_id("robot", sec[0])
-            inputs = tuple(_relayed_input(f"inputs[{k}]", i) for k, i in enumerate(items))
-            for item in inputs:
-                if len(item) == 2:  # a frame: as Frame.check
-                    for target, _, _ in item[1]:  # type: ignore[union-attr]
-                        _not_itself(robot, target)
-            out.append((robot, stamp("bound_stamp_s", sec[1]), count("bound_rank", sec[2]), count("first", sec[3]),
-                        tuple(start), inputs))
-        except ProtocolError as exc:
-            raise ProtocolError(f"{name}[{n}].{exc}") from None
-    return tuple(out)
+    return rows(name, value, "[robot, bound_stamp_s, bound_rank, first, start, inputs]", _section)
+
+
+def _start(value: Any) -> tuple[float, ...]:
+    if not isinstance(value, (list, tuple)) or len(value) not in (0, START_NUMBERS):
+        raise ProtocolError(f"start must be [] or {START_NUMBERS} numbers: stamp_s, x_m, y_m, yaw_rad "
+                            "and a 3x3 covariance, row-major")
+    if not value:
+        return ()
+    return (stamp("stamp_s", value[0]), coordinate("x_m", value[1]), coordinate("y_m", value[2]),
+            finite("yaw_rad", value[3]), *covariance("cov", value[4:]))
+
+
+def _section(sec: Sequence[Any]) -> RelayedSection:
+    start = _start(sec[4])
+    if not isinstance(sec[5], (list, tuple)):
+        raise ProtocolError("inputs must be a list")
+    robot = robot_id("robot", sec[0])
+    inputs = tuple(_relayed_input(f"inputs[{k}]", i, robot) for k, i in enumerate(sec[5]))
+    return (robot, stamp("bound_stamp_s", sec[1]), count("bound_rank", sec[2]), count("first", sec[3]), start,
+            inputs)
 
 
 def flag(name: str, value: Any) -> bool:
@@ -710,7 +699,7 @@ class Seen(Message):
     def check(self) -> None:
         _not_itself(self.sender, self.target)
         _a_factor_under_its_rule(self.factor, self.rule)
-        _relayed_under_its_rule(self.held or self.relayed or self.more, self.rule)
+        _relayed_under_its_rule(bool(self.held or self.relayed or self.more), self.rule)
 
 
 @dataclass(frozen=True, slots=True)

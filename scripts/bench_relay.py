@@ -44,7 +44,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from agent.relay import Exchange, StepInputs  # noqa: E402
-from agent.relaywire import held_to_wire, in_parts, room_for, sections_to_wire  # noqa: E402
+from agent.relaywire import held_to_wire, messages_in_parts  # noqa: E402
 from protocol.messages import Answer, Seen  # noqa: E402
 from simhub.mrclam import read_log  # noqa: E402
 from simhub.replay import ReplayConfig, replay_inputs  # noqa: E402
@@ -86,17 +86,14 @@ def message_bytes(ex: Exchange) -> tuple[int, int]:
     held, answered = held_to_wire(ex.held), held_to_wire(ex.answered)
 
     def seen(part: tuple, more: bool) -> Seen:
-        return Seen(ex.observer, stamp_s, ex.target, 2.0, 0.1, 1.0, 2.0, 0.3, cov, False, (), "relay", held, part,
-                    more)
+        return Seen(ex.observer, stamp_s, ex.target, 2.0, 0.1, 1.0, 2.0, 0.3, cov, False, rule="relay", held=held,
+                    relayed=part, more=more)
 
     def answer(part: tuple, more: bool) -> Answer:
-        return Answer(ex.target, stamp_s, ex.observer, "inputs", "none", 1.0, 2.0, 0.3, cov, (), (), "relay", part,
-                      more, answered)
+        return Answer(ex.target, stamp_s, ex.observer, "inputs", "none", 1.0, 2.0, 0.3, cov, rule="relay",
+                      relayed=part, more=more, held=answered)
 
-    messages = []
-    for make, sections in ((seen, ex.seen), (answer, ex.answer)):
-        parts = in_parts(sections_to_wire(sections), room_for(make((), True)))
-        messages += [make(part, k < len(parts) - 1) for k, part in enumerate(parts)]
+    messages = [*messages_in_parts(seen, ex.seen), *messages_in_parts(answer, ex.answer)]
     return sum(len(m.encode()) for m in messages), len(messages) - 2
 
 

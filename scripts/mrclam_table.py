@@ -13,7 +13,6 @@ The same figures come from ``swarmloc sim --source mrclam:DIR --anchors P``
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -21,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from simhub.mrclam import read_log  # noqa: E402
-from simhub.replay import ReplayConfig, filter_settings, replay_inputs  # noqa: E402
+from simhub.replay import ReplayConfig, read_filter_settings, replay_inputs  # noqa: E402
 from swarmloc.eval.catalog import label_of  # noqa: E402
 from swarmloc.eval.logrun import truth_on_grid  # noqa: E402
 from swarmloc.eval.metrics import Errors, errors, summarize  # noqa: E402
@@ -40,8 +39,7 @@ def main() -> int:
     ap.add_argument("--spans", default="600,0", help="replay spans in s, 0 for the whole log (default: 600,0)")
     ap.add_argument("--filter-config", type=Path, help="a JSON file of filter settings, as swarmloc sim takes")
     args = ap.parse_args()
-    settings = (filter_settings(json.loads(args.filter_config.read_text()), str(args.filter_config))
-                if args.filter_config else {})
+    settings = read_filter_settings(args.filter_config) if args.filter_config else {}
     log = read_log(args.log)
     blind = tuple(r for r in args.blind.split(",") if r)
     print(f"{args.log.name}; blind: {', '.join(blind) or 'none'}; settings: {settings or 'the defaults'}\n")

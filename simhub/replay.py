@@ -12,9 +12,11 @@ is for the evaluator and the viewer only.
 
 from __future__ import annotations
 
+import json
 import math
 import operator
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 from agent.anchors import ANCHOR_POLICIES
@@ -110,6 +112,15 @@ def filter_settings(data: Any, where: str) -> dict[str, float]:
             raise ReplayError(f"{where}: {name} must be a finite number, got {value!r}")
         out[name] = float(value)
     return out
+
+
+def read_filter_settings(path: Path) -> dict[str, float]:
+    """A --filter-config file's settings; a file that cannot be read, or that is no filter config, is a ReplayError."""
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ReplayError(f"cannot read {path}: {exc}") from None
+    return filter_settings(data, str(path))
 
 
 def parse_source(text: str) -> str:

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn, Sequence
 
 from agent.anchors import ANCHOR_POLICIES
-from agent.fusion import PAIRWISE, RELAY, RELAY_ANCHORS, TIMESTAMPED_ONLY
+from agent.fusion import PAIRWISE, TIMESTAMPED_ONLY, anchors_refused
 from protocol.ids import SIMHUB, IdError, validate_robot_id, validate_team
 from protocol.security import ROUTER, SecurityError
 from protocol.keys import DEFAULT_TEAM
@@ -762,8 +762,8 @@ def _cmd_collect(args: argparse.Namespace, argv: Sequence[str]) -> int:
 def _cmd_calibrate(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from simhub.mrclam import MrclamError, read_log
     from simhub.replay import MAX_ODOMETRY_DELAY_S, ReplayConfig, ReplayError, parse_source
-    from swarmloc.eval.calibrate import (DELAY_STEP_S, PLOT_SUFFIXES, CalibrationError, calibrate_delay,
-                                         calibration_table)
+    from swarmloc.eval.calibrate import DELAY_STEP_S, CalibrationError, calibrate_delay, calibration_table
+    from swarmloc.eval.plots import PLOT_SUFFIXES, can_plot, plot_delay_match
     from swarmloc.eval.report import write_json
 
     if args.from_s < 0:
@@ -796,8 +796,6 @@ def _cmd_calibrate(args: argparse.Namespace, argv: Sequence[str]) -> int:
         write_json(args.out, settings)
         print(f"settings written to {args.out}: give it as --filter-config")
     if args.plot is not None:
-        from swarmloc.eval.plots import can_plot, plot_delay_match
-
         if can_plot("swarmloc calibrate"):
             plot_delay_match(args.plot, cal)
             print(f"plot: {args.plot}")
@@ -963,9 +961,9 @@ def _cmd_swarm_log(args: argparse.Namespace, argv: Sequence[str]) -> int:
     _no_scenario_flags(args, "--seed")
     fusion = getattr(args, "cfg_fusion", None) or "ekf"  # every rule runs on time-stamped agents
     config = _replay_config(args)
-    if fusion == RELAY and config.anchors not in RELAY_ANCHORS:
-        raise CliError(f"--fusion relay runs the centralized filter, which has no standing anchors: --anchors "
-                       f"{' or '.join(RELAY_ANCHORS)}, not {config.anchors}")
+    refused = anchors_refused(fusion, config.anchors)
+    if refused:
+        raise CliError(f"--fusion {fusion}: {refused}")
     try:
         folder = Path(parse_source(args.source))
     except ReplayError as exc:
@@ -1032,17 +1030,12 @@ def _cmd_swarm(args: argparse.Namespace, argv: Sequence[str]) -> int:
 
 def _filter_config(args: argparse.Namespace) -> dict[str, float]:
     """The --filter-config file's settings ({} without one); a bad file is one CliError."""
-    import json
+    from simhub.replay import ReplayError, read_filter_settings
 
-    from simhub.replay import ReplayError, filter_settings
-
-    path = args.filter_config
-    if path is None:
+    if args.filter_config is None:
         return {}
     try:
-        return filter_settings(json.loads(path.read_text(encoding="utf-8")), str(path))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise CliError(f"--filter-config: cannot read {path}: {exc}") from None
+        return read_filter_settings(args.filter_config)
     except ReplayError as exc:
         raise CliError(f"--filter-config: {exc}") from None
 

@@ -21,6 +21,7 @@ from typing import Sequence
 
 import numpy as np
 
+from agent.models import wrap_angles_rad
 from simhub.mrclam import MrclamLog, OdometrySample, TruthTrack
 
 GRID_PERIOD_S = 0.05  # where truth and odometry are compared
@@ -28,7 +29,6 @@ HALF_WINDOW_S = 0.1  # truth's rates are central differences over twice this
 DELAY_STEP_S = 0.01
 MAX_DELAY_S = 1.0
 MIN_SAMPLES = 200  # compared stamps a robot needs for its correlation to count
-PLOT_SUFFIXES = (".png", ".svg", ".pdf")
 
 
 class CalibrationError(ValueError):
@@ -41,7 +41,7 @@ def truth_rates(track: TruthTrack, stamps_s: np.ndarray, half_window_s: float = 
     before = track.at_many(stamps_s - half_window_s)
     after = track.at_many(stamps_s + half_window_s)
     dx, dy = after[:, 0] - before[:, 0], after[:, 1] - before[:, 1]
-    dyaw = np.remainder(after[:, 2] - before[:, 2] + math.pi, 2.0 * math.pi) - math.pi
+    dyaw = wrap_angles_rad(after[:, 2] - before[:, 2])
     heading = before[:, 2] + 0.5 * dyaw
     span_s = 2.0 * half_window_s
     forward_mps = (dx * np.cos(heading) + dy * np.sin(heading)) / span_s
@@ -131,11 +131,11 @@ def calibrate_delay(log: MrclamLog, from_s: float = 0.0, until_s: float | None =
     robots = []
     for rid in log.team:
         m = usable.get(rid)
-        best = int(np.argmax(m)) if m is not None else None
-        robots.append(RobotDelay(rid, counts[rid], float(delays_s[best]) if best is not None else None,
-                                 float(m[0]) if m is not None else math.nan,
-                                 float(m[best]) if best is not None else math.nan,
-                                 float(m[team]) if m is not None else math.nan))
+        if m is None:
+            robots.append(RobotDelay(rid, counts[rid], None, math.nan, math.nan, math.nan))
+            continue
+        best = int(np.argmax(m))
+        robots.append(RobotDelay(rid, counts[rid], float(delays_s[best]), float(m[0]), float(m[best]), float(m[team])))
     return DelayCalibration(from_s, end_s, float(delays_s[team]), tuple(robots), delays_s, usable)
 
 

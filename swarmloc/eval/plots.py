@@ -21,6 +21,7 @@ COLORS = {"truth": "black", "dr": "tab:red", "l-ekf": "tab:green", "de-ekf": "ta
           "de-ci": "tab:orange", "de-split-ci": "tab:brown", "de-ekf-unordered": "tab:cyan",
           "de-ci-unordered": "tab:olive", "de-split-ci-unordered": "tab:pink", "de-pairwise": "tab:gray",
           "de-relay": "lime"}
+PLOT_SUFFIXES = (".png", ".svg", ".pdf")  # the formats a plot file may take
 # Dashed: dead reckoning, and the relay rule, which lies on C-EKF's line and would hide under it.
 DASHED = ("dr", "de-relay")
 

@@ -35,12 +35,12 @@ from agent.ekf import Outcome
 from agent.filter import RobotFilter
 from agent.fusion import PAIRWISE
 from agent.pairwise import pair_fuse
-from agent.models import Cov3, Pose, cov3_of
-from agent.relay import MOTION, Exchange, RobotStart, TimedInput, TimedRelay, exchange
-from agent.timedjoint import SKIPPED, TimedJoint, landmark_cov
-from agent.timeline import TimedFilter
+from agent.models import Cov3, Pose, landmark_cov
+from agent.relay import Exchange, RobotStart, TimedInput, TimedRelay, exchange
+from agent.timedjoint import SKIPPED, TimedJoint
+from agent.timeline import FRAME, MOTION, TimedFilter
 from simhub.mrclam import Landmark
-from simhub.replay import FRAME, ReplayConfig, ReplayError, ReplayInputs
+from simhub.replay import ReplayConfig, ReplayError, ReplayInputs
 from swarmloc.eval.catalog import METHODS
 from swarmloc.eval.methods import STATE_COLUMNS, rule_for
 
